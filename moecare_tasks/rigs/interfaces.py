@@ -1,0 +1,195 @@
+"""The small interfaces through which skills see a rig, simulated or real.
+
+Units are SI. Poses are 4x4 homogeneous arrays named `T_a_b` (maps points from frame b to
+frame a). Every reading carries `stamp_s`, the rig clock's time when it was taken, so that the
+force guard can reject stale data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+class RigFault(RuntimeError):
+    """The rig cannot go on (protective stop, lost connection, servo error); says what to do."""
+
+
+class MotionRefused(RuntimeError):
+    """A motion command was refused before anything moved (unreachable, outside workspace)."""
+
+
+@dataclass(frozen=True)
+class Wrench:
+    """Force (N) and torque (N m) at the TCP, expressed in the base frame."""
+
+    force_n: np.ndarray
+    torque_nm: np.ndarray
+    stamp_s: float
+
+    @property
+    def force_magnitude_n(self) -> float:
+        return float(np.linalg.norm(self.force_n))
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """A snapshot of the arm: TCP pose, whether a motion is in progress, and faults."""
+
+    T_base_tcp: np.ndarray
+    moving: bool
+    stamp_s: float
+    fault: str | None = None
+
+
+@dataclass(frozen=True)
+class TendonState:
+    """Present state of the MOE servos, one entry per servo (two per finger).
+
+    Attributes:
+        displacement_m: tendon displacement of each servo's pair (spool radius x angle), m;
+            positive pulls the first tendon of the antagonistic pair.
+        current_a: present current of each servo, A.
+        errors: hardware error descriptions by servo index (empty when healthy).
+    """
+
+    displacement_m: np.ndarray
+    current_a: np.ndarray
+    stamp_s: float
+    errors: dict[int, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RgbdFrame:
+    """One wrist-camera frame.
+
+    Attributes:
+        color: HxWx3 uint8 RGB image.
+        depth_m: HxW float32 depth in metres, 0 where there is no reading.
+        K: 3x3 pinhole intrinsics (pixels).
+        T_tcp_cam: camera pose in the TCP frame (hand-eye calibration).
+    """
+
+    color: np.ndarray
+    depth_m: np.ndarray
+    K: np.ndarray
+    T_tcp_cam: np.ndarray
+    stamp_s: float
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """The rig's time source, s. Simulated rigs advance it; real rigs read the wall clock."""
+
+    def now(self) -> float: ...
+
+
+@runtime_checkable
+class Arm(Protocol):
+    """A robot arm that moves the TCP along straight lines without blocking."""
+
+    def state(self) -> ArmState:
+        """The latest arm state (pose, moving, fault)."""
+        ...
+
+    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
+        """Whether the arm could reach this TCP pose (kinematics, joint limits, workspace)."""
+        ...
+
+    def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """Start a straight-line TCP move to `T_base_tcp`; returns at once.
+
+        Raises:
+            MotionRefused: the target is unreachable or outside the workspace, or the speed
+                or acceleration exceeds the rig's limits.
+        """
+        ...
+
+    def stop(self) -> None:
+        """Stop any motion now (decelerating at the rig's maximum)."""
+        ...
+
+    def wrench(self) -> Wrench:
+        """The latest TCP wrench from the wrist force/torque sensor."""
+        ...
+
+    def zero_wrench(self) -> None:
+        """Re-zero the wrist force/torque sensor (call before a press, out of contact)."""
+        ...
+
+
+@runtime_checkable
+class Tendons(Protocol):
+    """The MOE tendon servos: one antagonistic pair per servo, two servos per finger."""
+
+    def set_goal(self, displacement_m: np.ndarray) -> None:
+        """Command tendon displacements (one per servo), m; returns at once."""
+        ...
+
+    def state(self) -> TendonState:
+        """The latest servo state."""
+        ...
+
+    def set_torque(self, enabled: bool) -> None:
+        """Enable or disable servo torque."""
+        ...
+
+
+@runtime_checkable
+class Camera(Protocol):
+    """The wrist RGB-D camera."""
+
+    def latest(self) -> RgbdFrame | None:
+        """The newest frame, or None before the first one has arrived."""
+        ...
+
+
+class Rig(Protocol):
+    """Everything a skill may touch, plus the control step the runner calls once per tick.
+
+    Attributes:
+        arm, tendons, camera, clock: the devices.
+        limits: the safety limits this rig enforces itself.
+    """
+
+    arm: Arm
+    tendons: Tendons
+    camera: Camera
+    clock: Clock
+    limits: SafetyLimits
+
+    def step(self, dt_s: float) -> None:
+        """Advance one control period: a simulated rig integrates `dt_s` of simulated time;
+        a real rig waits for the next period. Checks the rig's own safety limits and stops the
+        arm if they are exceeded."""
+        ...
+
+    def close(self) -> None:
+        """Stop motion and release the devices."""
+        ...
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits the rig layer enforces itself; trees may tighten, never loosen, them.
+
+    Attributes:
+        speed_mps: largest TCP speed a move may request, m/s.
+        accel_mps2: largest TCP acceleration, m/s^2.
+        force_ceiling_n: wrench magnitude at which the rig stops the arm on its own, N.
+        workspace_min_m, workspace_max_m: corners of the allowed TCP box in the base frame, m.
+        sensor_max_age_s: readings older than this are stale, s.
+    """
+
+    speed_mps: float = 0.1
+    accel_mps2: float = 0.5
+    force_ceiling_n: float = 10.0
+    workspace_min_m: tuple[float, float, float] = (-0.8, -0.8, 0.0)
+    workspace_max_m: tuple[float, float, float] = (0.8, 0.8, 1.0)
+    sensor_max_age_s: float = 0.5
+
+    def in_workspace(self, position_m: np.ndarray) -> bool:
+        lo, hi = np.asarray(self.workspace_min_m), np.asarray(self.workspace_max_m)
+        return bool(np.all(position_m >= lo) and np.all(position_m <= hi))

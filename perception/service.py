@@ -1,0 +1,139 @@
+"""The perception service interface that the perception skills call, and its result types.
+
+All arrays are float64 numpy in SI units. Frames are named as in the rest of the project:
+`cam` (wrist camera), `moe` (the end-effector's base, fingers along +z), `base` (robot base).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Markers:
+    """Identified marker centres in the camera frame.
+
+    Attributes:
+        positions_cam_m: (M, 3) positions, NaN rows for markers not seen this frame.
+        visible: (M,) bool, False for missing (occluded) markers; never guessed.
+    """
+
+    positions_cam_m: np.ndarray
+    visible: np.ndarray
+
+
+@dataclass(frozen=True)
+class FingerShape:
+    """The fitted surface of both fingers in the MOE frame.
+
+    Attributes:
+        vertices_moe_m: (V, 3) fitted vertex positions.
+        faces: (F, 3) triangle indices (the template's; watertight).
+        deflection_m: largest vertex displacement from the free (contact-free) shape for the
+            same tendon state; the press skill's contact-onset signal.
+    """
+
+    vertices_moe_m: np.ndarray
+    faces: np.ndarray
+    deflection_m: float
+
+
+@dataclass(frozen=True)
+class ContactEstimate:
+    """Where and how hard the fingers touch, in the MOE frame.
+
+    Attributes:
+        points_moe_m: (N, 3) contact points (N may be 0).
+        force_moe_n: (3,) estimated net contact force on the fingers, or None when the service
+            does not estimate force.
+    """
+
+    points_moe_m: np.ndarray
+    force_moe_n: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class ProbeTarget:
+    """A point to probe on the current surface estimate, in the base frame.
+
+    Attributes:
+        point_base_m: (3,) target on the surface.
+        normal_base: (3,) unit outward normal; the press approaches along its negative.
+        score: the selection score (posterior variance or information gain, less travel cost).
+    """
+
+    point_base_m: np.ndarray
+    normal_base: np.ndarray
+    score: float
+
+
+@dataclass(frozen=True)
+class SurfaceSummary:
+    """The surface model's state after an update.
+
+    Attributes:
+        n_points: contact points conditioned on so far.
+        max_variance: largest posterior variance over the task region (signed distance, m^2).
+    """
+
+    n_points: int
+    max_variance: float
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """The reconstructed hidden surface, in the base frame.
+
+    Attributes:
+        vertices_base_m: (V, 3) mesh vertices.
+        faces: (F, 3) triangles.
+        watertight: whether the mesh is closed and manifold.
+        metrics: figures the service computed about the reconstruction (names carry units).
+    """
+
+    vertices_base_m: np.ndarray
+    faces: np.ndarray
+    watertight: bool
+    metrics: dict[str, float] = field(default_factory=dict)
+
+
+class PerceptionService(Protocol):
+    """What the perception skills call; implemented by the real pipeline and by test mocks."""
+
+    def find_markers(self, color: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Markers:
+        """Find and identify the finger markers in one RGB-D frame."""
+        ...
+
+    def estimate_shape(self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray) -> FingerShape:
+        """Fit both fingers' surfaces to the markers (MOE frame, NaN rows missing)."""
+        ...
+
+    def estimate_contact(self, shape: FingerShape) -> ContactEstimate:
+        """Infer contact points (and force, where supported) from a fitted shape."""
+        ...
+
+    def update_surface(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """Condition the surface model on one probe's contact points (base frame)."""
+        ...
+
+    def select_probe(
+        self,
+        current_tcp_base_m: np.ndarray,
+        allowed: Callable[[np.ndarray, np.ndarray], bool],
+    ) -> ProbeTarget | None:
+        """The next point to probe inside the task region, or None if no candidate is left.
+
+        Args:
+            current_tcp_base_m: (3,) where the TCP is now, for the travel cost.
+            allowed: `allowed(point_base_m, normal_base)` says whether the arm can reach and
+                may take the stand-off pose for that candidate.
+        """
+        ...
+
+    def reconstruct(self) -> Reconstruction:
+        """Reconstruct the surface from everything conditioned on so far."""
+        ...

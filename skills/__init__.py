@@ -1,0 +1,5 @@
+"""py_trees skills for MOE-Care trees, one module per family; importing this registers them."""
+
+from skills.base import REGISTRY, Param, Skill, SkillContext, get_skill
+
+__all__ = ["REGISTRY", "Param", "Skill", "SkillContext", "get_skill"]
