@@ -6,8 +6,8 @@ All arrays are float64 numpy in SI units. Frames are named as in the rest of the
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -108,7 +108,9 @@ class PerceptionService(Protocol):
         """Find and identify the finger markers in one RGB-D frame."""
         ...
 
-    def estimate_shape(self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray) -> FingerShape:
+    def estimate_shape(
+        self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray
+    ) -> FingerShape:
         """Fit both fingers' surfaces to the markers (MOE frame, NaN rows missing)."""
         ...
 
@@ -116,7 +118,9 @@ class PerceptionService(Protocol):
         """Infer contact points (and force, where supported) from a fitted shape."""
         ...
 
-    def update_surface(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+    def update_surface(
+        self, points_base_m: np.ndarray, approach_base: np.ndarray
+    ) -> SurfaceSummary:
         """Condition the surface model on one probe's contact points (base frame)."""
         ...
 

@@ -1,5 +1,16 @@
 """py_trees skills for MOE-Care trees, one module per family; importing this registers them."""
 
+from skills import force, io, motion, perception
 from skills.base import REGISTRY, Param, Skill, SkillContext, get_skill
 
-__all__ = ["REGISTRY", "Param", "Skill", "SkillContext", "get_skill"]
+__all__ = [
+    "REGISTRY",
+    "Param",
+    "Skill",
+    "SkillContext",
+    "force",
+    "get_skill",
+    "io",
+    "motion",
+    "perception",
+]

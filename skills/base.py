@@ -129,6 +129,10 @@ class Recorder(Protocol):
         """Record a figure or artefact for metrics.json."""
         ...
 
+    def flush(self) -> None:
+        """Write everything recorded so far to the run folder."""
+        ...
+
 
 @dataclass
 class SkillContext:

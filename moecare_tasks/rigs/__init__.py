@@ -10,8 +10,8 @@ from moecare_tasks.rigs.interfaces import (
     Rig,
     RigFault,
     SafetyLimits,
-    TendonState,
     Tendons,
+    TendonState,
     Wrench,
 )
 

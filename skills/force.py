@@ -1,0 +1,65 @@
+"""The force guard that runs beside every press."""
+
+from __future__ import annotations
+
+import numpy as np
+from py_trees.common import Status
+
+from skills import keys
+from skills.base import Param, Skill, register
+
+
+@register
+class CheckForce(Skill):
+    """Guard: RUNNING while the contact force is within the limit and the readings are fresh;
+    otherwise stops the arm in the same tick and fails.
+
+    The force is the more cautious (larger) of the wrist sensor's and the one estimated from
+    the fingers' deformation, when perception provides it.
+    """
+
+    NAME = "check_force"
+    PARAMS = {
+        "force_limit_n": Param(float, 3.0, "N", 0.1, 20.0, doc="largest allowed contact force"),
+        "max_age_s": Param(float, 0.5, "s", 0.01, 5.0, doc="readings older than this are stale"),
+        "require_camera": Param(bool, True, doc="also fail on a stale camera frame"),
+    }
+    READS = {keys.CONTACT_FORCE: "force estimated from finger deformation, with its stamp"}
+    WRITES = {keys.PROBE_FAILURE: "why the guard tripped"}
+
+    def update(self) -> Status:
+        rig = self.context.rig
+        now = rig.clock.now()
+        max_age = self.params["max_age_s"]
+        wrench = rig.arm.wrench()
+        if now - wrench.stamp_s > max_age:
+            return self._trip(f"stale wrench: {now - wrench.stamp_s:.2f} s old (limit {max_age} s)")
+        if self.params["require_camera"]:
+            frame = rig.camera.latest()
+            if frame is None:
+                return self._trip("no camera frame")
+            if now - frame.stamp_s > max_age:
+                return self._trip(
+                    f"stale camera frame: {now - frame.stamp_s:.2f} s old (limit {max_age} s)"
+                )
+        force_n = wrench.force_magnitude_n
+        source = "wrist sensor"
+        estimate = self.read(keys.CONTACT_FORCE)
+        if estimate is not None and now - estimate[1] <= max_age:
+            deformation_n = float(np.linalg.norm(estimate[0]))
+            if deformation_n > force_n:
+                force_n, source = deformation_n, "finger deformation"
+        self.context.recorder.event("force", force_n=force_n, source=source)
+        if force_n > self.params["force_limit_n"]:
+            return self._trip(
+                f"force {force_n:.2f} N ({source}) above the limit {self.params['force_limit_n']} N"
+            )
+        self.feedback_message = f"{force_n:.2f} N"
+        return Status.RUNNING
+
+    def _trip(self, message: str) -> Status:
+        self.context.rig.arm.stop()
+        self.feedback_message = message
+        self.write(keys.PROBE_FAILURE, message)
+        self.context.recorder.event("guard_tripped", reason=message)
+        return Status.FAILURE

@@ -1,0 +1,253 @@
+"""Motion skills: move home, set the finger posture, go to the stand-off, press, retract.
+
+Every motion a skill starts is stopped in `terminate()` if it is still running, whether the
+skill ended on its own, failed, or was preempted.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from py_trees.common import Status
+
+from moecare_tasks.rigs.interfaces import MotionRefused
+from skills import keys
+from skills.base import Param, Skill, register
+from skills.poses import approach_pose, position_error_m, translated_along_tool_z
+
+SPEED = Param(float, 0.05, "m/s", 0.001, 0.25, doc="TCP speed")
+ACCEL = Param(float, 0.25, "m/s^2", 0.01, 1.5, doc="TCP acceleration")
+ARRIVAL_TOLERANCE_M = 5e-4
+
+
+class MotionSkill(Skill):
+    """Base of skills that make one straight TCP move and succeed on arrival."""
+
+    def __init__(self, name: str, context: Any, **params: Any):
+        super().__init__(name, context, **params)
+        self.goal: np.ndarray | None = None
+        self.moving = False
+
+    def motion_goal(self) -> np.ndarray | None:
+        """The TCP goal pose for this activation, or None (failure, feedback set)."""
+        raise NotImplementedError
+
+    def initialise(self) -> None:
+        self.moving = False
+        self.goal = self.motion_goal()
+        if self.goal is None:
+            return
+        try:
+            self.context.rig.arm.move_linear(
+                self.goal, self.params["speed_mps"], self.params["accel_mps2"]
+            )
+        except MotionRefused as exc:
+            self.feedback_message = f"motion refused: {exc}"
+            self.goal = None
+            return
+        self.moving = True
+
+    def update(self) -> Status:
+        if self.goal is None:
+            return Status.FAILURE
+        state = self.context.rig.arm.state()
+        if state.fault:
+            self.feedback_message = f"arm fault: {state.fault}"
+            return Status.FAILURE
+        if state.moving:
+            return Status.RUNNING
+        self.moving = False
+        if position_error_m(state.T_base_tcp, self.goal) <= ARRIVAL_TOLERANCE_M:
+            return Status.SUCCESS
+        self.feedback_message = "the arm stopped before reaching its goal"
+        return Status.FAILURE
+
+    def terminate(self, new_status: Status) -> None:
+        if self.moving:
+            self.context.rig.arm.stop()
+            self.moving = False
+
+
+@register
+class MoveHome(MotionSkill):
+    """Move the TCP to the configured home pose."""
+
+    NAME = "move_home"
+    PARAMS = {"speed_mps": SPEED, "accel_mps2": ACCEL}
+
+    def motion_goal(self) -> np.ndarray:
+        return np.asarray(self.context.home_T_base_tcp, float)
+
+
+@register
+class Probe(MotionSkill):
+    """Move to the stand-off pose above the current probe target, fingers along -normal."""
+
+    NAME = "probe"
+    PARAMS = {
+        "standoff_m": Param(
+            float, 0.03, "m", 0.005, 0.2, doc="fingertip clearance above the target"
+        ),
+        "speed_mps": SPEED,
+        "accel_mps2": ACCEL,
+    }
+    READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
+    WRITES = {keys.PROBE_STANDOFF: "the stand-off TCP pose (retract returns here)"}
+
+    def motion_goal(self) -> np.ndarray | None:
+        target = self.read(keys.PROBE_TARGET)
+        if target is None:
+            self.feedback_message = f"no probe target on the blackboard ({keys.PROBE_TARGET})"
+            return None
+        goal = approach_pose(
+            target.point_base_m,
+            target.normal_base,
+            self.params["standoff_m"],
+            self.context.T_tcp_moe,
+            self.context.finger_length_m,
+        )
+        self.write(keys.PROBE_STANDOFF, goal)
+        return goal
+
+
+@register
+class Retract(MotionSkill):
+    """Back off to the stand-off pose (or along -tool z without one); runs after every press."""
+
+    NAME = "retract"
+    PARAMS = {
+        "standoff_m": Param(
+            float, 0.03, "m", 0.005, 0.2, doc="back-off when no stand-off is known"
+        ),
+        "speed_mps": SPEED,
+        "accel_mps2": ACCEL,
+    }
+    READS = {keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe"}
+
+    def motion_goal(self) -> np.ndarray:
+        standoff = self.read(keys.PROBE_STANDOFF)
+        if standoff is not None:
+            return np.asarray(standoff, float)
+        here = self.context.rig.arm.state().T_base_tcp
+        return translated_along_tool_z(here, -self.params["standoff_m"])
+
+
+@register
+class Press(Skill):
+    """Advance along the approach (tool +z) until contact shows in the finger shape, the
+    press force is reached (success), or the depth limit passes without contact (failure)."""
+
+    NAME = "press"
+    PARAMS = {
+        "speed_mps": Param(float, 0.005, "m/s", 0.0005, 0.02, doc="approach speed"),
+        "accel_mps2": ACCEL,
+        "max_depth_m": Param(float, 0.04, "m", 0.001, 0.08, doc="travel limit from the start pose"),
+        "press_force_n": Param(float, 1.5, "N", 0.1, 10.0, doc="force at which the press is done"),
+        "contact_deflection_m": Param(
+            float, 0.003, "m", 0.0002, 0.02, doc="finger deflection that counts as contact"
+        ),
+    }
+    READS = {
+        keys.SHAPE: "the latest fitted finger shape (deflection from the free shape)",
+        keys.CONTACT_FORCE: "force estimated from finger deformation",
+    }
+    WRITES = {keys.PROBE_FAILURE: "why the press failed"}
+
+    def initialise(self) -> None:
+        arm = self.context.rig.arm
+        start = arm.state().T_base_tcp
+        self.goal = translated_along_tool_z(start, self.params["max_depth_m"])
+        self.moving = False
+        arm.zero_wrench()
+        try:
+            arm.move_linear(self.goal, self.params["speed_mps"], self.params["accel_mps2"])
+        except MotionRefused as exc:
+            self.feedback_message = f"motion refused: {exc}"
+            self.write(keys.PROBE_FAILURE, self.feedback_message)
+            self.goal = None
+            return
+        self.moving = True
+
+    def update(self) -> Status:
+        if self.goal is None:
+            return Status.FAILURE
+        arm = self.context.rig.arm
+        state = arm.state()
+        if state.fault:
+            return self._fail(f"arm fault: {state.fault}")
+        shape = self.read(keys.SHAPE)
+        if shape is not None and shape.deflection_m >= self.params["contact_deflection_m"]:
+            return self._done(f"contact: finger deflected {shape.deflection_m * 1e3:.1f} mm")
+        force_n = arm.wrench().force_magnitude_n
+        estimate = self.read(keys.CONTACT_FORCE)
+        if estimate is not None:
+            force_n = max(force_n, float(np.linalg.norm(estimate[0])))
+        if force_n >= self.params["press_force_n"]:
+            return self._done(f"contact: press force {force_n:.2f} N reached")
+        if state.moving:
+            return Status.RUNNING
+        self.moving = False
+        return self._fail(f"no contact within {self.params['max_depth_m'] * 1e3:.0f} mm")
+
+    def _done(self, message: str) -> Status:
+        self.feedback_message = message
+        self.context.rig.arm.stop()
+        self.moving = False
+        return Status.SUCCESS
+
+    def _fail(self, message: str) -> Status:
+        self.feedback_message = message
+        self.write(keys.PROBE_FAILURE, message)
+        return Status.FAILURE
+
+    def terminate(self, new_status: Status) -> None:
+        if self.moving:
+            self.context.rig.arm.stop()
+            self.moving = False
+
+
+@register
+class SetFingers(Skill):
+    """Command the tendon posture and wait until the servos settle."""
+
+    NAME = "set_fingers"
+    PARAMS = {
+        "displacement_m": Param(
+            list,
+            [0.0, 0.0, 0.0, 0.0],
+            "m",
+            length=4,
+            doc="tendon displacement per servo [f0 x, f0 y, f1 x, f1 y]",
+        ),
+        "tolerance_m": Param(float, 2e-4, "m", 1e-5, 0.005, doc="settled when within this"),
+    }
+
+    def initialise(self) -> None:
+        self.goal = np.asarray(self.params["displacement_m"], float)
+        self.context.rig.tendons.set_goal(self.goal)
+
+    def update(self) -> Status:
+        state = self.context.rig.tendons.state()
+        if state.errors:
+            self.feedback_message = "servo errors: " + "; ".join(
+                f"servo {i}: {e}" for i, e in sorted(state.errors.items())
+            )
+            return Status.FAILURE
+        if np.max(np.abs(state.displacement_m - self.goal)) <= self.params["tolerance_m"]:
+            return Status.SUCCESS
+        return Status.RUNNING
+
+
+@register
+class Wait(Skill):
+    """Stay RUNNING for a time on the rig clock, then succeed."""
+
+    NAME = "wait"
+    PARAMS = {"seconds": Param(float, 1.0, "s", 0.0, 600.0, doc="how long to wait")}
+
+    def initialise(self) -> None:
+        self.until_s = self.context.rig.clock.now() + self.params["seconds"]
+
+    def update(self) -> Status:
+        return Status.SUCCESS if self.context.rig.clock.now() >= self.until_s else Status.RUNNING

@@ -1,0 +1,264 @@
+"""Perception skills: capture a frame, fit the finger shape, estimate contacts, update the
+surface model, choose the next probe, reconstruct.
+
+Each calls the perception service in the background (started in `initialise()`, polled in
+`update()`), so that a tick never waits on inference.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import Future
+from typing import Any
+
+import numpy as np
+from py_trees.common import Status
+
+from skills import keys
+from skills.base import Param, Skill, register
+from skills.poses import approach_pose
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+class BackgroundSkill(Skill):
+    """A skill whose work runs in the background; subclasses define `start()` and `finish()`."""
+
+    def start(self) -> Any:
+        """Return a callable to run in the background, or a Status to end with at once."""
+        raise NotImplementedError
+
+    def finish(self, result: Any) -> Status:
+        """Turn the background result into this skill's status (writing outputs)."""
+        raise NotImplementedError
+
+    def initialise(self) -> None:
+        self.future: Future | None = None
+        self.early: Status | None = None
+        work = self.start()
+        if isinstance(work, Status):
+            self.early = work
+        else:
+            self.future = self.context.submit(work)
+
+    def update(self) -> Status:
+        if self.early is not None:
+            return self.early
+        if not self.future.done():
+            return Status.RUNNING
+        error = self.future.exception()
+        if error is not None:
+            self.feedback_message = f"{type(error).__name__}: {error}"
+            self.context.recorder.event("skill_error", skill=self.name, error=self.feedback_message)
+            return Status.FAILURE
+        return self.finish(self.future.result())
+
+    def terminate(self, new_status: Status) -> None:
+        if self.future is not None and not self.future.done():
+            self.future.cancel()
+
+
+@register
+class Capture(Skill):
+    """Take the newest wrist-camera frame; RUNNING until one newer than the last arrives."""
+
+    NAME = "capture"
+    WRITES = {keys.FRAME: "the captured RGB-D frame"}
+
+    def __init__(self, name: str, context: Any, **params: Any):
+        super().__init__(name, context, **params)
+        self.last_stamp_s = -np.inf
+
+    def update(self) -> Status:
+        frame = self.context.rig.camera.latest()
+        if frame is None or frame.stamp_s <= self.last_stamp_s:
+            return Status.RUNNING
+        self.last_stamp_s = frame.stamp_s
+        self.write(keys.FRAME, frame)
+        return Status.SUCCESS
+
+
+@register
+class EstimateShape(BackgroundSkill):
+    """Find the markers in the captured frame and fit both fingers' shape (MOE frame)."""
+
+    NAME = "estimate_shape"
+    READS = {keys.FRAME: "the captured RGB-D frame"}
+    WRITES = {keys.SHAPE: "the fitted finger shape"}
+
+    def start(self) -> Any:
+        frame = self.read(keys.FRAME)
+        if frame is None:
+            self.feedback_message = "no captured frame"
+            return Status.FAILURE
+        perception = self.context.perception
+        T_moe_cam = np.linalg.inv(self.context.T_tcp_moe) @ frame.T_tcp_cam
+        tendon_m = self.context.rig.tendons.state().displacement_m
+
+        def work():
+            markers = perception.find_markers(frame.color, frame.depth_m, frame.K)
+            markers_moe = transform_points(T_moe_cam, markers.positions_cam_m)
+            markers_moe[~markers.visible] = np.nan
+            return perception.estimate_shape(markers_moe, tendon_m)
+
+        return work
+
+    def finish(self, shape: Any) -> Status:
+        self.write(keys.SHAPE, shape)
+        self.feedback_message = f"deflection {shape.deflection_m * 1e3:.1f} mm"
+        return Status.SUCCESS
+
+
+@register
+class EstimateContact(BackgroundSkill):
+    """Infer contact points (base frame) and, where supported, the contact force."""
+
+    NAME = "estimate_contact"
+    READS = {keys.SHAPE: "the fitted finger shape", keys.FRAME: "the frame it came from"}
+    WRITES = {
+        keys.CONTACT_POINTS: "contact points in the base frame",
+        keys.CONTACT_FORCE: "force from deformation (base frame) and its stamp",
+    }
+
+    def start(self) -> Any:
+        shape = self.read(keys.SHAPE)
+        if shape is None:
+            self.feedback_message = "no fitted shape"
+            return Status.FAILURE
+        frame = self.read(keys.FRAME)
+        self.stamp_s = frame.stamp_s if frame is not None else self.context.rig.clock.now()
+        self.T_base_moe = self.context.rig.arm.state().T_base_tcp @ self.context.T_tcp_moe
+        perception = self.context.perception
+        return lambda: perception.estimate_contact(shape)
+
+    def finish(self, estimate: Any) -> Status:
+        points = transform_points(self.T_base_moe, np.asarray(estimate.points_moe_m).reshape(-1, 3))
+        self.write(keys.CONTACT_POINTS, points)
+        if estimate.force_moe_n is not None:
+            force = self.T_base_moe[:3, :3] @ np.asarray(estimate.force_moe_n)
+            self.write(keys.CONTACT_FORCE, (force, self.stamp_s))
+        self.feedback_message = f"{len(points)} contact points"
+        return Status.SUCCESS
+
+
+@register
+class UpdateSurface(BackgroundSkill):
+    """Condition the surface model on this probe's contact points."""
+
+    NAME = "update_surface"
+    READS = {
+        keys.CONTACT_POINTS: "contact points in the base frame",
+        keys.PROBE_TARGET: "the probe target (its normal gives the approach)",
+    }
+    WRITES = {keys.SURFACE: "the surface model's summary", keys.PROBE_OK: "the probe succeeded"}
+
+    def start(self) -> Any:
+        points = self.read(keys.CONTACT_POINTS)
+        target = self.read(keys.PROBE_TARGET)
+        if points is None or len(points) == 0:
+            self.feedback_message = "no contact points to add"
+            return Status.FAILURE
+        approach = -np.asarray(target.normal_base) if target is not None else np.array([0, 0, -1.0])
+        perception = self.context.perception
+        return lambda: perception.update_surface(points, approach)
+
+    def finish(self, summary: Any) -> Status:
+        self.write(keys.SURFACE, summary)
+        self.write(keys.PROBE_OK, True)
+        self.feedback_message = (
+            f"{summary.n_points} points, max variance {summary.max_variance:.3g}"
+        )
+        return Status.SUCCESS
+
+
+@register
+class SelectProbe(BackgroundSkill):
+    """Choose the next probe target where the surface is least certain; opens a probe record.
+
+    Candidates whose stand-off pose the arm cannot reach (or may not take) are skipped.
+    """
+
+    NAME = "select_probe"
+    PARAMS = {
+        "standoff_m": Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off used for reachability"),
+    }
+    WRITES = {
+        keys.PROBE_TARGET: "the chosen target",
+        keys.PROBE_OK: "reset to false",
+        keys.PROBE_FAILURE: "reset to ''",
+        keys.SHAPE: "cleared",
+        keys.CONTACT_POINTS: "cleared",
+        keys.CONTACT_FORCE: "cleared",
+    }
+
+    def start(self) -> Any:
+        context = self.context
+        arm, limits = context.rig.arm, context.rig.limits
+        standoff_m = self.params["standoff_m"]
+        here = arm.state().T_base_tcp[:3, 3].copy()
+
+        def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
+            pose = approach_pose(
+                point, normal, standoff_m, context.T_tcp_moe, context.finger_length_m
+            )
+            return limits.in_workspace(pose[:3, 3]) and arm.can_reach(pose)
+
+        return lambda: context.perception.select_probe(here, allowed)
+
+    def finish(self, target: Any) -> Status:
+        if target is None:
+            self.feedback_message = "no reachable probe candidate left"
+            return Status.FAILURE
+        self.write(keys.PROBE_TARGET, target)
+        self.write(keys.PROBE_OK, False)
+        self.write(keys.PROBE_FAILURE, "")
+        for key in (keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE):
+            self.write(key, None)
+        index = self.context.recorder.begin_probe(target)
+        self.feedback_message = f"probe {index}: score {target.score:.3g}"
+        return Status.SUCCESS
+
+
+@register
+class SurfaceConverged(Skill):
+    """Condition: SUCCESS when the largest posterior variance in the task region is below target."""
+
+    NAME = "surface_converged"
+    PARAMS = {
+        "variance_target": Param(
+            float, 1e-6, "m^2", 0.0, 1.0, doc="stop probing below this signed-distance variance"
+        ),
+    }
+    READS = {keys.SURFACE: "the surface model's summary"}
+
+    def update(self) -> Status:
+        summary = self.read(keys.SURFACE)
+        if summary is None:
+            return Status.FAILURE
+        self.feedback_message = f"max variance {summary.max_variance:.3g}"
+        return (
+            Status.SUCCESS
+            if summary.max_variance < self.params["variance_target"]
+            else Status.FAILURE
+        )
+
+
+@register
+class ReconstructSurface(BackgroundSkill):
+    """Reconstruct the hidden surface from all contacts so far."""
+
+    NAME = "reconstruct_surface"
+    WRITES = {keys.RECONSTRUCTION: "the reconstructed surface"}
+
+    def start(self) -> Any:
+        return self.context.perception.reconstruct
+
+    def finish(self, reconstruction: Any) -> Status:
+        self.write(keys.RECONSTRUCTION, reconstruction)
+        self.context.recorder.set_result("reconstruction", reconstruction)
+        self.feedback_message = (
+            f"{len(reconstruction.faces)} faces, watertight={reconstruction.watertight}"
+        )
+        return Status.SUCCESS

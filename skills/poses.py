@@ -1,0 +1,48 @@
+"""Pose arithmetic the motion skills share (4x4 homogeneous transforms, metres)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def approach_pose(
+    point_m: np.ndarray,
+    normal: np.ndarray,
+    standoff_m: float,
+    T_tcp_moe: np.ndarray,
+    finger_length_m: float,
+    reference_x: np.ndarray | None = None,
+) -> np.ndarray:
+    """The TCP pose that puts the fingertips `standoff_m` above `point_m` along `normal`,
+    with the fingers (MOE +z) pointing along -normal.
+
+    Args:
+        reference_x: a direction the MOE x axis should follow (projected onto the plane
+            normal to the approach); base x (or y when nearly parallel) by default.
+    """
+    n = np.asarray(normal, float)
+    n = n / np.linalg.norm(n)
+    z = -n
+    ref = np.array([1.0, 0.0, 0.0]) if reference_x is None else np.asarray(reference_x, float)
+    if abs(ref @ z) > 0.95:
+        ref = np.array([0.0, 1.0, 0.0])
+    x = ref - (ref @ z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T_base_moe = np.eye(4)
+    T_base_moe[:3, :3] = np.column_stack([x, y, z])
+    tip = np.asarray(point_m, float) + standoff_m * n
+    T_base_moe[:3, 3] = tip - finger_length_m * z
+    return T_base_moe @ np.linalg.inv(T_tcp_moe)
+
+
+def translated_along_tool_z(T_base_tcp: np.ndarray, distance_m: float) -> np.ndarray:
+    """`T_base_tcp` moved by `distance_m` along its own z axis (positive: towards the tips)."""
+    T = T_base_tcp.copy()
+    T[:3, 3] += distance_m * T[:3, 2]
+    return T
+
+
+def position_error_m(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Distance between the origins of two poses, m."""
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
