@@ -16,6 +16,8 @@ class Mark:
     column: int
 
     def __str__(self) -> str:
+        if self.file.startswith("--set "):
+            return self.file
         return f"{self.file}:{self.line}:{self.column}"
 
 
@@ -47,7 +49,8 @@ class InputErrors(InputError):
 
     def __init__(self, errors: Iterable[InputError]):
         self.errors = sorted(
-            errors, key=lambda e: (e.mark.file, e.mark.line, e.mark.column) if e.mark else ("", 0, 0)
+            errors,
+            key=lambda e: (e.mark.file, e.mark.line, e.mark.column) if e.mark else ("", 0, 0),
         )
         first = self.errors[0]
         super().__init__(first.message, first.mark, first.hint)

@@ -16,8 +16,11 @@ from moecare_tasks.errors import InputError, Mark
 
 
 def mark_of(node: yaml.Node, file: str | Path) -> Mark:
-    """The 1-based position where `node` starts in `file`."""
-    return Mark(str(file), node.start_mark.line + 1, node.start_mark.column + 1)
+    """The 1-based position where `node` starts in `file` (or in the command-line override
+    it came from, see typed_yaml.apply_overrides)."""
+    name = node.start_mark.name
+    source = name if name.startswith("--set ") else str(file)
+    return Mark(source, node.start_mark.line + 1, node.start_mark.column + 1)
 
 
 def load_node(path: str | Path) -> yaml.Node:
@@ -51,7 +54,9 @@ def compose_text(text: str, file: str | Path) -> yaml.Node:
     return node
 
 
-def mapping_items(node: yaml.Node, file: str | Path, what: str) -> list[tuple[str, yaml.Node, yaml.Node]]:
+def mapping_items(
+    node: yaml.Node, file: str | Path, what: str
+) -> list[tuple[str, yaml.Node, yaml.Node]]:
     """The (key, key node, value node) triples of a mapping node, in file order.
 
     Raises:

@@ -1,0 +1,181 @@
+"""The application config: YAML validated into typed objects.
+
+`configs/sim.yaml` is the default. Every key carries its unit when it is not obvious; unknown
+keys are errors with file:line; `--set a.b=value` overrides any key from the command line.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from moecare_tasks.rigs.interfaces import SafetyLimits
+from moecare_tasks.typed_yaml import apply_overrides, build
+from moecare_tasks.yaml_source import load_node
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.yaml"
+
+
+def pose_from(position_m: tuple[float, ...], rpy_rad: tuple[float, ...]) -> np.ndarray:
+    """A 4x4 pose from a position (m) and roll-pitch-yaw angles (rad, extrinsic xyz)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy_rad).as_matrix()
+    T[:3, 3] = position_m
+    return T
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """Where MOE sits on the TCP and how long its fingers are.
+
+    Attributes:
+        tcp_to_moe_m: position of the MOE base in the TCP frame, m.
+        tcp_to_moe_rpy_rad: orientation of the MOE base in the TCP frame, rad.
+        finger_length_m: MOE base to fingertips along MOE z, m.
+    """
+
+    tcp_to_moe_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tcp_to_moe_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    finger_length_m: float = 0.08
+
+    def __post_init__(self) -> None:
+        if not 0.01 <= self.finger_length_m <= 0.3:
+            raise ValueError("finger_length_m must be within [0.01, 0.3] m")
+
+    @property
+    def T_tcp_moe(self) -> np.ndarray:  # noqa: N802
+        return pose_from(self.tcp_to_moe_m, self.tcp_to_moe_rpy_rad)
+
+
+@dataclass(frozen=True)
+class MockRigConfig:
+    """The scripted, deterministic mock rig: a rigid sphere subject and scripted faults.
+
+    Attributes:
+        subject_center_m, subject_radius_m: the sphere the fingertips touch (base frame), m.
+        contact_stiffness_n_per_m: wrench per metre of fingertip penetration, N/m.
+        force_spike_n: extra force added between force_spike_start_s and force_spike_end_s.
+        wrench_stale_after_s, camera_stale_after_s: the sensor stops updating after this rig
+            time, s (negative: never).
+        tendon_time_constant_s: first-order servo response, s.
+    """
+
+    subject_center_m: tuple[float, float, float] = (0.5, 0.0, 0.2)
+    subject_radius_m: float = 0.09
+    contact_stiffness_n_per_m: float = 200.0
+    force_spike_n: float = 0.0
+    force_spike_start_s: float = -1.0
+    force_spike_end_s: float = -1.0
+    wrench_stale_after_s: float = -1.0
+    camera_stale_after_s: float = -1.0
+    tendon_time_constant_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.subject_radius_m <= 0:
+            raise ValueError("subject_radius_m must be positive")
+        if self.contact_stiffness_n_per_m <= 0:
+            raise ValueError("contact_stiffness_n_per_m must be positive")
+
+
+@dataclass(frozen=True)
+class LimitsConfig(SafetyLimits):
+    """The rig's own safety limits (see moecare_tasks.rigs.interfaces.SafetyLimits)."""
+
+    def __post_init__(self) -> None:
+        for name in ("speed_mps", "accel_mps2", "force_ceiling_n", "sensor_max_age_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive")
+        if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
+            raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """Which rig backend runs, how fast it is ticked, and its limits and home pose.
+
+    Attributes:
+        backend: 'sim' (the embedded simulator, default) or 'mock' (scripted, for tests).
+        tick_hz: behaviour-tree tick and control rate, Hz.
+        home_position_m, home_rpy_rad: the home TCP pose in the base frame.
+    """
+
+    backend: Literal["sim", "mock"] = "sim"
+    tick_hz: float = 50.0
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    home_position_m: tuple[float, float, float] = (0.45, 0.0, 0.45)
+    home_rpy_rad: tuple[float, float, float] = (math.pi, 0.0, 0.0)
+    mount: MountConfig = field(default_factory=MountConfig)
+    mock: MockRigConfig = field(default_factory=MockRigConfig)
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.tick_hz <= 1000.0:
+            raise ValueError("tick_hz must be within [1, 1000] Hz")
+
+    @property
+    def home_T_base_tcp(self) -> np.ndarray:  # noqa: N802
+        return pose_from(self.home_position_m, self.home_rpy_rad)
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Which perception service the skills call.
+
+    Attributes:
+        backend: 'mock' (geometric stand-in for tests and dry runs) or 'moecare' (the pipeline).
+        task: the task region the probe selection works in.
+    """
+
+    backend: Literal["mock", "moecare"] = "mock"
+    task: Literal["haircare", "dressing"] = "haircare"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a run is executed and where it is written.
+
+    Attributes:
+        out_root: folder under which each run gets its own folder.
+        max_duration_s: the run is stopped (and retracted) after this much rig time, s.
+        progress: print progress while running.
+        background: 'inline' runs perception work at once (deterministic, simulated rigs);
+            'thread' runs it in a worker thread (real rigs).
+    """
+
+    out_root: Path = Path("runs")
+    max_duration_s: float = 3600.0
+    progress: bool = True
+    background: Literal["inline", "thread"] = "inline"
+
+    def __post_init__(self) -> None:
+        if self.max_duration_s <= 0:
+            raise ValueError("max_duration_s must be positive")
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    """The whole config file."""
+
+    rig: RigConfig = field(default_factory=RigConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+
+def load_config(
+    path: str | Path | None = None, overrides: dict[str, str] | None = None
+) -> AppConfig:
+    """Load and validate a config file (default configs/sim.yaml) with `--set` overrides.
+
+    Raises:
+        InputError: the file or an override is invalid (names file, line and what is valid).
+    """
+    path = Path(path) if path else DEFAULT_CONFIG
+    node = load_node(path)
+    if overrides:
+        node = apply_overrides(node, overrides)
+    return build(AppConfig, node, path)

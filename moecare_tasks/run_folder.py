@@ -1,0 +1,182 @@
+"""The run folder: metrics, contacts, surface, log, and the tree as run.
+
+Every file is written atomically (temporary file, then rename), and the folder is flushed at
+the end of every probe, so a run that fails or is interrupted keeps all it measured.
+
+Layout:
+    metrics.json    summary figures (tree, status, n_probes, n_probes_failed, max_force_n,
+                    wall_time_s, sim_time_s, per-probe records, accuracy figures when known)
+    log.jsonl       one JSON object a line: tick events (status changes) and readings
+    contacts.ply    all contact points so far (base frame, m)
+    surface.ply     the reconstructed surface (base frame, m), once reconstructed
+    tree.yaml       the tree as run (subtrees inlined, parameters resolved)
+    tree.dot / tree.png   its picture (png when graphviz is installed)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write `data` to `path` so that readers see the old or the new file, never a part."""
+    payload = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(payload)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+class RunFolder:
+    """Records one run; implements the skills' Recorder.
+
+    Args:
+        path: the folder (created).
+        tree_name: the tree's name for metrics.json.
+        clock: the rig clock (stamps log lines with rig time, s).
+        n_probes_planned: the probe budget, for progress (None if unknown).
+        progress: called with one line of progress text, or None for silence.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        tree_name: str,
+        clock: Callable[[], float],
+        n_probes_planned: int | None = None,
+        progress: Callable[[str], None] | None = None,
+    ):
+        self.path = Path(path)
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.clock = clock
+        self.progress = progress
+        self.n_probes_planned = n_probes_planned
+        self.started_wall_s = time.monotonic()
+        self.metrics: dict[str, Any] = {
+            "tree": tree_name,
+            "status": "running",
+            "n_probes": 0,
+            "n_probes_failed": 0,
+            "max_force_n": 0.0,
+            "wall_time_s": 0.0,
+            "sim_time_s": 0.0,
+        }
+        self.probes: list[dict[str, Any]] = []
+        self.contacts: list[np.ndarray] = []
+        self.reconstruction: Any = None
+        self.log = open(self.path / "log.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+        self.flush()
+
+    # -- the skills' Recorder interface ---------------------------------------------------
+    def begin_probe(self, target: Any) -> int:
+        index = len(self.probes) + 1
+        self.probes.append(
+            {
+                "index": index,
+                "target_m": _jsonable(target.point_base_m),
+                "normal": _jsonable(target.normal_base),
+                "score": float(target.score),
+                "started_s": self.clock(),
+                "ok": None,
+            }
+        )
+        self.metrics["n_probes"] = index
+        self.event("probe_begin", index=index, target_m=target.point_base_m)
+        return index
+
+    def end_probe(self, ok: bool, reason: str, contacts_base_m: Any) -> None:
+        if not self.probes or self.probes[-1]["ok"] is not None:
+            return
+        probe = self.probes[-1]
+        points = (
+            np.zeros((0, 3))
+            if contacts_base_m is None
+            else np.asarray(contacts_base_m).reshape(-1, 3)
+        )
+        probe.update(ok=bool(ok), reason=reason, n_contacts=len(points), ended_s=self.clock())
+        if ok:
+            self.contacts.append(points)
+        else:
+            self.metrics["n_probes_failed"] += 1
+        self.event("probe_end", index=probe["index"], ok=ok, reason=reason, n_contacts=len(points))
+        if self.progress:
+            total = f"/{self.n_probes_planned}" if self.n_probes_planned else ""
+            outcome = f"ok, {len(points)} contacts" if ok else f"failed: {reason}"
+            self.progress(
+                f"probe {probe['index']}{total} {outcome}; max force so far "
+                f"{self.metrics['max_force_n']:.2f} N"
+            )
+        self.flush()
+
+    def event(self, kind: str, **fields: Any) -> None:
+        if kind == "force":
+            self.metrics["max_force_n"] = max(self.metrics["max_force_n"], float(fields["force_n"]))
+        record = {"t_s": round(self.clock(), 6), "event": kind, **_jsonable(fields)}
+        self.log.write(json.dumps(record) + "\n")
+
+    def set_result(self, key: str, value: Any) -> None:
+        if key == "reconstruction":
+            self.reconstruction = value
+            self.metrics["surface_watertight"] = bool(value.watertight)
+            self.metrics.update({k: float(v) for k, v in value.metrics.items()})
+        else:
+            self.metrics[key] = _jsonable(value)
+
+    def flush(self) -> None:
+        self.metrics["wall_time_s"] = round(time.monotonic() - self.started_wall_s, 3)
+        self.metrics["sim_time_s"] = round(self.clock(), 6)
+        self.metrics["probes"] = self.probes
+        write_atomic(self.path / "metrics.json", json.dumps(_jsonable(self.metrics), indent=2))
+        if self.contacts:
+            cloud = trimesh.PointCloud(np.vstack(self.contacts))
+            write_atomic(self.path / "contacts.ply", cloud.export(file_type="ply"))
+        if self.reconstruction is not None:
+            mesh = trimesh.Trimesh(
+                self.reconstruction.vertices_base_m, self.reconstruction.faces, process=False
+            )
+            write_atomic(self.path / "surface.ply", mesh.export(file_type="ply"))
+        self.log.flush()
+        os.fsync(self.log.fileno())
+
+    # -- the runner's side ----------------------------------------------------------------
+    def write_text(self, name: str, text: str | bytes) -> None:
+        write_atomic(self.path / name, text)
+
+    def finish(self, status: str, message: str = "") -> dict[str, Any]:
+        """Close the open probe (if any) as failed, write the final metrics, close the log."""
+        if self.probes and self.probes[-1]["ok"] is None:
+            self.end_probe(False, message or f"run ended: {status}", None)
+        self.metrics["status"] = status
+        if message:
+            self.metrics["message"] = message
+        self.event("run_end", status=status, message=message)
+        self.flush()
+        self.log.close()
+        return self.metrics
