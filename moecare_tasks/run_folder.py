@@ -36,6 +36,7 @@ def write_atomic(path: Path, data: bytes | str) -> None:
             handle.write(payload)
             handle.flush()
             os.fsync(handle.fileno())
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -164,6 +165,9 @@ class RunFolder:
             write_atomic(self.path / "surface.ply", mesh.export(file_type="ply"))
         self.log.flush()
         os.fsync(self.log.fileno())
+
+    def failed_probes(self) -> int:
+        return int(self.metrics["n_probes_failed"])
 
     # -- the runner's side ----------------------------------------------------------------
     def write_text(self, name: str, text: str | bytes) -> None:

@@ -133,6 +133,10 @@ class Recorder(Protocol):
         """Write everything recorded so far to the run folder."""
         ...
 
+    def failed_probes(self) -> int:
+        """How many probes have failed so far."""
+        ...
+
 
 @dataclass
 class SkillContext:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from py_trees.common import Status
 
 from skills import keys
-from skills.base import Skill, register
+from skills.base import Param, Skill, register
 
 
 @register
@@ -35,3 +35,16 @@ class SaveResults(Skill):
     def update(self) -> Status:
         self.context.recorder.flush()
         return Status.SUCCESS
+
+
+@register
+class ProbeBudget(Skill):
+    """Condition: FAILURE once more probes have failed than allowed (the tree then aborts)."""
+
+    NAME = "probe_budget"
+    PARAMS = {"max_failed": Param(int, 10, "", 0, 1000, doc="failed probes tolerated")}
+
+    def update(self) -> Status:
+        failed = self.context.recorder.failed_probes()
+        self.feedback_message = f"{failed} failed probe(s)"
+        return Status.SUCCESS if failed <= self.params["max_failed"] else Status.FAILURE

@@ -1,0 +1,172 @@
+"""The `moecare` command line.
+
+    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME]
+    moecare tree validate FILE...
+    moecare tree show FILE [--format text|dot|png] [--out FILE]
+    moecare skills [--json]
+    moecare sim dataset --n N --out DIR [--workers W] [--seed S]
+    moecare sim bench [--n N] [--seed S]
+
+Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from moecare_tasks.errors import InputError
+
+EXIT_BAD_INPUT = 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    from moecare_tasks.runner import print_progress, run_task
+
+    assignments = list(args.set or [])
+    if args.rig:
+        assignments.append(f"rig.backend={args.rig}")
+        if args.rig == "mock" and not args.config:
+            args.config = Path(__file__).resolve().parent.parent / "configs" / "mock.yaml"
+    outcome = run_task(args.tree, args.config, assignments, args.out, print_progress)
+    metrics = outcome.metrics
+    print(
+        f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
+        f"({metrics['n_probes_failed']} failed), max force {metrics['max_force_n']:.2f} N, "
+        f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time"
+    )
+    if metrics.get("message"):
+        print(f"  {metrics['message']}")
+    print(f"  run folder: {outcome.folder}")
+    return outcome.exit_code
+
+
+def _tree_validate(args: argparse.Namespace) -> int:
+    from moecare_tasks.tree_language import validate_files
+
+    errors = validate_files(args.files)
+    for error in errors:
+        print(error.format(), file=sys.stderr)
+    if not errors:
+        print(f"{len(args.files)} tree file(s) valid")
+    return EXIT_BAD_INPUT if errors else 0
+
+
+def _tree_show(args: argparse.Namespace) -> int:
+    from moecare_tasks.runner import resolve_tree
+    from moecare_tasks.tree_language import load_tree
+    from moecare_tasks.tree_render import render_dot, render_png, render_text
+
+    spec = load_tree(resolve_tree(args.file))
+    if args.format == "text":
+        text = render_text(spec)
+    elif args.format == "dot":
+        text = render_dot(spec)
+    else:
+        out = Path(args.out or f"{spec.name}.png")
+        render_png(spec, out)
+        print(f"wrote {out}")
+        return 0
+    if args.out:
+        Path(args.out).write_text(text, encoding="utf-8")
+        print(f"wrote {args.out}")
+    else:
+        print(text)
+    return 0
+
+
+def _skills(args: argparse.Namespace) -> int:
+    from moecare_tasks.skill_catalogue import catalogue, format_catalogue
+
+    if args.json:
+        print(json.dumps(catalogue(), indent=2))
+    else:
+        print(format_catalogue())
+    return 0
+
+
+def _sim_dataset(args: argparse.Namespace) -> int:
+    from moecare_tasks.sim.dataset import generate_dataset
+
+    def show(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    report = generate_dataset(
+        args.n, Path(args.out), workers=args.workers, seed=args.seed, progress=show
+    )
+    print(report)
+    return 0
+
+
+def _sim_bench(args: argparse.Namespace) -> int:
+    from moecare_tasks.sim.bench import bench
+
+    result = bench(n_samples=args.n, seed=args.seed)
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="moecare", description="MOE-Care task application")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a tree on a rig (default: the simulated rig)")
+    run.add_argument("tree", help="tree file, or a name in trees/ (haircare, dressing)")
+    run.add_argument("--config", help="config file (default configs/sim.yaml)")
+    run.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a tree parameter (n_probes=10) or a config key (rig.tick_hz=100)",
+    )
+    run.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
+    run.add_argument("--rig", choices=["sim", "mock"], help="shortcut for --set rig.backend=NAME")
+    run.set_defaults(func=_run)
+
+    tree = sub.add_parser("tree", help="validate or draw tree files").add_subparsers(
+        dest="tree_command", required=True
+    )
+    validate = tree.add_parser("validate", help="check tree files; exit 0 if valid, 2 if not")
+    validate.add_argument("files", nargs="+")
+    validate.set_defaults(func=_tree_validate)
+    show = tree.add_parser("show", help="print or draw a tree")
+    show.add_argument("file", help="tree file, or a name in trees/")
+    show.add_argument("--format", choices=["text", "dot", "png"], default="text")
+    show.add_argument("--out", help="write to this file")
+    show.set_defaults(func=_tree_show)
+
+    skills = sub.add_parser(
+        "skills", help="list every skill with its parameters and blackboard keys"
+    )
+    skills.add_argument("--json", action="store_true", help="machine-readable catalogue")
+    skills.set_defaults(func=_skills)
+
+    sim = sub.add_parser("sim", help="the simulator's dataset and benchmark").add_subparsers(
+        dest="sim_command", required=True
+    )
+    dataset = sim.add_parser("dataset", help="generate the contact dataset (resumable)")
+    dataset.add_argument("--n", type=int, required=True, help="number of samples")
+    dataset.add_argument("--out", required=True, help="dataset folder")
+    dataset.add_argument("--workers", type=int, default=1)
+    dataset.add_argument("--seed", type=int, default=0)
+    dataset.set_defaults(func=_sim_dataset)
+    bench = sim.add_parser("bench", help="solver speed and statistics")
+    bench.add_argument("--n", type=int, default=50, help="samples to solve")
+    bench.add_argument("--seed", type=int, default=0)
+    bench.set_defaults(func=_sim_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as error:
+        print(error.format(), file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,250 @@
+"""Run a tree on a rig: tick at the configured rate, record, stop safely.
+
+The runner owns the safety net around a tree: whatever ends the run (success, failure, a rig
+fault, a time limit, Ctrl-C), the arm is stopped, the fingers are backed off from the subject
+and the run folder keeps everything measured so far.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import py_trees
+from py_trees.common import Status
+
+from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
+from moecare_tasks.errors import InputError, InputErrors, did_you_mean
+from moecare_tasks.rigs.factory import make_perception, make_rig
+from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
+from moecare_tasks.run_folder import RunFolder
+from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
+from moecare_tasks.tree_render import render_dot, render_png
+from moecare_tasks.typed_yaml import parse_assignments
+from skills import keys
+from skills.base import SkillContext
+from skills.poses import translated_along_tool_z
+
+TREES_DIR = REPO_ROOT / "trees"
+EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+RETRACT_TIMEOUT_S = 20.0
+"""Longest rig time the safe retract after an interruption may take, s."""
+
+
+def resolve_tree(tree: str) -> Path:
+    """A tree file from a path or a name in trees/ ('haircare' → trees/haircare.yaml)."""
+    path = Path(tree)
+    if path.is_file():
+        return path
+    named = TREES_DIR / f"{tree}.yaml"
+    if named.is_file():
+        return named
+    names = [p.stem for p in TREES_DIR.glob("*.yaml")]
+    raise InputError(f"no tree file or tree named '{tree}'", hint=did_you_mean(tree, names))
+
+
+def split_overrides(assignments: list[str]) -> tuple[dict[str, str], dict[str, str]]:
+    """`--set` items → (tree parameters, config keys): dotted keys are config keys."""
+    pairs = parse_assignments(assignments)
+    tree = {k: v for k, v in pairs.items() if "." not in k}
+    config = {k: v for k, v in pairs.items() if "." in k}
+    return tree, config
+
+
+LIMITED_PARAMS = {
+    "force_limit_n": ("force_ceiling_n", "N"),
+    "press_force_n": ("force_ceiling_n", "N"),
+    "speed_mps": ("speed_mps", "m/s"),
+    "accel_mps2": ("accel_mps2", "m/s^2"),
+    "max_age_s": ("sensor_max_age_s", "s"),
+}
+"""Skill parameters that may tighten, never loosen, a rig limit: parameter → (limit, unit)."""
+
+
+def check_against_rig(spec: TreeSpec, config: AppConfig) -> None:
+    """Refuse a tree that asks for more than the rig's safety limits allow.
+
+    Raises:
+        InputErrors: one error per offending skill parameter, at its line.
+    """
+    limits = config.rig.limits
+    errors = []
+    for node in iter_skills(spec):
+        for param, (limit_name, unit) in LIMITED_PARAMS.items():
+            if param in node.params and node.params[param] > getattr(limits, limit_name):
+                errors.append(
+                    InputError(
+                        f"{node.skill} {param} = {node.params[param]} {unit} exceeds the rig's "
+                        f"{limit_name} of {getattr(limits, limit_name)} {unit}",
+                        node.mark,
+                        "trees may tighten the rig's limits, never loosen them",
+                    )
+                )
+    if errors:
+        raise InputErrors(errors)
+
+
+def inline_submit(fn: Callable[..., Any], *args: Any) -> Future:
+    """Run `fn` now and return its settled Future (deterministic, for simulated rigs)."""
+    future: Future = Future()
+    try:
+        future.set_result(fn(*args))
+    except Exception as exc:
+        future.set_exception(exc)
+    return future
+
+
+@dataclass
+class RunOutcome:
+    """What a run ended with."""
+
+    status: str
+    exit_code: int
+    folder: Path
+    metrics: dict[str, Any]
+
+
+class StatusLog:
+    """Logs every change of a behaviour's status after each tick."""
+
+    def __init__(self, folder: RunFolder):
+        self.folder = folder
+        self.last: dict[Any, Status] = {}
+
+    def __call__(self, tree: py_trees.trees.BehaviourTree) -> None:
+        for behaviour in tree.root.iterate():
+            if self.last.get(behaviour.id) != behaviour.status:
+                self.last[behaviour.id] = behaviour.status
+                self.folder.event(
+                    "status",
+                    node=behaviour.name,
+                    status=behaviour.status.value,
+                    feedback=behaviour.feedback_message,
+                )
+
+
+def safe_retract(rig: Rig, standoff: np.ndarray | None, dt_s: float) -> str:
+    """Stop the arm and back off: to the probe's stand-off if known, else 3 cm up the tool."""
+    rig.arm.stop()
+    here = rig.arm.state().T_base_tcp
+    goal = standoff if standoff is not None else translated_along_tool_z(here, -0.03)
+    try:
+        rig.arm.move_linear(goal, min(0.02, rig.limits.speed_mps), min(0.2, rig.limits.accel_mps2))
+    except MotionRefused as exc:
+        return f"retract refused: {exc}"
+    deadline = rig.clock.now() + RETRACT_TIMEOUT_S
+    while rig.arm.state().moving and rig.clock.now() < deadline:
+        rig.step(dt_s)
+    rig.arm.stop()
+    return "retracted"
+
+
+def run_task(
+    tree: str,
+    config_path: str | Path | None = None,
+    assignments: list[str] | None = None,
+    out_dir: str | Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> RunOutcome:
+    """Load, validate and run a tree; write its run folder.
+
+    Raises:
+        InputError: the tree, config or an override is invalid (nothing has moved).
+    """
+    tree_overrides, config_overrides = split_overrides(assignments or [])
+    config = load_config(config_path, config_overrides)
+    spec = load_tree(resolve_tree(tree), tree_overrides)
+    check_against_rig(spec, config)
+    if out_dir is None:
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+        out_dir = config.run.out_root / f"{spec.name}-{stamp}"
+    show = progress if config.run.progress else None
+
+    py_trees.blackboard.Blackboard.clear()
+    rig = make_rig(config)
+    n_planned = spec.parameters.get("n_probes")
+    folder = RunFolder(Path(out_dir), spec.name, rig.clock.now, n_planned, show)
+    folder.write_text("tree.yaml", dump_resolved(spec))
+    dot = render_dot(spec)
+    folder.write_text("tree.dot", dot)
+    try:
+        render_png(spec, folder.path / "tree.png")
+    except RuntimeError as exc:
+        folder.event("picture_skipped", reason=str(exc))
+
+    executor = ThreadPoolExecutor(max_workers=1) if config.run.background == "thread" else None
+    context = SkillContext(
+        rig=rig,
+        perception=make_perception(config, rig),
+        recorder=folder,
+        submit=executor.submit if executor else inline_submit,
+        T_tcp_moe=config.rig.mount.T_tcp_moe,
+        finger_length_m=config.rig.mount.finger_length_m,
+        home_T_base_tcp=config.rig.home_T_base_tcp,
+    )
+    behaviour_tree = py_trees.trees.BehaviourTree(build_tree(spec, context))
+    status_log = StatusLog(folder)
+    behaviour_tree.add_post_tick_handler(status_log)
+    watcher = py_trees.blackboard.Client(name="runner")
+    watcher.register_key(keys.PROBE_STANDOFF, access=py_trees.common.Access.READ)
+    dt_s = 1.0 / config.rig.tick_hz
+    readings_every = max(1, round(config.rig.tick_hz / 10))
+    status, message = "failure", ""
+    try:
+        behaviour_tree.setup(timeout=15.0)
+        ticks = 0
+        while True:
+            behaviour_tree.tick()
+            root_status = behaviour_tree.root.status
+            if root_status in (Status.SUCCESS, Status.FAILURE):
+                status = "success" if root_status == Status.SUCCESS else "failure"
+                message = behaviour_tree.root.feedback_message
+                break
+            if rig.clock.now() >= config.run.max_duration_s:
+                status, message = (
+                    "timeout",
+                    f"stopped after {config.run.max_duration_s} s of rig time",
+                )
+                break
+            rig.step(dt_s)
+            ticks += 1
+            if ticks % readings_every == 0:
+                state, wrench = rig.arm.state(), rig.arm.wrench()
+                folder.event("reading", tcp_m=state.T_base_tcp[:3, 3], force_n=wrench.force_n)
+    except KeyboardInterrupt:
+        status, message = "interrupted", "interrupted by the operator"
+    except RigFault as exc:
+        status, message = "fault", str(exc)
+    finally:
+        rig.arm.stop()
+        if status not in ("success", "failure"):
+            behaviour_tree.interrupt()
+            standoff = (
+                watcher.get(keys.PROBE_STANDOFF) if watcher.exists(keys.PROBE_STANDOFF) else None
+            )
+            try:
+                folder.event("safe_retract", outcome=safe_retract(rig, standoff, dt_s))
+            except (RigFault, KeyboardInterrupt) as exc:
+                rig.arm.stop()
+                folder.event("safe_retract", outcome=f"aborted: {exc}")
+        behaviour_tree.shutdown()
+        if executor:
+            executor.shutdown(wait=False, cancel_futures=True)
+        metrics = folder.finish(status, message)
+        rig.close()
+    exit_code = EXIT_SUCCESS if status == "success" else EXIT_FAILURE
+    return RunOutcome(status, exit_code, folder.path, metrics)
+
+
+def print_progress(line: str) -> None:
+    """Progress to stderr, so stdout stays for results."""
+    print(line, file=sys.stderr, flush=True)
+
+
+__all__ = ["EXIT_BAD_INPUT", "RunOutcome", "print_progress", "resolve_tree", "run_task"]

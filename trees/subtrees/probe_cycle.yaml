@@ -1,0 +1,57 @@
+# One probe: choose where the surface is least certain, go there, press with the force guard
+# beside the press, turn the finger shape into contact points, update the surface model.
+# Whatever happens, retract and close the probe record (ensure's cleanup).
+tree: probe_cycle
+parameters:
+  force_limit_n: 3.0        # N, the guard's limit (the rig's ceiling still applies)
+  press_force_n: 1.5        # N, the press is done at this force
+  press_speed_mps: 0.005    # m/s
+  max_depth_m: 0.04         # m, press travel limit
+  standoff_m: 0.03          # m, fingertip clearance above the target
+  travel_speed_mps: 0.05    # m/s
+  contact_deflection_m: 0.003   # m, finger deflection that counts as contact
+  max_sensor_age_s: 0.5     # s, readings older than this fail the guard
+root:
+  sequence:
+    name: probe_cycle
+    children:
+      - skill: select_probe
+        with: {standoff_m: $standoff_m}
+      - ensure:
+          name: probe_and_retract
+          child:
+            sequence:
+              name: touch
+              children:
+                - skill: probe
+                  with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
+                - parallel:
+                    name: guarded_press
+                    policy: one
+                    children:
+                      - skill: check_force
+                        with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
+                      - repeat:
+                          name: perceive
+                          times: -1
+                          child:
+                            sequence:
+                              name: perceive_once
+                              children:
+                                - skill: capture
+                                - skill: estimate_shape
+                                - skill: estimate_contact
+                      - skill: press
+                        with:
+                          speed_mps: $press_speed_mps
+                          max_depth_m: $max_depth_m
+                          press_force_n: $press_force_n
+                          contact_deflection_m: $contact_deflection_m
+                - skill: update_surface
+          cleanup:
+            sequence:
+              name: close_probe
+              children:
+                - skill: retract
+                  with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
+                - skill: end_probe
