@@ -1,0 +1,398 @@
+"""Quasi-static hyperelastic finite elements: compressible neo-Hookean tetrahedra, unilateral
+cables through embedded points, signed-distance contact and gravity, solved to equilibrium by a
+projected Newton method with a backtracking line search (scipy sparse LU).
+
+Energy terms share one small protocol: ``energy(x)`` returns the energy (J) of node positions
+``x`` (N, 3) in m (``inf`` where inadmissible, e.g. an inverted element), and
+``energy_grad_hess(x, project)`` returns (energy, gradient (N, 3) in N, Hessian as a scipy sparse
+(3N, 3N) matrix in N/m, made positive semi-definite when ``project`` is true). Degrees of freedom
+are ordered node-major (3*node + axis).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+SdfFunction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+class EnergyTerm(Protocol):
+    def energy(self, x: np.ndarray) -> float: ...
+
+    def energy_grad_hess(
+        self, x: np.ndarray, project: bool = True
+    ) -> tuple[float, np.ndarray, sp.spmatrix]: ...
+
+
+def lame_parameters(youngs_modulus_pa: float, poisson_ratio: float) -> tuple[float, float]:
+    """(mu, lambda) in Pa from Young's modulus and Poisson's ratio."""
+    if not (youngs_modulus_pa > 0 and -1.0 < poisson_ratio < 0.5):
+        raise ValueError("need youngs_modulus_pa > 0 and poisson_ratio in (-1, 0.5)")
+    mu = youngs_modulus_pa / (2.0 * (1.0 + poisson_ratio))
+    lam = youngs_modulus_pa * poisson_ratio / ((1.0 + poisson_ratio) * (1.0 - 2.0 * poisson_ratio))
+    return mu, lam
+
+
+def embedding_matrix(tet_ids: np.ndarray, bary: np.ndarray, tets: np.ndarray, n_nodes: int):
+    """Sparse (3P, 3N) matrix mapping node positions to embedded points (barycentric)."""
+    n_points = len(tet_ids)
+    rows = np.repeat(np.arange(n_points), 4)
+    cols = tets[tet_ids].ravel()
+    W = sp.csr_matrix((bary.ravel(), (rows, cols)), shape=(n_points, n_nodes))
+    return sp.kron(W, sp.identity(3), format="csr")
+
+
+class NeoHookean:
+    """Compressible neo-Hookean solid on linear tetrahedra:
+    psi = mu/2 (tr(F^T F) - 3) - mu ln J + lambda/2 (ln J)^2 per unit rest volume (J/m^3)."""
+
+    def __init__(self, rest_m: np.ndarray, tets: np.ndarray, mu_pa: float, lambda_pa: float):
+        self.tets = tets
+        self.mu, self.lam = mu_pa, lambda_pa
+        x0 = rest_m[tets[:, 0]]
+        Dm = np.stack([rest_m[tets[:, c]] - x0 for c in (1, 2, 3)], axis=-1)
+        self.volume_m3 = np.linalg.det(Dm) / 6.0
+        if np.any(self.volume_m3 <= 0):
+            raise ValueError("rest mesh has inverted or degenerate tetrahedra")
+        Dm_inv = np.linalg.inv(Dm)
+        # Shape-function gradients g (E, 4, 3): F = sum_k x_k outer g_k.
+        self.g = np.concatenate([-Dm_inv.sum(axis=1, keepdims=True), Dm_inv], axis=1)
+        n_dof = 3 * len(rest_m)
+        # B (E, 9, 12): vec(F)[3i + j] = sum_k x[k, i] g[k, j].
+        E = len(tets)
+        B = np.zeros((E, 3, 3, 4, 3))
+        for i in range(3):
+            B[:, i, :, :, i] = self.g.transpose(0, 2, 1)
+        self.B = B.reshape(E, 9, 12)
+        dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(E, 12)
+        rows = np.repeat(dofs, 12, axis=1).ravel()
+        cols = np.tile(dofs, (1, 12)).ravel()
+        pattern = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_dof, n_dof))
+        pattern.sum_duplicates()
+        pattern.sort_indices()
+        self._indptr, self._indices = pattern.indptr, pattern.indices
+        # Position of each element entry in the CSR data array, for bincount assembly.
+        order = np.lexsort((cols, rows))
+        key = rows[order] * n_dof + cols[order]
+        starts = np.r_[0, np.flatnonzero(np.diff(key)) + 1]
+        slot = np.zeros(len(rows), dtype=np.int64)
+        slot[order] = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(key)]))
+        self._slot, self._nnz, self._n_dof = slot, len(starts), n_dof
+        self._dofs = dofs
+
+    def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
+        """F (E, 3, 3) of node positions x (N, 3)."""
+        return np.einsum("eki,ekj->eij", x[self.tets], self.g)
+
+    def energy(self, x: np.ndarray) -> float:
+        F = self.deformation_gradient(x)
+        J = np.linalg.det(F)
+        if np.any(J <= 0):
+            return np.inf
+        lnJ = np.log(J)
+        psi = 0.5 * self.mu * (np.einsum("eij,eij->e", F, F) - 3.0) - self.mu * lnJ
+        psi += 0.5 * self.lam * lnJ**2
+        return float(np.dot(self.volume_m3, psi))
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+        F = self.deformation_gradient(x)
+        J = np.linalg.det(F)
+        if np.any(J <= 0):
+            raise FloatingPointError("inverted element in gradient evaluation")
+        lnJ = np.log(J)
+        mu, lam = self.mu, self.lam
+        psi = 0.5 * mu * (np.einsum("eij,eij->e", F, F) - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
+        G = np.linalg.inv(F).transpose(0, 2, 1)
+        P = mu * (F - G) + (lam * lnJ)[:, None, None] * G
+        V = self.volume_m3
+        f = V[:, None, None] * np.einsum("eij,ekj->eki", P, self.g)
+        grad = np.bincount(self._dofs.ravel(), weights=f.ravel(), minlength=self._n_dof)
+        HF = self._stress_derivative(F, G, lnJ, project)
+        He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
+        data = np.bincount(self._slot, weights=He.ravel(), minlength=self._nnz)
+        H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
+        return float(np.dot(V, psi)), grad.reshape(-1, 3), H
+
+    def _stress_derivative(self, F, G, lnJ, project: bool) -> np.ndarray:
+        """dP/dF (E, 9, 9); with ``project`` its negative eigenvalues are clamped to zero, using
+        the analytic eigensystem in the singular-vector basis of F (F = U S V^T, G = F^-T)."""
+        mu, lam = self.mu, self.lam
+        c = mu - lam * lnJ
+        # dP_ab/dF_ij = mu d_ai d_bj + c G_aj G_ib + lam G_ab G_ij
+        HF = c[:, None, None, None, None] * np.einsum("eaj,eib->eabij", G, G)
+        HF += lam * np.einsum("eab,eij->eabij", G, G)
+        HF = HF.reshape(-1, 9, 9) + mu * np.eye(9)
+        if not project:
+            return HF
+        U, s, Vt = np.linalg.svd(F)
+        # Twist/flip modes U (e_i e_j^T -/+ e_j e_i^T) V^T / sqrt2: eigenvalues mu -/+ c/(s_i s_j).
+        for i, j in ((0, 1), (0, 2), (1, 2)):
+            for sign in (1.0, -1.0):
+                ev = mu - sign * c / (s[:, i] * s[:, j])
+                bad = ev < 0
+                if not np.any(bad):
+                    continue
+                Q = (
+                    np.einsum("ea,eb->eab", U[bad, :, i], Vt[bad, j, :])
+                    - sign * np.einsum("ea,eb->eab", U[bad, :, j], Vt[bad, i, :])
+                ) / np.sqrt(2.0)
+                q = Q.reshape(-1, 9)
+                HF[bad] -= ev[bad, None, None] * np.einsum("ei,ej->eij", q, q)
+        # Scaling modes: A = diag(mu + c/s_i^2) + lam (1/s)(1/s)^T, indefinite only when c << 0.
+        weak = np.any(mu + c[:, None] / s**2 < 0, axis=1)
+        if np.any(weak):
+            inv_s = 1.0 / s[weak]
+            A = (mu + c[weak, None] / s[weak] ** 2)[:, :, None] * np.eye(3)
+            A += lam * np.einsum("ei,ej->eij", inv_s, inv_s)
+            w, R = np.linalg.eigh(A)
+            D = np.einsum("eai,eib->eiab", U[weak], Vt[weak]).reshape(-1, 3, 9)  # U e_i e_i^T V^T
+            q = np.einsum("eki,ekn->ein", R, D)
+            HF[weak] -= np.einsum("ei,ein,eim->enm", np.minimum(w, 0.0), q, q)
+        return HF
+
+    def min_det_f(self, x: np.ndarray) -> float:
+        """Smallest det F over the elements (> 0 when no element is inverted)."""
+        return float(np.linalg.det(self.deformation_gradient(x)).min())
+
+
+class Gravity:
+    """Potential of lumped nodal masses in a uniform field: E = -sum m_i g . x_i."""
+
+    def __init__(self, node_mass_kg: np.ndarray, gravity_m_s2: np.ndarray):
+        self.force = node_mass_kg[:, None] * np.asarray(gravity_m_s2, dtype=float)[None, :]
+        n_dof = 3 * len(node_mass_kg)
+        self._zero = sp.csr_matrix((n_dof, n_dof))
+
+    def energy(self, x: np.ndarray) -> float:
+        return float(-np.sum(self.force * x))
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+        return self.energy(x), -self.force, self._zero
+
+
+def lumped_masses(rest_m: np.ndarray, tets: np.ndarray, density_kg_m3: float) -> np.ndarray:
+    """Node masses (N,) in kg: a quarter of each adjacent tetrahedron's mass."""
+    x0 = rest_m[tets[:, 0]]
+    vol = np.linalg.det(np.stack([rest_m[tets[:, c]] - x0 for c in (1, 2, 3)], axis=-1)) / 6.0
+    return np.bincount(
+        tets.ravel(), weights=np.repeat(density_kg_m3 * vol / 4.0, 4), minlength=len(rest_m)
+    )
+
+
+class Cable:
+    """A cable through embedded points (its channel), frictionless, that only pulls:
+    E = k/2 max(0, L(x) - L_free)^2 with L the polyline length through the points (m) and
+    tension T = k max(0, L - L_free) (N)."""
+
+    def __init__(self, embed: sp.csr_matrix, stiffness_n_m: float, free_length_m: float):
+        self.embed = embed
+        self.k = stiffness_n_m
+        self.free_length_m = free_length_m
+
+    def length(self, x: np.ndarray) -> float:
+        p = (self.embed @ x.ravel()).reshape(-1, 3)
+        return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+
+    def tension_n(self, x: np.ndarray) -> float:
+        return self.k * max(0.0, self.length(x) - self.free_length_m)
+
+    def energy(self, x: np.ndarray) -> float:
+        stretch = self.length(x) - self.free_length_m
+        return 0.5 * self.k * stretch**2 if stretch > 0 else 0.0
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+        n_dof = x.size
+        p = (self.embed @ x.ravel()).reshape(-1, 3)
+        seg = np.diff(p, axis=0)
+        seg_len = np.linalg.norm(seg, axis=1)
+        stretch = seg_len.sum() - self.free_length_m
+        if stretch <= 0:
+            return 0.0, np.zeros_like(x), sp.csr_matrix((n_dof, n_dof))
+        tension = self.k * stretch
+        u = seg / seg_len[:, None]
+        dL = np.zeros_like(p)
+        dL[:-1] -= u
+        dL[1:] += u
+        m = len(p)
+        Hp = self.k * np.outer(dL.ravel(), dL.ravel())
+        for s in range(m - 1):
+            A = tension * (np.eye(3) - np.outer(u[s], u[s])) / seg_len[s]
+            a, b = 3 * s, 3 * s + 3
+            Hp[a : a + 3, a : a + 3] += A
+            Hp[b : b + 3, b : b + 3] += A
+            Hp[a : a + 3, b : b + 3] -= A
+            Hp[b : b + 3, a : a + 3] -= A
+        grad = self.embed.T @ (tension * dL.ravel())
+        H = self.embed.T @ sp.csr_matrix(Hp) @ self.embed
+        return 0.5 * self.k * stretch**2, grad.reshape(-1, 3), H
+
+
+class SdfContact:
+    """Frictionless contact of embedded surface points with a rigid object given by its signed
+    distance d (m, negative inside) and an optional compliant layer of thickness h (m) on it.
+
+    Energy per point with area a (m^2): a [k_rigid/2 min(d, 0)^2 + k_layer/2 max(h - d, 0)^2],
+    stiffnesses in Pa/m (pressure per metre of penetration). The Hessian is the Gauss-Newton one
+    (a k n n^T), which ignores the object's curvature and stays positive semi-definite.
+    """
+
+    def __init__(
+        self,
+        embed: sp.csr_matrix,
+        area_m2: np.ndarray,
+        sdf: SdfFunction,
+        rigid_stiffness_pa_m: float,
+        layer_thickness_m: float = 0.0,
+        layer_stiffness_pa_m: float = 0.0,
+    ):
+        self.embed = embed
+        self.area = area_m2
+        self.sdf = sdf
+        self.k_rigid = rigid_stiffness_pa_m
+        self.h = layer_thickness_m
+        self.k_layer = layer_stiffness_pa_m if layer_thickness_m > 0 else 0.0
+
+    def points(self, x: np.ndarray) -> np.ndarray:
+        return (self.embed @ x.ravel()).reshape(-1, 3)
+
+    def _pressure_terms(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Energy density (J/m^2), dE/dd (Pa) and d2E/dd2 (Pa/m) per point."""
+        pen = np.minimum(d, 0.0)
+        comp = np.maximum(self.h - d, 0.0) if self.k_layer > 0 else np.zeros_like(d)
+        e = 0.5 * self.k_rigid * pen**2 + 0.5 * self.k_layer * comp**2
+        de = self.k_rigid * pen - self.k_layer * comp
+        dde = self.k_rigid * (d < 0) + self.k_layer * (comp > 0)
+        return e, de, dde
+
+    def energy(self, x: np.ndarray) -> float:
+        d, _ = self.sdf(self.points(x))
+        e, _, _ = self._pressure_terms(d)
+        return float(np.dot(self.area, e))
+
+    def point_forces(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances (P,) and forces on the points from the object (P, 3), N."""
+        d, n = self.sdf(self.points(x))
+        _, de, _ = self._pressure_terms(d)
+        return d, -(self.area * de)[:, None] * n
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+        d, n = self.sdf(self.points(x))
+        e, de, dde = self._pressure_terms(d)
+        g_pts = (self.area * de)[:, None] * n
+        grad = self.embed.T @ g_pts.ravel()
+        active = np.flatnonzero(dde > 0)
+        if len(active) == 0:
+            n_dof = x.size
+            return float(np.dot(self.area, e)), grad.reshape(-1, 3), sp.csr_matrix((n_dof, n_dof))
+        blocks = (self.area[active] * dde[active])[:, None, None] * np.einsum(
+            "pi,pj->pij", n[active], n[active]
+        )
+        na = len(active)
+        rows = (3 * np.arange(na)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
+        cols = rows.transpose(0, 2, 1)
+        Hblk = sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * na, 3 * na))
+        sub = self.embed[np.ravel(3 * active[:, None] + np.arange(3))]
+        H = sub.T @ Hblk @ sub
+        return float(np.dot(self.area, e)), grad.reshape(-1, 3), H
+
+
+@dataclass(frozen=True)
+class NewtonParams:
+    """Newton solver settings.
+
+    Attributes:
+        tolerance_n: converged when the largest free nodal force imbalance is below this, N.
+        max_iterations: Newton iterations before giving up.
+        max_step_m: largest node displacement per iteration (steps are scaled down to it), m.
+        max_backtracks: line-search halvings per iteration.
+        armijo: sufficient-decrease constant of the line search.
+    """
+
+    tolerance_n: float = 1e-5
+    max_iterations: int = 60
+    max_step_m: float = 0.004
+    max_backtracks: int = 20
+    armijo: float = 1e-4
+
+
+@dataclass
+class NewtonResult:
+    """Equilibrium node positions (N, 3) m and convergence figures."""
+
+    x: np.ndarray
+    converged: bool
+    iterations: int
+    residual_n: float
+    energy_j: float
+
+
+def solve_equilibrium(
+    x0: np.ndarray,
+    terms: Sequence[EnergyTerm],
+    free_nodes: np.ndarray,
+    params: NewtonParams = NewtonParams(),
+) -> NewtonResult:
+    """Minimise the total energy over the free nodes from x0 (fixed nodes stay where x0 has
+    them): projected Newton, sparse LU, backtracking Armijo line search, step length cap."""
+    x = np.array(x0, dtype=float)
+    free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
+
+    def total_energy(y):
+        return sum(t.energy(y) for t in terms)
+
+    def assemble(project):
+        energy, grad, H = 0.0, np.zeros_like(x), None
+        for t in terms:
+            e, g, h = t.energy_grad_hess(x, project)
+            energy += e
+            grad += g
+            H = h if H is None else H + h
+        return energy, grad.ravel()[free_dofs], sp.csc_matrix(H)[free_dofs][:, free_dofs]
+
+    def newton_step(H_free, g_free):
+        try:
+            step = spla.spsolve(H_free, -g_free, permc_spec="MMD_AT_PLUS_A")
+        except RuntimeError:
+            return None
+        slope = float(np.dot(step, g_free))
+        ok = np.all(np.isfinite(step)) and slope < -1e-12 * np.linalg.norm(step) * np.linalg.norm(
+            g_free
+        )
+        return (step, slope) if ok else None
+
+    residual, energy = np.inf, np.inf
+    for it in range(params.max_iterations + 1):
+        # Exact Hessian first (quadratic convergence); the projected one when that is no descent.
+        energy, g_free, H_free = assemble(project=False)
+        residual = float(np.abs(g_free).max()) if len(g_free) else 0.0
+        if residual < params.tolerance_n:
+            return NewtonResult(x, True, it, residual, energy)
+        if it == params.max_iterations:
+            break
+        found = newton_step(H_free, g_free)
+        if found is None:
+            _, _, H_proj = assemble(project=True)
+            found = newton_step(H_proj, g_free)
+        if found is None:
+            found = (-g_free, -float(np.dot(g_free, g_free)))
+        step, slope = found
+        biggest = np.linalg.norm(step.reshape(-1, 3), axis=1).max()
+        scale = min(1.0, params.max_step_m / biggest) if biggest > 0 else 1.0
+        alpha = scale
+        x_try = x
+        for _ in range(params.max_backtracks):
+            x_try = x.copy()
+            x_try.ravel()[free_dofs] += alpha * step
+            if total_energy(x_try) <= energy + params.armijo * alpha * slope:
+                break
+            alpha *= 0.5
+        else:
+            break
+        x = x_try
+    return NewtonResult(x, False, it, residual, energy)

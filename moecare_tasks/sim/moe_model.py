@@ -1,0 +1,363 @@
+"""The two-finger MOE: parameters, meshes, tendons, and quasi-static solves against an object.
+
+MOE frame: origin at the centre of the base plane (where the fingers meet the wrist), fingers
+along +z to their tips, finger centre lines at x = -/+ finger_spacing_m / 2 (finger 0 at -x),
+y = 0. The wrist camera looks from the -y side towards +z, so the red markers sit on each
+finger's -y face. Tendon displacements are ordered [finger0 x-pair, finger0 y-pair, finger1
+x-pair, finger1 y-pair]; a positive value shortens the pair's + tendon (at +x or +y of the
+finger's centre line) and pays out the - tendon by as much (it goes slack as the finger bends),
+so a positive x-pair displacement bends that finger towards +x.
+
+Contact labels: a fine vertex is in contact when its signed distance to the object is at most
+``layer_thickness_m + label_tolerance_m`` (it touches the rigid surface or its compliant layer,
+within the tolerance; default 0.5 mm). The reported wrench is the total force the object
+applies to the MOE and its torque about the MOE origin (MOE frame): what a wrist sensor reads
+after taring out the MOE's own weight.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from moecare_tasks.sim.fem import (
+    Cable,
+    Gravity,
+    NeoHookean,
+    NewtonParams,
+    SdfContact,
+    SdfFunction,
+    embedding_matrix,
+    lame_parameters,
+    lumped_masses,
+    solve_equilibrium,
+)
+from moecare_tasks.sim.finger_mesh import FingerMesh, build_finger_mesh, locate_points
+
+XC330_TICKS_PER_REV = 4096
+
+
+@dataclass(frozen=True)
+class FingerParams:
+    """One silicone finger (Ecoflex 00-30 by default).
+
+    Attributes:
+        width_m: cross-section size across (m).
+        length_m: base to tip (m).
+        roundness: cross-section from square (0) to disk (1).
+        rounded_tip: shrink and dome the last width/2 of the finger.
+        coarse_cells_across / coarse_cells_along: tetrahedral grid cells (mechanics; even across).
+        fine_cells_across / fine_cells_along: surface grid cells (rendering, labels; even across).
+        n_markers: red markers on the -y face, spread over marker_span (fractions of length).
+        youngs_modulus_pa, poisson_ratio, density_kg_m3: silicone.
+        tendon_offset_m: distance of the four tendon channels from the centre line (m).
+        tendon_anchor_m: height of the tendon anchors (tip ends of the channels) above the base.
+        tendon_stiffness_n_m: axial stiffness of the taut cable (penalty on its length), N/m.
+        spool_radius_m: servo spool radius (tendon displacement = radius x servo angle), m.
+    """
+
+    width_m: float = 0.018
+    length_m: float = 0.080
+    roundness: float = 0.85
+    rounded_tip: bool = True
+    coarse_cells_across: int = 4
+    coarse_cells_along: int = 14
+    fine_cells_across: int = 6
+    fine_cells_along: int = 24
+    n_markers: int = 7
+    marker_span: tuple[float, float] = (0.15, 0.92)
+    youngs_modulus_pa: float = 85e3
+    poisson_ratio: float = 0.47
+    density_kg_m3: float = 1070.0
+    tendon_offset_m: float = 0.005
+    tendon_anchor_m: float = 0.072
+    tendon_stiffness_n_m: float = 3e4
+    spool_radius_m: float = 0.005
+
+
+@dataclass(frozen=True)
+class MoeParams:
+    """The two-finger MOE and its solver.
+
+    Attributes:
+        finger: each finger's parameters (both fingers are identical).
+        finger_spacing_m: distance between the finger centre lines (m).
+        gravity: include the silicone's weight.
+        gravity_m_s2: gravity in the MOE frame (m/s^2) unless a solve passes its own; the
+            default has the fingers hanging straight down.
+        contact_stiffness_pa_m: rigid contact penalty (pressure per metre of penetration), Pa/m.
+        label_tolerance_m: contact label distance tolerance (m), see the module docstring.
+        newton: solver settings.
+        free_cache_size: free (contact-free) shapes kept per tendon state.
+    """
+
+    finger: FingerParams = field(default_factory=FingerParams)
+    finger_spacing_m: float = 0.030
+    gravity: bool = True
+    gravity_m_s2: tuple[float, float, float] = (0.0, 0.0, 9.81)
+    contact_stiffness_pa_m: float = 2e9
+    label_tolerance_m: float = 0.0005
+    newton: NewtonParams = field(default_factory=NewtonParams)
+    free_cache_size: int = 256
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """A rigid object to press against.
+
+    Attributes:
+        sdf: signed distance field in the MOE frame, ``sdf(points (N, 3)) -> (d (N,), n (N, 3))``.
+        layer_thickness_m: compliant layer (hair) over the object; 0 for a bare surface.
+        layer_stiffness_pa_m: the layer's pressure per metre of compression (much softer than
+            the rigid contact), Pa/m.
+    """
+
+    sdf: SdfFunction
+    layer_thickness_m: float = 0.0
+    layer_stiffness_pa_m: float = 2e6
+
+
+@dataclass(frozen=True)
+class SolveState:
+    """Coarse node positions of each finger (MOE frame, m): a warm start for the next solve."""
+
+    nodes_m: tuple[np.ndarray, ...]
+    tendon_displacement_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """One quasi-static solve of both fingers (all positions in the MOE frame).
+
+    Attributes:
+        surface_m: (V, 3) fine-surface vertices (finger 0 first).
+        contact_label: (V,) bool, see the module docstring.
+        surface_distance_m: (V,) signed distance of each vertex to the object (inf without one).
+        contact_force_n: (V, 3) force the object applies at each vertex, N.
+        net_force_n, net_torque_nm: (3,) total contact force on the MOE and its torque about the
+            MOE origin.
+        marker_m: (2 * n_markers, 3) marker positions (finger 0 first).
+        converged: both fingers reached the residual tolerance.
+        iterations: Newton iterations, summed over the fingers.
+        residual_n: largest free nodal force imbalance left, N.
+        max_penetration_m: deepest vertex inside the rigid object (0 when none).
+        tendon_tension_n: (8,) cable tensions, [f0 +x, f0 -x, f0 +y, f0 -y, f1 ...], N.
+        min_det_f: smallest det F over all elements (> 0: nothing inverted).
+        state: warm start for the next solve.
+    """
+
+    surface_m: np.ndarray
+    contact_label: np.ndarray
+    surface_distance_m: np.ndarray
+    contact_force_n: np.ndarray
+    net_force_n: np.ndarray
+    net_torque_nm: np.ndarray
+    marker_m: np.ndarray
+    converged: bool
+    iterations: int
+    residual_n: float
+    max_penetration_m: float
+    tendon_tension_n: np.ndarray
+    min_det_f: float
+    state: SolveState
+
+
+def servo_angle_to_displacement(angle_rad: np.ndarray, params: FingerParams) -> np.ndarray:
+    """Tendon displacement (m) of servo angles (rad) from the calibrated zero."""
+    return params.spool_radius_m * np.asarray(angle_rad, dtype=float)
+
+
+def servo_ticks_to_displacement(ticks: np.ndarray, params: FingerParams) -> np.ndarray:
+    """Tendon displacement (m) of XC330 position ticks (4096 per revolution) from zero."""
+    angle = 2.0 * np.pi * np.asarray(ticks, dtype=float) / XC330_TICKS_PER_REV
+    return servo_angle_to_displacement(angle, params)
+
+
+@dataclass
+class _FingerSolve:
+    nodes: np.ndarray
+    converged: bool
+    iterations: int
+    residual_n: float
+    tensions: np.ndarray
+
+
+class _Finger:
+    """One finger body: FEM terms at a fixed place in the MOE frame."""
+
+    def __init__(self, mesh: FingerMesh, offset_x_m: float, p: MoeParams):
+        fp = p.finger
+        shift = np.array([offset_x_m, 0.0, 0.0])
+        self.rest = mesh.nodes_m + shift
+        self.free = ~mesh.fixed_nodes
+        mu, lam = lame_parameters(fp.youngs_modulus_pa, fp.poisson_ratio)
+        self.elastic = NeoHookean(self.rest, mesh.tets, mu, lam)
+        self.mass = lumped_masses(self.rest, mesh.tets, fp.density_kg_m3)
+        self.surface_embed = embedding_matrix(
+            mesh.surface_tet, mesh.surface_bary, mesh.tets, len(self.rest)
+        )
+        self.area = mesh.vertex_area_m2
+        z = np.linspace(0.0, fp.tendon_anchor_m, fp.coarse_cells_along + 1)
+        self.cables = []  # order: +x, -x, +y, -y
+        for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
+            pts = np.zeros((len(z), 3))
+            pts[:, axis] = sign * fp.tendon_offset_m
+            pts[:, 2] = z
+            tet, bary = locate_points(mesh.nodes_m, mesh.tets, pts)
+            embed = embedding_matrix(tet, bary, mesh.tets, len(self.rest))
+            self.cables.append(Cable(embed, fp.tendon_stiffness_n_m, 0.0))
+        self.rest_cable_length = [c.length(self.rest) for c in self.cables]
+        self.newton = p.newton
+
+    def surface(self, nodes: np.ndarray) -> np.ndarray:
+        return (self.surface_embed @ nodes.ravel()).reshape(-1, 3)
+
+    def solve(
+        self,
+        pair_m: np.ndarray,
+        gravity: np.ndarray | None,
+        contact: SdfContact | None,
+        x0: np.ndarray,
+    ) -> _FingerSolve:
+        terms = [self.elastic]
+        for i, cable in enumerate(self.cables):
+            pull = pair_m[i // 2] * (1.0 if i % 2 == 0 else -1.0)
+            terms.append(Cable(cable.embed, cable.k, self.rest_cable_length[i] - pull))
+        if gravity is not None:
+            terms.append(Gravity(self.mass, gravity))
+        if contact is not None:
+            terms.append(contact)
+        res = solve_equilibrium(x0, terms, self.free, self.newton)
+        tensions = np.array([t.tension_n(res.x) for t in terms[1:5]])
+        return _FingerSolve(res.x, res.converged, res.iterations, res.residual_n, tensions)
+
+
+class MoeModel:
+    """The two-finger MOE. Attributes (MOE frame, m):
+
+    rest_surface_m (V, 3), surface_faces (F, 3), marker_vertex_ids (2 * n_markers,),
+    finger_of_vertex (V,), mesh (one finger's FingerMesh, finger frame).
+    """
+
+    def __init__(self, params: MoeParams = MoeParams()):
+        fp = params.finger
+        if params.finger_spacing_m <= fp.width_m:
+            raise ValueError("finger_spacing_m must exceed finger.width_m (fingers would overlap)")
+        self.params = params
+        self.mesh = build_finger_mesh(
+            width_m=fp.width_m,
+            length_m=fp.length_m,
+            roundness=fp.roundness,
+            rounded_tip=fp.rounded_tip,
+            coarse_cells_across=fp.coarse_cells_across,
+            coarse_cells_along=fp.coarse_cells_along,
+            fine_cells_across=fp.fine_cells_across,
+            fine_cells_along=fp.fine_cells_along,
+            n_markers=fp.n_markers,
+            marker_span=fp.marker_span,
+        )
+        half = 0.5 * params.finger_spacing_m
+        self.fingers = [_Finger(self.mesh, -half, params), _Finger(self.mesh, half, params)]
+        nv = len(self.mesh.surface_m)
+        self.vertices_per_finger = nv
+        self.rest_surface_m = np.concatenate([f.surface(f.rest) for f in self.fingers])
+        self.surface_faces = np.concatenate([self.mesh.faces, self.mesh.faces + nv])
+        self.marker_vertex_ids = np.concatenate(
+            [self.mesh.marker_vertex_ids, self.mesh.marker_vertex_ids + nv]
+        )
+        self.finger_of_vertex = np.repeat([0, 1], nv)
+        self.vertex_area_m2 = np.concatenate([self.mesh.vertex_area_m2] * 2)
+        self._free_cache: OrderedDict = OrderedDict()
+
+    def _gravity(self, gravity_m_s2) -> np.ndarray | None:
+        if not self.params.gravity:
+            return None
+        g = self.params.gravity_m_s2 if gravity_m_s2 is None else gravity_m_s2
+        g = np.asarray(g, dtype=float)
+        if g.shape != (3,):
+            raise ValueError("gravity_m_s2 must be a 3-vector in the MOE frame")
+        return g
+
+    def _free(self, k: int, pair: np.ndarray, gravity, x0) -> _FingerSolve:
+        key = (k, float(pair[0]), float(pair[1]), None if gravity is None else tuple(gravity))
+        hit = self._free_cache.get(key)
+        if hit is not None:
+            self._free_cache.move_to_end(key)
+            return hit
+        out = self.fingers[k].solve(pair, gravity, None, x0)
+        if out.converged:
+            self._free_cache[key] = out
+            while len(self._free_cache) > self.params.free_cache_size:
+                self._free_cache.popitem(last=False)
+        return out
+
+    def solve(
+        self,
+        tendon_displacement_m: np.ndarray,
+        contact: ContactSpec | None = None,
+        warm: SolveState | None = None,
+        gravity_m_s2: np.ndarray | None = None,
+    ) -> SolveResult:
+        """Quasi-static equilibrium of both fingers for a tendon state, optionally pressed
+        against an object. ``warm`` (a previous result's state) speeds up nearby solves;
+        ``gravity_m_s2`` overrides the configured gravity (MOE frame)."""
+        u = np.asarray(tendon_displacement_m, dtype=float).reshape(-1)
+        if u.shape != (4,) or not np.all(np.isfinite(u)):
+            raise ValueError(
+                "tendon_displacement_m must be 4 finite values [f0 x, f0 y, f1 x, f1 y]"
+            )
+        gravity = self._gravity(gravity_m_s2)
+        nv = self.vertices_per_finger
+        surfaces, dists, forces, outs = [], [], [], []
+        h = contact.layer_thickness_m if contact is not None else 0.0
+        for k, finger in enumerate(self.fingers):
+            pair = u[2 * k : 2 * k + 2]
+            x0 = warm.nodes_m[k] if warm is not None else finger.rest
+            free = self._free(k, pair, gravity, x0)
+            out, d, f = free, np.full(nv, np.inf), np.zeros((nv, 3))
+            if contact is not None:
+                d_free, _ = contact.sdf(finger.surface(free.nodes))
+                if np.min(d_free) < h:
+                    term = SdfContact(
+                        finger.surface_embed,
+                        finger.area,
+                        contact.sdf,
+                        self.params.contact_stiffness_pa_m,
+                        h,
+                        contact.layer_stiffness_pa_m,
+                    )
+                    start = x0 if warm is not None else free.nodes
+                    out = finger.solve(pair, gravity, term, start)
+                    if not out.converged and warm is not None:
+                        out = finger.solve(pair, gravity, term, free.nodes)
+                    d, f = term.point_forces(out.nodes)
+                else:
+                    d = d_free
+            surfaces.append(finger.surface(out.nodes))
+            dists.append(d)
+            forces.append(f)
+            outs.append(out)
+        surface = np.concatenate(surfaces)
+        dist = np.concatenate(dists)
+        force = np.concatenate(forces)
+        net_force = force.sum(axis=0)
+        net_torque = np.cross(surface, force).sum(axis=0)
+        nodes = tuple(o.nodes for o in outs)
+        return SolveResult(
+            surface_m=surface,
+            contact_label=dist <= h + self.params.label_tolerance_m,
+            surface_distance_m=dist,
+            contact_force_n=force,
+            net_force_n=net_force,
+            net_torque_nm=net_torque,
+            marker_m=surface[self.marker_vertex_ids],
+            converged=all(o.converged for o in outs),
+            iterations=sum(o.iterations for o in outs),
+            residual_n=max(o.residual_n for o in outs),
+            max_penetration_m=float(max(0.0, -np.min(dist))),
+            tendon_tension_n=np.concatenate([o.tensions for o in outs]),
+            min_det_f=min(f.elastic.min_det_f(n) for f, n in zip(self.fingers, nodes, strict=True)),
+            state=SolveState(nodes_m=nodes, tendon_displacement_m=u.copy()),
+        )

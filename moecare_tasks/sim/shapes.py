@@ -1,0 +1,230 @@
+"""Signed distance fields of rigid objects, each placed by a 4x4 pose.
+
+Every shape is a callable ``sdf(points_m (N, 3)) -> (distance_m (N,), normal (N, 3))`` in the
+frame its pose maps into: distance is negative inside, normal is the unit gradient of the distance
+(outward on the surface). ``pose`` is ``T_frame_shape``: it maps points from the shape's own frame
+(centred on the shape, axes as documented per shape) to the frame the caller works in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+_EPS = 1e-12
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _EPS)
+
+
+def _check_pose(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+        raise ValueError("pose must be a 4x4 rigid transform (orthonormal rotation block)")
+    return T
+
+
+@dataclass(frozen=True)
+class Shape:
+    """Base of the analytic shapes: applies the pose around ``_local``."""
+
+    pose: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self.pose[:3, :3], self.pose[:3, 3]
+        local = (np.asarray(points_m, dtype=float) - t) @ R
+        d, n = self._local(local)
+        return d, n @ R.T
+
+    def moved(self, T_new_frame: np.ndarray) -> Shape:
+        """The same shape with pose ``T_new_frame @ pose`` (re-expressed in a new frame)."""
+        return replace(self, pose=_check_pose(T_new_frame) @ self.pose)
+
+    def _local(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Sphere(Shape):
+    """Sphere of ``radius_m`` centred on the shape origin (exact)."""
+
+    radius_m: float = 0.05
+
+    def _local(self, p):
+        r = np.linalg.norm(p, axis=1)
+        return r - self.radius_m, _unit(p)
+
+
+@dataclass(frozen=True)
+class Ellipsoid(Shape):
+    """Axis-aligned ellipsoid with semi-axes ``radii_m`` (x, y, z). Approximate distance
+    d = k0 (k0 - 1) / k1 with k0 = |p / r|, k1 = |p / r^2|: exact on the surface and for a
+    sphere, within a few percent of the true distance near the surface for moderate aspect
+    ratios; the normal is the exact gradient direction of the implicit function."""
+
+    radii_m: tuple[float, float, float] = (0.05, 0.04, 0.03)
+
+    def _local(self, p):
+        r = np.asarray(self.radii_m)
+        k0 = np.linalg.norm(p / r, axis=1)
+        k1 = np.linalg.norm(p / r**2, axis=1)
+        d = np.where(k1 > _EPS, k0 * (k0 - 1.0) / np.maximum(k1, _EPS), -r.min())
+        return d, _unit(p / r**2)
+
+
+@dataclass(frozen=True)
+class Capsule(Shape):
+    """Capsule: segment from z = -half_length_m to +half_length_m with radius_m (exact)."""
+
+    radius_m: float = 0.02
+    half_length_m: float = 0.05
+
+    def _local(self, p):
+        c = p.copy()
+        c[:, :2] = 0.0
+        c[:, 2] = np.clip(p[:, 2], -self.half_length_m, self.half_length_m)
+        v = p - c
+        return np.linalg.norm(v, axis=1) - self.radius_m, _unit(v)
+
+
+@dataclass(frozen=True)
+class TaperedCapsule(Shape):
+    """Round cone: spheres of radius_0_m at z = 0 and radius_1_m at z = length_m joined by their
+    common tangent cone (exact outside and on the surface; inside near the ends it is the
+    distance to the nearer of the sphere or the cone side)."""
+
+    radius_0_m: float = 0.05
+    radius_1_m: float = 0.035
+    length_m: float = 0.28
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not abs(self.radius_0_m - self.radius_1_m) < self.length_m:
+            raise ValueError("TaperedCapsule needs |radius_0_m - radius_1_m| < length_m")
+
+    def _local(self, p):
+        rho = np.linalg.norm(p[:, :2], axis=1)
+        z = p[:, 2]
+        sin_b = (self.radius_0_m - self.radius_1_m) / self.length_m
+        cos_b = np.sqrt(1.0 - sin_b**2)
+        # In the (rho, z) half plane: side normal n = (cos_b, sin_b), tangent t = (-sin_b, cos_b).
+        s = -(rho - self.radius_0_m * cos_b) * sin_b + (z - self.radius_0_m * sin_b) * cos_b
+        side_len = self.length_m * cos_b
+        d0 = np.hypot(rho, z) - self.radius_0_m
+        d1 = np.hypot(rho, z - self.length_m) - self.radius_1_m
+        dside = rho * cos_b + z * sin_b - self.radius_0_m
+        d = np.where(s < 0, d0, np.where(s > side_len, d1, dside))
+        n_rho = np.where(s < 0, rho, np.where(s > side_len, rho, cos_b))
+        n_z = np.where(s < 0, z, np.where(s > side_len, z - self.length_m, sin_b))
+        n2 = _unit(np.stack([n_rho, n_z], axis=1))
+        radial = p[:, :2] / np.maximum(rho, _EPS)[:, None]
+        radial[rho < _EPS] = (1.0, 0.0)
+        return d, np.column_stack([n2[:, :1] * radial, n2[:, 1]])
+
+
+@dataclass(frozen=True)
+class Box(Shape):
+    """Box with half extents ``half_extents_m`` (x, y, z) centred on the origin (exact)."""
+
+    half_extents_m: tuple[float, float, float] = (0.03, 0.02, 0.01)
+
+    def _local(self, p):
+        q = np.abs(p) - np.asarray(self.half_extents_m)
+        outside = np.maximum(q, 0.0)
+        out_len = np.linalg.norm(outside, axis=1)
+        inside = np.minimum(q.max(axis=1), 0.0)
+        d = out_len + inside
+        sign = np.where(p >= 0, 1.0, -1.0)
+        n_out = sign * outside / np.maximum(out_len, _EPS)[:, None]
+        n_in = np.zeros_like(p)
+        axis = np.argmax(q, axis=1)
+        n_in[np.arange(len(p)), axis] = sign[np.arange(len(p)), axis]
+        return d, np.where((out_len > 0)[:, None], n_out, n_in)
+
+
+@dataclass(frozen=True)
+class Plane(Shape):
+    """Half space z <= 0 of the shape frame (the plane z = 0, normal +z)."""
+
+    def _local(self, p):
+        n = np.zeros_like(p)
+        n[:, 2] = 1.0
+        return p[:, 2].copy(), n
+
+
+class MeshSdf:
+    """Closed triangle mesh (metres) through open3d's RaycastingScene: signed distance by
+    ray parity, normal from the closest point (the face normal on the surface itself).
+
+    Args:
+        vertices_m: (V, 3) vertices in the mesh's own frame.
+        faces: (F, 3) triangles; the mesh must be watertight for the sign to be right.
+        pose: T_frame_mesh.
+        nthreads: open3d threads per query (1 avoids TBB overhead on small machines).
+    """
+
+    def __init__(
+        self,
+        vertices_m: np.ndarray,
+        faces: np.ndarray,
+        pose: np.ndarray | None = None,
+        nthreads: int = 1,
+    ):
+        import open3d as o3d
+
+        self.vertices_m = np.asarray(vertices_m, dtype=float)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        if self.vertices_m.ndim != 2 or self.vertices_m.shape[1] != 3 or self.faces.shape[1] != 3:
+            raise ValueError("MeshSdf needs vertices (V, 3) and faces (F, 3)")
+        self.pose = _check_pose(np.eye(4) if pose is None else pose)
+        self.nthreads = nthreads
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(self.vertices_m.astype(np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(self.faces.astype(np.int32))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(mesh)
+        self._o3d = o3d
+
+    def moved(self, T_new_frame: np.ndarray) -> MeshSdf:
+        """The same mesh with pose ``T_new_frame @ pose`` (shares the raycasting scene)."""
+        other = object.__new__(MeshSdf)
+        other.__dict__.update(self.__dict__)
+        other.pose = _check_pose(T_new_frame) @ self.pose
+        return other
+
+    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self.pose[:3, :3], self.pose[:3, 3]
+        local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
+        q = self._o3d.core.Tensor(local)
+        d = self._scene.compute_signed_distance(q, nthreads=self.nthreads).numpy().astype(float)
+        closest = self._scene.compute_closest_points(q, nthreads=self.nthreads)
+        c = closest["points"].numpy().astype(float)
+        face_n = closest["primitive_normals"].numpy().astype(float)
+        v = (local - c) * np.sign(d)[:, None]
+        vn = np.linalg.norm(v, axis=1)
+        n = np.where((vn > 1e-7)[:, None], v / np.maximum(vn, _EPS)[:, None], face_n)
+        return d, _unit(n) @ R.T
+
+
+@dataclass(frozen=True)
+class Union:
+    """Union of several SDFs (minimum distance, normal of the nearest member)."""
+
+    members: Sequence
+
+    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        results = [m(points_m) for m in self.members]
+        d = np.stack([r[0] for r in results])
+        best = np.argmin(d, axis=0)
+        cols = np.arange(d.shape[1])
+        n = np.stack([r[1] for r in results])[best, cols]
+        return d[best, cols], n
+
+    def moved(self, T_new_frame: np.ndarray) -> Union:
+        return Union([m.moved(T_new_frame) for m in self.members])
