@@ -458,13 +458,13 @@ class _Loader:
                     )
                 relative = self.text(value_node, file, f"the path of subtree '{key}'")
                 path = Path(os.path.normpath(file.parent / relative))
+                declared[key] = (path, mark_of(value_node, file))
                 if not path.is_file():
                     raise self.error(
                         f"subtree file not found: {path}",
                         mark_of(value_node, file),
                         f"paths are relative to the file that declares them ({file.parent})",
                     )
-                declared[key] = (path, mark_of(value_node, file))
             except _Skip:
                 pass
         return declared
@@ -624,7 +624,7 @@ class _Loader:
         elif key in ("name", "children", "child", "cleanup", *_settings(kind)):
             hint = f"{kind}'s settings go in the mapping under '{kind}': {kind}: {{{key}: ...}}"
         else:
-            hint = f"a {kind} node has only the key '{kind}', with its settings under it"
+            hint = f"{_a(kind)} node has only the key '{kind}', with its settings under it"
         self.error(f"unknown key '{key}' beside '{kind}'", mark, hint)
 
     def name(self, items: list, scope: _Scope, default: str) -> str:
@@ -670,7 +670,8 @@ class _Loader:
                 given[key] = self.checked(value_node, scope, param, f"{skill_name}.{key}")
             except _Skip:
                 failed = True
-        missing = [key for key, param in cls.PARAMS.items() if param.required and key not in given]
+        named = {key for key, _, _ in self.with_items(with_node, file)}
+        missing = [key for key, param in cls.PARAMS.items() if param.required and key not in named]
         if missing:
             listing = ", ".join(f"{key} ({_describe_param(cls.PARAMS[key])})" for key in missing)
             raise self.error(
@@ -775,7 +776,7 @@ class _Loader:
                 if kind == "ensure"
                 else "'child:'"
             )
-            raise self.error(f"the {kind} is empty", mark, f"a {kind} needs {needs}")
+            raise self.error(f"the {kind} is empty", mark, f"{_a(kind)} needs {needs}")
         items = self.items(body, file, f"a {kind}")
         settings = _settings(kind)
         structure = (
@@ -802,11 +803,11 @@ class _Loader:
                 elif key not in allowed:
                     hint = did_you_mean(key, allowed)
                     if key == "children" and kind not in COMPOSITES:
-                        hint = f"a {kind} has one 'child'; wrap several in a sequence"
+                        hint = f"{_a(kind)} has one 'child'; wrap several in a sequence"
                     elif key == "child" and kind in COMPOSITES:
-                        hint = f"a {kind} has 'children: [...]'"
+                        hint = f"{_a(kind)} has 'children: [...]'"
                     raise self.error(
-                        f"unknown key '{key}' in a {kind}", mark_of(key_node, file), hint
+                        f"unknown key '{key}' in {_a(kind)}", mark_of(key_node, file), hint
                     )
             except _Skip:
                 failed = True
@@ -832,7 +833,7 @@ class _Loader:
                     if key == "children"
                     else f"'{key}:' with a node"
                 )
-                self.error(f"the {kind} has no '{key}'", mark, f"a {kind} needs {what}")
+                self.error(f"the {kind} has no '{key}'", mark, f"{_a(kind)} needs {what}")
                 continue
             key_node, value_node = by_key[key]
             nodes = [value_node]
@@ -853,7 +854,7 @@ class _Loader:
             elif isinstance(value_node, yaml.SequenceNode):
                 failed = True
                 self.error(
-                    f"'{key}' of a {kind} is one node, got a list",
+                    f"'{key}' of {_a(kind)} is one node, got a list",
                     mark_of(value_node, file),
                     "wrap several nodes in a sequence",
                 )
@@ -872,8 +873,15 @@ def _settings(kind: str) -> dict[str, Param]:
     return COMPOSITES.get(kind) or DECORATORS.get(kind) or {}
 
 
+def _a(kind: str) -> str:
+    """'a sequence', 'an ensure'."""
+    return ("an " if kind[0] in "aeiou" else "a ") + kind
+
+
 def _describe_param(param: Param) -> str:
     """'float in m/s, [0.0005, 0.02]'-style description for hints."""
+    if param.choices:
+        return " | ".join(param.choices)
     text = param.describe_type()
     if param.unit:
         text += f" in {param.unit}"

@@ -1,0 +1,7 @@
+tree: decorator_children
+root:
+  retry:
+    times: 3
+    children:
+      - skill: probe
+      - skill: press

@@ -1,0 +1,5 @@
+tree: empty_children
+root:
+  sequence:
+    name: probing
+    children: []

@@ -1,0 +1,4 @@
+tree: ensure_missing_cleanup
+root:
+  ensure:
+    child: {skill: press}

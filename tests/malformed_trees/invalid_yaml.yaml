@@ -1,0 +1,6 @@
+tree: invalid_yaml
+root:
+  sequence:
+    children:
+      - skill: probe
+     - skill: press

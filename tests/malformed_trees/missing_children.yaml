@@ -1,0 +1,4 @@
+tree: missing_children
+root:
+  selector:
+    name: recover

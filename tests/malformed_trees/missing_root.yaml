@@ -1,0 +1,2 @@
+tree: missing_root
+parameters: {n_probes: 3}

@@ -1,0 +1,6 @@
+tree: node_not_mapping
+root:
+  sequence:
+    children:
+      - skill: probe
+      - press

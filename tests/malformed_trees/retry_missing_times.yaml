@@ -1,0 +1,4 @@
+tree: retry_missing_times
+root:
+  retry:
+    child: {skill: probe}

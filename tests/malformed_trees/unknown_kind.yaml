@@ -1,0 +1,5 @@
+tree: unknown_kind
+root:
+  sequense:
+    children:
+      - skill: move_home

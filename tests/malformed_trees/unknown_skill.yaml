@@ -1,0 +1,6 @@
+tree: unknown_skill
+root:
+  sequence:
+    children:
+      - skill: move_home
+      - skill: pres

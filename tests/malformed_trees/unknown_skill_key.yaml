@@ -1,0 +1,4 @@
+tree: unknown_skill_key
+root:
+  skill: press
+  params: {speed_mps: 0.01}

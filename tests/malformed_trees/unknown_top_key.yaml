@@ -1,0 +1,3 @@
+tree: unknown_top_key
+parameter: {n_probes: 3}
+root: {skill: move_home}
