@@ -145,6 +145,134 @@ def safe_retract(rig: Rig, standoff: np.ndarray | None, dt_s: float) -> str:
     return "retracted"
 
 
+class Session:
+    """One run, prepared: config and tree validated, rig, perception and tree built.
+
+    `run()` ticks it to the end; tests may instead call `tick()` and `step()` themselves and
+    `finish()` at the end.
+
+    Raises:
+        InputError: the tree, config or an override is invalid (nothing has been built, so
+            nothing has moved).
+    """
+
+    def __init__(
+        self,
+        tree: str,
+        config_path: str | Path | None = None,
+        assignments: list[str] | None = None,
+        out_dir: str | Path | None = None,
+        progress: Callable[[str], None] | None = None,
+    ):
+        tree_overrides, config_overrides = split_overrides(assignments or [])
+        self.config = config = load_config(config_path, config_overrides)
+        self.spec = spec = load_tree(resolve_tree(tree), tree_overrides)
+        check_against_rig(spec, config)
+        if out_dir is None:
+            stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+            out_dir = config.run.out_root / f"{spec.name}-{stamp}"
+
+        py_trees.blackboard.Blackboard.clear()
+        self.rig = rig = make_rig(config)
+        show = progress if config.run.progress else None
+        n_planned = spec.parameters.get("n_probes")
+        self.folder = folder = RunFolder(Path(out_dir), spec.name, rig.clock.now, n_planned, show)
+        folder.write_text("tree.yaml", dump_resolved(spec))
+        folder.write_text("tree.dot", render_dot(spec))
+        try:
+            render_png(spec, folder.path / "tree.png")
+        except RuntimeError as exc:
+            folder.event("picture_skipped", reason=str(exc))
+
+        threaded = config.run.background == "thread"
+        self.executor = ThreadPoolExecutor(max_workers=1) if threaded else None
+        self.context = SkillContext(
+            rig=rig,
+            perception=make_perception(config, rig),
+            recorder=folder,
+            submit=self.executor.submit if self.executor else inline_submit,
+            T_tcp_moe=config.rig.mount.T_tcp_moe,
+            finger_length_m=config.rig.mount.finger_length_m,
+            home_T_base_tcp=config.rig.home_T_base_tcp,
+        )
+        self.tree = py_trees.trees.BehaviourTree(build_tree(spec, self.context))
+        self.tree.add_post_tick_handler(StatusLog(folder))
+        self.tree.setup(timeout=15.0)
+        self.watcher = py_trees.blackboard.Client(name="runner")
+        self.watcher.register_key(keys.PROBE_STANDOFF, access=py_trees.common.Access.READ)
+        self.dt_s = 1.0 / config.rig.tick_hz
+        self.readings_every = max(1, round(config.rig.tick_hz / 10))
+        self.ticks = 0
+
+    def node(self, name: str) -> py_trees.behaviour.Behaviour:
+        """The first behaviour called `name` (for tests and tools)."""
+        return next(b for b in self.tree.root.iterate() if b.name == name)
+
+    def tick(self) -> Status:
+        """Tick the tree once; returns the root's status."""
+        self.tree.tick()
+        return self.tree.root.status
+
+    def preempt(self) -> None:
+        """Stop every running behaviour (their terminate() stops the motion they started)."""
+        self.tree.root.stop(Status.INVALID)
+
+    def step(self) -> None:
+        """Advance the rig one control period and log a reading now and then."""
+        self.rig.step(self.dt_s)
+        self.ticks += 1
+        if self.ticks % self.readings_every == 0:
+            state, wrench = self.rig.arm.state(), self.rig.arm.wrench()
+            self.folder.event("reading", tcp_m=state.T_base_tcp[:3, 3], force_n=wrench.force_n)
+
+    def run(self) -> RunOutcome:
+        """Tick until the tree ends, the time limit passes, the rig faults or Ctrl-C."""
+        status, message = "failure", ""
+        try:
+            while True:
+                root_status = self.tick()
+                if root_status in (Status.SUCCESS, Status.FAILURE):
+                    status = "success" if root_status == Status.SUCCESS else "failure"
+                    message = self.tree.root.feedback_message
+                    break
+                if self.rig.clock.now() >= self.config.run.max_duration_s:
+                    limit = self.config.run.max_duration_s
+                    status, message = "timeout", f"stopped after {limit} s of rig time"
+                    break
+                self.step()
+        except KeyboardInterrupt:
+            status, message = "interrupted", "interrupted by the operator"
+        except RigFault as exc:
+            status, message = "fault", str(exc)
+        finally:
+            outcome = self.finish(status, message)
+        return outcome
+
+    def finish(self, status: str, message: str = "") -> RunOutcome:
+        """Stop the arm, retract if the tree did not end by itself, write the final metrics."""
+        rig = self.rig
+        rig.arm.stop()
+        if status not in ("success", "failure"):
+            self.preempt()
+            standoff = (
+                self.watcher.get(keys.PROBE_STANDOFF)
+                if self.watcher.exists(keys.PROBE_STANDOFF)
+                else None
+            )
+            try:
+                self.folder.event("safe_retract", outcome=safe_retract(rig, standoff, self.dt_s))
+            except (RigFault, KeyboardInterrupt) as exc:
+                rig.arm.stop()
+                self.folder.event("safe_retract", outcome=f"aborted: {exc}")
+        self.tree.shutdown()
+        if self.executor:
+            self.executor.shutdown(wait=False, cancel_futures=True)
+        metrics = self.folder.finish(status, message)
+        rig.close()
+        exit_code = EXIT_SUCCESS if status == "success" else EXIT_FAILURE
+        return RunOutcome(status, exit_code, self.folder.path, metrics)
+
+
 def run_task(
     tree: str,
     config_path: str | Path | None = None,
@@ -157,89 +285,7 @@ def run_task(
     Raises:
         InputError: the tree, config or an override is invalid (nothing has moved).
     """
-    tree_overrides, config_overrides = split_overrides(assignments or [])
-    config = load_config(config_path, config_overrides)
-    spec = load_tree(resolve_tree(tree), tree_overrides)
-    check_against_rig(spec, config)
-    if out_dir is None:
-        stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
-        out_dir = config.run.out_root / f"{spec.name}-{stamp}"
-    show = progress if config.run.progress else None
-
-    py_trees.blackboard.Blackboard.clear()
-    rig = make_rig(config)
-    n_planned = spec.parameters.get("n_probes")
-    folder = RunFolder(Path(out_dir), spec.name, rig.clock.now, n_planned, show)
-    folder.write_text("tree.yaml", dump_resolved(spec))
-    dot = render_dot(spec)
-    folder.write_text("tree.dot", dot)
-    try:
-        render_png(spec, folder.path / "tree.png")
-    except RuntimeError as exc:
-        folder.event("picture_skipped", reason=str(exc))
-
-    executor = ThreadPoolExecutor(max_workers=1) if config.run.background == "thread" else None
-    context = SkillContext(
-        rig=rig,
-        perception=make_perception(config, rig),
-        recorder=folder,
-        submit=executor.submit if executor else inline_submit,
-        T_tcp_moe=config.rig.mount.T_tcp_moe,
-        finger_length_m=config.rig.mount.finger_length_m,
-        home_T_base_tcp=config.rig.home_T_base_tcp,
-    )
-    behaviour_tree = py_trees.trees.BehaviourTree(build_tree(spec, context))
-    status_log = StatusLog(folder)
-    behaviour_tree.add_post_tick_handler(status_log)
-    watcher = py_trees.blackboard.Client(name="runner")
-    watcher.register_key(keys.PROBE_STANDOFF, access=py_trees.common.Access.READ)
-    dt_s = 1.0 / config.rig.tick_hz
-    readings_every = max(1, round(config.rig.tick_hz / 10))
-    status, message = "failure", ""
-    try:
-        behaviour_tree.setup(timeout=15.0)
-        ticks = 0
-        while True:
-            behaviour_tree.tick()
-            root_status = behaviour_tree.root.status
-            if root_status in (Status.SUCCESS, Status.FAILURE):
-                status = "success" if root_status == Status.SUCCESS else "failure"
-                message = behaviour_tree.root.feedback_message
-                break
-            if rig.clock.now() >= config.run.max_duration_s:
-                status, message = (
-                    "timeout",
-                    f"stopped after {config.run.max_duration_s} s of rig time",
-                )
-                break
-            rig.step(dt_s)
-            ticks += 1
-            if ticks % readings_every == 0:
-                state, wrench = rig.arm.state(), rig.arm.wrench()
-                folder.event("reading", tcp_m=state.T_base_tcp[:3, 3], force_n=wrench.force_n)
-    except KeyboardInterrupt:
-        status, message = "interrupted", "interrupted by the operator"
-    except RigFault as exc:
-        status, message = "fault", str(exc)
-    finally:
-        rig.arm.stop()
-        if status not in ("success", "failure"):
-            behaviour_tree.interrupt()
-            standoff = (
-                watcher.get(keys.PROBE_STANDOFF) if watcher.exists(keys.PROBE_STANDOFF) else None
-            )
-            try:
-                folder.event("safe_retract", outcome=safe_retract(rig, standoff, dt_s))
-            except (RigFault, KeyboardInterrupt) as exc:
-                rig.arm.stop()
-                folder.event("safe_retract", outcome=f"aborted: {exc}")
-        behaviour_tree.shutdown()
-        if executor:
-            executor.shutdown(wait=False, cancel_futures=True)
-        metrics = folder.finish(status, message)
-        rig.close()
-    exit_code = EXIT_SUCCESS if status == "success" else EXIT_FAILURE
-    return RunOutcome(status, exit_code, folder.path, metrics)
+    return Session(tree, config_path, assignments, out_dir, progress).run()
 
 
 def print_progress(line: str) -> None:
@@ -247,4 +293,4 @@ def print_progress(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-__all__ = ["EXIT_BAD_INPUT", "RunOutcome", "print_progress", "resolve_tree", "run_task"]
+__all__ = ["EXIT_BAD_INPUT", "RunOutcome", "Session", "print_progress", "resolve_tree", "run_task"]

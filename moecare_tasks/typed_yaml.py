@@ -17,7 +17,7 @@ from typing import Any, Literal, TypeVar, get_args, get_origin
 
 import yaml
 
-from moecare_tasks.errors import InputError, did_you_mean
+from moecare_tasks.errors import InputError, Mark, did_you_mean
 from moecare_tasks.yaml_source import compose_text, describe, mapping_items, mark_of, to_python
 
 T = TypeVar("T")
@@ -59,7 +59,17 @@ def build(cls: type[T], node: yaml.Node | None, file: str | Path, where: str = "
     try:
         return cls(**values)
     except ValueError as exc:
-        raise InputError(f"invalid {label}: {exc}", mark_of(node, file) if node else None) from None
+        raise InputError(f"invalid {label}: {exc}", _blame(node, file, str(exc))) from None
+
+
+def _blame(node: yaml.Node | None, file: str | Path, message: str) -> Mark | None:
+    """The mark of the key a validation message starts with, else of the whole mapping."""
+    if node is None:
+        return None
+    for key, _, value_node in mapping_items(node, file, "mapping"):
+        if message.startswith(key):
+            return mark_of(value_node, file)
+    return mark_of(node, file)
 
 
 def convert(hint: Any, node: yaml.Node, file: str | Path, where: str) -> Any:

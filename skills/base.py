@@ -21,6 +21,7 @@ import py_trees
 
 from moecare_tasks.rigs.interfaces import Rig
 from perception.service import PerceptionService
+from skills.keys import PROBE_FAILURE
 
 REQUIRED = object()
 """Sentinel default of a parameter that a tree must give."""
@@ -212,6 +213,15 @@ class Skill(py_trees.behaviour.Behaviour):
     def write(self, key: str, value: Any) -> None:
         """Set a blackboard value this skill declared in WRITES."""
         self.blackboard.set(key, value, overwrite=True)
+
+    def fail_probe(self, message: str) -> py_trees.common.Status:
+        """Fail with `message`, recording it as the probe's failure unless one came first
+        (the first cause wins: a tripped guard is not overwritten by the press it stopped).
+        Needs PROBE_FAILURE in WRITES."""
+        self.feedback_message = message
+        if not self.read(PROBE_FAILURE):
+            self.write(PROBE_FAILURE, message)
+        return py_trees.common.Status.FAILURE
 
 
 REGISTRY: dict[str, type[Skill]] = {}

@@ -59,7 +59,5 @@ class CheckForce(Skill):
 
     def _trip(self, message: str) -> Status:
         self.context.rig.arm.stop()
-        self.feedback_message = message
-        self.write(keys.PROBE_FAILURE, message)
         self.context.recorder.event("guard_tripped", reason=message)
-        return Status.FAILURE
+        return self.fail_probe(message)

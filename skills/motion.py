@@ -163,8 +163,7 @@ class Press(Skill):
         try:
             arm.move_linear(self.goal, self.params["speed_mps"], self.params["accel_mps2"])
         except MotionRefused as exc:
-            self.feedback_message = f"motion refused: {exc}"
-            self.write(keys.PROBE_FAILURE, self.feedback_message)
+            self.fail_probe(f"motion refused: {exc}")
             self.goal = None
             return
         self.moving = True
@@ -175,7 +174,7 @@ class Press(Skill):
         arm = self.context.rig.arm
         state = arm.state()
         if state.fault:
-            return self._fail(f"arm fault: {state.fault}")
+            return self.fail_probe(f"arm fault: {state.fault}")
         shape = self.read(keys.SHAPE)
         if shape is not None and shape.deflection_m >= self.params["contact_deflection_m"]:
             return self._done(f"contact: finger deflected {shape.deflection_m * 1e3:.1f} mm")
@@ -188,7 +187,9 @@ class Press(Skill):
         if state.moving:
             return Status.RUNNING
         self.moving = False
-        return self._fail(f"no contact within {self.params['max_depth_m'] * 1e3:.0f} mm")
+        if position_error_m(state.T_base_tcp, self.goal) > ARRIVAL_TOLERANCE_M:
+            return self.fail_probe("the press was stopped before its depth limit")
+        return self.fail_probe(f"no contact within {self.params['max_depth_m'] * 1e3:.0f} mm")
 
     def _done(self, message: str) -> Status:
         self.feedback_message = message
@@ -196,10 +197,6 @@ class Press(Skill):
         self.moving = False
         return Status.SUCCESS
 
-    def _fail(self, message: str) -> Status:
-        self.feedback_message = message
-        self.write(keys.PROBE_FAILURE, message)
-        return Status.FAILURE
 
     def terminate(self, new_status: Status) -> None:
         if self.moving:

@@ -1,0 +1,227 @@
+"""Both trees on the mock rig, and the safety behaviour of a run, tick by tick."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from py_trees.common import Status
+
+from moecare_tasks.errors import InputError
+from moecare_tasks.runner import Session, run_task
+from tests.conftest import MOCK_CONFIG, REPO
+
+
+def tick_until(session: Session, condition, max_ticks: int = 20000) -> None:
+    """Tick and step the session until `condition()` holds (fails the test otherwise)."""
+    for _ in range(max_ticks):
+        if condition():
+            return
+        assert session.tick() == Status.RUNNING, session.tree.root.feedback_message
+        session.step()
+    pytest.fail("condition never reached")
+
+
+def pressing(session: Session) -> bool:
+    press = session.node("press")
+    return press.status == Status.RUNNING and session.rig.raw_arm.travelled_m > 0.005
+
+
+@pytest.mark.parametrize("tree", ["haircare", "dressing"])
+def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
+    session = mock_session(tree, "n_probes=4")
+    outcome = session.run()
+    assert outcome.status == "success" and outcome.exit_code == 0
+    metrics = json.loads((outcome.folder / "metrics.json").read_text())
+    assert metrics["tree"] == tree and metrics["status"] == "success"
+    assert metrics["n_probes"] == 4 and metrics["n_probes_failed"] == 0
+    assert 1.4 <= metrics["max_force_n"] <= 3.0
+    assert metrics["wall_time_s"] > 0
+    assert all(p["ok"] and p["n_contacts"] >= 1 for p in metrics["probes"])
+    for name in ("log.jsonl", "tree.yaml", "tree.dot", "contacts.ply", "surface.ply"):
+        assert (outcome.folder / name).stat().st_size > 0, name
+    events = [json.loads(line) for line in (outcome.folder / "log.jsonl").read_text().splitlines()]
+    kinds = {e["event"] for e in events}
+    assert {"status", "reading", "force", "probe_begin", "probe_end", "run_end"} <= kinds
+    # the probes spread over the sphere: no two targets closer than 2 cm
+    targets = np.array([p["target_m"] for p in metrics["probes"]])
+    gaps = np.linalg.norm(targets[:, None] - targets[None], axis=2) + np.eye(len(targets))
+    assert gaps.min() > 0.02
+
+
+def test_probe_cycle_order_tick_by_tick(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    seen = []
+    for _ in range(5000):
+        status = session.tick()
+        running = [b.name for b in session.tree.root.iterate() if b.status == Status.RUNNING]
+        leaf = next((n for n in ("probe", "press", "retract", "move_home") if n in running), None)
+        if leaf and (not seen or seen[-1] != leaf):
+            seen.append(leaf)
+        if status != Status.RUNNING:
+            break
+        session.step()
+    assert status == Status.SUCCESS
+    assert seen == ["probe", "press", "retract", "move_home"]
+    # while pressing, the guard ran beside the press every tick
+    guard_ticks = [
+        json.loads(line)
+        for line in (session.folder.path / "log.jsonl").read_text().splitlines()
+        if '"force"' in line
+    ]
+    assert len(guard_ticks) > 10
+
+
+def test_force_spike_stops_the_arm_in_the_same_tick_and_retracts(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    tick_until(session, lambda: pressing(session))
+    arm = session.rig.raw_arm
+    now = session.rig.clock.now()
+    arm.config = dataclasses.replace(
+        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.2
+    )
+    tip_before = arm.fingertip_m()
+    n_commands = len(arm.commands)
+    session.tick()
+    this_tick = [name for name, _ in arm.commands[n_commands:]]
+    assert session.node("check_force").status == Status.FAILURE
+    assert session.node("guarded_press").status == Status.FAILURE
+    assert this_tick[0] == "stop", this_tick
+    # the stop came before any new motion, and the only new motion is the retract (moving away)
+    assert session.node("retract").status == Status.RUNNING
+    standoff = session.watcher.get("/probe/standoff_T_base_tcp")
+    np.testing.assert_allclose(arm.motion[1], standoff[:3, 3])
+    session.step()
+    tip_after = arm.fingertip_m()
+    approach = arm.T[:3, 2]
+    assert (tip_after - tip_before) @ approach < 0, "the fingertip kept advancing after the trip"
+    tick_until(session, lambda: session.node("retract").status == Status.SUCCESS)
+    probe = session.folder.probes[0]
+    assert probe["ok"] is False and "above the limit 3.0 N" in probe["reason"]
+    assert session.folder.metrics["max_force_n"] > 3.0
+    outcome_status = None
+    for _ in range(5000):
+        outcome_status = session.tick()
+        if outcome_status != Status.RUNNING:
+            break
+        session.step()
+    # one failed probe is tolerated; the tree goes on to reconstruct and succeeds
+    assert outcome_status == Status.SUCCESS
+    assert session.finish("success").metrics["n_probes_failed"] == 1
+
+
+def test_stale_wrench_fails_the_guard(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    tick_until(session, lambda: pressing(session))
+    arm = session.rig.raw_arm
+    arm.config = dataclasses.replace(arm.config, wrench_stale_after_s=session.rig.clock.now())
+    for _ in range(30):  # 0.6 s at 50 Hz: past the 0.5 s limit
+        session.tick()
+        if session.node("check_force").status == Status.FAILURE:
+            break
+        session.step()
+    assert session.node("check_force").status == Status.FAILURE
+    assert "stale wrench" in session.node("check_force").feedback_message
+    assert arm.commands[-2][0] == "stop" or not session.node("press").moving
+    tick_until(session, lambda: session.folder.probes[0]["ok"] is not None)
+    assert "stale wrench" in session.folder.probes[0]["reason"]
+
+
+def test_stale_camera_fails_the_guard(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    tick_until(session, lambda: pressing(session))
+    session.rig.camera.stale_after_s = session.rig.clock.now()
+    tick_until(session, lambda: session.folder.probes[0]["ok"] is not None)
+    assert "stale camera frame" in session.folder.probes[0]["reason"]
+
+
+def test_preemption_terminates_the_press_and_stops_motion(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    tick_until(session, lambda: pressing(session))
+    arm = session.rig.raw_arm
+    assert arm.motion is not None
+    session.preempt()
+    assert session.node("press").status == Status.INVALID
+    assert arm.commands[-1][0] == "stop" and arm.motion is None
+    position = arm.T[:3, 3].copy()
+    session.step()
+    np.testing.assert_array_equal(arm.T[:3, 3], position)
+
+
+def test_interrupted_run_keeps_a_valid_partial_metrics(mock_session):
+    calls = []
+
+    def interrupt_on_second_probe(line: str) -> None:
+        calls.append(line)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    session = mock_session("haircare", "n_probes=10", progress=interrupt_on_second_probe)
+    outcome = session.run()
+    assert outcome.status == "interrupted" and outcome.exit_code == 1
+    metrics = json.loads((outcome.folder / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted"
+    assert metrics["n_probes"] >= 2 and metrics["probes"][0]["ok"] is True
+    log = (outcome.folder / "log.jsonl").read_text()
+    assert '"safe_retract"' in log and "retracted" in log
+    assert not session.rig.raw_arm.state().moving
+
+
+def test_ctrl_c_on_the_command_line_retracts_and_writes_metrics(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "moecare_tasks.cli",
+            "run",
+            "haircare",
+            "--rig",
+            "mock",
+            "--set",
+            "rig.tick_hz=5",
+            "--out",
+            str(out),
+        ],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        metrics_file = out / "metrics.json"
+        if metrics_file.exists() and json.loads(metrics_file.read_text())["n_probes"] >= 2:
+            break
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    stdout, _ = process.communicate(timeout=60)
+    assert process.returncode == 1, stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted"
+    assert metrics["n_probes"] >= 2
+    assert "interrupted" in stdout
+
+
+def test_a_tree_cannot_loosen_the_rig_force_ceiling(tmp_path):
+    with pytest.raises(InputError) as info:
+        run_task("haircare", MOCK_CONFIG, ["force_limit_n=9"], tmp_path / "run")
+    message = info.value.format()
+    assert "exceeds the rig's force_ceiling_n of 8.0 N" in message
+    assert "probe_cycle.yaml:" in message
+    assert not (tmp_path / "run").exists()
+
+
+def test_unknown_tree_name_suggests_the_nearest():
+    with pytest.raises(InputError) as info:
+        run_task("haircar", MOCK_CONFIG)
+    assert "did you mean 'haircare'" in info.value.format()
