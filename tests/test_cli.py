@@ -1,0 +1,60 @@
+"""The `moecare` command line: exit codes and what it prints."""
+
+from __future__ import annotations
+
+import json
+
+from moecare_tasks.cli import main
+from tests.conftest import MOCK_CONFIG, REPO
+
+
+def test_tree_validate_exit_codes(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "tree",
+                "validate",
+                str(REPO / "trees/haircare.yaml"),
+                str(REPO / "trees/dressing.yaml"),
+            ]
+        )
+        == 0
+    )
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tree: bad\nroot:\n  skill: pres\n")
+    assert main(["tree", "validate", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}:3:" in err and "did you mean 'press'" in err
+
+
+def test_skills_catalogue_lists_every_skill_with_units(capsys):
+    assert main(["skills", "--json"]) == 0
+    entries = {e["name"]: e for e in json.loads(capsys.readouterr().out)}
+    assert {"press", "check_force", "retract", "select_probe", "reconstruct_surface"} <= set(
+        entries
+    )
+    limit = next(p for p in entries["check_force"]["parameters"] if p["name"] == "force_limit_n")
+    assert limit["unit"] == "N" and limit["default"] == 3.0 and limit["range"] == "[0.1, 20]"
+    assert "/contact/force_base_n" in entries["check_force"]["reads"]
+    assert main(["skills"]) == 0
+    assert "force_limit_n (float N; default 3.0 N, range [0.1, 20])" in capsys.readouterr().out
+
+
+def test_tree_show_text_and_dot(capsys):
+    assert main(["tree", "show", "haircare"]) == 0
+    text = capsys.readouterr().out
+    assert "check_force" in text and "subtree probe_cycle" in text
+    assert main(["tree", "show", "dressing", "--format", "dot"]) == 0
+    assert capsys.readouterr().out.lstrip().startswith("digraph")
+
+
+def test_run_on_the_mock_rig_and_bad_input(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(
+        ["run", "haircare", "--config", str(MOCK_CONFIG), "--set", "n_probes=2", "--out", str(out)]
+    )
+    assert code == 0
+    assert "haircare: success — 2 probes (0 failed)" in capsys.readouterr().out
+    assert json.loads((out / "metrics.json").read_text())["status"] == "success"
+    assert main(["run", "haircare", "--rig", "mock", "--set", "n_probes=ten"]) == 2
+    assert "n_probes" in capsys.readouterr().err
