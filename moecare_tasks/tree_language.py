@@ -380,7 +380,7 @@ class _Loader:
         for key, key_node, value in items:
             try:
                 if key == "tree":
-                    doc.name = self.identifier(value, path, "the tree's name")
+                    doc.name = self.text(value, path, "the tree's name")
                 elif key == "description":
                     doc.description = self.text(value, path, "description")
                 elif key == "parameters":
@@ -404,16 +404,6 @@ class _Loader:
                 "the tree file has no 'root' key", mark, "add 'root:' with the tree's top node"
             )
         return doc
-
-    def identifier(self, node: yaml.Node, file: Path, what: str) -> str:
-        text = self.text(node, file, what)
-        if not _IDENTIFIER.fullmatch(text):
-            raise self.error(
-                f"{what} '{text}' is not a valid name",
-                mark_of(node, file),
-                "use letters, digits and _, starting with a letter or _",
-            )
-        return text
 
     def text(self, node: yaml.Node, file: Path, what: str) -> str:
         value = to_python(node) if isinstance(node, yaml.ScalarNode) else None
@@ -574,6 +564,7 @@ class _Loader:
     # ---- nodes
 
     def node(self, node: yaml.Node, scope: _Scope, default_name: str | None = None) -> NodeSpec:
+        """The resolved node written at `node`; `default_name` if the file names none."""
         file = scope.file
         mark = mark_of(node, file)
         if not isinstance(node, yaml.MappingNode):
@@ -656,7 +647,8 @@ class _Loader:
         given: dict[str, Any] = {}
         failed = False
         with_node = next((value for key, _, value in items if key == "with"), None)
-        for key, key_node, value_node in self.with_items(with_node, file):
+        with_items = self.with_items(with_node, file)
+        for key, key_node, value_node in with_items:
             param = cls.PARAMS.get(key)
             if param is None:
                 failed = True
@@ -670,7 +662,7 @@ class _Loader:
                 given[key] = self.checked(value_node, scope, param, f"{skill_name}.{key}")
             except _Skip:
                 failed = True
-        named = {key for key, _, _ in self.with_items(with_node, file)}
+        named = {key for key, _, _ in with_items}
         missing = [key for key, param in cls.PARAMS.items() if param.required and key not in named]
         if missing:
             listing = ", ".join(f"{key} ({_describe_param(cls.PARAMS[key])})" for key in missing)
@@ -777,6 +769,15 @@ class _Loader:
                 else "'child:'"
             )
             raise self.error(f"the {kind} is empty", mark, f"{_a(kind)} needs {needs}")
+        if isinstance(body, yaml.SequenceNode):
+            example = (
+                f"{kind}: {{children: [...]}}" if kind in COMPOSITES else f"{kind}: {{child: ...}}"
+            )
+            raise self.error(
+                f"the settings of {_a(kind)} must be a mapping, got a list",
+                mark_of(body, file),
+                f"write {example}",
+            )
         items = self.items(body, file, f"a {kind}")
         settings = _settings(kind)
         structure = (

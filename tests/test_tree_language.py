@@ -203,6 +203,13 @@ CASES: dict[str, tuple[str, str | None, int, int, str | None]] = {
         9,
         "valid kinds",
     ),
+    "composite_as_list": (
+        "the settings of a sequence must be a mapping, got a list",
+        None,
+        4,
+        5,
+        "sequence: {children: [...]}",
+    ),
     "unknown_skill_key": ("unknown key 'params' beside 'skill'", None, 4, 3, "with"),
     "unknown_composite_key": (
         "unknown key 'memroy' in a sequence",
