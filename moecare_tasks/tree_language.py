@@ -760,37 +760,50 @@ class _Loader:
     ) -> NodeSpec:
         """A composite, decorator or ensure node; `body` is the mapping under the kind key."""
         file = scope.file
+        structure = _structure(kind)
         if isinstance(body, yaml.ScalarNode) and to_python(body) is None:
-            needs = (
-                "'children: [...]'"
-                if kind in COMPOSITES
-                else "'child:' and 'cleanup:'"
-                if kind == "ensure"
-                else "'child:'"
-            )
+            needs = " and ".join(_example(key) for key in structure)
             raise self.error(f"the {kind} is empty", mark, f"{_a(kind)} needs {needs}")
         if isinstance(body, yaml.SequenceNode):
-            example = (
-                f"{kind}: {{children: [...]}}" if kind in COMPOSITES else f"{kind}: {{child: ...}}"
-            )
             raise self.error(
                 f"the settings of {_a(kind)} must be a mapping, got a list",
                 mark_of(body, file),
-                f"write {example}",
+                f"write {kind}: {{{_example(structure[0])}}}",
             )
         items = self.items(body, file, f"a {kind}")
+        params, failed = self.settings(kind, items, scope, mark)
+        try:
+            name = self.name(items, scope, default_name or kind)
+        except _Skip:
+            failed, name = True, kind
+        children: list[NodeSpec] = []
+        by_key = {key: value for key, _, value in items}
+        for key in structure:
+            if key not in by_key:
+                failed = True
+                self.error(f"the {kind} has no '{key}'", mark, f"{_a(kind)} needs {_example(key)}")
+                continue
+            try:
+                for child in self.child_nodes(kind, key, by_key[key], file):
+                    try:
+                        children.append(self.node(child, scope))
+                    except _Skip:
+                        failed = True
+            except _Skip:
+                failed = True
+        if failed:
+            raise _Skip()
+        return NodeSpec(kind, name, mark, params, children, None, scope.origin)
+
+    def settings(
+        self, kind: str, items: list, scope: _Scope, mark: Mark
+    ) -> tuple[dict[str, Any], bool]:
+        """A composite's or decorator's settings, defaults filled in, and whether any failed."""
+        file = scope.file
         settings = _settings(kind)
-        structure = (
-            ("children",)
-            if kind in COMPOSITES
-            else ("child", "cleanup")
-            if kind == "ensure"
-            else ("child",)
-        )
-        allowed = ("name", *structure, *settings)
-        failed = False
+        allowed = ("name", *_structure(kind), *settings)
         params: dict[str, Any] = {}
-        by_key = {key: (key_node, value) for key, key_node, value in items}
+        failed = False
         for key, key_node, value_node in items:
             try:
                 if key in settings:
@@ -812,62 +825,49 @@ class _Loader:
                     )
             except _Skip:
                 failed = True
+        given = {key for key, _, _ in items}
         for key, param in settings.items():
-            if key not in params and key not in by_key:
-                if param.required:
-                    failed = True
-                    self.error(
-                        f"the {kind} needs '{key}'", mark, f"{key}: {_describe_param(param)}"
-                    )
-                else:
-                    params[key] = param.default
-        try:
-            name = self.name(items, scope, default_name or kind)
-        except _Skip:
-            failed, name = True, kind
-        children: list[NodeSpec] = []
-        for key in structure:
-            if key not in by_key:
-                failed = True
-                what = (
-                    "'children: [...]' with at least one node"
-                    if key == "children"
-                    else f"'{key}:' with a node"
-                )
-                self.error(f"the {kind} has no '{key}'", mark, f"{_a(kind)} needs {what}")
+            if key in given:
                 continue
-            key_node, value_node = by_key[key]
-            nodes = [value_node]
-            if key == "children":
-                try:
-                    nodes = sequence_items(value_node, file, f"the {kind}'s children")
-                except InputError as exc:
-                    self.add(exc)
-                    failed = True
-                    continue
-                if not nodes:
-                    failed = True
-                    self.error(
-                        f"the {kind} has no children",
-                        mark_of(value_node, file),
-                        "give at least one node",
-                    )
-            elif isinstance(value_node, yaml.SequenceNode):
+            if param.required:
                 failed = True
-                self.error(
-                    f"'{key}' of {_a(kind)} is one node, got a list",
-                    mark_of(value_node, file),
-                    "wrap several nodes in a sequence",
+                self.error(f"the {kind} needs '{key}'", mark, f"{key}: {_describe_param(param)}")
+            else:
+                params[key] = param.default
+        return params, failed
+
+    def child_nodes(self, kind: str, key: str, node: yaml.Node, file: Path) -> list[yaml.Node]:
+        """The node(s) under `children` (a non-empty list) or `child`/`cleanup` (one node)."""
+        if key == "children":
+            try:
+                nodes = sequence_items(node, file, f"the {kind}'s children")
+            except InputError as exc:
+                self.add(exc)
+                raise _Skip() from None
+            if not nodes:
+                raise self.error(
+                    f"the {kind} has no children", mark_of(node, file), "give at least one node"
                 )
-                continue
-            for child in nodes:
-                try:
-                    children.append(self.node(child, scope))
-                except _Skip:
-                    failed = True
-        if failed:
-            raise _Skip()
-        return NodeSpec(kind, name, mark, params, children, None, scope.origin)
+            return nodes
+        if isinstance(node, yaml.SequenceNode):
+            raise self.error(
+                f"'{key}' of {_a(kind)} is one node, got a list",
+                mark_of(node, file),
+                "wrap several nodes in a sequence",
+            )
+        return [node]
+
+
+def _example(key: str) -> str:
+    """How a child-holding key is written: 'children: [...]', 'child: <node>'."""
+    return "children: [...]" if key == "children" else f"{key}: <node>"
+
+
+def _structure(kind: str) -> tuple[str, ...]:
+    """The keys that hold a kind's child nodes."""
+    if kind in COMPOSITES:
+        return ("children",)
+    return ("child", "cleanup") if kind == "ensure" else ("child",)
 
 
 def _settings(kind: str) -> dict[str, Param]:

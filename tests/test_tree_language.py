@@ -187,7 +187,7 @@ CASES: dict[str, tuple[str, str | None, int, int, str | None]] = {
     ),
     "bad_reference": ("'$speed mps' is not a parameter reference", None, 6, 16, "$$"),
     "empty_children": ("the sequence has no children", None, 5, 15, "at least one"),
-    "missing_children": ("the selector has no 'children'", None, 3, 3, "'children: [...]'"),
+    "missing_children": ("the selector has no 'children'", None, 3, 3, "needs children: [...]"),
     "two_kinds": (
         "a node has exactly one kind, this one has 'skill', 'sequence'",
         None,
@@ -236,7 +236,7 @@ CASES: dict[str, tuple[str, str | None, int, int, str | None]] = {
         14,
         "float in s",
     ),
-    "ensure_missing_cleanup": ("the ensure has no 'cleanup'", None, 3, 3, "'cleanup:'"),
+    "ensure_missing_cleanup": ("the ensure has no 'cleanup'", None, 3, 3, "cleanup: <node>"),
     "duplicate_key": ("duplicate key 'speed_mps' in 'with'", None, 6, 5, "first given at line 5"),
     "invalid_yaml": ("invalid YAML", None, 6, 6, None),
     "missing_root": ("the tree file has no 'root' key", None, 1, 1, "root:"),
