@@ -1,0 +1,530 @@
+"""The `sim` rig: a simulated UR5e carrying MOE over a simulated subject, with a wrist D405.
+
+Every `step(dt_s)` advances simulated time (nothing else does), moves the TCP along its
+straight-line trapezoidal profile, servos the tendons, re-solves both fingers against the
+subject (warm-started; the contact is skipped while the subject is out of reach of the
+fingers), feeds the contact wrench through the wrist-sensor model and checks the force ceiling
+(`SafeArm.watch`). The camera renders lazily: frames are taken at the camera's frame rate and
+rendered when `latest()` asks for them.
+
+Default placement (SubjectConfig.pose): the head centre 0.5 m in front of the robot base (+x),
+0.165 m above the base plane (the table) so the neck rests on it, face turned away from the
+robot; the home pose (0.45, 0, 0.45) m with the TCP z axis down puts the fingertips ~10 cm
+above the scalp. The TCP sits `flange_to_tcp_m` off the flange; MOE sits at `T_tcp_moe`.
+
+Ground truth (the bald surface, the task region, the true contacts) lives in
+`SimRig.ground_truth` only; `arm`, `tendons` and `camera` hold sensor-side state only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from moecare_tasks.rigs.clock import SimClock
+from moecare_tasks.rigs.interfaces import (
+    ArmState,
+    MotionRefused,
+    RgbdFrame,
+    RigFault,
+    SafetyLimits,
+    TendonState,
+    Wrench,
+)
+from moecare_tasks.rigs.safety import SafeArm
+from moecare_tasks.sim.camera import CameraConfig, SceneMesh, render
+from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
+from moecare_tasks.sim.subjects import SubjectConfig, build_subject
+from moecare_tasks.sim.ur5e import UR5e
+from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
+
+GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
+TABLE_RGB = (0.55, 0.42, 0.30)
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Line moves of the simulated UR5e.
+
+    Attributes:
+        rotation_radius_m: a rotation of theta rad counts as theta x this much path, so
+            rotations are speed-limited too, m.
+        path_check_step_m: spacing of the IK checks along a requested line, m.
+        max_joint_step_rad: a larger joint change between two checks means the line crosses a
+            singularity or a joint limit, and the move is refused, rad.
+    """
+
+    rotation_radius_m: float = 0.1
+    path_check_step_m: float = 0.01
+    max_joint_step_rad: float = 0.5
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """The four XC330 tendon servos.
+
+    Attributes:
+        time_constant_s: first-order response towards the goal, s.
+        max_speed_mps: speed limit as tendon speed (XC330-M288 ~100 rpm x 5 mm spool), m/s.
+        limit_m: tendon displacement range, +-m (goals are clamped to it).
+        torque_constant_nm_per_a: servo torque per ampere (current = torque / this).
+        idle_current_a: current drawn without load, A.
+    """
+
+    time_constant_s: float = 0.05
+    max_speed_mps: float = 0.05
+    limit_m: float = 0.008
+    torque_constant_nm_per_a: float = 0.5
+    idle_current_a: float = 0.05
+
+
+@dataclass(frozen=True)
+class SimRigConfig:
+    """The simulated rig.
+
+    Attributes:
+        subject: who sits in front of the robot.
+        camera: the wrist D405 model.
+        wrist_sensor: the F/T sensor error model ('addon' by default; 'ur_builtin' is coarse).
+        moe: the MOE fingers and their solver.
+        seed: seeds sensor noise and camera noise (the subject has its own seed).
+        flange_to_tcp_m: TCP position in the flange frame (MOE and camera mount), m.
+        seed_joints_rad: joint angles that choose the IK branch of the home pose, rad.
+        motion: the arm's line moves.
+        servos: the tendon servos.
+        contact_margin_m: skip the contact solve while the subject is this much farther than
+            the fingers can reach, m.
+        table: render the table plane z = 0 of the base frame.
+    """
+
+    subject: SubjectConfig = field(default_factory=SubjectConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    wrist_sensor: WristSensorConfig = field(default_factory=WristSensorConfig)
+    moe: MoeParams = field(default_factory=MoeParams)
+    seed: int = 0
+    flange_to_tcp_m: tuple[float, float, float] = (0.0, 0.0, 0.06)
+    seed_joints_rad: tuple[float, float, float, float, float, float] = (
+        math.pi,
+        -math.pi / 2,
+        math.pi / 2,
+        -math.pi / 2,
+        -math.pi / 2,
+        0.0,
+    )
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    servos: ServoConfig = field(default_factory=ServoConfig)
+    contact_margin_m: float = 0.02
+    table: bool = True
+
+
+class SimArm:
+    """The UR5e: straight-line TCP moves with a trapezoidal speed profile, analytic IK each step.
+
+    Speed, acceleration and workspace limits are enforced by the `SafeArm` in front of it; this
+    class refuses what the robot itself would: unreachable targets and lines through a
+    singularity or joint limit.
+    """
+
+    def __init__(
+        self,
+        clock: SimClock,
+        kinematics: UR5e,
+        q0_rad: np.ndarray,
+        sensor: WristSensor,
+        limits: SafetyLimits,
+        motion: MotionConfig,
+    ):
+        self.clock, self.kin, self.sensor, self.limits = clock, kinematics, sensor, limits
+        self.motion_config = motion
+        self.q = np.asarray(q0_rad, dtype=float).copy()
+        self.T = kinematics.fk(self.q)
+        self.fault: str | None = None
+        self._motion: _LineMotion | None = None
+        self._force_n, self._torque_nm, self._stamp = np.zeros(3), np.zeros(3), clock.now()
+
+    def state(self) -> ArmState:
+        return ArmState(self.T.copy(), self._motion is not None, self.clock.now(), self.fault)
+
+    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
+        return self.kin.ik(T_base_tcp, self.q) is not None
+
+    def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        if speed_mps <= 0 or accel_mps2 <= 0:
+            raise MotionRefused("speed_mps and accel_mps2 must be positive")
+        T_goal = np.asarray(T_base_tcp, dtype=float)
+        if self.kin.ik(T_goal, self.q) is None:
+            raise MotionRefused(
+                f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
+                "(no joint solution within the joint limits)"
+            )
+        radius = self.motion_config.rotation_radius_m
+        motion = _LineMotion(self.T, T_goal, speed_mps, accel_mps2, radius)
+        self._check_path(motion)
+        self._motion = motion
+        self.fault = None
+
+    def _check_path(self, motion: _LineMotion) -> None:
+        n = max(2, int(np.ceil(motion.length_m / self.motion_config.path_check_step_m)) + 1)
+        q = self.q
+        for s in np.linspace(0.0, motion.length_m, n)[1:]:
+            q_next = self.kin.ik(motion.pose_at(s), q)
+            jump = np.inf if q_next is None else np.max(np.abs(q_next - q))
+            if jump > self.motion_config.max_joint_step_rad:
+                raise MotionRefused(
+                    "the straight line to the target passes through a singularity or a joint "
+                    f"limit near {np.round(motion.pose_at(s)[:3, 3], 3).tolist()} m"
+                )
+            q = q_next
+
+    def stop(self) -> None:
+        if self._motion is not None:
+            self._motion.stop(self.limits.accel_mps2)
+
+    def wrench(self) -> Wrench:
+        return Wrench(self._force_n.copy(), self._torque_nm.copy(), self._stamp)
+
+    def zero_wrench(self) -> None:
+        before = self.sensor.offset()
+        self.sensor.zero()
+        shift_tcp = self.sensor.offset() - before
+        R = self.T[:3, :3]
+        self._force_n = self._force_n - R @ shift_tcp[:3]
+        self._torque_nm = self._torque_nm - R @ shift_tcp[3:]
+
+    def advance(self, dt_s: float) -> None:
+        """Move along the current line for `dt_s` and follow it with the joints."""
+        if self._motion is None:
+            return
+        done = self._motion.advance(dt_s)
+        T_next = self._motion.pose_at(self._motion.s_m)
+        q_next = self.kin.ik(T_next, self.q)
+        if q_next is None:  # cannot happen for a checked path; behave like a protective stop
+            self._motion = None
+            self.fault = "protective stop: lost the joint solution along the line"
+            return
+        self.q, self.T = q_next, self.kin.fk(q_next)
+        if done:
+            self._motion = None
+
+    def sense(self, force_tcp_n: np.ndarray, torque_tcp_nm: np.ndarray, dt_s: float) -> None:
+        """Take one sensor reading of the true TCP wrench (TCP frame), stored in the base frame."""
+        self.sensor.advance(dt_s)
+        force, torque = self.sensor.read(force_tcp_n, torque_tcp_nm)
+        R = self.T[:3, :3]
+        self._force_n, self._torque_nm, self._stamp = R @ force, R @ torque, self.clock.now()
+
+
+class _LineMotion:
+    """A straight TCP line with a trapezoidal profile over the path length s (m)."""
+
+    def __init__(
+        self,
+        T_start: np.ndarray,
+        T_goal: np.ndarray,
+        speed_mps: float,
+        accel_mps2: float,
+        rotation_radius_m: float,
+    ):
+        self.p0, self.p1 = T_start[:3, 3].copy(), T_goal[:3, 3].copy()
+        rotations = Rotation.from_matrix([T_start[:3, :3], T_goal[:3, :3]])
+        self.slerp = Slerp([0.0, 1.0], rotations)
+        angle = (rotations[0].inv() * rotations[1]).magnitude()
+        self.length_m = max(float(np.linalg.norm(self.p1 - self.p0)), angle * rotation_radius_m)
+        self.v_max, self.a_max = speed_mps, accel_mps2
+        self.s_m, self.v_mps = 0.0, 0.0
+        self.stopping = False
+
+    def stop(self, accel_mps2: float) -> None:
+        self.stopping = True
+        self.a_max = max(self.a_max, accel_mps2)
+
+    def pose_at(self, s_m: float) -> np.ndarray:
+        f = 1.0 if self.length_m < 1e-12 else min(max(s_m / self.length_m, 0.0), 1.0)
+        T = np.eye(4)
+        T[:3, :3] = self.slerp([f]).as_matrix()[0]
+        T[:3, 3] = self.p0 + f * (self.p1 - self.p0)
+        return T
+
+    def advance(self, dt_s: float) -> bool:
+        """Integrate `dt_s`; True when the motion has ended (target reached or stopped)."""
+        remaining = self.length_m - self.s_m
+        if self.stopping:
+            v_next = max(self.v_mps - self.a_max * dt_s, 0.0)
+        else:
+            v_next = min(
+                self.v_max, self.v_mps + self.a_max * dt_s, math.sqrt(2 * self.a_max * remaining)
+            )
+        step = 0.5 * (self.v_mps + v_next) * dt_s
+        self.v_mps = v_next
+        if step >= remaining - 1e-9:
+            self.s_m, self.v_mps = self.length_m, 0.0
+            return True
+        self.s_m += step
+        return self.stopping and v_next == 0.0
+
+
+class SimTendons:
+    """Four XC330 servos: first-order towards the goal with a speed limit; current from the
+    cable tensions of the latest solve; without torque the fingers spring back to zero."""
+
+    def __init__(self, clock: SimClock, config: ServoConfig, spool_radius_m: float):
+        self.clock, self.config, self.spool_radius_m = clock, config, spool_radius_m
+        self.goal = np.zeros(4)
+        self.position = np.zeros(4)
+        self.current = np.full(4, config.idle_current_a)
+        self.torque = True
+
+    def set_goal(self, displacement_m: np.ndarray) -> None:
+        goal = np.asarray(displacement_m, dtype=float).reshape(-1)
+        if goal.shape != (4,) or not np.all(np.isfinite(goal)):
+            raise ValueError("tendon goal must be 4 finite displacements, m")
+        limit = self.config.limit_m
+        self.goal = np.clip(goal, -limit, limit)
+
+    def state(self) -> TendonState:
+        return TendonState(self.position.copy(), self.current.copy(), self.clock.now())
+
+    def set_torque(self, enabled: bool) -> None:
+        self.torque = bool(enabled)
+
+    def advance(self, dt_s: float) -> None:
+        target = self.goal if self.torque else np.zeros(4)
+        tau = self.config.time_constant_s
+        step = (target - self.position) * (1.0 - math.exp(-dt_s / tau))
+        max_step = self.config.max_speed_mps * dt_s
+        self.position = self.position + np.clip(step, -max_step, max_step)
+
+    def sense(self, tension_n: np.ndarray) -> None:
+        """Currents from the eight cable tensions ([f0 +x, f0 -x, f0 +y, f0 -y, f1 ...], N)."""
+        torque_nm = np.abs(tension_n[0::2] - tension_n[1::2]) * self.spool_radius_m
+        idle = self.config.idle_current_a
+        active = torque_nm / self.config.torque_constant_nm_per_a if self.torque else 0.0
+        self.current = idle + active
+
+
+@dataclass
+class _FrameState:
+    """What the camera sees at one frame time: finger surface (MOE frame) and poses."""
+
+    index: int
+    stamp_s: float
+    T_base_moe: np.ndarray
+    T_base_cam: np.ndarray
+    finger_surface_m: np.ndarray
+
+
+class SimCamera:
+    """The wrist D405: frames at the camera rate, rendered lazily on `latest()`."""
+
+    def __init__(
+        self,
+        config: CameraConfig,
+        T_tcp_cam: np.ndarray,
+        scene: list[SceneMesh],
+        finger_faces: np.ndarray,
+        finger_rest_m: np.ndarray,
+        marker_rest_m: np.ndarray,
+        seed: int,
+    ):
+        self.config, self.T_tcp_cam, self.scene = config, T_tcp_cam, scene
+        self.finger_faces, self.finger_rest_m, self.marker_rest_m = (
+            finger_faces,
+            finger_rest_m,
+            marker_rest_m,
+        )
+        self.seed = seed
+        self.frame: _FrameState | None = None
+        self._cached: RgbdFrame | None = None
+        self._cached_index = -1
+        self.K = config.K()
+
+    def capture(self, frame: _FrameState) -> None:
+        """Take a frame of the present scene (called by the rig at the camera rate)."""
+        self.frame = frame
+
+    def latest(self) -> RgbdFrame | None:
+        if self.frame is None:
+            return None
+        if self._cached_index != self.frame.index:
+            frame = self.frame
+            finger = SceneMesh(
+                frame.finger_surface_m,
+                self.finger_faces,
+                np.broadcast_to(FINGER_RGB, frame.finger_surface_m.shape),
+                rest_vertices_m=self.finger_rest_m,
+                marker_centres_rest_m=self.marker_rest_m,
+            ).transformed(frame.T_base_moe)
+            rng = np.random.default_rng([self.seed, frame.index])
+            color, depth = render(self.config, frame.T_base_cam, [finger, *self.scene], rng)
+            self._cached = RgbdFrame(
+                color, depth, self.K.copy(), self.T_tcp_cam.copy(), frame.stamp_s
+            )
+            self._cached_index = frame.index
+        return self._cached
+
+
+FINGER_RGB = np.array([0.90, 0.88, 0.82])
+
+
+class SimRig:
+    """The simulated rig (see the module docstring).
+
+    Args:
+        config: the simulation.
+        limits: safety limits the rig enforces (speed, acceleration, workspace, force ceiling).
+        home_T_base_tcp: the TCP pose the arm starts at.
+        T_tcp_moe: MOE base in the TCP frame (the mount); identity when None.
+
+    Attributes:
+        arm, tendons, camera, clock, limits: the rig interfaces.
+        ground_truth: the subject's bald surface, task region and true contacts (evaluation only).
+        safety_events: messages of force-ceiling trips.
+        last_solve: convergence figures of the latest finger solve (iterations, residual_n,
+            converged, max_penetration_m).
+    """
+
+    def __init__(
+        self,
+        config: SimRigConfig,
+        limits: SafetyLimits,
+        home_T_base_tcp: np.ndarray,
+        T_tcp_moe: np.ndarray | None = None,
+    ):
+        self.config, self.limits = config, limits
+        self.clock = SimClock()
+        self.T_tcp_moe = np.eye(4) if T_tcp_moe is None else np.asarray(T_tcp_moe, float)
+        T_flange_tcp = np.eye(4)
+        T_flange_tcp[:3, 3] = config.flange_to_tcp_m
+        kinematics = UR5e(T_flange_tcp)
+        q0 = kinematics.ik(home_T_base_tcp, np.asarray(config.seed_joints_rad))
+        if q0 is None:
+            raise RigFault(
+                f"the home pose {np.round(home_T_base_tcp[:3, 3], 3).tolist()} m is out of the "
+                "UR5e's reach; choose a home pose within ~0.8 m of the base"
+            )
+        subject = build_subject(config.subject)
+        self._subject = subject
+        self.ground_truth = subject.ground_truth
+        self._model = MoeModel(config.moe)
+        self._reach_m = _reach_radius(self._model)
+        self._subject_centre, self._subject_radius = _bounding_sphere(subject)
+        sensor = WristSensor(config.wrist_sensor, seed=config.seed)
+        self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
+        self.arm = SafeArm(self._raw_arm, limits)
+        self.tendons = SimTendons(self.clock, config.servos, config.moe.finger.spool_radius_m)
+        T_tcp_cam = self.T_tcp_moe @ config.camera.T_moe_cam()
+        self.camera = SimCamera(
+            config.camera,
+            T_tcp_cam,
+            _scene_meshes(subject, config.table),
+            self._model.surface_faces,
+            self._model.rest_surface_m,
+            self._model.rest_surface_m[self._model.marker_vertex_ids],
+            seed=config.seed,
+        )
+        self.safety_events: list[str] = []
+        self.last_solve: dict[str, float | bool] = {}
+        self._warm = None
+        self._frame_index = 0
+        self._next_frame_s = 0.0
+        self._update(0.0)
+
+    def step(self, dt_s: float) -> None:
+        if dt_s <= 0:
+            raise ValueError("dt_s must be positive")
+        self.clock.advance(dt_s)
+        self._raw_arm.advance(dt_s)
+        self.tendons.advance(dt_s)
+        self._update(dt_s)
+        message = self.arm.watch()
+        if message:
+            self.safety_events.append(message)
+
+    def close(self) -> None:
+        self._raw_arm.stop()
+        self._raw_arm._motion = None
+
+    def _update(self, dt_s: float) -> None:
+        """Solve the fingers at the present pose and tendon state; feed the sensors."""
+        T_base_tcp = self._raw_arm.T
+        T_base_moe = T_base_tcp @ self.T_tcp_moe
+        result = self._solve(T_base_moe)
+        # Force and torque the subject applies to the tool: MOE frame -> TCP frame.
+        R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
+        force_tcp = R_tcp_moe @ result.net_force_n
+        torque_tcp = R_tcp_moe @ result.net_torque_nm + np.cross(p_tcp_moe, force_tcp)
+        self._raw_arm.sense(force_tcp, torque_tcp, dt_s)
+        self.tendons.sense(result.tendon_tension_n)
+        if np.any(result.contact_label):
+            points = result.surface_m[result.contact_label]
+            points_base = points @ T_base_moe[:3, :3].T + T_base_moe[:3, 3]
+            self.ground_truth.record(self.clock.now(), points_base, T_base_tcp[:3, :3] @ force_tcp)
+        now = self.clock.now()
+        if now >= self._next_frame_s - 1e-9:
+            self.camera.capture(
+                _FrameState(
+                    self._frame_index,
+                    now,
+                    T_base_moe,
+                    T_base_tcp @ self.camera.T_tcp_cam,
+                    result.surface_m,
+                )
+            )
+            self._frame_index += 1
+            period = 1.0 / self.config.camera.fps
+            self._next_frame_s = max(self._next_frame_s + period, now + 0.5 * period)
+
+    def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
+        T_moe_base = np.linalg.inv(T_base_moe)
+        gravity_moe = T_moe_base[:3, :3] @ GRAVITY_BASE_M_S2
+        centre_moe = T_moe_base[:3, :3] @ self._subject_centre + T_moe_base[:3, 3]
+        contact = None
+        if np.linalg.norm(centre_moe) < self._subject_radius + self._reach_m + (
+            self.config.contact_margin_m
+        ):
+            subject = self._subject
+            sdf = subject.sdf.moved(T_moe_base @ subject.T_base_subject)
+            contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
+        result = self._model.solve(
+            self.tendons.position, contact=contact, warm=self._warm, gravity_m_s2=gravity_moe
+        )
+        if result.converged:
+            self._warm = result.state
+        self.last_solve = {
+            "converged": result.converged,
+            "iterations": result.iterations,
+            "residual_n": result.residual_n,
+            "max_penetration_m": result.max_penetration_m,
+            "in_contact_range": contact is not None,
+        }
+        return result
+
+
+def _reach_radius(model: MoeModel) -> float:
+    """Largest distance from the MOE origin the fingers can reach, m."""
+    return float(np.linalg.norm(model.rest_surface_m, axis=1).max())
+
+
+def _bounding_sphere(subject) -> tuple[np.ndarray, float]:
+    """Centre (base frame) and radius (m) of a sphere around the subject's bald surface."""
+    v = subject.ground_truth.surface.vertices
+    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    radius = float(np.linalg.norm(v - centre, axis=1).max()) + subject.layer_thickness_m
+    T = subject.T_base_subject
+    return T[:3, :3] @ centre + T[:3, 3], radius
+
+
+def _scene_meshes(subject, table: bool) -> list[SceneMesh]:
+    """The static scene in the base frame: subject appearance and the table."""
+    meshes = [mesh.transformed(subject.T_base_subject) for mesh in subject.visuals]
+    if table:
+        half = 1.5
+        vertices = np.array(
+            [[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0.0]]
+        )
+        faces = np.array([[0, 1, 2], [0, 2, 3]])
+        meshes.append(SceneMesh(vertices, faces, np.broadcast_to(TABLE_RGB, (4, 3)).copy()))
+    return meshes

@@ -1,0 +1,192 @@
+"""Simulated RealSense D405 on the wrist: colour and depth by ray casting (open3d).
+
+The D405's colour comes from its left imager, so colour and depth share one pinhole model
+(OpenCV convention: x right, y down, z forward; pixel centres at integer coordinates). Depth
+noise follows stereo geometry, sigma_z = z^2 * subpixel / (fx * baseline) (about 0.1 mm at
+10 cm for the D405's 18 mm baseline); depth is 0 (invalid) where nothing is hit or the hit lies
+outside [min_range_m, max_range_m]. Red markers are discs of `marker_radius_m` around the
+marker centres, painted on the finger surface in its rest shape, so they deform with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import open3d as o3d
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Wrist camera model (D405 defaults at 848x480).
+
+    Attributes:
+        width_px, height_px: image size, px.
+        fx_px, fy_px, cx_px, cy_px: pinhole intrinsics, px.
+        min_range_m, max_range_m: depth outside this range reads 0, m (D405 min ~7 cm).
+        baseline_m: stereo baseline, m (D405: 18 mm).
+        subpixel_rms_px: disparity noise, px RMS (gives the depth noise with z^2).
+        color_noise_std: colour noise, 8-bit levels (standard deviation).
+        position_moe_m: optical centre in the MOE frame, m (default: behind the finger base
+            plane and beside the fingers on the marker side, so every marker is >= 7 cm away).
+        look_at_moe_m: point on the optical axis in the MOE frame, m (mid-finger).
+        marker_radius_m: radius of the red marker discs, m.
+        ambient: ambient share of the shading, 0..1 (rest is a light at the camera).
+        fps: frame rate; frames are stamped at multiples of 1/fps, Hz.
+    """
+
+    width_px: int = 848
+    height_px: int = 480
+    fx_px: float = 430.0
+    fy_px: float = 430.0
+    cx_px: float = 424.0
+    cy_px: float = 240.0
+    min_range_m: float = 0.07
+    max_range_m: float = 0.5
+    baseline_m: float = 0.018
+    subpixel_rms_px: float = 0.08
+    color_noise_std: float = 2.0
+    position_moe_m: tuple[float, float, float] = (0.0, -0.065, -0.045)
+    look_at_moe_m: tuple[float, float, float] = (0.0, 0.0, 0.055)
+    marker_radius_m: float = 0.0025
+    ambient: float = 0.35
+    fps: float = 30.0
+
+    def K(self) -> np.ndarray:
+        """3x3 pinhole intrinsics, px."""
+        return np.array(
+            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
+        )
+
+    def resized(self, width_px: int, height_px: int) -> CameraConfig:
+        """The same camera at another resolution (intrinsics scaled with it)."""
+        sx, sy = width_px / self.width_px, height_px / self.height_px
+        return replace(
+            self,
+            width_px=width_px,
+            height_px=height_px,
+            fx_px=self.fx_px * sx,
+            fy_px=self.fy_px * sy,
+            cx_px=(self.cx_px + 0.5) * sx - 0.5,
+            cy_px=(self.cy_px + 0.5) * sy - 0.5,
+        )
+
+    def T_moe_cam(self) -> np.ndarray:
+        """Camera pose in the MOE frame: z towards `look_at_moe_m`, x along the MOE's +x."""
+        eye = np.asarray(self.position_moe_m, float)
+        z = np.asarray(self.look_at_moe_m, float) - eye
+        z /= np.linalg.norm(z)
+        x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+        if np.linalg.norm(x) < 1e-6:
+            raise ValueError("camera look-at direction must not be parallel to the MOE x axis")
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
+        return T
+
+
+@dataclass(frozen=True)
+class SceneMesh:
+    """A coloured triangle mesh for the renderer.
+
+    Attributes:
+        vertices_m: (N, 3) vertex positions, m (frame stated by the caller).
+        faces: (M, 3) vertex indices.
+        colors: (N, 3) vertex colours, RGB in [0, 1].
+        rest_vertices_m: (N, 3) rest positions for painting markers, or None.
+        marker_centres_rest_m: (K, 3) marker centres in the rest frame, or None; points whose
+            rest position is within the camera's marker radius of one are painted red.
+    """
+
+    vertices_m: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray
+    rest_vertices_m: np.ndarray | None = None
+    marker_centres_rest_m: np.ndarray | None = None
+
+    def transformed(self, T_a_b: np.ndarray) -> SceneMesh:
+        """This mesh with vertices mapped from frame b to frame a."""
+        v = self.vertices_m @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+        return replace(self, vertices_m=v)
+
+
+MARKER_RGB = np.array([0.85, 0.08, 0.06])
+BACKGROUND_RGB = np.array([0.30, 0.30, 0.33])
+
+
+def project(K: np.ndarray, points_cam_m: np.ndarray) -> np.ndarray:
+    """Pixel coordinates (N, 2) (u right, v down) of camera-frame points (N, 3)."""
+    uvw = points_cam_m @ K.T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def depth_noise_std_m(config: CameraConfig, depth_m: np.ndarray) -> np.ndarray:
+    """Stereo depth noise standard deviation at depth `depth_m`, m."""
+    return depth_m**2 * config.subpixel_rms_px / (config.fx_px * config.baseline_m)
+
+
+def render(
+    config: CameraConfig,
+    T_world_cam: np.ndarray,
+    meshes: list[SceneMesh],
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render colour (HxWx3 uint8) and depth (HxW float32, m, 0 = invalid).
+
+    Args:
+        config: camera model.
+        T_world_cam: camera pose in the frame the meshes are given in.
+        meshes: the scene; nearest hit wins (occlusion).
+        rng: noise source; None renders without noise.
+    """
+    H, W = config.height_px, config.width_px
+    scene = o3d.t.geometry.RaycastingScene()
+    for mesh in meshes:
+        scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(mesh.vertices_m, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
+        )
+    j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    dirs_cam = np.stack(
+        [(j - config.cx_px) / config.fx_px, (i - config.cy_px) / config.fy_px, np.ones_like(i)],
+        axis=-1,
+    )  # z = 1: the hit parameter is the depth
+    R, origin = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    dirs = dirs_cam @ R.T
+    rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1)
+    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+    depth = hit["t_hit"].numpy().astype(np.float64)
+    valid = np.isfinite(depth)
+    geom = hit["geometry_ids"].numpy().astype(np.int64)
+    prim = hit["primitive_ids"].numpy().astype(np.int64)
+    uv = hit["primitive_uvs"].numpy().astype(np.float64)
+    normals = hit["primitive_normals"].numpy().astype(np.float64)
+
+    color = np.broadcast_to(BACKGROUND_RGB, (H, W, 3)).copy()
+    for g, mesh in enumerate(meshes):
+        sel = valid & (geom == g)
+        if not np.any(sel):
+            continue
+        tri = mesh.faces[prim[sel]]
+        bary = np.stack([1.0 - uv[sel, 0] - uv[sel, 1], uv[sel, 0], uv[sel, 1]], axis=-1)
+        rgb = np.einsum("pk,pkc->pc", bary, mesh.colors[tri])
+        if mesh.marker_centres_rest_m is not None and mesh.rest_vertices_m is not None:
+            rest = np.einsum("pk,pkc->pc", bary, mesh.rest_vertices_m[tri])
+            d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
+            rgb[d2.min(axis=1) < config.marker_radius_m**2] = MARKER_RGB
+        color[sel] = rgb
+    # Two-sided Lambert shading with the light at the camera.
+    unit_dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    cos = np.abs(np.sum(normals * unit_dirs, axis=-1))
+    shade = np.where(valid, config.ambient + (1.0 - config.ambient) * cos, 1.0)
+    color = color * shade[..., None] * 255.0
+
+    in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
+    if rng is not None:
+        depth = depth + rng.standard_normal(depth.shape) * depth_noise_std_m(
+            config, np.where(valid, depth, 0.0)
+        )
+        color = color + rng.standard_normal(color.shape) * config.color_noise_std
+    depth_out = np.where(in_range, depth, 0.0).astype(np.float32)
+    color_out = np.clip(np.round(color), 0, 255).astype(np.uint8)
+    return color_out, depth_out

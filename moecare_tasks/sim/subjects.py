@@ -1,0 +1,601 @@
+"""Subjects the fingers touch: a head under hair, an arm under a gown, or a user's mesh.
+
+Each subject gives three things, kept apart:
+- contact: a signed distance field in the subject frame and a compliant layer thickness (hair or
+  gown compressed by the fingers), for the finger solver;
+- appearance: coloured meshes for the camera (hair surface and strands, gown, skin);
+- ground truth: the bald surface and the task region (`GroundTruth`), read only by evaluation.
+
+Subject frames. Head: the fsaverage frame (x towards the right ear, y towards the nose, z up,
+origin near the centre of the head, the neck 0.164 m below it). Arm: origin at the elbow
+centre, upper arm along -x, forearm in the x-y plane at the elbow flexion angle, z up. Mesh: the
+file's own frame. `SubjectConfig.pose` places the subject frame in the robot base frame.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from moecare_tasks.errors import InputError
+from moecare_tasks.sim import shapes
+from moecare_tasks.sim.camera import SceneMesh
+from moecare_tasks.sim.fem import SdfFunction
+
+CACHE_DIR = Path(os.environ.get("MOECARE_CACHE", Path.home() / ".cache" / "moecare"))
+SKIN_RGB = (0.86, 0.66, 0.54)
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """A pose: position (m) and roll-pitch-yaw (rad, extrinsic x-y-z) of a frame in its parent."""
+
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous transform."""
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", self.rpy_rad).as_matrix()
+        T[:3, 3] = self.position_m
+        return T
+
+
+@dataclass(frozen=True)
+class HeadShapeConfig:
+    """Random adult heads: the fsaverage scalp scaled, bumped and posed, seeded.
+
+    Attributes:
+        randomize: False gives the canonical head at the configured pose.
+        scale_range: per-axis scale factors drawn in this range (covers adult head breadth
+            ~14-17 cm and length ~18-22 cm against fsaverage's 16.9 x 22.1 cm).
+        n_bumps: number of smooth Gaussian bumps along the surface normal.
+        bump_amplitude_m: largest bump height (either sign), m.
+        bump_width_m: range of the bumps' standard deviation, m.
+        pose_jitter_rad: largest extra roll, pitch, yaw of the head, rad.
+        pose_jitter_m: largest extra offset of the head per axis, m.
+    """
+
+    randomize: bool = True
+    scale_range: tuple[float, float] = (0.88, 1.05)
+    n_bumps: int = 6
+    bump_amplitude_m: float = 0.004
+    bump_width_m: tuple[float, float] = (0.03, 0.05)
+    pose_jitter_rad: tuple[float, float, float] = (0.08, 0.08, 0.15)
+    pose_jitter_m: float = 0.01
+
+
+@dataclass(frozen=True)
+class ArmShapeConfig:
+    """Random adult arms, seeded; every field is a (low, high) range to draw from.
+
+    Attributes:
+        upper_length_m: shoulder to elbow, m.
+        shoulder_radius_m, elbow_radius_m: upper-arm radius at the shoulder and elbow, m.
+        forearm_length_m: elbow to wrist, m.
+        wrist_radius_m: forearm radius at the wrist, m.
+        elbow_flexion_rad: elbow angle (0 = straight arm), rad.
+    """
+
+    upper_length_m: tuple[float, float] = (0.28, 0.34)
+    shoulder_radius_m: tuple[float, float] = (0.045, 0.058)
+    elbow_radius_m: tuple[float, float] = (0.034, 0.042)
+    forearm_length_m: tuple[float, float] = (0.23, 0.28)
+    wrist_radius_m: tuple[float, float] = (0.024, 0.030)
+    elbow_flexion_rad: tuple[float, float] = (0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class SubjectConfig:
+    """The subject in front of the robot.
+
+    Attributes:
+        kind: 'head' (a random adult head, fsaverage-based), 'arm' (an arm under a gown) or
+            'mesh' (the closed mesh file `mesh`, in metres).
+        seed: draws the head or arm shape, the hair strands and the gown folds.
+        mesh: path of a closed PLY/OBJ/STL mesh in metres (kind 'mesh').
+        pose: the subject frame in the robot base frame. The default puts the head centre
+            0.5 m in front of the base (+x), 0.165 m above the table (base) plane so the neck
+            rests on it, face turned away from the robot (+x), scalp reachable from above.
+        hair_thickness_m: hair layer the fingers compress (a wig's hair net ~5 mm; 0 = bald,
+            no strands). Applies to heads and meshes (upward-facing part).
+        n_hair_strands: loose strands arching over the hair that hide markers from the camera.
+        hair_strand_radius_m: strand (clump) radius, m.
+        hair_strand_length_m: range of strand lengths root to end, m.
+        hair_strand_height_m: range of how far strands arch above the hair surface, m.
+        hair_rgb: hair colour, RGB in [0, 1].
+        skin_rgb: skin colour, RGB in [0, 1].
+        gown: cover the arm with a gown (kind 'arm').
+        gown_thickness_m: compressed fabric layer the fingers press through, m.
+        gown_gap_m: mean looseness of the gown over the skin, m.
+        gown_fold_amplitude_m: amplitude of the gown's folds, m.
+        gown_sleeve_end_m: the sleeve stops this far from the wrist along the forearm, m.
+        gown_rgb: gown colour, RGB in [0, 1].
+        head: random head shape ranges.
+        arm: random arm shape ranges.
+    """
+
+    kind: Literal["head", "arm", "mesh"] = "head"
+    seed: int = 0
+    mesh: str = ""
+    pose: PoseConfig = field(
+        default_factory=lambda: PoseConfig((0.5, 0.0, 0.165), (0.0, 0.0, -math.pi / 2))
+    )
+    hair_thickness_m: float = 0.005
+    n_hair_strands: int = 300
+    hair_strand_radius_m: float = 0.0004
+    hair_strand_length_m: tuple[float, float] = (0.03, 0.08)
+    hair_strand_height_m: tuple[float, float] = (0.003, 0.025)
+    hair_rgb: tuple[float, float, float] = (0.22, 0.14, 0.09)
+    skin_rgb: tuple[float, float, float] = SKIN_RGB
+    gown: bool = True
+    gown_thickness_m: float = 0.0015
+    gown_gap_m: float = 0.008
+    gown_fold_amplitude_m: float = 0.005
+    gown_sleeve_end_m: float = 0.10
+    gown_rgb: tuple[float, float, float] = (0.55, 0.70, 0.82)
+    head: HeadShapeConfig = field(default_factory=HeadShapeConfig)
+    arm: ArmShapeConfig = field(default_factory=ArmShapeConfig)
+
+    def __post_init__(self) -> None:
+        if self.hair_thickness_m < 0 or self.gown_thickness_m < 0 or self.gown_gap_m < 0:
+            raise ValueError("hair_thickness_m, gown_thickness_m and gown_gap_m must be >= 0")
+        if self.n_hair_strands < 0:
+            raise ValueError("n_hair_strands must be >= 0")
+
+
+@dataclass(frozen=True)
+class ContactRecord:
+    """The true contact at one control step: contacting fine-surface vertices (base frame, m)
+    and the true contact force on the tool (base frame, N)."""
+
+    stamp_s: float
+    points_base_m: np.ndarray
+    force_n: np.ndarray
+
+
+class GroundTruth:
+    """What only evaluation may read: the bald surface, the task region and the true contacts.
+
+    Attributes:
+        kind: subject kind.
+        T_base_subject: subject pose in the base frame.
+        surface: bald surface in the subject frame (closed trimesh, m).
+        region_mask: (V,) bool, vertices of `surface` in the task region (scalp, covered arm).
+        params: the drawn shape parameters (scales, radii, angles), for reports.
+        contacts: true contacts, one record per control step in contact.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        T_base_subject: np.ndarray,
+        surface: trimesh.Trimesh,
+        region_mask: np.ndarray,
+        params: dict[str, float | list[float]],
+    ):
+        self.kind = kind
+        self.T_base_subject = T_base_subject
+        self.surface = surface
+        self.region_mask = region_mask
+        self.params = params
+        self.contacts: list[ContactRecord] = []
+
+    def surface_base(self) -> trimesh.Trimesh:
+        """The bald surface in the base frame."""
+        return self.surface.copy().apply_transform(self.T_base_subject)
+
+    def region_points_base_m(self) -> np.ndarray:
+        """Task-region vertices in the base frame, (K, 3) m."""
+        v = self.surface.vertices[self.region_mask]
+        return v @ self.T_base_subject[:3, :3].T + self.T_base_subject[:3, 3]
+
+    def record(self, stamp_s: float, points_base_m: np.ndarray, force_n: np.ndarray) -> None:
+        """Append the true contact of one step."""
+        self.contacts.append(ContactRecord(stamp_s, points_base_m.copy(), force_n.copy()))
+
+
+@dataclass(frozen=True)
+class Subject:
+    """A built subject.
+
+    Attributes:
+        sdf: signed distance in the subject frame, `sdf(points (N, 3)) -> (d (N,), n (N, 3))`,
+            negative inside; the bald surface (skin), not the hair or gown.
+        layer_thickness_m: compliant layer over the surface (hair or compressed gown), m.
+        visuals: coloured meshes for the camera, in the subject frame.
+        T_base_subject: subject pose in the base frame.
+        ground_truth: the bald surface and task region (for evaluation only).
+    """
+
+    sdf: shapes.MeshSdf | shapes.Union
+    layer_thickness_m: float
+    visuals: list[SceneMesh]
+    T_base_subject: np.ndarray
+    ground_truth: GroundTruth
+
+
+# ---------------------------------------------------------------------------------------------
+# The canonical head
+
+
+def _fsaverage_head_path() -> Path:
+    import mne  # imported lazily: it takes a moment
+
+    return Path(mne.__file__).parent / "data" / "fsaverage" / "fsaverage-head.fif"
+
+
+@functools.lru_cache(maxsize=1)
+def _canonical_head_arrays() -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (m) and faces of the fsaverage scalp, cached in memory and on disk."""
+    cache = CACHE_DIR / "fsaverage_head.npz"
+    if cache.exists():
+        with np.load(cache) as data:
+            return data["vertices_m"], data["faces"]
+    import mne
+
+    surface = mne.read_bem_surfaces(str(_fsaverage_head_path()), verbose=False)[0]
+    vertices, faces = surface["rr"].astype(np.float64), surface["tris"].astype(np.int64)
+    CACHE_DIR.mkdir(parents=True, exist_ok=True)
+    tmp = cache.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez_compressed(tmp, vertices_m=vertices, faces=faces)
+    tmp.replace(cache)
+    return vertices, faces
+
+
+def canonical_head() -> trimesh.Trimesh:
+    """The fsaverage adult scalp (about 2,000 vertices, closed, m, head frame)."""
+    vertices, faces = _canonical_head_arrays()
+    return trimesh.Trimesh(vertices.copy(), faces.copy(), process=False)
+
+
+@functools.lru_cache(maxsize=1)
+def _smooth_head_arrays() -> tuple[np.ndarray, np.ndarray]:
+    """The canonical head after one Loop subdivision (~8,000 vertices, ~5 mm edges)."""
+    vertices, faces = _canonical_head_arrays()
+    return trimesh.remesh.subdivide_loop(vertices, faces, iterations=1)
+
+
+def head_hair_weight(vertices_m: np.ndarray) -> np.ndarray:
+    """Where hair grows on the canonical head, 0..1 per vertex (head frame, m).
+
+    Above a hairline at ear level behind and rising to the forehead at the front, blended
+    over 1.5 cm.
+    """
+    y, z = vertices_m[:, 1], vertices_m[:, 2]
+    hairline_z = np.interp(y, [-0.2, 0.0, 0.05, 0.1], [-0.01, -0.005, 0.045, 0.065])
+    return np.clip((z - hairline_z) / 0.015, 0.0, 1.0)
+
+
+def _upward_weight(normals: np.ndarray) -> np.ndarray:
+    """Hair weight for a user mesh: its upward-facing part, 0..1."""
+    return np.clip((normals[:, 2] + 0.1) / 0.4, 0.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Builders
+
+
+def build_subject(config: SubjectConfig) -> Subject:
+    """Build the configured subject (deterministic in `config.seed`)."""
+    if config.kind == "head":
+        return _build_head(config)
+    if config.kind == "arm":
+        return _build_arm(config)
+    if config.kind == "mesh":
+        return _build_mesh(config)
+    raise ValueError(f"unknown subject kind {config.kind!r}; valid: head, arm, mesh")
+
+
+def random_head(config: HeadShapeConfig, rng: np.random.Generator):
+    """A random head in the head frame: (vertices (V, 3) m, faces, extra pose 4x4, params).
+
+    Per-axis scale, then `n_bumps` Gaussian bumps along the vertex normals; the extra pose
+    (roll, pitch, yaw and offset) is applied on top of the configured placement.
+    """
+    vertices, faces = _smooth_head_arrays()
+    if not config.randomize:
+        return vertices.copy(), faces, np.eye(4), {"scale": [1.0, 1.0, 1.0]}
+    lo, hi = config.scale_range
+    scale = rng.uniform(lo, hi, 3)
+    v = vertices * scale
+    normals = trimesh.Trimesh(v, faces, process=False).vertex_normals
+    centres = v[rng.integers(0, len(v), config.n_bumps)]
+    amplitudes = rng.uniform(-config.bump_amplitude_m, config.bump_amplitude_m, config.n_bumps)
+    widths = rng.uniform(*config.bump_width_m, config.n_bumps)
+    d2 = ((v[:, None, :] - centres[None]) ** 2).sum(-1)
+    bump = (amplitudes * np.exp(-0.5 * d2 / widths**2)).sum(axis=1)
+    v = v + normals * bump[:, None]
+    jitter = PoseConfig(
+        tuple(rng.uniform(-config.pose_jitter_m, config.pose_jitter_m, 3)),
+        tuple(rng.uniform(-1.0, 1.0, 3) * np.asarray(config.pose_jitter_rad)),
+    )
+    params = {
+        "scale": scale.tolist(),
+        "bump_amplitude_m": amplitudes.tolist(),
+        "bump_width_m": widths.tolist(),
+        "jitter_position_m": list(jitter.position_m),
+        "jitter_rpy_rad": list(jitter.rpy_rad),
+    }
+    return v, faces, jitter.matrix(), params
+
+
+def _build_head(config: SubjectConfig) -> Subject:
+    rng = np.random.default_rng(config.seed)
+    vertices, faces, T_jitter, params = random_head(config.head, rng)
+    canonical, _ = _smooth_head_arrays()
+    hair = head_hair_weight(canonical)
+    surface = trimesh.Trimesh(vertices, faces, process=False)
+    region = hair > 0.5
+    return _finish_haired(config, surface, hair, region, config.pose.matrix() @ T_jitter, params)
+
+
+def _build_mesh(config: SubjectConfig) -> Subject:
+    surface = load_subject_mesh(config.mesh)
+    hair = _upward_weight(surface.vertex_normals)
+    region = hair > 0.5
+    return _finish_haired(config, surface, hair, region, config.pose.matrix(), {})
+
+
+def load_subject_mesh(path: str) -> trimesh.Trimesh:
+    """Load a closed mesh file (PLY, OBJ, STL; metres) as a subject surface.
+
+    Raises:
+        InputError: the file is missing, unreadable, not a closed (watertight) mesh, or its
+            size suggests it is not in metres.
+    """
+    if not path:
+        raise InputError(
+            "subject.kind is 'mesh' but subject.mesh is empty",
+            hint="set subject.mesh=PATH to a closed PLY/OBJ/STL mesh in metres",
+        )
+    file = Path(path).expanduser()
+    if not file.is_file():
+        raise InputError(
+            f"subject mesh file not found: {file}",
+            hint="give the path of a closed PLY, OBJ or STL mesh in metres",
+        )
+    try:
+        mesh = trimesh.load(file, force="mesh")
+    except Exception as error:  # trimesh raises many kinds for bad files
+        raise InputError(
+            f"cannot read subject mesh {file}: {error}", hint="valid: PLY, OBJ, STL"
+        ) from error
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(f"subject mesh {file} has no triangles", hint="valid: PLY, OBJ, STL")
+    mesh.merge_vertices()
+    if not mesh.is_watertight:
+        raise InputError(
+            f"subject mesh {file} is not closed (watertight): the fingers need an inside",
+            hint="close the holes (e.g. Poisson reconstruction or trimesh.repair.fill_holes)",
+        )
+    extent = float(np.max(mesh.extents))
+    if not 0.01 <= extent <= 3.0:
+        raise InputError(
+            f"subject mesh {file} is {extent:g} units across; it must be in metres",
+            hint="scale it to metres (a head is about 0.2 m across)",
+        )
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _finish_haired(
+    config: SubjectConfig,
+    surface: trimesh.Trimesh,
+    hair_weight: np.ndarray,
+    region: np.ndarray,
+    T_base_subject: np.ndarray,
+    params: dict,
+) -> Subject:
+    """Subject from a bald surface and where hair grows on it."""
+    rng = np.random.default_rng([config.seed, 1])
+    t = config.hair_thickness_m
+    skin, hair_rgb = np.asarray(config.skin_rgb), np.asarray(config.hair_rgb)
+    weight = hair_weight if t > 0 else np.zeros(len(surface.vertices))
+    outer = surface.vertices + surface.vertex_normals * (t * weight)[:, None]
+    colors = skin * (1 - weight[:, None]) + hair_rgb * weight[:, None]
+    visuals = [SceneMesh(outer, np.asarray(surface.faces), colors)]
+    if t > 0 and config.n_hair_strands > 0:
+        visuals.append(_hair_strands(config, outer, np.asarray(surface.faces), weight, rng))
+    ground_truth = GroundTruth(config.kind, T_base_subject, surface, region, params)
+    sdf = shapes.MeshSdf(surface.vertices, surface.faces)
+    return Subject(sdf, t, visuals, T_base_subject, ground_truth)
+
+
+def _hair_strands(
+    config: SubjectConfig,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    weight: np.ndarray,
+    rng: np.random.Generator,
+) -> SceneMesh:
+    """Strands arching over the hair surface: thin triangular tubes along quadratic curves."""
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    face_weight = weight[faces].min(axis=1) * mesh.area_faces
+    n = config.n_hair_strands
+    face_ids = rng.choice(len(faces), size=n, p=face_weight / face_weight.sum())
+    bary = rng.dirichlet(np.ones(3), size=n)
+    roots = np.einsum("nk,nkc->nc", bary, vertices[faces[face_ids]])
+    normals = mesh.face_normals[face_ids]
+    # Combed mostly downhill (gravity along -z of the subject), with random spread.
+    down = np.array([0.0, 0.0, -1.0]) + rng.normal(0.0, 0.8, (n, 3))
+    direction = down - (down * normals).sum(1, keepdims=True) * normals
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True) + 1e-12
+    length = rng.uniform(*config.hair_strand_length_m, n)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32))
+    )
+    ends_guess = roots + direction * length[:, None]
+    ends = scene.compute_closest_points(o3d.core.Tensor(ends_guess.astype(np.float32)))
+    ends = ends["points"].numpy().astype(np.float64)
+    mid = 0.5 * (roots + ends)
+    mid_normal = scene.compute_closest_points(o3d.core.Tensor(mid.astype(np.float32)))
+    mid_normal = mid_normal["primitive_normals"].numpy().astype(np.float64)
+    apex = mid + mid_normal * rng.uniform(*config.hair_strand_height_m, n)[:, None]
+    control = 2.0 * apex - mid
+    s = np.linspace(0.0, 1.0, 12)[None, :, None]
+    curves = (
+        (1 - s) ** 2 * roots[:, None] + 2 * (1 - s) * s * control[:, None] + s**2 * ends[:, None]
+    )
+    tube_v, tube_f = _tubes(curves, config.hair_strand_radius_m)
+    shade = rng.uniform(0.8, 1.2, (n, 1, 1)) * np.asarray(config.hair_rgb)
+    colors = np.broadcast_to(np.clip(shade, 0, 1), (n, tube_v.shape[0] // n, 3)).reshape(-1, 3)
+    return SceneMesh(tube_v, tube_f, colors)
+
+
+def _tubes(curves: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Triangular tubes of radius `radius_m` along polylines (S, P, 3): (vertices, faces)."""
+    S, P, _ = curves.shape
+    tangent = np.gradient(curves, axis=1)
+    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True) + 1e-12
+    ref = np.where(np.abs(tangent[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    u = np.cross(tangent, ref)
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    w = np.cross(tangent, u)
+    angles = 2 * np.pi * np.arange(3) / 3
+    ring = (
+        np.cos(angles)[None, None, :, None] * u[:, :, None]
+        + np.sin(angles)[None, None, :, None] * w[:, :, None]
+    )
+    vertices = (curves[:, :, None, :] + radius_m * ring).reshape(-1, 3)
+    faces = []
+    for p in range(P - 1):
+        for k in range(3):
+            a, b = p * 3 + k, p * 3 + (k + 1) % 3
+            c, d = a + 3, b + 3
+            faces += [(a, b, c), (b, d, c)]
+    one = np.asarray(faces)
+    offsets = (np.arange(S) * P * 3)[:, None, None]
+    return vertices, (one[None] + offsets).reshape(-1, 3)
+
+
+def random_arm(config: ArmShapeConfig, rng: np.random.Generator) -> dict[str, float]:
+    """Arm dimensions drawn from the configured adult ranges (m, rad)."""
+    return {name: float(rng.uniform(*getattr(config, name))) for name in _ARM_FIELDS}
+
+
+_ARM_FIELDS = (
+    "upper_length_m",
+    "shoulder_radius_m",
+    "elbow_radius_m",
+    "forearm_length_m",
+    "wrist_radius_m",
+    "elbow_flexion_rad",
+)
+
+
+def arm_axis_points(params: dict[str, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shoulder, elbow and wrist centres in the arm frame, m."""
+    angle = params["elbow_flexion_rad"]
+    shoulder = np.array([-params["upper_length_m"], 0.0, 0.0])
+    wrist = params["forearm_length_m"] * np.array([np.cos(angle), np.sin(angle), 0.0])
+    return shoulder, np.zeros(3), wrist
+
+
+def _build_arm(config: SubjectConfig) -> Subject:
+    rng = np.random.default_rng(config.seed)
+    params = random_arm(config.arm, rng)
+    shoulder, elbow, wrist = arm_axis_points(params)
+    sdf = shapes.Union(
+        [
+            _segment_capsule(
+                shoulder, elbow, params["shoulder_radius_m"], params["elbow_radius_m"]
+            ),
+            _segment_capsule(elbow, wrist, params["elbow_radius_m"], params["wrist_radius_m"]),
+        ]
+    )
+    margin = params["shoulder_radius_m"] + config.gown_gap_m + config.gown_fold_amplitude_m
+    lo = np.minimum.reduce([shoulder, elbow, wrist]) - margin
+    hi = np.maximum.reduce([shoulder, elbow, wrist]) + margin
+    surface = _mesh_of_sdf(sdf, lo, hi, 0.004)
+    along = _forearm_coordinate(surface.vertices, elbow, wrist)
+    covered = along < params["forearm_length_m"] - config.gown_sleeve_end_m
+    skin = np.broadcast_to(np.asarray(config.skin_rgb), surface.vertices.shape)
+    visuals = [SceneMesh(np.asarray(surface.vertices), np.asarray(surface.faces), skin.copy())]
+    layer = 0.0
+    if config.gown:
+        visuals.append(_gown(config, sdf, (lo, hi), elbow, wrist, params, rng))
+        layer = config.gown_thickness_m
+    T_base_subject = config.pose.matrix()
+    ground_truth = GroundTruth("arm", T_base_subject, surface, covered, params)
+    return Subject(sdf, layer, visuals, T_base_subject, ground_truth)
+
+
+def _segment_capsule(
+    start: np.ndarray, end: np.ndarray, radius_start_m: float, radius_end_m: float
+) -> shapes.TaperedCapsule:
+    """A tapered capsule from `start` to `end` (arm frame, m)."""
+    axis = end - start
+    length = float(np.linalg.norm(axis))
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.align_vectors([axis / length], [[0.0, 0.0, 1.0]])[0].as_matrix()
+    pose[:3, 3] = start
+    return shapes.TaperedCapsule(
+        pose=pose, radius_0_m=radius_start_m, radius_1_m=radius_end_m, length_m=length
+    )
+
+
+def _forearm_coordinate(points: np.ndarray, elbow: np.ndarray, wrist: np.ndarray) -> np.ndarray:
+    """Distance along the forearm axis from the elbow (negative on the upper-arm side), m."""
+    axis = (wrist - elbow) / np.linalg.norm(wrist - elbow)
+    return (points - elbow) @ axis
+
+
+def _gown(
+    config: SubjectConfig,
+    sdf: SdfFunction,
+    box: tuple[np.ndarray, np.ndarray],
+    elbow: np.ndarray,
+    wrist: np.ndarray,
+    params: dict[str, float],
+    rng: np.random.Generator,
+) -> SceneMesh:
+    """A loose sleeve: the arm's offset surface with smooth folds, open at the sleeve end."""
+    k = rng.uniform(20.0, 60.0, (4, 3)) * rng.choice([-1, 1], (4, 3))
+    phase = rng.uniform(0, 2 * np.pi, 4)
+
+    def offset(points: np.ndarray) -> np.ndarray:
+        folds = np.sin(points @ k.T + phase).mean(axis=1)
+        return config.gown_gap_m + config.gown_fold_amplitude_m * folds
+
+    def gown_sdf(points: np.ndarray):
+        distance, normal = sdf(points)
+        return distance - offset(points), normal
+
+    mesh = _mesh_of_sdf(gown_sdf, *box, 0.005)
+    centres = mesh.triangles_center
+    keep = _forearm_coordinate(centres, elbow, wrist) < (
+        params["forearm_length_m"] - config.gown_sleeve_end_m
+    )
+    faces = np.asarray(mesh.faces)[keep]
+    colors = np.broadcast_to(np.asarray(config.gown_rgb), mesh.vertices.shape).copy()
+    return SceneMesh(np.asarray(mesh.vertices), faces, colors)
+
+
+def _mesh_of_sdf(
+    sdf: SdfFunction, lo: np.ndarray, hi: np.ndarray, spacing_m: float
+) -> trimesh.Trimesh:
+    """Closed mesh of an SDF's zero level set inside the box lo..hi (m), by marching cubes on
+    a grid of `spacing_m`."""
+    from skimage.measure import marching_cubes
+
+    lo, hi = lo - 3 * spacing_m, hi + 3 * spacing_m
+    axes = [np.arange(lo[i], hi[i] + spacing_m, spacing_m) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    values = sdf(grid.reshape(-1, 3))[0].reshape(grid.shape[:3])
+    verts, faces, _, _ = marching_cubes(values, level=0.0, spacing=(spacing_m,) * 3)
+    mesh = trimesh.Trimesh(verts + lo, faces[:, ::-1], process=True)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh

@@ -1,0 +1,63 @@
+"""UR5e kinematics: published FK at zero, IK round trips, limits and reachability."""
+
+import numpy as np
+import pytest
+
+from moecare_tasks.sim.ur5e import UR5E_JOINT_LIMITS_RAD, UR5e
+
+
+def test_fk_at_zero_matches_the_published_geometry():
+    T = UR5e().fk(np.zeros(6))
+    # Arm stretched along -x: x = a2 + a3, y = -(d4 + d6), z = d1 - d5.
+    np.testing.assert_allclose(T[:3, 3], [-0.8172, -0.2329, 0.0628], atol=1e-9)
+
+
+def test_ik_round_trip_recovers_the_joints():
+    robot = UR5e(
+        T_flange_tcp=np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.06], [0, 0, 0, 1.0]])
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        q = rng.uniform(-np.pi, np.pi, 6)
+        T = robot.fk(q)
+        solutions = robot.ik_all(T)
+        assert len(solutions) >= 1
+        for s in solutions:  # every branch reaches the pose
+            np.testing.assert_allclose(robot.fk(s), T, atol=1e-9)
+        wrapped = (solutions - q + np.pi) % (2 * np.pi) - np.pi
+        assert np.min(np.abs(wrapped).max(axis=1)) < 1e-7  # the original is one of them
+        q_ik = robot.ik(T, q + rng.normal(0.0, 0.02, 6))
+        assert q_ik is not None
+        np.testing.assert_allclose(robot.fk(q_ik), T, atol=1e-9)
+        assert np.all(np.abs(q_ik) <= UR5E_JOINT_LIMITS_RAD + 1e-12)
+
+
+def test_ik_prefers_the_solution_nearest_the_current_joints():
+    robot = UR5e()
+    q = np.array([0.3, -1.2, 1.4, -1.8, -1.6, 0.4])
+    q_far = q + 2 * np.pi * np.array([-1, 0, 0, 0, 1, 0])
+    assert np.allclose(robot.ik(robot.fk(q), q_far), q_far, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "position_m",
+    [
+        (1.2, 0.0, 0.3),  # beyond the arm's reach (~0.85 m)
+        (0.0, 0.0, 1.2),  # straight up, too high
+        (0.05, 0.0, 0.4),  # wrist centre inside the shoulder offset cylinder
+    ],
+)
+def test_unreachable_poses_are_refused(position_m):
+    robot = UR5e()
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # tool pointing down
+    T[:3, 3] = position_m
+    assert not robot.reachable(T)
+    assert robot.ik(T, np.zeros(6)) is None
+
+
+def test_elbow_limit_excludes_solutions_beyond_pi():
+    robot = UR5e(joint_limits_rad=np.array([2 * np.pi] * 2 + [0.5] + [2 * np.pi] * 3))
+    q = np.array([0.2, -1.0, 1.5, -1.0, -1.5, 0.0])  # elbow at 1.5 rad > 0.5 rad limit
+    q_ik = robot.ik(UR5e().fk(q), q)
+    assert q_ik is None or abs(q_ik[2]) <= 0.5
