@@ -15,6 +15,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.rigs.interfaces import SafetyLimits
+from moecare_tasks.rigs.sim import SimRigConfig
+from moecare_tasks.sim.subjects import SubjectConfig
 from moecare_tasks.typed_yaml import apply_overrides, build
 from moecare_tasks.yaml_source import load_node
 
@@ -49,7 +51,7 @@ class MountConfig:
             raise ValueError("finger_length_m must be within [0.01, 0.3] m")
 
     @property
-    def T_tcp_moe(self) -> np.ndarray:  # noqa: N802
+    def T_tcp_moe(self) -> np.ndarray:
         return pose_from(self.tcp_to_moe_m, self.tcp_to_moe_rpy_rad)
 
 
@@ -118,7 +120,7 @@ class RigConfig:
             raise ValueError("tick_hz must be within [1, 1000] Hz")
 
     @property
-    def home_T_base_tcp(self) -> np.ndarray:  # noqa: N802
+    def home_T_base_tcp(self) -> np.ndarray:
         return pose_from(self.home_position_m, self.home_rpy_rad)
 
 
@@ -159,9 +161,19 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class AppConfig:
-    """The whole config file."""
+    """The whole config file.
+
+    Attributes:
+        rig: backend, rate, limits, home pose, mount.
+        subject: the person in front of the simulated rig (head, arm, or a mesh file).
+        sim: the simulator (camera, wrist sensor, fingers, servos).
+        perception: which perception service runs and its settings.
+        run: how runs execute and where they are written.
+    """
 
     rig: RigConfig = field(default_factory=RigConfig)
+    subject: SubjectConfig = field(default_factory=SubjectConfig)
+    sim: SimRigConfig = field(default_factory=SimRigConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     run: RunConfig = field(default_factory=RunConfig)
 

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from moecare_tasks.config import AppConfig
 from moecare_tasks.mock_perception import MockPerception
 from moecare_tasks.rigs.interfaces import Rig
 from moecare_tasks.rigs.mock import MockRig
 from perception.service import PerceptionService
+
+MOCK_SUBJECT_RADIUS_M = 0.09
+"""Sphere the mock perception assumes around the configured subject position, m."""
 
 
 def make_rig(config: AppConfig) -> Rig:
@@ -14,6 +19,11 @@ def make_rig(config: AppConfig) -> Rig:
     rig = config.rig
     if rig.backend == "mock":
         return MockRig(rig.mock, rig.mount, rig.limits, rig.home_T_base_tcp)
+    if rig.backend == "sim":
+        from moecare_tasks.rigs.sim import SimRig
+
+        sim = dataclasses.replace(config.sim, subject=config.subject)
+        return SimRig(sim, rig.limits, rig.home_T_base_tcp, rig.mount.T_tcp_moe)
     raise NotImplementedError(f"rig backend '{rig.backend}' is not available yet")
 
 

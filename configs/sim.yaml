@@ -1,0 +1,28 @@
+# The default config: the embedded simulator. A UR5e with MOE over a simulated head with a
+# 5 mm hair layer; the wrist D405 is rendered; the add-on wrist F/T sensor is modelled.
+rig:
+  backend: sim
+  tick_hz: 50               # Hz, tree ticks and control steps
+  limits:
+    speed_mps: 0.1          # m/s
+    accel_mps2: 0.5         # m/s^2
+    force_ceiling_n: 8.0    # N, the rig stops the arm itself above this
+    workspace_min_m: [0.1, -0.5, 0.05]
+    workspace_max_m: [0.9, 0.5, 0.8]
+    sensor_max_age_s: 0.5   # s
+  home_position_m: [0.45, 0.0, 0.45]
+  home_rpy_rad: [3.14159265, 0.0, 0.0]    # TCP z (the fingers) pointing down
+  mount:
+    tcp_to_moe_m: [0.0, 0.0, 0.0]
+    finger_length_m: 0.08
+subject:
+  kind: head                # head | arm | mesh (with `mesh: PATH`, metres)
+  seed: 1
+  hair_thickness_m: 0.005   # m, 0 = bald
+perception:
+  backend: mock
+  task: haircare
+run:
+  out_root: runs
+  max_duration_s: 3600      # s of rig time
+  background: inline
