@@ -78,10 +78,10 @@ def _tree_show(args: argparse.Namespace) -> int:
 
 
 def _skills(args: argparse.Namespace) -> int:
-    from moecare_tasks.skill_catalogue import catalogue, format_catalogue
+    from moecare_tasks.skill_catalogue import catalogue, format_catalogue, node_kinds
 
     if args.json:
-        print(json.dumps(catalogue(), indent=2))
+        print(json.dumps({"skills": catalogue(), "node_kinds": node_kinds()}, indent=2))
     else:
         print(format_catalogue())
     return 0

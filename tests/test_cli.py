@@ -29,7 +29,11 @@ def test_tree_validate_exit_codes(tmp_path, capsys):
 
 def test_skills_catalogue_lists_every_skill_with_units(capsys):
     assert main(["skills", "--json"]) == 0
-    entries = {e["name"]: e for e in json.loads(capsys.readouterr().out)}
+    listing = json.loads(capsys.readouterr().out)
+    entries = {e["name"]: e for e in listing["skills"]}
+    kinds = {k["kind"]: k for k in listing["node_kinds"]}
+    assert {"sequence", "parallel", "ensure", "repeat", "skill", "subtree"} <= set(kinds)
+    assert kinds["timeout"]["settings"][0]["unit"] == "s"
     assert {"press", "check_force", "retract", "select_probe", "reconstruct_surface"} <= set(
         entries
     )
