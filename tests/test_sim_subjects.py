@@ -60,7 +60,8 @@ def test_head_subject_places_hair_layer_and_strands():
     pose = PoseConfig((0.5, 0.1, 0.2), (0.0, 0.0, 0.3))
     subject = build_subject(SubjectConfig(seed=2, pose=pose, n_hair_strands=50))
     assert subject.layer_thickness_m == pytest.approx(0.005)
-    skin_and_hair, strands = subject.visuals
+    (skin_and_hair,) = subject.visuals
+    strands = subject.strands.mesh()
     assert len(strands.faces) == 50 * 11 * 6  # 11 segments x 3 sides x 2 triangles
     # The hair surface stands off the bald scalp by the thickness where hair grows.
     truth = subject.ground_truth
@@ -74,7 +75,7 @@ def test_head_subject_places_hair_layer_and_strands():
     np.testing.assert_allclose(truth.T_base_subject[:3, 3], pose.position_m, atol=0.02)
     # Bald: no layer, no strands.
     bald = build_subject(SubjectConfig(seed=2, hair_thickness_m=0.0))
-    assert bald.layer_thickness_m == 0.0 and len(bald.visuals) == 1
+    assert bald.layer_thickness_m == 0.0 and bald.strands is None
 
 
 def test_head_sdf_is_negative_inside_and_matches_the_surface():

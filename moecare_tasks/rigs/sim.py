@@ -35,7 +35,14 @@ from moecare_tasks.rigs.interfaces import (
     Wrench,
 )
 from moecare_tasks.rigs.safety import SafeArm
-from moecare_tasks.sim.camera import CameraConfig, SceneMesh, render
+from moecare_tasks.sim.camera import (
+    CameraConfig,
+    HairStrands,
+    SceneMesh,
+    finger_mesh,
+    render,
+    strands_around_fingers,
+)
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
 from moecare_tasks.sim.subjects import SubjectConfig, build_subject
 from moecare_tasks.sim.ur5e import UR5e
@@ -307,13 +314,15 @@ class SimTendons:
 
 @dataclass
 class _FrameState:
-    """What the camera sees at one frame time: finger surface (MOE frame) and poses."""
+    """What the camera sees at one frame time: finger surface and hair locks caught around the
+    fingers (MOE frame), and poses."""
 
     index: int
     stamp_s: float
     T_base_moe: np.ndarray
     T_base_cam: np.ndarray
     finger_surface_m: np.ndarray
+    caught_strands: HairStrands | None = None
 
 
 class SimCamera:
@@ -324,12 +333,13 @@ class SimCamera:
         config: CameraConfig,
         T_tcp_cam: np.ndarray,
         scene: list[SceneMesh],
+        strands: HairStrands | None,
         finger_faces: np.ndarray,
         finger_rest_m: np.ndarray,
         marker_rest_m: np.ndarray,
         seed: int,
     ):
-        self.config, self.T_tcp_cam, self.scene = config, T_tcp_cam, scene
+        self.config, self.T_tcp_cam, self.scene, self.strands = config, T_tcp_cam, scene, strands
         self.finger_faces, self.finger_rest_m, self.marker_rest_m = (
             finger_faces,
             finger_rest_m,
@@ -350,23 +360,23 @@ class SimCamera:
             return None
         if self._cached_index != self.frame.index:
             frame = self.frame
-            finger = SceneMesh(
-                frame.finger_surface_m,
-                self.finger_faces,
-                np.broadcast_to(FINGER_RGB, frame.finger_surface_m.shape),
-                rest_vertices_m=self.finger_rest_m,
-                marker_centres_rest_m=self.marker_rest_m,
-            ).transformed(frame.T_base_moe)
+            finger_moe = finger_mesh(
+                frame.finger_surface_m, self.finger_faces, self.finger_rest_m, self.marker_rest_m
+            )
+            finger = finger_moe.transformed(frame.T_base_moe)
+            meshes = [finger, *self.scene]
+            if self.strands is not None:
+                meshes.append(self.strands.draped_over(finger).mesh())
+            if frame.caught_strands is not None:
+                caught = frame.caught_strands.draped_over(finger_moe)
+                meshes.append(caught.transformed(frame.T_base_moe).mesh())
             rng = np.random.default_rng([self.seed, frame.index])
-            color, depth = render(self.config, frame.T_base_cam, [finger, *self.scene], rng)
+            color, depth = render(self.config, frame.T_base_cam, meshes, rng)
             self._cached = RgbdFrame(
                 color, depth, self.K.copy(), self.T_tcp_cam.copy(), frame.stamp_s
             )
             self._cached_index = frame.index
         return self._cached
-
-
-FINGER_RGB = np.array([0.90, 0.88, 0.82])
 
 
 class SimRig:
@@ -420,6 +430,9 @@ class SimRig:
             config.camera,
             T_tcp_cam,
             _scene_meshes(subject, config.table),
+            None
+            if subject.strands is None
+            else subject.strands.transformed(subject.T_base_subject),
             self._model.surface_faces,
             self._model.rest_surface_m,
             self._model.rest_surface_m[self._model.marker_vertex_ids],
@@ -428,6 +441,9 @@ class SimRig:
         self.safety_events: list[str] = []
         self.last_solve: dict[str, float | bool] = {}
         self._warm = None
+        self._hair_episode = 0
+        self._in_hair = False
+        self._caught_strands: HairStrands | None = None
         self._frame_index = 0
         self._next_frame_s = 0.0
         self._update(0.0)
@@ -462,6 +478,7 @@ class SimRig:
             points = result.surface_m[result.contact_label]
             points_base = points @ T_base_moe[:3, :3].T + T_base_moe[:3, 3]
             self.ground_truth.record(self.clock.now(), points_base, T_base_tcp[:3, :3] @ force_tcp)
+        self._catch_hair(result)
         now = self.clock.now()
         if now >= self._next_frame_s - 1e-9:
             self.camera.capture(
@@ -471,11 +488,39 @@ class SimRig:
                     T_base_moe,
                     T_base_tcp @ self.camera.T_tcp_cam,
                     result.surface_m,
+                    self._caught_strands,
                 )
             )
             self._frame_index += 1
             period = 1.0 / self.config.camera.fps
             self._next_frame_s = max(self._next_frame_s + period, now + 0.5 * period)
+
+    def _catch_hair(self, result: SolveResult) -> None:
+        """Catch new locks of hair around the fingers when they enter the hair; drop them when
+        the fingers leave it. Seeded per entry, so a press shows the same locks throughout."""
+        subject = self._subject
+        if subject.strands is None:
+            return
+        in_hair = float(np.min(result.surface_distance_m)) < subject.layer_thickness_m + 0.002
+        entering = in_hair and not self._in_hair
+        self._in_hair = in_hair
+        if not in_hair:
+            self._caught_strands = None
+        elif entering:
+            self._hair_episode += 1
+            hair = self.config.subject
+            finger = self.config.moe.finger
+            half = 0.5 * self.config.moe.finger_spacing_m
+            self._caught_strands = strands_around_fingers(
+                np.random.default_rng([hair.seed, 2, self._hair_episode]),
+                (-half, half),
+                finger.length_m,
+                0.5 * finger.width_m,
+                hair.hair_tip_strands,
+                hair.hair_tip_height_m,
+                hair.hair_strand_radius_m,
+                np.asarray(hair.hair_rgb),
+            )
 
     def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
         T_moe_base = np.linalg.inv(T_base_moe)

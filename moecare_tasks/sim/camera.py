@@ -110,8 +110,132 @@ class SceneMesh:
         return replace(self, vertices_m=v)
 
 
+@dataclass(frozen=True)
+class HairStrands:
+    """Loose hair strands for the renderer: polylines drawn as thin triangular tubes.
+
+    Attributes:
+        centrelines_m: (S, P, 3) strand centrelines, m.
+        radius_m: tube radius, m.
+        colors: (S, 3) strand colours, RGB in [0, 1].
+    """
+
+    centrelines_m: np.ndarray
+    radius_m: float
+    colors: np.ndarray
+
+    def transformed(self, T_a_b: np.ndarray) -> HairStrands:
+        """These strands mapped from frame b to frame a."""
+        c = self.centrelines_m @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+        return replace(self, centrelines_m=c)
+
+    def draped_over(self, obstacle: SceneMesh) -> HairStrands:
+        """The strands pushed out of a closed mesh (the fingers pressing into the hair): every
+        centreline point inside or within a radius of it moves onto its surface, so the strands
+        wrap around it (same frame as the mesh)."""
+        points = self.centrelines_m.reshape(-1, 3)
+        lo = obstacle.vertices_m.min(axis=0) - 2 * self.radius_m
+        hi = obstacle.vertices_m.max(axis=0) + 2 * self.radius_m
+        near = np.all((points >= lo) & (points <= hi), axis=1)
+        if not np.any(near):
+            return self
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(
+            o3d.core.Tensor(obstacle.vertices_m.astype(np.float32)),
+            o3d.core.Tensor(obstacle.faces.astype(np.uint32)),
+        )
+        query = o3d.core.Tensor(points[near].astype(np.float32))
+        signed = scene.compute_signed_distance(query, nthreads=1).numpy()
+        closest = scene.compute_closest_points(query, nthreads=1)
+        clearance = 1.5 * self.radius_m
+        hit = signed < clearance
+        if not np.any(hit):
+            return self
+        moved = points.copy()
+        ids = np.flatnonzero(near)[hit]
+        surface = closest["points"].numpy()[hit].astype(np.float64)
+        normal = closest["primitive_normals"].numpy()[hit].astype(np.float64)
+        moved[ids] = surface + clearance * normal
+        return replace(self, centrelines_m=moved.reshape(self.centrelines_m.shape))
+
+    def mesh(self) -> SceneMesh:
+        """Triangular tubes along the centrelines."""
+        S, P, _ = self.centrelines_m.shape
+        curves = self.centrelines_m
+        tangent = np.gradient(curves, axis=1)
+        tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True) + 1e-12
+        ref = np.where(np.abs(tangent[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+        u = np.cross(tangent, ref)
+        u /= np.linalg.norm(u, axis=-1, keepdims=True)
+        w = np.cross(tangent, u)
+        angles = 2 * np.pi * np.arange(3) / 3
+        ring = (
+            np.cos(angles)[None, None, :, None] * u[:, :, None]
+            + np.sin(angles)[None, None, :, None] * w[:, :, None]
+        )
+        vertices = (curves[:, :, None, :] + self.radius_m * ring).reshape(-1, 3)
+        a = (np.arange(P - 1)[:, None] * 3 + np.arange(3)[None, :]).ravel()
+        b = (np.arange(P - 1)[:, None] * 3 + (np.arange(3)[None, :] + 1) % 3).ravel()
+        one = np.concatenate([np.stack([a, b, a + 3], 1), np.stack([b, b + 3, a + 3], 1)])
+        faces = (one[None] + (np.arange(S) * P * 3)[:, None, None]).reshape(-1, 3)
+        colors = np.repeat(self.colors, P * 3, axis=0)
+        return SceneMesh(vertices, faces, colors)
+
+
+LOCK_STRANDS = 5
+
+
+def strands_around_fingers(
+    rng: np.random.Generator,
+    finger_x_m: tuple[float, ...],
+    tip_z_m: float,
+    finger_radius_m: float,
+    max_per_finger: int,
+    max_height_m: float,
+    radius_m: float,
+    rgb: np.ndarray,
+) -> HairStrands | None:
+    """Locks of hair caught around fingers pushed into hair (MOE frame, m): each lock is
+    `LOCK_STRANDS` strands 1 mm apart that cross the camera-facing (-y) side of a finger at a
+    random height up to `max_height_m` above the tip and run down into the hair on both sides.
+    Drape them over the deformed fingers to render.
+    """
+    curves = []
+    for x in finger_x_m:
+        for _ in range(int(rng.integers(0, max_per_finger + 1))):
+            z_lock = tip_z_m - rng.uniform(0.002, max_height_m)
+            start, end = rng.uniform(-3.5, -2.4), rng.uniform(-0.7, 0.35)
+            for k in range(LOCK_STRANDS):
+                theta = np.linspace(start, end, 8) + rng.normal(0.0, 0.05)
+                r = 0.8 * finger_radius_m
+                arc = np.stack([x + r * np.cos(theta), r * np.sin(theta)], axis=1)
+                out_a = arc[0] + 0.01 * np.array([np.cos(theta[0]), np.sin(theta[0])])
+                out_b = arc[-1] + 0.01 * np.array([np.cos(theta[-1]), np.sin(theta[-1])])
+                xy = np.vstack([out_a, arc, out_b])
+                z = z_lock - 0.001 * k
+                zs = np.concatenate([[tip_z_m + 0.003], np.full(8, z), [tip_z_m + 0.003]])
+                curves.append(np.column_stack([xy, zs]))
+    if not curves:
+        return None
+    colors = np.broadcast_to(np.asarray(rgb, float), (len(curves), 3)).copy()
+    return HairStrands(np.asarray(curves), radius_m, colors)
+
+
 MARKER_RGB = np.array([0.85, 0.08, 0.06])
+FINGER_RGB = np.array([0.90, 0.88, 0.82])
 BACKGROUND_RGB = np.array([0.30, 0.30, 0.33])
+
+
+def finger_mesh(
+    surface_m: np.ndarray,
+    faces: np.ndarray,
+    rest_surface_m: np.ndarray,
+    marker_rest_m: np.ndarray,
+) -> SceneMesh:
+    """The MOE fingers for the renderer: silicone-coloured, red marker discs painted around
+    the marker centres of the rest shape (all in the MOE frame, m)."""
+    colors = np.broadcast_to(FINGER_RGB, surface_m.shape)
+    return SceneMesh(surface_m, faces, colors, rest_surface_m, marker_rest_m)
 
 
 def project(K: np.ndarray, points_cam_m: np.ndarray) -> np.ndarray:

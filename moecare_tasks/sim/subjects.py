@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.sim import shapes
-from moecare_tasks.sim.camera import SceneMesh
+from moecare_tasks.sim.camera import HairStrands, SceneMesh
 from moecare_tasks.sim.fem import SdfFunction
 
 CACHE_DIR = Path(os.environ.get("MOECARE_CACHE", Path.home() / ".cache" / "moecare"))
@@ -112,6 +112,8 @@ class SubjectConfig:
         hair_strand_radius_m: strand (clump) radius, m.
         hair_strand_length_m: range of strand lengths root to end, m.
         hair_strand_height_m: range of how far strands arch above the hair surface, m.
+        hair_tip_strands: most strands caught around each finger while it is in the hair.
+        hair_tip_height_m: how far above the fingertip those strands reach, m.
         hair_rgb: hair colour, RGB in [0, 1].
         skin_rgb: skin colour, RGB in [0, 1].
         gown: cover the arm with a gown (kind 'arm').
@@ -135,6 +137,8 @@ class SubjectConfig:
     hair_strand_radius_m: float = 0.0004
     hair_strand_length_m: tuple[float, float] = (0.03, 0.08)
     hair_strand_height_m: tuple[float, float] = (0.003, 0.025)
+    hair_tip_strands: int = 3
+    hair_tip_height_m: float = 0.02
     hair_rgb: tuple[float, float, float] = (0.22, 0.14, 0.09)
     skin_rgb: tuple[float, float, float] = SKIN_RGB
     gown: bool = True
@@ -213,6 +217,7 @@ class Subject:
             negative inside; the bald surface (skin), not the hair or gown.
         layer_thickness_m: compliant layer over the surface (hair or compressed gown), m.
         visuals: coloured meshes for the camera, in the subject frame.
+        strands: loose hair strands for the camera (subject frame), or None.
         T_base_subject: subject pose in the base frame.
         ground_truth: the bald surface and task region (for evaluation only).
     """
@@ -222,6 +227,7 @@ class Subject:
     visuals: list[SceneMesh]
     T_base_subject: np.ndarray
     ground_truth: GroundTruth
+    strands: HairStrands | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,11 +411,12 @@ def _finish_haired(
     outer = surface.vertices + surface.vertex_normals * (t * weight)[:, None]
     colors = skin * (1 - weight[:, None]) + hair_rgb * weight[:, None]
     visuals = [SceneMesh(outer, np.asarray(surface.faces), colors)]
+    strands = None
     if t > 0 and config.n_hair_strands > 0:
-        visuals.append(_hair_strands(config, outer, np.asarray(surface.faces), weight, rng))
+        strands = _hair_strands(config, outer, np.asarray(surface.faces), weight, rng)
     ground_truth = GroundTruth(config.kind, T_base_subject, surface, region, params)
     sdf = shapes.MeshSdf(surface.vertices, surface.faces)
-    return Subject(sdf, t, visuals, T_base_subject, ground_truth)
+    return Subject(sdf, t, visuals, T_base_subject, ground_truth, strands)
 
 
 def _hair_strands(
@@ -418,8 +425,8 @@ def _hair_strands(
     faces: np.ndarray,
     weight: np.ndarray,
     rng: np.random.Generator,
-) -> SceneMesh:
-    """Strands arching over the hair surface: thin triangular tubes along quadratic curves."""
+) -> HairStrands:
+    """Strands arching over the hair surface along quadratic curves."""
     mesh = trimesh.Trimesh(vertices, faces, process=False)
     face_weight = weight[faces].min(axis=1) * mesh.area_faces
     n = config.n_hair_strands
@@ -448,36 +455,8 @@ def _hair_strands(
     curves = (
         (1 - s) ** 2 * roots[:, None] + 2 * (1 - s) * s * control[:, None] + s**2 * ends[:, None]
     )
-    tube_v, tube_f = _tubes(curves, config.hair_strand_radius_m)
-    shade = rng.uniform(0.8, 1.2, (n, 1, 1)) * np.asarray(config.hair_rgb)
-    colors = np.broadcast_to(np.clip(shade, 0, 1), (n, tube_v.shape[0] // n, 3)).reshape(-1, 3)
-    return SceneMesh(tube_v, tube_f, colors)
-
-
-def _tubes(curves: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Triangular tubes of radius `radius_m` along polylines (S, P, 3): (vertices, faces)."""
-    S, P, _ = curves.shape
-    tangent = np.gradient(curves, axis=1)
-    tangent /= np.linalg.norm(tangent, axis=-1, keepdims=True) + 1e-12
-    ref = np.where(np.abs(tangent[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
-    u = np.cross(tangent, ref)
-    u /= np.linalg.norm(u, axis=-1, keepdims=True)
-    w = np.cross(tangent, u)
-    angles = 2 * np.pi * np.arange(3) / 3
-    ring = (
-        np.cos(angles)[None, None, :, None] * u[:, :, None]
-        + np.sin(angles)[None, None, :, None] * w[:, :, None]
-    )
-    vertices = (curves[:, :, None, :] + radius_m * ring).reshape(-1, 3)
-    faces = []
-    for p in range(P - 1):
-        for k in range(3):
-            a, b = p * 3 + k, p * 3 + (k + 1) % 3
-            c, d = a + 3, b + 3
-            faces += [(a, b, c), (b, d, c)]
-    one = np.asarray(faces)
-    offsets = (np.arange(S) * P * 3)[:, None, None]
-    return vertices, (one[None] + offsets).reshape(-1, 3)
+    shade = np.clip(rng.uniform(0.8, 1.2, (n, 1)) * np.asarray(config.hair_rgb), 0.0, 1.0)
+    return HairStrands(curves, config.hair_strand_radius_m, shade)
 
 
 def random_arm(config: ArmShapeConfig, rng: np.random.Generator) -> dict[str, float]:
