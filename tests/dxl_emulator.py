@@ -15,6 +15,7 @@ by at most `step_ticks` when torque is on.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import termios
@@ -183,10 +184,8 @@ class DxlBus:
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         for fd in (self._master, self._slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
 
     def settle(self) -> None:
         """Wait until every byte sent so far has been handled (sync writes get no answer)."""

@@ -177,9 +177,8 @@ def test_servo_that_stops_answering_mid_run_is_named(bus):
 
 
 def test_missing_id_names_the_ids_the_bus_has():
-    with DxlBus([EmulatedServo(i) for i in (1, 2, 3, 7)]) as bus:
-        with pytest.raises(RigFault) as info:
-            open_tendons(bus)
+    with DxlBus([EmulatedServo(i) for i in (1, 2, 3, 7)]) as bus, pytest.raises(RigFault) as info:
+        open_tendons(bus)
     message = str(info.value)
     assert "no status packet from servo ID [4]" in message
     assert "found IDs [1, 2, 3, 7]" in message and "servo_ids" in message
@@ -246,5 +245,5 @@ def test_config_validation():
         DynamixelConfig(baud_rate=12345)
     with pytest.raises(ValueError, match="distinct"):
         DynamixelConfig(servo_ids=(1, 1, 2, 3))
-    with pytest.raises(ValueError, match="2.352"):
+    with pytest.raises(ValueError, match=r"2\.352"):
         DynamixelConfig(current_limit_a=3.0)

@@ -114,7 +114,10 @@ class DynamixelConfig:
             raise ValueError("spool_radius_m must be within [0.001, 0.05] m")
         if any(d not in (1, -1) for d in self.direction):
             raise ValueError("direction entries must be +1 or -1")
-        if any(lo >= hi for lo, hi in zip(self.min_displacement_m, self.max_displacement_m)):
+        if any(
+            lo >= hi
+            for lo, hi in zip(self.min_displacement_m, self.max_displacement_m, strict=True)
+        ):
             raise ValueError("min_displacement_m must be below max_displacement_m for each servo")
         if not 0.0 < self.current_limit_a <= 2.352:
             raise ValueError("current_limit_a must be within (0, 2.352] A (XC330-M288 maximum)")
@@ -417,10 +420,10 @@ class DynamixelTendons:
         self._pull_errors = {}
         for i, d in enumerate(self._displacement):
             if d < lo[i] or d > hi[i]:
+                low_mm, high_mm = cfg.min_displacement_m[i] * 1e3, cfg.max_displacement_m[i] * 1e3
                 self._pull_errors[i] = (
                     f"tendon {i} (servo ID {self.ids[i]}) over-pulled: {d * 1e3:.2f} mm outside "
-                    f"[{cfg.min_displacement_m[i] * 1e3:.1f}, {cfg.max_displacement_m[i] * 1e3:.1f}]"
-                    " mm; check zero_ticks and direction for this servo"
+                    f"[{low_mm:.1f}, {high_mm:.1f}] mm; check zero_ticks and direction"
                 )
 
     def _release_port(self) -> None:
