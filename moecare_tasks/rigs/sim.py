@@ -258,15 +258,18 @@ class _LineMotion:
     def advance(self, dt_s: float) -> bool:
         """Integrate `dt_s`; True when the motion has ended (target reached or stopped)."""
         remaining = self.length_m - self.s_m
+        v, a = self.v_mps, self.a_max
         if self.stopping:
-            v_next = max(self.v_mps - self.a_max * dt_s, 0.0)
+            v_next = max(v - a * dt_s, 0.0)
         else:
-            v_next = min(
-                self.v_max, self.v_mps + self.a_max * dt_s, math.sqrt(2 * self.a_max * remaining)
-            )
-        step = 0.5 * (self.v_mps + v_next) * dt_s
+            # The fastest next speed from which the rest of the line can still be stopped at a:
+            # remaining - (v + v_next) dt / 2 >= v_next^2 / (2 a).
+            slack = max(remaining - 0.5 * v * dt_s, 0.0)
+            v_stop = a * (-0.5 * dt_s + math.sqrt(0.25 * dt_s**2 + 2.0 * slack / a))
+            v_next = max(min(self.v_max, v + a * dt_s, v_stop), 0.0)
+        step = 0.5 * (v + v_next) * dt_s
         self.v_mps = v_next
-        if step >= remaining - 1e-9:
+        if step >= remaining - 1e-7:
             self.s_m, self.v_mps = self.length_m, 0.0
             return True
         self.s_m += step
@@ -422,6 +425,7 @@ class SimRig:
         self._reach_m = _reach_radius(self._model)
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
+        sensor.zero()  # the controller tares the sensor at start-up; drift builds up after
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
         self.arm = SafeArm(self._raw_arm, limits)
         self.tendons = SimTendons(self.clock, config.servos, config.moe.finger.spool_radius_m)
@@ -441,6 +445,7 @@ class SimRig:
         self.safety_events: list[str] = []
         self.last_solve: dict[str, float | bool] = {}
         self._warm = None
+        self._free_result: tuple[tuple, SolveResult] | None = None
         self._hair_episode = 0
         self._in_hair = False
         self._caught_strands: HairStrands | None = None
@@ -533,9 +538,13 @@ class SimRig:
             subject = self._subject
             sdf = subject.sdf.moved(T_moe_base @ subject.T_base_subject)
             contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
+        key = (tuple(self.tendons.position), tuple(np.round(gravity_moe, 9)))
+        if contact is None and self._free_result is not None and self._free_result[0] == key:
+            return self._free_result[1]  # out of reach and nothing changed: same shape
         result = self._model.solve(
             self.tendons.position, contact=contact, warm=self._warm, gravity_m_s2=gravity_moe
         )
+        self._free_result = (key, result) if contact is None else None
         if result.converged:
             self._warm = result.state
         self.last_solve = {

@@ -1,0 +1,223 @@
+"""The sim rig: line moves within limits, refusals, pressing the head, force ceiling,
+ground truth kept apart from the sensors, and seeded reproducibility."""
+
+import math
+
+import numpy as np
+import pytest
+
+from moecare_tasks.rigs.interfaces import Arm, Camera, MotionRefused, SafetyLimits, Tendons
+from moecare_tasks.rigs.sim import SimRig, SimRigConfig
+from moecare_tasks.sim.camera import CameraConfig
+from moecare_tasks.sim.moe_model import FingerParams, MoeParams
+from moecare_tasks.sim.subjects import GroundTruth, PoseConfig, Subject, SubjectConfig
+
+# A coarser finger and a tiny camera keep every step cheap.
+MOE = MoeParams(
+    contact_stiffness_pa_m=3e8,
+    finger=FingerParams(
+        coarse_cells_across=4, coarse_cells_along=10, fine_cells_across=4, fine_cells_along=16
+    ),
+)
+HOME = (0.45, 0.0, 0.45)
+
+
+def pose(position_m, rpy_rad=(math.pi, 0.0, 0.0)) -> np.ndarray:
+    return PoseConfig(tuple(position_m), rpy_rad).matrix()
+
+
+def make_rig(limits: SafetyLimits | None = None, **changes) -> SimRig:
+    fields = {
+        "moe": MOE,
+        "camera": CameraConfig().resized(106, 60),
+        "subject": SubjectConfig(hair_thickness_m=0.0),
+    }
+    fields.update(changes)
+    return SimRig(SimRigConfig(**fields), limits or SafetyLimits(), pose(HOME))
+
+
+def run_until_still(rig: SimRig, dt_s: float, max_steps: int = 2000) -> list[np.ndarray]:
+    positions = [rig.arm.state().T_base_tcp[:3, 3].copy()]
+    for _ in range(max_steps):
+        rig.step(dt_s)
+        positions.append(rig.arm.state().T_base_tcp[:3, 3].copy())
+        if not rig.arm.state().moving:
+            break
+    return positions
+
+
+def test_sim_rig_offers_the_rig_interfaces():
+    rig = make_rig()
+    assert isinstance(rig.arm, Arm) and isinstance(rig.tendons, Tendons)
+    assert isinstance(rig.camera, Camera)
+    np.testing.assert_allclose(rig.arm.state().T_base_tcp, pose(HOME), atol=1e-9)
+
+
+def test_straight_move_respects_speed_and_acceleration_and_reaches_the_target():
+    rig = make_rig()
+    start = np.array(HOME)
+    goal = np.array([0.35, 0.15, 0.38])
+    speed, accel, dt = 0.08, 0.4, 0.01
+    rig.arm.move_linear(pose(goal), speed, accel)
+    positions = np.array(run_until_still(rig, dt))
+    np.testing.assert_allclose(rig.arm.state().T_base_tcp, pose(goal), atol=1e-9)
+    # On the straight segment throughout.
+    direction = (goal - start) / np.linalg.norm(goal - start)
+    off_line = positions - start - np.outer((positions - start) @ direction, direction)
+    assert np.abs(off_line).max() < 1e-9
+    speeds = np.linalg.norm(np.diff(positions, axis=0), axis=1) / dt
+    assert speeds.max() <= speed + 1e-9
+    assert speeds.max() > 0.99 * speed  # it does cruise at the commanded speed
+    accels = np.abs(np.diff(speeds)) / dt
+    assert accels.max() <= accel * 1.05
+    duration = (len(positions) - 1) * dt
+    ideal = np.linalg.norm(goal - start) / speed + speed / accel
+    assert duration == pytest.approx(ideal, abs=3 * dt)
+
+
+def test_moves_outside_the_workspace_beyond_reach_or_too_fast_are_refused():
+    limits = SafetyLimits(workspace_min_m=(-2.0, -2.0, 0.0), workspace_max_m=(0.7, 2.0, 2.0))
+    rig = make_rig(limits)
+    before = rig.arm.state().T_base_tcp
+    with pytest.raises(MotionRefused, match="workspace"):
+        rig.arm.move_linear(pose((0.75, 0.0, 0.4)), 0.05, 0.2)
+    unreachable = pose((-1.2, 0.5, 0.4))  # inside the box, 1.3 m from the base
+    assert not rig.arm.can_reach(unreachable)
+    with pytest.raises(MotionRefused, match="reach"):
+        rig.arm.move_linear(unreachable, 0.05, 0.2)
+    with pytest.raises(MotionRefused, match="speed"):
+        rig.arm.move_linear(pose((0.4, 0.0, 0.4)), limits.speed_mps * 2, 0.2)
+    rig.step(0.02)
+    np.testing.assert_allclose(rig.arm.state().T_base_tcp, before, atol=1e-12)
+    assert rig.arm.can_reach(pose((0.4, 0.1, 0.35)))
+
+
+def up(height_m: float) -> np.ndarray:
+    return np.array([0.0, 0.0, height_m])
+
+
+def scalp_top(rig: SimRig) -> np.ndarray:
+    v = rig.ground_truth.surface_base().vertices
+    return v[np.argmax(v[:, 2])]
+
+
+def test_pressing_into_the_head_raises_the_wrench_with_depth():
+    rig = make_rig()
+    top = scalp_top(rig)
+    tip = MOE.finger.length_m
+    rig.arm.move_linear(pose(top + up(tip + 0.001)), 0.1, 0.5)
+    run_until_still(rig, 0.05)
+    rig.arm.zero_wrench()
+    assert abs(rig.arm.wrench().force_n[2]) < 0.15
+    forces = []
+    for depth in (0.002, 0.004):
+        rig.arm.move_linear(pose(top + up(tip - depth)), 0.05, 0.5)
+        run_until_still(rig, 0.1)
+        forces.append(rig.arm.wrench().force_n[2])  # the head pushes the tool up (+z)
+    assert 0.0 < forces[0] < forces[1]
+    true = rig.ground_truth.contacts[-1]
+    assert true.force_n[2] == pytest.approx(forces[1], abs=0.2)
+    d, _ = rig._subject.sdf(
+        np.linalg.solve(
+            rig.ground_truth.T_base_subject,
+            np.c_[true.points_base_m, np.ones(len(true.points_base_m))].T,
+        ).T[:, :3]
+    )
+    assert np.all(np.abs(d) < 1e-3)  # true contacts lie on the bald surface
+
+
+def test_force_ceiling_stops_the_arm_and_only_backing_away_is_allowed():
+    rig = make_rig(SafetyLimits(force_ceiling_n=0.15))
+    top = scalp_top(rig)
+    tip = MOE.finger.length_m
+    rig.arm.move_linear(pose(top + up(tip + 0.001)), 0.1, 0.5)
+    run_until_still(rig, 0.05)
+    rig.arm.zero_wrench()
+    target = top + up(tip - 0.02)
+    rig.arm.move_linear(pose(target), 0.02, 0.5)
+    run_until_still(rig, 0.05, max_steps=40)
+    assert rig.safety_events and "ceiling" in rig.safety_events[0]
+    assert not rig.arm.state().moving
+    assert rig.arm.state().T_base_tcp[2, 3] > target[2] + 0.01  # stopped well short
+    with pytest.raises(MotionRefused):
+        rig.arm.move_linear(pose(target), 0.02, 0.5)
+    rig.arm.move_linear(pose(top + up(tip + 0.02)), 0.05, 0.5)  # retreat is accepted
+
+
+def test_ground_truth_is_not_reachable_from_the_sensor_interfaces():
+    rig = make_rig()
+    rig.step(0.02)
+    assert rig.camera.latest() is not None
+    forbidden = (GroundTruth, Subject, SimRigConfig, SubjectConfig, SimRig)
+    truth_arrays = {id(rig.ground_truth.surface.vertices), id(rig.ground_truth.region_mask)}
+    seen: set[int] = set()
+    stack = [rig.arm, rig.tendons, rig.camera, rig.clock]
+    while stack:
+        obj = stack.pop()
+        if (
+            id(obj) in seen
+            or isinstance(obj, type)
+            or (callable(obj) and not hasattr(obj, "__dict__"))
+        ):
+            continue
+        seen.add(id(obj))
+        assert not isinstance(obj, forbidden), f"{type(obj).__name__} reachable from a sensor"
+        assert id(obj) not in truth_arrays
+        if isinstance(obj, dict):
+            stack.extend(obj.values())
+        elif isinstance(obj, list | tuple | set):
+            stack.extend(obj)
+        elif hasattr(obj, "__dict__"):
+            stack.extend(vars(obj).values())
+        elif hasattr(obj, "__slots__"):
+            stack.extend(getattr(obj, name) for name in obj.__slots__ if hasattr(obj, name))
+    assert len(seen) > 10
+
+
+def trace(rig: SimRig) -> list[np.ndarray]:
+    rig.tendons.set_goal(np.array([0.003, 0.0, -0.002, 0.0]))
+    rig.arm.move_linear(pose((0.44, 0.02, 0.44)), 0.05, 0.5)
+    readings = []
+    for _ in range(5):
+        rig.step(0.02)
+        readings += [rig.arm.wrench().force_n, rig.tendons.state().displacement_m]
+    readings.append(rig.camera.latest().color.astype(float))
+    readings.append(rig.camera.latest().depth_m.astype(float))
+    return readings
+
+
+def test_seeded_runs_are_reproducible():
+    a, b = trace(make_rig()), trace(make_rig())
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    c = trace(make_rig(seed=1))
+    assert any(not np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+def test_tendons_follow_their_goal_and_draw_current_under_tension():
+    rig = make_rig()
+    idle = rig.tendons.state().current_a.copy()
+    rig.tendons.set_goal(np.array([0.004, 0.0, 0.0, 0.0]))
+    previous = 0.0
+    for _ in range(15):
+        rig.step(0.02)
+        now = rig.tendons.state().displacement_m[0]
+        assert previous <= now <= 0.004 + 1e-12
+        previous = now
+    assert previous == pytest.approx(0.004, abs=2e-4)
+    assert rig.tendons.state().current_a[0] > idle[0]
+    rig.tendons.set_goal(np.array([1.0, 0.0, 0.0, 0.0]))  # clamped to the servo range
+    assert rig.tendons.goal[0] == pytest.approx(rig.config.servos.limit_m)
+
+
+def test_camera_frames_are_stamped_with_the_sim_clock_at_the_frame_rate():
+    rig = make_rig()
+    first = rig.camera.latest()
+    assert first.stamp_s == 0.0 and first is rig.camera.latest()  # cached until a new frame
+    for _ in range(5):
+        rig.step(0.02)
+    frame = rig.camera.latest()
+    now = rig.clock.now()
+    assert 0.0 < frame.stamp_s <= now < frame.stamp_s + 1.0 / rig.config.camera.fps + 0.02
+    np.testing.assert_allclose(frame.K, rig.config.camera.K())
+    assert frame.color.shape == (60, 106, 3)
