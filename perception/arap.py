@@ -199,6 +199,8 @@ class ArapShapeEstimator:
             connected components (the fingers).
         faces: (F, 3) triangles of the template.
         marker_vertex_ids: (M,) handle vertex per marker (see `nearest_vertex_ids`); distinct.
+        anchor_vertex_ids: vertices always held at their rest (free-shape) position, e.g. the
+            finger bases clamped to the wrist; distinct from the marker vertices. None: none.
         smoothness: lambda, the weight of the rotation-smoothness term (dimensionless: the term
             is scaled by the rest surface area). 0 gives plain ARAP.
         iterations: rotation/position iterations per `fit` (each warm-started).
@@ -212,6 +214,7 @@ class ArapShapeEstimator:
         rest_vertices_m: np.ndarray,
         faces: np.ndarray,
         marker_vertex_ids: np.ndarray,
+        anchor_vertex_ids: np.ndarray | None = None,
         smoothness: float = 0.01,
         iterations: int = 8,
         power_steps: int = 2,
@@ -221,6 +224,7 @@ class ArapShapeEstimator:
         rest = np.array(rest_vertices_m, dtype=float)
         faces = np.asarray(faces, dtype=np.int64)
         ids = np.asarray(marker_vertex_ids, dtype=np.int64)
+        anchors = np.asarray([] if anchor_vertex_ids is None else anchor_vertex_ids, np.int64)
         if rest.ndim != 2 or rest.shape[1] != 3:
             raise ValueError(f"rest_vertices_m must be (V, 3), got {rest.shape}")
         if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(rest):
@@ -229,12 +233,19 @@ class ArapShapeEstimator:
             raise ValueError(f"marker_vertex_ids must be (M,) indices into {len(rest)} vertices")
         if len(np.unique(ids)) != len(ids):
             raise ValueError("marker_vertex_ids must be distinct (one handle vertex per marker)")
+        if anchors.ndim != 1 or (
+            len(anchors) and (anchors.min() < 0 or anchors.max() >= len(rest))
+        ):
+            raise ValueError(f"anchor_vertex_ids must be indices into {len(rest)} vertices")
+        if len(np.unique(np.concatenate([ids, anchors]))) != len(ids) + len(anchors):
+            raise ValueError("anchor_vertex_ids must be distinct and not marker vertices")
         if smoothness < 0 or iterations < 1 or power_steps < 1 or anderson_window < 0:
             raise ValueError(
                 "need smoothness >= 0, iterations >= 1, power_steps >= 1, anderson_window >= 0"
             )
         self.faces = faces
         self.marker_vertex_ids = ids
+        self.anchor_vertex_ids = anchors
         self.smoothness = float(smoothness)
         self.iterations = int(iterations)
         self.power_steps = int(power_steps)
@@ -255,7 +266,8 @@ class ArapShapeEstimator:
         self._w_smooth = w_smooth
         self._w_smooth_sum = float(w_smooth.sum())
         self._n_components, self._component = csgraph.connected_components(W, directed=False)
-        self._handle_component = self._component[ids]
+        self._handle_ids = np.concatenate([ids, anchors])
+        self._handle_component = self._component[self._handle_ids]
         area = (
             0.5
             * np.linalg.norm(
@@ -267,6 +279,8 @@ class ArapShapeEstimator:
         )
         self._smooth_scale = 2.0 * self.smoothness * area
         self._systems: dict[bytes, _System] = {}
+        self._build_rest_operators()
+        self._rest: np.ndarray | None = None
         self._set_rest(rest)
         self.reset()
 
@@ -323,8 +337,9 @@ class ArapShapeEstimator:
             self._set_rest(np.asarray(rest_vertices_m, dtype=float))
         n_iter = self.iterations if iterations is None else int(iterations)
         active = ~np.isnan(targets).any(axis=1)
-        system = self._system(active)
+        system = self._system(np.concatenate([active, np.ones(len(self.anchor_vertex_ids), bool)]))
         self._x[self.marker_vertex_ids[active]] = targets[active]
+        self._x[self.anchor_vertex_ids] = self._rest[self.anchor_vertex_ids]
         q = self._q
         state = self._evaluate(q, system)
         last: tuple[np.ndarray, np.ndarray] | None = None  # previous plain step and residual
@@ -365,50 +380,63 @@ class ArapShapeEstimator:
         smooth = np.sum(self._w_smooth * np.sum(dR * dR, axis=(1, 2)))
         return float(data + 0.5 * self._smooth_scale * smooth)
 
-    def _set_rest(self, rest: np.ndarray) -> None:
-        """Precompute the rest-shape terms of the rotation and position steps."""
-        if rest.shape != (self._L.shape[0], 3):
-            raise ValueError(f"rest_vertices_m must be ({self._L.shape[0]}, 3), got {rest.shape}")
-        V, src, dst = len(rest), self._src, self._dst
-        self._rest = rest
-        self._e0 = rest[src] - rest[dst]
-        self._rest_energy = float(np.sum(self._c * np.sum(self._e0**2, axis=1)))
-        ce = self._c[:, None] * self._e0  # (E, 3): c_kl e_kl
-        h = np.stack([np.bincount(src, weights=ce[:, a], minlength=V) for a in range(3)], axis=1)
-        k3 = np.arange(3)
-        # Z (3V, V): S_k[a, b] = sum_l Z[3k + a, l] x_l[b], i.e. sum_l c e_kl[a] (x_k - x_l)[b].
-        self._Z = sp.csr_matrix(
+    def _build_rest_operators(self) -> None:
+        """Sparsity of the rest-shape operators Z and B; `_set_rest` fills in their values.
+
+        Z (3V, V): S_k[a, b] = sum_l Z[3k + a, l] x_l[b] = sum_l c_kl e_kl[a] (x_k - x_l)[b].
+        B (V, 3V), on stacked R^T (row 3l + b, column a holds R_l[a, b]):
+        b_k = sum_l c_kl / 2 (R_k + R_l) e_kl.
+        Both hold one entry per directed edge and coordinate, then one per vertex and
+        coordinate; `_*_order` maps their stored entries to that list.
+        """
+        V, src, dst, k3 = self._L.shape[0], self._src, self._dst, np.arange(3)
+        edge_rows = (3 * src[:, None] + k3).ravel()
+        diag = np.arange(3 * V)
+        n = 3 * len(src) + 3 * V
+        Z = sp.csr_matrix(
             (
-                np.concatenate([-ce.ravel(), h.ravel()]),
-                (
-                    np.concatenate([(3 * src[:, None] + k3).ravel(), np.arange(3 * V)]),
-                    np.concatenate([np.repeat(dst, 3), np.repeat(np.arange(V), 3)]),
-                ),
+                np.arange(1, n + 1, dtype=float),
+                (np.concatenate([edge_rows, diag]), np.concatenate([np.repeat(dst, 3), diag // 3])),
             ),
             shape=(3 * V, V),
         )
-        # B (V, 3V) on stacked R^T (row 3l + b, column a = R_l[a, b]):
-        # b_k = sum_l c_kl / 2 (R_k + R_l) e_kl.
-        self._B = sp.csr_matrix(
+        B = sp.csr_matrix(
             (
-                0.5 * np.concatenate([ce.ravel(), h.ravel()]),
+                np.arange(1, n + 1, dtype=float),
                 (
-                    np.concatenate([np.repeat(src, 3), np.repeat(np.arange(V), 3)]),
-                    np.concatenate([(3 * dst[:, None] + k3).ravel(), np.arange(3 * V)]),
+                    np.concatenate([np.repeat(src, 3), diag // 3]),
+                    np.concatenate([(3 * dst[:, None] + k3).ravel(), diag]),
                 ),
             ),
             shape=(V, 3 * V),
         )
+        self._Z_order, self._B_order = Z.data.astype(np.int64) - 1, B.data.astype(np.int64) - 1
+        self._Z, self._B = Z, B
+
+    def _set_rest(self, rest: np.ndarray) -> None:
+        """Make `rest` the rest shape: edge vectors and the operators built on them."""
+        if rest.shape != (self._L.shape[0], 3):
+            raise ValueError(f"rest_vertices_m must be ({self._L.shape[0]}, 3), got {rest.shape}")
+        if self._rest is not None and np.array_equal(rest, self._rest):
+            return
+        V, src = len(rest), self._src
+        self._rest = rest.copy()
+        self._e0 = rest[src] - rest[self._dst]
+        self._rest_energy = float(np.sum(self._c * np.sum(self._e0**2, axis=1)))
+        ce = self._c[:, None] * self._e0  # (E, 3): c_kl e_kl
+        h = np.stack([np.bincount(src, weights=ce[:, a], minlength=V) for a in range(3)], axis=1)
+        self._Z.data = np.concatenate([-ce.ravel(), h.ravel()])[self._Z_order]
+        self._B.data = 0.5 * np.concatenate([ce.ravel(), h.ravel()])[self._B_order]
 
     def _system(self, active: np.ndarray) -> _System:
-        """The position-step system for an active-handle mask (cached)."""
+        """The position-step system for an active-handle mask (markers, then anchors; cached)."""
         key = active.tobytes()
         system = self._systems.pop(key, None)
         if system is None:
             observed = np.zeros(self._n_components, dtype=bool)
             observed[self._handle_component[active]] = True
             is_free = observed[self._component]
-            is_free[self.marker_vertex_ids[active]] = False
+            is_free[self._handle_ids[active]] = False
             system = _System(self._L, is_free)
             if len(self._systems) >= _MAX_SYSTEMS:
                 del self._systems[next(iter(self._systems))]
@@ -426,11 +454,15 @@ class ArapShapeEstimator:
             x[system.free] = system.solve(b[system.free] - system.L_free_fixed @ x[system.fixed])
         S = (self._Z @ x).reshape(V, 9)
         # E = sum c |e'|^2 - 2 sum_k tr(R_k S_k) + sum c |e|^2 + smoothness term.
-        energy = 2.0 * np.vdot(x, self._L @ x) - 2.0 * np.vdot(Rt, S) + self._rest_energy
+        energy = (
+            2.0 * np.einsum("ij,ij->", x, self._L @ x)
+            - 2.0 * np.einsum("ij,ij->", Rt.reshape(V, 9), S)
+            + self._rest_energy
+        )
         neighbours = None
         if self._smooth_scale > 0:
             neighbours = self._W_smooth @ R
-            smooth = 6.0 * self._w_smooth_sum - 2.0 * np.vdot(R, neighbours)
+            smooth = 6.0 * self._w_smooth_sum - 2.0 * np.einsum("ij,ij->", R, neighbours)
             energy += 0.5 * self._smooth_scale * smooth
         return _State(x, R, S, neighbours, float(energy))
 
@@ -452,6 +484,8 @@ class ArapShapeEstimator:
         for _ in range(self.power_steps):
             q = np.einsum("vij,vj->vi", N, q)
             q /= np.sqrt(np.einsum("vi,vi->v", q, q))[:, None]
+        # Components that decay towards 0 would become subnormal floats, which are very slow.
+        q[np.abs(q) < 1e-100] = 0.0
         return q
 
     @staticmethod
@@ -461,7 +495,7 @@ class ArapShapeEstimator:
         """Anderson-extrapolated quaternions (unit rows) from the plain step g, residual f."""
         dG = np.array(d_steps).reshape(len(d_steps), -1)
         dF = np.array(d_residuals).reshape(len(d_residuals), -1)
-        A = dF @ dF.T
+        A = np.einsum("ik,jk->ij", dF, dF)  # not BLAS: it would spawn threads for this size
         A[np.diag_indices_from(A)] += 1e-12 * np.trace(A) + 1e-300
         theta = np.linalg.solve(A, dF @ f.ravel())
         q = g - (theta @ dG).reshape(g.shape)

@@ -1,0 +1,1 @@
+"""Benchmarks behind `moecare bench ...`: each returns rows of figures named with units."""
