@@ -27,13 +27,10 @@ def pose(position_m, rpy_rad=(math.pi, 0.0, 0.0)) -> np.ndarray:
 
 
 def make_rig(limits: SafetyLimits | None = None, **changes) -> SimRig:
-    fields = {
-        "moe": MOE,
-        "camera": CameraConfig().resized(106, 60),
-        "subject": SubjectConfig(hair_thickness_m=0.0),
-    }
+    fields = {"moe": MOE, "camera": CameraConfig().resized(106, 60)}
     fields.update(changes)
-    return SimRig(SimRigConfig(**fields), limits or SafetyLimits(), pose(HOME))
+    bald = SubjectConfig(hair_thickness_m=0.0)
+    return SimRig(SimRigConfig(**fields), limits or SafetyLimits(), pose(HOME), subject=bald)
 
 
 def run_until_still(rig: SimRig, dt_s: float, max_steps: int = 2000) -> list[np.ndarray]:

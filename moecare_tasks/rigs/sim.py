@@ -92,8 +92,9 @@ class ServoConfig:
 class SimRigConfig:
     """The simulated rig.
 
+    The subject is configured apart (`SubjectConfig`, passed to `SimRig`).
+
     Attributes:
-        subject: who sits in front of the robot.
         camera: the wrist D405 model.
         wrist_sensor: the F/T sensor error model ('addon' by default; 'ur_builtin' is coarse).
         moe: the MOE fingers and their solver.
@@ -104,10 +105,11 @@ class SimRigConfig:
         servos: the tendon servos.
         contact_margin_m: skip the contact solve while the subject is this much farther than
             the fingers can reach, m.
+        solve_period_s: re-solve the fingers at most this often, s (0 = every control step);
+            between solves the shape and true wrench hold. Trades fidelity for speed.
         table: render the table plane z = 0 of the base frame.
     """
 
-    subject: SubjectConfig = field(default_factory=SubjectConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     wrist_sensor: WristSensorConfig = field(default_factory=WristSensorConfig)
     moe: MoeParams = field(default_factory=MoeParams)
@@ -124,6 +126,7 @@ class SimRigConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     servos: ServoConfig = field(default_factory=ServoConfig)
     contact_margin_m: float = 0.02
+    solve_period_s: float = 0.0
     table: bool = True
 
 
@@ -390,6 +393,7 @@ class SimRig:
         limits: safety limits the rig enforces (speed, acceleration, workspace, force ceiling).
         home_T_base_tcp: the TCP pose the arm starts at.
         T_tcp_moe: MOE base in the TCP frame (the mount); identity when None.
+        subject: who sits in front of the robot; the default head when None.
 
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
@@ -405,8 +409,10 @@ class SimRig:
         limits: SafetyLimits,
         home_T_base_tcp: np.ndarray,
         T_tcp_moe: np.ndarray | None = None,
+        subject: SubjectConfig | None = None,
     ):
         self.config, self.limits = config, limits
+        self.subject_config = SubjectConfig() if subject is None else subject
         self.clock = SimClock()
         self.T_tcp_moe = np.eye(4) if T_tcp_moe is None else np.asarray(T_tcp_moe, float)
         T_flange_tcp = np.eye(4)
@@ -418,7 +424,7 @@ class SimRig:
                 f"the home pose {np.round(home_T_base_tcp[:3, 3], 3).tolist()} m is out of the "
                 "UR5e's reach; choose a home pose within ~0.8 m of the base"
             )
-        subject = build_subject(config.subject)
+        subject = build_subject(self.subject_config)
         self._subject = subject
         self.ground_truth = subject.ground_truth
         self._model = MoeModel(config.moe)
@@ -446,6 +452,8 @@ class SimRig:
         self.last_solve: dict[str, float | bool] = {}
         self._warm = None
         self._free_result: tuple[tuple, SolveResult] | None = None
+        self._last_result: SolveResult | None = None
+        self._last_solve_s = 0.0
         self._hair_episode = 0
         self._in_hair = False
         self._caught_strands: HairStrands | None = None
@@ -472,7 +480,13 @@ class SimRig:
         """Solve the fingers at the present pose and tendon state; feed the sensors."""
         T_base_tcp = self._raw_arm.T
         T_base_moe = T_base_tcp @ self.T_tcp_moe
-        result = self._solve(T_base_moe)
+        now = self.clock.now()
+        held = self._last_result
+        if held is None or now - self._last_solve_s >= self.config.solve_period_s - 1e-12:
+            result = self._solve(T_base_moe)
+            self._last_result, self._last_solve_s = result, now
+        else:
+            result = held
         # Force and torque the subject applies to the tool: MOE frame -> TCP frame.
         R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
         force_tcp = R_tcp_moe @ result.net_force_n
@@ -484,7 +498,6 @@ class SimRig:
             points_base = points @ T_base_moe[:3, :3].T + T_base_moe[:3, 3]
             self.ground_truth.record(self.clock.now(), points_base, T_base_tcp[:3, :3] @ force_tcp)
         self._catch_hair(result)
-        now = self.clock.now()
         if now >= self._next_frame_s - 1e-9:
             self.camera.capture(
                 _FrameState(
@@ -513,7 +526,7 @@ class SimRig:
             self._caught_strands = None
         elif entering:
             self._hair_episode += 1
-            hair = self.config.subject
+            hair = self.subject_config
             finger = self.config.moe.finger
             half = 0.5 * self.config.moe.finger_spacing_m
             self._caught_strands = strands_around_fingers(
