@@ -14,7 +14,7 @@ from moecare_tasks.sim.camera import (
     strands_around_fingers,
 )
 from moecare_tasks.sim.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.subjects import PoseConfig, SubjectConfig, build_subject
+from moecare_tasks.sim.subjects import SubjectConfig, SubjectPose, build_subject
 
 CAMERA = CameraConfig().resized(424, 240)
 
@@ -62,7 +62,7 @@ def scalp_pose(subject) -> np.ndarray:
     """MOE straight down over the top of the head with the fingertips 1 mm above the scalp."""
     v = subject.ground_truth.surface.vertices
     top = v[np.argmax(v[:, 2])]
-    return PoseConfig((top[0], top[1], top[2] + 0.08 + 0.001), (np.pi, 0.0, 0.0)).matrix()
+    return SubjectPose((top[0], top[1], top[2] + 0.08 + 0.001), (np.pi, 0.0, 0.0)).matrix()
 
 
 def test_hair_locks_around_the_fingers_hide_markers(model):
@@ -100,7 +100,7 @@ def test_gown_hides_fingertip_markers(model):
     top = np.array([[-0.08, 0.0, 0.1]])
     d, _ = bare.sdf(top)
     top[0, 2] -= d[0]  # on the skin above the upper arm
-    T_s_moe = PoseConfig(tuple(top[0] + [0, 0, 0.08 + 0.001]), (np.pi, 0.0, 0.0)).matrix()
+    T_s_moe = SubjectPose(tuple(top[0] + [0, 0, 0.08 + 0.001]), (np.pi, 0.0, 0.0)).matrix()
     T_s_cam = T_s_moe @ CAMERA.T_moe_cam()
     moe = fingers(model, result).transformed(T_s_moe)
     with_gown, _ = render(CAMERA, T_s_cam, [moe, *gowned.visuals])

@@ -10,7 +10,7 @@ from moecare_tasks.rigs.interfaces import Arm, Camera, MotionRefused, SafetyLimi
 from moecare_tasks.rigs.sim import SimRig, SimRigConfig
 from moecare_tasks.sim.camera import CameraConfig
 from moecare_tasks.sim.moe_model import FingerParams, MoeParams
-from moecare_tasks.sim.subjects import GroundTruth, PoseConfig, Subject, SubjectConfig
+from moecare_tasks.sim.subjects import GroundTruth, Subject, SubjectConfig, SubjectPose
 
 # A coarser finger and a tiny camera keep every step cheap.
 MOE = MoeParams(
@@ -23,7 +23,7 @@ HOME = (0.45, 0.0, 0.45)
 
 
 def pose(position_m, rpy_rad=(math.pi, 0.0, 0.0)) -> np.ndarray:
-    return PoseConfig(tuple(position_m), rpy_rad).matrix()
+    return SubjectPose(tuple(position_m), rpy_rad).matrix()
 
 
 def make_rig(limits: SafetyLimits | None = None, **changes) -> SimRig:

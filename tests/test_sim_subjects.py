@@ -8,8 +8,8 @@ from moecare_tasks.errors import InputError
 from moecare_tasks.sim.subjects import (
     ArmShapeConfig,
     HeadShapeConfig,
-    PoseConfig,
     SubjectConfig,
+    SubjectPose,
     build_subject,
     canonical_head,
     random_arm,
@@ -57,7 +57,7 @@ def test_random_heads_are_seeded_smooth_closed_and_within_ranges():
 
 
 def test_head_subject_places_hair_layer_and_strands():
-    pose = PoseConfig((0.5, 0.1, 0.2), (0.0, 0.0, 0.3))
+    pose = SubjectPose((0.5, 0.1, 0.2), (0.0, 0.0, 0.3))
     subject = build_subject(SubjectConfig(seed=2, pose=pose, n_hair_strands=50))
     assert subject.layer_thickness_m == pytest.approx(0.005)
     (skin_and_hair,) = subject.visuals
@@ -92,7 +92,7 @@ def test_head_sdf_is_negative_inside_and_matches_the_surface():
 def test_user_mesh_loads_and_is_placed(tmp_path):
     path = tmp_path / "ball.ply"
     trimesh.creation.icosphere(subdivisions=3, radius=0.1).export(path)
-    pose = PoseConfig((0.4, 0.0, 0.1), (0.0, 0.0, 0.0))
+    pose = SubjectPose((0.4, 0.0, 0.1), (0.0, 0.0, 0.0))
     subject = build_subject(SubjectConfig(kind="mesh", mesh=str(path), pose=pose))
     d, _ = subject.sdf(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.15]]))
     assert d[0] == pytest.approx(-0.1, abs=2e-3) and d[1] == pytest.approx(0.05, abs=2e-3)

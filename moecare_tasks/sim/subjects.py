@@ -6,16 +6,16 @@ Each subject gives three things, kept apart:
 - appearance: coloured meshes for the camera (hair surface and strands, gown, skin);
 - ground truth: the bald surface and the task region (`GroundTruth`), read only by evaluation.
 
-Subject frames. Head: the fsaverage frame (x towards the right ear, y towards the nose, z up,
-origin near the centre of the head, the neck 0.164 m below it). Arm: origin at the elbow
-centre, upper arm along -x, forearm in the x-y plane at the elbow flexion angle, z up. Mesh: the
-file's own frame. `SubjectConfig.pose` places the subject frame in the robot base frame.
+Subject frames. Head: x towards the nose, y towards the left ear, z up, origin near the centre
+of the head, the neck 0.164 m below it (the fsaverage frame turned -90 degrees about z). Arm:
+origin at the elbow centre, upper arm along -x, forearm in the x-y plane at the elbow flexion
+angle, z up. Mesh: the file's own frame. `SubjectConfig.pose` places the subject frame in the
+robot base frame.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,10 +36,13 @@ SKIN_RGB = (0.86, 0.66, 0.54)
 
 
 @dataclass(frozen=True)
-class PoseConfig:
-    """A pose: position (m) and roll-pitch-yaw (rad, extrinsic x-y-z) of a frame in its parent."""
+class SubjectPose:
+    """The subject frame in the robot base frame: position (m) and roll-pitch-yaw (rad,
+    extrinsic x-y-z). The default puts the head centre 0.5 m in front of the base (+x), 0.165 m
+    above the base plane (the table) so the neck rests on it, face turned away from the robot
+    (+x), the scalp reachable from above."""
 
-    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_m: tuple[float, float, float] = (0.5, 0.0, 0.165)
     rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def matrix(self) -> np.ndarray:
@@ -103,9 +106,7 @@ class SubjectConfig:
             'mesh' (the closed mesh file `mesh`, in metres).
         seed: draws the head or arm shape, the hair strands and the gown folds.
         mesh: path of a closed PLY/OBJ/STL mesh in metres (kind 'mesh').
-        pose: the subject frame in the robot base frame. The default puts the head centre
-            0.5 m in front of the base (+x), 0.165 m above the table (base) plane so the neck
-            rests on it, face turned away from the robot (+x), scalp reachable from above.
+        pose: the subject frame in the robot base frame (see SubjectPose for the default).
         hair_thickness_m: hair layer the fingers compress (a wig's hair net ~5 mm; 0 = bald,
             no strands). Applies to heads and meshes (upward-facing part).
         n_hair_strands: loose strands arching over the hair that hide markers from the camera.
@@ -129,9 +130,7 @@ class SubjectConfig:
     kind: Literal["head", "arm", "mesh"] = "head"
     seed: int = 0
     mesh: str = ""
-    pose: PoseConfig = field(
-        default_factory=lambda: PoseConfig((0.5, 0.0, 0.165), (0.0, 0.0, -math.pi / 2))
-    )
+    pose: SubjectPose = field(default_factory=SubjectPose)
     hair_thickness_m: float = 0.005
     n_hair_strands: int = 300
     hair_strand_radius_m: float = 0.0004
@@ -266,19 +265,22 @@ def canonical_head() -> trimesh.Trimesh:
 
 @functools.lru_cache(maxsize=1)
 def _smooth_head_arrays() -> tuple[np.ndarray, np.ndarray]:
-    """The canonical head after one Loop subdivision (~8,000 vertices, ~5 mm edges)."""
+    """The canonical head after one Loop subdivision (~8,000 vertices, ~5 mm edges), in the
+    head subject frame (x to the nose, y to the left ear, z up)."""
     vertices, faces = _canonical_head_arrays()
-    return trimesh.remesh.subdivide_loop(vertices, faces, iterations=1)
+    vertices, faces = trimesh.remesh.subdivide_loop(vertices, faces, iterations=1)
+    R_subject_fsaverage = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return vertices @ R_subject_fsaverage.T, faces
 
 
 def head_hair_weight(vertices_m: np.ndarray) -> np.ndarray:
-    """Where hair grows on the canonical head, 0..1 per vertex (head frame, m).
+    """Where hair grows on the canonical head, 0..1 per vertex (head subject frame, m).
 
     Above a hairline at ear level behind and rising to the forehead at the front, blended
     over 1.5 cm.
     """
-    y, z = vertices_m[:, 1], vertices_m[:, 2]
-    hairline_z = np.interp(y, [-0.2, 0.0, 0.05, 0.1], [-0.01, -0.005, 0.045, 0.065])
+    forward, z = vertices_m[:, 0], vertices_m[:, 2]
+    hairline_z = np.interp(forward, [-0.2, 0.0, 0.05, 0.1], [-0.01, -0.005, 0.045, 0.065])
     return np.clip((z - hairline_z) / 0.015, 0.0, 1.0)
 
 
@@ -321,7 +323,7 @@ def random_head(config: HeadShapeConfig, rng: np.random.Generator):
     d2 = ((v[:, None, :] - centres[None]) ** 2).sum(-1)
     bump = (amplitudes * np.exp(-0.5 * d2 / widths**2)).sum(axis=1)
     v = v + normals * bump[:, None]
-    jitter = PoseConfig(
+    jitter = SubjectPose(
         tuple(rng.uniform(-config.pose_jitter_m, config.pose_jitter_m, 3)),
         tuple(rng.uniform(-1.0, 1.0, 3) * np.asarray(config.pose_jitter_rad)),
     )
