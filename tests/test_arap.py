@@ -185,3 +185,18 @@ def test_bad_input_is_refused(fingers) -> None:
     estimator = ArapShapeEstimator(vertices, faces, ids)
     with pytest.raises(ValueError, match=r"\(14, 3\)"):
         estimator.fit(np.zeros((13, 3)))
+
+
+def test_anchored_base_holds_and_an_unseen_finger_relaxes_to_the_free_shape(fingers) -> None:
+    vertices, faces, ids = fingers
+    anchors = np.flatnonzero(vertices[:, 2] < 1e-9)  # the two base poles
+    free = bend(vertices, 4.0)
+    estimator = ArapShapeEstimator(vertices, faces, ids, anchor_vertex_ids=anchors)
+    targets = bend(vertices, 8.0)[ids]
+    targets[7:] = np.nan  # the second finger unseen
+    fitted = estimator.fit(targets, rest_vertices_m=free, iterations=200)
+    np.testing.assert_array_equal(fitted[anchors], free[anchors])
+    second = vertices[:, 0] > 0
+    assert np.abs(fitted[second] - free[second]).max() < 1e-6
+    with pytest.raises(ValueError, match="anchor"):
+        ArapShapeEstimator(vertices, faces, ids, anchor_vertex_ids=ids[:1])

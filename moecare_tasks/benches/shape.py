@@ -181,9 +181,10 @@ def run_row(
     normal, touch = _plate(condition, params, np.deg2rad(config.plate_angle_deg))
     strands = _hair(params) if hair else None
     rng = np.random.default_rng(config.seed)
-    travel = np.concatenate([[-0.002], np.linspace(0.0, config.press_depth_m, config.frames)])
+    steps = np.arange(1, config.frames + 1) / config.frames
+    travel = np.concatenate([[-0.002], config.press_depth_m * steps])  # first frame: no contact
     warm = None
-    ours_s, theirs_s, errors, visible = [], [], [], []
+    ours_s, theirs_s, errors, visible, deflection = [], [], [], [], []
     for depth in travel:
         plate = Plane(pose=_plate_pose(normal, touch + depth * normal))
         truth = model.solve(tendons, ContactSpec(plate), warm=warm)
@@ -211,6 +212,7 @@ def run_row(
         visible.append(seen.mean())
         if not truth.contact_label.any():
             continue
+        deflection.append(np.linalg.norm(truth.surface_m - free, axis=1).max())
         hidden = _hidden_samples(truth.surface_m, faces, T_moe_cam[:3, 3], config)
         errors.append([distances_to(hidden, (shape, faces)) for shape in (ours, theirs, free)])
     if not errors:
@@ -225,6 +227,7 @@ def run_row(
         "frames_in_contact": len(errors),
         "surface_vertices": len(free),
         "markers_visible_fraction": float(np.mean(visible)),
+        "max_deflection_mm": 1e3 * float(np.max(deflection)),
         "avg_cd_mm": float(per_frame[:, 0].mean()),
         "max_cd_mm": float(per_frame_max[:, 0].max()),
         "avg_cd_mm_open3d": float(per_frame[:, 1].mean()),
