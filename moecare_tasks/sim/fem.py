@@ -5,7 +5,8 @@ projected Newton method with a backtracking line search (scipy sparse LU).
 Energy terms share one small protocol: ``energy(x)`` returns the energy (J) of node positions
 ``x`` (N, 3) in m (``inf`` where inadmissible, e.g. an inverted element), and
 ``energy_grad_hess(x, project)`` returns (energy, gradient (N, 3) in N, Hessian as a scipy sparse
-(3N, 3N) matrix in N/m, made positive semi-definite when ``project`` is true). Degrees of freedom
+(3N, 3N) matrix in N/m or None where it is zero, made positive semi-definite when ``project``
+is true). Degrees of freedom
 are ordered node-major (3*node + axis).
 """
 
@@ -113,8 +114,17 @@ class NeoHookean:
         V = self.volume_m3
         f = V[:, None, None] * np.einsum("eij,ekj->eki", P, self.g)
         grad = np.bincount(self._dofs.ravel(), weights=f.ravel(), minlength=self._n_dof)
-        HF = self._stress_derivative(F, G, lnJ, project)
-        He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
+        if project:
+            HF = self._stress_derivative(F, G, lnJ, project)
+            He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
+        else:
+            # Node-pair blocks K_kl = V [mu (g_k.g_l) I + c h_l h_k^T + lam h_k h_l^T], h = G g.
+            h = np.einsum("eij,ekj->eki", G, self.g)
+            gg = np.einsum("eki,eli->ekl", self.g, self.g)
+            c = (mu - lam * lnJ)[:, None, None, None, None]
+            K = c * np.einsum("ela,eki->ekali", h, h) + lam * np.einsum("eka,eli->ekali", h, h)
+            K += mu * gg[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
+            He = V[:, None, None] * K.reshape(-1, 12, 12)
         data = np.bincount(self._slot, weights=He.ravel(), minlength=self._nnz)
         H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
         return float(np.dot(V, psi)), grad.reshape(-1, 3), H
@@ -166,14 +176,12 @@ class Gravity:
 
     def __init__(self, node_mass_kg: np.ndarray, gravity_m_s2: np.ndarray):
         self.force = node_mass_kg[:, None] * np.asarray(gravity_m_s2, dtype=float)[None, :]
-        n_dof = 3 * len(node_mass_kg)
-        self._zero = sp.csr_matrix((n_dof, n_dof))
 
     def energy(self, x: np.ndarray) -> float:
         return float(-np.sum(self.force * x))
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True):
-        return self.energy(x), -self.force, self._zero
+        return self.energy(x), -self.force, None
 
 
 def lumped_masses(rest_m: np.ndarray, tets: np.ndarray, density_kg_m3: float) -> np.ndarray:
@@ -188,15 +196,42 @@ def lumped_masses(rest_m: np.ndarray, tets: np.ndarray, density_kg_m3: float) ->
 class Cable:
     """A cable through embedded points (its channel), frictionless, that only pulls:
     E = k/2 max(0, L(x) - L_free)^2 with L the polyline length through the points (m) and
-    tension T = k max(0, L - L_free) (N)."""
+    tension T = k max(0, L - L_free) (N).
 
-    def __init__(self, embed: sp.csr_matrix, stiffness_n_m: float, free_length_m: float):
-        self.embed = embed
+    Args:
+        tet_ids, bary, tets: the points' tetrahedra and barycentric weights (see locate_points).
+        stiffness_n_m: axial stiffness k of the taut cable, N/m.
+        free_length_m: length at which the cable becomes taut, m.
+    """
+
+    def __init__(
+        self,
+        tet_ids: np.ndarray,
+        bary: np.ndarray,
+        tets: np.ndarray,
+        stiffness_n_m: float,
+        free_length_m: float,
+    ):
+        node_ids = tets[tet_ids]
+        self.nodes, local = np.unique(node_ids, return_inverse=True)
+        self.W = np.zeros((len(tet_ids), len(self.nodes)))
+        np.add.at(self.W, (np.repeat(np.arange(len(tet_ids)), 4), local.ravel()), bary.ravel())
         self.k = stiffness_n_m
         self.free_length_m = free_length_m
+        dofs = (3 * self.nodes[:, None] + np.arange(3)).ravel()
+        self._rows = np.repeat(dofs, len(dofs))
+        self._cols = np.tile(dofs, len(dofs))
+        self._W3 = np.kron(self.W, np.eye(3))
+
+    def with_free_length(self, free_length_m: float) -> Cable:
+        """The same cable with another free length (m)."""
+        other = object.__new__(Cable)
+        other.__dict__.update(self.__dict__)
+        other.free_length_m = free_length_m
+        return other
 
     def length(self, x: np.ndarray) -> float:
-        p = (self.embed @ x.ravel()).reshape(-1, 3)
+        p = self.W @ x[self.nodes]
         return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
 
     def tension_n(self, x: np.ndarray) -> float:
@@ -208,38 +243,59 @@ class Cable:
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True):
         n_dof = x.size
-        p = (self.embed @ x.ravel()).reshape(-1, 3)
+        p = self.W @ x[self.nodes]
         seg = np.diff(p, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
         stretch = seg_len.sum() - self.free_length_m
+        grad = np.zeros_like(x)
         if stretch <= 0:
-            return 0.0, np.zeros_like(x), sp.csr_matrix((n_dof, n_dof))
+            return 0.0, grad, None
         tension = self.k * stretch
         u = seg / seg_len[:, None]
         dL = np.zeros_like(p)
         dL[:-1] -= u
         dL[1:] += u
+        grad[self.nodes] = tension * (self.W.T @ dL)
         m = len(p)
-        Hp = self.k * np.outer(dL.ravel(), dL.ravel())
-        for s in range(m - 1):
-            A = tension * (np.eye(3) - np.outer(u[s], u[s])) / seg_len[s]
-            a, b = 3 * s, 3 * s + 3
-            Hp[a : a + 3, a : a + 3] += A
-            Hp[b : b + 3, b : b + 3] += A
-            Hp[a : a + 3, b : b + 3] -= A
-            Hp[b : b + 3, a : a + 3] -= A
-        grad = self.embed.T @ (tension * dL.ravel())
-        H = self.embed.T @ sp.csr_matrix(Hp) @ self.embed
-        return 0.5 * self.k * stretch**2, grad.reshape(-1, 3), H
+        A = tension * (np.eye(3) - np.einsum("si,sj->sij", u, u)) / seg_len[:, None, None]
+        Hp = np.zeros((m, 3, m, 3))
+        idx = np.arange(m - 1)
+        Hp[idx, :, idx, :] += A
+        Hp[idx + 1, :, idx + 1, :] += A
+        Hp[idx, :, idx + 1, :] -= A
+        Hp[idx + 1, :, idx, :] -= A
+        Hp = Hp.reshape(3 * m, 3 * m) + self.k * np.outer(dL.ravel(), dL.ravel())
+        Hc = self._W3.T @ Hp @ self._W3
+        H = sp.csr_matrix((Hc.ravel(), (self._rows, self._cols)), shape=(n_dof, n_dof))
+        return 0.5 * self.k * stretch**2, grad, H
+
+
+def onset_penalty(s: np.ndarray, k: float, onset: float):
+    """C2 penalty of a compression s (m): zero for s <= 0, k s^3 / (6 onset) for
+    0 < s < onset, and quadratic with stiffness k beyond (value, slope and curvature continuous).
+    Returns energy density (J/m^2), its derivative (Pa) and second derivative (Pa/m) in s."""
+    if onset <= 0:
+        on = s > 0
+        return 0.5 * k * np.where(on, s, 0.0) ** 2, k * np.where(on, s, 0.0), k * on
+    c = np.clip(s, 0.0, onset)
+    beyond = np.maximum(s - onset, 0.0)
+    e = k * c**3 / (6 * onset) + k * onset * beyond / 2 + k * beyond**2 / 2
+    de = k * c**2 / (2 * onset) + k * beyond
+    dde = k * c / onset
+    return e, de, dde
 
 
 class SdfContact:
     """Frictionless contact of embedded surface points with a rigid object given by its signed
     distance d (m, negative inside) and an optional compliant layer of thickness h (m) on it.
 
-    Energy per point with area a (m^2): a [k_rigid/2 min(d, 0)^2 + k_layer/2 max(h - d, 0)^2],
-    stiffnesses in Pa/m (pressure per metre of penetration). The Hessian is the Gauss-Newton one
-    (a k n n^T), which ignores the object's curvature and stays positive semi-definite.
+    Energy per point of area a (m^2): a [P(onset - d; k_rigid, onset) + P(h - d; k_layer, h)]
+    with P the C2 ``onset_penalty`` and stiffnesses in Pa/m (pressure per metre). The rigid
+    contact starts ``onset_m`` off the surface, so a pressed point rests a fraction of it away
+    (about sqrt(2 onset p / k) inside the onset zone at pressure p) rather than inside; the
+    layer stiffens progressively from zero at its outer surface to k_layer when fully
+    compressed. The Hessian is the Gauss-Newton one (a P'' n n^T, ignoring the object's
+    curvature), which is positive semi-definite.
     """
 
     def __init__(
@@ -250,6 +306,7 @@ class SdfContact:
         rigid_stiffness_pa_m: float,
         layer_thickness_m: float = 0.0,
         layer_stiffness_pa_m: float = 0.0,
+        onset_m: float = 0.0,
     ):
         self.embed = embed
         self.area = area_m2
@@ -257,18 +314,18 @@ class SdfContact:
         self.k_rigid = rigid_stiffness_pa_m
         self.h = layer_thickness_m
         self.k_layer = layer_stiffness_pa_m if layer_thickness_m > 0 else 0.0
+        self.onset = onset_m
 
     def points(self, x: np.ndarray) -> np.ndarray:
         return (self.embed @ x.ravel()).reshape(-1, 3)
 
     def _pressure_terms(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Energy density (J/m^2), dE/dd (Pa) and d2E/dd2 (Pa/m) per point."""
-        pen = np.minimum(d, 0.0)
-        comp = np.maximum(self.h - d, 0.0) if self.k_layer > 0 else np.zeros_like(d)
-        e = 0.5 * self.k_rigid * pen**2 + 0.5 * self.k_layer * comp**2
-        de = self.k_rigid * pen - self.k_layer * comp
-        dde = self.k_rigid * (d < 0) + self.k_layer * (comp > 0)
-        return e, de, dde
+        e, de, dde = onset_penalty(self.onset - d, self.k_rigid, self.onset)
+        if self.k_layer > 0:
+            el, del_, ddel = onset_penalty(self.h - d, self.k_layer, self.h)
+            e, de, dde = e + el, de + del_, dde + ddel
+        return e, -de, dde
 
     def energy(self, x: np.ndarray) -> float:
         d, _ = self.sdf(self.points(x))
@@ -288,8 +345,7 @@ class SdfContact:
         grad = self.embed.T @ g_pts.ravel()
         active = np.flatnonzero(dde > 0)
         if len(active) == 0:
-            n_dof = x.size
-            return float(np.dot(self.area, e)), grad.reshape(-1, 3), sp.csr_matrix((n_dof, n_dof))
+            return float(np.dot(self.area, e)), grad.reshape(-1, 3), None
         blocks = (self.area[active] * dde[active])[:, None, None] * np.einsum(
             "pi,pj->pij", n[active], n[active]
         )
@@ -308,6 +364,9 @@ class NewtonParams:
 
     Attributes:
         tolerance_n: converged when the largest free nodal force imbalance is below this, N.
+        stall_tolerance_n: also converged when the line search can make no more progress (the
+            energy is flat to rounding, which the non-smooth contact penalty can cause) with
+            the imbalance below this, N.
         max_iterations: Newton iterations before giving up.
         max_step_m: largest node displacement per iteration (steps are scaled down to it), m.
         max_backtracks: line-search halvings per iteration.
@@ -315,6 +374,7 @@ class NewtonParams:
     """
 
     tolerance_n: float = 1e-5
+    stall_tolerance_n: float = 1e-4
     max_iterations: int = 60
     max_step_m: float = 0.004
     max_backtracks: int = 20
@@ -337,9 +397,11 @@ def solve_equilibrium(
     terms: Sequence[EnergyTerm],
     free_nodes: np.ndarray,
     params: NewtonParams = NewtonParams(),
+    trace: list | None = None,
 ) -> NewtonResult:
     """Minimise the total energy over the free nodes from x0 (fixed nodes stay where x0 has
-    them): projected Newton, sparse LU, backtracking Armijo line search, step length cap."""
+    them): projected Newton, sparse LU, backtracking Armijo line search, step length cap.
+    ``trace``, if given, receives (residual N, step fraction, projected) per iteration."""
     x = np.array(x0, dtype=float)
     free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
 
@@ -352,7 +414,8 @@ def solve_equilibrium(
             e, g, h = t.energy_grad_hess(x, project)
             energy += e
             grad += g
-            H = h if H is None else H + h
+            if h is not None:
+                H = h if H is None else H + h
         return energy, grad.ravel()[free_dofs], sp.csc_matrix(H)[free_dofs][:, free_dofs]
 
     def newton_step(H_free, g_free):
@@ -366,6 +429,19 @@ def solve_equilibrium(
         )
         return (step, slope) if ok else None
 
+    def line_search(energy, g_free, found):
+        """Step fraction meeting the Armijo condition (capped step length), None if none."""
+        step, slope = found
+        biggest = np.linalg.norm(step.reshape(-1, 3), axis=1).max()
+        alpha = min(1.0, params.max_step_m / biggest) if biggest > 0 else 1.0
+        for _ in range(params.max_backtracks):
+            x_try = x.copy()
+            x_try.ravel()[free_dofs] += alpha * step
+            if total_energy(x_try) <= energy + params.armijo * alpha * slope:
+                return alpha
+            alpha *= 0.5
+        return None
+
     residual, energy = np.inf, np.inf
     for it in range(params.max_iterations + 1):
         # Exact Hessian first (quadratic convergence); the projected one when that is no descent.
@@ -376,23 +452,24 @@ def solve_equilibrium(
         if it == params.max_iterations:
             break
         found = newton_step(H_free, g_free)
+        projected = found is None
         if found is None:
             _, _, H_proj = assemble(project=True)
             found = newton_step(H_proj, g_free)
-        if found is None:
-            found = (-g_free, -float(np.dot(g_free, g_free)))
-        step, slope = found
-        biggest = np.linalg.norm(step.reshape(-1, 3), axis=1).max()
-        scale = min(1.0, params.max_step_m / biggest) if biggest > 0 else 1.0
-        alpha = scale
-        x_try = x
-        for _ in range(params.max_backtracks):
-            x_try = x.copy()
-            x_try.ravel()[free_dofs] += alpha * step
-            if total_energy(x_try) <= energy + params.armijo * alpha * slope:
-                break
-            alpha *= 0.5
-        else:
+        found = found or (-g_free, -float(np.dot(g_free, g_free)))
+        alpha = line_search(energy, g_free, found)
+        if alpha is None and not projected:
+            # The exact-Hessian step made no progress: retry with the convex (projected) model.
+            projected = True
+            _, _, H_proj = assemble(project=True)
+            found = newton_step(H_proj, g_free) or (-g_free, -float(np.dot(g_free, g_free)))
+            alpha = line_search(energy, g_free, found)
+        if alpha is None:
+            if residual < params.stall_tolerance_n:
+                return NewtonResult(x, True, it, residual, energy)
             break
-        x = x_try
+        if trace is not None:
+            trace.append((residual, alpha, projected))
+        x = x.copy()
+        x.ravel()[free_dofs] += alpha * found[0]
     return NewtonResult(x, False, it, residual, energy)

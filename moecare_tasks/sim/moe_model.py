@@ -17,6 +17,7 @@ after taring out the MOE's own weight.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
@@ -88,6 +89,8 @@ class MoeParams:
         gravity_m_s2: gravity in the MOE frame (m/s^2) unless a solve passes its own; the
             default has the fingers hanging straight down.
         contact_stiffness_pa_m: rigid contact penalty (pressure per metre of penetration), Pa/m.
+        contact_onset_m: the rigid contact penalty starts this far off the surface (smooth
+            onset for Newton); pressed vertices rest up to about this far from it, m.
         label_tolerance_m: contact label distance tolerance (m), see the module docstring.
         newton: solver settings.
         free_cache_size: free (contact-free) shapes kept per tendon state.
@@ -97,7 +100,8 @@ class MoeParams:
     finger_spacing_m: float = 0.030
     gravity: bool = True
     gravity_m_s2: tuple[float, float, float] = (0.0, 0.0, 9.81)
-    contact_stiffness_pa_m: float = 2e9
+    contact_stiffness_pa_m: float = 1e9
+    contact_onset_m: float = 0.0002
     label_tolerance_m: float = 0.0005
     newton: NewtonParams = field(default_factory=NewtonParams)
     free_cache_size: int = 256
@@ -125,6 +129,12 @@ class SolveState:
 
     nodes_m: tuple[np.ndarray, ...]
     tendon_displacement_m: np.ndarray
+
+    def extrapolated(self, previous: SolveState, ratio: float) -> SolveState:
+        """A predictor for the next solve of a trajectory: this state plus ``ratio`` times the
+        change from ``previous`` (an inverted start is replaced by the free shape in solve)."""
+        pairs = zip(self.nodes_m, previous.nodes_m, strict=True)
+        return SolveState(tuple(a + ratio * (a - b) for a, b in pairs), self.tendon_displacement_m)
 
 
 @dataclass(frozen=True)
@@ -206,8 +216,7 @@ class _Finger:
             pts[:, axis] = sign * fp.tendon_offset_m
             pts[:, 2] = z
             tet, bary = locate_points(mesh.nodes_m, mesh.tets, pts)
-            embed = embedding_matrix(tet, bary, mesh.tets, len(self.rest))
-            self.cables.append(Cable(embed, fp.tendon_stiffness_n_m, 0.0))
+            self.cables.append(Cable(tet, bary, mesh.tets, fp.tendon_stiffness_n_m, 0.0))
         self.rest_cable_length = [c.length(self.rest) for c in self.cables]
         self.newton = p.newton
 
@@ -224,7 +233,7 @@ class _Finger:
         terms = [self.elastic]
         for i, cable in enumerate(self.cables):
             pull = pair_m[i // 2] * (1.0 if i % 2 == 0 else -1.0)
-            terms.append(Cable(cable.embed, cable.k, self.rest_cable_length[i] - pull))
+            terms.append(cable.with_free_length(self.rest_cable_length[i] - pull))
         if gravity is not None:
             terms.append(Gravity(self.mass, gravity))
         if contact is not None:
@@ -243,6 +252,11 @@ class MoeModel:
 
     def __init__(self, params: MoeParams = MoeParams()):
         fp = params.finger
+        if params.label_tolerance_m <= params.contact_onset_m:
+            raise ValueError(
+                "label_tolerance_m must exceed contact_onset_m (pressed vertices "
+                "rest up to contact_onset_m off the surface)"
+            )
         if params.finger_spacing_m <= fp.width_m:
             raise ValueError("finger_spacing_m must exceed finger.width_m (fingers would overlap)")
         self.params = params
@@ -280,12 +294,25 @@ class MoeModel:
             raise ValueError("gravity_m_s2 must be a 3-vector in the MOE frame")
         return g
 
-    def _free(self, k: int, pair: np.ndarray, gravity, x0) -> _FingerSolve:
-        key = (k, float(pair[0]), float(pair[1]), None if gravity is None else tuple(gravity))
+    def clear_cache(self) -> None:
+        """Forget the cached free shapes (solves then depend only on their own inputs)."""
+        self._free_cache.clear()
+
+    def _free(self, k: int, pair: np.ndarray, gravity, x0: np.ndarray | None) -> _FingerSolve:
+        """The contact-free equilibrium of finger k, cached per tendon pair and gravity; solved
+        from x0, else from the cached shape of the nearest tendon pair, else from rest."""
+        g_key = None if gravity is None else tuple(gravity)
+        key = (k, float(pair[0]), float(pair[1]), g_key)
         hit = self._free_cache.get(key)
         if hit is not None:
             self._free_cache.move_to_end(key)
-            return hit
+            return dataclasses.replace(hit, iterations=0)
+        if x0 is None:
+            x0, best = self.fingers[k].rest, float(np.hypot(*pair))
+            for (kk, a, b, gg), cached in self._free_cache.items():
+                dist = float(np.hypot(a - pair[0], b - pair[1]))
+                if kk == k and gg == g_key and dist < best:
+                    x0, best = cached.nodes, dist
         out = self.fingers[k].solve(pair, gravity, None, x0)
         if out.converged:
             self._free_cache[key] = out
@@ -314,12 +341,14 @@ class MoeModel:
         h = contact.layer_thickness_m if contact is not None else 0.0
         for k, finger in enumerate(self.fingers):
             pair = u[2 * k : 2 * k + 2]
-            x0 = warm.nodes_m[k] if warm is not None else finger.rest
+            x0 = warm.nodes_m[k] if warm is not None else None
+            if x0 is not None and finger.elastic.min_det_f(x0) <= 0:
+                x0 = None
             free = self._free(k, pair, gravity, x0)
             out, d, f = free, np.full(nv, np.inf), np.zeros((nv, 3))
             if contact is not None:
                 d_free, _ = contact.sdf(finger.surface(free.nodes))
-                if np.min(d_free) < h:
+                if np.min(d_free) < max(h, self.params.contact_onset_m):
                     term = SdfContact(
                         finger.surface_embed,
                         finger.area,
@@ -327,10 +356,11 @@ class MoeModel:
                         self.params.contact_stiffness_pa_m,
                         h,
                         contact.layer_stiffness_pa_m,
+                        self.params.contact_onset_m,
                     )
-                    start = x0 if warm is not None else free.nodes
+                    start = free.nodes if x0 is None else x0
                     out = finger.solve(pair, gravity, term, start)
-                    if not out.converged and warm is not None:
+                    if not out.converged and start is not free.nodes:
                         out = finger.solve(pair, gravity, term, free.nodes)
                     d, f = term.point_forces(out.nodes)
                 else:

@@ -66,16 +66,23 @@ class Ellipsoid(Shape):
     """Axis-aligned ellipsoid with semi-axes ``radii_m`` (x, y, z). Approximate distance
     d = k0 (k0 - 1) / k1 with k0 = |p / r|, k1 = |p / r^2|: exact on the surface and for a
     sphere, within a few percent of the true distance near the surface for moderate aspect
-    ratios; the normal is the exact gradient direction of the implicit function."""
+    ratios; the normal is the direction of the gradient of this d (so contact forces stay
+    consistent with the energy), which is the exact surface normal on the surface."""
 
     radii_m: tuple[float, float, float] = (0.05, 0.04, 0.03)
 
     def _local(self, p):
         r = np.asarray(self.radii_m)
-        k0 = np.linalg.norm(p / r, axis=1)
-        k1 = np.linalg.norm(p / r**2, axis=1)
-        d = np.where(k1 > _EPS, k0 * (k0 - 1.0) / np.maximum(k1, _EPS), -r.min())
-        return d, _unit(p / r**2)
+        q1, q2 = p / r**2, p / r**4
+        k0 = np.maximum(np.linalg.norm(p / r, axis=1), _EPS)
+        k1 = np.maximum(np.linalg.norm(q1, axis=1), _EPS)
+        d = k0 * (k0 - 1.0) / k1
+        grad = ((2 * k0 - 1) / k0)[:, None] * q1 / k1[:, None]
+        grad -= (k0 * (k0 - 1.0) / k1**3)[:, None] * q2
+        centre = np.linalg.norm(p, axis=1) < _EPS
+        d[centre] = -r.min()
+        grad[centre] = (0.0, 0.0, 1.0)
+        return d, _unit(grad)
 
 
 @dataclass(frozen=True)
