@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 from moecare_tasks.config import AppConfig
 from moecare_tasks.mock_perception import MockPerception
 from moecare_tasks.rigs.interfaces import Rig
@@ -22,8 +20,9 @@ def make_rig(config: AppConfig) -> Rig:
     if rig.backend == "sim":
         from moecare_tasks.rigs.sim import SimRig
 
-        sim = dataclasses.replace(config.sim, subject=config.subject)
-        return SimRig(sim, rig.limits, rig.home_T_base_tcp, rig.mount.T_tcp_moe)
+        return SimRig(
+            config.sim, rig.limits, rig.home_T_base_tcp, rig.mount.T_tcp_moe, config.subject
+        )
     raise NotImplementedError(f"rig backend '{rig.backend}' is not available yet")
 
 
