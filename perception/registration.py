@@ -1,0 +1,200 @@
+"""Robust similarity registration of a prior signed distance field to contact points.
+
+We do not assume the person's pose is known (the paper did): the prior is placed by the
+similarity x_base = s R x_prior + t that puts the contacts on its zero level set. Each start
+runs Gauss-Newton on the SDF residuals (ICP on the distance field, point-to-plane in effect)
+with Cauchy weights against outliers and a weak Gaussian prior on the offset from the nominal
+pose; several rotated starts are tried and the lowest cost wins.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from perception.priors import PlacedPrior, SdfPrior, similarity_matrix
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """Settings of the registration.
+
+    Attributes:
+        residual_scale_m: Cauchy scale of the SDF residuals (contact noise plus shape mismatch).
+        translation_sigma_m: prior spread of the translation about the nominal pose.
+        rotation_sigma_rad: prior spread of the rotation about the nominal pose.
+        log_scale_sigma: prior spread of log(scale) about 0.
+        scale_bounds: allowed range of the scale.
+        start_angles_rad: rotation offsets of the extra starts, each about +-x, +-y, +-z.
+        iterations: Gauss-Newton iterations per start.
+        max_points: contacts used (evenly thinned beyond this), for speed.
+    """
+
+    residual_scale_m: float = 0.003
+    translation_sigma_m: float = 0.04
+    rotation_sigma_rad: float = 0.35
+    log_scale_sigma: float = 0.08
+    scale_bounds: tuple[float, float] = (0.85, 1.15)
+    start_angles_rad: tuple[float, ...] = (0.3,)
+    iterations: int = 25
+    max_points: int = 600
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """A registered placement.
+
+    Attributes:
+        T_base_prior: 4x4 similarity mapping prior points to base points.
+        cost: robust cost at the optimum (dimensionless).
+        rms_residual_m: RMS signed distance of the inlier contacts (|r| < 3 scales).
+        inlier_fraction: share of contacts within 3 residual scales of the surface.
+    """
+
+    T_base_prior: np.ndarray
+    cost: float
+    rms_residual_m: float
+    inlier_fraction: float
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+def _cost_parts(
+    prior: SdfPrior, points: np.ndarray, rotation: np.ndarray, t: np.ndarray, log_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    placed = PlacedPrior(prior, similarity_matrix(rotation, t, np.exp(log_s)))
+    return placed.sdf(points), placed.gradient(points)
+
+
+def _pose_prior(
+    rotation: np.ndarray,
+    t: np.ndarray,
+    log_s: float,
+    nominal: np.ndarray,
+    config: RegistrationConfig,
+) -> np.ndarray:
+    """Whitened offsets from the nominal pose (rotation vector, translation, log scale)."""
+    nominal_rotation = nominal[:3, :3] / np.cbrt(np.linalg.det(nominal[:3, :3]))
+    rot_offset = Rotation.from_matrix(rotation @ nominal_rotation.T).as_rotvec()
+    return np.concatenate(
+        [
+            rot_offset / config.rotation_sigma_rad,
+            (t - nominal[:3, 3]) / config.translation_sigma_m,
+            [log_s / config.log_scale_sigma],
+        ]
+    )
+
+
+def _robust_cost(residual: np.ndarray, whitened_prior: np.ndarray, scale_m: float) -> float:
+    return float(
+        np.sum(np.log1p((residual / scale_m) ** 2)) + 0.5 * whitened_prior @ whitened_prior
+    )
+
+
+def _refine(
+    prior: SdfPrior,
+    points: np.ndarray,
+    rotation: np.ndarray,
+    t: np.ndarray,
+    log_s: float,
+    nominal: np.ndarray,
+    config: RegistrationConfig,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Iteratively reweighted Gauss-Newton from one start; returns rotation, t, log s, cost."""
+    c = config.residual_scale_m
+    sigmas = np.array(
+        [config.rotation_sigma_rad] * 3
+        + [config.translation_sigma_m] * 3
+        + [config.log_scale_sigma]
+    )
+    lo, hi = np.log(config.scale_bounds[0]), np.log(config.scale_bounds[1])
+    residual, normal = _cost_parts(prior, points, rotation, t, log_s)
+    cost = _robust_cost(residual, _pose_prior(rotation, t, log_s, nominal, config), c)
+    for _ in range(config.iterations):
+        lever = points - t
+        # d r / d(left rotation increment, translation, log scale), derived in the module doc.
+        J = np.empty((len(points), 7))
+        J[:, :3] = np.cross(normal, lever)
+        J[:, 3:6] = -normal
+        s = np.exp(log_s)
+        x_prior = lever @ rotation / s
+        J[:, 6] = residual - s * np.einsum("ij,ij->i", normal @ rotation, x_prior)
+        w = 1.0 / (1.0 + (residual / c) ** 2) / c**2
+        whitened = _pose_prior(rotation, t, log_s, nominal, config)
+        # Cauchy cost sum log(1 + (r/c)^2): gradient 2 J^T W r, Gauss-Newton Hessian 2 J^T W J.
+        H = 2.0 * (J * w[:, None]).T @ J + np.diag(1.0 / sigmas**2)
+        g = 2.0 * (J * w[:, None]).T @ residual + whitened / sigmas
+        step = -np.linalg.solve(H, g)
+        for _halving in range(4):
+            new_rotation = Rotation.from_rotvec(step[:3]).as_matrix() @ rotation
+            new_t = t + step[3:6]
+            new_log_s = float(np.clip(log_s + step[6], lo, hi))
+            new_residual, new_normal = _cost_parts(prior, points, new_rotation, new_t, new_log_s)
+            new_cost = _robust_cost(
+                new_residual, _pose_prior(new_rotation, new_t, new_log_s, nominal, config), c
+            )
+            if new_cost <= cost:
+                break
+            step = step / 2
+        if new_cost > cost:
+            break
+        converged = cost - new_cost < 1e-6 * max(cost, 1.0)
+        rotation, t, log_s, cost = new_rotation, new_t, new_log_s, new_cost
+        residual, normal = new_residual, new_normal
+        if converged:
+            break
+    return rotation, t, log_s, cost
+
+
+def register_prior(
+    prior: SdfPrior,
+    points_m: np.ndarray,
+    T_base_prior_nominal: np.ndarray,
+    config: RegistrationConfig = RegistrationConfig(),
+    T_base_prior_start: np.ndarray | None = None,
+    multi_start: bool = True,
+) -> RegistrationResult:
+    """Register a canonical prior to contact points near its nominal placement.
+
+    Args:
+        prior: the canonical field (e.g. `MeshPrior` of the fsaverage head).
+        points_m: (N, 3) contact points in the base frame, N >= 3.
+        T_base_prior_nominal: 4x4 rigid (or similarity) nominal placement; offsets of 30 mm and
+            20 deg from the truth are within reach.
+        config: settings.
+        T_base_prior_start: where to start instead of the nominal (a previous result).
+        multi_start: also try the rotated starts; False refines one start only (fast).
+    """
+    points = np.asarray(points_m, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
+        raise ValueError(f"registration needs (N, 3) points with N >= 3, got {points.shape}")
+    nominal = np.asarray(T_base_prior_nominal, dtype=np.float64)
+    if len(points) > config.max_points:
+        points = points[np.linspace(0, len(points) - 1, config.max_points).astype(int)]
+    start = PlacedPrior(prior, nominal if T_base_prior_start is None else T_base_prior_start)
+    starts = [start.rotation]
+    if multi_start:
+        for angle in config.start_angles_rad:
+            for axis in np.eye(3):
+                for sign in (1.0, -1.0):
+                    starts.append(
+                        Rotation.from_rotvec(sign * angle * axis).as_matrix() @ start.rotation
+                    )
+    # Rotate each start about the contacts' centroid so that the start stays near them.
+    centroid = points.mean(axis=0)
+    best = None
+    for rotation in starts:
+        t = centroid + rotation @ start.rotation.T @ (start.translation_m - centroid)
+        result = _refine(prior, points, rotation, t, np.log(start.scale), nominal, config)
+        if best is None or result[3] < best[3]:
+            best = result
+    rotation, t, log_s, cost = best
+    T = similarity_matrix(rotation, t, np.exp(log_s))
+    residual = PlacedPrior(prior, T).sdf(np.asarray(points_m, dtype=np.float64))
+    inlier = np.abs(residual) < 3 * config.residual_scale_m
+    rms = float(np.sqrt(np.mean(residual[inlier] ** 2))) if inlier.any() else float("nan")
+    return RegistrationResult(T, cost, rms, float(inlier.mean()))

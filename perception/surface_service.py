@@ -1,0 +1,303 @@
+"""The surface half of the perception service: one task's hidden-surface model.
+
+Three methods (Section III-D of the paper, the prior registered rather than assumed placed):
+- 'sphere': the non-probabilistic baseline (fitted sphere deformed to the contacts);
+- 'gp_sphere': GP implicit surface on the residual from the fitted sphere;
+- 'gp_prior': GP implicit surface on the residual from a task prior (canonical head mesh,
+  capsule arm) registered to the contacts by a robust similarity transform.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from perception.gp_surface import GpConfig, GpImplicitSurface, merge_observations
+from perception.priors import PlacedPrior, SdfPrior, SpherePrior, surface_samples
+from perception.probe_selection import ProbeSelectionConfig, choose, project_to_surface
+from perception.reconstruction import ReconstructionConfig, mesh_from_sdf
+from perception.registration import RegistrationConfig, register_prior
+from perception.service import ProbeTarget, Reconstruction, SurfaceSummary
+from perception.sphere_fit import SphereFitConfig, deformed_sphere_mesh, fit_sphere
+
+Method = Literal["sphere", "gp_sphere", "gp_prior"]
+Region = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class SurfaceServiceConfig:
+    """Settings of one task's surface model (lengths in metres).
+
+    Attributes:
+        method: 'sphere', 'gp_sphere' or 'gp_prior' (see the module docstring).
+        merge_voxel_m: one probe's contacts are averaged per voxel of this size (0: off).
+        free_space_offsets_m: per probe, observations at the contacts' centroid moved these
+            distances back along the approach, with signed distance equal to the offset
+            (negative offsets lie inside); they keep the fit from flattening the field.
+        free_space_noise_scale: noise multiplier of those observations.
+        register_from_probes: the prior stays where it was placed until this many probes.
+        multi_start_at_probes: probe counts at which registration tries all its starts;
+            otherwise it refines from the last result (fast).
+        fit_hyperparameters_at_probes: probe counts at which the GP hyperparameters are refitted
+            by marginal likelihood (a full refactorisation); fixed otherwise.
+        candidate_spacing_m: spacing of next-probe candidates on the surface estimate.
+        max_candidates: at most this many candidates.
+        surface_margin_m: the reconstruction box extends this far beyond the prior's bounds.
+        gp, registration, reconstruction, selection, sphere: the parts' settings.
+    """
+
+    method: Method = "gp_prior"
+    merge_voxel_m: float = 0.004
+    free_space_offsets_m: tuple[float, ...] = (0.02, 0.01, -0.01, -0.02)
+    free_space_noise_scale: float = 3.0
+    register_from_probes: int = 3
+    multi_start_at_probes: tuple[int, ...] = (3, 6, 12)
+    fit_hyperparameters_at_probes: tuple[int, ...] = (5, 12, 24)
+    candidate_spacing_m: float = 0.006
+    max_candidates: int = 2000
+    surface_margin_m: float = 0.03
+    gp: GpConfig = field(default_factory=GpConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    reconstruction: ReconstructionConfig = field(default_factory=ReconstructionConfig)
+    selection: ProbeSelectionConfig = field(default_factory=ProbeSelectionConfig)
+    sphere: SphereFitConfig = field(default_factory=SphereFitConfig)
+
+
+class SurfaceService:
+    """Holds the surface model of one task; provides the surface part of PerceptionService.
+
+    Args:
+        config: settings; `config.method` picks the method.
+        prior: the canonical task prior (`MeshPrior` of the head, `CapsulePrior` of the arm).
+            The sphere methods use it only for the first sphere, before contacts exist.
+        T_base_prior: 4x4 nominal placement of the prior in the base frame (the subject's
+            expected pose); the true pose may differ by several cm and tens of degrees.
+        region: `region(points_base_m) -> (N,) bool`, the task region (e.g. the scalp above
+            the ears); probes are chosen and the stop variance is measured inside it.
+    """
+
+    def __init__(
+        self,
+        config: SurfaceServiceConfig,
+        prior: SdfPrior,
+        T_base_prior: np.ndarray,
+        region: Region,
+    ) -> None:
+        if config.method not in ("sphere", "gp_sphere", "gp_prior"):
+            raise ValueError(
+                f"method must be 'sphere', 'gp_sphere' or 'gp_prior', got {config.method!r}"
+            )
+        self.config = config
+        self.region = region
+        self._canonical = prior
+        self._nominal = np.asarray(T_base_prior, dtype=np.float64)
+        self._placed = PlacedPrior(prior, self._nominal)
+        self._seed_points, _ = surface_samples(
+            prior, config.candidate_spacing_m / self._placed.scale, config.max_candidates, seed=0
+        )
+        start_centre, start_radius = fit_sphere(self._placed_seeds())
+        self._sphere = SpherePrior(tuple(start_centre), start_radius)
+        self._gp = GpImplicitSurface(config.gp)
+        self._contacts = np.zeros((0, 3))
+        self._n_probes = 0
+        self._sphere_mesh: tuple[np.ndarray, np.ndarray] | None = None
+        self._candidates: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.last_registration = None
+        self.timings_ms: dict[str, float] = {}
+
+    # ----- the field -------------------------------------------------------------------
+    def _placed_seeds(self) -> np.ndarray:
+        return (
+            self._placed.scale * self._seed_points @ self._placed.rotation.T
+            + self._placed.translation_m
+        )
+
+    def _prior(self) -> SdfPrior:
+        return self._placed if self.config.method == "gp_prior" else self._sphere
+
+    @property
+    def T_base_prior(self) -> np.ndarray:
+        """The current (registered) placement of the task prior."""
+        return self._placed.T_base_prior
+
+    @property
+    def n_probes(self) -> int:
+        return self._n_probes
+
+    def posterior_sdf(self, points_m: np.ndarray) -> np.ndarray:
+        """Posterior mean signed distance (m) at (N, 3) base points (GP methods)."""
+        self._require_gp()
+        return self._prior().sdf(points_m) + self._gp.predict(points_m, with_variance=False)[0]
+
+    def posterior_gradient(self, points_m: np.ndarray) -> np.ndarray:
+        """Gradient of the posterior mean signed distance at (N, 3) base points (GP methods)."""
+        self._require_gp()
+        return self._prior().gradient(points_m) + self._gp.mean_gradient(points_m)
+
+    def posterior_variance(self, points_m: np.ndarray) -> np.ndarray:
+        """Posterior variance (m^2) of the signed distance at (N, 3) base points (GP methods)."""
+        self._require_gp()
+        return self._gp.predict(points_m)[1]
+
+    def _require_gp(self) -> None:
+        if self.config.method == "sphere":
+            raise ValueError("the 'sphere' method has no posterior field; use a 'gp_*' method")
+
+    # ----- updates ---------------------------------------------------------------------
+    def update_surface(
+        self, points_base_m: np.ndarray, approach_base: np.ndarray
+    ) -> SurfaceSummary:
+        """Condition the model on one probe's contact points.
+
+        Args:
+            points_base_m: (N, 3) contact points in the base frame (N may be 0: no contact).
+            approach_base: (3,) direction the fingers moved in, into the surface.
+        """
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        approach = np.asarray(approach_base, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(points)) or np.linalg.norm(approach) < 1e-9:
+            raise ValueError("contact points must be finite and the approach a nonzero 3-vector")
+        approach = approach / np.linalg.norm(approach)
+        if len(points) == 0:
+            return SurfaceSummary(len(self._contacts), self._max_variance())
+        self._n_probes += 1
+        self._contacts = np.concatenate([self._contacts, points])
+        cfg = self.config
+        t0 = time.perf_counter()
+        prior_changed = self._update_prior()
+        t1 = time.perf_counter()
+        if cfg.method == "sphere":
+            self._sphere_mesh = deformed_sphere_mesh(self._contacts, cfg.sphere)[:2]
+        else:
+            if prior_changed and self._gp.n_points:
+                self._gp.set_prior_values(self._prior().sdf(self._gp.points_m))
+            obs, values, scale = merge_observations(
+                points, np.zeros(len(points)), cfg.merge_voxel_m
+            )
+            offsets = np.asarray(cfg.free_space_offsets_m, dtype=np.float64)
+            free = points.mean(axis=0) - offsets[:, None] * approach
+            obs = np.concatenate([obs, free])
+            values = np.concatenate([values, offsets])
+            scale = np.concatenate([scale, np.full(len(offsets), cfg.free_space_noise_scale)])
+            self._gp.add(obs, values, self._prior().sdf(obs), scale)
+            if self._n_probes in cfg.fit_hyperparameters_at_probes:
+                self._gp.fit_hyperparameters(seed=self._n_probes)
+        t2 = time.perf_counter()
+        self._candidates = None
+        summary = SurfaceSummary(len(self._contacts), self._max_variance())
+        t3 = time.perf_counter()
+        self.timings_ms = {
+            "prior_ms": 1e3 * (t1 - t0),
+            "model_ms": 1e3 * (t2 - t1),
+            "candidates_ms": 1e3 * (t3 - t2),
+        }
+        return summary
+
+    def _update_prior(self) -> bool:
+        """Re-register the task prior or refit the sphere; True if the prior moved."""
+        cfg = self.config
+        if self._n_probes < cfg.register_from_probes:
+            return False
+        if cfg.method == "gp_prior":
+            result = register_prior(
+                self._canonical,
+                self._contacts,
+                self._nominal,
+                cfg.registration,
+                T_base_prior_start=self._placed.T_base_prior,
+                multi_start=self._n_probes in cfg.multi_start_at_probes,
+            )
+            self.last_registration = result
+            self._placed = PlacedPrior(self._canonical, result.T_base_prior)
+        else:
+            centre, radius = fit_sphere(self._contacts)
+            self._sphere = SpherePrior(tuple(centre), radius)
+        return True
+
+    # ----- probe selection -------------------------------------------------------------
+    def _candidate_set(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Candidates (points, normals, variance, in-region mask) on the current estimate."""
+        if self._candidates is not None:
+            return self._candidates
+        if self.config.method == "sphere":
+            c, r = np.asarray(self._sphere.center_m), self._sphere.radius_m
+            seeds = self._placed_seeds()
+            normals = (seeds - c) / np.linalg.norm(seeds - c, axis=1, keepdims=True)
+            points = c + r * normals
+            if len(self._contacts):
+                # No posterior here: the distance to the nearest contact stands in for the spread.
+                d = cKDTree(self._contacts).query(points)[0]
+                variance = np.minimum(d, self.config.gp.signal_std_m * 4) ** 2
+            else:
+                variance = np.ones(len(points))
+        else:
+            seeds = self._placed_seeds()
+            seeds = seeds[np.asarray(self.region(seeds), dtype=bool)]
+            points, normals = project_to_surface(
+                seeds,
+                self.posterior_sdf,
+                self.posterior_gradient,
+                self.config.selection.newton_iterations,
+            )
+            variance = self.posterior_variance(points)
+        in_region = np.asarray(self.region(points), dtype=bool)
+        self._candidates = (points, normals, variance, in_region)
+        return self._candidates
+
+    def _max_variance(self) -> float:
+        _, _, variance, in_region = self._candidate_set()
+        return float(variance[in_region].max()) if in_region.any() else 0.0
+
+    def select_probe(
+        self, current_tcp_base_m: np.ndarray, allowed: Callable[[np.ndarray, np.ndarray], bool]
+    ) -> ProbeTarget | None:
+        """The next point to probe inside the region, or None if no candidate is allowed."""
+        points, normals, variance, in_region = self._candidate_set()
+        picked = choose(
+            points, normals, variance, in_region, current_tcp_base_m, allowed, self.config.selection
+        )
+        if picked is None:
+            return None
+        return ProbeTarget(points[picked.index].copy(), normals[picked.index].copy(), picked.score)
+
+    # ----- reconstruction --------------------------------------------------------------
+    def reconstruct(self) -> Reconstruction:
+        """The watertight surface from everything conditioned on so far."""
+        cfg = self.config
+        if cfg.method == "sphere":
+            if self._sphere_mesh is None:
+                raise ValueError("no contacts yet: the 'sphere' method has nothing to reconstruct")
+            vertices, faces = self._sphere_mesh
+            watertight = bool(trimesh.Trimesh(vertices, faces, process=False).is_watertight)
+            return Reconstruction(
+                vertices.copy(),
+                faces.copy(),
+                watertight,
+                {"n_contacts": float(len(self._contacts))},
+            )
+        lower, upper = self._prior().bounds_m()
+        lower, upper = lower - cfg.surface_margin_m, upper + cfg.surface_margin_m
+        t0 = time.perf_counter()
+        mesh = mesh_from_sdf(self.posterior_sdf, lower, upper, cfg.reconstruction)
+        metrics = {
+            "n_contacts": float(len(self._contacts)),
+            "n_observations": float(self._gp.n_points),
+            "evaluated_fraction": mesh.evaluated_fraction,
+            "n_components": float(mesh.n_components),
+            "poisson": float(mesh.method == "poisson"),
+            "length_scale_m": self._gp.length_scale_m,
+            "signal_std_m": self._gp.signal_std_m,
+            "noise_std_m": self._gp.noise_std_m,
+            "reconstruction_s": time.perf_counter() - t0,
+        }
+        if cfg.method == "gp_prior":
+            metrics["prior_scale"] = self._placed.scale
+            if self.last_registration is not None:
+                metrics["registration_rms_mm"] = 1e3 * self.last_registration.rms_residual_m
+        return Reconstruction(mesh.vertices_m, mesh.faces, mesh.watertight, metrics)

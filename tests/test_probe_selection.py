@@ -1,0 +1,88 @@
+"""Next-probe choice: the unobserved side, travel cost, the caller's veto."""
+
+import numpy as np
+import pytest
+
+from perception.priors import SpherePrior
+from perception.probe_selection import ProbeSelectionConfig, choose, project_to_surface
+from perception.surface_service import SurfaceService, SurfaceServiceConfig
+
+
+def _service(method="gp_prior", region=lambda p: np.ones(len(p), dtype=bool)):
+    config = SurfaceServiceConfig(method=method, candidate_spacing_m=0.01, register_from_probes=99)
+    return SurfaceService(config, SpherePrior((0.0, 0.0, 0.0), 0.09), np.eye(4), region)
+
+
+def _probe(service, direction, rng):
+    d = np.asarray(direction, dtype=float) / np.linalg.norm(direction)
+    patch = d + 0.15 * rng.uniform(-1, 1, size=(80, 3))
+    patch = 0.09 * patch / np.linalg.norm(patch, axis=1, keepdims=True)
+    return service.update_surface(patch, -d)
+
+
+@pytest.mark.parametrize("method", ["gp_prior", "gp_sphere", "sphere"])
+def test_picks_the_unobserved_side(method):
+    rng = np.random.default_rng(0)
+    service = _service(method)
+    for d in (
+        [1, 0, 0],
+        [1, 0.5, 0.3],
+        [1, -0.5, -0.3],
+        [0.7, 0.7, 0],
+        [0.7, -0.7, 0],
+        [0.7, 0, 0.7],
+        [0.7, 0, -0.7],
+    ):
+        _probe(service, d, rng)
+    target = service.select_probe(np.array([0.3, 0.0, 0.0]), lambda p, n: True)
+    assert target is not None
+    assert target.point_base_m[0] < -0.03  # the far side, although the TCP is on the near side
+    assert np.linalg.norm(target.point_base_m) == pytest.approx(0.09, abs=0.004)
+    assert np.dot(target.normal_base, target.point_base_m / 0.09) > 0.95
+
+
+def test_variance_drops_where_probed_and_summary_reports_region_max():
+    rng = np.random.default_rng(1)
+    service = _service(region=lambda p: p[:, 0] > 0.05)
+    first = _probe(service, [1, 0, 0], rng)
+    second = _probe(service, [1, 0.3, 0.2], rng)
+    assert second.n_points == 160
+    assert second.max_variance <= first.max_variance
+    assert service.posterior_variance(np.array([[0.09, 0.0, 0.0]]))[0] < 0.05 * second.max_variance
+
+
+def test_allowed_veto_and_region_are_honoured():
+    rng = np.random.default_rng(2)
+    service = _service(region=lambda p: p[:, 2] > 0.0)
+    _probe(service, [0, 0, 1], rng)
+    target = service.select_probe(np.zeros(3), lambda p, n: p[1] > 0.02)
+    assert target.point_base_m[2] > 0.0 and target.point_base_m[1] > 0.02
+    assert service.select_probe(np.zeros(3), lambda p, n: False) is None
+
+
+def test_travel_cost_breaks_ties_toward_the_tcp():
+    points = np.array([[0.1, 0, 0], [-0.1, 0, 0], [0, 0.1, 0]])
+    normals = points / 0.1
+    variance = np.full(3, 1e-4)
+    choice = choose(
+        points, normals, variance, np.ones(3, bool), np.array([0, 0.3, 0]), lambda p, n: True
+    )
+    assert choice.index == 2
+    choice = choose(
+        points,
+        normals,
+        np.array([1e-4, 4e-4, 1e-4]),
+        np.ones(3, bool),
+        np.array([0, 0.3, 0]),
+        lambda p, n: True,
+        ProbeSelectionConfig(travel_weight=0.01),
+    )
+    assert choice.index == 1  # 10 mm more spread outweighs 0.14 m more travel at 0.01
+
+
+def test_projection_lands_on_the_level_set():
+    sphere = SpherePrior((0.0, 0.0, 0.0), 0.09)
+    seeds = np.random.default_rng(3).normal(size=(100, 3)) * 0.05
+    points, normals = project_to_surface(seeds, sphere.sdf, sphere.gradient)
+    assert np.abs(sphere.sdf(points)).max() < 1e-9
+    assert np.allclose(normals, points / 0.09)

@@ -1,0 +1,116 @@
+"""Robust similarity registration of a prior to contact points."""
+
+import mne
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from perception.priors import CapsulePrior, MeshPrior, PlacedPrior, SpherePrior, similarity_matrix
+from perception.registration import RegistrationConfig, register_prior
+
+
+@pytest.fixture(scope="module")
+def head():
+    path = f"{mne.__path__[0]}/data/fsaverage/fsaverage-head.fif"
+    surf = mne.read_bem_surfaces(path, verbose=False)[0]
+    return surf["rr"], surf["tris"]
+
+
+def _scalp_probes(vertices, faces, n_probes, rng):
+    """Contact patches (10 mm radius, 1 mm noise) on the scalp (z > 0 in the head frame)."""
+    dense, _ = trimesh.sample.sample_surface(
+        trimesh.Trimesh(vertices, faces, process=False), 30000, seed=3
+    )
+    scalp = dense[dense[:, 2] > 0.0]
+    centres = scalp[rng.choice(len(scalp), n_probes, replace=False)]
+    patches = [scalp[np.linalg.norm(scalp - c, axis=1) < 0.01][:40] for c in centres]
+    points = np.concatenate(patches)
+    return points + rng.normal(scale=0.001, size=points.shape)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recovers_known_similarity_30mm_20deg(head, seed):
+    vertices, faces = head
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    rotation = Rotation.from_rotvec(np.deg2rad(20) * axis / np.linalg.norm(axis)).as_matrix()
+    offset = rng.normal(size=3)
+    nominal = similarity_matrix(np.eye(3), np.array([0.5, 0.1, 0.3]), 1.0)
+    T_true = similarity_matrix(
+        rotation, nominal[:3, 3] + 0.03 * offset / np.linalg.norm(offset), 1.04
+    )
+    contacts = _scalp_probes(vertices, faces, 30, rng) @ T_true[:3, :3].T + T_true[:3, 3]
+    result = register_prior(MeshPrior(vertices, faces), contacts, nominal)
+    T = result.T_base_prior
+    scale = np.cbrt(np.linalg.det(T[:3, :3]))
+    angle = Rotation.from_matrix(T[:3, :3] / scale @ rotation.T).magnitude()
+    placed_error = np.linalg.norm(
+        (vertices @ T[:3, :3].T + T[:3, 3]) - (vertices @ T_true[:3, :3].T + T_true[:3, 3]), axis=1
+    )
+    assert np.rad2deg(angle) < 2.0
+    assert abs(scale - 1.04) < 0.01
+    assert placed_error.mean() < 2.5e-3
+    assert result.inlier_fraction > 0.95
+    assert result.rms_residual_m < 1.5e-3
+
+
+def test_robust_to_outlier_contacts(head):
+    vertices, faces = head
+    rng = np.random.default_rng(7)
+    nominal = similarity_matrix(np.eye(3), np.zeros(3), 1.0)
+    T_true = similarity_matrix(
+        Rotation.from_rotvec([0.0, 0.2, 0.1]).as_matrix(), [0.02, -0.01, 0.015], 1.0
+    )
+    contacts = _scalp_probes(vertices, faces, 25, rng) @ T_true[:3, :3].T + T_true[:3, 3]
+    outliers = contacts[rng.choice(len(contacts), len(contacts) // 10)] + rng.normal(
+        scale=0.02, size=(len(contacts) // 10, 3)
+    )
+    result = register_prior(
+        MeshPrior(vertices, faces), np.concatenate([contacts, outliers]), nominal
+    )
+    error = np.linalg.norm(
+        (vertices @ result.T_base_prior[:3, :3].T + result.T_base_prior[:3, 3])
+        - (vertices @ T_true[:3, :3].T + T_true[:3, 3]),
+        axis=1,
+    )
+    assert error.mean() < 2.5e-3
+
+
+def test_capsule_arm_axis_is_recovered():
+    arm = CapsulePrior(
+        np.array([[0.0, 0, 0], [0.25, 0, 0], [0.5, 0, 0]]), np.array([0.03, 0.04, 0.05])
+    )
+    T_true = similarity_matrix(
+        Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), [0.02, 0.03, -0.01], 1.0
+    )
+    rng = np.random.default_rng(4)
+    t = rng.uniform(0.02, 0.48, 2000)
+    u = rng.uniform(0, np.pi, 2000)  # the upper half only, as a gown would allow
+    radius = np.interp(t, [0, 0.25, 0.5], [0.03, 0.04, 0.05])
+    canonical = np.stack([t, radius * np.cos(u), radius * np.sin(u)], 1)
+    contacts = (
+        canonical @ T_true[:3, :3].T + T_true[:3, 3] + rng.normal(scale=0.001, size=(2000, 3))
+    )
+    result = register_prior(arm, contacts, np.eye(4), RegistrationConfig(scale_bounds=(0.9, 1.1)))
+    placed = PlacedPrior(arm, result.T_base_prior)
+    ends_true = arm.axis_m @ T_true[:3, :3].T + T_true[:3, 3]
+    ends = arm.axis_m @ placed.rotation.T * placed.scale + placed.translation_m
+    assert np.linalg.norm(ends - ends_true, axis=1).max() < 0.01
+    assert np.abs(placed.sdf(contacts)).mean() < 1.5e-3
+
+
+def test_placed_sphere_is_a_scaled_signed_distance():
+    placed = PlacedPrior(
+        SpherePrior((0.0, 0.0, 0.0), 0.1), similarity_matrix(np.eye(3), [1.0, 0, 0], 1.2)
+    )
+    points = np.array([[1.0, 0, 0], [1.12, 0, 0], [1.0, 0.3, 0]])
+    assert np.allclose(placed.sdf(points), [-0.12, 0.0, 0.18])
+    assert np.allclose(placed.gradient(points[1:]), [[1, 0, 0], [0, 1, 0]])
+
+
+def test_rejects_reflections_and_too_few_points():
+    with pytest.raises(ValueError, match="positive scale"):
+        PlacedPrior(SpherePrior((0.0, 0.0, 0.0), 0.1), np.diag([1.0, 1.0, -1.0, 1.0]))
+    with pytest.raises(ValueError, match="N >= 3"):
+        register_prior(SpherePrior((0.0, 0.0, 0.0), 0.1), np.zeros((2, 3)), np.eye(4))
