@@ -16,9 +16,10 @@ minimise E.
 
 Minimisation alternates a rotation step and a position step, both of which lower E:
 
-- Rotations: the smoothness term couples neighbouring rotations. Adding the constant
-  2 sum_k d_k |R_k|^2 (d_k = sum_l w_kl; |R|^2 = 3 on rotations) makes it concave, so its
-  linearisation majorises it and each vertex's rotation then maximises tr(R_k M_k) on its own.
+- Rotations: the smoothness term couples neighbouring rotations. Subtracting
+  4 lambda A sum_k d_k |R_k|^2 (d_k = sum_l w_kl; a constant, as |R|^2 = 3 on rotations) makes
+  it concave, so its linearisation majorises it and each vertex's rotation then maximises
+  tr(R_k M_k) on its own.
   That maximum is Horn's quaternion eigenproblem, approached by warm-started power steps on the
   shifted 4x4 matrix (Rayleigh quotients of power iterates never decrease), batched over vertices.
 - Positions: the linear solve L_ff p_f = b_f - L_fc p_c over the free vertices. L_ff depends only
@@ -27,9 +28,10 @@ Minimisation alternates a rotation step and a position step, both of which lower
 The iteration converges slowly when few handles bend a long body, so it is accelerated
 (Anderson acceleration on the quaternions, as Peng et al. 2018 do for local-global solvers) with
 an energy safeguard: an extrapolated step is kept only if it lowers the energy, else the plain
-step is taken, so the energy never rises. Each fit warm-starts from the previous one. A
-connected component (finger) with no visible marker keeps its previous fitted shape: nothing
-observes it.
+step is taken, so the energy never rises. Each fit warm-starts from the previous one. Anchor
+vertices (the finger bases clamped to the wrist) can be held at the free shape; a connected
+component (finger) with neither a visible marker nor an anchor keeps its previous fitted shape,
+since nothing observes it.
 """
 
 from __future__ import annotations
@@ -217,7 +219,7 @@ class ArapShapeEstimator:
         anchor_vertex_ids: np.ndarray | None = None,
         smoothness: float = 0.01,
         iterations: int = 8,
-        power_steps: int = 2,
+        power_steps: int = 1,
         anderson_window: int = 5,
         min_cot_weight: float = 1e-3,
     ) -> None:
@@ -268,15 +270,8 @@ class ArapShapeEstimator:
         self._n_components, self._component = csgraph.connected_components(W, directed=False)
         self._handle_ids = np.concatenate([ids, anchors])
         self._handle_component = self._component[self._handle_ids]
-        area = (
-            0.5
-            * np.linalg.norm(
-                np.cross(
-                    rest[faces[:, 1]] - rest[faces[:, 0]], rest[faces[:, 2]] - rest[faces[:, 0]]
-                ),
-                axis=1,
-            ).sum()
-        )
+        edge1, edge2 = rest[faces[:, 1]] - rest[faces[:, 0]], rest[faces[:, 2]] - rest[faces[:, 0]]
+        area = 0.5 * np.linalg.norm(np.cross(edge1, edge2), axis=1).sum()
         self._smooth_scale = 2.0 * self.smoothness * area
         self._systems: dict[bytes, _System] = {}
         self._build_rest_operators()

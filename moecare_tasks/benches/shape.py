@@ -8,6 +8,8 @@ smoothed ARAP estimator (ours) and open3d's Smoothed ARAP on the same handles. T
 unidirectional Chamfer distance from the ground-truth surface on the side the wrist camera cannot
 see (area samples hidden from the camera) to the estimated mesh, over the frames in contact.
 The plate is clear (not rendered); a row with hair locks over the fingers tests occlusion.
+Times are the median per frame of the process's CPU time (all its threads), so they read as
+time on one core and are not inflated by other load on the machine.
 """
 
 from __future__ import annotations
@@ -199,16 +201,16 @@ def run_row(
         markers = tracker.update(detect_markers(color, depth_m, K, KeypointConfig()))
         seen = markers.visible
         markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
-        start = time.perf_counter()
+        start = time.process_time()
         ours = estimator.fit(markers_moe, rest_vertices_m=free)
-        ours_s.append(time.perf_counter() - start)
+        ours_s.append(time.process_time() - start)
         targets = (
             markers_moe[seen] if anchors is None else np.vstack([markers_moe[seen], free[anchors]])
         )
         o3d_ids = np.concatenate([ids[seen], [] if anchors is None else anchors]).astype(int)
-        start = time.perf_counter()
+        start = time.process_time()
         theirs = _open3d_fit(free, faces, o3d_ids, targets, config)
-        theirs_s.append(time.perf_counter() - start)
+        theirs_s.append(time.process_time() - start)
         visible.append(seen.mean())
         if not truth.contact_label.any():
             continue
