@@ -1,15 +1,20 @@
-"""Record the simulated rig's wrist camera, replay it: same frames, intrinsics, timestamps, and
-the same markers found by the perception chain."""
+"""Wrist cameras: record the simulated rig's camera and replay it (same frames, intrinsics,
+timestamps, and the same markers found by the perception chain); the D405 backend against a
+stand-in pyrealsense2 module (the real one is an optional extra, absent here)."""
 
 from __future__ import annotations
 
 import json
+import sys
+import time
+import types
 
 import numpy as np
 import pytest
 
 from moecare_tasks.rigs.clock import SimClock
-from moecare_tasks.rigs.interfaces import RgbdFrame, SafetyLimits
+from moecare_tasks.rigs.interfaces import RgbdFrame, RigFault, SafetyLimits
+from moecare_tasks.rigs.realsense_camera import RealsenseCamera, RealsenseConfig
 from moecare_tasks.rigs.recording import DEFAULT_DEPTH_SCALE_M, Recorder, record
 from moecare_tasks.rigs.replay_camera import ReplayCamera
 from moecare_tasks.rigs.sim import SimRig, SimRigConfig
@@ -145,3 +150,130 @@ def test_replay_of_a_folder_that_is_not_a_recording(tmp_path):
     (tmp_path / "bad" / "camera.json").write_text(json.dumps({"format": "other"}))
     with pytest.raises(ValueError, match="expected 'moecare-rgbd-1'"):
         ReplayCamera(tmp_path / "bad")
+
+
+# -- the D405 backend ---------------------------------------------------------------------
+
+
+def test_without_pyrealsense2_the_camera_says_what_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails as if not installed
+    with pytest.raises(RigFault, match=r"pip install pyrealsense2"):
+        RealsenseCamera(RealsenseConfig())
+
+
+def fake_pyrealsense2(serials: list[str]) -> types.ModuleType:
+    """The part of pyrealsense2's API the backend uses; `pipeline.emit` delivers a frameset."""
+    rs = types.ModuleType("pyrealsense2")
+    rs.stream = types.SimpleNamespace(color="color", depth="depth")
+    rs.format = types.SimpleNamespace(z16="z16", rgb8="rgb8")
+    rs.camera_info = types.SimpleNamespace(serial_number="serial")
+    rs.timestamp_domain = types.SimpleNamespace(global_time="global", system_time="system")
+    intrinsics = types.SimpleNamespace(fx=420.0, fy=421.0, ppx=423.5, ppy=239.5)
+
+    class Image:
+        def __init__(self, data):
+            self.data = data
+            profile = types.SimpleNamespace(get_intrinsics=lambda: intrinsics)
+            self.profile = types.SimpleNamespace(as_video_stream_profile=lambda: profile)
+
+        def get_data(self):
+            return self.data
+
+    class Frameset:
+        def __init__(self, number, color, depth, stamp_ms):
+            self.number, self.color, self.depth, self.stamp_ms = number, color, depth, stamp_ms
+            self.kept = False
+
+        def as_frameset(self):
+            return self
+
+        def keep(self):
+            self.kept = True
+
+        def get_frame_timestamp_domain(self):
+            return "global"
+
+        def get_timestamp(self):
+            return self.stamp_ms
+
+        def get_frame_number(self):
+            return self.number
+
+        def get_color_frame(self):
+            return Image(self.color)
+
+        def get_depth_frame(self):
+            return Image(self.depth)
+
+    class Align:
+        def __init__(self, to):
+            assert to == "color"
+            self.processed = 0
+
+        def process(self, frameset):
+            self.processed += 1
+            return frameset
+
+    class Config:
+        def __init__(self):
+            self.device, self.streams = None, []
+
+        def enable_device(self, serial):
+            self.device = serial
+
+        def enable_stream(self, *args):
+            self.streams.append(args)
+
+    class Pipeline:
+        def start(self, config, callback):
+            self.config, self.callback = config, callback
+            rs.last_pipeline = self
+            self.emit(1)
+            sensor = types.SimpleNamespace(get_depth_scale=lambda: 1e-4)
+            device = types.SimpleNamespace(first_depth_sensor=lambda: sensor)
+            return types.SimpleNamespace(get_device=lambda: device)
+
+        def emit(self, number, age_s=0.0):
+            color = np.full((4, 6, 3), number, np.uint8)
+            depth = np.full((4, 6), 1000 * number, np.uint16)
+            self.callback(Frameset(number, color, depth, (time.time() - age_s) * 1000.0))
+
+        def stop(self):
+            self.stopped = True
+
+    devices = [types.SimpleNamespace(get_info=lambda key, s=s: s) for s in serials]
+    rs.context = lambda: types.SimpleNamespace(devices=devices)
+    rs.config, rs.pipeline, rs.align = Config, Pipeline, Align
+    return rs
+
+
+def test_d405_frames_are_aligned_scaled_stamped_and_always_the_newest(monkeypatch):
+    rs = fake_pyrealsense2(["123456789012"])
+    monkeypatch.setitem(sys.modules, "pyrealsense2", rs)
+    clock = SimClock(start_s=50.0)
+    camera = RealsenseCamera(RealsenseConfig(serial="123456789012", fps=60), clock)
+    pipeline = rs.last_pipeline
+    assert pipeline.config.device == "123456789012"
+    assert ("depth", 848, 480, "z16", 60) in pipeline.config.streams
+    pipeline.emit(2)
+    pipeline.emit(3, age_s=0.02)  # newer framesets replace older ones: one slot
+    frame = camera.latest()
+    assert frame.color[0, 0, 0] == 3
+    np.testing.assert_allclose(frame.depth_m, 0.3, rtol=1e-6)
+    np.testing.assert_allclose(frame.K, [[420.0, 0, 423.5], [0, 421.0, 239.5], [0, 0, 1]])
+    np.testing.assert_allclose(frame.T_tcp_cam, RealsenseConfig().T_tcp_cam)
+    assert frame.stamp_s == pytest.approx(50.0 - 0.02, abs=0.01)  # capture time on the clock
+    assert camera.latest() is frame and camera._align.processed == 1  # aligned once per frame
+    camera.close()
+    assert pipeline.stopped
+
+
+def test_d405_with_another_serial_lists_the_connected_ones(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", fake_pyrealsense2(["111"]))
+    with pytest.raises(
+        RigFault, match=r"no RealSense camera with serial 222; connected: \['111'\]"
+    ):
+        RealsenseCamera(RealsenseConfig(serial="222"))
+    monkeypatch.setitem(sys.modules, "pyrealsense2", fake_pyrealsense2([]))
+    with pytest.raises(RigFault, match="no RealSense camera is connected"):
+        RealsenseCamera(RealsenseConfig())
