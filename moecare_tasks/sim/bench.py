@@ -22,8 +22,10 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
     """Solve presses until `n_samples` samples are accepted (one process, one core).
 
     Returns samples_per_s (accepted samples per wall second, including rejected work and the
-    free solves), the mesh sizes, rejection counts, and percentiles of Newton iterations,
-    residual (N) and penetration (m) over the accepted samples.
+    free solves) and samples_per_cpu_s (per second of this process's CPU time: the rate on a
+    dedicated core, which a loaded machine's wall clock understates), the mesh sizes,
+    rejection counts, and percentiles of Newton iterations, residual (N) and penetration (m)
+    over the accepted samples.
     """
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1 (got {n_samples})")
@@ -31,7 +33,7 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
     model = MoeModel(params.model)
     sampler = PressSampler(model, params)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0]))
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.process_time()
     accepted, presses, rejected = [], 0, Counter()
     free_iterations = []
     for press in sampler.stream(rng):
@@ -42,12 +44,15 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
         if len(accepted) >= n_samples:
             break
     seconds = time.perf_counter() - start
+    cpu_seconds = time.process_time() - start_cpu
     accepted = accepted[:n_samples]
     return {
         "samples": len(accepted),
         "presses": presses,
         "seconds": seconds,
         "samples_per_s": len(accepted) / seconds,
+        "cpu_seconds": cpu_seconds,
+        "samples_per_cpu_s": len(accepted) / cpu_seconds,
         "coarse_nodes_per_finger": len(model.mesh.nodes_m),
         "tets_per_finger": len(model.mesh.tets),
         "surface_vertices": len(model.rest_surface_m),

@@ -225,12 +225,10 @@ def _available_kinds() -> tuple[bool, ...]:
 
 
 def _wrist_points(p: DatasetParams, spacing_m: float = 0.005) -> np.ndarray:
-    """Points on the surface of the wrist box (MOE frame, m)."""
+    """A grid filling the wrist box, faces included (MOE frame, m)."""
     h, c = np.asarray(p.wrist_half_extents_m), np.asarray(p.wrist_centre_m)
     axes = [np.linspace(-h[i], h[i], max(2, int(2 * h[i] / spacing_m) + 1)) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    on_face = np.any(np.isclose(np.abs(grid), h), axis=1)
-    return grid[on_face] + c
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3) + c
 
 
 def _cone_direction(axis: np.ndarray, half_angle: float, rng: np.random.Generator) -> np.ndarray:

@@ -1,0 +1,146 @@
+"""The contact dataset: format, determinism, resumption, rejection counts; and the bench."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from moecare_tasks.sim import dataset
+from moecare_tasks.sim.bench import bench
+from moecare_tasks.sim.dataset import DatasetParams, PressSampler, generate_dataset, shard_path
+from moecare_tasks.sim.fem import NewtonParams
+from moecare_tasks.sim.moe_model import FingerParams, MoeModel, MoeParams
+
+SMALL = DatasetParams(
+    model=MoeParams(
+        finger=FingerParams(
+            coarse_cells_across=2, coarse_cells_along=6, fine_cells_across=4, fine_cells_along=12
+        )
+    ),
+    press_depth_m=(0.002, 0.005),
+    press_step_m=0.0025,
+    # Primitives only: fast, and independent of the subjects module.
+    object_weights=(1.0, 1.0, 1.0, 1.0, 0.0, 0.0),
+)
+
+
+def _load(path):
+    with np.load(path) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_shards_hold_documented_arrays_and_consistent_labels(tmp_path):
+    lines = []
+    report = generate_dataset(
+        7, tmp_path, seed=3, shard_size=4, progress=lines.append, params=SMALL
+    )
+    assert report.n_shards == 2 and report.shards_written == 2 and report.shards_kept == 0
+    assert lines and "7 samples" in lines[0]
+    a = _load(shard_path(tmp_path, 0))
+    b = _load(shard_path(tmp_path, 1))
+    assert len(a["surface_m"]) == 4 and len(b["surface_m"]) == 3
+    S, V = a["contact_label"].shape
+    assert a["surface_m"].shape == (S, V, 3) and a["contact_force_n"].shape == (S, V, 3)
+    assert a["marker_m"].shape == (S, 14, 3) and a["tendon_displacement_m"].shape == (S, 4)
+    assert a["T_moe_object"].shape == (S, 4, 4) and a["object_params"].shape == (S, 8)
+    assert a["free_surface_m"].shape[1:] == (V, 3)
+    assert a["press_index"].max() < len(a["free_surface_m"])
+    kinds = set(a["object_kinds"][a["object_kind"]]) | set(b["object_kinds"][b["object_kind"]])
+    assert kinds <= {"sphere", "ellipsoid", "capsule", "box"}
+    tol = SMALL.model.label_tolerance_m
+    for shard in (a, b):
+        assert shard["contact_label"].any(axis=1).all()  # contact is required
+        expected = shard["surface_distance_m"] <= shard["layer_thickness_m"][:, None] + tol + 1e-7
+        np.testing.assert_array_equal(shard["contact_label"], expected)
+        assert np.all(shard["max_penetration_m"] <= SMALL.max_penetration_m)
+        np.testing.assert_allclose(
+            shard["marker_m"], shard["surface_m"][:, shard["marker_vertex_ids"]], atol=0
+        )
+    manifest = json.loads(report.manifest.read_text())
+    assert manifest["n_samples"] == 7 and manifest["shards"] == [
+        "shard_00000.npz",
+        "shard_00001.npz",
+    ]
+    assert set(manifest["rejected"]) == set(dataset.REJECTION_REASONS)
+    assert manifest["rejected"] == report.rejected
+
+
+def test_dataset_is_deterministic_per_seed(tmp_path):
+    generate_dataset(4, tmp_path / "a", seed=5, shard_size=4, params=SMALL)
+    generate_dataset(4, tmp_path / "b", seed=5, shard_size=4, params=SMALL)
+    generate_dataset(4, tmp_path / "c", seed=6, shard_size=4, params=SMALL)
+    a, b, c = (_load(shard_path(tmp_path / d, 0)) for d in "abc")
+    for key in ("surface_m", "contact_label", "T_moe_object", "tendon_displacement_m"):
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not np.array_equal(a["tendon_displacement_m"], c["tendon_displacement_m"])
+
+
+def test_dataset_resumes_after_an_interruption(tmp_path, monkeypatch):
+    real = dataset._make_shard
+
+    def interrupted(task):
+        if task[1] == 1:
+            raise KeyboardInterrupt
+        return real(task)
+
+    monkeypatch.setattr(dataset, "_make_shard", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(8, tmp_path, seed=1, shard_size=4, params=SMALL)
+    assert shard_path(tmp_path, 0).exists() and not shard_path(tmp_path, 1).exists()
+    first = _load(shard_path(tmp_path, 0))
+    monkeypatch.setattr(dataset, "_make_shard", real)
+    report = generate_dataset(8, tmp_path, seed=1, shard_size=4, params=SMALL)
+    assert report.shards_kept == 1 and report.shards_written == 1
+    np.testing.assert_array_equal(_load(shard_path(tmp_path, 0))["surface_m"], first["surface_m"])
+    assert not list(tmp_path.glob(".*tmp"))
+    # Same shards, other settings: refused rather than mixed.
+    with pytest.raises(ValueError, match="other settings"):
+        generate_dataset(8, tmp_path, seed=2, shard_size=4, params=SMALL)
+
+
+def _presses_with(n: int = 4, **changes) -> tuple[list, Counter]:
+    """Samples and rejection counts of n presses with changed dataset parameters."""
+    params = DatasetParams(**{**SMALL.__dict__, **changes})
+    sampler = PressSampler(MoeModel(params.model), params)
+    rng = np.random.default_rng(0)
+    samples, rejected = [], Counter()
+    for _ in range(n):
+        press = sampler.press(rng)
+        samples += press.samples
+        rejected.update(press.rejected)
+    return samples, rejected
+
+
+def test_rejections_are_counted_by_reason():
+    # A wrist box swallowing the fingers: every press hits it.
+    samples, rejected = _presses_with(
+        wrist_half_extents_m=(0.2, 0.2, 0.2), wrist_centre_m=(0.0, 0.0, 0.0)
+    )
+    assert samples == [] and rejected["hits_wrist"] >= 4
+    # No penetration allowed at all: every solved sample is rejected for it.
+    samples, rejected = _presses_with(max_penetration_m=-1.0)
+    assert samples == [] and rejected["penetration"] >= 1
+    # One Newton iteration is never enough from rest.
+    stiff = MoeParams(finger=SMALL.model.finger, newton=NewtonParams(max_iterations=1))
+    samples, rejected = _presses_with(model=stiff, max_tendon_m=0.004)
+    assert samples == [] and rejected["no_convergence"] >= 4
+    samples, _ = _presses_with()
+    assert samples and all(r.contact_label.any() for r, _ in samples)
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="n >= 1"):
+        generate_dataset(0, tmp_path)
+    with pytest.raises(ValueError, match="object_weights"):
+        DatasetParams(object_weights=(1.0,))
+
+
+def test_bench_reports_rate_and_solve_statistics():
+    result = bench(n_samples=3, seed=0, params=SMALL)
+    assert result["samples"] == 3 and result["samples_per_s"] > 0
+    for key in ("iterations", "residual_n", "max_penetration_m"):
+        assert set(result[key]) == {"p50", "p95", "max"}
+    assert result["max_penetration_m"]["max"] < 0.0005

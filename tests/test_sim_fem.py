@@ -1,0 +1,278 @@
+"""The MOE finger mechanics: mesh, FEM terms, equilibrium, bending, contact, shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from moecare_tasks.sim import shapes
+from moecare_tasks.sim.fem import (
+    Cable,
+    NeoHookean,
+    SdfContact,
+    embedding_matrix,
+    lame_parameters,
+    onset_penalty,
+)
+from moecare_tasks.sim.finger_mesh import build_finger_mesh
+from moecare_tasks.sim.moe_model import (
+    ContactSpec,
+    FingerParams,
+    MoeModel,
+    MoeParams,
+    servo_ticks_to_displacement,
+)
+
+SMALL = FingerParams(
+    coarse_cells_across=2, coarse_cells_along=6, fine_cells_across=4, fine_cells_along=12
+)
+
+
+@pytest.fixture(scope="module")
+def model() -> MoeModel:
+    return MoeModel(MoeParams(finger=SMALL))
+
+
+def _tip(model: MoeModel, result, finger: int) -> np.ndarray:
+    ids = np.flatnonzero(model.finger_of_vertex == finger)
+    top = ids[np.argmax(model.rest_surface_m[ids, 2])]
+    return result.surface_m[top]
+
+
+def _sphere_against_finger0_side(depth_m: float, radius_m: float = 0.02) -> shapes.Sphere:
+    """A sphere touching finger 0's -x side at 60 mm height, pushed in by depth_m."""
+    half_width = SMALL.width_m / 2
+    pose = np.eye(4)
+    pose[:3, 3] = (-0.015 - half_width - radius_m + depth_m, 0.0, 0.06)
+    return shapes.Sphere(pose=pose, radius_m=radius_m)
+
+
+def test_default_mesh_is_watertight_with_enough_vertices_and_markers_on_minus_y():
+    mesh = build_finger_mesh()
+    surface = trimesh.Trimesh(mesh.surface_m, mesh.faces, process=False)
+    assert surface.is_watertight and surface.is_winding_consistent
+    assert surface.volume > 0  # outward faces
+    assert len(mesh.surface_m) >= 500
+    assert len(mesh.marker_vertex_ids) == 7
+    markers = mesh.surface_m[mesh.marker_vertex_ids]
+    assert np.all(markers[:, 1] < -0.008) and np.all(np.abs(markers[:, 0]) < 1e-9)
+    assert np.all(np.diff(markers[:, 2]) > 0)
+    # Every fine vertex is reproduced by its barycentric embedding at rest.
+    embedded = np.einsum("vk,vki->vi", mesh.surface_bary, mesh.nodes_m[mesh.tets[mesh.surface_tet]])
+    np.testing.assert_allclose(embedded, mesh.surface_m, atol=1e-12)
+
+
+def test_model_layout_two_fingers(model: MoeModel):
+    v = model.rest_surface_m
+    assert len(v) == 2 * model.vertices_per_finger
+    assert np.all(v[model.finger_of_vertex == 0, 0] < 0) and np.all(
+        v[model.finger_of_vertex == 1, 0] > 0
+    )
+    assert model.surface_faces.max() == len(v) - 1
+    assert len(model.marker_vertex_ids) == 14
+    assert servo_ticks_to_displacement(4096, SMALL) == pytest.approx(
+        2 * np.pi * SMALL.spool_radius_m
+    )
+
+
+def _fd_gradient(term, x, idx, h=1e-8):
+    out = []
+    for k in idx:
+        d = np.zeros(x.size)
+        d[k] = h
+        d = d.reshape(x.shape)
+        out.append((term.energy(x + d) - term.energy(x - d)) / (2 * h))
+    return np.asarray(out)
+
+
+def test_energy_gradients_and_hessian_match_finite_differences(model: MoeModel):
+    finger = model.fingers[0]
+    rng = np.random.default_rng(0)
+    x = finger.rest + rng.normal(scale=3e-4, size=finger.rest.shape)
+    idx = rng.choice(x.size, 10, replace=False)
+    cable = finger.cables[0].with_free_length(finger.rest_cable_length[0] - 0.002)
+    contact = SdfContact(
+        finger.surface_embed,
+        finger.area,
+        _sphere_against_finger0_side(0.002),
+        1e9,
+        0.002,
+        2e6,
+        2e-4,
+    )
+    for term in (finger.elastic, cable, contact):
+        _, g, H = term.energy_grad_hess(x, False)
+        np.testing.assert_allclose(g.ravel()[idx], _fd_gradient(term, x, idx), rtol=1e-4, atol=1e-9)
+    # The exact elastic Hessian is the derivative of its gradient.
+    _, _, H = finger.elastic.energy_grad_hess(x, False)
+    for k in idx[:4]:
+        d = np.zeros(x.size)
+        d[k] = 1e-8
+        gp = finger.elastic.energy_grad_hess(x + d.reshape(x.shape), False)[1].ravel()
+        gm = finger.elastic.energy_grad_hess(x - d.reshape(x.shape), False)[1].ravel()
+        np.testing.assert_allclose(H[:, [k]].toarray().ravel(), (gp - gm) / 2e-8, atol=1e-3)
+    # The projected Hessian is positive semi-definite.
+    _, _, Hp = finger.elastic.energy_grad_hess(x, True)
+    assert np.linalg.eigvalsh(Hp.toarray()).min() > -1e-8
+
+
+def test_onset_penalty_is_c2():
+    s = np.array([-1e-4, 0.0, 1e-4, 2e-4 - 1e-12, 2e-4 + 1e-12, 5e-4])
+    e, de, dde = onset_penalty(s, 1e9, 2e-4)
+    assert e[0] == de[0] == dde[0] == 0
+    assert de[3] == pytest.approx(de[4], rel=1e-6) and dde[3] == pytest.approx(dde[4], rel=1e-6)
+    assert np.all(np.diff(e) >= 0)
+
+
+def test_rest_state_is_an_equilibrium_below_tolerance(model: MoeModel):
+    result = model.solve(np.zeros(4))
+    assert result.converged
+    assert result.residual_n < model.params.newton.tolerance_n
+    assert result.max_penetration_m == 0 and not result.contact_label.any()
+    np.testing.assert_allclose(result.net_force_n, 0.0)
+
+
+def test_bending_is_monotonic_in_pull_and_mirror_symmetric(model: MoeModel):
+    pulls = [0.0005, 0.0015, 0.003]
+    tips_x = []
+    for pull in pulls:
+        plus = model.solve(np.array([pull, 0.0, 0.0, 0.0]))
+        minus = model.solve(np.array([-pull, 0.0, 0.0, 0.0]))
+        assert plus.converged and minus.converged
+        assert plus.residual_n < model.params.newton.tolerance_n
+        tip_p, tip_m = _tip(model, plus, 0), _tip(model, minus, 0)
+        centre = -model.params.finger_spacing_m / 2
+        # Mirror image about the finger's centre plane x = centre.
+        assert tip_p[0] - centre == pytest.approx(-(tip_m[0] - centre), abs=1e-6)
+        assert tip_p[1:] == pytest.approx(tip_m[1:], abs=1e-6)
+        tips_x.append(tip_p[0] - centre)
+        # The pulled tendon is taut, its antagonist slack.
+        assert plus.tendon_tension_n[0] > 0 and plus.tendon_tension_n[1] == 0
+    assert np.all(np.diff(tips_x) > 0) and tips_x[0] > 0
+    # The y pair bends towards +y; the other finger does not move.
+    bent_y = model.solve(np.array([0.0, 0.002, 0.0, 0.0]))
+    rest = model.solve(np.zeros(4))
+    assert _tip(model, bent_y, 0)[1] > 0.002
+    np.testing.assert_allclose(_tip(model, bent_y, 1), _tip(model, rest, 1), atol=1e-9)
+
+
+def test_press_penetration_labels_and_no_inversion(model: MoeModel):
+    contact = ContactSpec(_sphere_against_finger0_side(0.004))
+    result = model.solve(np.array([0.001, 0.0, 0.0, 0.0]), contact)
+    assert result.converged and result.residual_n < model.params.newton.stall_tolerance_n
+    assert result.max_penetration_m < 0.0005
+    assert result.min_det_f > 0
+    d = result.surface_distance_m
+    np.testing.assert_array_equal(result.contact_label, d <= model.params.label_tolerance_m)
+    assert result.contact_label.sum() >= 1
+    assert not result.contact_label[model.finger_of_vertex == 1].any()
+    # Forces act only where the penalty is active, and push the finger away (+x).
+    loaded = np.linalg.norm(result.contact_force_n, axis=1) > 0
+    assert np.all(d[loaded] < model.params.contact_onset_m)
+    assert result.net_force_n[0] > 0
+    np.testing.assert_allclose(result.net_force_n, result.contact_force_n.sum(axis=0))
+    # The sphere's own signed distance agrees with the reported one.
+    d_check, _ = contact.sdf(result.surface_m)
+    np.testing.assert_allclose(d_check[model.finger_of_vertex == 0], d[model.finger_of_vertex == 0])
+
+
+def test_wrench_grows_with_press_depth(model: MoeModel):
+    forces, warm = [], None
+    for depth in (0.001, 0.002, 0.003, 0.004):
+        result = model.solve(np.zeros(4), ContactSpec(_sphere_against_finger0_side(depth)), warm)
+        assert result.converged
+        forces.append(np.linalg.norm(result.net_force_n))
+        warm = result.state
+    assert np.all(np.diff(forces) > 0)
+
+
+def test_compliant_layer_touches_earlier_and_pushes_softer(model: MoeModel):
+    sphere = _sphere_against_finger0_side(0.001)
+    bare = model.solve(np.zeros(4), ContactSpec(sphere))
+    haired = model.solve(np.zeros(4), ContactSpec(sphere, layer_thickness_m=0.003))
+    assert haired.converged
+    assert np.linalg.norm(haired.net_force_n) > np.linalg.norm(bare.net_force_n)
+    away = model.solve(np.zeros(4), ContactSpec(_sphere_against_finger0_side(-0.002)))
+    layered_away = model.solve(
+        np.zeros(4), ContactSpec(_sphere_against_finger0_side(-0.002), layer_thickness_m=0.003)
+    )
+    assert not away.contact_label.any() and layered_away.contact_label.any()
+    assert np.linalg.norm(layered_away.net_force_n) < np.linalg.norm(bare.net_force_n)
+
+
+def test_solves_are_reproducible_and_warm_starts_agree(model: MoeModel):
+    contact = ContactSpec(_sphere_against_finger0_side(0.003))
+    u = np.array([0.001, -0.0005, 0.0, 0.0])
+    a = MoeModel(MoeParams(finger=SMALL)).solve(u, contact)
+    b = MoeModel(MoeParams(finger=SMALL)).solve(u, contact)
+    np.testing.assert_array_equal(a.surface_m, b.surface_m)
+    near = model.solve(u, ContactSpec(_sphere_against_finger0_side(0.0025)))
+    warm = model.solve(u, contact, warm=near.state)
+    np.testing.assert_allclose(warm.surface_m, a.surface_m, atol=2e-6)
+
+
+def test_bad_tendon_input_is_refused(model: MoeModel):
+    with pytest.raises(ValueError, match="4 finite values"):
+        model.solve(np.zeros(3))
+
+
+SHAPES = [
+    shapes.Sphere(radius_m=0.03),
+    shapes.Ellipsoid(radii_m=(0.04, 0.03, 0.02)),
+    shapes.Capsule(radius_m=0.02, half_length_m=0.03),
+    shapes.TaperedCapsule(radius_0_m=0.03, radius_1_m=0.015, length_m=0.06),
+    shapes.Box(half_extents_m=(0.03, 0.02, 0.01)),
+    shapes.Plane(),
+]
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: type(s).__name__)
+def test_sdf_normals_are_unit_gradients_and_poses_apply(shape):
+    rng = np.random.default_rng(1)
+    pose = np.eye(4)
+    q = rng.normal(size=4)
+    pose[:3, :3] = trimesh.transformations.quaternion_matrix(q / np.linalg.norm(q))[:3, :3]
+    pose[:3, 3] = (0.01, -0.02, 0.03)
+    placed = shape.moved(pose)
+    points = pose[:3, 3] + rng.normal(scale=0.04, size=(500, 3))
+    d, n = placed(points)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    h = 1e-7
+    grad = np.stack(
+        [(placed(points + h * e)[0] - placed(points - h * e)[0]) / (2 * h) for e in np.eye(3)], 1
+    )
+    smooth = np.linalg.norm(grad, axis=1) > 0.5
+    cos = np.einsum("ij,ij->i", grad[smooth], n[smooth]) / np.linalg.norm(grad[smooth], axis=1)
+    assert np.median(cos) > 0.999
+    # Same distances as the unmoved shape at the points mapped back.
+    local = (points - pose[:3, 3]) @ pose[:3, :3]
+    np.testing.assert_allclose(shape(local)[0], d, atol=1e-12)
+
+
+def test_mesh_sdf_matches_sphere_and_union_takes_nearest():
+    ico = trimesh.creation.icosphere(subdivisions=4, radius=0.03)
+    mesh_sdf = shapes.MeshSdf(ico.vertices, ico.faces)
+    points = np.random.default_rng(2).normal(scale=0.04, size=(300, 3))
+    d_mesh, n_mesh = mesh_sdf(points)
+    d_ref, n_ref = shapes.Sphere(radius_m=0.03)(points)
+    np.testing.assert_allclose(d_mesh, d_ref, atol=2e-4)
+    assert np.median(np.einsum("ij,ij->i", n_mesh, n_ref)) > 0.99
+    both = shapes.Union(
+        [shapes.Sphere(radius_m=0.01), shapes.Box(half_extents_m=(0.05, 0.05, 0.001))]
+    )
+    d, _ = both(np.array([[0.0, 0.0, 0.005], [0.04, 0.0, 0.005]]))
+    np.testing.assert_allclose(d, [-0.005, 0.004], atol=1e-12)
+
+
+def test_fem_building_blocks_validate_input():
+    with pytest.raises(ValueError):
+        lame_parameters(85e3, 0.5)
+    rest = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    with pytest.raises(ValueError, match="inverted"):
+        NeoHookean(rest, np.array([[0, 2, 1, 3]]), 1.0, 1.0)
+    tets = np.array([[0, 1, 2, 3]])
+    E = embedding_matrix(np.array([0]), np.array([[0.25] * 4]), tets, 4)
+    np.testing.assert_allclose(E @ rest.ravel(), rest.mean(axis=0))
+    cable = Cable(np.array([0, 0]), np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]]), tets, 10.0, 0.5)
+    assert cable.tension_n(rest) == pytest.approx(5.0)
