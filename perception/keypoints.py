@@ -3,11 +3,11 @@
 The markers are red discs on the fingers. Red pixels (hue near 0, which wraps around, so two
 hue ranges) are cleaned by a morphological opening and closing, back-projected to 3D in the
 camera frame where depth is valid (depth holes contribute no points), and clustered by DBSCAN
-(open3d). A cluster is kept as a marker when its metric area (pixel footprints at their depth,
-red pixels without depth around it included, corrected for the slant of the disc) and its spread
-fit a disc of the marker radius; its centre is the mean of its points near their per-axis median.
-Specks of red elsewhere are too small or too large. Detections are unordered; `marker_tracking`
-gives them identities.
+(open3d, run on voxel centroids for speed). A cluster is kept as a marker when its metric area
+(pixel footprints at their depth, red pixels without depth around it included, corrected for
+the slant of the disc) and its spread fit a disc of the marker radius; its centre is the mean of
+its points near their per-axis median. Specks of red elsewhere are too small or too large.
+Detections are unordered; `marker_tracking` gives them identities.
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ class KeypointConfig:
         open_px: radius of the opening that removes specks from the mask, px (0: none).
         close_px: radius of the closing that fills pinholes in the mask, px (0: none).
         marker_radius_m: radius of the marker discs, m.
+        voxel_m: points are merged into voxels this size before DBSCAN (speed), m (0: none).
         cluster_eps_m: DBSCAN neighbourhood radius, m.
-        cluster_min_points: DBSCAN core-point neighbour count.
+        cluster_min_points: DBSCAN core-point neighbour count (voxels when voxel_m > 0).
         min_points: fewest valid-depth points of a marker cluster.
         min_area_fraction: least cluster area as a fraction of the disc area (smaller clusters
             are specks or markers mostly hidden, whose centre would be biased).
@@ -47,6 +48,7 @@ class KeypointConfig:
     open_px: int = 1
     close_px: int = 1
     marker_radius_m: float = 0.0025
+    voxel_m: float = 0.0005
     cluster_eps_m: float = 0.002
     cluster_min_points: int = 4
     min_points: int = 12
@@ -82,6 +84,25 @@ def back_project(pixels_vu: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> n
     return np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
 
 
+def _dbscan_labels(points: np.ndarray, config: KeypointConfig) -> np.ndarray:
+    """DBSCAN cluster label of each point (-1: noise), run on voxel centroids for speed."""
+    if config.voxel_m <= 0:
+        seeds, inverse = points, np.arange(len(points))
+    else:
+        cells = np.floor((points - points.min(axis=0)) / config.voxel_m).astype(np.int64)
+        extent = cells.max(axis=0) + 1
+        key = (cells[:, 0] * extent[1] + cells[:, 1]) * extent[2] + cells[:, 2]
+        _, inverse = np.unique(key, return_inverse=True)
+        counts = np.bincount(inverse)
+        seeds = (
+            np.stack([np.bincount(inverse, weights=points[:, a]) for a in range(3)], axis=1)
+            / counts[:, None]
+        )
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(seeds))
+    labels = cloud.cluster_dbscan(config.cluster_eps_m, config.cluster_min_points, False)
+    return np.asarray(labels)[inverse]
+
+
 def detect_markers(
     color: np.ndarray,
     depth_m: np.ndarray,
@@ -105,10 +126,7 @@ def detect_markers(
         return np.empty((0, 3))
     z = depth_m[mask].astype(float)
     points = back_project(pixels, z, K)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    labels = np.asarray(
-        cloud.cluster_dbscan(config.cluster_eps_m, config.cluster_min_points, print_progress=False)
-    )
+    labels = _dbscan_labels(points, config)
     footprint_m2 = z**2 / (K[0, 0] * K[1, 1])  # area a pixel covers facing the camera
     disc_area_m2 = np.pi * config.marker_radius_m**2
     centres = []

@@ -186,7 +186,7 @@ def run_row(
     steps = np.arange(1, config.frames + 1) / config.frames
     travel = np.concatenate([[-0.002], config.press_depth_m * steps])  # first frame: no contact
     warm = None
-    ours_s, theirs_s, errors, visible, deflection = [], [], [], [], []
+    ours_s, theirs_s, keypoints_s, errors, visible, deflection = [], [], [], [], [], []
     for depth in travel:
         plate = Plane(pose=_plate_pose(normal, touch + depth * normal))
         truth = model.solve(tendons, ContactSpec(plate), warm=warm)
@@ -198,7 +198,9 @@ def run_row(
         if strands is not None:
             scene.append(strands.draped_over(fingers).mesh())
         color, depth_m = render(camera, T_moe_cam, scene, rng)
+        start = time.process_time()
         markers = tracker.update(detect_markers(color, depth_m, K, KeypointConfig()))
+        keypoints_s.append(time.process_time() - start)
         seen = markers.visible
         markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
         start = time.process_time()
@@ -237,6 +239,7 @@ def run_row(
         "avg_cd_mm_free_shape": float(per_frame[:, 2].mean()),
         "ms_per_frame": 1e3 * float(np.median(ours_s)),
         "ms_per_frame_open3d": 1e3 * float(np.median(theirs_s)),
+        "ms_per_frame_keypoints": 1e3 * float(np.median(keypoints_s)),
         "paper_avg_cd_mm": paper[0],
         "paper_max_cd_mm": paper[1],
     }
