@@ -1,5 +1,5 @@
-"""The sim rig: line moves within limits, refusals, pressing the head, force ceiling,
-ground truth kept apart from the sensors, and seeded reproducibility."""
+"""The sim rig: line moves within limits, refusals, stops, pressing the head, force ceiling,
+ground truth kept apart from the sensors, seeded reproducibility, the wrist-sensor model."""
 
 import math
 
@@ -11,6 +11,7 @@ from moecare_tasks.rigs.sim import SimRig, SimRigConfig
 from moecare_tasks.sim.camera import CameraConfig
 from moecare_tasks.sim.moe_model import FingerParams, MoeParams
 from moecare_tasks.sim.subjects import GroundTruth, Subject, SubjectConfig, SubjectPose
+from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 
 # A coarser finger and a tiny camera keep every step cheap.
 MOE = MoeParams(
@@ -218,3 +219,37 @@ def test_camera_frames_are_stamped_with_the_sim_clock_at_the_frame_rate():
     assert 0.0 < frame.stamp_s <= now < frame.stamp_s + 1.0 / rig.config.camera.fps + 0.02
     np.testing.assert_allclose(frame.K, rig.config.camera.K())
     assert frame.color.shape == (60, 106, 3)
+
+
+def test_stop_decelerates_at_the_rig_limit_and_holds():
+    rig = make_rig()
+    rig.arm.move_linear(pose((0.3, 0.0, 0.45)), 0.1, 0.5)
+    for _ in range(30):
+        rig.step(0.01)
+    assert rig.arm.state().moving
+    rig.arm.stop()
+    positions = np.array(run_until_still(rig, 0.01))
+    speeds = np.linalg.norm(np.diff(positions, axis=0), axis=1) / 0.01
+    assert np.all(np.diff(speeds) <= 1e-12)  # only slowing down
+    assert np.abs(np.diff(speeds)).max() <= rig.limits.accel_mps2 * 0.01 * 1.05
+    held = rig.arm.state().T_base_tcp
+    rig.step(0.1)
+    np.testing.assert_array_equal(rig.arm.state().T_base_tcp, held)
+    assert held[0, 3] > 0.3 + 1e-3  # stopped before the target
+
+
+@pytest.mark.parametrize(("preset", "noise_n"), [("ur_builtin", 1.2), ("addon", 0.03)])
+def test_wrist_sensor_presets_and_zeroing(preset, noise_n):
+    sensor = WristSensor(WristSensorConfig(preset=preset), seed=3)
+    zero = np.zeros(3)
+    raw = np.array([sensor.read(zero, zero)[0] for _ in range(400)])
+    sensor.zero()
+    tared = np.array([sensor.read(zero, zero)[0] for _ in range(400)])
+    assert np.linalg.norm(raw.mean(axis=0)) > 0.3  # a start-up bias of the preset's order
+    np.testing.assert_allclose(tared.mean(axis=0), 0.0, atol=max(0.2 * noise_n, 0.02))
+    assert np.std(tared) == pytest.approx(noise_n, rel=0.3, abs=0.05)
+    sensor.advance(100.0)  # drift builds up again after zeroing
+    drifted = np.array([sensor.read(zero, zero)[0] for _ in range(400)]).mean(axis=0)
+    assert np.linalg.norm(drifted) > np.linalg.norm(tared.mean(axis=0))
+    force, _ = sensor.read(np.array([0.0, 0.0, 2.0]), zero)
+    assert force[2] == pytest.approx(2.0, abs=6 * noise_n + 0.1 + np.linalg.norm(drifted))

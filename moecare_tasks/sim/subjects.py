@@ -276,11 +276,13 @@ def _smooth_head_arrays() -> tuple[np.ndarray, np.ndarray]:
 def head_hair_weight(vertices_m: np.ndarray) -> np.ndarray:
     """Where hair grows on the canonical head, 0..1 per vertex (head subject frame, m).
 
-    Above a hairline at ear level behind and rising to the forehead at the front, blended
-    over 1.5 cm.
+    Above a hairline at the nape behind, at ear level at the sides and at the forehead in
+    front, blended over 1.5 cm.
     """
     forward, z = vertices_m[:, 0], vertices_m[:, 2]
-    hairline_z = np.interp(forward, [-0.2, 0.0, 0.05, 0.1], [-0.01, -0.005, 0.045, 0.065])
+    hairline_z = np.interp(
+        forward, [-0.2, -0.07, -0.01, 0.05, 0.1], [-0.075, -0.06, 0.0, 0.045, 0.065]
+    )
     return np.clip((z - hairline_z) / 0.015, 0.0, 1.0)
 
 
