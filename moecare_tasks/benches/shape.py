@@ -187,6 +187,7 @@ def run_row(
     travel = np.concatenate([[-0.002], config.press_depth_m * steps])  # first frame: no contact
     warm = None
     ours_s, theirs_s, keypoints_s, errors, visible, deflection = [], [], [], [], [], []
+    marker_errors: list[float] = []
     for depth in travel:
         plate = Plane(pose=_plate_pose(normal, touch + depth * normal))
         truth = model.solve(tendons, ContactSpec(plate), warm=warm)
@@ -203,6 +204,7 @@ def run_row(
         keypoints_s.append(time.process_time() - start)
         seen = markers.visible
         markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
+        marker_errors.extend(np.linalg.norm(markers_moe[seen] - truth.marker_m[seen], axis=1))
         start = time.process_time()
         ours = estimator.fit(markers_moe, rest_vertices_m=free)
         ours_s.append(time.process_time() - start)
@@ -232,6 +234,8 @@ def run_row(
         "surface_vertices": len(free),
         "markers_visible_fraction": float(np.mean(visible)),
         "max_deflection_mm": 1e3 * float(np.max(deflection)),
+        "marker_error_mm": 1e3 * float(np.mean(marker_errors)),
+        "marker_error_max_mm": 1e3 * float(np.max(marker_errors)),
         "avg_cd_mm": float(per_frame[:, 0].mean()),
         "max_cd_mm": float(per_frame_max[:, 0].max()),
         "avg_cd_mm_open3d": float(per_frame[:, 1].mean()),
@@ -276,3 +280,18 @@ def format_table(rows: list[dict]) -> str:
         "camera to the estimate (paper: Table I); 'free': the contact-free shape as estimate."
     )
     return "\n".join(lines)
+
+
+def goals(rows: list[dict]) -> dict[str, bool]:
+    """Issue 4's goals, each met or not: <= 1.0 mm average CD with four markers per finger
+    (hair rows included), <= 10 ms per frame, and >= 5x faster than open3d at equal or better
+    accuracy, on every row."""
+    four = [r for r in rows if r["markers_per_finger"] == 4]
+    return {
+        "avg_cd_4_markers_le_1mm": bool(four) and all(r["avg_cd_mm"] <= 1.0 for r in four),
+        "ms_per_frame_le_10": all(r["ms_per_frame"] <= 10.0 for r in rows),
+        "speedup_ge_5x_vs_open3d": all(
+            r["ms_per_frame_open3d"] >= 5.0 * r["ms_per_frame"] for r in rows
+        ),
+        "accuracy_ge_open3d": all(r["avg_cd_mm"] <= r["avg_cd_mm_open3d"] for r in rows),
+    }
