@@ -10,6 +10,7 @@ marker centres, painted on the finger surface in its rest shape, so they deform 
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -249,6 +250,22 @@ def depth_noise_std_m(config: CameraConfig, depth_m: np.ndarray) -> np.ndarray:
     return depth_m**2 * config.subpixel_rms_px / (config.fx_px * config.baseline_m)
 
 
+@functools.lru_cache(maxsize=8)
+def _pixel_rays(config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel ray directions in the camera frame with z = 1 (HxWx3), and their unit
+    versions, float32."""
+    j, i = np.meshgrid(
+        np.arange(config.width_px, dtype=np.float32), np.arange(config.height_px, dtype=np.float32)
+    )
+    dirs = np.stack(
+        [(j - config.cx_px) / config.fx_px, (i - config.cy_px) / config.fy_px, np.ones_like(i)],
+        axis=-1,
+    ).astype(np.float32)
+    unit = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
+    dirs.flags.writeable = unit.flags.writeable = False
+    return dirs, unit
+
+
 def render(
     config: CameraConfig,
     T_world_cam: np.ndarray,
@@ -270,47 +287,43 @@ def render(
             o3d.core.Tensor(np.ascontiguousarray(mesh.vertices_m, dtype=np.float32)),
             o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
         )
-    j, i = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    dirs_cam = np.stack(
-        [(j - config.cx_px) / config.fx_px, (i - config.cy_px) / config.fy_px, np.ones_like(i)],
-        axis=-1,
-    )  # z = 1: the hit parameter is the depth
-    R, origin = T_world_cam[:3, :3], T_world_cam[:3, 3]
-    dirs = dirs_cam @ R.T
-    rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1)
-    hit = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
-    depth = hit["t_hit"].numpy().astype(np.float64)
+    dirs_cam, unit_cam = _pixel_rays(config)
+    R = T_world_cam[:3, :3].astype(np.float32)
+    rays = np.empty((H, W, 6), dtype=np.float32)
+    rays[..., :3] = T_world_cam[:3, 3]
+    rays[..., 3:] = dirs_cam @ R.T  # z = 1 in the camera: the hit parameter is the depth
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    depth = hit["t_hit"].numpy()
     valid = np.isfinite(depth)
-    geom = hit["geometry_ids"].numpy().astype(np.int64)
-    prim = hit["primitive_ids"].numpy().astype(np.int64)
-    uv = hit["primitive_uvs"].numpy().astype(np.float64)
-    normals = hit["primitive_normals"].numpy().astype(np.float64)
+    geom = hit["geometry_ids"].numpy()
+    prim = hit["primitive_ids"].numpy()
+    uv = hit["primitive_uvs"].numpy()
 
-    color = np.broadcast_to(BACKGROUND_RGB, (H, W, 3)).copy()
+    color = np.empty((H, W, 3), dtype=np.float32)
+    color[:] = BACKGROUND_RGB * 255.0
     for g, mesh in enumerate(meshes):
         sel = valid & (geom == g)
         if not np.any(sel):
             continue
         tri = mesh.faces[prim[sel]]
-        bary = np.stack([1.0 - uv[sel, 0] - uv[sel, 1], uv[sel, 0], uv[sel, 1]], axis=-1)
-        rgb = np.einsum("pk,pkc->pc", bary, mesh.colors[tri])
+        u, v = uv[sel, 0:1], uv[sel, 1:2]
+        rgb = (1.0 - u - v) * mesh.colors[tri[:, 0]] + u * mesh.colors[tri[:, 1]]
+        rgb += v * mesh.colors[tri[:, 2]]
         if mesh.marker_centres_rest_m is not None and mesh.rest_vertices_m is not None:
-            rest = np.einsum("pk,pkc->pc", bary, mesh.rest_vertices_m[tri])
+            rest_v = mesh.rest_vertices_m
+            rest = (1.0 - u - v) * rest_v[tri[:, 0]] + u * rest_v[tri[:, 1]] + v * rest_v[tri[:, 2]]
             d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
             rgb[d2.min(axis=1) < config.marker_radius_m**2] = MARKER_RGB
-        color[sel] = rgb
-    # Two-sided Lambert shading with the light at the camera.
-    unit_dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)
-    cos = np.abs(np.sum(normals * unit_dirs, axis=-1))
-    shade = np.where(valid, config.ambient + (1.0 - config.ambient) * cos, 1.0)
-    color = color * shade[..., None] * 255.0
+        # Two-sided Lambert shading with the light at the camera.
+        normals_cam = hit["primitive_normals"].numpy()[sel] @ R
+        cos = np.abs(np.sum(normals_cam * unit_cam[sel], axis=-1, keepdims=True))
+        color[sel] = rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
     if rng is not None:
-        depth = depth + rng.standard_normal(depth.shape) * depth_noise_std_m(
-            config, np.where(valid, depth, 0.0)
-        )
-        color = color + rng.standard_normal(color.shape) * config.color_noise_std
+        noise = rng.standard_normal(depth.shape, dtype=np.float32)
+        depth = depth + noise * depth_noise_std_m(config, np.where(valid, depth, 0.0))
+        color += rng.standard_normal(color.shape, dtype=np.float32) * config.color_noise_std
     depth_out = np.where(in_range, depth, 0.0).astype(np.float32)
     color_out = np.clip(np.round(color), 0, 255).astype(np.uint8)
     return color_out, depth_out
