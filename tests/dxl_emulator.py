@@ -23,6 +23,8 @@ import threading
 import tty
 from dataclasses import dataclass, field
 
+from dynamixel_sdk import port_handler
+
 HEADER = bytes([0xFF, 0xFF, 0xFD, 0x00])
 BROADCAST_ID = 0xFE
 INST_PING, INST_READ, INST_WRITE, INST_REBOOT = 0x01, 0x02, 0x03, 0x08
@@ -36,6 +38,9 @@ TORQUE_ENABLE, HARDWARE_ERROR, GOAL_CURRENT, GOAL_POSITION = 64, 70, 102, 116
 CURRENT_LIMIT, OPERATING_MODE = 38, 11
 PRESENT_CURRENT, PRESENT_VELOCITY, PRESENT_POSITION = 126, 128, 132
 READ_ONLY = {range(0, 7), range(69, 71), range(120, 148)}
+SDK_LATENCY_MS = 40
+"""While a bus runs, the SDK's status timeout (2 x LATENCY_TIMER + 2 ms) is widened from 34 to
+82 ms: the emulator answers from a Python thread on a loaded test machine, not from firmware."""
 
 
 def crc16(data: bytes) -> int:
@@ -168,11 +173,15 @@ class DxlBus:
         self.port_name = os.ttyname(self._slave)
         self._buffer = bytearray()
         self._stop = threading.Event()
-        self._idle = threading.Event()
+        self._polls = threading.Condition()
+        self._polls_begun = 0
+        self._last_empty_poll = -1
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="dxl-emulator", daemon=True)
 
     def __enter__(self) -> DxlBus:
+        self._sdk_latency = port_handler.LATENCY_TIMER
+        port_handler.LATENCY_TIMER = max(self._sdk_latency, SDK_LATENCY_MS)
         self._thread.start()
         return self
 
@@ -180,6 +189,7 @@ class DxlBus:
         self.close()
 
     def close(self) -> None:
+        port_handler.LATENCY_TIMER = getattr(self, "_sdk_latency", port_handler.LATENCY_TIMER)
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
@@ -188,9 +198,11 @@ class DxlBus:
                 os.close(fd)
 
     def settle(self) -> None:
-        """Wait until every byte sent so far has been handled (sync writes get no answer)."""
-        self._idle.clear()
-        self._idle.wait(timeout=2.0)
+        """Wait until every byte sent so far has been handled (sync writes get no answer):
+        until a poll of the pty that began after this call found nothing left to read."""
+        with self._polls:
+            begun = self._polls_begun
+            self._polls.wait_for(lambda: self._last_empty_poll > begun, timeout=2.0)
 
     def instructions(self, instruction: int) -> list[bytes]:
         """Received packets with this instruction, once everything sent so far is handled."""
@@ -204,9 +216,14 @@ class DxlBus:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            with self._polls:
+                self._polls_begun += 1
+                poll = self._polls_begun
             ready, _, _ = select.select([self._master], [], [], 0.005)
             if not ready:
-                self._idle.set()
+                with self._polls:
+                    self._last_empty_poll = poll
+                    self._polls.notify_all()
                 continue
             try:
                 chunk = os.read(self._master, 4096)

@@ -247,3 +247,18 @@ def test_config_validation():
         DynamixelConfig(servo_ids=(1, 1, 2, 3))
     with pytest.raises(ValueError, match=r"2\.352"):
         DynamixelConfig(current_limit_a=3.0)
+
+
+def test_a_tendon_found_over_pulled_is_reported_and_pulled_back_inside_the_limits():
+    servos = [EmulatedServo(i) for i in IDS]
+    servos[0] = EmulatedServo(1, position_ticks=2048 + 2000)  # ~15 mm: beyond the 8 mm limit
+    with DxlBus(servos) as bus:
+        tendons = open_tendons(bus)
+        tendons.step()
+        assert "over-pulled" in tendons.state().errors[0]
+        assert "servo ID 1" in tendons.state().errors[0]
+        for _ in range(60):
+            tendons.step()
+        assert tendons.state().errors == {}
+        assert tendons.state().displacement_m[0] == pytest.approx(0.008, abs=1e-5)
+        tendons.close()

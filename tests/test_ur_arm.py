@@ -521,11 +521,15 @@ def test_connection_dropped_mid_press_the_controller_watchdog_stops_the_arm(serv
     rig.close()
 
 
-def test_emergency_stop_message():
+def test_emergency_and_safeguard_stop_messages():
     ctl = FakeController()
     arm = fake_connect(ctl)
     ctl.estop, ctl.safety_mode = True, 7
     assert "release the red button" in arm.check()
+    ctl = FakeController()
+    arm = fake_connect(ctl)
+    ctl.safety_mode = 5
+    assert "safeguard stop" in arm.check() and arm.state().fault.startswith("safeguard")
 
 
 @pytest.fixture(scope="module")

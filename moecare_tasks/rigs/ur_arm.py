@@ -42,10 +42,23 @@ RTDE_REQUEST_PROTOCOL_VERSION = 86  # 'V'
 ARRIVAL_TOLERANCE_M = 5e-4
 ARRIVAL_TOLERANCE_RAD = 5e-3
 
-SAFETY_MODES = {
+PROTECTIVE_STOP_MESSAGE = (
+    "protective stop: the arm met a force or a limit its safety settings do not allow. Make sure "
+    "nothing and nobody is trapped, press 'Unlock' in the pendant's protective-stop dialog "
+    "(possible 5 s after the stop), move the arm clear in freedrive if needed, then restart the run"
+)
+EMERGENCY_STOP_MESSAGE = (
+    "emergency stop: find out why it was pressed and make the area safe, release the red "
+    "button, then on the pendant reset the robot, power on and release the brakes, and restart "
+    "the run"
+)
+
+
+SAFETY_MODES: dict[int, str | None] = {
+    # getSafetyMode(): what the operator must do in each mode; None: fine to run
     1: None,  # NORMAL
     2: None,  # REDUCED: slower, still safe to run
-    3: "protective stop",
+    3: PROTECTIVE_STOP_MESSAGE,
     4: (
         "recovery mode: a joint is outside its safety limits; on the pendant move the arm back "
         "inside them in freedrive, then restart the run"
@@ -54,8 +67,8 @@ SAFETY_MODES = {
         "safeguard stop: a safeguard input (door, light curtain, scanner) is open; clear and "
         "close it, then restart the run"
     ),
-    6: "emergency stop",
-    7: "emergency stop",
+    6: EMERGENCY_STOP_MESSAGE,
+    7: EMERGENCY_STOP_MESSAGE,
     8: (
         "safety violation: read the pendant's log, power the arm off and on from the pendant, "
         "then restart the run"
@@ -69,16 +82,6 @@ SAFETY_MODES = {
     12: "automatic-mode safeguard stop: clear and close the safeguard, then restart the run",
     13: "three-position enabling stop: hold the enabling device in its middle position",
 }
-PROTECTIVE_STOP_MESSAGE = (
-    "protective stop: the arm met a force or a limit its safety settings do not allow. Make sure "
-    "nothing and nobody is trapped, press 'Unlock' in the pendant's protective-stop dialog "
-    "(possible 5 s after the stop), move the arm clear in freedrive if needed, then restart the run"
-)
-EMERGENCY_STOP_MESSAGE = (
-    "emergency stop: find out why it was pressed and make the area safe, release the red "
-    "button, then on the pendant reset the robot, power on and release the brakes, and restart "
-    "the run"
-)
 
 
 @dataclass(frozen=True)
@@ -446,11 +449,7 @@ class UrArm:
             elif self.receive.isProtectiveStopped():
                 self.fault = PROTECTIVE_STOP_MESSAGE
             elif (mode := int(self.receive.getSafetyMode())) not in (1, 2):
-                message = SAFETY_MODES.get(mode, f"safety mode {mode}: check the pendant")
-                self.fault = {
-                    "protective stop": PROTECTIVE_STOP_MESSAGE,
-                    "emergency stop": EMERGENCY_STOP_MESSAGE,
-                }.get(message, message)
+                self.fault = SAFETY_MODES.get(mode) or f"safety mode {mode}: check the pendant"
             elif not self.control.isProgramRunning():
                 self.fault = (
                     "the ur_rtde control program stopped on the controller (stopped from the "
@@ -501,8 +500,8 @@ class UrArm:
             self._seen_running = True
             return True
         arrived = _close(T_now, self._goal)
-        started_late = self.clock.now() - self._started_s < self.config.motion_start_timeout_s
-        if not (self._seen_running or arrived) and started_late:
+        starting = self.clock.now() - self._started_s < self.config.motion_start_timeout_s
+        if not (self._seen_running or arrived) and starting:
             return True  # accepted but not yet reported running
         self._goal = None
         return False
