@@ -143,8 +143,11 @@ _MAX_SYSTEMS = 256  # cached factorisations (one per active-handle mask)
 class _System:
     """The position-step system L[free, free] p_free = rhs for one active-handle mask.
 
-    The free vertices are ordered by reverse Cuthill-McKee; a narrow band (finger-like tubes)
-    is solved by banded Cholesky (LAPACK pbtrs), a wide one by sparse LU.
+    The free vertices are ordered by reverse Cuthill-McKee and the symmetric positive definite
+    matrix is factored by SuperLU in that order without pivoting, A = L U. When the band is
+    narrow (finger-like tubes), diag(U)^(-1/2) U is the Cholesky factor and solves run on the band
+    (LAPACK pbtrs); otherwise the LU factors solve. LAPACK's banded factorisation is not used: its
+    threaded BLAS can stall for a long time on a busy machine.
     """
 
     def __init__(self, L: sp.csr_matrix, is_free: np.ndarray) -> None:
@@ -154,18 +157,23 @@ class _System:
         self.free = free[order]
         self.fixed = np.flatnonzero(~is_free)
         self.L_free_fixed = L[self.free][:, self.fixed].tocsr()
-        A = L_ff[order][:, order].tocoo()
-        band = int(np.max(A.col - A.row)) if A.nnz else 0
         self._cholesky: np.ndarray | None = None
         self._lu: spla.SuperLU | None = None
-        if len(free) and band < _MAX_BAND:
-            upper = A.row <= A.col
-            ab = np.zeros((band + 1, A.shape[0]))
-            ab[band + A.row[upper] - A.col[upper], A.col[upper]] = A.data[upper]
-            self._cholesky = sla.cholesky_banded(ab, lower=False)
+        if not len(free):
+            return
+        self._lu = spla.splu(
+            L_ff[order][:, order].tocsc(),
+            permc_spec="NATURAL",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+        U = self._lu.U.tocoo()
+        band = int(np.max(U.col - U.row))
+        if band < _MAX_BAND:
+            scale = 1.0 / np.sqrt(self._lu.U.diagonal())
+            self._cholesky = np.zeros((band + 1, len(free)))
+            self._cholesky[band + U.row - U.col, U.col] = U.data * scale[U.row]
             self._pbtrs = sla.get_lapack_funcs("pbtrs", (self._cholesky,))
-        elif len(free):
-            self._lu = spla.splu(A.tocsc(), permc_spec="MMD_AT_PLUS_A")
 
     @property
     def empty(self) -> bool:

@@ -9,7 +9,8 @@ unidirectional Chamfer distance from the ground-truth surface on the side the wr
 see (area samples hidden from the camera) to the estimated mesh, over the frames in contact.
 The plate is clear (not rendered); a row with hair locks over the fingers tests occlusion.
 Times are the median per frame of the process's CPU time (all its threads), so they read as
-time on one core and are not inflated by other load on the machine.
+time on one core and are not inflated by other load on the machine; `ms_per_frame_max` is our
+worst frame (it includes a new factorisation when the set of visible markers changes).
 """
 
 from __future__ import annotations
@@ -242,6 +243,7 @@ def run_row(
         "max_cd_mm_open3d": float(per_frame_max[:, 1].max()),
         "avg_cd_mm_free_shape": float(per_frame[:, 2].mean()),
         "ms_per_frame": 1e3 * float(np.median(ours_s)),
+        "ms_per_frame_max": 1e3 * float(np.max(ours_s)),
         "ms_per_frame_open3d": 1e3 * float(np.median(theirs_s)),
         "ms_per_frame_keypoints": 1e3 * float(np.median(keypoints_s)),
         "paper_avg_cd_mm": paper[0],
