@@ -62,6 +62,12 @@ for _entry, _terms in enumerate(
     for _i, _j, _coef in _terms:
         _QUAT_TO_ROT[4 * _i + _j, _entry] = _coef
 
+# The same from the ten distinct products q_i q_j, i <= j.
+_PAIR_I, _PAIR_J = np.triu_indices(4)
+_PAIRS_TO_ROT = _QUAT_TO_ROT.reshape(4, 4, 9)[_PAIR_I, _PAIR_J] + np.where(
+    (_PAIR_I != _PAIR_J)[:, None], _QUAT_TO_ROT.reshape(4, 4, 9)[_PAIR_J, _PAIR_I], 0.0
+)
+
 # Horn's matrix N (flattened 4x4) is linear in M (flattened 3x3): N[4r + c] = sum M[3a + b] H.
 # Rows: (r, c, [(a, b, sign), ...]) for the upper triangle.
 _HORN_TERMS = [
@@ -122,7 +128,7 @@ def horn_matrices(M: np.ndarray) -> np.ndarray:
 
 def _rotations_flat(q: np.ndarray) -> np.ndarray:
     """Unit quaternions (N, 4) to flattened rotations (N, 9), R[a, b] at 3a + b."""
-    return (q[:, :, None] * q[:, None, :]).reshape(-1, 16) @ _QUAT_TO_ROT
+    return (q[:, _PAIR_I] * q[:, _PAIR_J]) @ _PAIRS_TO_ROT
 
 
 def deflection_m(vertices_m: np.ndarray, free_vertices_m: np.ndarray) -> float:
@@ -386,23 +392,29 @@ class ArapShapeEstimator:
     def _build_rest_operators(self) -> None:
         """Sparsity of the rest-shape operators Z and B; `_set_rest` fills in their values.
 
-        Z (3V, V): S_k[a, b] = sum_l Z[3k + a, l] x_l[b] = sum_l c_kl e_kl[a] (x_k - x_l)[b].
+        Z (4V, V): rows 3k + a give S_k[a, b] = sum_l Z[3k + a, l] x_l[b]
+        = sum_l c_kl e_kl[a] (x_k - x_l)[b]; rows 3V + k are L (for the energy).
         B (V, 3V), on stacked R^T (row 3l + b, column a holds R_l[a, b]):
         b_k = sum_l c_kl / 2 (R_k + R_l) e_kl.
         Both hold one entry per directed edge and coordinate, then one per vertex and
-        coordinate; `_*_order` maps their stored entries to that list.
+        coordinate (then Z the entries of L); `_*_order` maps their stored entries to that list.
         """
         V, src, dst, k3 = self._L.shape[0], self._src, self._dst, np.arange(3)
         edge_rows = (3 * src[:, None] + k3).ravel()
         diag = np.arange(3 * V)
         n = 3 * len(src) + 3 * V
+        L = self._L.tocoo()
         Z = sp.csr_matrix(
             (
-                np.arange(1, n + 1, dtype=float),
-                (np.concatenate([edge_rows, diag]), np.concatenate([np.repeat(dst, 3), diag // 3])),
+                np.arange(1, n + L.nnz + 1, dtype=float),
+                (
+                    np.concatenate([edge_rows, diag, 3 * V + L.row]),
+                    np.concatenate([np.repeat(dst, 3), diag // 3, L.col]),
+                ),
             ),
-            shape=(3 * V, V),
+            shape=(4 * V, V),
         )
+        self._L_values = L.data
         B = sp.csr_matrix(
             (
                 np.arange(1, n + 1, dtype=float),
@@ -428,7 +440,7 @@ class ArapShapeEstimator:
         self._rest_energy = float(np.sum(self._c * np.sum(self._e0**2, axis=1)))
         ce = self._c[:, None] * self._e0  # (E, 3): c_kl e_kl
         h = np.stack([np.bincount(src, weights=ce[:, a], minlength=V) for a in range(3)], axis=1)
-        self._Z.data = np.concatenate([-ce.ravel(), h.ravel()])[self._Z_order]
+        self._Z.data = np.concatenate([-ce.ravel(), h.ravel(), self._L_values])[self._Z_order]
         self._B.data = 0.5 * np.concatenate([ce.ravel(), h.ravel()])[self._B_order]
 
     def _system(self, active: np.ndarray) -> _System:
@@ -455,10 +467,11 @@ class ArapShapeEstimator:
         if not system.empty:
             b = self._B @ Rt
             x[system.free] = system.solve(b[system.free] - system.L_free_fixed @ x[system.fixed])
-        S = (self._Z @ x).reshape(V, 9)
+        Zx = self._Z @ x
+        S = Zx[: 3 * V].reshape(V, 9)
         # E = sum c |e'|^2 - 2 sum_k tr(R_k S_k) + sum c |e|^2 + smoothness term.
         energy = (
-            2.0 * np.einsum("ij,ij->", x, self._L @ x)
+            2.0 * np.einsum("ij,ij->", x, Zx[3 * V :])
             - 2.0 * np.einsum("ij,ij->", Rt.reshape(V, 9), S)
             + self._rest_energy
         )
@@ -498,7 +511,7 @@ class ArapShapeEstimator:
         """Anderson-extrapolated quaternions (unit rows) from the plain step g, residual f."""
         dG = np.array(d_steps).reshape(len(d_steps), -1)
         dF = np.array(d_residuals).reshape(len(d_residuals), -1)
-        A = np.einsum("ik,jk->ij", dF, dF)  # not BLAS: it would spawn threads for this size
+        A = dF @ dF.T
         A[np.diag_indices_from(A)] += 1e-12 * np.trace(A) + 1e-300
         theta = np.linalg.solve(A, dF @ f.ravel())
         q = g - (theta @ dG).reshape(g.shape)
