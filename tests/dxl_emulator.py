@@ -38,9 +38,10 @@ TORQUE_ENABLE, HARDWARE_ERROR, GOAL_CURRENT, GOAL_POSITION = 64, 70, 102, 116
 CURRENT_LIMIT, OPERATING_MODE = 38, 11
 PRESENT_CURRENT, PRESENT_VELOCITY, PRESENT_POSITION = 126, 128, 132
 READ_ONLY = {range(0, 7), range(69, 71), range(120, 148)}
-SDK_LATENCY_MS = 40
-"""While a bus runs, the SDK's status timeout (2 x LATENCY_TIMER + 2 ms) is widened from 34 to
-82 ms: the emulator answers from a Python thread on a loaded test machine, not from firmware."""
+SDK_LATENCY_MS = 250
+"""While a bus runs, the SDK's status timeout (2 x LATENCY_TIMER + 2 ms) is widened from 34 ms
+to half a second: the emulator answers from a Python thread competing with the SDK's polling
+loop on a loaded test machine, not from firmware."""
 
 
 def crc16(data: bytes) -> int:
