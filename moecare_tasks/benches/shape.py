@@ -66,7 +66,7 @@ class ShapeBenchConfig:
         seed: noise seed.
     """
 
-    frames: int = 8
+    frames: int = 24
     press_depth_m: float = 0.012
     plate_angle_deg: float = 30.0
     smoothness: float = 0.01
