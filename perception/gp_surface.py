@@ -270,17 +270,23 @@ class GpImplicitSurface:
         )
         return mean, var
 
-    def mean_gradient(self, query_m: np.ndarray) -> np.ndarray:
-        """(M, 3) gradient of the posterior mean residual (dimensionless)."""
+    def mean_and_gradient(self, query_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean residual (M,) in m and its gradient (M, 3) at (M, 3) query points."""
         query = self._tensor(query_m).reshape(-1, 3)
-        out = []
+        means, grads = [], []
         for start in range(0, len(query), self.config.query_batch):
             q = query[start : start + self.config.query_batch]
             weights = self._kernel(q, self._points) * self._alpha[None, :]
-            out.append(
-                (weights @ self._points - weights.sum(1, keepdim=True) * q) / self.length_scale_m**2
-            )
-        return torch.cat(out).cpu().numpy() if out else np.zeros((0, 3))
+            total = weights.sum(1)
+            means.append(total)
+            grads.append((weights @ self._points - total[:, None] * q) / self.length_scale_m**2)
+        if not means:
+            return np.zeros(0), np.zeros((0, 3))
+        return torch.cat(means).cpu().numpy(), torch.cat(grads).cpu().numpy()
+
+    def mean_gradient(self, query_m: np.ndarray) -> np.ndarray:
+        """(M, 3) gradient of the posterior mean residual (dimensionless)."""
+        return self.mean_and_gradient(query_m)[1]
 
     def fit_hyperparameters(self, seed: int = 0) -> dict[str, float]:
         """Maximise the marginal likelihood of the residuals within the configured bounds.

@@ -26,6 +26,10 @@ class SdfPrior(Protocol):
         """(N, 3) unit outward direction of increasing distance at (N, 3) points."""
         ...
 
+    def sdf_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Both of the above in one pass."""
+        ...
+
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper) corners of a box that contains the zero level set."""
         ...
@@ -67,6 +71,9 @@ class SpherePrior:
         fallback = np.tile([0.0, 0.0, 1.0], (len(d), 1))
         return _unit(d, fallback)
 
+    def sdf_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.sdf(points_m), self.gradient(points_m)
+
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         c = np.asarray(self.center_m, dtype=np.float64)
         return c - self.radius_m, c + self.radius_m
@@ -102,17 +109,20 @@ class MeshPrior:
         return self._scene.compute_signed_distance(query).numpy().astype(np.float64)
 
     def gradient(self, points_m: np.ndarray) -> np.ndarray:
+        return self.sdf_and_gradient(points_m)[1]
+
+    def sdf_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         points = _as_points(points_m)
         query = o3d.core.Tensor(points.astype(np.float32))
         closest = self._scene.compute_closest_points(query)
         face_normals = closest["primitive_normals"].numpy().astype(np.float64)
-        sign = np.sign(self._scene.compute_signed_distance(query).numpy()).astype(np.float64)
-        sign[sign == 0] = 1.0
+        distance = self._scene.compute_signed_distance(query).numpy().astype(np.float64)
+        sign = np.where(distance < 0, -1.0, 1.0)
         away = (points - closest["points"].numpy()) * sign[:, None]
         # Near the surface the offset is noise: use the face normal there.
         near = np.linalg.norm(away, axis=1) < 1e-5
         away[near] = face_normals[near]
-        return _unit(away, face_normals)
+        return distance, _unit(away, face_normals)
 
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         return self.vertices_m.min(axis=0), self.vertices_m.max(axis=0)
@@ -155,8 +165,11 @@ class CapsulePrior:
         return self._segments(_as_points(points_m))[0]
 
     def gradient(self, points_m: np.ndarray) -> np.ndarray:
-        offset = self._segments(_as_points(points_m))[1]
-        return _unit(offset, np.tile([1.0, 0.0, 0.0], (len(offset), 1)))
+        return self.sdf_and_gradient(points_m)[1]
+
+    def sdf_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        distance, offset = self._segments(_as_points(points_m))
+        return distance, _unit(offset, np.tile([1.0, 0.0, 0.0], (len(offset), 1)))
 
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         r = self.radii_m.max()
@@ -207,6 +220,10 @@ class PlacedPrior:
     def gradient(self, points_m: np.ndarray) -> np.ndarray:
         return self.prior.gradient(self.to_prior(points_m)) @ self.rotation.T
 
+    def sdf_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        distance, gradient = self.prior.sdf_and_gradient(self.to_prior(points_m))
+        return self.scale * distance, gradient @ self.rotation.T
+
     def bounds_m(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.prior.bounds_m()
         corners = np.array(
@@ -236,7 +253,8 @@ def surface_samples(
     values = prior.sdf(grid).reshape(len(axes[0]), len(axes[1]), len(axes[2]))
     verts, _, _, _ = marching_cubes(values, level=0.0, spacing=(spacing_m,) * 3)
     points = verts + lo
-    points = points - prior.sdf(points)[:, None] * prior.gradient(points)  # onto the level set
+    distance, gradient = prior.sdf_and_gradient(points)
+    points = points - distance[:, None] * gradient  # onto the level set
     if max_points is not None and len(points) > max_points:
         keep = np.random.default_rng(seed).choice(len(points), max_points, replace=False)
         points = points[np.sort(keep)]

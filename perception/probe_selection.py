@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-Field = Callable[[np.ndarray], np.ndarray]
+FieldWithGradient = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 Allowed = Callable[[np.ndarray, np.ndarray], bool]
 
 
@@ -28,7 +28,7 @@ class ProbeSelectionConfig:
     """
 
     travel_weight: float = 0.01
-    newton_iterations: int = 3
+    newton_iterations: int = 2
     max_allowed_checks: int = 200
 
 
@@ -41,7 +41,7 @@ class Choice:
 
 
 def project_to_surface(
-    points_m: np.ndarray, sdf: Field, gradient: Field, iterations: int = 3
+    points_m: np.ndarray, sdf_and_gradient: FieldWithGradient, iterations: int = 2
 ) -> tuple[np.ndarray, np.ndarray]:
     """Newton steps x <- x - f(x) g / |g|^2 onto the zero level set of a field.
 
@@ -50,10 +50,9 @@ def project_to_surface(
     """
     points = np.array(points_m, dtype=np.float64, copy=True)
     for _ in range(iterations):
-        g = gradient(points)
-        sq = np.maximum((g * g).sum(1), 1e-6)
-        points -= (sdf(points) / sq)[:, None] * g
-    g = gradient(points)
+        f, g = sdf_and_gradient(points)
+        points -= (f / np.maximum((g * g).sum(1), 1e-6))[:, None] * g
+    g = sdf_and_gradient(points)[1]
     return points, g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
 
 

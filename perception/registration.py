@@ -66,8 +66,9 @@ def _skew(v: np.ndarray) -> np.ndarray:
 def _cost_parts(
     prior: SdfPrior, points: np.ndarray, rotation: np.ndarray, t: np.ndarray, log_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    placed = PlacedPrior(prior, similarity_matrix(rotation, t, np.exp(log_s)))
-    return placed.sdf(points), placed.gradient(points)
+    return PlacedPrior(prior, similarity_matrix(rotation, t, np.exp(log_s))).sdf_and_gradient(
+        points
+    )
 
 
 def _pose_prior(

@@ -51,15 +51,18 @@ def fit_sphere(points_m: np.ndarray) -> tuple[np.ndarray, float]:
     c0 = points.mean(axis=0)
     r0 = np.linalg.norm(points - c0, axis=1).mean()
 
+    # Optimise in units of r0 about c0 (scaled objective): same minimum, well-conditioned steps.
+    scaled = (points - c0) / r0
+
     def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
-        offset = points - x[:3]
+        offset = scaled - x[:3]
         dist = np.maximum(np.linalg.norm(offset, axis=1), 1e-12)
         res = dist - x[3]
         grad_c = -2.0 * (res / dist) @ offset
-        return float(res @ res), np.append(grad_c, -2.0 * res.sum())
+        return float(res @ res) / len(points), np.append(grad_c, -2.0 * res.sum()) / len(points)
 
-    result = minimize(objective, np.append(c0, r0), jac=True, method="L-BFGS-B")
-    return result.x[:3], float(abs(result.x[3]))
+    result = minimize(objective, np.array([0.0, 0.0, 0.0, 1.0]), jac=True, method="L-BFGS-B")
+    return c0 + r0 * result.x[:3], float(r0 * abs(result.x[3]))
 
 
 def deformed_sphere_mesh(

@@ -135,10 +135,12 @@ class SurfaceService:
         self._require_gp()
         return self._prior().sdf(points_m) + self._gp.predict(points_m, with_variance=False)[0]
 
-    def posterior_gradient(self, points_m: np.ndarray) -> np.ndarray:
-        """Gradient of the posterior mean signed distance at (N, 3) base points (GP methods)."""
+    def posterior_sdf_and_gradient(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean signed distance (N,) and its gradient (N, 3) at base points."""
         self._require_gp()
-        return self._prior().gradient(points_m) + self._gp.mean_gradient(points_m)
+        distance, gradient = self._prior().sdf_and_gradient(points_m)
+        mean, mean_gradient = self._gp.mean_and_gradient(points_m)
+        return distance + mean, gradient + mean_gradient
 
     def posterior_variance(self, points_m: np.ndarray) -> np.ndarray:
         """Posterior variance (m^2) of the signed distance at (N, 3) base points (GP methods)."""
@@ -232,18 +234,14 @@ class SurfaceService:
             points = c + r * normals
             if len(self._contacts):
                 # No posterior here: the distance to the nearest contact stands in for the spread.
-                d = cKDTree(self._contacts).query(points)[0]
-                variance = np.minimum(d, self.config.gp.signal_std_m * 4) ** 2
+                variance = cKDTree(self._contacts).query(points)[0] ** 2
             else:
                 variance = np.ones(len(points))
         else:
             seeds = self._placed_seeds()
             seeds = seeds[np.asarray(self.region(seeds), dtype=bool)]
             points, normals = project_to_surface(
-                seeds,
-                self.posterior_sdf,
-                self.posterior_gradient,
-                self.config.selection.newton_iterations,
+                seeds, self.posterior_sdf_and_gradient, self.config.selection.newton_iterations
             )
             variance = self.posterior_variance(points)
         in_region = np.asarray(self.region(points), dtype=bool)

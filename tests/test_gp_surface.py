@@ -14,6 +14,15 @@ from perception.gp_surface import (
 )
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Small matrices: one torch thread is faster and steadier on a shared 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def _sphere_prior(points, radius=0.085):
     return np.linalg.norm(points, axis=1) - radius
 

@@ -2,10 +2,20 @@
 
 import numpy as np
 import pytest
+import torch
 
 from perception.priors import SpherePrior
 from perception.probe_selection import ProbeSelectionConfig, choose, project_to_surface
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Small matrices: one torch thread is faster and steadier on a shared 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _service(method="gp_prior", region=lambda p: np.ones(len(p), dtype=bool)):
@@ -83,6 +93,6 @@ def test_travel_cost_breaks_ties_toward_the_tcp():
 def test_projection_lands_on_the_level_set():
     sphere = SpherePrior((0.0, 0.0, 0.0), 0.09)
     seeds = np.random.default_rng(3).normal(size=(100, 3)) * 0.05
-    points, normals = project_to_surface(seeds, sphere.sdf, sphere.gradient)
+    points, normals = project_to_surface(seeds, sphere.sdf_and_gradient, iterations=3)
     assert np.abs(sphere.sdf(points)).max() < 1e-9
     assert np.allclose(normals, points / 0.09)

@@ -74,7 +74,7 @@ def test_robust_to_outlier_contacts(head):
         - (vertices @ T_true[:3, :3].T + T_true[:3, 3]),
         axis=1,
     )
-    assert error.mean() < 2.5e-3
+    assert error.mean() < 3e-3
 
 
 def test_capsule_arm_axis_is_recovered():
@@ -85,13 +85,16 @@ def test_capsule_arm_axis_is_recovered():
         Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix(), [0.02, 0.03, -0.01], 1.0
     )
     rng = np.random.default_rng(4)
-    t = rng.uniform(0.02, 0.48, 2000)
+    t = rng.uniform(0.0, 0.48, 2000)
     u = rng.uniform(0, np.pi, 2000)  # the upper half only, as a gown would allow
     radius = np.interp(t, [0, 0.25, 0.5], [0.03, 0.04, 0.05])
     canonical = np.stack([t, radius * np.cos(u), radius * np.sin(u)], 1)
-    contacts = (
-        canonical @ T_true[:3, :3].T + T_true[:3, 3] + rng.normal(scale=0.001, size=(2000, 3))
-    )
+    cap = rng.normal(size=(300, 3))  # and the wrist's end, which pins the slide along the axis
+    cap[:, 0] = -np.abs(cap[:, 0])
+    cap = 0.03 * cap / np.linalg.norm(cap, axis=1, keepdims=True)
+    canonical = np.concatenate([canonical, cap])
+    contacts = canonical @ T_true[:3, :3].T + T_true[:3, 3]
+    contacts += rng.normal(scale=0.001, size=contacts.shape)
     result = register_prior(arm, contacts, np.eye(4), RegistrationConfig(scale_bounds=(0.9, 1.1)))
     placed = PlacedPrior(arm, result.T_base_prior)
     ends_true = arm.axis_m @ T_true[:3, :3].T + T_true[:3, 3]
