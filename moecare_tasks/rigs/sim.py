@@ -18,6 +18,7 @@ Ground truth (the bald surface, the task region, the true contacts) lives in
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -49,6 +50,8 @@ from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
+FREE_CLEARANCE_M = 0.003
+"""The free finger shape is reused while every vertex is this far outside the subject's layer."""
 TABLE_RGB = (0.55, 0.42, 0.30)
 
 
@@ -552,12 +555,21 @@ class SimRig:
             sdf = subject.sdf.moved(T_moe_base @ subject.T_base_subject)
             contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
         key = (tuple(self.tendons.position), tuple(np.round(gravity_moe, 9)))
-        if contact is None and self._free_result is not None and self._free_result[0] == key:
-            return self._free_result[1]  # out of reach and nothing changed: same shape
+        free = self._free_result[1] if self._free_result and self._free_result[0] == key else None
+        if free is not None:  # the free shape for these tendons: reuse it while untouched
+            if contact is None:
+                return free
+            distance, _ = contact.sdf(free.surface_m)
+            if distance.min() > contact.layer_thickness_m + FREE_CLEARANCE_M:
+                return dataclasses.replace(free, surface_distance_m=distance)
         result = self._model.solve(
             self.tendons.position, contact=contact, warm=self._warm, gravity_m_s2=gravity_moe
         )
-        self._free_result = (key, result) if contact is None else None
+        untouched = contact is None or (
+            result.surface_distance_m.min() > contact.layer_thickness_m + FREE_CLEARANCE_M
+        )
+        if untouched:
+            self._free_result = (key, result)
         if result.converged:
             self._warm = result.state
         self.last_solve = {

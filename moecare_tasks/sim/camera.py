@@ -22,7 +22,9 @@ class CameraConfig:
     """Wrist camera model (D405 defaults at 848x480).
 
     Attributes:
-        width_px, height_px: image size, px.
+        width_px, height_px: image size, px. Changing them alone does not rescale the
+            intrinsics: set fx/fy/cx/cy for the new size too (or use `resized()`). A frame costs
+            about 0.3 s of CPU at 848x480 and a quarter of that at 424x240.
         fx_px, fy_px, cx_px, cy_px: pinhole intrinsics, px.
         min_range_m, max_range_m: depth outside this range reads 0, m (D405 min ~7 cm).
         baseline_m: stereo baseline, m (D405: 18 mm).
@@ -281,12 +283,13 @@ def render(
         rng: noise source; None renders without noise.
     """
     H, W = config.height_px, config.width_px
+    sizes = np.cumsum([0] + [len(m.vertices_m) for m in meshes])
+    face_sizes = np.cumsum([0] + [len(m.faces) for m in meshes])
+    vertices = np.concatenate([m.vertices_m for m in meshes]).astype(np.float32)
+    faces = np.concatenate([m.faces + sizes[k] for k, m in enumerate(meshes)])
+    colors = np.concatenate([m.colors for m in meshes]).astype(np.float32)
     scene = o3d.t.geometry.RaycastingScene()
-    for mesh in meshes:
-        scene.add_triangles(
-            o3d.core.Tensor(np.ascontiguousarray(mesh.vertices_m, dtype=np.float32)),
-            o3d.core.Tensor(np.ascontiguousarray(mesh.faces, dtype=np.uint32)),
-        )
+    scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces.astype(np.uint32)))
     dirs_cam, unit_cam = _pixel_rays(config)
     R = T_world_cam[:3, :3].astype(np.float32)
     rays = np.empty((H, W, 6), dtype=np.float32)
@@ -295,29 +298,31 @@ def render(
     hit = scene.cast_rays(o3d.core.Tensor(rays))
     depth = hit["t_hit"].numpy()
     valid = np.isfinite(depth)
-    geom = hit["geometry_ids"].numpy()
-    prim = hit["primitive_ids"].numpy()
-    uv = hit["primitive_uvs"].numpy()
 
+    prim = hit["primitive_ids"].numpy()[valid].astype(np.int64)
+    uv = hit["primitive_uvs"].numpy()[valid]
+    u, v = uv[:, 0:1], uv[:, 1:2]
+    w = 1.0 - u - v
+    tri = faces[prim]
+    rgb = w * colors[tri[:, 0]] + u * colors[tri[:, 1]] + v * colors[tri[:, 2]]
+    for k, mesh in enumerate(meshes):
+        if mesh.marker_centres_rest_m is None or mesh.rest_vertices_m is None:
+            continue
+        on = (prim >= face_sizes[k]) & (prim < face_sizes[k + 1])
+        local = tri[on] - sizes[k]
+        rest_v = mesh.rest_vertices_m
+        rest = (
+            w[on] * rest_v[local[:, 0]] + u[on] * rest_v[local[:, 1]] + v[on] * rest_v[local[:, 2]]
+        )
+        d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
+        marked = np.flatnonzero(on)[d2.min(axis=1) < config.marker_radius_m**2]
+        rgb[marked] = MARKER_RGB
+    # Two-sided Lambert shading with the light at the camera.
+    normals_cam = hit["primitive_normals"].numpy()[valid] @ R
+    cos = np.abs(np.sum(normals_cam * unit_cam[valid], axis=-1, keepdims=True))
     color = np.empty((H, W, 3), dtype=np.float32)
     color[:] = BACKGROUND_RGB * 255.0
-    for g, mesh in enumerate(meshes):
-        sel = valid & (geom == g)
-        if not np.any(sel):
-            continue
-        tri = mesh.faces[prim[sel]]
-        u, v = uv[sel, 0:1], uv[sel, 1:2]
-        rgb = (1.0 - u - v) * mesh.colors[tri[:, 0]] + u * mesh.colors[tri[:, 1]]
-        rgb += v * mesh.colors[tri[:, 2]]
-        if mesh.marker_centres_rest_m is not None and mesh.rest_vertices_m is not None:
-            rest_v = mesh.rest_vertices_m
-            rest = (1.0 - u - v) * rest_v[tri[:, 0]] + u * rest_v[tri[:, 1]] + v * rest_v[tri[:, 2]]
-            d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
-            rgb[d2.min(axis=1) < config.marker_radius_m**2] = MARKER_RGB
-        # Two-sided Lambert shading with the light at the camera.
-        normals_cam = hit["primitive_normals"].numpy()[sel] @ R
-        cos = np.abs(np.sum(normals_cam * unit_cam[sel], axis=-1, keepdims=True))
-        color[sel] = rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
+    color[valid] = rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
     if rng is not None:
