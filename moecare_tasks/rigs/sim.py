@@ -196,6 +196,10 @@ class SimArm:
         if self._motion is not None:
             self._motion.stop(self.limits.accel_mps2)
 
+    def halt(self) -> None:
+        """End any motion at once (the rig shutting down)."""
+        self._motion = None
+
     def wrench(self) -> Wrench:
         return Wrench(self._force_n.copy(), self._torque_nm.copy(), self._stamp)
 
@@ -476,8 +480,7 @@ class SimRig:
             self.safety_events.append(message)
 
     def close(self) -> None:
-        self._raw_arm.stop()
-        self._raw_arm._motion = None
+        self._raw_arm.halt()
 
     def _update(self, dt_s: float) -> None:
         """Solve the fingers at the present pose and tendon state; feed the sensors."""
