@@ -46,7 +46,7 @@ class GpConfig:
     length_scale_bounds_m: tuple[float, float] = (0.035, 0.08)
     signal_std_bounds_m: tuple[float, float] = (0.002, 0.02)
     noise_std_bounds_m: tuple[float, float] = (0.0015, 0.01)
-    fit_max_points: int = 800
+    fit_max_points: int = 400
     fit_iterations: int = 60
     device: str = "auto"
     query_batch: int = 2048

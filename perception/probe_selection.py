@@ -96,3 +96,20 @@ def choose(
         if allowed(points_m[i], normals[i]):
             return Choice(int(i), float(score[i]))
     return None
+
+
+def fixed_grid(points_m: np.ndarray, n_probes: int) -> np.ndarray:
+    """Indices of `n_probes` evenly spread points (farthest-point order), the fixed-grid baseline.
+
+    Starts from the highest point (largest last coordinate), so the plan is deterministic for
+    a given candidate set.
+    """
+    points = np.asarray(points_m, dtype=np.float64)
+    if n_probes < 1 or len(points) == 0:
+        raise ValueError(f"need n_probes >= 1 and candidates, got {n_probes} and {len(points)}")
+    chosen = [int(np.argmax(points[:, -1]))]
+    distance = np.linalg.norm(points - points[chosen[0]], axis=1)
+    for _ in range(min(n_probes, len(points)) - 1):
+        chosen.append(int(np.argmax(distance)))
+        distance = np.minimum(distance, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return np.array(chosen)

@@ -59,10 +59,6 @@ class RegistrationResult:
     inlier_fraction: float
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
 def _cost_parts(
     prior: SdfPrior, points: np.ndarray, rotation: np.ndarray, t: np.ndarray, log_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -79,13 +75,13 @@ def _pose_prior(
     config: RegistrationConfig,
 ) -> np.ndarray:
     """Whitened offsets from the nominal pose (rotation vector, translation, log scale)."""
-    nominal_rotation = nominal[:3, :3] / np.cbrt(np.linalg.det(nominal[:3, :3]))
-    rot_offset = Rotation.from_matrix(rotation @ nominal_rotation.T).as_rotvec()
+    nominal_scale = np.cbrt(np.linalg.det(nominal[:3, :3]))
+    rot_offset = Rotation.from_matrix(rotation @ nominal[:3, :3].T / nominal_scale).as_rotvec()
     return np.concatenate(
         [
             rot_offset / config.rotation_sigma_rad,
             (t - nominal[:3, 3]) / config.translation_sigma_m,
-            [log_s / config.log_scale_sigma],
+            [(log_s - np.log(nominal_scale)) / config.log_scale_sigma],
         ]
     )
 
@@ -117,7 +113,8 @@ def _refine(
     cost = _robust_cost(residual, _pose_prior(rotation, t, log_s, nominal, config), c)
     for _ in range(config.iterations):
         lever = points - t
-        # d r / d(left rotation increment, translation, log scale), derived in the module doc.
+        # r = s d(y), y = R^T (x - t) / s, n = R grad d(y): dr/dt = -n; for R <- exp([w]) R,
+        # dr/dw = n x (x - t); dr/d(log s) = r - s grad d . y.
         J = np.empty((len(points), 7))
         J[:, :3] = np.cross(normal, lever)
         J[:, 3:6] = -normal

@@ -20,9 +20,14 @@ from scipy.spatial import cKDTree
 
 from perception.gp_surface import GpConfig, GpImplicitSurface, merge_observations
 from perception.priors import PlacedPrior, SdfPrior, SpherePrior, surface_samples
-from perception.probe_selection import ProbeSelectionConfig, choose, project_to_surface
+from perception.probe_selection import (
+    ProbeSelectionConfig,
+    choose,
+    fixed_grid,
+    project_to_surface,
+)
 from perception.reconstruction import ReconstructionConfig, mesh_from_sdf
-from perception.registration import RegistrationConfig, register_prior
+from perception.registration import RegistrationConfig, RegistrationResult, register_prior
 from perception.service import ProbeTarget, Reconstruction, SurfaceSummary
 from perception.sphere_fit import SphereFitConfig, deformed_sphere_mesh, fit_sphere
 
@@ -37,6 +42,8 @@ class SurfaceServiceConfig:
     Attributes:
         method: 'sphere', 'gp_sphere' or 'gp_prior' (see the module docstring).
         merge_voxel_m: one probe's contacts are averaged per voxel of this size (0: off).
+        contact_offset_m: how far outside the hidden surface the contacts lie (the compressed
+            hair or gown thickness, when known); contacts are moved this far along the approach.
         free_space_offsets_m: per probe, observations at the contacts' centroid moved these
             distances back along the approach, with signed distance equal to the offset
             (negative offsets lie inside); they keep the fit from flattening the field.
@@ -54,6 +61,7 @@ class SurfaceServiceConfig:
 
     method: Method = "gp_prior"
     merge_voxel_m: float = 0.004
+    contact_offset_m: float = 0.0
     free_space_offsets_m: tuple[float, ...] = (0.02, 0.01, -0.01, -0.02)
     free_space_noise_scale: float = 3.0
     register_from_probes: int = 3
@@ -108,8 +116,11 @@ class SurfaceService:
         self._n_probes = 0
         self._sphere_mesh: tuple[np.ndarray, np.ndarray] | None = None
         self._candidates: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
-        self.last_registration = None
+        self.last_registration: RegistrationResult | None = None
         self.timings_ms: dict[str, float] = {}
+        """The last update's phases: prior (registration / sphere fit), model (the incremental
+        GP update), hyperparameters (the occasional refit) and candidates (the region's
+        variance for the summary), in ms."""
 
     # ----- the field -------------------------------------------------------------------
     def _placed_seeds(self) -> np.ndarray:
@@ -128,7 +139,13 @@ class SurfaceService:
 
     @property
     def n_probes(self) -> int:
+        """Probes with contact conditioned on so far."""
         return self._n_probes
+
+    @property
+    def contacts_base_m(self) -> np.ndarray:
+        """(N, 3) all contact points conditioned on (moved by `contact_offset_m`)."""
+        return self._contacts.copy()
 
     def posterior_sdf(self, points_m: np.ndarray) -> np.ndarray:
         """Posterior mean signed distance (m) at (N, 3) base points (GP methods)."""
@@ -166,6 +183,7 @@ class SurfaceService:
         if not np.all(np.isfinite(points)) or np.linalg.norm(approach) < 1e-9:
             raise ValueError("contact points must be finite and the approach a nonzero 3-vector")
         approach = approach / np.linalg.norm(approach)
+        points = points + self.config.contact_offset_m * approach
         if len(points) == 0:
             return SurfaceSummary(len(self._contacts), self._max_variance())
         self._n_probes += 1
@@ -188,16 +206,17 @@ class SurfaceService:
             values = np.concatenate([values, offsets])
             scale = np.concatenate([scale, np.full(len(offsets), cfg.free_space_noise_scale)])
             self._gp.add(obs, values, self._prior().sdf(obs), scale)
-            if self._n_probes in cfg.fit_hyperparameters_at_probes:
-                self._gp.fit_hyperparameters(seed=self._n_probes)
         t2 = time.perf_counter()
+        if cfg.method != "sphere" and self._n_probes in cfg.fit_hyperparameters_at_probes:
+            self._gp.fit_hyperparameters(seed=self._n_probes)
+        t3 = time.perf_counter()
         self._candidates = None
         summary = SurfaceSummary(len(self._contacts), self._max_variance())
-        t3 = time.perf_counter()
         self.timings_ms = {
             "prior_ms": 1e3 * (t1 - t0),
             "model_ms": 1e3 * (t2 - t1),
-            "candidates_ms": 1e3 * (t3 - t2),
+            "hyperparameters_ms": 1e3 * (t3 - t2),
+            "candidates_ms": 1e3 * (time.perf_counter() - t3),
         }
         return summary
 
@@ -263,6 +282,23 @@ class SurfaceService:
         if picked is None:
             return None
         return ProbeTarget(points[picked.index].copy(), normals[picked.index].copy(), picked.score)
+
+    def fixed_probe_plan(
+        self, n_probes: int, allowed: Callable[[np.ndarray, np.ndarray], bool]
+    ) -> list[ProbeTarget]:
+        """The fixed-grid baseline: probes spread evenly over the region on the placed prior.
+
+        Planned before any contact (on the nominal placement when nothing is registered yet);
+        candidates that `allowed` refuses are left out, so the plan may be shorter.
+        """
+        seeds = self._placed_seeds()
+        normals = self._placed.gradient(seeds)
+        keep = np.asarray(self.region(seeds), dtype=bool)
+        keep &= np.array([allowed(p, n) for p, n in zip(seeds, normals, strict=True)])
+        if not keep.any():
+            return []
+        points, normals = seeds[keep], normals[keep]
+        return [ProbeTarget(points[i], normals[i], 0.0) for i in fixed_grid(points, n_probes)]
 
     # ----- reconstruction --------------------------------------------------------------
     def reconstruct(self) -> Reconstruction:

@@ -151,3 +151,17 @@ def test_perf_report_is_exact_and_complete():
 def test_bad_device_is_refused():
     with pytest.raises(ValueError, match="'auto', 'cpu' or 'cuda'"):
         GpImplicitSurface(GpConfig(device="tpu"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    rng = np.random.default_rng(6)
+    p = _patch([0, 0, 1], 80, rng)
+    results = []
+    for device in ("cpu", "cuda"):
+        gp = GpImplicitSurface(GpConfig(device=device))
+        gp.add(p[:40], np.zeros(40), _sphere_prior(p[:40]))
+        gp.add(p[40:], np.zeros(40), _sphere_prior(p[40:]))
+        results.append(gp.predict(p + 0.01))
+    assert np.allclose(results[0][0], results[1][0], atol=1e-10)
+    assert np.allclose(results[0][1], results[1][1], atol=1e-12)

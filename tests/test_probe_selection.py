@@ -96,3 +96,13 @@ def test_projection_lands_on_the_level_set():
     points, normals = project_to_surface(seeds, sphere.sdf_and_gradient, iterations=3)
     assert np.abs(sphere.sdf(points)).max() < 1e-9
     assert np.allclose(normals, points / 0.09)
+
+
+def test_fixed_grid_spreads_probes_over_the_region():
+    service = _service(region=lambda p: p[:, 2] > 0.0)
+    plan = service.fixed_probe_plan(6, lambda p, n: True)
+    points = np.array([t.point_base_m for t in plan])
+    assert len(plan) == 6 and np.all(points[:, 2] > 0.0)
+    gaps = np.linalg.norm(points[:, None] - points[None], axis=2) + np.eye(6)
+    assert gaps.min() > 0.06  # six probes on a 9 cm hemisphere, well apart
+    assert service.fixed_probe_plan(3, lambda p, n: False) == []
