@@ -6,6 +6,8 @@
     moecare skills [--json]
     moecare sim dataset --n N --out DIR [--workers W] [--seed S]
     moecare sim bench [--n N] [--seed S]
+    moecare bench shape [--json FILE] [--frames N]
+    moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
 Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
 """
@@ -108,6 +110,64 @@ def _sim_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_rows(path: str | None, rows: list[dict]) -> None:
+    """Write bench rows as JSON (atomically), so an interrupted bench keeps what it measured."""
+    if path:
+        from moecare_tasks.run_folder import write_atomic
+
+        write_atomic(Path(path), json.dumps(rows, indent=2))
+
+
+def _bench_shape(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import shape
+
+    config = shape.ShapeBenchConfig()
+    if args.frames:
+        config = dataclasses.replace(config, frames=args.frames)
+    rows: list[dict] = []
+    for condition, markers, hair in (*shape.DEFAULT_ROWS, shape.HAIR_ROW):
+        rows.append(shape.run_row(condition, markers, hair, config))
+        print(
+            f"  {condition}, {markers} markers/finger{', hair' if hair else ''}: "
+            f"{rows[-1]['avg_cd_mm']:.2f} mm avg",
+            file=sys.stderr,
+            flush=True,
+        )
+        _write_rows(args.json, rows)
+    print(shape.format_table(rows))
+    return _report_goals(shape.goals(rows))
+
+
+def _report_goals(goals: dict[str, bool]) -> int:
+    for name, met in goals.items():
+        print(f"goal {name}: {'met' if met else 'NOT met'}")
+    return 0 if all(goals.values()) else 1
+
+
+def _record(args: argparse.Namespace) -> int:
+    from moecare_tasks.config import load_config
+    from moecare_tasks.rigs.factory import make_rig
+    from moecare_tasks.rigs.recording import record
+    from moecare_tasks.typed_yaml import parse_assignments
+
+    config = load_config(args.config, parse_assignments(args.set or []))
+    rig = make_rig(config)
+    try:
+        n = record(
+            rig.camera,
+            Path(args.out),
+            step=lambda: rig.step(1.0 / config.rig.tick_hz),
+            clock=rig.clock,
+            n_frames=args.frames,
+        )
+    finally:
+        rig.close()
+    print(f"recorded {n} frames to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="moecare", description="MOE-Care task application")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -122,7 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a tree parameter (n_probes=10) or a config key (rig.tick_hz=100)",
     )
     run.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
-    run.add_argument("--rig", choices=["sim", "mock"], help="shortcut for --set rig.backend=NAME")
+    run.add_argument(
+        "--rig", choices=["sim", "mock", "real"], help="shortcut for --set rig.backend=NAME"
+    )
     run.set_defaults(func=_run)
 
     tree = sub.add_parser("tree", help="validate or draw tree files").add_subparsers(
@@ -156,6 +218,21 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--n", type=int, default=50, help="samples to solve")
     bench.add_argument("--seed", type=int, default=0)
     bench.set_defaults(func=_sim_bench)
+
+    benches = sub.add_parser("bench", help="the paper's evaluations, in simulation").add_subparsers(
+        dest="bench_command", required=True
+    )
+    shape = benches.add_parser("shape", help="Table I: finger shape estimation (ARAP) vs open3d")
+    shape.add_argument("--json", help="write the table's rows to this JSON file")
+    shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
+    shape.set_defaults(func=_bench_shape)
+
+    rec = sub.add_parser("record", help="record wrist-camera frames to a folder (for replay)")
+    rec.add_argument("--out", required=True, help="folder to write")
+    rec.add_argument("--config", help="config file (default configs/sim.yaml)")
+    rec.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key")
+    rec.add_argument("--frames", type=int, default=30, help="frames to record")
+    rec.set_defaults(func=_record)
     return parser
 
 

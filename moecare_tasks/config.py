@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.rigs.interfaces import SafetyLimits
+from moecare_tasks.rigs.real import RealRigConfig
 from moecare_tasks.rigs.sim import SimRigConfig
 from moecare_tasks.sim.subjects import SubjectConfig
 from moecare_tasks.typed_yaml import apply_overrides, build
@@ -102,18 +103,20 @@ class RigConfig:
     """Which rig backend runs, how fast it is ticked, and its limits and home pose.
 
     Attributes:
-        backend: 'sim' (the embedded simulator, default) or 'mock' (scripted, for tests).
+        backend: 'sim' (the embedded simulator, default), 'mock' (scripted, for tests) or
+            'real' (the UR arm, MOE servos and D405 of `real`).
         tick_hz: behaviour-tree tick and control rate, Hz.
         home_position_m, home_rpy_rad: the home TCP pose in the base frame.
     """
 
-    backend: Literal["sim", "mock"] = "sim"
+    backend: Literal["sim", "mock", "real"] = "sim"
     tick_hz: float = 50.0
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     home_position_m: tuple[float, float, float] = (0.45, 0.0, 0.45)
     home_rpy_rad: tuple[float, float, float] = (math.pi, 0.0, 0.0)
     mount: MountConfig = field(default_factory=MountConfig)
     mock: MockRigConfig = field(default_factory=MockRigConfig)
+    real: RealRigConfig = field(default_factory=RealRigConfig)
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.tick_hz <= 1000.0:

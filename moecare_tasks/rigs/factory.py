@@ -23,7 +23,9 @@ def make_rig(config: AppConfig) -> Rig:
         return SimRig(
             config.sim, rig.limits, rig.home_T_base_tcp, rig.mount.T_tcp_moe, config.subject
         )
-    raise NotImplementedError(f"rig backend '{rig.backend}' is not available yet")
+    from moecare_tasks.rigs.real import RealRig
+
+    return RealRig.connect(rig.real, rig.limits)
 
 
 def make_perception(config: AppConfig, rig: Rig) -> PerceptionService:
