@@ -59,8 +59,8 @@ MALFORMED = [
           backend: ur5
         """,
         2,
-        "'rig.backend' must be one of sim, mock",
-        "valid: mock, sim",
+        "'rig.backend' must be one of sim, mock, real",
+        "valid: mock, real, sim",
     ),
     (
         "wrong length of a vector",
