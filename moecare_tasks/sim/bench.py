@@ -25,13 +25,17 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
     free solves) and samples_per_cpu_s (per second of this process's CPU time: the rate on a
     dedicated core, which a loaded machine's wall clock understates), the mesh sizes,
     rejection counts, and percentiles of Newton iterations, residual (N) and penetration (m)
-    over the accepted samples.
+    over the accepted samples. The model's grid of free shapes (built lazily over a dataset
+    run) is prepared first and timed apart (grid_seconds).
     """
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1 (got {n_samples})")
     params = params or DatasetParams()
     model = MoeModel(params.model)
     sampler = PressSampler(model, params)
+    grid_start = time.perf_counter()
+    grid_shapes = model.prepare_free_grid(params.max_tendon_m)
+    grid_seconds = time.perf_counter() - grid_start
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0]))
     start, start_cpu = time.perf_counter(), time.process_time()
     accepted, presses, rejected = [], 0, Counter()
@@ -53,6 +57,8 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
         "samples_per_s": len(accepted) / seconds,
         "cpu_seconds": cpu_seconds,
         "samples_per_cpu_s": len(accepted) / cpu_seconds,
+        "grid_shapes": grid_shapes,
+        "grid_seconds": grid_seconds,
         "coarse_nodes_per_finger": len(model.mesh.nodes_m),
         "tets_per_finger": len(model.mesh.tets),
         "surface_vertices": len(model.rest_surface_m),

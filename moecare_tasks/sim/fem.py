@@ -71,6 +71,7 @@ class NeoHookean:
         for i in range(3):
             B[:, i, :, :, i] = self.g.transpose(0, 2, 1)
         self.B = B.reshape(E, 9, 12)
+        self._gg = self.g @ self.g.transpose(0, 2, 1)  # g_k . g_l, (E, 4, 4)
         dofs = (3 * tets[:, :, None] + np.arange(3)).reshape(E, 12)
         rows = np.repeat(dofs, 12, axis=1).ravel()
         cols = np.tile(dofs, (1, 12)).ravel()
@@ -119,11 +120,11 @@ class NeoHookean:
             He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
         else:
             # Node-pair blocks K_kl = V [mu (g_k.g_l) I + c h_l h_k^T + lam h_k h_l^T], h = G g.
-            h = np.einsum("eij,ekj->eki", G, self.g)
-            gg = np.einsum("eki,eli->ekl", self.g, self.g)
+            h = self.g @ G.transpose(0, 2, 1)  # h[e, k] = G g_k
             c = (mu - lam * lnJ)[:, None, None, None, None]
-            K = c * np.einsum("ela,eki->ekali", h, h) + lam * np.einsum("eka,eli->ekali", h, h)
-            K += mu * gg[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
+            K = c * (h.transpose(0, 2, 1)[:, None, :, :, None] * h[:, :, None, None, :])
+            K += lam * (h[:, :, :, None, None] * h[:, None, None, :, :])
+            K += (mu * self._gg)[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
             He = V[:, None, None] * K.reshape(-1, 12, 12)
         data = np.bincount(self._slot, weights=He.ravel(), minlength=self._nnz)
         H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
@@ -315,9 +316,32 @@ class SdfContact:
         self.h = layer_thickness_m
         self.k_layer = layer_stiffness_pa_m if layer_thickness_m > 0 else 0.0
         self.onset = onset_m
+        self._reach = max(self.h, onset_m)
+        self._ref_points: np.ndarray | None = None
+        self._ref_d = np.zeros(0)
 
     def points(self, x: np.ndarray) -> np.ndarray:
         return (self.embed @ x.ravel()).reshape(-1, 3)
+
+    def _distances(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances and normals at points y, evaluating the SDF only where the penalty
+        can act: a point that was d_ref away at the reference positions and has moved by u is
+        at least d_ref - u away (the SDF is 1-Lipschitz; a 1.5 factor covers approximate
+        fields), so points further than that get d = inf and no force. Exact, and cheap for
+        mesh objects far from most of the finger."""
+        moved = (
+            np.linalg.norm(y - self._ref_points, axis=1) if self._ref_points is not None else None
+        )
+        if moved is None or moved.max() > 0.005:
+            d, n = self.sdf(y)
+            self._ref_points, self._ref_d = y.copy(), d
+            return d, n
+        near = np.flatnonzero(self._ref_d - 1.5 * moved < self._reach + 0.001)
+        d = np.full(len(y), np.inf)
+        n = np.zeros_like(y)
+        if len(near):
+            d[near], n[near] = self.sdf(y[near])
+        return d, n
 
     def _pressure_terms(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Energy density (J/m^2), dE/dd (Pa) and d2E/dd2 (Pa/m) per point."""
@@ -328,7 +352,7 @@ class SdfContact:
         return e, -de, dde
 
     def energy(self, x: np.ndarray) -> float:
-        d, _ = self.sdf(self.points(x))
+        d, _ = self._distances(self.points(x))
         e, _, _ = self._pressure_terms(d)
         return float(np.dot(self.area, e))
 
@@ -339,7 +363,7 @@ class SdfContact:
         return d, -(self.area * de)[:, None] * n
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True):
-        d, n = self.sdf(self.points(x))
+        d, n = self._distances(self.points(x))
         e, de, dde = self._pressure_terms(d)
         g_pts = (self.area * de)[:, None] * n
         grad = self.embed.T @ g_pts.ravel()

@@ -94,6 +94,10 @@ class MoeParams:
         label_tolerance_m: contact label distance tolerance (m), see the module docstring.
         newton: solver settings.
         free_cache_size: free (contact-free) shapes kept per tendon state.
+        free_grid_step_m: a solve without a warm start begins from the free shape at the
+            nearest point of a lazily built grid of tendon pairs with this spacing (each grid
+            shape solved from its neighbour towards zero, so results do not depend on the
+            order of earlier solves), m.
     """
 
     finger: FingerParams = field(default_factory=FingerParams)
@@ -105,6 +109,7 @@ class MoeParams:
     label_tolerance_m: float = 0.0005
     newton: NewtonParams = field(default_factory=NewtonParams)
     free_cache_size: int = 256
+    free_grid_step_m: float = 0.0005
 
 
 @dataclass(frozen=True)
@@ -284,6 +289,7 @@ class MoeModel:
         self.finger_of_vertex = np.repeat([0, 1], nv)
         self.vertex_area_m2 = np.concatenate([self.mesh.vertex_area_m2] * 2)
         self._free_cache: OrderedDict = OrderedDict()
+        self._free_grid: dict = {}
 
     def _gravity(self, gravity_m_s2) -> np.ndarray | None:
         if not self.params.gravity:
@@ -295,12 +301,40 @@ class MoeModel:
         return g
 
     def clear_cache(self) -> None:
-        """Forget the cached free shapes (solves then depend only on their own inputs)."""
+        """Forget the cached free shapes (the grid of free shapes is kept: it is deterministic)."""
         self._free_cache.clear()
+
+    def _grid_shape(self, k: int, index: tuple[int, int], gravity, g_key) -> np.ndarray:
+        """Free nodes of finger k at grid tendon pair ``index * free_grid_step_m``."""
+        chain = []
+        while index not in self._free_grid.get((k, g_key), {}) and index != (0, 0):
+            chain.append(index)
+            i, j = index
+            index = (i - int(np.sign(i)), j) if abs(i) >= abs(j) else (i, j - int(np.sign(j)))
+        grid = self._free_grid.setdefault((k, g_key), {})
+        x = grid[index] if index in grid else self.fingers[k].rest
+        for index in reversed(chain):
+            pair = np.asarray(index, dtype=float) * self.params.free_grid_step_m
+            out = self.fingers[k].solve(pair, gravity, None, x)
+            x = out.nodes if out.converged else x
+            grid[index] = x
+        return x
+
+    def prepare_free_grid(self, max_displacement_m: float, gravity_m_s2=None) -> int:
+        """Solve the grid of free shapes for tendon pairs within +-max_displacement_m (both
+        fingers) ahead of time instead of lazily; returns the number of grid shapes."""
+        gravity = self._gravity(gravity_m_s2)
+        g_key = None if gravity is None else tuple(gravity)
+        n = int(np.floor(max_displacement_m / self.params.free_grid_step_m + 0.5))
+        for k in range(len(self.fingers)):
+            for i in range(-n, n + 1):
+                for j in range(-n, n + 1):
+                    self._grid_shape(k, (i, j), gravity, g_key)
+        return sum(len(grid) for grid in self._free_grid.values())
 
     def _free(self, k: int, pair: np.ndarray, gravity, x0: np.ndarray | None) -> _FingerSolve:
         """The contact-free equilibrium of finger k, cached per tendon pair and gravity; solved
-        from x0, else from the cached shape of the nearest tendon pair, else from rest."""
+        from x0, else from the free shape at the nearest grid tendon pair."""
         g_key = None if gravity is None else tuple(gravity)
         key = (k, float(pair[0]), float(pair[1]), g_key)
         hit = self._free_cache.get(key)
@@ -308,11 +342,8 @@ class MoeModel:
             self._free_cache.move_to_end(key)
             return dataclasses.replace(hit, iterations=0)
         if x0 is None:
-            x0, best = self.fingers[k].rest, float(np.hypot(*pair))
-            for (kk, a, b, gg), cached in self._free_cache.items():
-                dist = float(np.hypot(a - pair[0], b - pair[1]))
-                if kk == k and gg == g_key and dist < best:
-                    x0, best = cached.nodes, dist
+            index = tuple(int(i) for i in np.round(pair / self.params.free_grid_step_m))
+            x0 = self._grid_shape(k, index, gravity, g_key)
         out = self.fingers[k].solve(pair, gravity, None, x0)
         if out.converged:
             self._free_cache[key] = out
