@@ -49,6 +49,17 @@ def embedding_matrix(tet_ids: np.ndarray, bary: np.ndarray, tets: np.ndarray, n_
     return sp.kron(W, sp.identity(3), format="csr")
 
 
+def _cofactor(F: np.ndarray) -> np.ndarray:
+    """Cofactor matrices (E, 3, 3) of F (E, 3, 3): det(F) F^-T, rows r1 x r2, r2 x r0, r0 x r1."""
+    r0, r1, r2 = F[:, 0], F[:, 1], F[:, 2]
+    return np.stack([np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)], axis=1)
+
+
+def _det(F: np.ndarray) -> np.ndarray:
+    """Determinants (E,) of F (E, 3, 3)."""
+    return np.einsum("ei,ei->e", F[:, 0], np.cross(F[:, 1], F[:, 2]))
+
+
 class NeoHookean:
     """Compressible neo-Hookean solid on linear tetrahedra:
     psi = mu/2 (tr(F^T F) - 3) - mu ln J + lambda/2 (ln J)^2 per unit rest volume (J/m^3)."""
@@ -94,7 +105,7 @@ class NeoHookean:
 
     def energy(self, x: np.ndarray) -> float:
         F = self.deformation_gradient(x)
-        J = np.linalg.det(F)
+        J = _det(F)
         if np.any(J <= 0):
             return np.inf
         lnJ = np.log(J)
@@ -104,13 +115,13 @@ class NeoHookean:
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True):
         F = self.deformation_gradient(x)
-        J = np.linalg.det(F)
+        J = _det(F)
         if np.any(J <= 0):
             raise FloatingPointError("inverted element in gradient evaluation")
         lnJ = np.log(J)
         mu, lam = self.mu, self.lam
         psi = 0.5 * mu * (np.einsum("eij,eij->e", F, F) - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
-        G = np.linalg.inv(F).transpose(0, 2, 1)
+        G = _cofactor(F) / J[:, None, None]  # F^-T
         P = mu * (F - G) + (lam * lnJ)[:, None, None] * G
         V = self.volume_m3
         f = V[:, None, None] * np.einsum("eij,ekj->eki", P, self.g)
@@ -120,11 +131,14 @@ class NeoHookean:
             He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
         else:
             # Node-pair blocks K_kl = V [mu (g_k.g_l) I + c h_l h_k^T + lam h_k h_l^T], h = G g.
-            h = self.g @ G.transpose(0, 2, 1)  # h[e, k] = G g_k
-            c = (mu - lam * lnJ)[:, None, None, None, None]
-            K = c * (h.transpose(0, 2, 1)[:, None, :, :, None] * h[:, :, None, None, :])
-            K += lam * (h[:, :, :, None, None] * h[:, None, None, :, :])
-            K += (mu * self._gg)[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
+            E = len(F)
+            h = (self.g @ G.transpose(0, 2, 1)).reshape(E, 12)  # h[e, 3k + a] = (G g_k)_a
+            outer = h[:, :, None] * h[:, None, :]
+            swapped = outer.reshape(E, 4, 3, 4, 3).transpose(0, 1, 4, 3, 2).reshape(E, 12, 12)
+            K = lam * outer + (mu - lam * lnJ)[:, None, None] * swapped
+            blocks = K.reshape(E, 4, 3, 4, 3)
+            for a in range(3):
+                blocks[:, :, a, :, a] += mu * self._gg
             He = V[:, None, None] * K.reshape(-1, 12, 12)
         data = np.bincount(self._slot, weights=He.ravel(), minlength=self._nnz)
         H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
@@ -169,7 +183,7 @@ class NeoHookean:
 
     def min_det_f(self, x: np.ndarray) -> float:
         """Smallest det F over the elements (> 0 when no element is inverted)."""
-        return float(np.linalg.det(self.deformation_gradient(x)).min())
+        return float(_det(self.deformation_gradient(x)).min())
 
 
 class Gravity:
