@@ -1,0 +1,1 @@
+"""Training entry points: models of the perception stack fitted on simulated datasets."""

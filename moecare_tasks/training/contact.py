@@ -1,0 +1,483 @@
+"""Training the contact DGCNN (and fitting the KNN baseline) on the simulator's contact dataset.
+
+At run time the network only sees ARAP fits to tracked markers, so it is trained on those:
+`prepare_arap_inputs` perturbs each sample's simulated markers (Gaussian noise, randomly missing
+markers), fits the smoothed ARAP estimator to them with the free shape of the same tendon state
+as rest shape (warm-started along each press, as frames come in at run time) and caches the
+fitted vertices beside the shards (``arap_00000.npz`` ... with ``fitted_m`` (S, V, 3) float32,
+``visible`` (S, M) bool and a ``fingerprint`` of the settings). `train_contact` splits the
+presses into training and held-out sets, trains with class-weighted BCE (or focal loss) on the
+per-vertex labels plus a Huber loss on the net contact force, picks the decision threshold with
+the best held-out IoU, and writes the checkpoint, a JSON of its config and metrics, and the
+learning curve (JSON and PNG).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from torch.nn import functional
+
+from perception.arap import ArapShapeEstimator
+from perception.dgcnn import ContactDgcnn, DgcnnConfig, save_checkpoint
+from perception.knn_baseline import KnnContactBaseline, contact_class, segment_classes
+
+Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class ArapInputConfig:
+    """How training shapes are made from the simulated markers.
+
+    Attributes:
+        marker_noise_m: standard deviation of the noise added to each marker coordinate, m.
+        drop_probability: chance that a marker is missing in a sample.
+        smoothness: ARAP rotation-smoothness weight (as the shape stage uses it).
+        iterations: ARAP iterations per sample (warm-started along the press).
+        first_iterations: ARAP iterations for a press's first sample (from the free shape).
+        seed: noise seed.
+    """
+
+    marker_noise_m: float = 0.0004
+    drop_probability: float = 0.1
+    smoothness: float = 0.01
+    iterations: int = 8
+    first_iterations: int = 30
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings.
+
+    Attributes:
+        network: the DGCNN.
+        arap: the ARAP inputs (used when use_arap_inputs).
+        use_arap_inputs: train on ARAP fits to perturbed markers (else the exact meshes).
+        held_out_fraction: share of presses kept out of training for validation.
+        epochs: passes over the training set (training also stops at max_minutes).
+        max_minutes: wall-clock budget for the epochs, min.
+        batch_size: shapes per step.
+        learning_rate: Adam's initial step size (cosine decay to 5% over the epochs).
+        weight_decay: Adam weight decay.
+        loss: 'weighted_bce' (positives weighted by pos_weight) or 'focal' (gamma 2).
+        pos_weight: weight of contact vertices in the BCE; 0 sets sqrt(negatives / positives).
+        force_weight: weight of the force Huber loss (force in N) beside the segmentation loss.
+        knn_fraction: share of the training samples the KNN baseline is fitted on.
+        knn_k: the baseline's neighbours.
+        seed: split, initialisation and batch order.
+        device: 'auto' (CUDA when available), 'cpu' or 'cuda'.
+        threads: CPU threads for torch (0: torch's default; 1 is faster on a loaded machine).
+    """
+
+    network: DgcnnConfig = field(default_factory=DgcnnConfig)
+    arap: ArapInputConfig = field(default_factory=ArapInputConfig)
+    use_arap_inputs: bool = True
+    held_out_fraction: float = 0.15
+    epochs: int = 40
+    max_minutes: float = 55.0
+    batch_size: int = 16
+    learning_rate: float = 2e-3
+    weight_decay: float = 1e-5
+    loss: Literal["weighted_bce", "focal"] = "weighted_bce"
+    pos_weight: float = 0.0
+    force_weight: float = 0.5
+    knn_fraction: float = 0.5
+    knn_k: int = 5
+    seed: int = 0
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.held_out_fraction < 1.0 or not 0.0 < self.knn_fraction <= 1.0:
+            raise ValueError("held_out_fraction must be in (0, 1) and knn_fraction in (0, 1]")
+        if self.epochs < 1 or self.batch_size < 1 or self.max_minutes <= 0:
+            raise ValueError("need epochs >= 1, batch_size >= 1 and max_minutes > 0")
+
+
+def _shards(data_dir: Path) -> list[Path]:
+    manifest = Path(data_dir) / "manifest.json"
+    if not manifest.is_file():
+        raise ValueError(f"{data_dir} holds no manifest.json: not a contact dataset directory")
+    shards = [Path(data_dir) / name for name in json.loads(manifest.read_text())["shards"]]
+    missing = [s.name for s in shards if not s.is_file()]
+    if missing:
+        raise ValueError(f"{data_dir} lacks shards {missing[:3]}: finish generating the dataset")
+    return shards
+
+
+def arap_path(shard: Path) -> Path:
+    """The ARAP cache file beside a shard."""
+    return shard.with_name(shard.name.replace("shard_", "arap_"))
+
+
+def _arap_fingerprint(config: ArapInputConfig, shard: Path) -> str:
+    with np.load(shard) as data:
+        shard_print = str(data["fingerprint"])
+    text = json.dumps([dataclasses.asdict(config), shard.name, shard_print], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def fit_arap_shard(shard: Path, config: ArapInputConfig) -> dict[str, np.ndarray]:
+    """ARAP fits to one shard's perturbed markers: fitted_m (S, V, 3), visible (S, M)."""
+    with np.load(shard) as data:
+        rest, faces = data["rest_surface_m"].astype(float), data["faces"]
+        ids, markers = data["marker_vertex_ids"], data["marker_m"].astype(float)
+        free, press = data["free_surface_m"].astype(float), data["press_index"]
+    anchors = np.flatnonzero(rest[:, 2] < 1e-6)
+    estimator = ArapShapeEstimator(
+        rest, faces, ids, anchor_vertex_ids=anchors, smoothness=config.smoothness
+    )
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, int(shard.stem[-5:])]))
+    fitted = np.empty((len(press), len(rest), 3), dtype=np.float32)
+    visible = rng.uniform(size=markers.shape[:2]) >= config.drop_probability
+    last = -1
+    for i in range(len(press)):
+        observed = markers[i] + rng.normal(0.0, config.marker_noise_m, markers[i].shape)
+        observed[~visible[i]] = np.nan
+        rest_i = free[press[i]]
+        if press[i] != last:
+            estimator.reset(rest_i)
+        iterations = config.first_iterations if press[i] != last else config.iterations
+        fitted[i] = estimator.fit(observed, rest_vertices_m=rest_i, iterations=iterations)
+        last = press[i]
+    return {"fitted_m": fitted, "visible": visible}
+
+
+def prepare_arap_inputs(
+    data_dir: Path, config: ArapInputConfig = ArapInputConfig(), progress: Progress | None = None
+) -> list[Path]:
+    """Fit ARAP to every shard's perturbed markers and cache the fits beside the shards
+    (``arap_*.npz``); caches made with the same settings are kept. Returns the cache paths."""
+    say = progress or (lambda line: None)
+    out = []
+    start = time.monotonic()
+    shards = _shards(Path(data_dir))
+    for n, shard in enumerate(shards):
+        path = arap_path(shard)
+        fingerprint = _arap_fingerprint(config, shard)
+        if path.is_file():
+            with np.load(path) as cached:
+                if str(cached["fingerprint"]) == fingerprint:
+                    out.append(path)
+                    continue
+        arrays = fit_arap_shard(shard, config)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            np.savez_compressed(fh, fingerprint=np.asarray(fingerprint), **arrays)
+        os.replace(tmp, path)
+        out.append(path)
+        say(f"ARAP inputs: shard {n + 1}/{len(shards)} ({time.monotonic() - start:.0f} s)")
+    return out
+
+
+@dataclass
+class ContactData:
+    """Training arrays (S samples, V vertices, MOE frame): shapes the network sees, free shapes,
+    labels, net forces (N), press ids (for the split) and the mesh."""
+
+    vertices_m: np.ndarray
+    free_m: np.ndarray
+    label: np.ndarray
+    force_n: np.ndarray
+    press_id: np.ndarray
+    contact_force_n: np.ndarray
+    rest_m: np.ndarray
+    marker_vertex_ids: np.ndarray
+    finger_of_vertex: np.ndarray
+
+
+def load_contact_data(data_dir: Path, use_arap_inputs: bool = True) -> ContactData:
+    """All samples of a dataset directory; the ARAP caches must exist when use_arap_inputs."""
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf")}
+    mesh = None
+    for n, shard in enumerate(_shards(Path(data_dir))):
+        with np.load(shard) as data:
+            if use_arap_inputs:
+                if not arap_path(shard).is_file():
+                    raise ValueError(f"no ARAP inputs for {shard.name}: run prepare_arap_inputs")
+                with np.load(arap_path(shard)) as cached:
+                    parts["x"].append(cached["fitted_m"])
+            else:
+                parts["x"].append(data["surface_m"])
+            parts["free"].append(data["free_surface_m"][data["press_index"]])
+            parts["y"].append(data["contact_label"])
+            parts["f"].append(data["net_force_n"])
+            parts["p"].append(n * 100_000 + data["press_index"].astype(np.int64))
+            parts["cf"].append(data["contact_force_n"])
+            if mesh is None:
+                mesh = (data["rest_surface_m"], data["marker_vertex_ids"], data["finger_of_vertex"])
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return ContactData(
+        cat["x"].astype(np.float32),
+        cat["free"].astype(np.float32),
+        cat["y"].astype(bool),
+        cat["f"].astype(np.float32),
+        cat["p"],
+        cat["cf"].astype(np.float32),
+        *mesh,
+    )
+
+
+def split_presses(press_id: np.ndarray, held_out_fraction: float, seed: int) -> np.ndarray:
+    """(S,) bool, True for held-out samples: whole presses, so no trajectory is on both sides."""
+    presses = np.unique(press_id)
+    rng = np.random.default_rng(seed)
+    n_out = max(1, round(held_out_fraction * len(presses)))
+    held = rng.choice(presses, size=min(n_out, len(presses) - 1), replace=False)
+    return np.isin(press_id, held)
+
+
+def segmentation_loss(
+    logits: torch.Tensor, label: torch.Tensor, loss: str, pos_weight: float
+) -> torch.Tensor:
+    """Mean per-vertex loss: BCE with positives weighted by `pos_weight`, or focal (gamma 2,
+    positives weighted alike)."""
+    weight = torch.where(label > 0.5, pos_weight, 1.0)
+    bce = functional.binary_cross_entropy_with_logits(logits, label, reduction="none")
+    if loss == "focal":
+        p = torch.sigmoid(logits)
+        p_true = torch.where(label > 0.5, p, 1.0 - p)
+        bce = (1.0 - p_true) ** 2 * bce
+    elif loss != "weighted_bce":
+        raise ValueError(f"loss must be 'weighted_bce' or 'focal', got {loss!r}")
+    return (weight * bce).sum() / weight.sum()
+
+
+def segmentation_scores(probabilities: np.ndarray, label: np.ndarray, threshold: float) -> dict:
+    """Per-vertex precision, recall and IoU of `probabilities >= threshold` (pooled)."""
+    pred = probabilities >= threshold
+    tp = float(np.sum(pred & label))
+    fp, fn = float(np.sum(pred & ~label)), float(np.sum(~pred & label))
+    return {
+        "precision": tp / max(tp + fp, 1.0),
+        "recall": tp / max(tp + fn, 1.0),
+        "iou": tp / max(tp + fp + fn, 1.0),
+    }
+
+
+def _device(choice: str) -> torch.device:
+    if choice == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(choice)
+
+
+def _predict(model: ContactDgcnn, x, free, device, batch: int) -> tuple[np.ndarray, np.ndarray]:
+    model.eval()
+    probs, forces = [], []
+    with torch.inference_mode():
+        for s in range(0, len(x), batch):
+            logits, force = model(
+                torch.as_tensor(x[s : s + batch], device=device),
+                torch.as_tensor(free[s : s + batch], device=device),
+            )
+            probs.append(torch.sigmoid(logits).cpu().numpy())
+            forces.append(force.cpu().numpy())
+    return np.concatenate(probs), np.concatenate(forces)
+
+
+def force_errors(predicted_n: np.ndarray, true_n: np.ndarray) -> dict[str, float]:
+    """Mean and 95th percentile of the force vector error, N."""
+    error = np.linalg.norm(predicted_n - true_n, axis=1)
+    return {
+        "force_error_mean_n": float(error.mean()),
+        "force_error_p95_n": float(np.percentile(error, 95)),
+    }
+
+
+def fit_knn_baseline(
+    data: ContactData, train: np.ndarray, config: TrainConfig, length_m: float
+) -> tuple[KnnContactBaseline, dict[str, float]]:
+    """The KNN baseline fitted on a random `knn_fraction` of the training samples, and its
+    held-out class accuracy."""
+    classes = segment_classes(data.rest_m, data.finger_of_vertex, length_m)
+    knn = KnnContactBaseline(classes, data.marker_vertex_ids, config.knn_k)
+    target = np.array(
+        [
+            contact_class(classes, cf, y)
+            for cf, y in zip(data.contact_force_n, data.label, strict=True)
+        ]
+    )
+    rng = np.random.default_rng(config.seed + 1)
+    pool = np.flatnonzero(train)
+    subset = rng.choice(
+        pool, size=max(config.knn_k, int(config.knn_fraction * len(pool))), replace=False
+    )
+    features = knn.features(data.vertices_m, data.free_m)
+    knn.fit(features[subset], target[subset])
+    held = ~train
+    accuracy = float(np.mean(knn.predict(features[held]) == target[held]))
+    return knn, {"knn_fit_samples": len(subset), "knn_held_out_accuracy": accuracy}
+
+
+def _plot_curve(curve: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [c["epoch"] for c in curve]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.5))
+    a.plot(epochs, [c["train_loss"] for c in curve], label="train")
+    a.plot(epochs, [c["held_out_loss"] for c in curve], label="held out")
+    a.set_xlabel("epoch")
+    a.set_ylabel("loss")
+    a.legend()
+    b.plot(epochs, [c["held_out_iou"] for c in curve], label="IoU (best threshold)")
+    b.plot(epochs, [c["held_out_force_error_mean_n"] for c in curve], label="force error, N")
+    b.set_xlabel("epoch")
+    b.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train_contact(
+    data_dir: Path,
+    out_file: Path,
+    config: TrainConfig = TrainConfig(),
+    progress: Progress | None = None,
+) -> dict:
+    """Train the contact DGCNN on a dataset directory and write, beside `out_file` (the
+    checkpoint, .pt): `<stem>.json` (config and metrics), `<stem>_curve.json` and
+    `<stem>_curve.png` (learning curve), `<stem>_knn.npz` (the KNN baseline). Returns the
+    metrics. ARAP inputs are prepared first when missing."""
+    say = progress or print
+    data_dir, out_file = Path(data_dir), Path(out_file)
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if config.use_arap_inputs:
+        prepare_arap_inputs(data_dir, config.arap, say)
+    data = load_contact_data(data_dir, config.use_arap_inputs)
+    held = split_presses(data.press_id, config.held_out_fraction, config.seed)
+    train = ~held
+    positives = float(data.label[train].mean())
+    pos_weight = config.pos_weight or math.sqrt((1.0 - positives) / max(positives, 1e-6))
+    device = _device(config.device)
+    say(
+        f"{len(data.label)} samples ({int(train.sum())} train, {int(held.sum())} held out, "
+        f"{len(np.unique(data.press_id))} presses), {data.label.shape[1]} vertices, "
+        f"{100 * positives:.2f}% contact vertices, pos_weight {pos_weight:.1f}, device {device}"
+    )
+    model = ContactDgcnn(data.rest_m, config.network).to(device)
+    optimiser = torch.optim.Adam(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimiser, T_max=config.epochs, eta_min=0.05 * config.learning_rate
+    )
+    tensors = {
+        name: torch.as_tensor(array)
+        for name, array in (
+            ("x", data.vertices_m),
+            ("free", data.free_m),
+            ("y", data.label.astype(np.float32)),
+            ("f", data.force_n),
+        )
+    }
+    train_ids, held_ids = np.flatnonzero(train), np.flatnonzero(held)
+    rng = np.random.default_rng(config.seed)
+    thresholds = np.linspace(0.1, 0.9, 17)
+    curve: list[dict] = []
+    best: dict | None = None
+    start = time.monotonic()
+    for epoch in range(1, config.epochs + 1):
+        model.train()
+        total, steps = 0.0, 0
+        order = rng.permutation(train_ids)
+        for s in range(0, len(order), config.batch_size):
+            batch = order[s : s + config.batch_size]
+            if len(batch) < 2:  # batch norm needs two shapes
+                continue
+            x, free, y, f = (tensors[k][batch].to(device) for k in ("x", "free", "y", "f"))
+            logits, force = model(x, free)
+            loss = segmentation_loss(logits, y, config.loss, pos_weight)
+            loss = loss + config.force_weight * functional.huber_loss(force, f)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            total, steps = total + loss.item(), steps + 1
+        schedule.step()
+        probs, forces = _predict(
+            model, data.vertices_m[held_ids], data.free_m[held_ids], device, 4 * config.batch_size
+        )
+        labels = data.label[held_ids]
+        scores = [segmentation_scores(probs, labels, t) for t in thresholds]
+        pick = int(np.argmax([s["iou"] for s in scores]))
+        with torch.inference_mode():
+            p_t = torch.as_tensor(probs).clamp(1e-6, 1 - 1e-6)
+            held_loss = float(
+                segmentation_loss(
+                    torch.logit(p_t),
+                    torch.as_tensor(labels, dtype=torch.float32),
+                    config.loss,
+                    pos_weight,
+                )
+            )
+        errors = force_errors(forces, data.force_n[held_ids])
+        row = {
+            "epoch": epoch,
+            "seconds": time.monotonic() - start,
+            "train_loss": total / max(steps, 1),
+            "held_out_loss": held_loss,
+            "threshold": float(thresholds[pick]),
+            "held_out_precision": scores[pick]["precision"],
+            "held_out_recall": scores[pick]["recall"],
+            "held_out_iou": scores[pick]["iou"],
+            "held_out_iou_at_0.5": segmentation_scores(probs, labels, 0.5)["iou"],
+            "held_out_force_error_mean_n": errors["force_error_mean_n"],
+            "held_out_force_error_p95_n": errors["force_error_p95_n"],
+        }
+        curve.append(row)
+        say(
+            f"epoch {epoch}/{config.epochs} ({row['seconds']:.0f} s): train loss "
+            f"{row['train_loss']:.4f}, held-out loss {held_loss:.4f}, "
+            f"IoU {row['held_out_iou']:.3f} "
+            f"(P {row['held_out_precision']:.2f} R {row['held_out_recall']:.2f} at "
+            f"{row['threshold']:.2f}), force error {errors['force_error_mean_n']:.3f} N mean"
+        )
+        if best is None or row["held_out_iou"] > best["held_out_iou"]:
+            best = row
+            save_checkpoint(out_file, model, row["threshold"], row, dataclasses.asdict(config))
+        if row["seconds"] > 60.0 * config.max_minutes:
+            say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
+            break
+    assert best is not None
+    length_m = float(data.rest_m[:, 2].max())
+    knn, knn_metrics = fit_knn_baseline(data, train, config, length_m)
+    knn_path = out_file.with_name(f"{out_file.stem}_knn.npz")
+    knn.save(knn_path)
+    metrics = {
+        **{k: v for k, v in best.items() if k != "seconds"},
+        "best_epoch": best["epoch"],
+        "epochs_run": len(curve),
+        "train_seconds": curve[-1]["seconds"],
+        "samples": len(data.label),
+        "train_samples": int(train.sum()),
+        "held_out_samples": int(held.sum()),
+        "contact_vertex_fraction": positives,
+        "pos_weight": pos_weight,
+        "device": str(device),
+        "data_dir": str(data_dir),
+        **knn_metrics,
+    }
+    body = {"checkpoint": out_file.name, "config": dataclasses.asdict(config), "metrics": metrics}
+    out_file.with_suffix(".json").write_text(json.dumps(body, indent=2))
+    curve_path = out_file.with_name(f"{out_file.stem}_curve.json")
+    curve_path.write_text(json.dumps(curve, indent=2))
+    _plot_curve(curve, out_file.with_name(f"{out_file.stem}_curve.png"))
+    say(f"best epoch {best['epoch']}: held-out IoU {best['held_out_iou']:.3f}; wrote {out_file}")
+    return metrics

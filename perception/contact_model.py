@@ -1,0 +1,124 @@
+"""Contact estimation from a fitted finger shape with a trained contact DGCNN checkpoint.
+
+The network (perception.dgcnn) gives a contact probability per surface vertex and the net
+contact force on the fingers; the contact points are the fitted positions of the vertices whose
+probability reaches the decision threshold (the checkpoint's, chosen on its held-out split, unless
+the config sets one). Device 'auto' (the default) runs on CUDA when torch sees a GPU, else on
+the CPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from perception.dgcnn import load_checkpoint
+from perception.service import ContactEstimate
+
+MODELS_DIR = Path(__file__).parent / "models"
+DEFAULT_CHECKPOINT = MODELS_DIR / "contact_dgcnn.pt"
+
+
+@dataclass(frozen=True)
+class ContactModelConfig:
+    """Contact estimation settings.
+
+    Attributes:
+        checkpoint: path of a contact DGCNN checkpoint; empty: the shipped one
+            (perception/models/contact_dgcnn.pt).
+        device: 'cpu', 'cuda', or 'auto' (CUDA when available, else CPU).
+        threshold: contact probability a vertex needs to count as a contact point, in (0, 1);
+            0 uses the checkpoint's threshold (tuned on its held-out split).
+        threads: CPU threads torch may use for inference (0: torch's default).
+    """
+
+    checkpoint: str = ""
+    device: Literal["cpu", "cuda", "auto"] = "auto"
+    threshold: float = 0.0
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.threshold < 1.0:
+            raise ValueError(
+                f"threshold must be in [0, 1) (0: the checkpoint's), got {self.threshold}"
+            )
+        if self.threads < 0:
+            raise ValueError("threads must be >= 0")
+
+
+def _device(choice: str) -> torch.device:
+    if choice == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if choice == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "device 'cuda' asked for but torch sees no CUDA device; use 'cpu' or 'auto'"
+        )
+    if choice not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu', 'cuda' or 'auto', got {choice!r}")
+    return torch.device(choice)
+
+
+class ContactEstimator:
+    """Per-vertex contact probabilities, contact points and net force from fitted shapes."""
+
+    def __init__(self, config: ContactModelConfig = ContactModelConfig()) -> None:
+        path = Path(config.checkpoint) if config.checkpoint else DEFAULT_CHECKPOINT
+        if not path.is_file():
+            raise ValueError(
+                f"no contact checkpoint at {path}; train one with `moecare train contact` or set "
+                "checkpoint to an existing file"
+            )
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.device = _device(config.device)
+        self.model, self.info = load_checkpoint(path, self.device)
+        self.threshold = config.threshold or float(self.info["threshold"])
+        self.path = path
+
+    @property
+    def n_vertices(self) -> int:
+        """V, the template vertex count the model expects (both fingers)."""
+        return self.model.n_vertices
+
+    def estimate(
+        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(probabilities (V,), force_moe_n (3,)) for one fitted shape and its free shape
+        (both (V, 3), MOE frame, m). The force is the net force the subject applies to the
+        fingers, N."""
+        probabilities, force = self.estimate_batch(
+            np.asarray(vertices_moe_m)[None], np.asarray(free_vertices_moe_m)[None]
+        )
+        return probabilities[0], force[0]
+
+    def estimate_batch(
+        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The same for (B, V, 3) shapes: probabilities (B, V), forces (B, 3)."""
+        shape = (self.n_vertices, 3)
+        for name, array in (("vertices_moe_m", vertices_moe_m), ("free", free_vertices_moe_m)):
+            if np.ndim(array) != 3 or np.shape(array)[1:] != shape:
+                raise ValueError(f"{name} must be (B, {shape[0]}, 3), got {np.shape(array)}")
+        x = torch.as_tensor(np.asarray(vertices_moe_m, np.float32), device=self.device)
+        free = torch.as_tensor(np.asarray(free_vertices_moe_m, np.float32), device=self.device)
+        with torch.inference_mode():
+            logits, force = self.model(x, free)
+        return (
+            torch.sigmoid(logits).cpu().numpy().astype(np.float64),
+            force.cpu().numpy().astype(np.float64),
+        )
+
+    def contact_points(self, vertices_moe_m: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
+        """(N, 3) contact points, MOE frame: the vertices at or above the threshold."""
+        return np.asarray(vertices_moe_m, dtype=float)[probabilities >= self.threshold]
+
+    def estimate_contact(
+        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+    ) -> ContactEstimate:
+        """Contact points and net force (MOE frame) for one fitted shape and its free shape."""
+        probabilities, force = self.estimate(vertices_moe_m, free_vertices_moe_m)
+        return ContactEstimate(self.contact_points(vertices_moe_m, probabilities), force)
