@@ -32,7 +32,9 @@ def ellipsoid_sdf(points):
 
 @pytest.mark.parametrize("poisson", [False, True])
 def test_analytic_sdf_gives_watertight_mesh_within_tolerance(poisson):
-    result = mesh_from_sdf(ellipsoid_sdf, -AXES, AXES, ReconstructionConfig(poisson=poisson))
+    result = mesh_from_sdf(
+        ellipsoid_sdf, -AXES, AXES, ReconstructionConfig(resolution_m=0.004, poisson=poisson)
+    )
     assert result.watertight
     error = np.abs(ellipsoid_sdf(result.vertices_m))
     assert error.mean() < 2e-4
