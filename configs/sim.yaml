@@ -15,12 +15,20 @@ rig:
   mount:
     tcp_to_moe_m: [0.0, 0.0, 0.0]
     finger_length_m: 0.08
+sim:
+  camera:                   # the D405 at 424x240 (its lower mode; a quarter of the render cost)
+    width_px: 424
+    height_px: 240
+    fx_px: 215.0
+    fy_px: 215.0
+    cx_px: 212.0
+    cy_px: 120.0
 subject:
   kind: head                # head | arm | mesh (with `mesh: PATH`, metres)
   seed: 1
   hair_thickness_m: 0.005   # m, 0 = bald
 perception:
-  backend: mock
+  backend: moecare          # moecare (the pipeline) | mock (geometric stand-in)
   task: haircare
 run:
   out_root: runs

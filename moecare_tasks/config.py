@@ -20,6 +20,9 @@ from moecare_tasks.rigs.sim import SimRigConfig
 from moecare_tasks.sim.subjects import SubjectConfig
 from moecare_tasks.typed_yaml import apply_overrides, build
 from moecare_tasks.yaml_source import load_node
+from perception.keypoints import KeypointConfig
+from perception.marker_tracking import TrackingConfig
+from perception.surface_service import SurfaceServiceConfig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.yaml"
@@ -132,12 +135,22 @@ class PerceptionConfig:
     """Which perception service the skills call.
 
     Attributes:
-        backend: 'mock' (geometric stand-in for tests and dry runs) or 'moecare' (the pipeline).
-        task: the task region the probe selection works in.
+        backend: 'moecare' (the pipeline, default) or 'mock' (a geometric stand-in for tests
+            and dry runs).
+        task: the task: its prior (canonical head, nominal arm) and region (scalp, arm).
+        contact: the contact estimator ('tip': the fitted surface furthest along the approach).
+        smoothness: ARAP rotation-smoothness weight.
+        keypoints, tracking: marker detection and identification.
+        surface: the surface model (method, GP, registration, reconstruction, selection).
     """
 
-    backend: Literal["mock", "moecare"] = "mock"
+    backend: Literal["mock", "moecare"] = "moecare"
     task: Literal["haircare", "dressing"] = "haircare"
+    contact: Literal["tip"] = "tip"
+    smoothness: float = 0.01
+    keypoints: KeypointConfig = field(default_factory=KeypointConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    surface: SurfaceServiceConfig = field(default_factory=SurfaceServiceConfig)
 
 
 @dataclass(frozen=True)

@@ -96,9 +96,13 @@ def convert(hint: Any, node: yaml.Node, file: str | Path, where: str) -> Any:
     if origin is tuple:
         if not isinstance(value, list) or not all(_is_number(v) for v in value):
             raise InputError(f"'{where}' must be a list of numbers, got {describe(node)}", mark)
-        if not (len(args) == 2 and args[1] is Ellipsis) and len(value) != len(args):
+        variadic = len(args) == 2 and args[1] is Ellipsis
+        if not variadic and len(value) != len(args):
             raise InputError(f"'{where}' must have {len(args)} numbers, got {len(value)}", mark)
-        return tuple(float(v) for v in value)
+        kinds = [args[0]] * len(value) if variadic else list(args)
+        if any(k is int and not isinstance(v, int) for k, v in zip(kinds, value, strict=True)):
+            raise InputError(f"'{where}' must be a list of integers, got {describe(node)}", mark)
+        return tuple(k(v) for k, v in zip(kinds, value, strict=True))
     if hint is bool:
         if not isinstance(value, bool):
             raise InputError(f"'{where}' must be true or false, got {describe(node)}", mark)

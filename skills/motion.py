@@ -197,7 +197,6 @@ class Press(Skill):
         self.moving = False
         return Status.SUCCESS
 
-
     def terminate(self, new_status: Status) -> None:
         if self.moving:
             self.context.rig.arm.stop()

@@ -31,10 +31,11 @@ def make_rig(config: AppConfig) -> Rig:
 def make_perception(config: AppConfig, rig: Rig) -> PerceptionService:
     """The perception service named by `config.perception.backend`."""
     if config.perception.backend == "mock":
-        mock = config.rig.mock
-        return MockPerception(
-            mock.subject_center_m, mock.subject_radius_m, config.rig.mount.finger_length_m
-        )
-    raise NotImplementedError(
-        f"perception backend '{config.perception.backend}' is not available yet"
-    )
+        if config.rig.backend == "mock":
+            center, radius = config.rig.mock.subject_center_m, config.rig.mock.subject_radius_m
+        else:
+            center, radius = config.subject.pose.position_m, MOCK_SUBJECT_RADIUS_M
+        return MockPerception(center, radius, config.rig.mount.finger_length_m)
+    from moecare_tasks.perception_setup import make_moecare_perception
+
+    return make_moecare_perception(config)

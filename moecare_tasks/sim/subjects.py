@@ -263,14 +263,25 @@ def canonical_head() -> trimesh.Trimesh:
     return trimesh.Trimesh(vertices.copy(), faces.copy(), process=False)
 
 
+R_SUBJECT_FSAVERAGE = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+"""Rotation from fsaverage's frame (x to the right ear, y to the nose) to the head subject
+frame (x to the nose, y to the left ear, z up)."""
+
+
+def canonical_head_subject_frame() -> tuple[np.ndarray, np.ndarray]:
+    """The canonical scalp's vertices (m) and faces in the head subject frame (the haircare
+    prior; simulated heads are random deformations of it)."""
+    vertices, faces = _canonical_head_arrays()
+    return vertices @ R_SUBJECT_FSAVERAGE.T, faces
+
+
 @functools.lru_cache(maxsize=1)
 def _smooth_head_arrays() -> tuple[np.ndarray, np.ndarray]:
     """The canonical head after one Loop subdivision (~8,000 vertices, ~5 mm edges), in the
     head subject frame (x to the nose, y to the left ear, z up)."""
     vertices, faces = _canonical_head_arrays()
     vertices, faces = trimesh.remesh.subdivide_loop(vertices, faces, iterations=1)
-    R_subject_fsaverage = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    return vertices @ R_subject_fsaverage.T, faces
+    return vertices @ R_SUBJECT_FSAVERAGE.T, faces
 
 
 def head_hair_weight(vertices_m: np.ndarray) -> np.ndarray:

@@ -1,0 +1,108 @@
+"""Build the MOE-Care perception service from the config: the finger template and free
+shapes from the finger model, the camera mount, the task prior and region."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from moecare_tasks.config import AppConfig
+from moecare_tasks.sim.moe_model import MoeModel
+from moecare_tasks.sim.subjects import (
+    ArmShapeConfig,
+    arm_axis_points,
+    canonical_head_subject_frame,
+    head_hair_weight,
+)
+from perception.pipeline import FingerTemplate, MoeCarePipeline
+from perception.priors import CapsulePrior, MeshPrior, SdfPrior
+from perception.surface_service import SurfaceService
+from perception.tip_contact import TipContactEstimator
+
+BASE_ANCHOR_M = 1e-6
+"""Template vertices at or below this height (MOE z) are clamped to the wrist, m."""
+
+
+class FreeShapes:
+    """Contact-free finger surfaces per tendon state, from the finger model (cached)."""
+
+    def __init__(self, model: MoeModel, resolution_m: float = 1e-5):
+        self.model = model
+        self.resolution_m = resolution_m
+        self._solve = lru_cache(maxsize=256)(self._free)
+
+    def _free(self, key: tuple[int, ...]) -> np.ndarray:
+        displacement = np.asarray(key, float) * self.resolution_m
+        return self.model.solve(displacement).surface_m
+
+    def __call__(self, tendon_displacement_m: np.ndarray) -> np.ndarray:
+        key = tuple(int(v) for v in np.round(np.asarray(tendon_displacement_m) / self.resolution_m))
+        return self._solve(key)
+
+
+class TaskRegion:
+    """The task region, following the prior as it is registered to the contacts.
+
+    haircare: the scalp where hair grows (above the ears and the nape); dressing: the arm.
+    """
+
+    def __init__(self, task: str):
+        self.task = task
+        self.service: SurfaceService | None = None
+
+    def __call__(self, points_base_m: np.ndarray) -> np.ndarray:
+        points = np.asarray(points_base_m, float).reshape(-1, 3)
+        if self.task == "dressing":
+            return np.ones(len(points), bool)
+        T_prior_base = np.linalg.inv(self.service.T_base_prior)
+        local = points @ T_prior_base[:3, :3].T + T_prior_base[:3, 3]
+        return head_hair_weight(local) > 0.5
+
+
+def task_prior(task: str) -> SdfPrior:
+    """The canonical prior of a task in the subject frame: the fsaverage head, or an adult arm
+    (the middle of the simulator's adult ranges)."""
+    if task == "haircare":
+        return MeshPrior(*canonical_head_subject_frame())
+    ranges = ArmShapeConfig()
+    middle = {name: 0.5 * (lo + hi) for name, (lo, hi) in vars(ranges).items()}
+    shoulder, elbow, wrist = arm_axis_points(middle)
+    radii = [middle["shoulder_radius_m"], middle["elbow_radius_m"], middle["wrist_radius_m"]]
+    return CapsulePrior(np.array([shoulder, elbow, wrist]), np.array(radii))
+
+
+def camera_on_moe(config: AppConfig) -> np.ndarray:
+    """T_moe_cam: the wrist camera's pose in the MOE frame for the configured rig."""
+    if config.rig.backend == "real":
+        T_tcp_cam = config.rig.real.camera.T_tcp_cam()
+        return np.linalg.inv(config.rig.mount.T_tcp_moe) @ T_tcp_cam
+    return config.sim.camera.T_moe_cam()
+
+
+def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
+    """The perception pipeline for the configured task and rig."""
+    settings = config.perception
+    model = MoeModel(config.sim.moe)
+    rest = model.rest_surface_m
+    template = FingerTemplate(
+        rest_vertices_m=rest,
+        faces=model.surface_faces,
+        marker_vertex_ids=model.marker_vertex_ids,
+        anchor_vertex_ids=np.flatnonzero(rest[:, 2] <= BASE_ANCHOR_M),
+        T_moe_cam=camera_on_moe(config),
+    )
+    region = TaskRegion(settings.task)
+    surface = SurfaceService(
+        settings.surface, task_prior(settings.task), config.subject.pose.matrix(), region
+    )
+    region.service = surface
+    return MoeCarePipeline(
+        template,
+        FreeShapes(model),
+        TipContactEstimator(model.finger_of_vertex),
+        surface,
+        settings.keypoints,
+        settings.tracking,
+        settings.smoothness,
+    )

@@ -1,0 +1,114 @@
+"""The MOE-Care perception service: markers → finger shape → contacts → hidden surface.
+
+It composes the parts (keypoints and identities, smoothed-rotation ARAP, a contact estimator,
+the GP surface service) behind perception.service.PerceptionService. Everything it needs from
+the rest of the system comes in as arrays and callables: the finger template, the free shape
+for a tendon state, the camera's pose on the MOE.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.arap import ArapShapeEstimator, deflection_m
+from perception.keypoints import KeypointConfig, detect_markers
+from perception.marker_tracking import MarkerTracker, TrackingConfig
+from perception.service import ContactEstimate, FingerShape, Markers
+from perception.surface_service import SurfaceService
+
+ContactFn = Callable[[np.ndarray, np.ndarray], ContactEstimate]
+"""`contact(fitted_vertices_moe_m, free_vertices_moe_m) -> ContactEstimate`."""
+
+
+@dataclass(frozen=True)
+class FingerTemplate:
+    """The fingers' undeformed surface, as perception fits it.
+
+    Attributes:
+        rest_vertices_m: (V, 3) rest surface, MOE frame.
+        faces: (F, 3) triangles (watertight per finger).
+        marker_vertex_ids: (M,) vertex under each marker.
+        anchor_vertex_ids: vertices clamped to the wrist (held at the free shape).
+        T_moe_cam: the camera's pose in the MOE frame.
+    """
+
+    rest_vertices_m: np.ndarray
+    faces: np.ndarray
+    marker_vertex_ids: np.ndarray
+    anchor_vertex_ids: np.ndarray
+    T_moe_cam: np.ndarray
+
+
+def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+class MoeCarePipeline:
+    """PerceptionService of MOE-Care (see the module docstring).
+
+    Args:
+        template: the finger template and camera mount.
+        free_shape: `free_shape(tendon_displacement_m) -> (V, 3)` contact-free surface.
+        contact: the contact estimator.
+        surface: the task's surface model.
+        smoothness: ARAP rotation-smoothness weight.
+    """
+
+    def __init__(
+        self,
+        template: FingerTemplate,
+        free_shape: Callable[[np.ndarray], np.ndarray],
+        contact: ContactFn,
+        surface: SurfaceService,
+        keypoints: KeypointConfig = KeypointConfig(),
+        tracking: TrackingConfig = TrackingConfig(),
+        smoothness: float = 0.01,
+    ):
+        self.template = template
+        self.free_shape = free_shape
+        self.contact = contact
+        self.surface = surface
+        self.keypoints = keypoints
+        self.T_cam_moe = np.linalg.inv(template.T_moe_cam)
+        self.arap = ArapShapeEstimator(
+            template.rest_vertices_m,
+            template.faces,
+            template.marker_vertex_ids,
+            anchor_vertex_ids=template.anchor_vertex_ids,
+            smoothness=smoothness,
+        )
+        rest_markers = template.rest_vertices_m[template.marker_vertex_ids]
+        self.tracker = MarkerTracker(_apply(self.T_cam_moe, rest_markers), tracking)
+        self.last_fit: np.ndarray | None = None
+        self.last_free: np.ndarray = template.rest_vertices_m
+
+    def find_markers(self, color: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Markers:
+        detections = detect_markers(color, depth_m, K, self.keypoints)
+        predicted = None
+        if self.last_fit is not None:
+            handles = self.last_fit[self.template.marker_vertex_ids]
+            predicted = _apply(self.T_cam_moe, handles)
+        return self.tracker.update(detections, predicted)
+
+    def estimate_shape(
+        self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray
+    ) -> FingerShape:
+        free = self.free_shape(np.asarray(tendon_displacement_m, float))
+        fitted = self.arap.fit(markers_moe_m, rest_vertices_m=free)
+        self.last_fit, self.last_free = fitted, free
+        return FingerShape(fitted, self.template.faces, deflection_m(fitted, free))
+
+    def estimate_contact(self, shape: FingerShape) -> ContactEstimate:
+        return self.contact(shape.vertices_moe_m, self.last_free)
+
+    def update_surface(self, points_base_m, approach_base):
+        return self.surface.update_surface(points_base_m, approach_base)
+
+    def select_probe(self, current_tcp_base_m, allowed):
+        return self.surface.select_probe(current_tcp_base_m, allowed)
+
+    def reconstruct(self):
+        return self.surface.reconstruct()
