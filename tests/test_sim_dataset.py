@@ -20,6 +20,7 @@ SMALL = DatasetParams(
             coarse_cells_across=2, coarse_cells_along=6, fine_cells_across=4, fine_cells_along=12
         )
     ),
+    max_tendon_m=0.002,
     press_depth_m=(0.002, 0.005),
     press_step_m=0.0025,
     # Primitives only: fast, and independent of the subjects module.
@@ -125,7 +126,7 @@ def test_rejections_are_counted_by_reason():
     assert samples == [] and rejected["penetration"] >= 1
     # One Newton iteration is never enough from rest.
     stiff = MoeParams(finger=SMALL.model.finger, newton=NewtonParams(max_iterations=1))
-    samples, rejected = _presses_with(model=stiff, max_tendon_m=0.004)
+    samples, rejected = _presses_with(model=stiff)
     assert samples == [] and rejected["no_convergence"] >= 4
     samples, _ = _presses_with()
     assert samples and all(r.contact_label.any() for r, _ in samples)

@@ -4,9 +4,9 @@ projected Newton method with a backtracking line search (scipy sparse LU).
 
 Energy terms share one small protocol: ``energy(x)`` returns the energy (J) of node positions
 ``x`` (N, 3) in m (``inf`` where inadmissible, e.g. an inverted element), and
-``energy_grad_hess(x, project)`` returns (energy, gradient (N, 3) in N, Hessian as a scipy sparse
-(3N, 3N) matrix in N/m or None where it is zero, made positive semi-definite when ``project``
-is true). Degrees of freedom
+``energy_grad_hess(x, project, hessian)`` returns (energy, gradient (N, 3) in N, Hessian as a
+scipy sparse (3N, 3N) matrix in N/m, made positive semi-definite when ``project`` is true; None
+where it is zero or not asked for). Degrees of freedom
 are ordered node-major (3*node + axis).
 """
 
@@ -27,8 +27,8 @@ class EnergyTerm(Protocol):
     def energy(self, x: np.ndarray) -> float: ...
 
     def energy_grad_hess(
-        self, x: np.ndarray, project: bool = True
-    ) -> tuple[float, np.ndarray, sp.spmatrix]: ...
+        self, x: np.ndarray, project: bool = True, hessian: bool = True
+    ) -> tuple[float, np.ndarray, sp.spmatrix | None]: ...
 
 
 def lame_parameters(youngs_modulus_pa: float, poisson_ratio: float) -> tuple[float, float]:
@@ -113,7 +113,7 @@ class NeoHookean:
         psi += 0.5 * self.lam * lnJ**2
         return float(np.dot(self.volume_m3, psi))
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
         F = self.deformation_gradient(x)
         J = _det(F)
         if np.any(J <= 0):
@@ -126,6 +126,8 @@ class NeoHookean:
         V = self.volume_m3
         f = V[:, None, None] * np.einsum("eij,ekj->eki", P, self.g)
         grad = np.bincount(self._dofs.ravel(), weights=f.ravel(), minlength=self._n_dof)
+        if not hessian:
+            return float(np.dot(V, psi)), grad.reshape(-1, 3), None
         if project:
             HF = self._stress_derivative(F, G, lnJ, project)
             He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
@@ -195,7 +197,7 @@ class Gravity:
     def energy(self, x: np.ndarray) -> float:
         return float(-np.sum(self.force * x))
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
         return self.energy(x), -self.force, None
 
 
@@ -256,7 +258,7 @@ class Cable:
         stretch = self.length(x) - self.free_length_m
         return 0.5 * self.k * stretch**2 if stretch > 0 else 0.0
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
         n_dof = x.size
         p = self.W @ x[self.nodes]
         seg = np.diff(p, axis=0)
@@ -271,6 +273,8 @@ class Cable:
         dL[:-1] -= u
         dL[1:] += u
         grad[self.nodes] = tension * (self.W.T @ dL)
+        if not hessian:
+            return 0.5 * self.k * stretch**2, grad, None
         m = len(p)
         A = tension * (np.eye(3) - np.einsum("si,sj->sij", u, u)) / seg_len[:, None, None]
         Hp = np.zeros((m, 3, m, 3))
@@ -376,13 +380,13 @@ class SdfContact:
         _, de, _ = self._pressure_terms(d)
         return d, -(self.area * de)[:, None] * n
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True):
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
         d, n = self._distances(self.points(x))
         e, de, dde = self._pressure_terms(d)
         g_pts = (self.area * de)[:, None] * n
         grad = self.embed.T @ g_pts.ravel()
         active = np.flatnonzero(dde > 0)
-        if len(active) == 0:
+        if len(active) == 0 or not hessian:
             return float(np.dot(self.area, e)), grad.reshape(-1, 3), None
         blocks = (self.area[active] * dde[active])[:, None, None] * np.einsum(
             "pi,pj->pij", n[active], n[active]
@@ -409,6 +413,8 @@ class NewtonParams:
         max_step_m: largest node displacement per iteration (steps are scaled down to it), m.
         max_backtracks: line-search halvings per iteration.
         armijo: sufficient-decrease constant of the line search.
+        chord_contraction: after a full step the LU factorisation is reused while each step
+            shrinks the residual below this fraction of the one before (0 disables reuse).
     """
 
     tolerance_n: float = 1e-5
@@ -417,6 +423,7 @@ class NewtonParams:
     max_step_m: float = 0.004
     max_backtracks: int = 20
     armijo: float = 1e-4
+    chord_contraction: float = 0.25
 
 
 @dataclass
@@ -438,36 +445,45 @@ def solve_equilibrium(
     trace: list | None = None,
 ) -> NewtonResult:
     """Minimise the total energy over the free nodes from x0 (fixed nodes stay where x0 has
-    them): projected Newton, sparse LU, backtracking Armijo line search, step length cap.
-    ``trace``, if given, receives (residual N, step fraction, projected) per iteration."""
+    them). Newton with the exact Hessian (the projected, convex one where that gives no
+    descent), sparse LU, a backtracking Armijo line search and a step length cap. After a
+    full Newton step the factorisation is reused (chord steps, no Hessian assembly) for as
+    long as each step shrinks the residual by ``params.chord_contraction``. ``trace``, if
+    given, receives (residual N, step fraction, kind 'newton' | 'projected' | 'chord') per
+    iteration."""
     x = np.array(x0, dtype=float)
     free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
 
     def total_energy(y):
         return sum(t.energy(y) for t in terms)
 
-    def assemble(project):
+    def assemble(project, hessian=True):
         energy, grad, H = 0.0, np.zeros_like(x), None
         for t in terms:
-            e, g, h = t.energy_grad_hess(x, project)
+            e, g, h = t.energy_grad_hess(x, project, hessian)
             energy += e
             grad += g
             if h is not None:
                 H = h if H is None else H + h
-        return energy, grad.ravel()[free_dofs], sp.csc_matrix(H)[free_dofs][:, free_dofs]
+        H_free = sp.csc_matrix(H)[free_dofs][:, free_dofs] if hessian else None
+        return energy, grad.ravel()[free_dofs], H_free
 
-    def newton_step(H_free, g_free):
+    def factorize(H_free):
         try:
-            step = spla.spsolve(H_free, -g_free, permc_spec="MMD_AT_PLUS_A")
+            return spla.splu(H_free, permc_spec="MMD_AT_PLUS_A")
         except RuntimeError:
             return None
-        slope = float(np.dot(step, g_free))
-        ok = np.all(np.isfinite(step)) and slope < -1e-12 * np.linalg.norm(step) * np.linalg.norm(
-            g_free
-        )
-        return (step, slope) if ok else None
 
-    def line_search(energy, g_free, found):
+    def descent(lu, g_free):
+        """(step, slope) from a factorisation, None if it is no descent direction."""
+        if lu is None:
+            return None
+        step = lu.solve(-g_free)
+        slope = float(np.dot(step, g_free))
+        tiny = 1e-12 * np.linalg.norm(step) * np.linalg.norm(g_free)
+        return (step, slope) if np.all(np.isfinite(step)) and slope < -tiny else None
+
+    def line_search(energy, found):
         """Step fraction meeting the Armijo condition (capped step length), None if none."""
         step, slope = found
         biggest = np.linalg.norm(step.reshape(-1, 3), axis=1).max()
@@ -480,34 +496,44 @@ def solve_equilibrium(
             alpha *= 0.5
         return None
 
-    residual, energy = np.inf, np.inf
+    def gradient_step(g_free):
+        return -g_free, -float(np.dot(g_free, g_free))
+
+    residual, energy, lu, chord_from = np.inf, np.inf, None, None
     for it in range(params.max_iterations + 1):
-        # Exact Hessian first (quadratic convergence); the projected one when that is no descent.
-        energy, g_free, H_free = assemble(project=False)
+        chord = chord_from is not None
+        energy, g_free, H_free = assemble(project=False, hessian=not chord)
         residual = float(np.abs(g_free).max()) if len(g_free) else 0.0
         if residual < params.tolerance_n:
             return NewtonResult(x, True, it, residual, energy)
         if it == params.max_iterations:
             break
-        found = newton_step(H_free, g_free)
-        projected = found is None
-        if found is None:
-            _, _, H_proj = assemble(project=True)
-            found = newton_step(H_proj, g_free)
-        found = found or (-g_free, -float(np.dot(g_free, g_free)))
-        alpha = line_search(energy, g_free, found)
-        if alpha is None and not projected:
-            # The exact-Hessian step made no progress: retry with the convex (projected) model.
-            projected = True
-            _, _, H_proj = assemble(project=True)
-            found = newton_step(H_proj, g_free) or (-g_free, -float(np.dot(g_free, g_free)))
-            alpha = line_search(energy, g_free, found)
+        found = (
+            descent(lu, g_free)
+            if chord and residual < params.chord_contraction * chord_from
+            else None
+        )
+        alpha = line_search(energy, found) if found else None
+        kind = "chord"
+        if alpha is None or alpha < 1.0:
+            if chord:  # the old factorisation no longer contracts: a full Newton step
+                energy, g_free, H_free = assemble(project=False)
+            kind = "newton"
+            lu = factorize(H_free)
+            found = descent(lu, g_free)
+            alpha = line_search(energy, found) if found else None
+            if alpha is None:
+                kind = "projected"
+                lu = factorize(assemble(project=True)[2])
+                found = descent(lu, g_free) or gradient_step(g_free)
+                alpha = line_search(energy, found)
         if alpha is None:
             if residual < params.stall_tolerance_n:
                 return NewtonResult(x, True, it, residual, energy)
             break
         if trace is not None:
-            trace.append((residual, alpha, projected))
+            trace.append((residual, alpha, kind))
+        chord_from = residual if alpha == 1.0 and kind != "projected" else None
         x = x.copy()
         x.ravel()[free_dofs] += alpha * found[0]
     return NewtonResult(x, False, it, residual, energy)
