@@ -28,7 +28,7 @@ class ProbeSelectionConfig:
     """
 
     travel_weight: float = 0.01
-    newton_iterations: int = 2
+    newton_iterations: int = 1
     max_allowed_checks: int = 200
 
 
