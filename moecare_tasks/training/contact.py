@@ -4,12 +4,12 @@ At run time the network only sees ARAP fits to tracked markers, so it is trained
 `prepare_arap_inputs` perturbs each sample's simulated markers (Gaussian noise, randomly missing
 markers), fits the smoothed ARAP estimator to them with the free shape of the same tendon state
 as rest shape (warm-started along each press, as frames come in at run time) and caches the
-fitted vertices beside the shards (``arap_00000.npz`` ... with ``fitted_m`` (S, V, 3) float32,
-``visible`` (S, M) bool and a ``fingerprint`` of the settings). `train_contact` splits the
-presses into training and held-out sets, trains with class-weighted BCE (or focal loss) on the
-per-vertex labels plus a Huber loss on the net contact force, picks the decision threshold with
-the best held-out IoU, and writes the checkpoint, a JSON of its config and metrics, and the
-learning curve (JSON and PNG).
+fitted vertices beside the shards: ``arap_00000.npz`` ... with ``fitted_m`` (variants, S, V, 3)
+float32, ``visible`` (variants, S, M) bool and a ``fingerprint`` of the settings.
+`train_contact` splits the presses into training and held-out sets, trains with class-weighted
+BCE (or focal loss) on the per-vertex labels plus a Huber loss on the net contact force, picks
+the decision threshold with the best held-out IoU, and writes the checkpoint, a JSON of its
+config and metrics, and the learning curve (JSON and PNG).
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ class ArapInputConfig:
         smoothness: ARAP rotation-smoothness weight (as the shape stage uses it).
         iterations: ARAP iterations per sample (warm-started along the press).
         first_iterations: ARAP iterations for a press's first sample (from the free shape).
+        variants: perturbed copies of each sample (each its own noise and missing markers).
         seed: noise seed.
     """
 
@@ -54,7 +55,12 @@ class ArapInputConfig:
     smoothness: float = 0.01
     iterations: int = 8
     first_iterations: int = 30
+    variants: int = 1
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.variants < 1 or self.marker_noise_m < 0 or not 0 <= self.drop_probability < 1:
+            raise ValueError("need variants >= 1, marker_noise_m >= 0, drop_probability in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -106,14 +112,25 @@ class TrainConfig:
             raise ValueError("need epochs >= 1, batch_size >= 1 and max_minutes > 0")
 
 
-def _shards(data_dir: Path) -> list[Path]:
-    manifest = Path(data_dir) / "manifest.json"
-    if not manifest.is_file():
-        raise ValueError(f"{data_dir} holds no manifest.json: not a contact dataset directory")
-    shards = [Path(data_dir) / name for name in json.loads(manifest.read_text())["shards"]]
-    missing = [s.name for s in shards if not s.is_file()]
-    if missing:
-        raise ValueError(f"{data_dir} lacks shards {missing[:3]}: finish generating the dataset")
+DataDirs = Path | str | list[Path] | list[str] | tuple[Path, ...]
+
+
+def _dirs(data_dirs: DataDirs) -> list[Path]:
+    return [Path(d) for d in ([data_dirs] if isinstance(data_dirs, str | Path) else data_dirs)]
+
+
+def _shards(data_dirs: DataDirs) -> list[Path]:
+    """The shards of one or more dataset directories, in manifest order."""
+    shards = []
+    for data_dir in _dirs(data_dirs):
+        manifest = data_dir / "manifest.json"
+        if not manifest.is_file():
+            raise ValueError(f"{data_dir} holds no manifest.json: not a contact dataset directory")
+        listed = [data_dir / name for name in json.loads(manifest.read_text())["shards"]]
+        missing = [s.name for s in listed if not s.is_file()]
+        if missing:
+            raise ValueError(f"{data_dir} lacks shards {missing[:3]}: finish generating it")
+        shards += listed
     return shards
 
 
@@ -130,40 +147,48 @@ def _arap_fingerprint(config: ArapInputConfig, shard: Path) -> str:
 
 
 def fit_arap_shard(shard: Path, config: ArapInputConfig) -> dict[str, np.ndarray]:
-    """ARAP fits to one shard's perturbed markers: fitted_m (S, V, 3), visible (S, M)."""
+    """ARAP fits to one shard's perturbed markers: fitted_m (variants, S, V, 3) and
+    visible (variants, S, M)."""
     with np.load(shard) as data:
         rest, faces = data["rest_surface_m"].astype(float), data["faces"]
         ids, markers = data["marker_vertex_ids"], data["marker_m"].astype(float)
         free, press = data["free_surface_m"].astype(float), data["press_index"]
+        shard_print = int(str(data["fingerprint"]), 16)
     anchors = np.flatnonzero(rest[:, 2] < 1e-6)
     estimator = ArapShapeEstimator(
         rest, faces, ids, anchor_vertex_ids=anchors, smoothness=config.smoothness
     )
-    rng = np.random.default_rng(np.random.SeedSequence([config.seed, int(shard.stem[-5:])]))
-    fitted = np.empty((len(press), len(rest), 3), dtype=np.float32)
-    visible = rng.uniform(size=markers.shape[:2]) >= config.drop_probability
-    last = -1
-    for i in range(len(press)):
-        observed = markers[i] + rng.normal(0.0, config.marker_noise_m, markers[i].shape)
-        observed[~visible[i]] = np.nan
-        rest_i = free[press[i]]
-        if press[i] != last:
-            estimator.reset(rest_i)
-        iterations = config.first_iterations if press[i] != last else config.iterations
-        fitted[i] = estimator.fit(observed, rest_vertices_m=rest_i, iterations=iterations)
-        last = press[i]
+    seed = np.random.SeedSequence([config.seed, shard_print, int(shard.stem[-5:])])
+    rng = np.random.default_rng(seed)
+    shape = (config.variants, len(press))
+    fitted = np.empty((*shape, len(rest), 3), dtype=np.float32)
+    visible = rng.uniform(size=(*shape, markers.shape[1])) >= config.drop_probability
+    for v in range(config.variants):
+        last = -1
+        for i in range(len(press)):
+            observed = markers[i] + rng.normal(0.0, config.marker_noise_m, markers[i].shape)
+            observed[~visible[v, i]] = np.nan
+            rest_i = free[press[i]]
+            first = press[i] != last
+            if first:
+                estimator.reset(rest_i)
+            iterations = config.first_iterations if first else config.iterations
+            fitted[v, i] = estimator.fit(observed, rest_vertices_m=rest_i, iterations=iterations)
+            last = press[i]
     return {"fitted_m": fitted, "visible": visible}
 
 
 def prepare_arap_inputs(
-    data_dir: Path, config: ArapInputConfig = ArapInputConfig(), progress: Progress | None = None
+    data_dir: DataDirs,
+    config: ArapInputConfig = ArapInputConfig(),
+    progress: Progress | None = None,
 ) -> list[Path]:
     """Fit ARAP to every shard's perturbed markers and cache the fits beside the shards
     (``arap_*.npz``); caches made with the same settings are kept. Returns the cache paths."""
     say = progress or (lambda line: None)
     out = []
     start = time.monotonic()
-    shards = _shards(Path(data_dir))
+    shards = _shards(data_dir)
     for n, shard in enumerate(shards):
         path = arap_path(shard)
         fingerprint = _arap_fingerprint(config, shard)
@@ -198,24 +223,31 @@ class ContactData:
     finger_of_vertex: np.ndarray
 
 
-def load_contact_data(data_dir: Path, use_arap_inputs: bool = True) -> ContactData:
-    """All samples of a dataset directory; the ARAP caches must exist when use_arap_inputs."""
+def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> ContactData:
+    """All samples of one or more dataset directories (ARAP caches needed if use_arap_inputs)."""
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf")}
     mesh = None
-    for n, shard in enumerate(_shards(Path(data_dir))):
+    for n, shard in enumerate(_shards(data_dir)):
         with np.load(shard) as data:
             if use_arap_inputs:
                 if not arap_path(shard).is_file():
                     raise ValueError(f"no ARAP inputs for {shard.name}: run prepare_arap_inputs")
                 with np.load(arap_path(shard)) as cached:
-                    parts["x"].append(cached["fitted_m"])
+                    fitted = cached["fitted_m"]
+                copies = len(fitted)
+                parts["x"].append(fitted.reshape(-1, *fitted.shape[2:]))
             else:
+                copies = 1
                 parts["x"].append(data["surface_m"])
-            parts["free"].append(data["free_surface_m"][data["press_index"]])
-            parts["y"].append(data["contact_label"])
-            parts["f"].append(data["net_force_n"])
-            parts["p"].append(n * 100_000 + data["press_index"].astype(np.int64))
-            parts["cf"].append(data["contact_force_n"])
+            press_id = n * 100_000 + data["press_index"].astype(np.int64)
+            for key, array in (
+                ("free", data["free_surface_m"][data["press_index"]]),
+                ("y", data["contact_label"]),
+                ("f", data["net_force_n"]),
+                ("p", press_id),
+                ("cf", data["contact_force_n"]),
+            ):
+                parts[key].append(np.concatenate([array] * copies))
             if mesh is None:
                 mesh = (data["rest_surface_m"], data["marker_vertex_ids"], data["finger_of_vertex"])
     cat = {k: np.concatenate(v) for k, v in parts.items()}
@@ -344,17 +376,17 @@ def _plot_curve(curve: list[dict], path: Path) -> None:
 
 
 def train_contact(
-    data_dir: Path,
+    data_dir: DataDirs,
     out_file: Path,
     config: TrainConfig = TrainConfig(),
     progress: Progress | None = None,
 ) -> dict:
-    """Train the contact DGCNN on a dataset directory and write, beside `out_file` (the
+    """Train the contact DGCNN on one or more dataset directories and write, beside `out_file` (the
     checkpoint, .pt): `<stem>.json` (config and metrics), `<stem>_curve.json` and
     `<stem>_curve.png` (learning curve), `<stem>_knn.npz` (the KNN baseline). Returns the
     metrics. ARAP inputs are prepared first when missing."""
     say = progress or print
-    data_dir, out_file = Path(data_dir), Path(out_file)
+    out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     if config.threads:
@@ -471,7 +503,7 @@ def train_contact(
         "contact_vertex_fraction": positives,
         "pos_weight": pos_weight,
         "device": str(device),
-        "data_dir": str(data_dir),
+        "data_dirs": [str(d) for d in _dirs(data_dir)],
         **knn_metrics,
     }
     body = {"checkpoint": out_file.name, "config": dataclasses.asdict(config), "metrics": metrics}
