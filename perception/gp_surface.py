@@ -365,14 +365,16 @@ def perf_report(
     n_probes: int = 30,
     n_candidates: int = 2000,
     merge_voxel_m: float = 0.004,
+    coarse_voxel_m: float = 0.01,
     seed: int = 0,
 ) -> dict[str, float | int | str]:
     """Time the incremental update, candidate variance and an exact torch refit, same run.
 
     Synthetic probes on a sphere with a spherical prior 5 mm too small. The last probe is
     added incrementally and compared with a from-scratch dense Cholesky of all observations;
-    both are done with every contact as an observation ('raw') and with the contacts merged
-    per 4 mm voxel as the surface service does ('merged').
+    this is done with every contact as an observation ('raw'), with the contacts merged per
+    4 mm voxel as the surface service's model does ('merged'), and per 10 mm voxel as its
+    variance twin for probe scoring does ('coarse').
 
     Returns:
         figures in milliseconds (`*_ms`), sizes, the largest incremental-vs-refit difference
@@ -392,7 +394,7 @@ def perf_report(
     def prior(p: np.ndarray) -> np.ndarray:
         return np.linalg.norm(p, axis=1) - 0.085
 
-    for label, voxel in (("raw", 0.0), ("merged", merge_voxel_m)):
+    for label, voxel in (("raw", 0.0), ("merged", merge_voxel_m), ("coarse", coarse_voxel_m)):
         gp = GpImplicitSurface()
         report["device"] = str(gp.device)
         observations = [merge_observations(p, np.zeros(len(p)), voxel) for p in patches]

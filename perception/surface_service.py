@@ -42,6 +42,9 @@ class SurfaceServiceConfig:
     Attributes:
         method: 'sphere', 'gp_sphere' or 'gp_prior' (see the module docstring).
         merge_voxel_m: one probe's contacts are averaged per voxel of this size (0: off).
+        variance_voxel_m: posterior variance (probe scores, the stop test) comes from a twin GP
+            whose contacts are merged per voxel of this size; far cheaper, and close while
+            this is well below the length scale (0: the exact variance of the model).
         contact_offset_m: how far outside the hidden surface the contacts lie (the compressed
             hair or gown thickness, when known); contacts are moved this far along the approach.
         free_space_offsets_m: per probe, observations at the contacts' centroid moved these
@@ -61,6 +64,7 @@ class SurfaceServiceConfig:
 
     method: Method = "gp_prior"
     merge_voxel_m: float = 0.004
+    variance_voxel_m: float = 0.01
     contact_offset_m: float = 0.0
     free_space_offsets_m: tuple[float, ...] = (0.02, 0.01, -0.01, -0.02)
     free_space_noise_scale: float = 3.0
@@ -112,6 +116,7 @@ class SurfaceService:
         start_centre, start_radius = fit_sphere(self._placed_seeds())
         self._sphere = SpherePrior(tuple(start_centre), start_radius)
         self._gp = GpImplicitSurface(config.gp)
+        self._variance_gp = GpImplicitSurface(config.gp) if config.variance_voxel_m > 0 else None
         self._contacts = np.zeros((0, 3))
         self._n_probes = 0
         self._sphere_mesh: tuple[np.ndarray, np.ndarray] | None = None
@@ -159,10 +164,14 @@ class SurfaceService:
         mean, mean_gradient = self._gp.mean_and_gradient(points_m)
         return distance + mean, gradient + mean_gradient
 
-    def posterior_variance(self, points_m: np.ndarray) -> np.ndarray:
-        """Posterior variance (m^2) of the signed distance at (N, 3) base points (GP methods)."""
+    def posterior_variance(self, points_m: np.ndarray, exact: bool = False) -> np.ndarray:
+        """Posterior variance (m^2) of the signed distance at (N, 3) base points (GP methods).
+
+        From the coarse twin unless `exact` or `variance_voxel_m` is 0.
+        """
         self._require_gp()
-        return self._gp.predict(points_m)[1]
+        model = self._gp if exact or self._variance_gp is None else self._variance_gp
+        return model.predict(points_m)[1]
 
     def _require_gp(self) -> None:
         if self.config.method == "sphere":
@@ -197,18 +206,15 @@ class SurfaceService:
         else:
             if prior_changed and self._gp.n_points:
                 self._gp.set_prior_values(self._prior().sdf(self._gp.points_m))
-            obs, values, scale = merge_observations(
-                points, np.zeros(len(points)), cfg.merge_voxel_m
-            )
-            offsets = np.asarray(cfg.free_space_offsets_m, dtype=np.float64)
-            free = points.mean(axis=0) - offsets[:, None] * approach
-            obs = np.concatenate([obs, free])
-            values = np.concatenate([values, offsets])
-            scale = np.concatenate([scale, np.full(len(offsets), cfg.free_space_noise_scale)])
-            self._gp.add(obs, values, self._prior().sdf(obs), scale)
+            self._condition(points, approach)
         t2 = time.perf_counter()
         if cfg.method != "sphere" and self._n_probes in cfg.fit_hyperparameters_at_probes:
-            self._gp.fit_hyperparameters(seed=self._n_probes)
+            fitted = self._gp.fit_hyperparameters(seed=self._n_probes)
+            if self._variance_gp is not None:
+                self._variance_gp.length_scale_m = fitted["length_scale_m"]
+                self._variance_gp.signal_std_m = fitted["signal_std_m"]
+                self._variance_gp.noise_std_m = fitted["noise_std_m"]
+                self._variance_gp.refit()
         t3 = time.perf_counter()
         self._candidates = None
         summary = SurfaceSummary(len(self._contacts), self._max_variance())
@@ -219,6 +225,25 @@ class SurfaceService:
             "candidates_ms": 1e3 * (time.perf_counter() - t3),
         }
         return summary
+
+    def _condition(self, points: np.ndarray, approach: np.ndarray) -> None:
+        """Add one probe's merged contacts and its free-space points to the GP (and its twin)."""
+        cfg = self.config
+        offsets = np.asarray(cfg.free_space_offsets_m, dtype=np.float64)
+        free = points.mean(axis=0) - offsets[:, None] * approach
+        free_scale = np.full(len(offsets), cfg.free_space_noise_scale)
+        obs, values, scale = merge_observations(points, np.zeros(len(points)), cfg.merge_voxel_m)
+        obs = np.concatenate([obs, free])
+        values = np.concatenate([values, offsets])
+        self._gp.add(obs, values, self._prior().sdf(obs), np.concatenate([scale, free_scale]))
+        if self._variance_gp is not None:
+            # The variance does not depend on the targets: zeros stand in for them.
+            coarse, _, coarse_scale = merge_observations(
+                points, np.zeros(len(points)), cfg.variance_voxel_m
+            )
+            coarse = np.concatenate([coarse, free])
+            zeros = np.zeros(len(coarse))
+            self._variance_gp.add(coarse, zeros, zeros, np.concatenate([coarse_scale, free_scale]))
 
     def _update_prior(self) -> bool:
         """Re-register the task prior or refit the sphere; True if the prior moved."""

@@ -46,7 +46,12 @@ def test_picks_the_unobserved_side(method):
         _probe(service, d, rng)
     target = service.select_probe(np.array([0.3, 0.0, 0.0]), lambda p, n: True)
     assert target is not None
-    assert target.point_base_m[0] < -0.03  # the far side, although the TCP is on the near side
+    assert target.point_base_m[0] < 0.0  # the far side, although the TCP is on the near side
+    if method != "sphere":
+        spread = service.posterior_variance(
+            np.stack([target.point_base_m, [0.09, 0, 0]]), exact=True
+        )
+        assert spread[0] > 10 * spread[1]  # far less known than where it was probed
     assert np.linalg.norm(target.point_base_m) == pytest.approx(0.09, abs=0.004)
     assert np.dot(target.normal_base, target.point_base_m / 0.09) > 0.95
 
@@ -106,3 +111,26 @@ def test_fixed_grid_spreads_probes_over_the_region():
     gaps = np.linalg.norm(points[:, None] - points[None], axis=2) + np.eye(6)
     assert gaps.min() > 0.06  # six probes on a 9 cm hemisphere, well apart
     assert service.fixed_probe_plan(3, lambda p, n: False) == []
+
+
+def test_before_any_contact_the_nearest_candidate_wins_and_empty_probes_are_ignored():
+    service = _service()
+    tcp = np.array([0.0, 0.0, 0.3])
+    target = service.select_probe(tcp, lambda p, n: True)
+    assert target.point_base_m[2] > 0.085  # the top of the sphere, under the TCP
+    summary = service.update_surface(np.zeros((0, 3)), np.array([0.0, 0.0, -1.0]))
+    assert summary.n_points == 0 and service.n_probes == 0
+    assert summary.max_variance == pytest.approx(service.config.gp.signal_std_m**2)
+
+
+def test_coarse_variance_twin_tracks_the_exact_variance():
+    rng = np.random.default_rng(4)
+    service = _service()
+    for d in ([1, 0, 0], [0, 1, 0.2], [0, 0, 1], [-0.5, -0.5, 0.5]):
+        _probe(service, d, rng)
+    query = rng.normal(size=(400, 3))
+    query = 0.09 * query / np.linalg.norm(query, axis=1, keepdims=True)
+    coarse, exact = service.posterior_variance(query), service.posterior_variance(query, exact=True)
+    prior_var = service.config.gp.signal_std_m**2
+    assert np.all(coarse >= exact - 1e-12)  # fewer, noisier observations: never more certain
+    assert np.abs(coarse - exact).max() < 0.1 * prior_var
