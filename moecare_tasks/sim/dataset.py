@@ -589,8 +589,4 @@ def generate_dataset(
     tmp = manifest.with_name(f".manifest.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(body, indent=2, default=str))
     os.replace(tmp, manifest)
-    report = DatasetReport(
-        out_dir, n, n_shards, len(todo), kept, body["rejected"], seconds, manifest
-    )
-    say(str(report))
-    return report
+    return DatasetReport(out_dir, n, n_shards, len(todo), kept, body["rejected"], seconds, manifest)

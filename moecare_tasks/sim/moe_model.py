@@ -304,49 +304,54 @@ class MoeModel:
         """Forget the cached free shapes (the grid of free shapes is kept: it is deterministic)."""
         self._free_cache.clear()
 
-    def _grid_shape(self, k: int, index: tuple[int, int], gravity, g_key) -> np.ndarray:
-        """Free nodes of finger k at grid tendon pair ``index * free_grid_step_m``."""
+    # The fingers are one mesh translated, and gravity is uniform, so a free shape of one is
+    # the free shape of the other translated: the cache and the grid keep finger 0's nodes.
+
+    def _shift(self, k: int) -> np.ndarray:
+        return self.fingers[k].rest - self.fingers[0].rest
+
+    def _grid_shape(self, index: tuple[int, int], gravity, g_key) -> np.ndarray:
+        """Finger 0's free nodes at the grid tendon pair ``index * free_grid_step_m``."""
+        grid = self._free_grid.setdefault(g_key, {})
         chain = []
-        while index not in self._free_grid.get((k, g_key), {}) and index != (0, 0):
+        while index not in grid and index != (0, 0):
             chain.append(index)
             i, j = index
             index = (i - int(np.sign(i)), j) if abs(i) >= abs(j) else (i, j - int(np.sign(j)))
-        grid = self._free_grid.setdefault((k, g_key), {})
-        x = grid[index] if index in grid else self.fingers[k].rest
+        x = grid[index] if index in grid else self.fingers[0].rest
         for index in reversed(chain):
             pair = np.asarray(index, dtype=float) * self.params.free_grid_step_m
-            out = self.fingers[k].solve(pair, gravity, None, x)
+            out = self.fingers[0].solve(pair, gravity, None, x)
             x = out.nodes if out.converged else x
             grid[index] = x
         return x
 
     def prepare_free_grid(self, max_displacement_m: float, gravity_m_s2=None) -> int:
-        """Solve the grid of free shapes for tendon pairs within +-max_displacement_m (both
-        fingers) ahead of time instead of lazily; returns the number of grid shapes."""
+        """Solve the grid of free shapes for tendon pairs within +-max_displacement_m ahead of
+        time instead of lazily; returns the number of grid shapes."""
         gravity = self._gravity(gravity_m_s2)
         g_key = None if gravity is None else tuple(gravity)
         n = int(np.floor(max_displacement_m / self.params.free_grid_step_m + 0.5))
-        for k in range(len(self.fingers)):
-            for i in range(-n, n + 1):
-                for j in range(-n, n + 1):
-                    self._grid_shape(k, (i, j), gravity, g_key)
+        for i in range(-n, n + 1):
+            for j in range(-n, n + 1):
+                self._grid_shape((i, j), gravity, g_key)
         return sum(len(grid) for grid in self._free_grid.values())
 
     def _free(self, k: int, pair: np.ndarray, gravity, x0: np.ndarray | None) -> _FingerSolve:
         """The contact-free equilibrium of finger k, cached per tendon pair and gravity; solved
         from x0, else from the free shape at the nearest grid tendon pair."""
         g_key = None if gravity is None else tuple(gravity)
-        key = (k, float(pair[0]), float(pair[1]), g_key)
+        key = (float(pair[0]), float(pair[1]), g_key)
         hit = self._free_cache.get(key)
         if hit is not None:
             self._free_cache.move_to_end(key)
-            return dataclasses.replace(hit, iterations=0)
+            return dataclasses.replace(hit, nodes=hit.nodes + self._shift(k), iterations=0)
         if x0 is None:
             index = tuple(int(i) for i in np.round(pair / self.params.free_grid_step_m))
-            x0 = self._grid_shape(k, index, gravity, g_key)
+            x0 = self._grid_shape(index, gravity, g_key) + self._shift(k)
         out = self.fingers[k].solve(pair, gravity, None, x0)
         if out.converged:
-            self._free_cache[key] = out
+            self._free_cache[key] = dataclasses.replace(out, nodes=out.nodes - self._shift(k))
             while len(self._free_cache) > self.params.free_cache_size:
                 self._free_cache.popitem(last=False)
         return out
