@@ -2,9 +2,9 @@
 
 The network (perception.dgcnn) gives a contact probability per surface vertex and the net
 contact force on the fingers; the contact points are the fitted positions of the vertices whose
-probability reaches the decision threshold (the checkpoint's, chosen on its held-out split, unless
-the config sets one). Device 'auto' (the default) runs on CUDA when torch sees a GPU, else on
-the CPU.
+probability reaches the threshold (the checkpoint's, chosen on its held-out split, unless the
+config sets one), topped up with the most probable vertices to `min_points`. Device 'auto' (the
+default) runs on CUDA when torch sees a GPU, else on the CPU.
 """
 
 from __future__ import annotations
@@ -34,20 +34,24 @@ class ContactModelConfig:
         threshold: contact probability a vertex needs to count as a contact point, in (0, 1);
             0 uses the checkpoint's threshold (tuned on its held-out split).
         threads: CPU threads torch may use for inference (0: torch's default).
+        min_points: when fewer vertices reach the threshold, the most probable ones up to this
+            many are the contact points (call it on shapes known to be in contact, e.g. after
+            the press saw the deflection; 0 allows an empty answer).
     """
 
     checkpoint: str = ""
     device: Literal["cpu", "cuda", "auto"] = "auto"
     threshold: float = 0.0
     threads: int = 0
+    min_points: int = 1
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold < 1.0:
             raise ValueError(
                 f"threshold must be in [0, 1) (0: the checkpoint's), got {self.threshold}"
             )
-        if self.threads < 0:
-            raise ValueError("threads must be >= 0")
+        if self.threads < 0 or self.min_points < 0:
+            raise ValueError("threads and min_points must be >= 0")
 
 
 def _device(choice: str) -> torch.device:
@@ -77,6 +81,7 @@ class ContactEstimator:
         self.device = _device(config.device)
         self.model, self.info = load_checkpoint(path, self.device)
         self.threshold = config.threshold or float(self.info["threshold"])
+        self.min_points = config.min_points
         self.path = path
 
     @property
@@ -112,9 +117,19 @@ class ContactEstimator:
             force.cpu().numpy().astype(np.float64),
         )
 
+    def contact_mask(self, probabilities: np.ndarray) -> np.ndarray:
+        """(V,) bool, the contact-point vertices: at or above the threshold, topped up with the
+        most probable vertices to `min_points`."""
+        mask = probabilities >= self.threshold
+        missing = self.min_points - int(mask.sum())
+        if missing > 0:
+            order = np.argsort(-probabilities)
+            mask[order[~mask[order]][:missing]] = True
+        return mask
+
     def contact_points(self, vertices_moe_m: np.ndarray, probabilities: np.ndarray) -> np.ndarray:
-        """(N, 3) contact points, MOE frame: the vertices at or above the threshold."""
-        return np.asarray(vertices_moe_m, dtype=float)[probabilities >= self.threshold]
+        """(N, 3) contact points, MOE frame: the fitted positions of `contact_mask`."""
+        return np.asarray(vertices_moe_m, dtype=float)[self.contact_mask(probabilities)]
 
     def estimate_contact(
         self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray

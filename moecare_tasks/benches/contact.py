@@ -267,7 +267,7 @@ def _condition(
 
     return {
         "ours_points": to_base(ours),
-        "ours_mask": probabilities >= chain.ours.threshold,
+        "ours_mask": chain.ours.contact_mask(probabilities),
         "baseline_points": to_base(base_point[None]),
         "baseline_mask": chain.baseline.vertex_classes == segment,
         "label": truth.contact_label,

@@ -7,9 +7,10 @@ as rest shape (warm-started along each press, as frames come in at run time) and
 fitted vertices beside the shards: ``arap_00000.npz`` ... with ``fitted_m`` (variants, S, V, 3)
 float32, ``visible`` (variants, S, M) bool and a ``fingerprint`` of the settings.
 `train_contact` splits the presses into training and held-out sets, trains with class-weighted
-BCE (or focal loss) on the per-vertex labels plus a Huber loss on the net contact force, picks
-the decision threshold with the best held-out IoU, and writes the checkpoint, a JSON of its
-config and metrics, and the learning curve (JSON and PNG).
+BCE (or focal loss) on the per-vertex labels plus a Huber loss on the net contact force, keeps
+the epoch with the best held-out IoU, sets the contact points' threshold to the one whose
+points lie nearest the true contact patches of the held-out shapes, and writes the checkpoint,
+a JSON of its config and metrics, and the learning curve (JSON and PNG).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import torch
 from torch.nn import functional
 
 from perception.arap import ArapShapeEstimator
-from perception.dgcnn import ContactDgcnn, DgcnnConfig, save_checkpoint
+from perception.dgcnn import ContactDgcnn, DgcnnConfig, load_checkpoint, save_checkpoint
 from perception.knn_baseline import KnnContactBaseline, contact_class, segment_classes
 
 Progress = Callable[[str], None]
@@ -84,14 +85,15 @@ class TrainConfig:
         knn_k: the baseline's neighbours.
         seed: split, initialisation and batch order.
         device: 'auto' (CUDA when available), 'cpu' or 'cuda'.
-        threads: CPU threads for torch (0: torch's default; 1 is faster on a loaded machine).
+        threads: CPU threads for torch (0: torch's default; one thread did more per CPU second
+            than two on the 2-core machine).
     """
 
     network: DgcnnConfig = field(default_factory=DgcnnConfig)
     arap: ArapInputConfig = field(default_factory=ArapInputConfig)
     use_arap_inputs: bool = True
     held_out_fraction: float = 0.15
-    epochs: int = 40
+    epochs: int = 16
     max_minutes: float = 55.0
     batch_size: int = 16
     learning_rate: float = 2e-3
@@ -103,7 +105,7 @@ class TrainConfig:
     knn_k: int = 5
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = "auto"
-    threads: int = 0
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if not 0.0 < self.held_out_fraction < 1.0 or not 0.0 < self.knn_fraction <= 1.0:
@@ -210,7 +212,8 @@ def prepare_arap_inputs(
 @dataclass
 class ContactData:
     """Training arrays (S samples, V vertices, MOE frame): shapes the network sees, free shapes,
-    labels, net forces (N), press ids (for the split) and the mesh."""
+    labels, net forces (N), press ids (for the split), per-vertex contact forces (N), the true
+    (simulated) surfaces and the mesh."""
 
     vertices_m: np.ndarray
     free_m: np.ndarray
@@ -218,6 +221,7 @@ class ContactData:
     force_n: np.ndarray
     press_id: np.ndarray
     contact_force_n: np.ndarray
+    true_vertices_m: np.ndarray
     rest_m: np.ndarray
     marker_vertex_ids: np.ndarray
     finger_of_vertex: np.ndarray
@@ -225,7 +229,7 @@ class ContactData:
 
 def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> ContactData:
     """All samples of one or more dataset directories (ARAP caches needed if use_arap_inputs)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf", "t")}
     mesh = None
     for n, shard in enumerate(_shards(data_dir)):
         with np.load(shard) as data:
@@ -246,6 +250,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
                 ("f", data["net_force_n"]),
                 ("p", press_id),
                 ("cf", data["contact_force_n"]),
+                ("t", data["surface_m"]),
             ):
                 parts[key].append(np.concatenate([array] * copies))
             if mesh is None:
@@ -258,6 +263,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
         cat["f"].astype(np.float32),
         cat["p"],
         cat["cf"].astype(np.float32),
+        cat["t"].astype(np.float32),
         *mesh,
     )
 
@@ -326,6 +332,29 @@ def force_errors(predicted_n: np.ndarray, true_n: np.ndarray) -> dict[str, float
         "force_error_mean_n": float(error.mean()),
         "force_error_p95_n": float(np.percentile(error, 95)),
     }
+
+
+def contact_points_mask(probabilities: np.ndarray, threshold: float) -> np.ndarray:
+    """(V,) the vertices taken as contact points: those at or above the threshold, else the
+    most probable one (as ContactEstimator with min_points=1)."""
+    mask = probabilities >= threshold
+    if not mask.any():
+        mask[int(np.argmax(probabilities))] = True
+    return mask
+
+
+def patch_distance_mm(
+    probabilities: np.ndarray, data: ContactData, ids: np.ndarray, threshold: float
+) -> float:
+    """Mean distance (mm) from the contact points of shapes `ids` (pooled) to the nearest truly
+    contacting vertex of the simulated surface: the held-out stand-in for the bench's Chamfer
+    distance to the subject."""
+    pooled = []
+    for p, i in zip(probabilities, ids, strict=True):
+        points = data.vertices_m[i][contact_points_mask(p, threshold)]
+        patch = data.true_vertices_m[i][data.label[i]]
+        pooled.append(np.linalg.norm(points[:, None] - patch[None], axis=2).min(axis=1))
+    return 1e3 * float(np.concatenate(pooled).mean())
 
 
 def fit_knn_baseline(
@@ -488,6 +517,28 @@ def train_contact(
             say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
             break
     assert best is not None
+    # The points' threshold: least held-out distance of the points to the true contact patch.
+    best_model, _ = load_checkpoint(out_file, device)
+    probs, _ = _predict(
+        best_model, data.vertices_m[held_ids], data.free_m[held_ids], device, 4 * config.batch_size
+    )
+    candidates = np.linspace(0.3, 0.95, 14)
+    distances = [patch_distance_mm(probs, data, held_ids, t) for t in candidates]
+    threshold = float(candidates[int(np.argmin(distances))])
+    best = {
+        **best,
+        "points_threshold": threshold,
+        "held_out_patch_distance_mm": float(min(distances)),
+        **{
+            f"held_out_{k}_at_points_threshold": v
+            for k, v in segmentation_scores(probs, data.label[held_ids], threshold).items()
+        },
+    }
+    save_checkpoint(out_file, best_model, threshold, best, dataclasses.asdict(config))
+    say(
+        f"points threshold {threshold:.2f}: held-out distance to the true patch "
+        f"{min(distances):.2f} mm"
+    )
     length_m = float(data.rest_m[:, 2].max())
     knn, knn_metrics = fit_knn_baseline(data, train, config, length_m)
     knn_path = out_file.with_name(f"{out_file.stem}_knn.npz")
