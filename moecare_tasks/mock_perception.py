@@ -61,8 +61,16 @@ class MockPerception:
     def find_markers(self, color: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Markers:
         return Markers(np.full((self.n_markers, 3), np.nan), np.zeros(self.n_markers, bool))
 
+    def reset_tracking(
+        self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
+    ) -> None:
+        return None
+
     def estimate_shape(
-        self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray
+        self,
+        markers_moe_m: np.ndarray,
+        tendon_displacement_m: np.ndarray,
+        gravity_moe_m_s2: np.ndarray,
     ) -> FingerShape:
         tip = np.array([[0.0, 0.0, self.finger_length_m]])
         return FingerShape(tip, np.zeros((0, 3), int), 0.0)

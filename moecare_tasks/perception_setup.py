@@ -25,20 +25,27 @@ BASE_ANCHOR_M = 1e-6
 
 
 class FreeShapes:
-    """Contact-free finger surfaces per tendon state, from the finger model (cached)."""
+    """Contact-free finger surfaces per tendon state and gravity (MOE frame), from the finger
+    model; cached on a grid of `resolution_m` of tendon and `gravity_step_m_s2` of gravity
+    (0.2 m/s^2 is about 1.2 degrees of wrist tilt)."""
 
-    def __init__(self, model: MoeModel, resolution_m: float = 1e-5):
+    def __init__(self, model: MoeModel, resolution_m: float = 1e-5, gravity_step_m_s2: float = 0.2):
         self.model = model
         self.resolution_m = resolution_m
+        self.gravity_step = gravity_step_m_s2
         self._solve = lru_cache(maxsize=256)(self._free)
 
-    def _free(self, key: tuple[int, ...]) -> np.ndarray:
-        displacement = np.asarray(key, float) * self.resolution_m
-        return self.model.solve(displacement).surface_m
+    def _free(self, tendon_key: tuple[int, ...], gravity_key: tuple[int, ...]) -> np.ndarray:
+        displacement = np.asarray(tendon_key, float) * self.resolution_m
+        gravity = np.asarray(gravity_key, float) * self.gravity_step
+        return self.model.solve(displacement, gravity_m_s2=gravity).surface_m
 
-    def __call__(self, tendon_displacement_m: np.ndarray) -> np.ndarray:
-        key = tuple(int(v) for v in np.round(np.asarray(tendon_displacement_m) / self.resolution_m))
-        return self._solve(key)
+    def __call__(
+        self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
+    ) -> np.ndarray:
+        tendon = np.round(np.asarray(tendon_displacement_m) / self.resolution_m)
+        gravity = np.round(np.asarray(gravity_moe_m_s2) / self.gravity_step)
+        return self._solve(tuple(int(v) for v in tendon), tuple(int(v) for v in gravity))
 
 
 class TaskRegion:

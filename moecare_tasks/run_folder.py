@@ -9,6 +9,7 @@ Layout:
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
     surface.ply     the reconstructed surface (base frame, m), once reconstructed
+    surface_error.png   on a simulated rig: the true surface coloured by the reconstruction error
     tree.yaml       the tree as run (subtrees inlined, parameters resolved)
     tree.dot / tree.png   its picture (png when graphviz is installed)
 """

@@ -21,6 +21,7 @@ from py_trees.common import Status
 
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.errors import InputError, InputErrors, did_you_mean
+from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.rigs.factory import make_perception, make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
 from moecare_tasks.run_folder import RunFolder
@@ -248,6 +249,23 @@ class Session:
             outcome = self.finish(status, message)
         return outcome
 
+    def evaluate(self) -> None:
+        """On a simulated rig, score the run against its ground truth (metrics + picture)."""
+        ground_truth = getattr(self.rig, "ground_truth", None)
+        if ground_truth is None:
+            return
+        folder = self.folder
+        contacts = np.vstack(folder.contacts) if folder.contacts else np.zeros((0, 3))
+        try:
+            for key, value in evaluate(ground_truth, folder.reconstruction, contacts).items():
+                folder.set_result(key, value)
+            if folder.reconstruction is not None:
+                error_picture(
+                    ground_truth, folder.reconstruction, folder.path / "surface_error.png"
+                )
+        except (ValueError, RuntimeError) as exc:
+            folder.event("evaluation_failed", error=str(exc))
+
     def finish(self, status: str, message: str = "") -> RunOutcome:
         """Stop the arm, retract if the tree did not end by itself, write the final metrics."""
         rig = self.rig
@@ -265,6 +283,7 @@ class Session:
                 rig.arm.stop()
                 self.folder.event("safe_retract", outcome=f"aborted: {exc}")
         self.tree.shutdown()
+        self.evaluate()
         if self.executor:
             self.executor.shutdown(wait=False, cancel_futures=True)
         metrics = self.folder.finish(status, message)

@@ -51,7 +51,8 @@ class MoeCarePipeline:
 
     Args:
         template: the finger template and camera mount.
-        free_shape: `free_shape(tendon_displacement_m) -> (V, 3)` contact-free surface.
+        free_shape: `free_shape(tendon_displacement_m, gravity_moe_m_s2) -> (V, 3)`, the
+            contact-free surface for a tendon state and gravity in the MOE frame.
         contact: the contact estimator.
         surface: the task's surface model.
         smoothness: ARAP rotation-smoothness weight.
@@ -60,7 +61,7 @@ class MoeCarePipeline:
     def __init__(
         self,
         template: FingerTemplate,
-        free_shape: Callable[[np.ndarray], np.ndarray],
+        free_shape: Callable[[np.ndarray, np.ndarray], np.ndarray],
         contact: ContactFn,
         surface: SurfaceService,
         keypoints: KeypointConfig = KeypointConfig(),
@@ -93,10 +94,21 @@ class MoeCarePipeline:
             predicted = _apply(self.T_cam_moe, handles)
         return self.tracker.update(detections, predicted)
 
+    def reset_tracking(
+        self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
+    ) -> None:
+        free = self.free_shape(np.asarray(tendon_displacement_m, float), gravity_moe_m_s2)
+        self.tracker.reset(_apply(self.T_cam_moe, free[self.template.marker_vertex_ids]))
+        self.arap.reset(free)
+        self.last_fit, self.last_free = None, free
+
     def estimate_shape(
-        self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray
+        self,
+        markers_moe_m: np.ndarray,
+        tendon_displacement_m: np.ndarray,
+        gravity_moe_m_s2: np.ndarray,
     ) -> FingerShape:
-        free = self.free_shape(np.asarray(tendon_displacement_m, float))
+        free = self.free_shape(np.asarray(tendon_displacement_m, float), gravity_moe_m_s2)
         fitted = self.arap.fit(markers_moe_m, rest_vertices_m=free)
         self.last_fit, self.last_free = fitted, free
         return FingerShape(fitted, self.template.faces, deflection_m(fitted, free))

@@ -108,10 +108,21 @@ class PerceptionService(Protocol):
         """Find and identify the finger markers in one RGB-D frame."""
         ...
 
+    def reset_tracking(
+        self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
+    ) -> None:
+        """The fingers are free (out of contact): restart marker identities and the shape fit
+        from the free shape for this tendon state and gravity (MOE frame, m/s^2)."""
+        ...
+
     def estimate_shape(
-        self, markers_moe_m: np.ndarray, tendon_displacement_m: np.ndarray
+        self,
+        markers_moe_m: np.ndarray,
+        tendon_displacement_m: np.ndarray,
+        gravity_moe_m_s2: np.ndarray,
     ) -> FingerShape:
-        """Fit both fingers' surfaces to the markers (MOE frame, NaN rows missing)."""
+        """Fit both fingers' surfaces to the markers (MOE frame, NaN rows missing); the free
+        shape they deflect from depends on the tendons and on gravity in the MOE frame."""
         ...
 
     def estimate_contact(self, shape: FingerShape) -> ContactEstimate:

@@ -15,12 +15,17 @@ from py_trees.common import Status
 
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.poses import approach_pose
+from skills.poses import approach_pose, gravity_in
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (N, 3) points."""
     return points @ T[:3, :3].T + T[:3, 3]
+
+
+def moe_gravity(context: Any) -> np.ndarray:
+    """Gravity in the MOE frame at the arm's current pose, m/s^2."""
+    return gravity_in(context.rig.arm.state().T_base_tcp @ context.T_tcp_moe)
 
 
 class BackgroundSkill(Skill):
@@ -81,6 +86,18 @@ class Capture(Skill):
 
 
 @register
+class ResetTracking(Skill):
+    """With the fingers free (at the stand-off), restart marker tracking from the free shape."""
+
+    NAME = "reset_tracking"
+
+    def update(self) -> Status:
+        tendon_m = self.context.rig.tendons.state().displacement_m
+        self.context.perception.reset_tracking(tendon_m, moe_gravity(self.context))
+        return Status.SUCCESS
+
+
+@register
 class EstimateShape(BackgroundSkill):
     """Find the markers in the captured frame and fit both fingers' shape (MOE frame)."""
 
@@ -96,12 +113,13 @@ class EstimateShape(BackgroundSkill):
         perception = self.context.perception
         T_moe_cam = np.linalg.inv(self.context.T_tcp_moe) @ frame.T_tcp_cam
         tendon_m = self.context.rig.tendons.state().displacement_m
+        gravity = moe_gravity(self.context)
 
         def work():
             markers = perception.find_markers(frame.color, frame.depth_m, frame.K)
             markers_moe = transform_points(T_moe_cam, markers.positions_cam_m)
             markers_moe[~markers.visible] = np.nan
-            return perception.estimate_shape(markers_moe, tendon_m)
+            return perception.estimate_shape(markers_moe, tendon_m, gravity)
 
         return work
 

@@ -46,3 +46,12 @@ def translated_along_tool_z(T_base_tcp: np.ndarray, distance_m: float) -> np.nda
 def position_error_m(T_a: np.ndarray, T_b: np.ndarray) -> float:
     """Distance between the origins of two poses, m."""
     return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))
+
+
+GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
+"""Gravity in the robot base frame (z up), m/s^2."""
+
+
+def gravity_in(T_base_frame: np.ndarray) -> np.ndarray:
+    """Gravity expressed in a frame whose pose in the base frame is `T_base_frame`, m/s^2."""
+    return T_base_frame[:3, :3].T @ GRAVITY_BASE_M_S2

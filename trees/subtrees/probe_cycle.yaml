@@ -25,6 +25,7 @@ root:
               children:
                 - skill: probe
                   with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
+                - skill: reset_tracking
                 - parallel:
                     name: guarded_press
                     policy: one

@@ -1,0 +1,96 @@
+"""Accuracy of a simulated run against the simulator's ground truth (evaluation only).
+
+Only this module and the benches read `rig.ground_truth`; perception never does.
+
+Regions, on the bald ground-truth surface:
+- whole: the head above the neck (above the lowest point of the scalp region, the nape
+  hairline) or the whole arm;
+- task (`scalp` in the figures' names): the task region itself (the scalp, the covered arm).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from perception.metrics import chamfer_mm, distances_to
+
+
+def _to_subject(ground_truth, points_base_m: np.ndarray) -> np.ndarray:
+    T = np.linalg.inv(ground_truth.T_base_subject)
+    return points_base_m @ T[:3, :3].T + T[:3, 3]
+
+
+def regions(ground_truth):
+    """(whole, task) predicates on base-frame points, as described in the module docstring."""
+    vertices = ground_truth.surface.vertices
+    mask = ground_truth.region_mask
+    tree = cKDTree(vertices)
+    neck_z = float(vertices[mask, 2].min()) if ground_truth.kind != "arm" else -np.inf
+
+    def whole(points_base_m: np.ndarray) -> np.ndarray:
+        return _to_subject(ground_truth, points_base_m)[:, 2] >= neck_z
+
+    def task(points_base_m: np.ndarray) -> np.ndarray:
+        return mask[tree.query(_to_subject(ground_truth, points_base_m))[1]]
+
+    return whole, task
+
+
+def evaluate(ground_truth, reconstruction, contacts_base_m: np.ndarray) -> dict[str, float]:
+    """Chamfer figures of the reconstruction (both directions, mm) and of the contacts.
+
+    Returns keys `chamfer_mean_mm`, `chamfer_max_mm` (whole), `chamfer_scalp_mean_mm`,
+    `chamfer_scalp_max_mm` (task region), `contact_to_surface_mean_mm`/`_max_mm`.
+    """
+    truth = ground_truth.surface_base()
+    truth_shape = (np.asarray(truth.vertices), np.asarray(truth.faces))
+    whole, task = regions(ground_truth)
+    figures: dict[str, float] = {}
+    if reconstruction is not None and len(reconstruction.faces):
+        estimate = (reconstruction.vertices_base_m, reconstruction.faces)
+        for name, region in (("", whole), ("_scalp", task)):
+            result = chamfer_mm(estimate, truth_shape, region)
+            figures[f"chamfer{name}_mean_mm"] = result["mean_mm"]
+            figures[f"chamfer{name}_max_mm"] = result["max_mm"]
+            figures[f"chamfer{name}_to_truth_mean_mm"] = result["to_truth_mean_mm"]
+            figures[f"chamfer{name}_from_truth_mean_mm"] = result["from_truth_mean_mm"]
+    if len(contacts_base_m):
+        d = 1e3 * distances_to(np.asarray(contacts_base_m, float), truth_shape)
+        figures["contact_to_surface_mean_mm"] = float(d.mean())
+        figures["contact_to_surface_max_mm"] = float(d.max())
+    return figures
+
+
+def error_picture(ground_truth, reconstruction, path: Path, max_error_mm: float = 10.0) -> None:
+    """A PNG of the ground-truth surface coloured by its distance to the reconstruction (mm),
+    seen from above and from the side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    truth = ground_truth.surface_base()
+    whole, _ = regions(ground_truth)
+    vertices, faces = np.asarray(truth.vertices), np.asarray(truth.faces)
+    error_mm = 1e3 * distances_to(vertices, (reconstruction.vertices_base_m, reconstruction.faces))
+    keep = whole(vertices)[faces].all(axis=1)
+    face_error = error_mm[faces[keep]].mean(axis=1)
+    colours = plt.cm.viridis(np.clip(face_error / max_error_mm, 0.0, 1.0))
+    figure = plt.figure(figsize=(10, 5))
+    for index, (elevation, azimuth, title) in enumerate(((90, -90, "above"), (10, -60, "side"))):
+        axes = figure.add_subplot(1, 2, index + 1, projection="3d")
+        surface = axes.plot_trisurf(
+            vertices[:, 0], vertices[:, 1], faces[keep], vertices[:, 2], linewidth=0, shade=False
+        )
+        surface.set_facecolor(colours)
+        axes.view_init(elevation, azimuth)
+        axes.set_title(f"error from {title}")
+        axes.set_box_aspect(np.ptp(vertices, axis=0))
+        axes.set_axis_off()
+    mappable = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(0, max_error_mm))
+    figure.colorbar(mappable, ax=figure.axes, label="distance to reconstruction (mm)", shrink=0.7)
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
