@@ -1,0 +1,74 @@
+"""The MOE-Care perception pipeline as the app wires it: free shapes, contacts, task region,
+evaluation, and (slow) one probe through the whole chain on the simulated rig."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from moecare_tasks.config import load_config
+from moecare_tasks.evaluation import evaluate
+from moecare_tasks.perception_setup import FreeShapes, make_moecare_perception
+from moecare_tasks.runner import Session
+from moecare_tasks.sim.moe_model import MoeModel
+from moecare_tasks.sim.subjects import SubjectConfig, build_subject
+from perception.service import Reconstruction
+from perception.tip_contact import TipContactEstimator
+from skills.poses import gravity_in
+
+
+def test_tip_contacts_come_from_the_deflected_finger_only():
+    finger = np.repeat([0, 1], 50)
+    free = np.zeros((100, 3))
+    free[:, 2] = np.tile(np.linspace(0.0, 0.08, 50), 2)
+    free[:50, 0], free[50:, 0] = -0.015, 0.015
+    fitted = free.copy()
+    fitted[40:50, 0] += 0.004  # finger 0's tip pushed sideways by 4 mm
+    estimate = TipContactEstimator(finger)(fitted, free)
+    assert len(estimate.points_moe_m) >= 1
+    assert np.all(estimate.points_moe_m[:, 0] < 0), "points from the undeflected finger"
+    assert np.all(estimate.points_moe_m[:, 2] >= 0.08 - 0.0015)
+    assert len(TipContactEstimator(finger)(free, free).points_moe_m) == 0
+
+
+def test_free_shapes_follow_gravity_in_the_moe_frame():
+    shapes = FreeShapes(MoeModel())
+    down = shapes(np.zeros(4), np.array([0.0, 0.0, 9.81]))
+    sideways = shapes(np.zeros(4), np.array([9.81, 0.0, 0.0]))
+    sag_mm = 1e3 * np.linalg.norm(sideways - down, axis=1).max()
+    assert sag_mm > 1.0, "a sideways wrist must sag the soft fingers"
+    assert shapes(np.zeros(4), np.array([0.0, 0.0, 9.81])) is down  # cached
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # fingers (z) pointing down
+    np.testing.assert_allclose(gravity_in(T), [0.0, 0.0, 9.81])
+
+
+def test_task_region_is_the_scalp_and_follows_the_prior():
+    config = load_config()
+    pipeline = make_moecare_perception(config)
+    region, T = pipeline.surface.region, config.subject.pose.matrix()
+    top = T[:3, 3] + np.array([0.0, 0.0, 0.09])
+    chin = T[:3, 3] + np.array([0.08, 0.0, -0.10])
+    assert region(np.array([top, chin])).tolist() == [True, False]
+
+
+def test_evaluation_of_the_true_surface_is_near_zero():
+    subject = build_subject(SubjectConfig(n_hair_strands=0))
+    truth = subject.ground_truth.surface_base()
+    perfect = Reconstruction(np.asarray(truth.vertices), np.asarray(truth.faces), True)
+    figures = evaluate(subject.ground_truth, perfect, np.asarray(truth.vertices[:10]))
+    assert figures["chamfer_mean_mm"] < 0.5 and figures["chamfer_scalp_mean_mm"] < 0.5
+    assert figures["contact_to_surface_max_mm"] < 1e-3
+
+
+@pytest.mark.slow
+def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
+    session = Session("haircare", None, ["n_probes=2"], tmp_path / "run", None)
+    outcome = session.run()
+    metrics = json.loads((outcome.folder / "metrics.json").read_text())
+    assert outcome.status == "success" and metrics["n_probes_failed"] == 0
+    assert metrics["contact_to_surface_mean_mm"] < 8.0  # hair layer 5 mm + fit error
+    assert metrics["max_force_n"] < 3.0
+    assert (outcome.folder / "surface_error.png").stat().st_size > 0
