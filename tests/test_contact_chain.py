@@ -37,27 +37,31 @@ def _press(model: MoeModel, direction: np.ndarray, point: np.ndarray, depth_m: f
 
 
 def test_predicted_points_lie_near_the_true_contact_patch(chain):
+    """On the pressed finger, and a median distance to the patch within 12 mm (the shipped
+    model's held-out figure is 8.6 mm; see perception/models/contact_dgcnn.json)."""
     model, arap, estimator = chain
     rng = np.random.default_rng(0)
     free = model.solve(np.zeros(4)).surface_m
     distances = []
-    for direction, point in PRESSES:
-        truth = _press(model, direction, point, 0.006)
-        assert truth.contact_label.any()
-        markers = truth.marker_m + rng.normal(0.0, 3e-4, truth.marker_m.shape)
-        markers[rng.integers(len(markers))] = np.nan  # one marker missing
-        arap.reset(free)
-        fitted = arap.fit(markers, rest_vertices_m=free, iterations=40)
-        estimate = estimator.estimate_contact(fitted, free)
-        assert estimate.force_moe_n.shape == (3,)
-        if len(estimate.points_moe_m) == 0:
-            distances.append(np.inf)
-            continue
-        patch = truth.surface_m[truth.contact_label]
-        d = np.linalg.norm(estimate.points_moe_m[:, None] - patch[None], axis=2).min(axis=1)
-        distances.append(float(np.median(d)))
-    assert np.sum(np.isfinite(distances)) >= 2, distances
-    assert np.median(distances) < 0.010, distances
+    for depth in (0.006, 0.010):
+        for direction, point in PRESSES:
+            truth = _press(model, direction, point, depth)
+            assert truth.contact_label.any()
+            markers = truth.marker_m + rng.normal(0.0, 3e-4, truth.marker_m.shape)
+            markers[rng.integers(len(markers))] = np.nan  # one marker missing
+            arap.reset(free)
+            fitted = arap.fit(markers, rest_vertices_m=free, iterations=40)
+            estimate = estimator.estimate_contact(fitted, free)
+            assert estimate.force_moe_n.shape == (3,)
+            points = estimate.points_moe_m
+            assert len(points) >= 1  # min_points: the shape is known to be in contact
+            pressed = model.finger_of_vertex[truth.contact_label][0]
+            on_finger = np.sign(points[:, 0]) == (1 if pressed == 1 else -1)
+            assert on_finger.mean() > 0.5, (point, points)
+            patch = truth.surface_m[truth.contact_label]
+            d = np.linalg.norm(points[:, None] - patch[None], axis=2).min(axis=1)
+            distances.append(float(np.median(d)))
+    assert np.median(distances) < 0.012, distances
 
 
 def test_estimator_checks_its_input(chain):
