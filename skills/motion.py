@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
-from moecare_tasks.rigs.interfaces import MotionRefused
+from moecare_tasks.rigs.interfaces import ArmState, MotionRefused
 from skills import keys
 from skills.base import Param, Skill, register
 from skills.poses import approach_pose, position_error_m, translated_along_tool_z
@@ -22,7 +22,13 @@ ARRIVAL_TOLERANCE_M = 5e-4
 
 
 class MotionSkill(Skill):
-    """Base of skills that make one straight TCP move and succeed on arrival."""
+    """Base of skills that make one straight TCP move.
+
+    Subclasses give `motion_goal()`; they may add per-tick checks in `check()` and decide what
+    arrival means in `arrived()` (success by default).
+    """
+
+    STOPPED = "the arm stopped before reaching its goal"
 
     def __init__(self, name: str, context: Any, **params: Any):
         super().__init__(name, context, **params)
@@ -32,6 +38,17 @@ class MotionSkill(Skill):
     def motion_goal(self) -> np.ndarray | None:
         """The TCP goal pose for this activation, or None (failure, feedback set)."""
         raise NotImplementedError
+
+    def check(self, state: ArmState) -> Status | None:
+        """A status to end with this tick (after stopping what must stop), or None to go on."""
+        return None
+
+    def arrived(self) -> Status:
+        return Status.SUCCESS
+
+    def failed(self, message: str) -> Status:
+        self.feedback_message = message
+        return Status.FAILURE
 
     def initialise(self) -> None:
         self.moving = False
@@ -43,7 +60,7 @@ class MotionSkill(Skill):
                 self.goal, self.params["speed_mps"], self.params["accel_mps2"]
             )
         except MotionRefused as exc:
-            self.feedback_message = f"motion refused: {exc}"
+            self.failed(f"motion refused: {exc}")
             self.goal = None
             return
         self.moving = True
@@ -53,20 +70,24 @@ class MotionSkill(Skill):
             return Status.FAILURE
         state = self.context.rig.arm.state()
         if state.fault:
-            self.feedback_message = f"arm fault: {state.fault}"
-            return Status.FAILURE
+            return self.failed(f"arm fault: {state.fault}")
+        early = self.check(state)
+        if early is not None:
+            return early
         if state.moving:
             return Status.RUNNING
         self.moving = False
         if position_error_m(state.T_base_tcp, self.goal) <= ARRIVAL_TOLERANCE_M:
-            return Status.SUCCESS
-        self.feedback_message = "the arm stopped before reaching its goal"
-        return Status.FAILURE
+            return self.arrived()
+        return self.failed(self.STOPPED)
 
-    def terminate(self, new_status: Status) -> None:
+    def stop_motion(self) -> None:
         if self.moving:
             self.context.rig.arm.stop()
             self.moving = False
+
+    def terminate(self, new_status: Status) -> None:
+        self.stop_motion()
 
 
 @register
@@ -93,7 +114,13 @@ class Probe(MotionSkill):
         "accel_mps2": ACCEL,
     }
     READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
-    WRITES = {keys.PROBE_STANDOFF: "the stand-off TCP pose (retract returns here)"}
+    WRITES = {
+        keys.PROBE_STANDOFF: "the stand-off TCP pose (retract returns here)",
+        keys.PROBE_FAILURE: "why the probe failed",
+    }
+
+    def failed(self, message: str) -> Status:
+        return self.fail_probe(message)
 
     def motion_goal(self) -> np.ndarray | None:
         target = self.read(keys.PROBE_TARGET)
@@ -134,11 +161,12 @@ class Retract(MotionSkill):
 
 
 @register
-class Press(Skill):
+class Press(MotionSkill):
     """Advance along the approach (tool +z) until contact shows in the finger shape, the
     press force is reached (success), or the depth limit passes without contact (failure)."""
 
     NAME = "press"
+    STOPPED = "the press was stopped before its depth limit"
     PARAMS = {
         "speed_mps": Param(float, 0.005, "m/s", 0.0005, 0.02, doc="approach speed"),
         "accel_mps2": ACCEL,
@@ -154,53 +182,33 @@ class Press(Skill):
     }
     WRITES = {keys.PROBE_FAILURE: "why the press failed"}
 
-    def initialise(self) -> None:
+    def motion_goal(self) -> np.ndarray:
         arm = self.context.rig.arm
-        start = arm.state().T_base_tcp
-        self.goal = translated_along_tool_z(start, self.params["max_depth_m"])
-        self.moving = False
         arm.zero_wrench()
-        try:
-            arm.move_linear(self.goal, self.params["speed_mps"], self.params["accel_mps2"])
-        except MotionRefused as exc:
-            self.fail_probe(f"motion refused: {exc}")
-            self.goal = None
-            return
-        self.moving = True
+        return translated_along_tool_z(arm.state().T_base_tcp, self.params["max_depth_m"])
 
-    def update(self) -> Status:
-        if self.goal is None:
-            return Status.FAILURE
-        arm = self.context.rig.arm
-        state = arm.state()
-        if state.fault:
-            return self.fail_probe(f"arm fault: {state.fault}")
+    def check(self, state: ArmState) -> Status | None:
         shape = self.read(keys.SHAPE)
         if shape is not None and shape.deflection_m >= self.params["contact_deflection_m"]:
             return self._done(f"contact: finger deflected {shape.deflection_m * 1e3:.1f} mm")
-        force_n = arm.wrench().force_magnitude_n
+        force_n = self.context.rig.arm.wrench().force_magnitude_n
         estimate = self.read(keys.CONTACT_FORCE)
         if estimate is not None:
             force_n = max(force_n, float(np.linalg.norm(estimate[0])))
         if force_n >= self.params["press_force_n"]:
             return self._done(f"contact: press force {force_n:.2f} N reached")
-        if state.moving:
-            return Status.RUNNING
-        self.moving = False
-        if position_error_m(state.T_base_tcp, self.goal) > ARRIVAL_TOLERANCE_M:
-            return self.fail_probe("the press was stopped before its depth limit")
+        return None
+
+    def arrived(self) -> Status:
         return self.fail_probe(f"no contact within {self.params['max_depth_m'] * 1e3:.0f} mm")
+
+    def failed(self, message: str) -> Status:
+        return self.fail_probe(message)
 
     def _done(self, message: str) -> Status:
         self.feedback_message = message
-        self.context.rig.arm.stop()
-        self.moving = False
+        self.stop_motion()
         return Status.SUCCESS
-
-    def terminate(self, new_status: Status) -> None:
-        if self.moving:
-            self.context.rig.arm.stop()
-            self.moving = False
 
 
 @register
