@@ -115,7 +115,7 @@ class Probe(MotionSkill):
     }
     READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
     WRITES = {
-        keys.PROBE_STANDOFF: "the stand-off TCP pose (retract returns here)",
+        keys.PROBE_STANDOFF: "the stand-off TCP pose, once reached (retract returns here)",
         keys.PROBE_FAILURE: "why the probe failed",
     }
 
@@ -127,37 +127,41 @@ class Probe(MotionSkill):
         if target is None:
             self.feedback_message = f"no probe target on the blackboard ({keys.PROBE_TARGET})"
             return None
-        goal = approach_pose(
+        return approach_pose(
             target.point_base_m,
             target.normal_base,
             self.params["standoff_m"],
             self.context.T_tcp_moe,
             self.context.finger_length_m,
         )
-        self.write(keys.PROBE_STANDOFF, goal)
-        return goal
+
+    def arrived(self) -> Status:
+        self.write(keys.PROBE_STANDOFF, self.goal)
+        return Status.SUCCESS
 
 
 @register
 class Retract(MotionSkill):
-    """Back off to the stand-off pose (or along -tool z without one); runs after every press."""
+    """Back off to the current probe's stand-off pose; runs after every press. Without a
+    stand-off (the probe never reached it) there is nothing to back off from: it succeeds."""
 
     NAME = "retract"
-    PARAMS = {
-        "standoff_m": Param(
-            float, 0.03, "m", 0.005, 0.2, doc="back-off when no stand-off is known"
-        ),
-        "speed_mps": SPEED,
-        "accel_mps2": ACCEL,
-    }
+    PARAMS = {"speed_mps": SPEED, "accel_mps2": ACCEL}
     READS = {keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe"}
 
+    def initialise(self) -> None:
+        self.nothing_to_do = self.read(keys.PROBE_STANDOFF) is None
+        if self.nothing_to_do:
+            self.feedback_message = "no stand-off reached: nothing to back off from"
+            self.goal, self.moving = None, False
+            return
+        super().initialise()
+
     def motion_goal(self) -> np.ndarray:
-        standoff = self.read(keys.PROBE_STANDOFF)
-        if standoff is not None:
-            return np.asarray(standoff, float)
-        here = self.context.rig.arm.state().T_base_tcp
-        return translated_along_tool_z(here, -self.params["standoff_m"])
+        return np.asarray(self.read(keys.PROBE_STANDOFF), float)
+
+    def update(self) -> Status:
+        return Status.SUCCESS if self.nothing_to_do else super().update()
 
 
 @register

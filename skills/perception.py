@@ -203,7 +203,8 @@ class SelectProbe(BackgroundSkill):
         "standoff_m": Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off used for reachability"),
     }
     WRITES = {
-        keys.PROBE_TARGET: "the chosen target",
+        keys.PROBE_TARGET: "the chosen target (the previous one is excluded if it failed)",
+        keys.PROBE_STANDOFF: "cleared (the probe skill sets it on arrival)",
         keys.PROBE_OK: "reset to false",
         keys.PROBE_FAILURE: "reset to ''",
         keys.SHAPE: "cleared",
@@ -211,13 +212,26 @@ class SelectProbe(BackgroundSkill):
         keys.CONTACT_FORCE: "cleared",
     }
 
+    EXCLUSION_M = 0.01
+    """Candidates this close to a target that failed before are not offered again, m."""
+
+    def __init__(self, name: str, context: Any, **params: Any):
+        super().__init__(name, context, **params)
+        self.failed_targets: list[np.ndarray] = []
+
     def start(self) -> Any:
         context = self.context
         arm, limits = context.rig.arm, context.rig.limits
         standoff_m = self.params["standoff_m"]
         here = arm.state().T_base_tcp[:3, 3].copy()
+        previous = self.read(keys.PROBE_TARGET)
+        if previous is not None and not self.read(keys.PROBE_OK, False):
+            self.failed_targets.append(np.asarray(previous.point_base_m))
+        failed = np.array(self.failed_targets).reshape(-1, 3)
 
         def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
+            if len(failed) and np.linalg.norm(failed - point, axis=1).min() < self.EXCLUSION_M:
+                return False
             pose = approach_pose(
                 point, normal, standoff_m, context.T_tcp_moe, context.finger_length_m
             )
@@ -232,7 +246,7 @@ class SelectProbe(BackgroundSkill):
         self.write(keys.PROBE_TARGET, target)
         self.write(keys.PROBE_OK, False)
         self.write(keys.PROBE_FAILURE, "")
-        for key in (keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE):
+        for key in (keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE):
             self.write(key, None)
         index = self.context.recorder.begin_probe(target)
         self.feedback_message = f"probe {index}: score {target.score:.3g}"

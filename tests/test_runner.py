@@ -225,3 +225,29 @@ def test_unknown_tree_name_suggests_the_nearest():
     with pytest.raises(InputError) as info:
         run_task("haircar", MOCK_CONFIG)
     assert "did you mean 'haircare'" in info.value.format()
+
+
+def test_a_refused_probe_is_closed_and_not_chosen_again(mock_session):
+    from moecare_tasks.rigs.interfaces import MotionRefused
+
+    session = mock_session("haircare", "n_probes=3")
+    arm = session.rig.arm
+    original = arm.move_linear
+    refused, calls = [], []
+
+    def refuse_first_probe(T, speed, accel):
+        calls.append(T)
+        if len(calls) == 2:  # move_home, then the first probe's approach
+            refused.append(T[:3, 3].copy())
+            raise MotionRefused("the straight line passes through a singularity")
+        original(T, speed, accel)
+
+    arm.move_linear = refuse_first_probe
+    outcome = session.run()
+    probes = outcome.metrics["probes"]
+    assert outcome.status == "success" and len(refused) == 1
+    assert probes[0]["ok"] is False and "singularity" in probes[0]["reason"]
+    assert all(p["ok"] is not None for p in probes), "every probe record is closed"
+    assert all(p["ok"] for p in probes[1:])
+    first = np.array(probes[0]["target_m"])
+    assert all(np.linalg.norm(np.array(p["target_m"]) - first) > 0.01 for p in probes[1:])

@@ -35,7 +35,7 @@ def test_text_outline(spec):
     assert lines[11] == "│           │   └── /_/ guarded press (parallel)  policy=one"
     assert lines[12].startswith("│           │       ├── --> check_force  force_limit_n=3 ")
     assert lines[13].startswith("│           │       └── --> press  speed_mps=0.005 ")
-    assert lines[14].startswith("│           └── cleanup: --> retract  standoff_m=0.03")
+    assert lines[14].startswith("│           └── cleanup: --> retract  speed_mps=0.05")
     assert lines[15] == "├── [o] selector"  # without memory
     assert lines[-1] == "└── --> save_results"
     assert len(lines) == 21

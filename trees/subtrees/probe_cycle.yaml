@@ -1,6 +1,7 @@
 # One probe: choose where the surface is least certain, go there, press with the force guard
 # beside the press, turn the finger shape into contact points, update the surface model.
-# Whatever happens, retract and close the probe record (ensure's cleanup).
+# Whatever happens, retract and close the probe record (ensure's cleanup), and close the
+# record even if the retract fails.
 tree: probe_cycle
 parameters:
   force_limit_n: 3.0        # N, the guard's limit (the rig's ceiling still applies)
@@ -50,9 +51,10 @@ root:
                           contact_deflection_m: $contact_deflection_m
                 - skill: update_surface
           cleanup:
-            sequence:
+            ensure:
               name: close_probe
-              children:
-                - skill: retract
-                  with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
-                - skill: end_probe
+              child:
+                skill: retract
+                with: {speed_mps: $travel_speed_mps}
+              cleanup:
+                skill: end_probe
