@@ -7,7 +7,7 @@ parameters:
   force_limit_n: 3.0        # N, the guard's limit (the rig's ceiling still applies)
   press_force_n: 1.5        # N, the press is done at this force
   press_speed_mps: 0.005    # m/s
-  max_depth_m: 0.04         # m, press travel limit
+  max_depth_m: 0.06         # m, press travel limit (stand-off + the surface estimate's error)
   standoff_m: 0.03          # m, fingertip clearance above the target
   travel_speed_mps: 0.05    # m/s
   contact_deflection_m: 0.003   # m, finger deflection that counts as contact
