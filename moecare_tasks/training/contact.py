@@ -9,7 +9,7 @@ float32, ``visible`` (variants, S, M) bool and a ``fingerprint`` of the settings
 `train_contact` splits the presses into training and held-out sets, trains with class-weighted
 BCE (or focal loss) on the per-vertex labels plus a Huber loss on the net contact force, keeps
 the epoch with the best held-out IoU, sets the contact points' threshold to the one whose
-points lie nearest the true contact patches of the held-out shapes, and writes the checkpoint,
+points lie nearest the pressed objects in the held-out shapes, and writes the checkpoint,
 a JSON of its config and metrics, and the learning curve (JSON and PNG).
 """
 
@@ -212,8 +212,8 @@ def prepare_arap_inputs(
 @dataclass
 class ContactData:
     """Training arrays (S samples, V vertices, MOE frame): shapes the network sees, free shapes,
-    labels, net forces (N), press ids (for the split), per-vertex contact forces (N), the true
-    (simulated) surfaces and the mesh."""
+    labels, net forces (N), press ids (for the split), per-vertex contact forces (N), each
+    simulated vertex's distance to the object (m) and the mesh."""
 
     vertices_m: np.ndarray
     free_m: np.ndarray
@@ -221,7 +221,7 @@ class ContactData:
     force_n: np.ndarray
     press_id: np.ndarray
     contact_force_n: np.ndarray
-    true_vertices_m: np.ndarray
+    object_distance_m: np.ndarray
     rest_m: np.ndarray
     marker_vertex_ids: np.ndarray
     finger_of_vertex: np.ndarray
@@ -229,7 +229,7 @@ class ContactData:
 
 def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> ContactData:
     """All samples of one or more dataset directories (ARAP caches needed if use_arap_inputs)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf", "t")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf", "d")}
     mesh = None
     for n, shard in enumerate(_shards(data_dir)):
         with np.load(shard) as data:
@@ -250,7 +250,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
                 ("f", data["net_force_n"]),
                 ("p", press_id),
                 ("cf", data["contact_force_n"]),
-                ("t", data["surface_m"]),
+                ("d", data["surface_distance_m"]),
             ):
                 parts[key].append(np.concatenate([array] * copies))
             if mesh is None:
@@ -263,7 +263,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
         cat["f"].astype(np.float32),
         cat["p"],
         cat["cf"].astype(np.float32),
-        cat["t"].astype(np.float32),
+        cat["d"].astype(np.float32),
         *mesh,
     )
 
@@ -343,18 +343,35 @@ def contact_points_mask(probabilities: np.ndarray, threshold: float) -> np.ndarr
     return mask
 
 
-def patch_distance_mm(
+def object_distance_mm(
     probabilities: np.ndarray, data: ContactData, ids: np.ndarray, threshold: float
 ) -> float:
-    """Mean distance (mm) from the contact points of shapes `ids` (pooled) to the nearest truly
-    contacting vertex of the simulated surface: the held-out stand-in for the bench's Chamfer
-    distance to the subject."""
-    pooled = []
-    for p, i in zip(probabilities, ids, strict=True):
-        points = data.vertices_m[i][contact_points_mask(p, threshold)]
-        patch = data.true_vertices_m[i][data.label[i]]
-        pooled.append(np.linalg.norm(points[:, None] - patch[None], axis=2).min(axis=1))
+    """Mean distance (mm) from the contact points of shapes `ids` (pooled) to the pressed
+    object's rigid surface, read off the simulated distance of the same vertices: the held-out
+    stand-in for the bench's Chamfer distance to the subject."""
+    pooled = [
+        np.abs(data.object_distance_m[i][contact_points_mask(p, threshold)])
+        for p, i in zip(probabilities, ids, strict=True)
+    ]
     return 1e3 * float(np.concatenate(pooled).mean())
+
+
+def select_points_threshold(
+    checkpoint: Path, data: ContactData, held_ids: np.ndarray, device, batch: int
+) -> tuple[float, dict[str, float]]:
+    """The contact points' threshold with the least held-out `object_distance_mm`, and the
+    held-out figures at it."""
+    model, _ = load_checkpoint(checkpoint, device)
+    probs, _ = _predict(model, data.vertices_m[held_ids], data.free_m[held_ids], device, batch)
+    candidates = np.linspace(0.3, 0.95, 14)
+    distances = [object_distance_mm(probs, data, held_ids, t) for t in candidates]
+    threshold = float(candidates[int(np.argmin(distances))])
+    scores = segmentation_scores(probs, data.label[held_ids], threshold)
+    return threshold, {
+        "points_threshold": threshold,
+        "held_out_object_distance_mm": float(min(distances)),
+        **{f"held_out_{k}_at_points_threshold": v for k, v in scores.items()},
+    }
 
 
 def fit_knn_baseline(
@@ -517,27 +534,15 @@ def train_contact(
             say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
             break
     assert best is not None
-    # The points' threshold: least held-out distance of the points to the true contact patch.
-    best_model, _ = load_checkpoint(out_file, device)
-    probs, _ = _predict(
-        best_model, data.vertices_m[held_ids], data.free_m[held_ids], device, 4 * config.batch_size
+    threshold, figures = select_points_threshold(
+        out_file, data, held_ids, device, 4 * config.batch_size
     )
-    candidates = np.linspace(0.3, 0.95, 14)
-    distances = [patch_distance_mm(probs, data, held_ids, t) for t in candidates]
-    threshold = float(candidates[int(np.argmin(distances))])
-    best = {
-        **best,
-        "points_threshold": threshold,
-        "held_out_patch_distance_mm": float(min(distances)),
-        **{
-            f"held_out_{k}_at_points_threshold": v
-            for k, v in segmentation_scores(probs, data.label[held_ids], threshold).items()
-        },
-    }
+    best = {**best, **figures}
+    best_model, _ = load_checkpoint(out_file, device)
     save_checkpoint(out_file, best_model, threshold, best, dataclasses.asdict(config))
     say(
-        f"points threshold {threshold:.2f}: held-out distance to the true patch "
-        f"{min(distances):.2f} mm"
+        f"points threshold {threshold:.2f}: held-out distance of the points to the object "
+        f"{figures['held_out_object_distance_mm']:.2f} mm"
     )
     length_m = float(data.rest_m[:, 2].max())
     knn, knn_metrics = fit_knn_baseline(data, train, config, length_m)
