@@ -95,7 +95,9 @@ class Arm(Protocol):
         ...
 
     def can_reach(self, T_base_tcp: np.ndarray) -> bool:
-        """Whether the arm could reach this TCP pose (kinematics, joint limits, workspace)."""
+        """Whether `move_linear` from the current pose to this TCP pose would be accepted
+        (kinematics, joint limits, workspace and, where the backend can tell, the straight
+        path between them)."""
         ...
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

@@ -162,7 +162,16 @@ class SimArm:
         return ArmState(self.T.copy(), self._motion is not None, self.clock.now(), self.fault)
 
     def can_reach(self, T_base_tcp: np.ndarray) -> bool:
-        return self.kin.ik(T_base_tcp, self.q) is not None
+        """Whether a straight line from here to the pose has joint solutions all along."""
+        T_goal = np.asarray(T_base_tcp, dtype=float)
+        if self.kin.ik(T_goal, self.q) is None:
+            return False
+        motion = _LineMotion(self.T, T_goal, 0.05, 0.5, self.motion_config.rotation_radius_m)
+        try:
+            self._check_path(motion)
+        except MotionRefused:
+            return False
+        return True
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         if speed_mps <= 0 or accel_mps2 <= 0:
