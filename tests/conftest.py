@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from moecare_tasks.runner import Session
 
@@ -25,3 +26,12 @@ def mock_session(tmp_path):
         return session
 
     return make
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small matrices: one torch thread is faster and steadier on a shared 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

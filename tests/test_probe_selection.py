@@ -2,20 +2,12 @@
 
 import numpy as np
 import pytest
-import torch
 
 from perception.priors import SpherePrior
 from perception.probe_selection import ProbeSelectionConfig, choose, project_to_surface
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Small matrices: one torch thread is faster and steadier on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _service(method="gp_prior", region=lambda p: np.ones(len(p), dtype=bool)):

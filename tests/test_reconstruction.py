@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 import trimesh
 
 from perception.metrics import chamfer_mm, sample_mesh, unidirectional_chamfer_mm
@@ -10,14 +9,7 @@ from perception.priors import SpherePrior
 from perception.reconstruction import ReconstructionConfig, mesh_from_sdf, narrow_band_grid
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_torch_thread():
-    """Small matrices: one torch thread is faster and steadier on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 AXES = np.array([0.08, 0.1, 0.12])
