@@ -7,6 +7,8 @@
     moecare sim dataset --n N --out DIR [--workers W] [--seed S]
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
+    moecare bench contact [--json FILE]
+    moecare train contact --data DIR [--data DIR ...] --out FILE
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
 Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
@@ -140,6 +142,27 @@ def _bench_shape(args: argparse.Namespace) -> int:
     return _report_goals(shape.goals(rows))
 
 
+def _bench_contact(args: argparse.Namespace) -> int:
+    from moecare_tasks.benches import contact
+
+    rows = contact.run_contact_bench()
+    _write_rows(args.json, rows)
+    print(contact.format_table(rows))
+    return _report_goals(contact.goals(rows))
+
+
+def _train_contact(args: argparse.Namespace) -> int:
+    from moecare_tasks.training.contact import train_contact
+
+    def show(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    data = [Path(d) for d in args.data]
+    metrics = train_contact(data if len(data) > 1 else data[0], Path(args.out), progress=show)
+    print(json.dumps(metrics, indent=2))
+    return 0
+
+
 def _report_goals(goals: dict[str, bool]) -> int:
     for name, met in goals.items():
         print(f"goal {name}: {'met' if met else 'NOT met'}")
@@ -226,6 +249,19 @@ def build_parser() -> argparse.ArgumentParser:
     shape.add_argument("--json", help="write the table's rows to this JSON file")
     shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
     shape.set_defaults(func=_bench_shape)
+    contact_bench = benches.add_parser(
+        "contact", help="Table II: contact localisation, ours vs KNN"
+    )
+    contact_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    contact_bench.set_defaults(func=_bench_contact)
+
+    train = sub.add_parser("train", help="train the learned models").add_subparsers(
+        dest="train_command", required=True
+    )
+    train_contact = train.add_parser("contact", help="the contact DGCNN (and the KNN baseline)")
+    train_contact.add_argument("--data", action="append", required=True, help="dataset folder(s)")
+    train_contact.add_argument("--out", required=True, help="checkpoint file (.pt)")
+    train_contact.set_defaults(func=_train_contact)
 
     rec = sub.add_parser("record", help="record wrist-camera frames to a folder (for replay)")
     rec.add_argument("--out", required=True, help="folder to write")

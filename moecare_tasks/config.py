@@ -20,6 +20,7 @@ from moecare_tasks.rigs.sim import SimRigConfig
 from moecare_tasks.sim.subjects import SubjectConfig
 from moecare_tasks.typed_yaml import apply_overrides, build
 from moecare_tasks.yaml_source import load_node
+from perception.contact_model import ContactModelConfig
 from perception.keypoints import KeypointConfig
 from perception.marker_tracking import TrackingConfig
 from perception.surface_service import SurfaceServiceConfig
@@ -138,7 +139,9 @@ class PerceptionConfig:
         backend: 'moecare' (the pipeline, default) or 'mock' (a geometric stand-in for tests
             and dry runs).
         task: the task: its prior (canonical head, nominal arm) and region (scalp, arm).
-        contact: the contact estimator ('tip': the fitted surface furthest along the approach).
+        contact: the contact estimator: 'tip' (the fitted surface furthest along the approach)
+            or 'dgcnn' (the network trained in simulation, which also estimates the force).
+        contact_model: the network's checkpoint, device and threshold.
         smoothness: ARAP rotation-smoothness weight.
         keypoints, tracking: marker detection and identification.
         surface: the surface model (method, GP, registration, reconstruction, selection).
@@ -146,7 +149,8 @@ class PerceptionConfig:
 
     backend: Literal["mock", "moecare"] = "moecare"
     task: Literal["haircare", "dressing"] = "haircare"
-    contact: Literal["tip"] = "tip"
+    contact: Literal["tip", "dgcnn"] = "tip"
+    contact_model: ContactModelConfig = field(default_factory=ContactModelConfig)
     smoothness: float = 0.01
     keypoints: KeypointConfig = field(default_factory=KeypointConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)

@@ -15,6 +15,7 @@ from moecare_tasks.sim.subjects import (
     canonical_head_subject_frame,
     head_hair_weight,
 )
+from perception.contact_model import ContactEstimator
 from perception.pipeline import FingerTemplate, MoeCarePipeline
 from perception.priors import CapsulePrior, MeshPrior, SdfPrior
 from perception.surface_service import SurfaceService
@@ -104,10 +105,14 @@ def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
         settings.surface, task_prior(settings.task), config.subject.pose.matrix(), region
     )
     region.service = surface
+    if settings.contact == "dgcnn":
+        contact = ContactEstimator(settings.contact_model).estimate_contact
+    else:
+        contact = TipContactEstimator(model.finger_of_vertex)
     return MoeCarePipeline(
         template,
         FreeShapes(model),
-        TipContactEstimator(model.finger_of_vertex),
+        contact,
         surface,
         settings.keypoints,
         settings.tracking,

@@ -45,6 +45,15 @@ def test_free_shapes_follow_gravity_in_the_moe_frame():
     np.testing.assert_allclose(gravity_in(T), [0.0, 0.0, 9.81])
 
 
+def test_the_trained_contact_network_plugs_into_the_pipeline():
+    config = load_config(None, {"perception.contact": "dgcnn"})
+    pipeline = make_moecare_perception(config)
+    rest = pipeline.template.rest_vertices_m
+    estimate = pipeline.contact(rest, rest)
+    assert estimate.points_moe_m.ndim == 2 and estimate.points_moe_m.shape[1] == 3
+    assert estimate.force_moe_n is not None and estimate.force_moe_n.shape == (3,)
+
+
 def test_task_region_is_the_scalp_and_follows_the_prior():
     config = load_config()
     pipeline = make_moecare_perception(config)
