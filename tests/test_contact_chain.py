@@ -37,8 +37,8 @@ def _press(model: MoeModel, direction: np.ndarray, point: np.ndarray, depth_m: f
 
 
 def test_predicted_points_lie_near_the_true_contact_patch(chain):
-    """On the pressed finger, and a median distance to the patch within 12 mm (the shipped
-    model's held-out figure is 8.6 mm; see perception/models/contact_dgcnn.json)."""
+    """On the pressed finger, and a median distance to the patch within 12 mm (a loose bound:
+    the shipped model's held-out figures are in perception/models/contact_dgcnn.json)."""
     model, arap, estimator = chain
     rng = np.random.default_rng(0)
     free = model.solve(np.zeros(4)).surface_m
