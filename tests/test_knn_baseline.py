@@ -13,9 +13,7 @@ LENGTH_M = 0.09
 def _mesh():
     """Two fingers of 10 vertices each along z, markers on vertices 2, 5, 8 of each."""
     z = np.linspace(0.0, LENGTH_M, 10)
-    rest = np.vstack(
-        [np.column_stack([np.full(10, x), np.zeros(10), z]) for x in (-0.015, 0.015)]
-    )
+    rest = np.vstack([np.column_stack([np.full(10, x), np.zeros(10), z]) for x in (-0.015, 0.015)])
     finger = np.repeat([0, 1], 10)
     markers = np.array([2, 5, 8, 12, 15, 18])
     return rest, finger, markers
