@@ -95,3 +95,15 @@ def chamfer_mm(
         "mean_mm": 0.5 * (fwd[0] + bwd[0]),
         "max_mm": max(fwd[1], bwd[1]),
     }
+
+
+def mask_scores(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Precision, recall and IoU of a boolean prediction against boolean truth (pooled)."""
+    predicted, truth = np.asarray(predicted, bool), np.asarray(truth, bool)
+    tp = float(np.sum(predicted & truth))
+    fp, fn = float(np.sum(predicted & ~truth)), float(np.sum(~predicted & truth))
+    return {
+        "precision": tp / max(tp + fp, 1.0),
+        "recall": tp / max(tp + fn, 1.0),
+        "iou": tp / max(tp + fp + fn, 1.0),
+    }

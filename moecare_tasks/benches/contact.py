@@ -40,7 +40,7 @@ from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, Conta
 from perception.keypoints import KeypointConfig, detect_markers
 from perception.knn_baseline import KnnContactBaseline
 from perception.marker_tracking import MarkerTracker, TrackingConfig
-from perception.metrics import distances_to
+from perception.metrics import distances_to, mask_scores
 
 # Table II of the paper: (subject, method) -> (avg CD, max CD), mm.
 PAPER_TABLE_II_MM = {
@@ -280,14 +280,7 @@ def _condition(
 
 
 def _scores(masks: list[np.ndarray], labels: list[np.ndarray]) -> dict[str, float]:
-    pred, label = np.concatenate(masks), np.concatenate(labels)
-    tp = float(np.sum(pred & label))
-    fp, fn = float(np.sum(pred & ~label)), float(np.sum(~pred & label))
-    return {
-        "precision": tp / max(tp + fp, 1.0),
-        "recall": tp / max(tp + fn, 1.0),
-        "iou": tp / max(tp + fp + fn, 1.0),
-    }
+    return mask_scores(np.concatenate(masks), np.concatenate(labels))
 
 
 def run_row(name: str, n_conditions: int, chain: _Chain, config: ContactBenchConfig) -> list[dict]:

@@ -33,6 +33,7 @@ from torch.nn import functional
 from perception.arap import ArapShapeEstimator
 from perception.dgcnn import ContactDgcnn, DgcnnConfig, load_checkpoint, save_checkpoint
 from perception.knn_baseline import KnnContactBaseline, contact_class, segment_classes
+from perception.metrics import mask_scores
 
 Progress = Callable[[str], None]
 
@@ -295,14 +296,7 @@ def segmentation_loss(
 
 def segmentation_scores(probabilities: np.ndarray, label: np.ndarray, threshold: float) -> dict:
     """Per-vertex precision, recall and IoU of `probabilities >= threshold` (pooled)."""
-    pred = probabilities >= threshold
-    tp = float(np.sum(pred & label))
-    fp, fn = float(np.sum(pred & ~label)), float(np.sum(~pred & label))
-    return {
-        "precision": tp / max(tp + fp, 1.0),
-        "recall": tp / max(tp + fn, 1.0),
-        "iou": tp / max(tp + fp + fn, 1.0),
-    }
+    return mask_scores(probabilities >= threshold, label)
 
 
 def _device(choice: str) -> torch.device:
