@@ -204,6 +204,7 @@ class Session:
         self.dt_s = 1.0 / config.rig.tick_hz
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
+        self.safety_logged = 0
 
     def node(self, name: str) -> py_trees.behaviour.Behaviour:
         """The first behaviour called `name` (for tests and tools)."""
@@ -219,8 +220,12 @@ class Session:
         self.tree.root.stop(Status.INVALID)
 
     def step(self) -> None:
-        """Advance the rig one control period and log a reading now and then."""
+        """Advance the rig one control period; log its safety stops and, now and then, a reading."""
         self.rig.step(self.dt_s)
+        events = getattr(self.rig, "safety_events", [])
+        for message in events[self.safety_logged :]:
+            self.folder.event("rig_safety_stop", message=message)
+        self.safety_logged = len(events)
         self.ticks += 1
         if self.ticks % self.readings_every == 0:
             state, wrench = self.rig.arm.state(), self.rig.arm.wrench()

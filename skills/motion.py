@@ -92,13 +92,38 @@ class MotionSkill(Skill):
 
 @register
 class MoveHome(MotionSkill):
-    """Move the TCP to the configured home pose."""
+    """Move the TCP to the configured home pose: first straight up to the home height (so the
+    fingers leave the subject the way they came), then across to home."""
 
     NAME = "move_home"
-    PARAMS = {"speed_mps": SPEED, "accel_mps2": ACCEL}
+    PARAMS = {
+        "speed_mps": SPEED,
+        "accel_mps2": ACCEL,
+        "lift_first": Param(bool, True, doc="rise to the home height before moving across"),
+    }
 
     def motion_goal(self) -> np.ndarray:
-        return np.asarray(self.context.home_T_base_tcp, float)
+        home = np.asarray(self.context.home_T_base_tcp, float)
+        here = self.context.rig.arm.state().T_base_tcp
+        self.legs = [home]
+        if self.params["lift_first"] and here[2, 3] < home[2, 3] - ARRIVAL_TOLERANCE_M:
+            lifted = here.copy()
+            lifted[2, 3] = home[2, 3]
+            self.legs.insert(0, lifted)
+        return self.legs.pop(0)
+
+    def arrived(self) -> Status:
+        if not self.legs:
+            return Status.SUCCESS
+        self.goal = self.legs.pop(0)
+        try:
+            self.context.rig.arm.move_linear(
+                self.goal, self.params["speed_mps"], self.params["accel_mps2"]
+            )
+        except MotionRefused as exc:
+            return self.failed(f"motion refused: {exc}")
+        self.moving = True
+        return Status.RUNNING
 
 
 @register

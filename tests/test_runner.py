@@ -251,3 +251,17 @@ def test_a_refused_probe_is_closed_and_not_chosen_again(mock_session):
     assert all(p["ok"] for p in probes[1:])
     first = np.array(probes[0]["target_m"])
     assert all(np.linalg.norm(np.array(p["target_m"]) - first) > 0.01 for p in probes[1:])
+
+
+def test_move_home_rises_before_moving_across(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    arm = session.rig.raw_arm
+    start = arm.T[:3, 3].copy()
+    arm.T[:3, 3] = start + np.array([0.1, -0.1, -0.15])
+    low = arm.T[:3, 3].copy()
+    session.tick()
+    first_goal = arm.motion[1]
+    np.testing.assert_allclose(first_goal[:2], low[:2])
+    assert first_goal[2] == pytest.approx(start[2])
+    tick_until(session, lambda: session.node("move_home").status == Status.SUCCESS)
+    np.testing.assert_allclose(arm.T[:3, 3], start, atol=1e-6)
