@@ -263,5 +263,12 @@ def test_move_home_rises_before_moving_across(mock_session):
     first_goal = arm.motion[1]
     np.testing.assert_allclose(first_goal[:2], low[:2])
     assert first_goal[2] == pytest.approx(start[2])
-    tick_until(session, lambda: session.node("move_home").status == Status.SUCCESS)
-    np.testing.assert_allclose(arm.T[:3, 3], start, atol=1e-6)
+    arrived = []
+    for _ in range(2000):
+        session.tick()
+        if session.node("move_home").status == Status.SUCCESS:
+            arrived.append(arm.T[:3, 3].copy())
+            break
+        session.step()
+    assert arrived, "move_home never arrived"
+    np.testing.assert_allclose(arrived[0], start, atol=1e-6)
