@@ -31,10 +31,14 @@ from moecare_tasks.sim.camera import (
     SceneMesh,
     finger_mesh,
     render,
-    strands_around_fingers,
 )
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams
-from moecare_tasks.sim.subjects import Subject, SubjectConfig, build_subject
+from moecare_tasks.sim.subjects import (
+    Subject,
+    SubjectConfig,
+    build_subject,
+    caught_hair_locks,
+)
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, ContactModelConfig
 from perception.keypoints import KeypointConfig, detect_markers
@@ -228,18 +232,7 @@ def _condition(
                 caught is None
                 and truth.surface_distance_m.min() < subject.layer_thickness_m + 0.002
             ):
-                half = 0.5 * model.params.finger_spacing_m
-                finger = model.params.finger
-                caught = strands_around_fingers(
-                    rng,
-                    (-half, half),
-                    finger.length_m,
-                    0.5 * finger.width_m,
-                    hair.hair_tip_strands,
-                    hair.hair_tip_height_m,
-                    hair.hair_strand_radius_m,
-                    np.asarray(hair.hair_rgb),
-                )
+                caught = caught_hair_locks(rng, hair, model.params)
             if caught is not None:
                 meshes.append(caught.draped_over(fingers_moe).transformed(T_base_moe).mesh())
         color, depth = render(cam, T_base_moe @ T_moe_cam, meshes, rng)

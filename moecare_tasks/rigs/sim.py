@@ -42,10 +42,9 @@ from moecare_tasks.sim.camera import (
     SceneMesh,
     finger_mesh,
     render,
-    strands_around_fingers,
 )
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
-from moecare_tasks.sim.subjects import SubjectConfig, build_subject
+from moecare_tasks.sim.subjects import SubjectConfig, build_subject, caught_hair_locks
 from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 
@@ -542,18 +541,8 @@ class SimRig:
         elif entering:
             self._hair_episode += 1
             hair = self.subject_config
-            finger = self.config.moe.finger
-            half = 0.5 * self.config.moe.finger_spacing_m
-            self._caught_strands = strands_around_fingers(
-                np.random.default_rng([hair.seed, 2, self._hair_episode]),
-                (-half, half),
-                finger.length_m,
-                0.5 * finger.width_m,
-                hair.hair_tip_strands,
-                hair.hair_tip_height_m,
-                hair.hair_strand_radius_m,
-                np.asarray(hair.hair_rgb),
-            )
+            rng = np.random.default_rng([hair.seed, 2, self._hair_episode])
+            self._caught_strands = caught_hair_locks(rng, hair, self.config.moe)
 
     def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
         T_moe_base = np.linalg.inv(T_base_moe)

@@ -19,7 +19,7 @@ import functools
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import open3d as o3d
@@ -28,8 +28,11 @@ from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.sim import shapes
-from moecare_tasks.sim.camera import HairStrands, SceneMesh
+from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fingers
 from moecare_tasks.sim.fem import SdfFunction
+
+if TYPE_CHECKING:
+    from moecare_tasks.sim.moe_model import MoeParams
 
 CACHE_DIR = Path(os.environ.get("MOECARE_CACHE", Path.home() / ".cache" / "moecare"))
 SKIN_RGB = (0.86, 0.66, 0.54)
@@ -593,3 +596,21 @@ def _mesh_of_sdf(
     if mesh.volume < 0:
         mesh.invert()
     return mesh
+
+
+def caught_hair_locks(
+    rng: np.random.Generator, subject: SubjectConfig, moe: MoeParams
+) -> HairStrands | None:
+    """Locks of the subject's hair caught around both fingers once they are pushed into the
+    hair (MOE frame; drape them over the deformed fingers to render)."""
+    half = 0.5 * moe.finger_spacing_m
+    return strands_around_fingers(
+        rng,
+        (-half, half),
+        moe.finger.length_m,
+        0.5 * moe.finger.width_m,
+        subject.hair_tip_strands,
+        subject.hair_tip_height_m,
+        subject.hair_strand_radius_m,
+        np.asarray(subject.hair_rgb),
+    )
