@@ -151,6 +151,60 @@ def _bench_contact(args: argparse.Namespace) -> int:
     return _report_goals(contact.goals(rows))
 
 
+def _bench_surface(args: argparse.Namespace) -> int:
+    from datetime import datetime
+
+    from moecare_tasks.benches import surface
+
+    if args.perf:
+        return _surface_perf(args)
+    config = surface.SurfaceBenchConfig(
+        subjects=tuple(args.subjects.split(",")),
+        strategies=tuple(args.strategies.split(",")),
+        n_probes=args.probes,
+        fixed_probes=args.fixed_probes,
+        workers=args.workers,
+        settings=tuple(args.set or ()),
+    )
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"bench-surface-{stamp}"
+    print(f"bench folder: {out} (rerun with --out {out} to resume)", file=sys.stderr)
+    rows = surface.run_surface_bench(config, out)
+    _write_rows(args.json, rows)
+    print(surface.format_table(rows))
+    return _report_goals(surface.goals(rows, config.n_probes))
+
+
+def _surface_perf(args: argparse.Namespace) -> int:
+    import torch
+
+    from perception.gp_surface import perf_report
+
+    torch.set_num_threads(args.threads)
+    report = perf_report()
+    rows = [report]
+    _write_rows(args.json, rows)
+    print(
+        f"GP surface speed, {report['n_points']} contacts in {report['n_probes']} probes, "
+        f"{report['n_candidates']} candidates, {report['torch_threads']} torch threads, "
+        f"{report['device']}:"
+    )
+    print(f"{'model':8} {'obs':>6} {'update ms':>10} {'exact refit ms':>15} {'variance ms':>12}")
+    for label in ("raw", "merged", "coarse"):
+        print(
+            f"{label:8} {report[f'{label}_observations']:6d} {report[f'{label}_update_ms']:10.1f} "
+            f"{report[f'{label}_refit_ms']:15.1f} {report[f'{label}_variance_ms']:12.1f}"
+        )
+    goals = {
+        # The surface service merges contacts per voxel before they reach the GP ('merged').
+        "update <= 50 ms at 3,000 contacts (merged)": report["merged_update_ms"] <= 50.0,
+        "update faster than the exact refit": report["merged_update_ms"]
+        < report["merged_refit_ms"],
+        "candidate scoring <= 100 ms (coarse twin)": report["coarse_variance_ms"] <= 100.0,
+    }
+    return _report_goals(goals)
+
+
 def _train_contact(args: argparse.Namespace) -> int:
     from moecare_tasks.training.contact import train_contact
 
@@ -254,6 +308,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     contact_bench.add_argument("--json", help="write the table's rows to this JSON file")
     contact_bench.set_defaults(func=_bench_contact)
+
+    surface_bench = benches.add_parser(
+        "surface", help="Table III: surface reconstruction, three methods, active vs fixed"
+    )
+    surface_bench.add_argument("--json", help="write all rows (table and curves) to this file")
+    surface_bench.add_argument("--out", help="bench folder (runs kept; rerun to resume)")
+    surface_bench.add_argument("--subjects", default="bald,wig,arm", help="comma-separated")
+    surface_bench.add_argument("--strategies", default="active,fixed", help="comma-separated")
+    surface_bench.add_argument("--probes", type=int, default=30, help="probe budget per run")
+    surface_bench.add_argument(
+        "--fixed-probes", type=int, default=0, help="probe budget of the fixed runs (0: --probes)"
+    )
+    surface_bench.add_argument("--workers", type=int, default=1, help="runs in parallel")
+    surface_bench.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="override for every run"
+    )
+    surface_bench.add_argument(
+        "--perf", action="store_true", help="time the GP update and scoring vs an exact refit"
+    )
+    surface_bench.add_argument("--threads", type=int, default=2, help="torch threads (--perf)")
+    surface_bench.set_defaults(func=_bench_surface)
 
     train = sub.add_parser("train", help="train the learned models").add_subparsers(
         dest="train_command", required=True

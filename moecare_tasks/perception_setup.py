@@ -18,7 +18,7 @@ from moecare_tasks.sim.subjects import (
 from perception.contact_model import ContactEstimator
 from perception.pipeline import FingerTemplate, MoeCarePipeline
 from perception.priors import CapsulePrior, MeshPrior, SdfPrior
-from perception.surface_service import SurfaceService
+from perception.surface_service import SurfaceService, SurfaceServiceConfig
 from perception.tip_contact import TipContactEstimator
 
 BASE_ANCHOR_M = 1e-6
@@ -88,6 +88,23 @@ def camera_on_moe(config: AppConfig) -> np.ndarray:
     return config.sim.camera.T_moe_cam()
 
 
+def make_surface_service(
+    config: AppConfig, surface: SurfaceServiceConfig | None = None
+) -> SurfaceService:
+    """The task's surface model: its prior placed at the subject's nominal pose, its region
+    following the registered prior; `surface` replaces the configured settings."""
+    task = config.perception.task
+    region = TaskRegion(task)
+    service = SurfaceService(
+        surface or config.perception.surface,
+        task_prior(task),
+        config.subject.pose.matrix(),
+        region,
+    )
+    region.service = service
+    return service
+
+
 def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
     """The perception pipeline for the configured task and rig."""
     settings = config.perception
@@ -100,11 +117,7 @@ def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
         anchor_vertex_ids=np.flatnonzero(rest[:, 2] <= BASE_ANCHOR_M),
         T_moe_cam=camera_on_moe(config),
     )
-    region = TaskRegion(settings.task)
-    surface = SurfaceService(
-        settings.surface, task_prior(settings.task), config.subject.pose.matrix(), region
-    )
-    region.service = surface
+    surface = make_surface_service(config)
     if settings.contact == "dgcnn":
         contact = ContactEstimator(settings.contact_model).estimate_contact
     else:

@@ -8,6 +8,10 @@ Layout:
                     wall_time_s, sim_time_s, per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
+    probe_contacts.npz  the same per probe, as conditioned on, for replaying a run into
+                    other surface models: `points_m` (N, 3) base frame, `probe_index` (N,)
+                    1-based, and per successful probe `probes` (P,) and `approach` (P, 3),
+                    the unit direction the fingers moved in
     surface.ply     the reconstructed surface (base frame, m), once reconstructed
     surface_error.png   on a simulated rig: the true surface coloured by the reconstruction error
     tree.yaml       the tree as run (subtrees inlined, parameters resolved)
@@ -16,6 +20,7 @@ Layout:
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import tempfile
@@ -92,6 +97,7 @@ class RunFolder:
         }
         self.probes: list[dict[str, Any]] = []
         self.contacts: list[np.ndarray] = []
+        self.contact_probes: list[int] = []
         self.reconstruction: Any = None
         self.log = open(self.path / "log.jsonl", "a", encoding="utf-8")  # noqa: SIM115
         self.flush()
@@ -125,6 +131,7 @@ class RunFolder:
         probe.update(ok=bool(ok), reason=reason, n_contacts=len(points), ended_s=self.clock())
         if ok:
             self.contacts.append(points)
+            self.contact_probes.append(probe["index"])
         else:
             self.metrics["n_probes_failed"] += 1
         self.event("probe_end", index=probe["index"], ok=ok, reason=reason, n_contacts=len(points))
@@ -159,6 +166,7 @@ class RunFolder:
         if self.contacts:
             cloud = trimesh.PointCloud(np.vstack(self.contacts))
             write_atomic(self.path / "contacts.ply", cloud.export(file_type="ply"))
+            self._write_probe_contacts()
         if self.reconstruction is not None:
             mesh = trimesh.Trimesh(
                 self.reconstruction.vertices_base_m, self.reconstruction.faces, process=False
@@ -166,6 +174,20 @@ class RunFolder:
             write_atomic(self.path / "surface.ply", mesh.export(file_type="ply"))
         self.log.flush()
         os.fsync(self.log.fileno())
+
+    def _write_probe_contacts(self) -> None:
+        by_index = {p["index"]: p for p in self.probes}
+        approach = np.array([-np.asarray(by_index[i]["normal"]) for i in self.contact_probes])
+        counts = [len(points) for points in self.contacts]
+        buffer = io.BytesIO()
+        np.savez(
+            buffer,
+            points_m=np.vstack(self.contacts),
+            probe_index=np.repeat(self.contact_probes, counts),
+            probes=np.asarray(self.contact_probes),
+            approach=approach.reshape(-1, 3),
+        )
+        write_atomic(self.path / "probe_contacts.npz", buffer.getvalue())
 
     def failed_probes(self) -> int:
         return int(self.metrics["n_probes_failed"])

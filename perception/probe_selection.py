@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -21,12 +22,16 @@ class ProbeSelectionConfig:
     """Settings of the next-probe choice.
 
     Attributes:
+        strategy: 'variance' (active: the most uncertain candidate, less travel) or 'fixed'
+            (the baseline: a fixed grid planned on the nominal placement before any contact,
+            visited in farthest-point order so that every prefix is spread evenly).
         travel_weight: score lost per metre between the TCP and the candidate, in metres of
             posterior standard deviation per metre (dimensionless).
         newton_iterations: projection steps onto the zero level set.
         max_allowed_checks: `allowed` is asked about at most this many candidates, best first.
     """
 
+    strategy: Literal["variance", "fixed"] = "variance"
     travel_weight: float = 0.01
     newton_iterations: int = 1
     max_allowed_checks: int = 200

@@ -121,6 +121,7 @@ class SurfaceService:
         self._n_probes = 0
         self._sphere_mesh: tuple[np.ndarray, np.ndarray] | None = None
         self._candidates: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._fixed_plan: list[tuple[np.ndarray, np.ndarray]] | None = None
         self.last_registration: RegistrationResult | None = None
         self.timings_ms: dict[str, float] = {}
         """The last update's phases: prior (registration / sphere fit), model (the incremental
@@ -300,6 +301,8 @@ class SurfaceService:
         self, current_tcp_base_m: np.ndarray, allowed: Callable[[np.ndarray, np.ndarray], bool]
     ) -> ProbeTarget | None:
         """The next point to probe inside the region, or None if no candidate is allowed."""
+        if self.config.selection.strategy == "fixed":
+            return self._next_fixed_probe(allowed)
         points, normals, variance, in_region = self._candidate_set()
         picked = choose(
             points, normals, variance, in_region, current_tcp_base_m, allowed, self.config.selection
@@ -308,22 +311,24 @@ class SurfaceService:
             return None
         return ProbeTarget(points[picked.index].copy(), normals[picked.index].copy(), picked.score)
 
-    def fixed_probe_plan(
-        self, n_probes: int, allowed: Callable[[np.ndarray, np.ndarray], bool]
-    ) -> list[ProbeTarget]:
-        """The fixed-grid baseline: probes spread evenly over the region on the placed prior.
-
-        Planned before any contact (on the nominal placement when nothing is registered yet);
-        candidates that `allowed` refuses are left out, so the plan may be shorter.
-        """
-        seeds = self._placed_seeds()
-        normals = self._placed.gradient(seeds)
-        keep = np.asarray(self.region(seeds), dtype=bool)
-        keep &= np.array([allowed(p, n) for p, n in zip(seeds, normals, strict=True)])
-        if not keep.any():
-            return []
-        points, normals = seeds[keep], normals[keep]
-        return [ProbeTarget(points[i], normals[i], 0.0) for i in fixed_grid(points, n_probes)]
+    def _next_fixed_probe(
+        self, allowed: Callable[[np.ndarray, np.ndarray], bool]
+    ) -> ProbeTarget | None:
+        """The fixed-grid baseline: the next point of a plan over the region on the placed
+        prior, made at the first call (before any contact, so on the nominal placement) in
+        farthest-point order; points that `allowed` refuses are skipped for good."""
+        if self._fixed_plan is None:
+            seeds = self._placed_seeds()
+            normals = self._placed.gradient(seeds)
+            keep = np.asarray(self.region(seeds), dtype=bool)
+            seeds, normals = seeds[keep], normals[keep]
+            order = fixed_grid(seeds, len(seeds)) if len(seeds) else np.zeros(0, int)
+            self._fixed_plan = [(seeds[i], normals[i]) for i in order]
+        while self._fixed_plan:
+            point, normal = self._fixed_plan.pop(0)
+            if allowed(point, normal):
+                return ProbeTarget(point.copy(), normal.copy(), 0.0)
+        return None
 
     # ----- reconstruction --------------------------------------------------------------
     def reconstruct(self) -> Reconstruction:

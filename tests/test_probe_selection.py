@@ -10,8 +10,13 @@ from perception.surface_service import SurfaceService, SurfaceServiceConfig
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _service(method="gp_prior", region=lambda p: np.ones(len(p), dtype=bool)):
-    config = SurfaceServiceConfig(method=method, candidate_spacing_m=0.01, register_from_probes=99)
+def _service(method="gp_prior", region=lambda p: np.ones(len(p), dtype=bool), strategy="variance"):
+    config = SurfaceServiceConfig(
+        method=method,
+        candidate_spacing_m=0.01,
+        register_from_probes=99,
+        selection=ProbeSelectionConfig(strategy=strategy),
+    )
     return SurfaceService(config, SpherePrior((0.0, 0.0, 0.0), 0.09), np.eye(4), region)
 
 
@@ -95,14 +100,20 @@ def test_projection_lands_on_the_level_set():
     assert np.allclose(normals, points / 0.09)
 
 
-def test_fixed_grid_spreads_probes_over_the_region():
-    service = _service(region=lambda p: p[:, 2] > 0.0)
-    plan = service.fixed_probe_plan(6, lambda p, n: True)
+def test_fixed_strategy_spreads_probes_over_the_region_and_skips_refused_ones():
+    service = _service(region=lambda p: p[:, 2] > 0.0, strategy="fixed")
+    tcp = np.zeros(3)
+    plan = [service.select_probe(tcp, lambda p, n: True) for _ in range(6)]
     points = np.array([t.point_base_m for t in plan])
-    assert len(plan) == 6 and np.all(points[:, 2] > 0.0)
+    assert np.all(points[:, 2] > 0.0)
     gaps = np.linalg.norm(points[:, None] - points[None], axis=2) + np.eye(6)
     assert gaps.min() > 0.06  # six probes on a 9 cm hemisphere, well apart
-    assert service.fixed_probe_plan(3, lambda p, n: False) == []
+    # Contacts do not change a fixed plan; a refused point is skipped, and when every point
+    # is refused, nothing is offered.
+    service.update_surface(points[:1], np.array([0.0, 0.0, -1.0]))
+    refused = service.select_probe(tcp, lambda p, n: p[2] > 0.2)
+    assert refused is None
+    assert service.select_probe(tcp, lambda p, n: True) is None  # the plan is spent
 
 
 def test_before_any_contact_the_nearest_candidate_wins_and_empty_probes_are_ignored():

@@ -51,6 +51,11 @@ from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
 FREE_CLEARANCE_M = 0.003
 """The free finger shape is reused while every vertex is this far outside the subject's layer."""
+GRAVITY_STEP_M_S2 = 0.05
+"""Gravity in the MOE frame is rounded to this step per axis before the fingers are solved, so
+the free shape is solved again only when the wrist has turned by about 0.3 degrees, not at
+every step of a turn (the whole of gravity sags the fingers by millimetres: the rounding
+moves them by microns), m/s^2."""
 TABLE_RGB = (0.55, 0.42, 0.30)
 
 
@@ -547,6 +552,7 @@ class SimRig:
     def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
         T_moe_base = np.linalg.inv(T_base_moe)
         gravity_moe = T_moe_base[:3, :3] @ GRAVITY_BASE_M_S2
+        gravity_moe = GRAVITY_STEP_M_S2 * np.round(gravity_moe / GRAVITY_STEP_M_S2)
         centre_moe = T_moe_base[:3, :3] @ self._subject_centre + T_moe_base[:3, 3]
         contact = None
         if np.linalg.norm(centre_moe) < self._subject_radius + self._reach_m + (
@@ -555,7 +561,7 @@ class SimRig:
             subject = self._subject
             sdf = subject.sdf.moved(T_moe_base @ subject.T_base_subject)
             contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
-        key = (tuple(self.tendons.position), tuple(np.round(gravity_moe, 9)))
+        key = (tuple(self.tendons.position), tuple(gravity_moe))
         free = self._free_result[1] if self._free_result and self._free_result[0] == key else None
         if free is not None:  # the free shape for these tendons: reuse it while untouched
             if contact is None:

@@ -268,6 +268,17 @@ def _pixel_rays(config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     return dirs, unit
 
 
+def _marker_faces(mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: int) -> np.ndarray:
+    """(total faces,) bool: the faces of scene mesh k that a marker disc may reach (at rest)."""
+    rest = mesh.rest_vertices_m[mesh.faces]  # (F, 3 corners, 3)
+    centre = rest.mean(axis=1)
+    reach = radius_m + np.linalg.norm(rest - centre[:, None], axis=2).max(axis=1)
+    d2 = ((centre[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
+    near = np.zeros(face_sizes[-1], dtype=bool)
+    near[face_sizes[k] : face_sizes[k + 1]] = d2.min(axis=1) < reach**2
+    return near
+
+
 def render(
     config: CameraConfig,
     T_world_cam: np.ndarray,
@@ -300,23 +311,21 @@ def render(
     valid = np.isfinite(depth)
 
     prim = hit["primitive_ids"].numpy()[valid].astype(np.int64)
-    uv = hit["primitive_uvs"].numpy()[valid]
-    u, v = uv[:, 0:1], uv[:, 1:2]
-    w = 1.0 - u - v
-    tri = faces[prim]
-    rgb = w * colors[tri[:, 0]] + u * colors[tri[:, 1]] + v * colors[tri[:, 2]]
+    # Flat colour per face (the meshes are fine; marker discs are painted per pixel below).
+    rgb = colors[faces].mean(axis=1)[prim]
     for k, mesh in enumerate(meshes):
         if mesh.marker_centres_rest_m is None or mesh.rest_vertices_m is None:
             continue
-        on = (prim >= face_sizes[k]) & (prim < face_sizes[k + 1])
-        local = tri[on] - sizes[k]
+        on = np.flatnonzero(_marker_faces(mesh, config.marker_radius_m, face_sizes, k)[prim])
+        uv = hit["primitive_uvs"].numpy()[valid][on]
+        u, v = uv[:, 0:1], uv[:, 1:2]
+        local = faces[prim[on]] - sizes[k]
         rest_v = mesh.rest_vertices_m
         rest = (
-            w[on] * rest_v[local[:, 0]] + u[on] * rest_v[local[:, 1]] + v[on] * rest_v[local[:, 2]]
+            (1.0 - u - v) * rest_v[local[:, 0]] + u * rest_v[local[:, 1]] + v * rest_v[local[:, 2]]
         )
         d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
-        marked = np.flatnonzero(on)[d2.min(axis=1) < config.marker_radius_m**2]
-        rgb[marked] = MARKER_RGB
+        rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = MARKER_RGB
     # Two-sided Lambert shading with the light at the camera.
     normals_cam = hit["primitive_normals"].numpy()[valid] @ R
     cos = np.abs(np.sum(normals_cam * unit_cam[valid], axis=-1, keepdims=True))
