@@ -1,6 +1,6 @@
 # Dressing on the embedded simulator: a UR5e with MOE over a simulated adult arm under a loose
 # gown; the wrist D405 is rendered; the add-on wrist F/T sensor is modelled.
-# `moecare run dressing --config configs/sim_dressing.yaml`
+# `moecare run dressing` picks it (the tree names it); `--config` overrides.
 rig:
   backend: sim
   tick_hz: 50               # Hz, tree ticks and control steps

@@ -166,8 +166,8 @@ class Session:
         progress: Callable[[str], None] | None = None,
     ):
         tree_overrides, config_overrides = split_overrides(assignments or [])
-        self.config = config = load_config(config_path, config_overrides)
         self.spec = spec = load_tree(resolve_tree(tree), tree_overrides)
+        self.config = config = load_config(config_path or spec.config, config_overrides)
         check_against_rig(spec, config)
         if out_dir is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")

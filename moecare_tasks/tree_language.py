@@ -6,6 +6,8 @@ A tree file is a mapping::
     description: one line                             # optional
     parameters: {n_probes: 30, force_limit_n: 3.0}    # defaults; `--set n_probes=10`
     subtrees: {probe_cycle: subtrees/probe_cycle.yaml}  # optional, relative to this file
+    config: ../configs/sim_dressing.yaml              # optional: the config it runs with
+                                                      # when none is given (relative path)
     root: <node>
 
 A node is a mapping with exactly one kind key. Composites and decorators carry their
@@ -95,7 +97,7 @@ KIND_DOCS: dict[str, str] = {
 
 LEAVES = ("skill", "subtree")
 KINDS = (*COMPOSITES, *DECORATORS, "ensure", *LEAVES)
-TOP_KEYS = ("tree", "description", "parameters", "subtrees", "root")
+TOP_KEYS = ("tree", "description", "parameters", "subtrees", "config", "root")
 
 _NODE_KEYS = {"name", "with", "children", "child", "cleanup"} | {
     key for settings in (*COMPOSITES.values(), *DECORATORS.values()) for key in settings
@@ -138,6 +140,8 @@ class TreeSpec:
     parameters: dict[str, Any]
     root: NodeSpec
     description: str = ""
+    config: Path | None = None
+    """The config file the tree runs with when none is given (None: the default config)."""
 
 
 def load_tree(path: str | Path, overrides: dict[str, str] | None = None) -> TreeSpec:
@@ -295,6 +299,7 @@ class _Doc:
     parameters: dict[str, tuple[Any, Mark]]
     subtrees: dict[str, tuple[Path, Mark]]
     root: yaml.Node | None
+    config: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -344,7 +349,7 @@ class _Loader:
         if root is None or self.errors:
             return None
         values = {key: bound.value for key, bound in params.items()}
-        return TreeSpec(doc.name, path, values, root, doc.description)
+        return TreeSpec(doc.name, path, values, root, doc.description, doc.config)
 
     def root(self, scope: _Scope, default_name: str) -> NodeSpec | None:
         if scope.doc.root is None:
@@ -387,6 +392,8 @@ class _Loader:
                     doc.parameters = self.declared_parameters(value, path)
                 elif key == "subtrees":
                     doc.subtrees = self.declared_subtrees(value, path)
+                elif key == "config":
+                    doc.config = self.declared_config(value, path)
                 elif key == "root":
                     doc.root = value
                 else:
@@ -435,6 +442,17 @@ class _Loader:
             except _Skip:
                 pass
         return declared
+
+    def declared_config(self, node: yaml.Node, file: Path) -> Path:
+        relative = self.text(node, file, "the path of the tree's config")
+        path = Path(os.path.normpath(file.parent / relative))
+        if not path.is_file():
+            raise self.error(
+                f"config file not found: {path}",
+                mark_of(node, file),
+                f"paths are relative to the tree file ({file.parent})",
+            )
+        return path
 
     def declared_subtrees(self, node: yaml.Node, file: Path) -> dict[str, tuple[Path, Mark]]:
         declared: dict[str, tuple[Path, Mark]] = {}

@@ -561,6 +561,19 @@ def test_required_subtree_parameter(tmp_path: Path):
     assert load_tree(path).root.params["level"] == 2
 
 
+def test_config_named_by_the_tree(tmp_path: Path):
+    write(tmp_path, "rig: {backend: mock}\n", "configs/mine.yaml")
+    body = "tree: t\nconfig: {}\nroot: {{skill: t_scripted}}\n"
+    path = write(tmp_path, body.format("../configs/mine.yaml"), "trees/t.yaml")
+    assert load_tree(path).config == tmp_path / "configs" / "mine.yaml"
+    path = write(tmp_path, body.format("nowhere.yaml"), "trees/u.yaml")
+    (error,) = load_error(path)
+    assert error.message.startswith("config file not found") and error.mark.line == 2
+    assert "relative to the tree file" in error.hint
+    shipped = Path(__file__).resolve().parent.parent / "trees" / "dressing.yaml"
+    assert load_tree(shipped).config.name == "sim_dressing.yaml"  # `moecare run dressing`
+
+
 # ---- dump_resolved ----------------------------------------------------------------------
 
 

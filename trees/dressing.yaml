@@ -1,6 +1,7 @@
 # Dressing: probe the arm through the gown until the surface model is certain enough or the
 # probe budget is spent, then reconstruct the arm and save the results.
 tree: dressing
+config: ../configs/sim_dressing.yaml   # the simulated arm under a gown, unless --config is given
 parameters:
   n_probes: 20              # probe budget
   max_failed_probes: 10     # a failed probe is skipped; the budget counts it
