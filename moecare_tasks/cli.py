@@ -206,13 +206,20 @@ def _surface_perf(args: argparse.Namespace) -> int:
 
 
 def _train_contact(args: argparse.Namespace) -> int:
-    from moecare_tasks.training.contact import train_contact
+    import dataclasses
+
+    from moecare_tasks.training.contact import TrainConfig, train_contact
 
     def show(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
+    config = TrainConfig()
+    changes = {"epochs": args.epochs, "max_minutes": args.minutes, "threads": args.threads}
+    config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     data = [Path(d) for d in args.data]
-    metrics = train_contact(data if len(data) > 1 else data[0], Path(args.out), progress=show)
+    metrics = train_contact(
+        data if len(data) > 1 else data[0], Path(args.out), config, show, args.workers
+    )
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -336,6 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     train_contact = train.add_parser("contact", help="the contact DGCNN (and the KNN baseline)")
     train_contact.add_argument("--data", action="append", required=True, help="dataset folder(s)")
     train_contact.add_argument("--out", required=True, help="checkpoint file (.pt)")
+    train_contact.add_argument("--epochs", type=int, help="passes over the data (default 16)")
+    train_contact.add_argument("--minutes", type=float, help="wall-clock budget (default 55)")
+    train_contact.add_argument("--threads", type=int, help="torch CPU threads (default 1)")
+    train_contact.add_argument(
+        "--workers", type=int, default=1, help="processes preparing the ARAP inputs"
+    )
     train_contact.set_defaults(func=_train_contact)
 
     rec = sub.add_parser("record", help="record wrist-camera frames to a folder (for replay)")

@@ -22,7 +22,9 @@ import math
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from multiprocessing import get_context
 from pathlib import Path
 from typing import Literal
 
@@ -181,33 +183,46 @@ def fit_arap_shard(shard: Path, config: ArapInputConfig) -> dict[str, np.ndarray
     return {"fitted_m": fitted, "visible": visible}
 
 
+def _fit_and_write(shard: Path, config: ArapInputConfig, fingerprint: str) -> Path:
+    """Fit one shard and write its cache atomically; returns the cache path."""
+    path = arap_path(shard)
+    arrays = fit_arap_shard(shard, config)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, fingerprint=np.asarray(fingerprint), **arrays)
+    os.replace(tmp, path)
+    return path
+
+
 def prepare_arap_inputs(
     data_dir: DataDirs,
     config: ArapInputConfig = ArapInputConfig(),
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> list[Path]:
     """Fit ARAP to every shard's perturbed markers and cache the fits beside the shards
-    (``arap_*.npz``); caches made with the same settings are kept. Returns the cache paths."""
+    (``arap_*.npz``), in `workers` processes; caches made with the same settings are kept.
+    Returns the cache paths."""
     say = progress or (lambda line: None)
-    out = []
     start = time.monotonic()
     shards = _shards(data_dir)
-    for n, shard in enumerate(shards):
+    todo = []
+    for shard in shards:
         path = arap_path(shard)
         fingerprint = _arap_fingerprint(config, shard)
         if path.is_file():
             with np.load(path) as cached:
                 if str(cached["fingerprint"]) == fingerprint:
-                    out.append(path)
                     continue
-        arrays = fit_arap_shard(shard, config)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, fingerprint=np.asarray(fingerprint), **arrays)
-        os.replace(tmp, path)
-        out.append(path)
-        say(f"ARAP inputs: shard {n + 1}/{len(shards)} ({time.monotonic() - start:.0f} s)")
-    return out
+        todo.append((shard, fingerprint))
+    if todo:
+        say(f"ARAP inputs: {len(todo)} of {len(shards)} shards to fit, {workers} worker(s)")
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_fit_and_write, shard, config, f) for shard, f in todo]
+        for done, future in enumerate(as_completed(futures), 1):
+            future.result()
+            say(f"ARAP inputs: shard {done}/{len(todo)} ({time.monotonic() - start:.0f} s)")
+    return [arap_path(shard) for shard in shards]
 
 
 @dataclass
@@ -420,11 +435,12 @@ def train_contact(
     out_file: Path,
     config: TrainConfig = TrainConfig(),
     progress: Progress | None = None,
+    workers: int = 1,
 ) -> dict:
     """Train the contact DGCNN on one or more dataset directories and write, beside `out_file` (the
     checkpoint, .pt): `<stem>.json` (config and metrics), `<stem>_curve.json` and
     `<stem>_curve.png` (learning curve), `<stem>_knn.npz` (the KNN baseline). Returns the
-    metrics. ARAP inputs are prepared first when missing."""
+    metrics. ARAP inputs are prepared first when missing (in `workers` processes)."""
     say = progress or print
     out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
@@ -432,7 +448,7 @@ def train_contact(
     if config.threads:
         torch.set_num_threads(config.threads)
     if config.use_arap_inputs:
-        prepare_arap_inputs(data_dir, config.arap, say)
+        prepare_arap_inputs(data_dir, config.arap, say, workers)
     data = load_contact_data(data_dir, config.use_arap_inputs)
     held = split_presses(data.press_id, config.held_out_fraction, config.seed)
     train = ~held
