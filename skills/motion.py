@@ -6,6 +6,7 @@ skill ended on its own, failed, or was preempted.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -14,18 +15,32 @@ from py_trees.common import Status
 from moecare_tasks.rigs.interfaces import ArmState, MotionRefused
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.poses import approach_pose, position_error_m, translated_along_tool_z
+from skills.poses import (
+    approach_pose,
+    position_error_m,
+    transit_pose,
+    translated_along_tool_z,
+)
 
 SPEED = Param(float, 0.05, "m/s", 0.001, 0.25, doc="TCP speed")
 ACCEL = Param(float, 0.25, "m/s^2", 0.01, 1.5, doc="TCP acceleration")
 ARRIVAL_TOLERANCE_M = 5e-4
 
 
-class MotionSkill(Skill):
-    """Base of skills that make one straight TCP move.
+@dataclass(frozen=True)
+class Leg:
+    """One move of a motion skill: a straight line to `pose`, or a joint-space transit."""
 
-    Subclasses give `motion_goal()`; they may add per-tick checks in `check()` and decide what
-    arrival means in `arrived()` (success by default).
+    pose: np.ndarray
+    joint: bool = False
+
+
+class MotionSkill(Skill):
+    """Base of skills that move the TCP through one or more legs.
+
+    Subclasses give `motion_goal()` (one straight line) or `motion_legs()`; they may add
+    per-tick checks in `check()` and decide what arrival at the last leg means in `arrived()`
+    (success by default).
     """
 
     STOPPED = "the arm stopped before reaching its goal"
@@ -33,11 +48,17 @@ class MotionSkill(Skill):
     def __init__(self, name: str, context: Any, **params: Any):
         super().__init__(name, context, **params)
         self.goal: np.ndarray | None = None
+        self.legs: list[Leg] = []
         self.moving = False
 
     def motion_goal(self) -> np.ndarray | None:
         """The TCP goal pose for this activation, or None (failure, feedback set)."""
         raise NotImplementedError
+
+    def motion_legs(self) -> list[Leg] | None:
+        """The legs of this activation, or None (failure, feedback set)."""
+        goal = self.motion_goal()
+        return None if goal is None else [Leg(goal)]
 
     def check(self, state: ArmState) -> Status | None:
         """A status to end with this tick (after stopping what must stop), or None to go on."""
@@ -51,19 +72,23 @@ class MotionSkill(Skill):
         return Status.FAILURE
 
     def initialise(self) -> None:
-        self.moving = False
-        self.goal = self.motion_goal()
-        if self.goal is None:
-            return
+        self.moving, self.goal = False, None
+        self.legs = self.motion_legs() or []
+        if self.legs:
+            self._start_leg()
+
+    def _start_leg(self) -> Status | None:
+        """Start the next leg; on refusal, the failure status (goal cleared)."""
+        leg = self.legs.pop(0)
+        arm = self.context.rig.arm
+        move = arm.move_joint if leg.joint else arm.move_linear
         try:
-            self.context.rig.arm.move_linear(
-                self.goal, self.params["speed_mps"], self.params["accel_mps2"]
-            )
+            move(leg.pose, self.params["speed_mps"], self.params["accel_mps2"])
         except MotionRefused as exc:
-            self.failed(f"motion refused: {exc}")
             self.goal = None
-            return
-        self.moving = True
+            return self.failed(f"motion refused: {exc}")
+        self.goal, self.moving = leg.pose, True
+        return None
 
     def update(self) -> Status:
         if self.goal is None:
@@ -77,9 +102,11 @@ class MotionSkill(Skill):
         if state.moving:
             return Status.RUNNING
         self.moving = False
-        if position_error_m(state.T_base_tcp, self.goal) <= ARRIVAL_TOLERANCE_M:
-            return self.arrived()
-        return self.failed(self.STOPPED)
+        if position_error_m(state.T_base_tcp, self.goal) > ARRIVAL_TOLERANCE_M:
+            return self.failed(self.STOPPED)
+        if self.legs:
+            return self._start_leg() or Status.RUNNING
+        return self.arrived()
 
     def stop_motion(self) -> None:
         if self.moving:
@@ -90,10 +117,19 @@ class MotionSkill(Skill):
         self.stop_motion()
 
 
+def lifted_to(T_base_tcp: np.ndarray, height_m: float) -> Leg | None:
+    """A straight rise (orientation kept) to `height_m`, or None if already that high."""
+    if T_base_tcp[2, 3] >= height_m - ARRIVAL_TOLERANCE_M:
+        return None
+    lifted = T_base_tcp.copy()
+    lifted[2, 3] = height_m
+    return Leg(lifted)
+
+
 @register
 class MoveHome(MotionSkill):
     """Move the TCP to the configured home pose: first straight up to the home height (so the
-    fingers leave the subject the way they came), then across to home."""
+    fingers leave the subject the way they came), then a joint-space move across to home."""
 
     NAME = "move_home"
     PARAMS = {
@@ -102,33 +138,23 @@ class MoveHome(MotionSkill):
         "lift_first": Param(bool, True, doc="rise to the home height before moving across"),
     }
 
-    def motion_goal(self) -> np.ndarray:
+    def motion_legs(self) -> list[Leg]:
         home = np.asarray(self.context.home_T_base_tcp, float)
         here = self.context.rig.arm.state().T_base_tcp
-        self.legs = [home]
-        if self.params["lift_first"] and here[2, 3] < home[2, 3] - ARRIVAL_TOLERANCE_M:
-            lifted = here.copy()
-            lifted[2, 3] = home[2, 3]
-            self.legs.insert(0, lifted)
-        return self.legs.pop(0)
-
-    def arrived(self) -> Status:
-        if not self.legs:
-            return Status.SUCCESS
-        self.goal = self.legs.pop(0)
-        try:
-            self.context.rig.arm.move_linear(
-                self.goal, self.params["speed_mps"], self.params["accel_mps2"]
-            )
-        except MotionRefused as exc:
-            return self.failed(f"motion refused: {exc}")
-        self.moving = True
-        return Status.RUNNING
+        lift = lifted_to(here, home[2, 3]) if self.params["lift_first"] else None
+        return [leg for leg in (lift, Leg(home, joint=True)) if leg is not None]
 
 
 @register
 class Probe(MotionSkill):
-    """Move to the stand-off pose above the current probe target, fingers along -normal."""
+    """Move to the stand-off pose above the current probe target, fingers along -normal.
+
+    By default it travels at the home height (taken to be clear of the subject): straight up,
+    joint-space moves home and across to above the stand-off (already turned to the
+    approach), and straight down to it; so no straight line between probes on two sides of
+    the subject cuts through it, and no turn crosses a wrist singularity (a joint move
+    straight from one side to the other can swing the arm out of the workspace).
+    """
 
     NAME = "probe"
     PARAMS = {
@@ -137,6 +163,7 @@ class Probe(MotionSkill):
         ),
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
+        "transit": Param(bool, True, doc="travel at the home height (else one straight line)"),
     }
     READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
     WRITES = {
@@ -147,18 +174,27 @@ class Probe(MotionSkill):
     def failed(self, message: str) -> Status:
         return self.fail_probe(message)
 
-    def motion_goal(self) -> np.ndarray | None:
+    def motion_legs(self) -> list[Leg] | None:
         target = self.read(keys.PROBE_TARGET)
         if target is None:
             self.feedback_message = f"no probe target on the blackboard ({keys.PROBE_TARGET})"
             return None
-        return approach_pose(
+        standoff = approach_pose(
             target.point_base_m,
             target.normal_base,
             self.params["standoff_m"],
             self.context.T_tcp_moe,
             self.context.finger_length_m,
         )
+        if not self.params["transit"]:
+            return [Leg(standoff)]
+        home = np.asarray(self.context.home_T_base_tcp, float)
+        lift = lifted_to(self.context.rig.arm.state().T_base_tcp, float(home[2, 3]))
+        above = transit_pose(standoff, float(home[2, 3]))
+        legs = [Leg(home, joint=True), Leg(above, joint=True)]
+        if above[2, 3] > standoff[2, 3]:
+            legs.append(Leg(standoff))
+        return [lift, *legs] if lift is not None else legs
 
     def arrived(self) -> Status:
         self.write(keys.PROBE_STANDOFF, self.goal)

@@ -15,7 +15,7 @@ from py_trees.common import Status
 
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.poses import approach_pose, gravity_in
+from skills.poses import approach_pose, gravity_in, transit_pose
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -195,7 +195,9 @@ class UpdateSurface(BackgroundSkill):
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
-    Candidates whose stand-off pose the arm cannot reach (or may not take) are skipped.
+    Candidates whose stand-off pose the arm cannot reach by a joint move (or may not take), or
+    whose transit pose above it (the probe skill's way in) is outside the workspace, are
+    skipped.
     """
 
     NAME = "select_probe"
@@ -235,7 +237,12 @@ class SelectProbe(BackgroundSkill):
             pose = approach_pose(
                 point, normal, standoff_m, context.T_tcp_moe, context.finger_length_m
             )
-            return limits.in_workspace(pose[:3, 3]) and arm.can_reach(pose)
+            above = transit_pose(pose, float(context.home_T_base_tcp[2, 3]))
+            return (
+                limits.in_workspace(pose[:3, 3])
+                and limits.in_workspace(above[:3, 3])
+                and arm.can_reach(pose, joint=True)
+            )
 
         return lambda: context.perception.select_probe(here, allowed)
 

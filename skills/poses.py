@@ -55,3 +55,10 @@ GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
 def gravity_in(T_base_frame: np.ndarray) -> np.ndarray:
     """Gravity expressed in a frame whose pose in the base frame is `T_base_frame`, m/s^2."""
     return T_base_frame[:3, :3].T @ GRAVITY_BASE_M_S2
+
+
+def transit_pose(T_goal: np.ndarray, height_m: float) -> np.ndarray:
+    """`T_goal` raised to `height_m` (orientation kept), or itself if it is that high."""
+    above = T_goal.copy()
+    above[2, 3] = max(height_m, T_goal[2, 3])
+    return above

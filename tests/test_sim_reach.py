@@ -7,7 +7,7 @@ import numpy as np
 from moecare_tasks.config import load_config
 from moecare_tasks.rigs.factory import make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused
-from skills.poses import approach_pose
+from skills.poses import approach_pose, transit_pose
 
 
 def test_can_reach_predicts_move_linear_on_probes_around_the_head():
@@ -33,3 +33,46 @@ def test_can_reach_predicts_move_linear_on_probes_around_the_head():
         refused += not accepted
     assert agreed == 40
     assert 0 < refused < 40, "the sample should hold both reachable and refused probes"
+
+
+def _run(rig, legs, speed=0.25):
+    """Drive the arm through legs (pose, joint) to the end; the legs it was refused."""
+    refused = []
+    for pose, joint in legs:
+        try:
+            (rig.arm.move_joint if joint else rig.arm.move_linear)(pose, speed, 0.5)
+        except MotionRefused as exc:
+            refused.append(str(exc))
+            continue
+        for _ in range(2000):
+            if not rig.arm.state().moving:
+                break
+            rig.step(0.02)
+        assert np.linalg.norm(rig.arm.state().T_base_tcp[:3, 3] - pose[:3, 3]) < 1e-3
+    return refused
+
+
+def test_transit_at_home_height_gets_between_probes_on_both_sides_and_home():
+    config = load_config(None, {"subject.n_hair_strands": "0", "rig.limits.speed_mps": "0.25"})
+    rig = make_rig(config)
+    home = config.rig.home_T_base_tcp
+    height = float(home[2, 3])
+    centre = np.asarray(config.subject.pose.position_m) + np.array([0.0, 0.0, 0.02])
+    side = np.array([-0.36, 0.92, -0.13]) / np.linalg.norm([-0.36, 0.92, -0.13])
+    standoff = approach_pose(centre + 0.09 * side, side, 0.03, np.eye(4), 0.08)
+    assert not _run(rig, [(transit_pose(standoff, height), True), (standoff, False)])
+    assert not _run(rig, [(lifted_back(rig, height), False)])
+    # From here the straight line home turns through a wrist singularity; the joint move
+    # across (move_home's second leg) does not.
+    assert not rig.arm.can_reach(home)
+    assert rig.arm.can_reach(home, joint=True)
+    other = np.array([-0.3, -0.9, 0.2]) / np.linalg.norm([-0.3, -0.9, 0.2])
+    far = approach_pose(centre + 0.09 * other, other, 0.03, np.eye(4), 0.08)
+    assert not _run(rig, [(home, True), (transit_pose(far, height), True), (far, False)])
+    assert not _run(rig, [(lifted_back(rig, height), False), (home, True)])
+
+
+def lifted_back(rig, height):
+    lifted = rig.arm.state().T_base_tcp.copy()
+    lifted[2, 3] = height
+    return lifted

@@ -28,6 +28,7 @@ from moecare_tasks.rigs.real import RealRig, RunClock
 from moecare_tasks.rigs.recording import record
 from moecare_tasks.rigs.replay_camera import ReplayCamera
 from moecare_tasks.rigs.ur_arm import (
+    TCP_LEVER_M,
     UrArm,
     UrConfig,
     connect_ur,
@@ -185,6 +186,16 @@ class FakeControl:
         length = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         self.ctl.motion = (T0[:3, 3], T1[:3, 3], slerp, length, speed, 0.0)
         return True
+
+    def moveJ_IK(self, pose, speed, accel, asynchronous):
+        """The stand-in moves joint moves along the line too (it has no joints)."""
+        accepted = self.moveL(pose, speed, accel, asynchronous)
+        self.ctl.commands[-1] = ("moveJ_IK", *self.ctl.commands[-1][1:])
+        return accepted
+
+    def stopJ(self, decel):
+        self._log("stopJ", decel)
+        self.ctl.motion = None
 
     def stopL(self, decel):
         self._log("stopL", decel)
@@ -406,6 +417,19 @@ def test_move_is_an_asynchronous_movel_polled_until_it_ends():
     state = arm.state()
     assert not state.moving and state.fault is None
     np.testing.assert_allclose(state.T_base_tcp, goal, atol=1e-9)
+
+
+def test_joint_move_is_an_asynchronous_movej_ik_at_joint_speeds_under_the_tcp_limit():
+    ctl = FakeController()
+    arm = fake_connect(ctl)
+    goal = HOME.copy()
+    goal[:3, 3] += [0.05, 0.0, -0.03]
+    arm.move_joint(goal, 0.05, 0.25)
+    command = ctl.commands[-1]
+    assert command[0] == "moveJ_IK" and command[4] is True
+    assert command[2:4] == pytest.approx((0.05 / TCP_LEVER_M, 0.25 / TCP_LEVER_M))
+    arm.stop()
+    assert ctl.commands[-1][0] == "stopJ" and not arm.state().moving
 
 
 def test_stop_sends_stopl_and_ends_the_motion():

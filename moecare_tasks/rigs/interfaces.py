@@ -88,16 +88,27 @@ class Clock(Protocol):
 
 @runtime_checkable
 class Arm(Protocol):
-    """A robot arm that moves the TCP along straight lines without blocking."""
+    """A robot arm that moves the TCP along straight lines or in joint space, without blocking."""
 
     def state(self) -> ArmState:
         """The latest arm state (pose, moving, fault)."""
         ...
 
-    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
-        """Whether `move_linear` from the current pose to this TCP pose would be accepted
-        (kinematics, joint limits, workspace and, where the backend can tell, the straight
-        path between them)."""
+    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
+        """Whether `move_linear` (or, with `joint`, `move_joint`) from the current pose to this
+        TCP pose would be accepted (kinematics, joint limits, workspace and, where the backend
+        can tell, the path between them)."""
+        ...
+
+    def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """Start a joint-space move (the UR's moveJ) to the joint solution of `T_base_tcp`
+        nearest the present joints; returns at once. For transit clear of the subject, where a
+        straight line may cross a singularity; no point of the TCP moves faster than
+        `speed_mps`.
+
+        Raises:
+            MotionRefused: as `move_linear`.
+        """
         ...
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

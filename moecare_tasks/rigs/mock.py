@@ -35,8 +35,13 @@ class MockArm:
     def state(self) -> ArmState:
         return ArmState(self.T.copy(), self.motion is not None, self.clock.now())
 
-    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
+    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
         return bool(np.linalg.norm(T_base_tcp[:3, 3]) <= REACH_M)
+
+    def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """The mock has no joints: a joint move follows the straight line."""
+        self.move_linear(T_base_tcp, speed_mps, accel_mps2)
+        self.commands[-1] = ("move_joint", self.commands[-1][1])
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         self.commands.append(("move_linear", self.clock.now()))

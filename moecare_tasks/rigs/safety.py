@@ -24,10 +24,13 @@ class SafeArm:
     def state(self) -> ArmState:
         return self.inner.state()
 
-    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
-        return self.limits.in_workspace(T_base_tcp[:3, 3]) and self.inner.can_reach(T_base_tcp)
+    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
+        return self.limits.in_workspace(T_base_tcp[:3, 3]) and self.inner.can_reach(
+            T_base_tcp, joint
+        )
 
-    def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+    def _check(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """Refuse a move beyond the limits (MotionRefused)."""
         limits = self.limits
         if speed_mps > limits.speed_mps or speed_mps <= 0:
             raise MotionRefused(f"speed {speed_mps} m/s outside (0, {limits.speed_mps}] m/s")
@@ -45,7 +48,14 @@ class SafeArm:
                 raise MotionRefused(
                     "force ceiling tripped: only moves that back away from the contact are allowed"
                 )
+
+    def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        self._check(T_base_tcp, speed_mps, accel_mps2)
         self.inner.move_linear(T_base_tcp, speed_mps, accel_mps2)
+
+    def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        self._check(T_base_tcp, speed_mps, accel_mps2)
+        self.inner.move_joint(T_base_tcp, speed_mps, accel_mps2)
 
     def stop(self) -> None:
         self.inner.stop()

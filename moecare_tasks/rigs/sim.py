@@ -165,31 +165,49 @@ class SimArm:
     def state(self) -> ArmState:
         return ArmState(self.T.copy(), self._motion is not None, self.clock.now(), self.fault)
 
-    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
-        """Whether a straight line from here to the pose has joint solutions all along."""
-        T_goal = np.asarray(T_base_tcp, dtype=float)
-        if self.kin.ik(T_goal, self.q) is None:
-            return False
-        motion = _LineMotion(self.T, T_goal, 0.05, 0.5, self.motion_config.rotation_radius_m)
+    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
+        """Whether a straight line (or, with `joint`, a joint-space move) from here to the pose
+        has joint solutions all along (and, for a joint move, stays in the workspace)."""
         try:
-            self._check_path(motion)
+            self._plan(np.asarray(T_base_tcp, dtype=float), 0.05, 0.5, joint)
         except MotionRefused:
             return False
         return True
 
-    def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
-        if speed_mps <= 0 or accel_mps2 <= 0:
-            raise MotionRefused("speed_mps and accel_mps2 must be positive")
-        T_goal = np.asarray(T_base_tcp, dtype=float)
-        if self.kin.ik(T_goal, self.q) is None:
+    def _plan(
+        self, T_goal: np.ndarray, speed_mps: float, accel_mps2: float, joint: bool
+    ) -> _LineMotion:
+        """The checked motion to `T_goal` (MotionRefused if the robot would refuse it)."""
+        q_goal = self.kin.ik(T_goal, self.q)
+        if q_goal is None:
             raise MotionRefused(
                 f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
                 "(no joint solution within the joint limits)"
             )
         radius = self.motion_config.rotation_radius_m
-        motion = _LineMotion(self.T, T_goal, speed_mps, accel_mps2, radius)
-        self._check_path(motion)
-        self._motion = motion
+        if not joint:
+            motion = _LineMotion(self.T, T_goal, speed_mps, accel_mps2, radius)
+            self._check_path(motion)
+            return motion
+        motion = _JointMotion(self.kin, self.q, q_goal, speed_mps, accel_mps2, radius)
+        outside = [p for p in motion.positions_m if not self.limits.in_workspace(p)]
+        if outside:
+            raise MotionRefused(
+                "the joint move would take the TCP out of the workspace near "
+                f"{np.round(outside[0], 3).tolist()} m"
+            )
+        return motion
+
+    def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        self._start(T_base_tcp, speed_mps, accel_mps2, joint=False)
+
+    def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        self._start(T_base_tcp, speed_mps, accel_mps2, joint=True)
+
+    def _start(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float, joint: bool):
+        if speed_mps <= 0 or accel_mps2 <= 0:
+            raise MotionRefused("speed_mps and accel_mps2 must be positive")
+        self._motion = self._plan(np.asarray(T_base_tcp, dtype=float), speed_mps, accel_mps2, joint)
         self.fault = None
 
     def _check_path(self, motion: _LineMotion) -> None:
@@ -225,12 +243,14 @@ class SimArm:
         self._torque_nm = self._torque_nm - R @ shift_tcp[3:]
 
     def advance(self, dt_s: float) -> None:
-        """Move along the current line for `dt_s` and follow it with the joints."""
+        """Move along the current motion for `dt_s` (lines: follow them with the joints)."""
         if self._motion is None:
             return
         done = self._motion.advance(dt_s)
-        T_next = self._motion.pose_at(self._motion.s_m)
-        q_next = self.kin.ik(T_next, self.q)
+        if isinstance(self._motion, _JointMotion):
+            q_next = self._motion.q_at(self._motion.s_m)
+        else:
+            q_next = self.kin.ik(self._motion.pose_at(self._motion.s_m), self.q)
         if q_next is None:  # cannot happen for a checked path; behave like a protective stop
             self._motion = None
             self.fault = "protective stop: lost the joint solution along the line"
@@ -297,6 +317,42 @@ class _LineMotion:
             return True
         self.s_m += step
         return self.stopping and v_next == 0.0
+
+
+class _JointMotion(_LineMotion):
+    """Joints interpolated together from q0 to q1, with the trapezoidal profile over the TCP's
+    path length (position, or rotation times the rotation radius, whichever is longer), so
+    the TCP keeps under the speed limit; the path is sampled at `samples` points."""
+
+    def __init__(
+        self,
+        kinematics: UR5e,
+        q0_rad: np.ndarray,
+        q1_rad: np.ndarray,
+        speed_mps: float,
+        accel_mps2: float,
+        rotation_radius_m: float,
+        samples: int = 64,
+    ):
+        self.kin, self.q0, self.q1 = kinematics, q0_rad.copy(), q1_rad.copy()
+        self.fractions = np.linspace(0.0, 1.0, samples)
+        poses = [kinematics.fk(self.q0 + f * (self.q1 - self.q0)) for f in self.fractions]
+        self.positions_m = np.array([T[:3, 3] for T in poses])
+        rotations = Rotation.from_matrix([T[:3, :3] for T in poses])
+        steps = np.maximum(
+            np.linalg.norm(np.diff(self.positions_m, axis=0), axis=1),
+            (rotations[:-1].inv() * rotations[1:]).magnitude() * rotation_radius_m,
+        )
+        self.cumulative_m = np.concatenate([[0.0], np.cumsum(steps)])
+        super().__init__(poses[0], poses[-1], speed_mps, accel_mps2, rotation_radius_m)
+        self.length_m = float(self.cumulative_m[-1])
+
+    def q_at(self, s_m: float) -> np.ndarray:
+        f = np.interp(s_m, self.cumulative_m, self.fractions) if self.length_m > 1e-12 else 1.0
+        return self.q0 + f * (self.q1 - self.q0)
+
+    def pose_at(self, s_m: float) -> np.ndarray:
+        return self.kin.fk(self.q_at(s_m))
 
 
 class SimTendons:

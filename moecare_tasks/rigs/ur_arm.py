@@ -1,4 +1,5 @@
-"""The UR arm through ur_rtde: asynchronous moveL polled, stopL, the TCP wrench, safety faults.
+"""The UR arm through ur_rtde: asynchronous moveL / moveJ_IK polled, stopL / stopJ, the TCP
+wrench, safety faults.
 
 This module is the UR boundary: poses cross it as 4x4 `T_base_tcp` and leave it as the
 controller's [x, y, z, rx, ry, rz] (rotation vector); nothing else sees that form.
@@ -41,6 +42,9 @@ DASHBOARD_PORT = 29999
 RTDE_REQUEST_PROTOCOL_VERSION = 86  # 'V'
 ARRIVAL_TOLERANCE_M = 5e-4
 ARRIVAL_TOLERANCE_RAD = 5e-3
+TCP_LEVER_M = 1.0
+"""Farthest a tool point is from any joint axis (the UR5e's 0.85 m reach plus the tool), m:
+joint speeds of v / TCP_LEVER_M rad/s keep every tool point under v m/s."""
 
 PROTECTIVE_STOP_MESSAGE = (
     "protective stop: the arm met a force or a limit its safety settings do not allow. Make sure "
@@ -348,6 +352,7 @@ class UrArm:
         self.clock = clock or WallClock()
         self.fault: str | None = None
         self._goal: np.ndarray | None = None
+        self._joint_move = False
         self._started_s = 0.0
         self._seen_running = False
         self._watchdog_armed = False
@@ -365,8 +370,9 @@ class UrArm:
         T = self._pose()
         return ArmState(T, self._moving(T), self.clock.now(), self.fault)
 
-    def can_reach(self, T_base_tcp: np.ndarray) -> bool:
-        """The controller's own inverse kinematics and safety planes decide."""
+    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
+        """The controller's own inverse kinematics and safety planes decide (for lines and
+        joint moves alike: the controller does not pre-check a line's path)."""
         pose = pose_to_ur(T_base_tcp)
         try:
             q_near = list(self.receive.getActualQ())
@@ -380,6 +386,14 @@ class UrArm:
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         """Start an asynchronous moveL; `state().moving` tells when it has ended."""
+        self._send("moveL", T_base_tcp, speed_mps, accel_mps2)
+
+    def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """Start an asynchronous moveJ_IK. Joint speed and acceleration are the TCP limits over
+        `TCP_LEVER_M`, so no point of the tool moves faster than the TCP limit."""
+        self._send("moveJ_IK", T_base_tcp, speed_mps / TCP_LEVER_M, accel_mps2 / TCP_LEVER_M)
+
+    def _send(self, command: str, T_base_tcp: np.ndarray, speed: float, accel: float) -> None:
         if self.check():
             raise MotionRefused(f"the arm is faulted: {self.fault}")
         T_goal = np.asarray(T_base_tcp, dtype=float)
@@ -389,19 +403,24 @@ class UrArm:
                 "outside the controller's safety limits"
             )
         try:
-            accepted = self.control.moveL(pose_to_ur(T_goal), speed_mps, accel_mps2, True)
+            accepted = getattr(self.control, command)(pose_to_ur(T_goal), speed, accel, True)
         except RuntimeError as exc:
             self._lost(exc)
             raise MotionRefused(f"the move could not be sent: {self.fault}") from exc
         if not accepted:
             raise MotionRefused("the controller did not accept the move (see the pendant's log)")
         self._goal, self._started_s, self._seen_running = T_goal, self.clock.now(), False
+        self._joint_move = command == "moveJ_IK"
 
     def stop(self) -> None:
-        """stopL at `stop_decel_mps2`; also when faulted (it does no harm)."""
+        """stopL at `stop_decel_mps2` (stopJ at its joint equivalent after a joint move); also
+        when faulted (it does no harm)."""
         self._goal = None
         try:
-            self.control.stopL(self.config.stop_decel_mps2)
+            if self._joint_move:
+                self.control.stopJ(self.config.stop_decel_mps2 / TCP_LEVER_M)
+            else:
+                self.control.stopL(self.config.stop_decel_mps2)
         except RuntimeError as exc:
             self._lost(exc)
 
