@@ -195,9 +195,8 @@ class UpdateSurface(BackgroundSkill):
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
-    Candidates whose stand-off pose the arm cannot reach by a joint move (or may not take), or
-    whose transit pose above it (the probe skill's way in) is outside the workspace, are
-    skipped.
+    Candidates are skipped unless the arm can take the probe skill's way in: a joint move from
+    home to above the stand-off, then the straight line down to it.
     """
 
     NAME = "select_probe"
@@ -237,11 +236,12 @@ class SelectProbe(BackgroundSkill):
             pose = approach_pose(
                 point, normal, standoff_m, context.T_tcp_moe, context.finger_length_m
             )
-            above = transit_pose(pose, float(context.home_T_base_tcp[2, 3]))
+            home = np.asarray(context.home_T_base_tcp, float)
+            above = transit_pose(pose, float(home[2, 3]))
             return (
                 limits.in_workspace(pose[:3, 3])
-                and limits.in_workspace(above[:3, 3])
-                and arm.can_reach(pose, joint=True)
+                and arm.can_reach(above, joint=True, from_T_base_tcp=home)
+                and arm.can_reach(pose, from_T_base_tcp=above)
             )
 
         return lambda: context.perception.select_probe(here, allowed)

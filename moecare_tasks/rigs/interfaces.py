@@ -94,10 +94,16 @@ class Arm(Protocol):
         """The latest arm state (pose, moving, fault)."""
         ...
 
-    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
-        """Whether `move_linear` (or, with `joint`, `move_joint`) from the current pose to this
-        TCP pose would be accepted (kinematics, joint limits, workspace and, where the backend
-        can tell, the path between them)."""
+    def can_reach(
+        self,
+        T_base_tcp: np.ndarray,
+        joint: bool = False,
+        from_T_base_tcp: np.ndarray | None = None,
+    ) -> bool:
+        """Whether `move_linear` (or, with `joint`, `move_joint`) from the current pose (or
+        from `from_T_base_tcp`, for planning several legs ahead) to this TCP pose would be
+        accepted (kinematics, joint limits, workspace and, where the backend can tell, the
+        path between them)."""
         ...
 
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

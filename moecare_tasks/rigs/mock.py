@@ -35,7 +35,12 @@ class MockArm:
     def state(self) -> ArmState:
         return ArmState(self.T.copy(), self.motion is not None, self.clock.now())
 
-    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
+    def can_reach(
+        self,
+        T_base_tcp: np.ndarray,
+        joint: bool = False,
+        from_T_base_tcp: np.ndarray | None = None,
+    ) -> bool:
         return bool(np.linalg.norm(T_base_tcp[:3, 3]) <= REACH_M)
 
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

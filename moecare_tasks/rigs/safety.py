@@ -24,9 +24,14 @@ class SafeArm:
     def state(self) -> ArmState:
         return self.inner.state()
 
-    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
+    def can_reach(
+        self,
+        T_base_tcp: np.ndarray,
+        joint: bool = False,
+        from_T_base_tcp: np.ndarray | None = None,
+    ) -> bool:
         return self.limits.in_workspace(T_base_tcp[:3, 3]) and self.inner.can_reach(
-            T_base_tcp, joint
+            T_base_tcp, joint, from_T_base_tcp
         )
 
     def _check(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

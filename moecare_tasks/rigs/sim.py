@@ -165,20 +165,38 @@ class SimArm:
     def state(self) -> ArmState:
         return ArmState(self.T.copy(), self._motion is not None, self.clock.now(), self.fault)
 
-    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
-        """Whether a straight line (or, with `joint`, a joint-space move) from here to the pose
-        has joint solutions all along (and, for a joint move, stays in the workspace)."""
+    def can_reach(
+        self,
+        T_base_tcp: np.ndarray,
+        joint: bool = False,
+        from_T_base_tcp: np.ndarray | None = None,
+    ) -> bool:
+        """Whether a straight line (or, with `joint`, a joint-space move) from here (or from
+        `from_T_base_tcp`, reached from here by the nearest joint solution) to the pose has
+        joint solutions all along (and, for a joint move, stays in the workspace)."""
+        q_start = self.q
+        if from_T_base_tcp is not None:
+            q_start = self.kin.ik(np.asarray(from_T_base_tcp, dtype=float), self.q)
+            if q_start is None:
+                return False
         try:
-            self._plan(np.asarray(T_base_tcp, dtype=float), 0.05, 0.5, joint)
+            self._plan(np.asarray(T_base_tcp, dtype=float), 0.05, 0.5, joint, q_start)
         except MotionRefused:
             return False
         return True
 
     def _plan(
-        self, T_goal: np.ndarray, speed_mps: float, accel_mps2: float, joint: bool
+        self,
+        T_goal: np.ndarray,
+        speed_mps: float,
+        accel_mps2: float,
+        joint: bool,
+        q_start: np.ndarray | None = None,
     ) -> _LineMotion:
-        """The checked motion to `T_goal` (MotionRefused if the robot would refuse it)."""
-        q_goal = self.kin.ik(T_goal, self.q)
+        """The checked motion from `q_start` (default: here) to `T_goal` (MotionRefused if
+        the robot would refuse it)."""
+        q0 = self.q if q_start is None else q_start
+        q_goal = self.kin.ik(T_goal, q0)
         if q_goal is None:
             raise MotionRefused(
                 f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
@@ -186,10 +204,10 @@ class SimArm:
             )
         radius = self.motion_config.rotation_radius_m
         if not joint:
-            motion = _LineMotion(self.T, T_goal, speed_mps, accel_mps2, radius)
-            self._check_path(motion)
+            motion = _LineMotion(self.kin.fk(q0), T_goal, speed_mps, accel_mps2, radius)
+            self._check_path(motion, q0)
             return motion
-        motion = _JointMotion(self.kin, self.q, q_goal, speed_mps, accel_mps2, radius)
+        motion = _JointMotion(self.kin, q0, q_goal, speed_mps, accel_mps2, radius)
         outside = [p for p in motion.positions_m if not self.limits.in_workspace(p)]
         if outside:
             raise MotionRefused(
@@ -210,9 +228,9 @@ class SimArm:
         self._motion = self._plan(np.asarray(T_base_tcp, dtype=float), speed_mps, accel_mps2, joint)
         self.fault = None
 
-    def _check_path(self, motion: _LineMotion) -> None:
+    def _check_path(self, motion: _LineMotion, q_start: np.ndarray) -> None:
         n = max(2, int(np.ceil(motion.length_m / self.motion_config.path_check_step_m)) + 1)
-        q = self.q
+        q = q_start
         for s in np.linspace(0.0, motion.length_m, n)[1:]:
             q_next = self.kin.ik(motion.pose_at(s), q)
             jump = np.inf if q_next is None else np.max(np.abs(q_next - q))

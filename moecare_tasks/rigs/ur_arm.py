@@ -370,9 +370,15 @@ class UrArm:
         T = self._pose()
         return ArmState(T, self._moving(T), self.clock.now(), self.fault)
 
-    def can_reach(self, T_base_tcp: np.ndarray, joint: bool = False) -> bool:
-        """The controller's own inverse kinematics and safety planes decide (for lines and
-        joint moves alike: the controller does not pre-check a line's path)."""
+    def can_reach(
+        self,
+        T_base_tcp: np.ndarray,
+        joint: bool = False,
+        from_T_base_tcp: np.ndarray | None = None,
+    ) -> bool:
+        """The controller's own inverse kinematics and safety planes decide, for the target
+        pose only (for lines and joint moves, from anywhere: the controller does not check a
+        path ahead)."""
         pose = pose_to_ur(T_base_tcp)
         try:
             q_near = list(self.receive.getActualQ())
