@@ -195,8 +195,8 @@ class UpdateSurface(BackgroundSkill):
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
-    Candidates are skipped unless the arm can take the probe skill's way in: a joint move from
-    home to above the stand-off, then the straight line down to it.
+    Candidates are skipped unless the arm can take the probe skill's way in from here: up to
+    the home height, joint moves home and to above the stand-off, the straight line down.
     """
 
     NAME = "select_probe"
@@ -229,6 +229,10 @@ class SelectProbe(BackgroundSkill):
         if previous is not None and not self.read(keys.PROBE_OK, False):
             self.failed_targets.append(np.asarray(previous.point_base_m))
         failed = np.array(self.failed_targets).reshape(-1, 3)
+        home = np.asarray(context.home_T_base_tcp, float)
+        lifted = arm.state().T_base_tcp.copy()
+        lifted[2, 3] = max(lifted[2, 3], home[2, 3])
+        lift = [(lifted, False)]  # the probe skill's way in: up, home, above, down
 
         def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
             if len(failed) and np.linalg.norm(failed - point, axis=1).min() < self.EXCLUSION_M:
@@ -236,12 +240,9 @@ class SelectProbe(BackgroundSkill):
             pose = approach_pose(
                 point, normal, standoff_m, context.T_tcp_moe, context.finger_length_m
             )
-            home = np.asarray(context.home_T_base_tcp, float)
             above = transit_pose(pose, float(home[2, 3]))
-            return (
-                limits.in_workspace(pose[:3, 3])
-                and arm.can_reach(above, joint=True, from_T_base_tcp=home)
-                and arm.can_reach(pose, from_T_base_tcp=above)
+            return limits.in_workspace(pose[:3, 3]) and arm.can_reach(
+                pose, via=[*lift, (home, True), (above, True)]
             )
 
         return lambda: context.perception.select_probe(here, allowed)

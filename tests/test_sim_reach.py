@@ -70,9 +70,8 @@ def test_transit_at_home_height_gets_between_probes_on_both_sides_and_home():
     far = approach_pose(centre + 0.09 * other, other, 0.03, np.eye(4), 0.08)
     above = transit_pose(far, height)
     # Planned from where the arm is not yet (as select_probe plans a probe's way in) ...
-    assert rig.arm.can_reach(above, joint=True, from_T_base_tcp=home)
-    assert rig.arm.can_reach(far, from_T_base_tcp=above)
-    assert not rig.arm.can_reach(far, from_T_base_tcp=rig.arm.state().T_base_tcp)
+    assert rig.arm.can_reach(far, via=[(home, True), (above, True)])
+    assert not rig.arm.can_reach(far)  # the straight line from the side
     # ... and then taken.
     assert not _run(rig, [(home, True), (above, True), (far, False)])
     assert not _run(rig, [(lifted_back(rig, height), False), (home, True)])

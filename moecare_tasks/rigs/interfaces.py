@@ -7,6 +7,7 @@ force guard can reject stale data.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -98,12 +99,12 @@ class Arm(Protocol):
         self,
         T_base_tcp: np.ndarray,
         joint: bool = False,
-        from_T_base_tcp: np.ndarray | None = None,
+        via: Sequence[tuple[np.ndarray, bool]] = (),
     ) -> bool:
-        """Whether `move_linear` (or, with `joint`, `move_joint`) from the current pose (or
-        from `from_T_base_tcp`, for planning several legs ahead) to this TCP pose would be
-        accepted (kinematics, joint limits, workspace and, where the backend can tell, the
-        path between them)."""
+        """Whether `move_linear` (or, with `joint`, `move_joint`) to this TCP pose would be
+        accepted after first taking the `via` legs (pose, joint) from the current pose, for
+        planning a way in ahead (kinematics, joint limits, workspace and, where the backend
+        can tell, the paths between them)."""
         ...
 
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

@@ -7,6 +7,8 @@ blank frames. Faults are scripted in MockRigConfig (a force spike, a sensor goin
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -39,7 +41,7 @@ class MockArm:
         self,
         T_base_tcp: np.ndarray,
         joint: bool = False,
-        from_T_base_tcp: np.ndarray | None = None,
+        via: Sequence[tuple[np.ndarray, bool]] = (),
     ) -> bool:
         return bool(np.linalg.norm(T_base_tcp[:3, 3]) <= REACH_M)
 

@@ -8,6 +8,8 @@ away from the contact (along the measured force) are accepted.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from moecare_tasks.rigs.interfaces import Arm, ArmState, MotionRefused, SafetyLimits, Wrench
@@ -28,10 +30,10 @@ class SafeArm:
         self,
         T_base_tcp: np.ndarray,
         joint: bool = False,
-        from_T_base_tcp: np.ndarray | None = None,
+        via: Sequence[tuple[np.ndarray, bool]] = (),
     ) -> bool:
         return self.limits.in_workspace(T_base_tcp[:3, 3]) and self.inner.can_reach(
-            T_base_tcp, joint, from_T_base_tcp
+            T_base_tcp, joint, via
         )
 
     def _check(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:

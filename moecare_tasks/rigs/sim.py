@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -169,18 +170,15 @@ class SimArm:
         self,
         T_base_tcp: np.ndarray,
         joint: bool = False,
-        from_T_base_tcp: np.ndarray | None = None,
+        via: Sequence[tuple[np.ndarray, bool]] = (),
     ) -> bool:
-        """Whether a straight line (or, with `joint`, a joint-space move) from here (or from
-        `from_T_base_tcp`, reached from here by the nearest joint solution) to the pose has
-        joint solutions all along (and, for a joint move, stays in the workspace)."""
-        q_start = self.q
-        if from_T_base_tcp is not None:
-            q_start = self.kin.ik(np.asarray(from_T_base_tcp, dtype=float), self.q)
-            if q_start is None:
-                return False
+        """Whether a straight line (or, with `joint`, a joint-space move) to the pose, after the
+        `via` legs (pose, joint) from here, has joint solutions all along (and, for joint
+        moves, stays in the workspace): each leg is planned from where the last one ends."""
+        q = self.q
         try:
-            self._plan(np.asarray(T_base_tcp, dtype=float), 0.05, 0.5, joint, q_start)
+            for pose, leg_joint in (*via, (T_base_tcp, joint)):
+                q = self._plan(np.asarray(pose, dtype=float), 0.05, 0.5, leg_joint, q)[1]
         except MotionRefused:
             return False
         return True
@@ -191,12 +189,11 @@ class SimArm:
         speed_mps: float,
         accel_mps2: float,
         joint: bool,
-        q_start: np.ndarray | None = None,
-    ) -> _LineMotion:
-        """The checked motion from `q_start` (default: here) to `T_goal` (MotionRefused if
-        the robot would refuse it)."""
-        q0 = self.q if q_start is None else q_start
-        q_goal = self.kin.ik(T_goal, q0)
+        q_start: np.ndarray,
+    ) -> tuple[_LineMotion, np.ndarray]:
+        """The checked motion from `q_start` to `T_goal` and the joints it ends at
+        (MotionRefused if the robot would refuse it)."""
+        q_goal = self.kin.ik(T_goal, q_start)
         if q_goal is None:
             raise MotionRefused(
                 f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
@@ -204,17 +201,16 @@ class SimArm:
             )
         radius = self.motion_config.rotation_radius_m
         if not joint:
-            motion = _LineMotion(self.kin.fk(q0), T_goal, speed_mps, accel_mps2, radius)
-            self._check_path(motion, q0)
-            return motion
-        motion = _JointMotion(self.kin, q0, q_goal, speed_mps, accel_mps2, radius)
+            motion = _LineMotion(self.kin.fk(q_start), T_goal, speed_mps, accel_mps2, radius)
+            return motion, self._check_path(motion, q_start)
+        motion = _JointMotion(self.kin, q_start, q_goal, speed_mps, accel_mps2, radius)
         outside = [p for p in motion.positions_m if not self.limits.in_workspace(p)]
         if outside:
             raise MotionRefused(
                 "the joint move would take the TCP out of the workspace near "
                 f"{np.round(outside[0], 3).tolist()} m"
             )
-        return motion
+        return motion, q_goal
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         self._start(T_base_tcp, speed_mps, accel_mps2, joint=False)
@@ -225,10 +221,13 @@ class SimArm:
     def _start(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float, joint: bool):
         if speed_mps <= 0 or accel_mps2 <= 0:
             raise MotionRefused("speed_mps and accel_mps2 must be positive")
-        self._motion = self._plan(np.asarray(T_base_tcp, dtype=float), speed_mps, accel_mps2, joint)
+        T_goal = np.asarray(T_base_tcp, dtype=float)
+        self._motion = self._plan(T_goal, speed_mps, accel_mps2, joint, self.q)[0]
         self.fault = None
 
-    def _check_path(self, motion: _LineMotion, q_start: np.ndarray) -> None:
+    def _check_path(self, motion: _LineMotion, q_start: np.ndarray) -> np.ndarray:
+        """The joints at the end of a line followed from `q_start` (MotionRefused if it
+        crosses a singularity or a joint limit)."""
         n = max(2, int(np.ceil(motion.length_m / self.motion_config.path_check_step_m)) + 1)
         q = q_start
         for s in np.linspace(0.0, motion.length_m, n)[1:]:
@@ -240,6 +239,7 @@ class SimArm:
                     f"limit near {np.round(motion.pose_at(s)[:3, 3], 3).tolist()} m"
                 )
             q = q_next
+        return q
 
     def stop(self) -> None:
         if self._motion is not None:

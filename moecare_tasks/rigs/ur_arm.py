@@ -25,7 +25,7 @@ import logging
 import socket
 import struct
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -374,11 +374,13 @@ class UrArm:
         self,
         T_base_tcp: np.ndarray,
         joint: bool = False,
-        from_T_base_tcp: np.ndarray | None = None,
+        via: Sequence[tuple[np.ndarray, bool]] = (),
     ) -> bool:
         """The controller's own inverse kinematics and safety planes decide, for the target
-        pose only (for lines and joint moves, from anywhere: the controller does not check a
-        path ahead)."""
+        and the `via` poses (the controller does not check a path ahead)."""
+        return all(self._pose_ok(T) for T in (*(T for T, _ in via), T_base_tcp))
+
+    def _pose_ok(self, T_base_tcp: np.ndarray) -> bool:
         pose = pose_to_ur(T_base_tcp)
         try:
             q_near = list(self.receive.getActualQ())
