@@ -15,7 +15,7 @@ from py_trees.common import Status
 
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.poses import approach_pose, gravity_in, transit_pose
+from skills.poses import approach_pose, gravity_in, transit_pose, translated_along_tool_z
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -195,13 +195,17 @@ class UpdateSurface(BackgroundSkill):
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
-    Candidates are skipped unless the arm can take the probe skill's way in from here: up to
-    the home height, joint moves home and to above the stand-off, the straight line down.
+    Candidates are skipped unless the arm can take the probe skill's way in from here (up to
+    the home height, joint moves home and to above the stand-off, the straight line down) and
+    then the press.
     """
 
     NAME = "select_probe"
     PARAMS = {
         "standoff_m": Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off used for reachability"),
+        "press_depth_m": Param(
+            float, 0.06, "m", 0.0, 0.2, doc="press travel the arm must be able to take"
+        ),
     }
     WRITES = {
         keys.PROBE_TARGET: "the chosen target (the previous one is excluded if it failed)",
@@ -223,7 +227,7 @@ class SelectProbe(BackgroundSkill):
     def start(self) -> Any:
         context = self.context
         arm, limits = context.rig.arm, context.rig.limits
-        standoff_m = self.params["standoff_m"]
+        standoff_m, press_depth_m = self.params["standoff_m"], self.params["press_depth_m"]
         here = arm.state().T_base_tcp[:3, 3].copy()
         previous = self.read(keys.PROBE_TARGET)
         if previous is not None and not self.read(keys.PROBE_OK, False):
@@ -241,8 +245,9 @@ class SelectProbe(BackgroundSkill):
                 point, normal, standoff_m, context.T_tcp_moe, context.finger_length_m
             )
             above = transit_pose(pose, float(home[2, 3]))
+            pressed = translated_along_tool_z(pose, press_depth_m)
             return limits.in_workspace(pose[:3, 3]) and arm.can_reach(
-                pose, via=[*lift, (home, True), (above, True)]
+                pressed, via=[*lift, (home, True), (above, True), (pose, False)]
             )
 
         return lambda: context.perception.select_probe(here, allowed)

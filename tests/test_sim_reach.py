@@ -7,7 +7,7 @@ import numpy as np
 from moecare_tasks.config import load_config
 from moecare_tasks.rigs.factory import make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused
-from skills.poses import approach_pose, transit_pose
+from skills.poses import approach_pose, transit_pose, translated_along_tool_z
 
 
 def test_can_reach_predicts_move_linear_on_probes_around_the_head():
@@ -81,3 +81,20 @@ def lifted_back(rig, height):
     lifted = rig.arm.state().T_base_tcp.copy()
     lifted[2, 3] = height
     return lifted
+
+
+def test_a_press_line_through_a_singularity_is_seen_before_the_probe_is_taken():
+    """Behind the head, facing the robot: the way in is fine, the press is not (the bench
+    met this: select_probe must not offer it)."""
+    config = load_config(None, {"subject.n_hair_strands": "0", "rig.limits.speed_mps": "0.25"})
+    rig = make_rig(config)
+    home = config.rig.home_T_base_tcp
+    normal = np.array([-0.969, -0.171, 0.179])
+    standoff = approach_pose(np.array([0.383, -0.020, 0.181]), normal, 0.03, np.eye(4), 0.08)
+    above = transit_pose(standoff, float(home[2, 3]))
+    pressed = translated_along_tool_z(standoff, 0.06)
+    way_in = [(home, True), (above, True), (standoff, False)]
+    assert rig.arm.can_reach(standoff, via=way_in[:2])
+    assert not rig.arm.can_reach(pressed, via=way_in)
+    assert not _run(rig, way_in)
+    assert _run(rig, [(pressed, False)])  # refused, as predicted

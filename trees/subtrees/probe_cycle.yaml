@@ -17,7 +17,7 @@ root:
     name: probe_cycle
     children:
       - skill: select_probe
-        with: {standoff_m: $standoff_m}
+        with: {standoff_m: $standoff_m, press_depth_m: $max_depth_m}
       - ensure:
           name: probe_and_retract
           child:
