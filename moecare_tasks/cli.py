@@ -172,7 +172,7 @@ def _bench_surface(args: argparse.Namespace) -> int:
     rows = surface.run_surface_bench(config, out)
     _write_rows(args.json, rows)
     print(surface.format_table(rows))
-    return _report_goals(surface.goals(rows, config.n_probes))
+    return _report_goals(surface.goals(rows))
 
 
 def _surface_perf(args: argparse.Namespace) -> int:

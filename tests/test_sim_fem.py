@@ -212,6 +212,21 @@ def test_solves_are_reproducible_and_warm_starts_agree(model: MoeModel):
     np.testing.assert_allclose(warm.surface_m, a.surface_m, atol=2e-6)
 
 
+def test_a_stale_warm_start_from_another_press_gives_the_cold_answer(model: MoeModel):
+    """A warm start from a press on the other side (finger 0 bent 12 mm towards +x) must not
+    leave the finger straddling a thin plate that the free finger just touches on +x."""
+    u = np.zeros(4)
+    other = model.solve(u, ContactSpec(_sphere_against_finger0_side(0.010)))
+    ids = np.flatnonzero(model.finger_of_vertex == 0)
+    pose = np.eye(4)
+    pose[:3, 3] = (model.solve(u).surface_m[ids, 0].max() + 0.0025, 0.0, 0.06)
+    contact = ContactSpec(shapes.Box(pose=pose, half_extents_m=(0.003, 0.03, 0.03)))
+    cold = model.solve(u, contact)
+    warm = model.solve(u, contact, warm=other.state)
+    assert warm.max_penetration_m < 1e-4
+    np.testing.assert_allclose(warm.net_force_n, cold.net_force_n, atol=0.02)
+
+
 def test_bad_tendon_input_is_refused(model: MoeModel):
     with pytest.raises(ValueError, match="4 finite values"):
         model.solve(np.zeros(3))

@@ -80,11 +80,17 @@ def test_goals_read_the_right_rows_and_can_fail():
         _row("wig", "whole", "active", 30, 2.6, max_mm=13.0),
         _row("wig", "scalp", "active", 30, 1.2),
     ]
-    goals = surface.goals(rows, 30)
-    assert goals["bald whole avg <= 2.5 mm"] and goals["bald <= 3.6 mm within 10 probes"]
-    assert not goals["wig whole avg <= 2.5 mm"] and not goals["wig whole max <= 12 mm"]
-    assert not goals["wig <= 3.6 mm within 10 probes"] and goals["wig scalp avg <= 1.5 mm"]
-    assert surface.goals(rows, 20) == {}  # no run reached 20 probes exactly: nothing to judge
+    goals = surface.goals(rows)
+    assert goals["bald whole avg <= 2.5 mm (30 probes)"]
+    assert goals["bald <= 3.6 mm within 10 probes"]
+    assert not goals["wig whole avg <= 2.5 mm (30 probes)"]
+    assert not goals["wig whole max <= 12 mm (30 probes)"]
+    assert not goals["wig <= 3.6 mm within 10 probes"]
+    assert goals["wig scalp avg <= 1.5 mm (30 probes)"]
+    assert surface.goals([r for r in rows if r["subject"] == "wig"]).keys() == {
+        k for k in goals if k.startswith("wig")
+    }
+    assert surface.goals([]) == {}
 
 
 def test_a_finished_run_is_kept_and_not_run_again(tmp_path):

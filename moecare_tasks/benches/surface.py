@@ -337,19 +337,21 @@ def _at(rows: list[dict], subject: str, region: str, strategy: str, n: int) -> d
     return max(found, key=lambda r: r["n_probes"]) if found else None
 
 
-def goals(rows: list[dict], n_probes: int = 30) -> dict[str, bool]:
-    """The issue's goals on the heads: at `n_probes`, whole-head avg <= 2.5 mm and max <= 12 mm,
-    scalp avg <= 1.5 mm; active probing at <= 3.6 mm whole-head avg within 10 probes."""
+def goals(rows: list[dict]) -> dict[str, bool]:
+    """The issue's goals on the heads, at the active runs' final probe count (named in the
+    goal when a failed probe left it short of the budget): whole-head avg <= 2.5 mm and
+    max <= 12 mm, scalp avg <= 1.5 mm; <= 3.6 mm whole-head avg within 10 probes."""
     result = {}
     for subject in ("bald", "wig"):
-        whole = _at(rows, subject, "whole", "active", n_probes)
-        scalp = _at(rows, subject, "scalp", "active", n_probes)
+        whole = _at(rows, subject, "whole", "active", 10**6)
+        scalp = _at(rows, subject, "scalp", "active", 10**6)
         early = _at(rows, subject, "whole", "active", 10)
-        if whole is None or whole["n_probes"] != n_probes:
+        if whole is None or scalp is None:
             continue
-        result[f"{subject} whole avg <= 2.5 mm"] = whole["avg_cd_mm"] <= 2.5
-        result[f"{subject} whole max <= 12 mm"] = whole["max_cd_mm"] <= 12.0
-        result[f"{subject} scalp avg <= 1.5 mm"] = scalp["avg_cd_mm"] <= 1.5
+        n = f" ({whole['n_probes']} probes)"
+        result[f"{subject} whole avg <= 2.5 mm{n}"] = whole["avg_cd_mm"] <= 2.5
+        result[f"{subject} whole max <= 12 mm{n}"] = whole["max_cd_mm"] <= 12.0
+        result[f"{subject} scalp avg <= 1.5 mm{n}"] = scalp["avg_cd_mm"] <= 1.5
         if early is not None:
             result[f"{subject} <= 3.6 mm within 10 probes"] = early["avg_cd_mm"] <= 3.6
     return result

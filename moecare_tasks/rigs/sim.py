@@ -638,6 +638,8 @@ class SimRig:
         key = (tuple(self.tendons.position), tuple(gravity_moe))
         free = self._free_result[1] if self._free_result and self._free_result[0] == key else None
         if free is not None:  # the free shape for these tendons: reuse it while untouched
+            # The next contact starts from the free shape, not from the last press's.
+            self._warm = free.state
             if contact is None:
                 return free
             distance, _ = contact.sdf(free.surface_m)

@@ -40,6 +40,12 @@ from moecare_tasks.sim.finger_mesh import FingerMesh, build_finger_mesh, locate_
 XC330_TICKS_PER_REV = 4096
 
 
+WARM_START_MAX_PENETRATION_M = 0.00025
+"""A warm-started contact solve leaving a surface point deeper than this inside the object is
+solved again from the free shape, m (pressed points rest tens of microns inside; a warm start
+from a far-off shape can leave the finger straddling a thin part with points trapped)."""
+
+
 @dataclass(frozen=True)
 class FingerParams:
     """One silicone finger (Ecoflex 00-30 by default).
@@ -396,9 +402,13 @@ class MoeModel:
                     )
                     start = free.nodes if x0 is None else x0
                     out = finger.solve(pair, gravity, term, start)
-                    if not out.converged and start is not free.nodes:
-                        out = finger.solve(pair, gravity, term, free.nodes)
                     d, f = term.point_forces(out.nodes)
+                    # A warm start from far away can trap surface points inside the object
+                    # (an equilibrium of the penalty with huge forces): solve from free then.
+                    trapped = np.min(d) < -WARM_START_MAX_PENETRATION_M
+                    if (not out.converged or trapped) and start is not free.nodes:
+                        out = finger.solve(pair, gravity, term, free.nodes)
+                        d, f = term.point_forces(out.nodes)
                 else:
                     d = d_free
             surfaces.append(finger.surface(out.nodes))
