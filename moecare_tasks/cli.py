@@ -145,7 +145,8 @@ def _bench_shape(args: argparse.Namespace) -> int:
 def _bench_contact(args: argparse.Namespace) -> int:
     from moecare_tasks.benches import contact
 
-    rows = contact.run_contact_bench()
+    config = contact.ContactBenchConfig(checkpoint=args.checkpoint or "")
+    rows = contact.run_contact_bench(config)
     _write_rows(args.json, rows)
     print(contact.format_table(rows))
     return _report_goals(contact.goals(rows))
@@ -314,6 +315,10 @@ def build_parser() -> argparse.ArgumentParser:
         "contact", help="Table II: contact localisation, ours vs KNN"
     )
     contact_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    contact_bench.add_argument(
+        "--checkpoint",
+        help="contact DGCNN checkpoint (default: the shipped one; the KNN baseline beside it)",
+    )
     contact_bench.set_defaults(func=_bench_contact)
 
     surface_bench = benches.add_parser(
