@@ -48,6 +48,7 @@ class MockPerception:
         self.n_markers = n_markers
         self.length_scale_m = length_scale_m
         self.points = np.zeros((0, 3))
+        self.free_paths: list[tuple[np.ndarray, np.ndarray]] = []
         self.candidates = self._upper_hemisphere(200)
 
     def _upper_hemisphere(self, n: int) -> np.ndarray:
@@ -89,6 +90,11 @@ class MockPerception:
         self, points_base_m: np.ndarray, approach_base: np.ndarray
     ) -> SurfaceSummary:
         self.points = np.vstack([self.points, np.asarray(points_base_m).reshape(-1, 3)])
+        return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
+
+    def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
+        """The stand-in keeps no free space: it records the path and reports its summary."""
+        self.free_paths.append((np.asarray(start_base_m), np.asarray(end_base_m)))
         return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
 
     def select_probe(

@@ -119,6 +119,9 @@ class MoeCarePipeline:
     def update_surface(self, points_base_m, approach_base):
         return self.surface.update_surface(points_base_m, approach_base)
 
+    def update_free_space(self, start_base_m, end_base_m):
+        return self.surface.update_free_space(start_base_m, end_base_m)
+
     def select_probe(self, current_tcp_base_m, allowed):
         return self.surface.select_probe(current_tcp_base_m, allowed)
 

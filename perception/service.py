@@ -135,6 +135,11 @@ class PerceptionService(Protocol):
         """Condition the surface model on one probe's contact points (base frame)."""
         ...
 
+    def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
+        """Condition the surface model on a press whose fingertips went from `start_base_m` to
+        `end_base_m` (base frame, m) without touching anything."""
+        ...
+
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,

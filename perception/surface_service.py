@@ -51,6 +51,10 @@ class SurfaceServiceConfig:
             distances back along the approach, with signed distance equal to the offset
             (negative offsets lie inside); they keep the fit from flattening the field.
         free_space_noise_scale: noise multiplier of those observations.
+        empty_press_margin_m: a press that touched nothing adds observations along the
+            fingertips' path (every `empty_press_spacing_m`) saying the surface is at least
+            this far beyond them (an approximation of "outside": the GP has no inequalities).
+        empty_press_spacing_m: spacing of those observations, m.
         register_from_probes: the prior stays where it was placed until this many probes.
         multi_start_at_probes: probe counts at which registration tries all its starts;
             otherwise it refines from the last result (fast).
@@ -68,6 +72,8 @@ class SurfaceServiceConfig:
     contact_offset_m: float = 0.0
     free_space_offsets_m: tuple[float, ...] = (0.02, 0.01, -0.01, -0.02)
     free_space_noise_scale: float = 3.0
+    empty_press_margin_m: float = 0.005
+    empty_press_spacing_m: float = 0.01
     register_from_probes: int = 3
     multi_start_at_probes: tuple[int, ...] = (3, 6, 12)
     fit_hyperparameters_at_probes: tuple[int, ...] = (5, 12, 24)
@@ -226,6 +232,28 @@ class SurfaceService:
             "candidates_ms": 1e3 * (time.perf_counter() - t3),
         }
         return summary
+
+    def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
+        """Condition the model on a press that went from `start_base_m` to `end_base_m` (the
+        fingertips, base frame) without touching: observations along the path say the surface
+        is `empty_press_margin_m` beyond them (noise as the free-space points). The sphere
+        method keeps no field and ignores it."""
+        start = np.asarray(start_base_m, dtype=np.float64).reshape(3)
+        end = np.asarray(end_base_m, dtype=np.float64).reshape(3)
+        if not (np.all(np.isfinite(start)) and np.all(np.isfinite(end))):
+            raise ValueError("the free path's ends must be finite 3-vectors")
+        cfg = self.config
+        if cfg.method != "sphere":
+            n = max(2, int(np.ceil(np.linalg.norm(end - start) / cfg.empty_press_spacing_m)) + 1)
+            points = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+            values = np.full(n, cfg.empty_press_margin_m)
+            scale = np.full(n, cfg.free_space_noise_scale)
+            self._gp.add(points, values, self._prior().sdf(points), scale)
+            if self._variance_gp is not None:
+                zeros = np.zeros(n)
+                self._variance_gp.add(points, zeros, zeros, scale)
+            self._candidates = None
+        return SurfaceSummary(len(self._contacts), self._max_variance())
 
     def _condition(self, points: np.ndarray, approach: np.ndarray) -> None:
         """Add one probe's merged contacts and its free-space points to the GP (and its twin)."""

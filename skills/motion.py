@@ -245,12 +245,21 @@ class Press(MotionSkill):
         keys.SHAPE: "the latest fitted finger shape (deflection from the free shape)",
         keys.CONTACT_FORCE: "force estimated from finger deformation",
     }
-    WRITES = {keys.PROBE_FAILURE: "why the press failed"}
+    WRITES = {
+        keys.PROBE_FAILURE: "why the press failed",
+        keys.FREE_PATH: "the fingertips' path, when the press touched nothing",
+    }
 
     def motion_goal(self) -> np.ndarray:
         arm = self.context.rig.arm
         arm.zero_wrench()
-        return translated_along_tool_z(arm.state().T_base_tcp, self.params["max_depth_m"])
+        self.start_T_base_tcp = arm.state().T_base_tcp.copy()
+        return translated_along_tool_z(self.start_T_base_tcp, self.params["max_depth_m"])
+
+    def fingertip_m(self, T_base_tcp: np.ndarray) -> np.ndarray:
+        """Where the fingertips are (on the MOE axis) for a TCP pose, base frame, m."""
+        tip = T_base_tcp @ self.context.T_tcp_moe @ [0.0, 0.0, self.context.finger_length_m, 1]
+        return tip[:3]
 
     def check(self, state: ArmState) -> Status | None:
         shape = self.read(keys.SHAPE)
@@ -265,6 +274,9 @@ class Press(MotionSkill):
         return None
 
     def arrived(self) -> Status:
+        end = self.context.rig.arm.state().T_base_tcp
+        path = np.array([self.fingertip_m(self.start_T_base_tcp), self.fingertip_m(end)])
+        self.write(keys.FREE_PATH, path)
         return self.fail_probe(f"no contact within {self.params['max_depth_m'] * 1e3:.0f} mm")
 
     def failed(self, message: str) -> Status:

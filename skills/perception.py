@@ -192,6 +192,29 @@ class UpdateSurface(BackgroundSkill):
 
 
 @register
+class UpdateFreeSpace(BackgroundSkill):
+    """Tell the surface model that a press touched nothing along its path (so the surface is
+    not where the model put it); succeeds at once when the probe had no such press."""
+
+    NAME = "update_free_space"
+    READS = {keys.FREE_PATH: "the fingertips' path of a press that touched nothing"}
+    WRITES = {keys.SURFACE: "the surface model's summary"}
+
+    def start(self) -> Any:
+        path = self.read(keys.FREE_PATH)
+        if path is None:
+            self.feedback_message = "no empty press to add"
+            return Status.SUCCESS
+        perception = self.context.perception
+        return lambda: perception.update_free_space(path[0], path[1])
+
+    def finish(self, summary: Any) -> Status:
+        self.write(keys.SURFACE, summary)
+        self.feedback_message = f"free path added, max variance {summary.max_variance:.3g}"
+        return Status.SUCCESS
+
+
+@register
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
@@ -215,6 +238,7 @@ class SelectProbe(BackgroundSkill):
         keys.SHAPE: "cleared",
         keys.CONTACT_POINTS: "cleared",
         keys.CONTACT_FORCE: "cleared",
+        keys.FREE_PATH: "cleared",
     }
 
     EXCLUSION_M = 0.01
@@ -259,7 +283,13 @@ class SelectProbe(BackgroundSkill):
         self.write(keys.PROBE_TARGET, target)
         self.write(keys.PROBE_OK, False)
         self.write(keys.PROBE_FAILURE, "")
-        for key in (keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE):
+        for key in (
+            keys.PROBE_STANDOFF,
+            keys.SHAPE,
+            keys.CONTACT_POINTS,
+            keys.CONTACT_FORCE,
+            keys.FREE_PATH,
+        ):
             self.write(key, None)
         index = self.context.recorder.begin_probe(target)
         self.feedback_message = f"probe {index}: score {target.score:.3g}"

@@ -137,3 +137,25 @@ def test_coarse_variance_twin_tracks_the_exact_variance():
     prior_var = service.config.gp.signal_std_m**2
     assert np.all(coarse >= exact - 1e-12)  # fewer, noisier observations: never more certain
     assert np.abs(coarse - exact).max() < 0.1 * prior_var
+
+
+def test_an_empty_press_moves_the_surface_and_the_next_probe_away():
+    service = _service()
+    rng = np.random.default_rng(1)
+    _probe(service, [0.0, 0.0, 1.0], rng)  # the top is known
+    top = np.array([0.0, 0.0, 0.3])
+    first = service.select_probe(top, lambda p, n: True)
+    side, normal = first.point_base_m, first.normal_base
+    # The fingertips went from 3 cm outside the estimate there to 3 cm inside it: nothing.
+    start, end = side + 0.03 * normal, side - 0.03 * normal
+    before = service.posterior_sdf(np.array([side, end]))
+    summary = service.update_free_space(start, end)
+    after = service.posterior_sdf(np.array([side, end]))
+    # The field rises where the fingers passed (the GP's signal scale bounds how far).
+    assert abs(before[0]) < 1e-3 and after[0] > 0.004
+    assert after[1] - before[1] > 0.02
+    assert summary.n_points == len(service.contacts_base_m)  # no contacts were added
+    chosen = service.select_probe(top, lambda p, n: True)
+    assert np.linalg.norm(chosen.point_base_m - side) > 0.03  # it goes elsewhere now
+    with pytest.raises(ValueError, match="finite"):
+        service.update_free_space(np.full(3, np.nan), end)

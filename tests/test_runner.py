@@ -272,3 +272,19 @@ def test_move_home_rises_before_moving_across(mock_session):
         session.step()
     assert arrived, "move_home never arrived"
     np.testing.assert_allclose(arrived[0], start, atol=1e-6)
+
+
+def test_a_press_that_touches_nothing_tells_the_surface_model_its_path(mock_session):
+    session = mock_session("haircare", "n_probes=2")
+    arm = session.rig.raw_arm  # the subject is smaller than the perception expects
+    arm.config = dataclasses.replace(arm.config, subject_radius_m=0.03)
+    outcome = session.run()
+    probes = outcome.metrics["probes"]
+    assert [p["ok"] for p in probes] == [False, False]
+    assert all(p["reason"].startswith("no contact within 60 mm") for p in probes)
+    paths = session.context.perception.free_paths
+    assert len(paths) == 2
+    for (start, end), probe in zip(paths, probes, strict=True):
+        travel = end - start
+        assert np.linalg.norm(travel) == pytest.approx(0.06, abs=1e-3)  # max_depth_m
+        assert travel @ -np.asarray(probe["normal"]) == pytest.approx(0.06, abs=1e-3)

@@ -1,7 +1,8 @@
 # One probe: choose where the surface is least certain, go there, press with the force guard
 # beside the press, turn the finger shape into contact points, update the surface model.
 # Whatever happens, retract and close the probe record (ensure's cleanup), and close the
-# record even if the retract fails.
+# record even if the retract fails. A press that touched nothing tells the surface model
+# where the surface is not.
 tree: probe_cycle
 parameters:
   force_limit_n: 3.0        # N, the guard's limit (the rig's ceiling still applies)
@@ -57,4 +58,9 @@ root:
                 skill: retract
                 with: {speed_mps: $travel_speed_mps}
               cleanup:
-                skill: end_probe
+                ensure:
+                  name: record_probe
+                  child:
+                    skill: update_free_space
+                  cleanup:
+                    skill: end_probe
