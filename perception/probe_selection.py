@@ -25,6 +25,9 @@ class ProbeSelectionConfig:
         strategy: 'variance' (active: the most uncertain candidate, less travel) or 'fixed'
             (the baseline: a fixed grid planned on the nominal placement before any contact,
             visited in farthest-point order so that every prefix is spread evenly).
+        min_normal_z: candidates whose outward normal's upward (base z) component is below
+            this are not offered: the probe skill comes down to them from above, which past
+            the underside of a subject (an arm's, a chin's) runs the fingers into it.
         travel_weight: score lost per metre between the TCP and the candidate, in metres of
             posterior standard deviation per metre (dimensionless).
         newton_iterations: projection steps onto the zero level set.
@@ -32,6 +35,7 @@ class ProbeSelectionConfig:
     """
 
     strategy: Literal["variance", "fixed"] = "variance"
+    min_normal_z: float = -0.2
     travel_weight: float = 0.01
     newton_iterations: int = 1
     max_allowed_checks: int = 200
@@ -81,7 +85,8 @@ def choose(
     allowed: Allowed,
     config: ProbeSelectionConfig = ProbeSelectionConfig(),
 ) -> Choice | None:
-    """The best-scoring candidate inside the region that `allowed` accepts, or None.
+    """The best-scoring candidate inside the region, not facing down past `min_normal_z`, that
+    `allowed` accepts, or None.
 
     Args:
         points_m, normals: (N, 3) candidates on the surface estimate and their outward normals.
@@ -95,7 +100,7 @@ def choose(
     if in_region.shape != (len(points_m),):
         raise ValueError("in_region must be one bool per candidate")
     score = scores(variance_m2, points_m, current_tcp_base_m, config.travel_weight)
-    order = np.flatnonzero(in_region)
+    order = np.flatnonzero(in_region & (np.asarray(normals)[:, 2] >= config.min_normal_z))
     order = order[np.argsort(-score[order], kind="stable")]
     for i in order[: config.max_allowed_checks]:
         if allowed(points_m[i], normals[i]):

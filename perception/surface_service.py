@@ -349,6 +349,7 @@ class SurfaceService:
             seeds = self._placed_seeds()
             normals = self._placed.gradient(seeds)
             keep = np.asarray(self.region(seeds), dtype=bool)
+            keep &= normals[:, 2] >= self.config.selection.min_normal_z
             seeds, normals = seeds[keep], normals[keep]
             order = fixed_grid(seeds, len(seeds)) if len(seeds) else np.zeros(0, int)
             self._fixed_plan = [(seeds[i], normals[i]) for i in order]

@@ -159,3 +159,14 @@ def test_an_empty_press_moves_the_surface_and_the_next_probe_away():
     assert np.linalg.norm(chosen.point_base_m - side) > 0.03  # it goes elsewhere now
     with pytest.raises(ValueError, match="finite"):
         service.update_free_space(np.full(3, np.nan), end)
+
+
+@pytest.mark.parametrize("strategy", ["variance", "fixed"])
+def test_no_candidate_facing_down_is_offered(strategy):
+    service = _service(strategy=strategy)
+    tcp = np.array([0.0, 0.0, 0.3])
+    for _ in range(12):
+        target = service.select_probe(tcp, lambda p, n: True)
+        assert target.normal_base[2] >= service.config.selection.min_normal_z
+        if strategy == "variance":
+            service.update_free_space(target.point_base_m, target.point_base_m)
