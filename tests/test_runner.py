@@ -188,6 +188,8 @@ def test_ctrl_c_on_the_command_line_retracts_and_writes_metrics(tmp_path):
             "mock",
             "--set",
             "rig.tick_hz=5",
+            "--set",
+            "n_probes=1000",  # far longer than the wait for two probes, even on a busy machine
             "--out",
             str(out),
         ],
