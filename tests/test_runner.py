@@ -290,3 +290,19 @@ def test_a_press_that_touches_nothing_tells_the_surface_model_its_path(mock_sess
         travel = end - start
         assert np.linalg.norm(travel) == pytest.approx(0.06, abs=1e-3)  # max_depth_m
         assert travel @ -np.asarray(probe["normal"]) == pytest.approx(0.06, abs=1e-3)
+
+
+def test_a_force_on_the_way_in_stops_the_approach(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    probe = session.node("probe")
+    tick_until(session, lambda: probe.status == Status.RUNNING and probe.moving)
+    arm = session.rig.raw_arm
+    now = session.rig.clock.now()
+    arm.config = dataclasses.replace(
+        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.2
+    )
+    n_commands = len(arm.commands)
+    session.tick()
+    assert session.node("approach_force_guard").status == Status.FAILURE
+    assert arm.commands[n_commands][0] == "stop"
+    assert session.node("press").status == Status.INVALID  # never started

@@ -1,5 +1,7 @@
-# One probe: choose where the surface is least certain, go there, press with the force guard
-# beside the press, turn the finger shape into contact points, update the surface model.
+# One probe: choose where the surface is least certain, go there with a force guard beside
+# the approach (the estimate may be wrong, and the fingers meet the person on the way), press
+# with the force guard beside the press, turn the finger shape into contact points, update
+# the surface model.
 # Whatever happens, retract and close the probe record (ensure's cleanup), and close the
 # record even if the retract fails. A press that touched nothing tells the surface model
 # where the surface is not.
@@ -25,8 +27,15 @@ root:
             sequence:
               name: touch
               children:
-                - skill: probe
-                  with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
+                - parallel:
+                    name: guarded_approach
+                    policy: one
+                    children:
+                      - skill: check_force
+                        name: approach_force_guard
+                        with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
+                      - skill: probe
+                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
                 - skill: reset_tracking
                 - parallel:
                     name: guarded_press
