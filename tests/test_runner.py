@@ -188,8 +188,10 @@ def test_ctrl_c_on_the_command_line_retracts_and_writes_metrics(tmp_path):
             "mock",
             "--set",
             "rig.tick_hz=5",
+            "--set",  # far longer than the wait for two probes, even on a busy machine
+            "n_probes=1000",
             "--set",
-            "n_probes=1000",  # far longer than the wait for two probes, even on a busy machine
+            "run.max_duration_s=1000000",
             "--out",
             str(out),
         ],
