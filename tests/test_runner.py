@@ -200,6 +200,9 @@ def test_ctrl_c_on_the_command_line_retracts_and_writes_metrics(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # A shell's background job starts with SIGINT ignored, and Python then keeps it so:
+        # give the child the default disposition, as an operator's terminal would.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
