@@ -121,9 +121,7 @@ def lifted_to(T_base_tcp: np.ndarray, height_m: float) -> Leg | None:
     """A straight rise (orientation kept) to `height_m`, or None if already that high."""
     if T_base_tcp[2, 3] >= height_m - ARRIVAL_TOLERANCE_M:
         return None
-    lifted = T_base_tcp.copy()
-    lifted[2, 3] = height_m
-    return Leg(lifted)
+    return Leg(transit_pose(T_base_tcp, height_m))
 
 
 @register

@@ -258,9 +258,8 @@ class SelectProbe(BackgroundSkill):
             self.failed_targets.append(np.asarray(previous.point_base_m))
         failed = np.array(self.failed_targets).reshape(-1, 3)
         home = np.asarray(context.home_T_base_tcp, float)
-        lifted = arm.state().T_base_tcp.copy()
-        lifted[2, 3] = max(lifted[2, 3], home[2, 3])
-        lift = [(lifted, False)]  # the probe skill's way in: up, home, above, down
+        # The probe skill's way in: up, home, above, down.
+        lift = [(transit_pose(arm.state().T_base_tcp, float(home[2, 3])), False)]
 
         def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
             if len(failed) and np.linalg.norm(failed - point, axis=1).min() < self.EXCLUSION_M:

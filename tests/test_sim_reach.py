@@ -61,7 +61,7 @@ def test_transit_at_home_height_gets_between_probes_on_both_sides_and_home():
     side = np.array([-0.36, 0.92, -0.13]) / np.linalg.norm([-0.36, 0.92, -0.13])
     standoff = approach_pose(centre + 0.09 * side, side, 0.03, np.eye(4), 0.08)
     assert not _run(rig, [(transit_pose(standoff, height), True), (standoff, False)])
-    assert not _run(rig, [(lifted_back(rig, height), False)])
+    assert not _run(rig, [(transit_pose(rig.arm.state().T_base_tcp, height), False)])
     # From here the straight line home turns through a wrist singularity; the joint move
     # across (move_home's second leg) does not.
     assert not rig.arm.can_reach(home)
@@ -74,13 +74,7 @@ def test_transit_at_home_height_gets_between_probes_on_both_sides_and_home():
     assert not rig.arm.can_reach(far)  # the straight line from the side
     # ... and then taken.
     assert not _run(rig, [(home, True), (above, True), (far, False)])
-    assert not _run(rig, [(lifted_back(rig, height), False), (home, True)])
-
-
-def lifted_back(rig, height):
-    lifted = rig.arm.state().T_base_tcp.copy()
-    lifted[2, 3] = height
-    return lifted
+    assert not _run(rig, [(transit_pose(rig.arm.state().T_base_tcp, height), False), (home, True)])
 
 
 def test_a_press_line_through_a_singularity_is_seen_before_the_probe_is_taken():
