@@ -32,6 +32,7 @@ class MockPerception:
         finger_length_m: MOE base to fingertip, m (the contact point in the MOE frame).
         n_markers: markers reported (all missing: no images are analysed).
         length_scale_m: distance at which a candidate's "variance" saturates, m.
+        distance_std_m: the spread its surface clearance allows for, m.
     """
 
     def __init__(
@@ -41,12 +42,14 @@ class MockPerception:
         finger_length_m: float,
         n_markers: int = 14,
         length_scale_m: float = 0.04,
+        distance_std_m: float = 0.005,
     ):
         self.center = np.asarray(center_m, float)
         self.radius = radius_m
         self.finger_length_m = finger_length_m
         self.n_markers = n_markers
         self.length_scale_m = length_scale_m
+        self.distance_std_m = distance_std_m
         self.points = np.zeros((0, 3))
         self.free_paths: list[tuple[np.ndarray, np.ndarray]] = []
         self.candidates = self._upper_hemisphere(200)
@@ -96,6 +99,12 @@ class MockPerception:
         """The stand-in keeps no free space: it records the path and reports its summary."""
         self.free_paths.append((np.asarray(start_base_m), np.asarray(end_base_m)))
         return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
+
+    def surface_clearance(self, points_base_m: np.ndarray, n_std: float = 2.0) -> np.ndarray:
+        """Distance to the known sphere less `n_std` times the fixed `distance_std_m`."""
+        points = np.asarray(points_base_m, float).reshape(-1, 3)
+        distance = np.linalg.norm(points - self.center, axis=1) - self.radius
+        return distance - n_std * self.distance_std_m
 
     def select_probe(
         self, current_tcp_base_m: np.ndarray, allowed: Callable[[np.ndarray, np.ndarray], bool]

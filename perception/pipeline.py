@@ -122,6 +122,9 @@ class MoeCarePipeline:
     def update_free_space(self, start_base_m, end_base_m):
         return self.surface.update_free_space(start_base_m, end_base_m)
 
+    def surface_clearance(self, points_base_m, n_std=2.0):
+        return self.surface.surface_clearance(points_base_m, n_std)
+
     def select_probe(self, current_tcp_base_m, allowed):
         return self.surface.select_probe(current_tcp_base_m, allowed)
 

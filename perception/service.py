@@ -140,6 +140,12 @@ class PerceptionService(Protocol):
         `end_base_m` (base frame, m) without touching anything."""
         ...
 
+    def surface_clearance(self, points_base_m: np.ndarray, n_std: float = 2.0) -> np.ndarray:
+        """(N,) cautious distance (m) from base points to the hidden surface: the estimate's
+        signed distance less `n_std` standard deviations of it; below 0, a point may be in
+        or on the subject."""
+        ...
+
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,

@@ -180,6 +180,26 @@ class SurfaceService:
         model = self._gp if exact or self._variance_gp is None else self._variance_gp
         return model.predict(points_m)[1]
 
+    def surface_clearance(self, points_base_m: np.ndarray, n_std: float = 2.0) -> np.ndarray:
+        """(N,) signed distance (m) to the surface estimate less `n_std` standard deviations.
+
+        The GP methods use their posterior; the sphere method, which has none, its sphere and
+        as the spread the distance from the point's projection on it to the nearest contact
+        (1 m before any contact).
+        """
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        if self.config.method != "sphere":
+            mean = self.posterior_sdf(points)
+            return mean - n_std * np.sqrt(np.maximum(self.posterior_variance(points), 0.0))
+        centre, radius = np.asarray(self._sphere.center_m), self._sphere.radius_m
+        offset = points - centre
+        distance = np.linalg.norm(offset, axis=1)
+        spread = np.ones(len(points))
+        if len(self._contacts):
+            on_sphere = centre + radius * offset / np.maximum(distance, 1e-12)[:, None]
+            spread = cKDTree(self._contacts).query(on_sphere)[0]
+        return distance - radius - n_std * spread
+
     def _require_gp(self) -> None:
         if self.config.method == "sphere":
             raise ValueError("the 'sphere' method has no posterior field; use a 'gp_*' method")

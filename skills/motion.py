@@ -6,6 +6,7 @@ skill ended on its own, failed, or was preempted.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,6 +18,8 @@ from skills import keys
 from skills.base import Param, Skill, register
 from skills.poses import (
     approach_pose,
+    finger_axis_points,
+    interpolated_poses,
     position_error_m,
     transit_pose,
     translated_along_tool_z,
@@ -29,10 +32,52 @@ ARRIVAL_TOLERANCE_M = 5e-4
 
 @dataclass(frozen=True)
 class Leg:
-    """One move of a motion skill: a straight line to `pose`, or a joint-space transit."""
+    """One move of a motion skill: a straight line to `pose`, or a joint-space transit, at
+    `speed_mps` (the skill's speed when None)."""
 
     pose: np.ndarray
     joint: bool = False
+    speed_mps: float | None = None
+
+
+def slowed_near_surface(
+    T_start: np.ndarray,
+    legs: list[Leg],
+    clearance: Callable[[np.ndarray], np.ndarray],
+    fingers: Callable[[np.ndarray], np.ndarray],
+    near_m: float,
+    near_speed_mps: float,
+    spacing_m: float = 0.005,
+) -> list[Leg]:
+    """The legs with every straight stretch where the fingers come within `near_m` of the
+    surface (by `clearance(points) -> (N,) m`) split off and taken at `near_speed_mps`.
+
+    Args:
+        T_start: the TCP pose the first leg starts from.
+        fingers: `fingers(T_base_tcp) -> (n, 3)` points on the fingers for a TCP pose.
+    """
+    out: list[Leg] = []
+    previous = T_start
+    for leg in legs:
+        start, previous = previous, leg.pose
+        length = position_error_m(start, leg.pose)
+        if leg.joint or length < spacing_m:
+            out.append(leg)
+            continue
+        fractions = np.linspace(0.0, 1.0, int(np.ceil(length / spacing_m)) + 1)
+        poses = interpolated_poses(start, leg.pose, fractions)
+        points = np.concatenate([fingers(T) for T in poses])
+        near = clearance(points).reshape(len(poses), -1).min(axis=1) < near_m
+        # A stretch is near if either of its ends is; consecutive stretches alike are one leg.
+        stretch_near = near[:-1] | near[1:]
+        ends = [*np.flatnonzero(stretch_near[1:] != stretch_near[:-1]) + 1, len(stretch_near)]
+        for end, is_near in zip(ends, stretch_near[np.array(ends) - 1], strict=True):
+            speed = leg.speed_mps
+            if is_near:
+                speed = near_speed_mps if speed is None else min(near_speed_mps, speed)
+            pose = leg.pose if end == len(stretch_near) else poses[end]
+            out.append(Leg(pose, speed_mps=speed))
+    return out
 
 
 class MotionSkill(Skill):
@@ -82,8 +127,9 @@ class MotionSkill(Skill):
         leg = self.legs.pop(0)
         arm = self.context.rig.arm
         move = arm.move_joint if leg.joint else arm.move_linear
+        speed = self.params["speed_mps"] if leg.speed_mps is None else leg.speed_mps
         try:
-            move(leg.pose, self.params["speed_mps"], self.params["accel_mps2"])
+            move(leg.pose, speed, self.params["accel_mps2"])
         except MotionRefused as exc:
             self.goal = None
             return self.failed(f"motion refused: {exc}")
@@ -152,6 +198,11 @@ class Probe(MotionSkill):
     approach), and straight down to it; so no straight line between probes on two sides of
     the subject cuts through it, and no turn crosses a wrist singularity (a joint move
     straight from one side to the other can swing the arm out of the workspace).
+
+    Wherever a straight leg brings the fingers within `near_clearance_m` of the surface
+    estimate, less `clearance_std` of its standard deviations, it slows to `near_speed_mps`:
+    the estimate may be wrong (a gown hides the arm), and the force guard beside the approach
+    can only stop a collision it sees coming on slowly.
     """
 
     NAME = "probe"
@@ -162,6 +213,13 @@ class Probe(MotionSkill):
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
         "transit": Param(bool, True, doc="travel at the home height (else one straight line)"),
+        "near_clearance_m": Param(
+            float, 0.04, "m", 0.0, 0.3, doc="slow down where the fingers come this close"
+        ),
+        "near_speed_mps": Param(float, 0.01, "m/s", 0.001, 0.05, doc="speed near the surface"),
+        "clearance_std": Param(
+            float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
+        ),
     }
     READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
     WRITES = {
@@ -184,15 +242,27 @@ class Probe(MotionSkill):
             self.context.T_tcp_moe,
             self.context.finger_length_m,
         )
+        here = self.context.rig.arm.state().T_base_tcp
         if not self.params["transit"]:
-            return [Leg(standoff)]
-        home = np.asarray(self.context.home_T_base_tcp, float)
-        lift = lifted_to(self.context.rig.arm.state().T_base_tcp, float(home[2, 3]))
-        above = transit_pose(standoff, float(home[2, 3]))
-        legs = [Leg(home, joint=True), Leg(above, joint=True)]
-        if above[2, 3] > standoff[2, 3]:
-            legs.append(Leg(standoff))
-        return [lift, *legs] if lift is not None else legs
+            legs = [Leg(standoff)]
+        else:
+            home = np.asarray(self.context.home_T_base_tcp, float)
+            lift = lifted_to(here, float(home[2, 3]))
+            above = transit_pose(standoff, float(home[2, 3]))
+            legs = [Leg(home, joint=True), Leg(above, joint=True)]
+            if above[2, 3] > standoff[2, 3]:
+                legs.append(Leg(standoff))
+            if lift is not None:
+                legs.insert(0, lift)
+        context, n_std = self.context, self.params["clearance_std"]
+        return slowed_near_surface(
+            here,
+            legs,
+            lambda points: context.perception.surface_clearance(points, n_std),
+            lambda T: finger_axis_points(T, context.T_tcp_moe, context.finger_length_m),
+            self.params["near_clearance_m"],
+            self.params["near_speed_mps"],
+        )
 
     def arrived(self) -> Status:
         self.write(keys.PROBE_STANDOFF, self.goal)

@@ -15,7 +15,15 @@ from py_trees.common import Status
 
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.poses import approach_pose, gravity_in, transit_pose, translated_along_tool_z
+from skills.poses import (
+    approach_pose,
+    finger_axis_points,
+    gravity_in,
+    interpolated_poses,
+    position_error_m,
+    transit_pose,
+    translated_along_tool_z,
+)
 
 
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -220,7 +228,8 @@ class SelectProbe(BackgroundSkill):
 
     Candidates are skipped unless the arm can take the probe skill's way in from here (up to
     the home height, joint moves home and to above the stand-off, the straight line down) and
-    then the press.
+    then the press, and unless the surface estimate leaves the fingers clear of the subject
+    all the way down to the stand-off.
     """
 
     NAME = "select_probe"
@@ -228,6 +237,9 @@ class SelectProbe(BackgroundSkill):
         "standoff_m": Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off used for reachability"),
         "press_depth_m": Param(
             float, 0.06, "m", 0.0, 0.2, doc="press travel the arm must be able to take"
+        ),
+        "min_clearance_m": Param(
+            float, 0.0, "m", -0.05, 0.1, doc="fingers' least distance to the estimate on the way"
         ),
     }
     WRITES = {
@@ -261,6 +273,15 @@ class SelectProbe(BackgroundSkill):
         # The probe skill's way in: up, home, above, down.
         lift = [(transit_pose(arm.state().T_base_tcp, float(home[2, 3])), False)]
 
+        def clear_way_down(above: np.ndarray, pose: np.ndarray) -> bool:
+            n = max(2, int(np.ceil(position_error_m(above, pose) / 0.01)) + 1)
+            poses = interpolated_poses(above, pose, np.linspace(0.0, 1.0, n))
+            fingers = [
+                finger_axis_points(T, context.T_tcp_moe, context.finger_length_m) for T in poses
+            ]
+            clearance = context.perception.surface_clearance(np.concatenate(fingers), 0.0)
+            return bool(clearance.min() >= self.params["min_clearance_m"])
+
         def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
             if len(failed) and np.linalg.norm(failed - point, axis=1).min() < self.EXCLUSION_M:
                 return False
@@ -269,8 +290,10 @@ class SelectProbe(BackgroundSkill):
             )
             above = transit_pose(pose, float(home[2, 3]))
             pressed = translated_along_tool_z(pose, press_depth_m)
-            return limits.in_workspace(pose[:3, 3]) and arm.can_reach(
-                pressed, via=[*lift, (home, True), (above, True), (pose, False)]
+            return (
+                limits.in_workspace(pose[:3, 3])
+                and clear_way_down(above, pose)
+                and arm.can_reach(pressed, via=[*lift, (home, True), (above, True), (pose, False)])
             )
 
         return lambda: context.perception.select_probe(here, allowed)

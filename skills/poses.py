@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
 
 
 def approach_pose(
@@ -41,6 +42,27 @@ def translated_along_tool_z(T_base_tcp: np.ndarray, distance_m: float) -> np.nda
     T = T_base_tcp.copy()
     T[:3, 3] += distance_m * T[:3, 2]
     return T
+
+
+def finger_axis_points(
+    T_base_tcp: np.ndarray, T_tcp_moe: np.ndarray, finger_length_m: float, n: int = 5
+) -> np.ndarray:
+    """(n, 3) points on the MOE axis from its base to the fingertips, base frame, m."""
+    along = np.linspace(0.0, finger_length_m, n)
+    local = np.column_stack([np.zeros((n, 2)), along, np.ones(n)])
+    return (local @ (T_base_tcp @ T_tcp_moe).T)[:, :3]
+
+
+def interpolated_poses(
+    T_start: np.ndarray, T_goal: np.ndarray, fractions: np.ndarray
+) -> np.ndarray:
+    """(K, 4, 4) poses on the straight line from `T_start` to `T_goal` (rotation by slerp)."""
+    fractions = np.asarray(fractions, float)
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix([T_start[:3, :3], T_goal[:3, :3]]))
+    poses = np.tile(np.eye(4), (len(fractions), 1, 1))
+    poses[:, :3, :3] = slerp(fractions).as_matrix()
+    poses[:, :3, 3] = T_start[:3, 3] + fractions[:, None] * (T_goal[:3, 3] - T_start[:3, 3])
+    return poses
 
 
 def position_error_m(T_a: np.ndarray, T_b: np.ndarray) -> float:

@@ -170,3 +170,20 @@ def test_no_candidate_facing_down_is_offered(strategy):
         assert target.normal_base[2] >= service.config.selection.min_normal_z
         if strategy == "variance":
             service.update_free_space(target.point_base_m, target.point_base_m)
+
+
+@pytest.mark.parametrize("method", ["gp_prior", "sphere"])
+def test_surface_clearance_is_cautious_where_unprobed(method):
+    rng = np.random.default_rng(3)
+    service = _service(method)
+    for d in ([1, 0, 0], [1, 0.3, 0.2], [1, -0.3, -0.2]):
+        _probe(service, d, rng)
+    probed, unprobed = np.array([0.12, 0.0, 0.0]), np.array([-0.12, 0.0, 0.0])
+    mean = service.surface_clearance(np.stack([probed, unprobed]), n_std=0.0)
+    np.testing.assert_allclose(mean, [0.03, 0.03], atol=0.004)  # 3 cm off the 9 cm sphere
+    cautious = service.surface_clearance(np.stack([probed, unprobed]), n_std=2.0)
+    assert mean[0] - cautious[0] < 0.01  # well known near the contacts
+    assert mean[1] - cautious[1] > 2 * (mean[0] - cautious[0])  # less so on the far side
+    if method != "sphere":
+        std = np.sqrt(service.posterior_variance(unprobed[None]))[0]
+        assert cautious[1] == pytest.approx(mean[1] - 2 * std)

@@ -311,3 +311,40 @@ def test_a_force_on_the_way_in_stops_the_approach(mock_session):
     assert session.node("approach_force_guard").status == Status.FAILURE
     assert arm.commands[n_commands][0] == "stop"
     assert session.node("press").status == Status.INVALID  # never started
+
+
+def test_the_way_in_slows_where_the_fingers_come_near_the_surface_estimate(mock_session):
+    session = mock_session("haircare", "n_probes=1")
+    probe, arm = session.node("probe"), session.rig.raw_arm
+    perception = session.context.perception
+    near_m, near_speed = probe.params["near_clearance_m"], probe.params["near_speed_mps"]
+    speeds_near, speeds_clear = [], []
+    tick_until(session, lambda: probe.status == Status.RUNNING)
+    while probe.status == Status.RUNNING:
+        if arm.motion is not None:
+            tip = arm.fingertip_m()[None]
+            # The mock's clearance: the sphere less 2 of its standard deviations.
+            near = perception.surface_clearance(tip, 2.0)[0] < near_m - 1e-6
+            (speeds_near if near else speeds_clear).append(arm.motion[4])
+        assert session.tick() in (Status.RUNNING, Status.SUCCESS)
+        session.step()
+    assert probe.status == Status.SUCCESS
+    assert speeds_near and max(speeds_near) <= near_speed
+    assert max(speeds_clear) == pytest.approx(probe.params["speed_mps"])
+
+
+def test_a_candidate_whose_way_down_meets_the_surface_estimate_is_skipped(mock_session):
+    session = mock_session("haircare", "n_probes=3")
+    perception = session.context.perception
+    wall_x = float(perception.center[0])
+
+    def clearance(points: np.ndarray, n_std: float = 2.0) -> np.ndarray:
+        # An estimate with a wall at x = wall_x: everything beyond it is "inside".
+        return np.where(np.asarray(points)[:, 0] > wall_x, -1.0, 1.0)
+
+    perception.surface_clearance = clearance
+    outcome = session.run()
+    targets = np.array([p["target_m"] for p in outcome.metrics["probes"]])
+    assert len(targets) == 3
+    # The way down keeps the whole finger axis on this side of the wall.
+    assert np.all(targets[:, 0] < wall_x)

@@ -1,0 +1,72 @@
+"""Splitting a motion skill's legs where the fingers come near the surface estimate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from skills.motion import Leg, slowed_near_surface
+from skills.poses import interpolated_poses
+
+
+def at(z_m: float, x_m: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x_m, 0.0, z_m]
+    return T
+
+
+def above_floor(points: np.ndarray) -> np.ndarray:
+    """Clearance to the plane z = 0, m."""
+    return points[:, 2]
+
+
+def tcp_only(T: np.ndarray) -> np.ndarray:
+    return T[None, :3, 3]
+
+
+def test_a_descent_is_split_where_it_comes_near_and_the_rest_keeps_its_speed():
+    legs = slowed_near_surface(at(0.3), [Leg(at(0.05))], above_floor, tcp_only, 0.1, 0.01)
+    assert [leg.speed_mps for leg in legs] == [None, 0.01]
+    # The fast stretch ends at the last sample still clear of the near zone.
+    assert 0.1 <= legs[0].pose[2, 3] < 0.1 + 0.005 + 1e-9
+    np.testing.assert_array_equal(legs[-1].pose, at(0.05))
+
+
+def test_a_rise_out_of_the_near_zone_is_slow_first_then_fast():
+    legs = slowed_near_surface(
+        at(0.02), [Leg(at(0.3), speed_mps=0.2)], above_floor, tcp_only, 0.1, 0.01
+    )
+    assert [leg.speed_mps for leg in legs] == [0.01, 0.2]
+    assert 0.1 - 0.005 - 1e-9 < legs[0].pose[2, 3] <= 0.1 + 0.005
+
+
+def test_a_pass_over_a_bump_is_slow_only_over_the_bump():
+    def bump(points: np.ndarray) -> np.ndarray:
+        return points[:, 2] - 0.15 * np.exp(-((points[:, 0] / 0.05) ** 2))
+
+    legs = slowed_near_surface(at(0.2, -0.3), [Leg(at(0.2, 0.3))], bump, tcp_only, 0.1, 0.01)
+    assert [leg.speed_mps for leg in legs] == [None, 0.01, None]
+    xs = [leg.pose[0, 3] for leg in legs]
+    assert xs[0] < 0 < xs[1] < xs[2] == pytest.approx(0.3)
+    # Within the slow stretch's ends, and nowhere else, the clearance falls below 0.1 m.
+    line = interpolated_poses(at(0.2, -0.3), at(0.2, 0.3), np.linspace(0, 1, 601))[:, :3, 3]
+    near = line[bump(line) < 0.1]
+    assert xs[0] <= near[:, 0].min() and near[:, 0].max() <= xs[1]
+
+
+def test_joint_legs_and_clear_lines_are_left_alone():
+    legs = [Leg(at(0.3, 0.2), joint=True), Leg(at(0.35, 0.1))]
+    out = slowed_near_surface(at(0.3), legs, above_floor, tcp_only, 0.1, 0.01)
+    assert out == legs
+
+
+def test_interpolated_poses_keep_both_ends_and_turn_evenly():
+    start, goal = np.eye(4), np.eye(4)
+    goal[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]  # 90 deg about z
+    goal[:3, 3] = [0.1, 0.2, 0.3]
+    poses = interpolated_poses(start, goal, np.array([0.0, 0.5, 1.0]))
+    np.testing.assert_allclose(poses[0], start, atol=1e-12)
+    np.testing.assert_allclose(poses[2], goal, atol=1e-12)
+    half = np.degrees(np.arctan2(poses[1][1, 0], poses[1][0, 0]))
+    assert half == pytest.approx(45.0)
+    np.testing.assert_allclose(poses[1][:3, 3], [0.05, 0.1, 0.15])
