@@ -1,6 +1,7 @@
 """The sim rig: line moves within limits, refusals, stops, pressing the head, force ceiling,
 ground truth kept apart from the sensors, seeded reproducibility, the wrist-sensor model."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -253,3 +254,31 @@ def test_wrist_sensor_presets_and_zeroing(preset, noise_n):
     assert np.linalg.norm(drifted) > np.linalg.norm(tared.mean(axis=0))
     force, _ = sensor.read(np.array([0.0, 0.0, 2.0]), zero)
     assert force[2] == pytest.approx(2.0, abs=6 * noise_n + 0.1 + np.linalg.norm(drifted))
+
+
+def test_an_unconverged_solve_is_retried_in_smaller_pose_steps(monkeypatch):
+    rig = make_rig()
+    top = scalp_top(rig)
+    tip = MOE.finger.length_m
+    rig.arm.move_linear(pose(top + up(tip - 0.002)), 0.05, 0.5)
+    run_until_still(rig, 0.1)
+    assert rig.last_solve["converged"]
+    real_solve = rig._model.solve
+    calls = []
+
+    def fails_once(*args, **kwargs):
+        # Newton giving up on one step: an unconverged shape with huge penalty forces.
+        result = real_solve(*args, **kwargs)
+        calls.append(kwargs.get("contact") is not None)
+        if len(calls) == 1:
+            return dataclasses.replace(result, converged=False, net_force_n=np.array([0, 0, 60.0]))
+        return result
+
+    monkeypatch.setattr(rig._model, "solve", fails_once)
+    rig.arm.move_linear(pose(top + up(tip - 0.003)), 0.05, 0.5)
+    run_until_still(rig, 0.1)
+    assert len(calls) >= 3  # the failed step, then its two half steps (and any later steps)
+    assert rig.last_solve["converged"]
+    assert rig._last_result.converged
+    assert float(np.linalg.norm(rig._last_result.net_force_n)) < 5.0
+    assert not rig.safety_events

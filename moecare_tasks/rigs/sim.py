@@ -58,6 +58,9 @@ the free shape is solved again only when the wrist has turned by about 0.3 degre
 every step of a turn (the whole of gravity sags the fingers by millimetres: the rounding
 moves them by microns), m/s^2."""
 TABLE_RGB = (0.55, 0.42, 0.30)
+CONTINUATION_STEPS = (2, 4, 8)
+"""A solve that fails to converge is tried again in this many pose steps from the last
+converged pose, in turn."""
 
 
 @dataclass(frozen=True)
@@ -545,6 +548,7 @@ class SimRig:
         self.safety_events: list[str] = []
         self.last_solve: dict[str, float | bool] = {}
         self._warm = None
+        self._warm_T_base_moe: np.ndarray | None = None
         self._free_result: tuple[tuple, SolveResult] | None = None
         self._last_result: SolveResult | None = None
         self._last_solve_s = 0.0
@@ -638,23 +642,27 @@ class SimRig:
         key = (tuple(self.tendons.position), tuple(gravity_moe))
         free = self._free_result[1] if self._free_result and self._free_result[0] == key else None
         if free is not None:  # the free shape for these tendons: reuse it while untouched
-            # The next contact starts from the free shape, not from the last press's.
-            self._warm = free.state
-            if contact is None:
-                return free
-            distance, _ = contact.sdf(free.surface_m)
-            if distance.min() > contact.layer_thickness_m + FREE_CLEARANCE_M:
-                return dataclasses.replace(free, surface_distance_m=distance)
+            distance = None if contact is None else contact.sdf(free.surface_m)[0]
+            if distance is None or distance.min() > contact.layer_thickness_m + FREE_CLEARANCE_M:
+                # The next contact starts from the free shape, not from the last press's.
+                self._warm, self._warm_T_base_moe = free.state, None
+                return (
+                    free
+                    if distance is None
+                    else dataclasses.replace(free, surface_distance_m=distance)
+                )
         result = self._model.solve(
             self.tendons.position, contact=contact, warm=self._warm, gravity_m_s2=gravity_moe
         )
+        if not result.converged and contact is not None and self._warm_T_base_moe is not None:
+            result = self._solve_by_continuation(T_base_moe, gravity_moe) or result
         untouched = contact is None or (
             result.surface_distance_m.min() > contact.layer_thickness_m + FREE_CLEARANCE_M
         )
         if untouched:
             self._free_result = (key, result)
         if result.converged:
-            self._warm = result.state
+            self._warm, self._warm_T_base_moe = result.state, T_base_moe.copy()
         self.last_solve = {
             "converged": result.converged,
             "iterations": result.iterations,
@@ -663,6 +671,34 @@ class SimRig:
             "in_contact_range": contact is not None,
         }
         return result
+
+    def _solve_by_continuation(
+        self, T_base_moe: np.ndarray, gravity_moe: np.ndarray
+    ) -> SolveResult | None:
+        """Solve again in smaller pose steps from the last converged pose (a step that is too
+        large for Newton's method from the last shape, e.g. a finger caught on an edge);
+        None if that fails too. Without it the unconverged shape's penalty forces (tens of
+        newtons in the arm bench) reached the sensors."""
+        start = self._warm_T_base_moe
+        rotations = Slerp([0.0, 1.0], Rotation.from_matrix([start[:3, :3], T_base_moe[:3, :3]]))
+        subject = self._subject
+        for n_steps in CONTINUATION_STEPS:
+            warm, result = self._warm, None
+            for fraction in np.arange(1, n_steps + 1) / n_steps:
+                T = np.eye(4)
+                T[:3, :3] = rotations([fraction]).as_matrix()[0]
+                T[:3, 3] = start[:3, 3] + fraction * (T_base_moe[:3, 3] - start[:3, 3])
+                sdf = subject.sdf.moved(np.linalg.inv(T) @ subject.T_base_subject)
+                contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
+                result = self._model.solve(
+                    self.tendons.position, contact=contact, warm=warm, gravity_m_s2=gravity_moe
+                )
+                if not result.converged:
+                    break
+                warm = result.state
+            if result is not None and result.converged:
+                return result
+        return None
 
 
 def _reach_radius(model: MoeModel) -> float:
