@@ -11,13 +11,12 @@ from moecare_tasks.config import AppConfig
 from moecare_tasks.sim.moe_model import MoeModel
 from moecare_tasks.sim.subjects import (
     ArmShapeConfig,
-    arm_axis_points,
     canonical_head_subject_frame,
     head_hair_weight,
 )
 from perception.contact_model import ContactEstimator
 from perception.pipeline import FingerTemplate, MoeCarePipeline
-from perception.priors import CapsulePrior, MeshPrior, SdfPrior
+from perception.priors import ElbowArmPrior, MeshPrior, SdfPrior
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
 from perception.tip_contact import TipContactEstimator
 
@@ -75,9 +74,10 @@ def task_prior(task: str) -> SdfPrior:
         return MeshPrior(*canonical_head_subject_frame())
     ranges = ArmShapeConfig()
     middle = {name: 0.5 * (lo + hi) for name, (lo, hi) in vars(ranges).items()}
-    shoulder, elbow, wrist = arm_axis_points(middle)
-    radii = [middle["shoulder_radius_m"], middle["elbow_radius_m"], middle["wrist_radius_m"]]
-    return CapsulePrior(np.array([shoulder, elbow, wrist]), np.array(radii))
+    radii = (middle["shoulder_radius_m"], middle["elbow_radius_m"], middle["wrist_radius_m"])
+    return ElbowArmPrior(
+        middle["upper_length_m"], middle["forearm_length_m"], radii, middle["elbow_flexion_rad"]
+    )
 
 
 def camera_on_moe(config: AppConfig) -> np.ndarray:

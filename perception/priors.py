@@ -176,6 +176,47 @@ class CapsulePrior:
         return self.axis_m.min(axis=0) - r, self.axis_m.max(axis=0) + r
 
 
+class ElbowArmPrior(CapsulePrior):
+    """An arm as two tapered capsules that meet at an elbow: the upper arm along -x from the
+    elbow at the origin, the forearm at `elbow_rad` from +x towards +y (0 = straight).
+
+    Args:
+        upper_length_m, forearm_length_m: shoulder to elbow and elbow to wrist, m.
+        radii_m: (shoulder, elbow, wrist) radii, m.
+        elbow_rad: elbow flexion, rad.
+        elbow_bounds_rad: the flexions a registration may choose from, rad.
+    """
+
+    def __init__(
+        self,
+        upper_length_m: float,
+        forearm_length_m: float,
+        radii_m: tuple[float, float, float],
+        elbow_rad: float,
+        elbow_bounds_rad: tuple[float, float] = (0.0, 2.0),
+    ) -> None:
+        lo, hi = elbow_bounds_rad
+        if not lo <= elbow_rad <= hi:
+            raise ValueError(
+                f"elbow_rad {elbow_rad} is outside elbow_bounds_rad {elbow_bounds_rad}"
+            )
+        self.upper_length_m, self.forearm_length_m = upper_length_m, forearm_length_m
+        self.elbow_rad, self.elbow_bounds_rad = float(elbow_rad), (float(lo), float(hi))
+        wrist = forearm_length_m * np.array([np.cos(elbow_rad), np.sin(elbow_rad), 0.0])
+        axis = np.array([[-upper_length_m, 0.0, 0.0], [0.0, 0.0, 0.0], wrist])
+        super().__init__(axis, np.asarray(radii_m, dtype=np.float64))
+
+    def with_elbow(self, elbow_rad: float) -> ElbowArmPrior:
+        """The same arm bent to `elbow_rad`, rad."""
+        return ElbowArmPrior(
+            self.upper_length_m,
+            self.forearm_length_m,
+            tuple(self.radii_m),
+            elbow_rad,
+            self.elbow_bounds_rad,
+        )
+
+
 def similarity_matrix(rotation: np.ndarray, translation_m: np.ndarray, scale: float) -> np.ndarray:
     """4x4 matrix mapping canonical points x to scale * R x + t."""
     T = np.eye(4)

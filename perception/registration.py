@@ -12,9 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from perception.priors import PlacedPrior, SdfPrior, similarity_matrix
+from perception.priors import ElbowArmPrior, PlacedPrior, SdfPrior, similarity_matrix
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,8 @@ class RegistrationConfig:
         start_angles_rad: rotation offsets of the extra starts, each about +-x, +-y, +-z.
         iterations: Gauss-Newton iterations per start.
         max_points: contacts used (evenly thinned beyond this), for speed.
+        elbow_sigma_rad: prior spread of an arm prior's elbow about its nominal flexion.
+        elbow_grid_rad: spacing of the flexions tried before the fit is refined.
     """
 
     residual_scale_m: float = 0.003
@@ -40,6 +43,8 @@ class RegistrationConfig:
     start_angles_rad: tuple[float, ...] = (0.3,)
     iterations: int = 25
     max_points: int = 600
+    elbow_sigma_rad: float = 0.5
+    elbow_grid_rad: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -196,3 +201,36 @@ def register_prior(
     inlier = np.abs(residual) < 3 * config.residual_scale_m
     rms = float(np.sqrt(np.mean(residual[inlier] ** 2))) if inlier.any() else float("nan")
     return RegistrationResult(T, cost, rms, float(inlier.mean()))
+
+
+def fit_elbow(
+    arm: ElbowArmPrior,
+    points_m: np.ndarray,
+    T_base_prior: np.ndarray,
+    nominal_elbow_rad: float,
+    config: RegistrationConfig = RegistrationConfig(),
+) -> float:
+    """The elbow flexion (rad) that puts contacts on an arm prior placed at `T_base_prior`.
+
+    Minimises the registration's Cauchy cost of the contacts' signed distances plus a weak
+    Gaussian prior about `nominal_elbow_rad`: on a grid over the prior's bounds, then by
+    bounded Brent's method around the best grid point. Contacts on the upper arm alone leave
+    the flexion at the nominal.
+    """
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(points) > config.max_points:
+        points = points[np.linspace(0, len(points) - 1, config.max_points).astype(int)]
+    placed = PlacedPrior(arm, T_base_prior)
+    local = placed.to_prior(points)
+
+    def cost(elbow_rad: float) -> float:
+        residual = placed.scale * arm.with_elbow(elbow_rad).sdf(local)
+        offset = (elbow_rad - nominal_elbow_rad) / config.elbow_sigma_rad
+        return _robust_cost(residual, np.array([offset]), config.residual_scale_m)
+
+    lo, hi = arm.elbow_bounds_rad
+    grid = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / config.elbow_grid_rad)) + 1))
+    best = int(np.argmin([cost(a) for a in grid]))
+    bracket = (grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)])
+    refined = minimize_scalar(cost, bounds=bracket, method="bounded", options={"xatol": 1e-3})
+    return float(refined.x) if refined.fun <= cost(grid[best]) else float(grid[best])

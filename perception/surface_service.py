@@ -19,7 +19,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from perception.gp_surface import GpConfig, GpImplicitSurface, merge_observations
-from perception.priors import PlacedPrior, SdfPrior, SpherePrior, surface_samples
+from perception.priors import ElbowArmPrior, PlacedPrior, SdfPrior, SpherePrior, surface_samples
 from perception.probe_selection import (
     ProbeSelectionConfig,
     choose,
@@ -27,7 +27,12 @@ from perception.probe_selection import (
     project_to_surface,
 )
 from perception.reconstruction import ReconstructionConfig, mesh_from_sdf
-from perception.registration import RegistrationConfig, RegistrationResult, register_prior
+from perception.registration import (
+    RegistrationConfig,
+    RegistrationResult,
+    fit_elbow,
+    register_prior,
+)
 from perception.service import ProbeTarget, Reconstruction, SurfaceSummary
 from perception.sphere_fit import SphereFitConfig, deformed_sphere_mesh, fit_sphere
 
@@ -116,9 +121,8 @@ class SurfaceService:
         self._canonical = prior
         self._nominal = np.asarray(T_base_prior, dtype=np.float64)
         self._placed = PlacedPrior(prior, self._nominal)
-        self._seed_points, _ = surface_samples(
-            prior, config.candidate_spacing_m / self._placed.scale, config.max_candidates, seed=0
-        )
+        self._seed_points = self._surface_seeds(prior, self._placed.scale)
+        self._nominal_elbow_rad = getattr(prior, "elbow_rad", 0.0)
         start_centre, start_radius = fit_sphere(self._placed_seeds())
         self._sphere = SpherePrior(tuple(start_centre), start_radius)
         self._gp = GpImplicitSurface(config.gp)
@@ -134,6 +138,13 @@ class SurfaceService:
         GP update), hyperparameters (the occasional refit) and candidates (the region's
         variance for the summary), in ms."""
 
+    def _surface_seeds(self, prior: SdfPrior, scale: float) -> np.ndarray:
+        """Candidate seeds on the canonical prior, `candidate_spacing_m` apart once placed."""
+        cfg = self.config
+        return surface_samples(prior, cfg.candidate_spacing_m / scale, cfg.max_candidates, seed=0)[
+            0
+        ]
+
     # ----- the field -------------------------------------------------------------------
     def _placed_seeds(self) -> np.ndarray:
         return (
@@ -143,6 +154,11 @@ class SurfaceService:
 
     def _prior(self) -> SdfPrior:
         return self._placed if self.config.method == "gp_prior" else self._sphere
+
+    @property
+    def canonical_prior(self) -> SdfPrior:
+        """The task prior in its own frame, as registered (an arm's elbow bent to the contacts)."""
+        return self._canonical
 
     @property
     def T_base_prior(self) -> np.ndarray:
@@ -308,12 +324,36 @@ class SurfaceService:
                 T_base_prior_start=self._placed.T_base_prior,
                 multi_start=self._n_probes in cfg.multi_start_at_probes,
             )
+            if isinstance(self._canonical, ElbowArmPrior):
+                result = self._register_elbow(result)
             self.last_registration = result
             self._placed = PlacedPrior(self._canonical, result.T_base_prior)
         else:
             centre, radius = fit_sphere(self._contacts)
             self._sphere = SpherePrior(tuple(centre), radius)
         return True
+
+    def _register_elbow(self, result: RegistrationResult) -> RegistrationResult:
+        """Bend the arm prior's elbow to the contacts, then refine the placement; twice."""
+        cfg = self.config
+        for _ in range(2):
+            elbow = fit_elbow(
+                self._canonical, self._contacts, result.T_base_prior, self._nominal_elbow_rad,
+                cfg.registration,
+            )  # fmt: skip
+            if abs(elbow - self._canonical.elbow_rad) < 1e-3:
+                break
+            self._canonical = self._canonical.with_elbow(elbow)
+            result = register_prior(
+                self._canonical,
+                self._contacts,
+                self._nominal,
+                cfg.registration,
+                T_base_prior_start=result.T_base_prior,
+                multi_start=False,
+            )
+            self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
+        return result
 
     # ----- probe selection -------------------------------------------------------------
     def _candidate_set(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -411,6 +451,8 @@ class SurfaceService:
         }
         if cfg.method == "gp_prior":
             metrics["prior_scale"] = self._placed.scale
+            if isinstance(self._canonical, ElbowArmPrior):
+                metrics["prior_elbow_rad"] = self._canonical.elbow_rad
             if self.last_registration is not None:
                 metrics["registration_rms_mm"] = 1e3 * self.last_registration.rms_residual_m
         return Reconstruction(mesh.vertices_m, mesh.faces, mesh.watertight, metrics)

@@ -6,8 +6,16 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from perception.priors import CapsulePrior, MeshPrior, PlacedPrior, SpherePrior, similarity_matrix
-from perception.registration import RegistrationConfig, register_prior
+from moecare_tasks.sim.subjects import arm_axis_points
+from perception.priors import (
+    CapsulePrior,
+    ElbowArmPrior,
+    MeshPrior,
+    PlacedPrior,
+    SpherePrior,
+    similarity_matrix,
+)
+from perception.registration import RegistrationConfig, fit_elbow, register_prior
 
 
 @pytest.fixture(scope="module")
@@ -117,3 +125,64 @@ def test_rejects_reflections_and_too_few_points():
         PlacedPrior(SpherePrior((0.0, 0.0, 0.0), 0.1), np.diag([1.0, 1.0, -1.0, 1.0]))
     with pytest.raises(ValueError, match="N >= 3"):
         register_prior(SpherePrior((0.0, 0.0, 0.0), 0.1), np.zeros((2, 3)), np.eye(4))
+
+
+def _arm_contacts(arm: ElbowArmPrior, T: np.ndarray, n: int, rng, forearm: bool = True):
+    """Contacts with 1 mm noise on the upper half of an arm prior (and of its forearm)."""
+    segments = [(0, 1)] + ([(1, 2)] if forearm else [])
+    points = []
+    for a, b in segments:
+        start, end = arm.axis_m[a], arm.axis_m[b]
+        t = rng.uniform(0.05, 0.95, n)
+        u = rng.uniform(0.2, np.pi - 0.2, n)
+        radius = arm.radii_m[a] + t * (arm.radii_m[b] - arm.radii_m[a])
+        along = (end - start) / np.linalg.norm(end - start)
+        side = np.cross([0.0, 0.0, 1.0], along)
+        centre = start + t[:, None] * (end - start)
+        points.append(
+            centre + radius[:, None] * (np.cos(u)[:, None] * side + np.sin(u)[:, None] * [0, 0, 1])
+        )
+    points = np.concatenate(points)
+    points = points @ T[:3, :3].T + T[:3, 3]
+    return points + rng.normal(scale=0.001, size=points.shape)
+
+
+def test_the_elbow_is_bent_to_the_contacts():
+    rng = np.random.default_rng(5)
+    nominal = ElbowArmPrior(0.31, 0.255, (0.05, 0.038, 0.027), 0.5)
+    T = similarity_matrix(Rotation.from_rotvec([0, 0, 0.2]).as_matrix(), [0.5, 0.0, 0.15], 1.0)
+    for true_elbow in (0.05, 0.9, 1.3):
+        contacts = _arm_contacts(nominal.with_elbow(true_elbow), T, 150, rng)
+        assert fit_elbow(nominal, contacts, T, 0.5) == pytest.approx(true_elbow, abs=0.03)
+
+
+def test_contacts_on_the_upper_arm_alone_leave_the_elbow_at_the_nominal():
+    rng = np.random.default_rng(6)
+    nominal = ElbowArmPrior(0.31, 0.255, (0.05, 0.038, 0.027), 0.5)
+    contacts = _arm_contacts(nominal.with_elbow(1.2), np.eye(4), 150, rng, forearm=False)
+    assert fit_elbow(nominal, contacts, np.eye(4), 0.5) == pytest.approx(0.5, abs=0.05)
+
+
+def test_the_arm_prior_bends_like_the_simulated_arm():
+    params = {"upper_length_m": 0.3, "forearm_length_m": 0.25, "elbow_flexion_rad": 0.7}
+    arm = ElbowArmPrior(0.3, 0.25, (0.05, 0.04, 0.03), 0.7)
+    np.testing.assert_allclose(arm.axis_m, np.array(arm_axis_points(params)), atol=1e-12)
+    with pytest.raises(ValueError, match="outside elbow_bounds_rad"):
+        arm.with_elbow(2.5)
+
+
+def test_the_surface_model_of_a_bent_arm_follows_its_forearm(one_torch_thread):
+    from perception.surface_service import SurfaceService, SurfaceServiceConfig
+
+    rng = np.random.default_rng(7)
+    nominal = ElbowArmPrior(0.31, 0.255, (0.05, 0.038, 0.027), 0.5)
+    true = nominal.with_elbow(1.0)
+    config = SurfaceServiceConfig(register_from_probes=3, multi_start_at_probes=(3,))
+    service = SurfaceService(config, nominal, np.eye(4), lambda p: np.ones(len(p), dtype=bool))
+    contacts = _arm_contacts(true, np.eye(4), 60, rng).reshape(2, 6, 10, 3)
+    for k in range(6):  # probes alternate between the upper arm and the forearm
+        service.update_surface(contacts[k % 2, k], np.array([0.0, 0.0, -1.0]))
+    assert service.canonical_prior.elbow_rad == pytest.approx(1.0, abs=0.08)
+    wrist_top = true.axis_m[2] + [0.0, 0.0, true.radii_m[2]]
+    assert abs(service.posterior_sdf(wrist_top[None])[0]) < 0.005
+    assert abs(PlacedPrior(nominal, np.eye(4)).sdf(wrist_top[None])[0]) > 0.05  # unbent: far off
