@@ -234,3 +234,36 @@ def fit_elbow(
     bracket = (grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)])
     refined = minimize_scalar(cost, bounds=bracket, method="bounded", options={"xatol": 1e-3})
     return float(refined.x) if refined.fun <= cost(grid[best]) else float(grid[best])
+
+
+def register_arm(
+    arm: ElbowArmPrior,
+    points_m: np.ndarray,
+    T_base_prior_nominal: np.ndarray,
+    nominal_elbow_rad: float,
+    config: RegistrationConfig = RegistrationConfig(),
+    T_base_prior_start: np.ndarray | None = None,
+) -> tuple[RegistrationResult, ElbowArmPrior]:
+    """Register an arm prior and bend its elbow together: a similarity registration (one
+    start, from `T_base_prior_start`) at every flexion of a grid over the prior's bounds, the
+    lowest cost (with the weak prior about `nominal_elbow_rad`) wins, then its flexion is
+    refined by `fit_elbow` and the placement once more. Bending and placing one after the
+    other does not work: the placement tilts a wrongly bent forearm onto the contacts and
+    then holds the elbow where it was."""
+    lo, hi = arm.elbow_bounds_rad
+    grid = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / (2 * config.elbow_grid_rad))) + 1))
+    best = None
+    for elbow in grid:
+        bent = arm.with_elbow(float(elbow))
+        result = register_prior(
+            bent, points_m, T_base_prior_nominal, config, T_base_prior_start, multi_start=False
+        )
+        total = result.cost + 0.5 * ((elbow - nominal_elbow_rad) / config.elbow_sigma_rad) ** 2
+        if best is None or total < best[0]:
+            best = (total, result, bent)
+    _, result, bent = best
+    bent = arm.with_elbow(fit_elbow(bent, points_m, result.T_base_prior, nominal_elbow_rad, config))
+    result = register_prior(
+        bent, points_m, T_base_prior_nominal, config, result.T_base_prior, multi_start=False
+    )
+    return result, bent

@@ -30,7 +30,7 @@ from perception.reconstruction import ReconstructionConfig, mesh_from_sdf
 from perception.registration import (
     RegistrationConfig,
     RegistrationResult,
-    fit_elbow,
+    register_arm,
     register_prior,
 )
 from perception.service import ProbeTarget, Reconstruction, SurfaceSummary
@@ -325,35 +325,21 @@ class SurfaceService:
                 multi_start=self._n_probes in cfg.multi_start_at_probes,
             )
             if isinstance(self._canonical, ElbowArmPrior):
-                result = self._register_elbow(result)
+                result, self._canonical = register_arm(
+                    self._canonical,
+                    self._contacts,
+                    self._nominal,
+                    self._nominal_elbow_rad,
+                    cfg.registration,
+                    result.T_base_prior,
+                )
+                self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
             self.last_registration = result
             self._placed = PlacedPrior(self._canonical, result.T_base_prior)
         else:
             centre, radius = fit_sphere(self._contacts)
             self._sphere = SpherePrior(tuple(centre), radius)
         return True
-
-    def _register_elbow(self, result: RegistrationResult) -> RegistrationResult:
-        """Bend the arm prior's elbow to the contacts, then refine the placement; twice."""
-        cfg = self.config
-        for _ in range(2):
-            elbow = fit_elbow(
-                self._canonical, self._contacts, result.T_base_prior, self._nominal_elbow_rad,
-                cfg.registration,
-            )  # fmt: skip
-            if abs(elbow - self._canonical.elbow_rad) < 1e-3:
-                break
-            self._canonical = self._canonical.with_elbow(elbow)
-            result = register_prior(
-                self._canonical,
-                self._contacts,
-                self._nominal,
-                cfg.registration,
-                T_base_prior_start=result.T_base_prior,
-                multi_start=False,
-            )
-            self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
-        return result
 
     # ----- probe selection -------------------------------------------------------------
     def _candidate_set(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
