@@ -33,6 +33,8 @@ class RegistrationConfig:
         max_points: contacts used (evenly thinned beyond this), for speed.
         elbow_sigma_rad: prior spread of an arm prior's elbow about its nominal flexion.
         elbow_grid_rad: spacing of the flexions tried before the fit is refined.
+        outside_margin_m: how far outside the surface the outside points (empty presses'
+            paths) must lie.
     """
 
     residual_scale_m: float = 0.003
@@ -45,6 +47,7 @@ class RegistrationConfig:
     max_points: int = 600
     elbow_sigma_rad: float = 0.5
     elbow_grid_rad: float = 0.05
+    outside_margin_m: float = 0.005
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,13 @@ class RegistrationResult:
     cost: float
     rms_residual_m: float
     inlier_fraction: float
+
+
+def _thinned(points: np.ndarray, max_points: int) -> np.ndarray:
+    """At most `max_points` of `points`, evenly spaced in their order."""
+    if len(points) <= max_points:
+        return points
+    return points[np.linspace(0, len(points) - 1, max_points).astype(int)]
 
 
 def _cost_parts(
@@ -91,10 +101,25 @@ def _pose_prior(
     )
 
 
-def _robust_cost(residual: np.ndarray, whitened_prior: np.ndarray, scale_m: float) -> float:
+def _robust_cost(
+    residual: np.ndarray, whitened_prior: np.ndarray, scale_m: float, n_contacts: int | None = None
+) -> float:
+    """Cauchy cost of the contacts' residuals, squared cost of the outside points' (an empty
+    press is certain, not an outlier to discount) and the Gaussian prior."""
+    n = len(residual) if n_contacts is None else n_contacts
     return float(
-        np.sum(np.log1p((residual / scale_m) ** 2)) + 0.5 * whitened_prior @ whitened_prior
+        np.sum(np.log1p((residual[:n] / scale_m) ** 2))
+        + np.sum((residual[n:] / scale_m) ** 2)
+        + 0.5 * whitened_prior @ whitened_prior
     )
+
+
+def _hinged(raw: np.ndarray, n_contacts: int, margin_m: float) -> np.ndarray:
+    """Residuals: the contacts' signed distances, then how far each outside point is inside
+    the margin (0 where it is clear)."""
+    residual = raw.copy()
+    residual[n_contacts:] = np.minimum(raw[n_contacts:] - margin_m, 0.0)
+    return residual
 
 
 def _refine(
@@ -105,8 +130,15 @@ def _refine(
     log_s: float,
     nominal: np.ndarray,
     config: RegistrationConfig,
+    n_contacts: int | None = None,
+    margin_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """Iteratively reweighted Gauss-Newton from one start; returns rotation, t, log s, cost."""
+    """Iteratively reweighted Gauss-Newton from one start; returns rotation, t, log s, cost.
+
+    `points` are the contacts, then (from `n_contacts` on) points known to lie at least
+    `margin_m` outside the surface, which only count where they do not.
+    """
+    n_contacts = len(points) if n_contacts is None else n_contacts
     c = config.residual_scale_m
     sigmas = np.array(
         [config.rotation_sigma_rad] * 3
@@ -114,8 +146,9 @@ def _refine(
         + [config.log_scale_sigma]
     )
     lo, hi = np.log(config.scale_bounds[0]), np.log(config.scale_bounds[1])
-    residual, normal = _cost_parts(prior, points, rotation, t, log_s)
-    cost = _robust_cost(residual, _pose_prior(rotation, t, log_s, nominal, config), c)
+    raw, normal = _cost_parts(prior, points, rotation, t, log_s)
+    residual = _hinged(raw, n_contacts, margin_m)
+    cost = _robust_cost(residual, _pose_prior(rotation, t, log_s, nominal, config), c, n_contacts)
     for _ in range(config.iterations):
         lever = points - t
         # r = s d(y), y = R^T (x - t) / s, n = R grad d(y): dr/dt = -n; for R <- exp([w]) R,
@@ -125,8 +158,10 @@ def _refine(
         J[:, 3:6] = -normal
         s = np.exp(log_s)
         x_prior = lever @ rotation / s
-        J[:, 6] = residual - s * np.einsum("ij,ij->i", normal @ rotation, x_prior)
+        J[:, 6] = raw - s * np.einsum("ij,ij->i", normal @ rotation, x_prior)
+        J[n_contacts:][residual[n_contacts:] == 0.0] = 0.0  # clear outside points
         w = 1.0 / (1.0 + (residual / c) ** 2) / c**2
+        w[n_contacts:] = 1.0 / c**2
         whitened = _pose_prior(rotation, t, log_s, nominal, config)
         # Cauchy cost sum log(1 + (r/c)^2): gradient 2 J^T W r, Gauss-Newton Hessian 2 J^T W J.
         H = 2.0 * (J * w[:, None]).T @ J + np.diag(1.0 / sigmas**2)
@@ -136,9 +171,13 @@ def _refine(
             new_rotation = Rotation.from_rotvec(step[:3]).as_matrix() @ rotation
             new_t = t + step[3:6]
             new_log_s = float(np.clip(log_s + step[6], lo, hi))
-            new_residual, new_normal = _cost_parts(prior, points, new_rotation, new_t, new_log_s)
+            new_raw, new_normal = _cost_parts(prior, points, new_rotation, new_t, new_log_s)
+            new_residual = _hinged(new_raw, n_contacts, margin_m)
             new_cost = _robust_cost(
-                new_residual, _pose_prior(new_rotation, new_t, new_log_s, nominal, config), c
+                new_residual,
+                _pose_prior(new_rotation, new_t, new_log_s, nominal, config),
+                c,
+                n_contacts,
             )
             if new_cost <= cost:
                 break
@@ -147,7 +186,7 @@ def _refine(
             break
         converged = cost - new_cost < 1e-6 * max(cost, 1.0)
         rotation, t, log_s, cost = new_rotation, new_t, new_log_s, new_cost
-        residual, normal = new_residual, new_normal
+        raw, residual, normal = new_raw, new_residual, new_normal
         if converged:
             break
     return rotation, t, log_s, cost
@@ -160,6 +199,7 @@ def register_prior(
     config: RegistrationConfig = RegistrationConfig(),
     T_base_prior_start: np.ndarray | None = None,
     multi_start: bool = True,
+    outside_m: np.ndarray | None = None,
 ) -> RegistrationResult:
     """Register a canonical prior to contact points near its nominal placement.
 
@@ -171,13 +211,20 @@ def register_prior(
         config: settings.
         T_base_prior_start: where to start instead of the nominal (a previous result).
         multi_start: also try the rotated starts; False refines one start only (fast).
+        outside_m: (M, 3) points known to lie at least `config.outside_margin_m` outside the
+            surface (where presses touched nothing); they count only where they do not.
     """
     points = np.asarray(points_m, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
         raise ValueError(f"registration needs (N, 3) points with N >= 3, got {points.shape}")
     nominal = np.asarray(T_base_prior_nominal, dtype=np.float64)
-    if len(points) > config.max_points:
-        points = points[np.linspace(0, len(points) - 1, config.max_points).astype(int)]
+    points = _thinned(points, config.max_points)
+    n_contacts = len(points)
+    if outside_m is not None and len(outside_m):
+        outside = _thinned(
+            np.asarray(outside_m, dtype=np.float64).reshape(-1, 3), config.max_points
+        )
+        points = np.concatenate([points, outside])
     start = PlacedPrior(prior, nominal if T_base_prior_start is None else T_base_prior_start)
     starts = [start.rotation]
     if multi_start:
@@ -188,11 +235,14 @@ def register_prior(
                         Rotation.from_rotvec(sign * angle * axis).as_matrix() @ start.rotation
                     )
     # Rotate each start about the contacts' centroid so that the start stays near them.
-    centroid = points.mean(axis=0)
+    centroid = points[:n_contacts].mean(axis=0)
     best = None
     for rotation in starts:
         t = centroid + rotation @ start.rotation.T @ (start.translation_m - centroid)
-        result = _refine(prior, points, rotation, t, np.log(start.scale), nominal, config)
+        result = _refine(
+            prior, points, rotation, t, np.log(start.scale), nominal, config, n_contacts,
+            config.outside_margin_m,
+        )  # fmt: skip
         if best is None or result[3] < best[3]:
             best = result
     rotation, t, log_s, cost = best
@@ -209,6 +259,7 @@ def fit_elbow(
     T_base_prior: np.ndarray,
     nominal_elbow_rad: float,
     config: RegistrationConfig = RegistrationConfig(),
+    outside_m: np.ndarray | None = None,
 ) -> float:
     """The elbow flexion (rad) that puts contacts on an arm prior placed at `T_base_prior`.
 
@@ -217,16 +268,21 @@ def fit_elbow(
     bounded Brent's method around the best grid point. Contacts on the upper arm alone leave
     the flexion at the nominal.
     """
-    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    if len(points) > config.max_points:
-        points = points[np.linspace(0, len(points) - 1, config.max_points).astype(int)]
+    points = _thinned(np.asarray(points_m, dtype=np.float64).reshape(-1, 3), config.max_points)
+    n_contacts = len(points)
+    if outside_m is not None and len(outside_m):
+        outside = _thinned(
+            np.asarray(outside_m, dtype=np.float64).reshape(-1, 3), config.max_points
+        )
+        points = np.concatenate([points, outside])
     placed = PlacedPrior(arm, T_base_prior)
     local = placed.to_prior(points)
 
     def cost(elbow_rad: float) -> float:
-        residual = placed.scale * arm.with_elbow(elbow_rad).sdf(local)
+        raw = placed.scale * arm.with_elbow(elbow_rad).sdf(local)
+        residual = _hinged(raw, n_contacts, config.outside_margin_m)
         offset = (elbow_rad - nominal_elbow_rad) / config.elbow_sigma_rad
-        return _robust_cost(residual, np.array([offset]), config.residual_scale_m)
+        return _robust_cost(residual, np.array([offset]), config.residual_scale_m, n_contacts)
 
     lo, hi = arm.elbow_bounds_rad
     grid = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / config.elbow_grid_rad)) + 1))
@@ -243,6 +299,7 @@ def register_arm(
     nominal_elbow_rad: float,
     config: RegistrationConfig = RegistrationConfig(),
     T_base_prior_start: np.ndarray | None = None,
+    outside_m: np.ndarray | None = None,
 ) -> tuple[RegistrationResult, ElbowArmPrior]:
     """Register an arm prior and bend its elbow together: a similarity registration (one
     start, from `T_base_prior_start`) at every flexion of a grid over the prior's bounds, the
@@ -256,14 +313,15 @@ def register_arm(
     for elbow in grid:
         bent = arm.with_elbow(float(elbow))
         result = register_prior(
-            bent, points_m, T_base_prior_nominal, config, T_base_prior_start, multi_start=False
+            bent, points_m, T_base_prior_nominal, config, T_base_prior_start, False, outside_m
         )
         total = result.cost + 0.5 * ((elbow - nominal_elbow_rad) / config.elbow_sigma_rad) ** 2
         if best is None or total < best[0]:
             best = (total, result, bent)
     _, result, bent = best
-    bent = arm.with_elbow(fit_elbow(bent, points_m, result.T_base_prior, nominal_elbow_rad, config))
+    elbow = fit_elbow(bent, points_m, result.T_base_prior, nominal_elbow_rad, config, outside_m)
+    bent = arm.with_elbow(elbow)
     result = register_prior(
-        bent, points_m, T_base_prior_nominal, config, result.T_base_prior, multi_start=False
+        bent, points_m, T_base_prior_nominal, config, result.T_base_prior, False, outside_m
     )
     return result, bent

@@ -128,6 +128,7 @@ class SurfaceService:
         self._gp = GpImplicitSurface(config.gp)
         self._variance_gp = GpImplicitSurface(config.gp) if config.variance_voxel_m > 0 else None
         self._contacts = np.zeros((0, 3))
+        self._outside = np.zeros((0, 3))
         self._n_probes = 0
         self._sphere_mesh: tuple[np.ndarray, np.ndarray] | None = None
         self._candidates: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -272,8 +273,9 @@ class SurfaceService:
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """Condition the model on a press that went from `start_base_m` to `end_base_m` (the
         fingertips, base frame) without touching: observations along the path say the surface
-        is `empty_press_margin_m` beyond them (noise as the free-space points). The sphere
-        method keeps no field and ignores it."""
+        is `empty_press_margin_m` beyond them (noise as the free-space points), and the task
+        prior is registered again, kept that far off the path. The sphere method keeps no
+        field and ignores it."""
         start = np.asarray(start_base_m, dtype=np.float64).reshape(3)
         end = np.asarray(end_base_m, dtype=np.float64).reshape(3)
         if not (np.all(np.isfinite(start)) and np.all(np.isfinite(end))):
@@ -282,6 +284,10 @@ class SurfaceService:
         if cfg.method != "sphere":
             n = max(2, int(np.ceil(np.linalg.norm(end - start) / cfg.empty_press_spacing_m)) + 1)
             points = start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+            self._outside = np.concatenate([self._outside, points])
+            moved = cfg.method == "gp_prior" and self._update_prior(multi_start=False)
+            if moved and self._gp.n_points:
+                self._gp.set_prior_values(self._prior().sdf(self._gp.points_m))
             values = np.full(n, cfg.empty_press_margin_m)
             scale = np.full(n, cfg.free_space_noise_scale)
             self._gp.add(points, values, self._prior().sdf(points), scale)
@@ -310,8 +316,9 @@ class SurfaceService:
             zeros = np.zeros(len(coarse))
             self._variance_gp.add(coarse, zeros, zeros, np.concatenate([coarse_scale, free_scale]))
 
-    def _update_prior(self) -> bool:
-        """Re-register the task prior or refit the sphere; True if the prior moved."""
+    def _update_prior(self, multi_start: bool = True) -> bool:
+        """Re-register the task prior (to the contacts, kept off the empty presses' paths) or
+        refit the sphere; True if the prior moved. `multi_start` False: one start only."""
         cfg = self.config
         if self._n_probes < cfg.register_from_probes:
             return False
@@ -322,7 +329,8 @@ class SurfaceService:
                 self._nominal,
                 cfg.registration,
                 T_base_prior_start=self._placed.T_base_prior,
-                multi_start=self._n_probes in cfg.multi_start_at_probes,
+                multi_start=multi_start and self._n_probes in cfg.multi_start_at_probes,
+                outside_m=self._outside,
             )
             if isinstance(self._canonical, ElbowArmPrior):
                 result, self._canonical = register_arm(
@@ -332,6 +340,7 @@ class SurfaceService:
                     self._nominal_elbow_rad,
                     cfg.registration,
                     result.T_base_prior,
+                    self._outside,
                 )
                 self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
             self.last_registration = result

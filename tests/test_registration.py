@@ -15,7 +15,7 @@ from perception.priors import (
     SpherePrior,
     similarity_matrix,
 )
-from perception.registration import RegistrationConfig, fit_elbow, register_prior
+from perception.registration import RegistrationConfig, fit_elbow, register_arm, register_prior
 
 
 @pytest.fixture(scope="module")
@@ -186,3 +186,20 @@ def test_the_surface_model_of_a_bent_arm_follows_its_forearm(one_torch_thread):
     wrist_top = true.axis_m[2] + [0.0, 0.0, true.radii_m[2]]
     assert abs(service.posterior_sdf(wrist_top[None])[0]) < 0.005
     assert abs(PlacedPrior(nominal, np.eye(4)).sdf(wrist_top[None])[0]) > 0.05  # unbent: far off
+
+
+def test_empty_presses_keep_the_arm_off_their_paths():
+    rng = np.random.default_rng(8)
+    nominal = ElbowArmPrior(0.31, 0.255, (0.05, 0.038, 0.027), 0.5)
+    contacts = _arm_contacts(nominal.with_elbow(1.1), np.eye(4), 150, rng, forearm=False)
+    # A press straight down through the middle of the nominal forearm touched nothing.
+    middle = 0.6 * nominal.axis_m[2]
+    path = middle + np.linspace(0.06, -0.03, 10)[:, None] * [0.0, 0.0, 1.0]
+    assert nominal.sdf(path).min() < -0.02  # the nominal arm is in the way
+    elbow = fit_elbow(nominal, contacts, np.eye(4), 0.5, outside_m=path)
+    margin = RegistrationConfig().outside_margin_m
+    assert nominal.with_elbow(elbow).sdf(path).min() > margin - 0.002
+    result, bent = register_arm(nominal, contacts, np.eye(4), 0.5, outside_m=path)
+    placed = PlacedPrior(bent, result.T_base_prior)
+    assert placed.sdf(path).min() > margin - 0.002
+    assert np.abs(placed.sdf(contacts)).mean() < 2e-3  # still on the contacts
