@@ -74,6 +74,17 @@ def _thinned(points: np.ndarray, max_points: int) -> np.ndarray:
     return points[np.linspace(0, len(points) - 1, max_points).astype(int)]
 
 
+def _stacked(
+    points: np.ndarray, outside_m: np.ndarray | None, max_points: int
+) -> tuple[np.ndarray, int]:
+    """Contacts (thinned), then outside points (thinned), and how many are contacts."""
+    contacts = _thinned(points, max_points)
+    if outside_m is None or not len(outside_m):
+        return contacts, len(contacts)
+    outside = _thinned(np.asarray(outside_m, dtype=np.float64).reshape(-1, 3), max_points)
+    return np.concatenate([contacts, outside]), len(contacts)
+
+
 def _cost_parts(
     prior: SdfPrior, points: np.ndarray, rotation: np.ndarray, t: np.ndarray, log_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -218,13 +229,7 @@ def register_prior(
     if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3:
         raise ValueError(f"registration needs (N, 3) points with N >= 3, got {points.shape}")
     nominal = np.asarray(T_base_prior_nominal, dtype=np.float64)
-    points = _thinned(points, config.max_points)
-    n_contacts = len(points)
-    if outside_m is not None and len(outside_m):
-        outside = _thinned(
-            np.asarray(outside_m, dtype=np.float64).reshape(-1, 3), config.max_points
-        )
-        points = np.concatenate([points, outside])
+    points, n_contacts = _stacked(points, outside_m, config.max_points)
     start = PlacedPrior(prior, nominal if T_base_prior_start is None else T_base_prior_start)
     starts = [start.rotation]
     if multi_start:
@@ -268,13 +273,8 @@ def fit_elbow(
     bounded Brent's method around the best grid point. Contacts on the upper arm alone leave
     the flexion at the nominal.
     """
-    points = _thinned(np.asarray(points_m, dtype=np.float64).reshape(-1, 3), config.max_points)
-    n_contacts = len(points)
-    if outside_m is not None and len(outside_m):
-        outside = _thinned(
-            np.asarray(outside_m, dtype=np.float64).reshape(-1, 3), config.max_points
-        )
-        points = np.concatenate([points, outside])
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    points, n_contacts = _stacked(points, outside_m, config.max_points)
     placed = PlacedPrior(arm, T_base_prior)
     local = placed.to_prior(points)
 
