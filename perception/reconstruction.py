@@ -33,6 +33,7 @@ class ReconstructionConfig:
             marching-cubes mesh.
         poisson_scale: open3d Poisson `scale` (box enlargement).
         poisson_threads: threads for Poisson (open3d's default oversubscribes small machines).
+        max_nodes: most fine-grid nodes a box may have (the grid is held in memory).
     """
 
     resolution_m: float = 0.003
@@ -42,6 +43,7 @@ class ReconstructionConfig:
     poisson: bool = True
     poisson_scale: float = 1.1
     poisson_threads: int = 2
+    max_nodes: int = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,13 @@ def narrow_band_grid(
     if np.any(extent <= 0):
         raise ValueError("upper bound must be above the lower bound on every axis")
     n_coarse = np.ceil(extent / (c * h)).astype(int)  # coarse cells per axis
+    n_nodes = int(np.prod(n_coarse * c + 1))
+    if n_nodes > config.max_nodes:
+        raise ValueError(
+            f"the reconstruction box {np.round(extent, 3).tolist()} m at {h * 1e3:g} mm needs "
+            f"{n_nodes:,} grid nodes, more than max_nodes {config.max_nodes:,}: bound the box "
+            "or coarsen resolution_m"
+        )
     coarse_axes = [origin[i] + c * h * np.arange(n_coarse[i] + 1) for i in range(3)]
     coarse_nodes = np.stack(np.meshgrid(*coarse_axes, indexing="ij"), -1).reshape(-1, 3)
     coarse = sdf(coarse_nodes).reshape(*(n_coarse + 1))
@@ -161,7 +170,10 @@ def mesh_from_sdf(
         poisson = _closed_mesh(*poisson_mesh(verts, -normals, depth, config))
         # Poisson can leave a non-manifold seam; then the closed marching-cubes mesh is kept.
         if poisson[0].is_watertight or not mesh.is_watertight:
+            open_surface = not mesh.is_watertight
             (mesh, n_components), method = poisson, "poisson"
+            if open_surface:  # the surface leaves the box: Poisson's closure beyond it is made up
+                mesh = _cropped(mesh, origin, origin + h * (np.array(values.shape) - 1))
     return MeshResult(
         np.asarray(mesh.vertices),
         np.asarray(mesh.faces),
@@ -170,6 +182,15 @@ def mesh_from_sdf(
         n_components,
         method,
     )
+
+
+def _cropped(mesh: trimesh.Trimesh, lower_m: np.ndarray, upper_m: np.ndarray) -> trimesh.Trimesh:
+    """The faces of `mesh` whose vertices all lie in the box."""
+    inside = np.all((mesh.vertices >= lower_m) & (mesh.vertices <= upper_m), axis=1)
+    keep = inside[mesh.faces].all(axis=1)
+    if keep.all() or not keep.any():
+        return mesh
+    return mesh.submesh([np.flatnonzero(keep)], append=True)
 
 
 def _closed_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[trimesh.Trimesh, int]:

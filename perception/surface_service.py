@@ -415,6 +415,18 @@ class SurfaceService:
         return None
 
     # ----- reconstruction --------------------------------------------------------------
+    def _reconstruction_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the surface can be: the prior's bounds, within the task prior's (as placed)
+        and the contacts' together, plus `surface_margin_m` (a sphere fitted to an arm's
+        contacts is nearly flat: its own bounds run to metres)."""
+        lower, upper = self._prior().bounds_m()
+        task_lower, task_upper = self._placed.bounds_m()
+        if len(self._contacts):
+            task_lower = np.minimum(task_lower, self._contacts.min(axis=0))
+            task_upper = np.maximum(task_upper, self._contacts.max(axis=0))
+        margin = self.config.surface_margin_m
+        return np.maximum(lower, task_lower) - margin, np.minimum(upper, task_upper) + margin
+
     def reconstruct(self) -> Reconstruction:
         """The watertight surface from everything conditioned on so far."""
         cfg = self.config
@@ -429,8 +441,7 @@ class SurfaceService:
                 watertight,
                 {"n_contacts": float(len(self._contacts))},
             )
-        lower, upper = self._prior().bounds_m()
-        lower, upper = lower - cfg.surface_margin_m, upper + cfg.surface_margin_m
+        lower, upper = self._reconstruction_box()
         t0 = time.perf_counter()
         mesh = mesh_from_sdf(self.posterior_sdf, lower, upper, cfg.reconstruction)
         metrics = {

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from perception.metrics import chamfer_mm, sample_mesh, unidirectional_chamfer_mm
-from perception.priors import SpherePrior
+from perception.priors import PlacedPrior, SpherePrior
 from perception.reconstruction import ReconstructionConfig, mesh_from_sdf, narrow_band_grid
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
@@ -105,3 +105,33 @@ def test_chamfer_is_directional_and_respects_the_region():
     assert unidirectional_chamfer_mm(truth, estimate)[1] > 10.0
     with pytest.raises(ValueError, match="no source points"):
         unidirectional_chamfer_mm(truth, estimate, region=lambda p: p[:, 2] > 1.0)
+
+
+def test_a_box_too_large_for_memory_is_refused_with_its_size():
+    config = ReconstructionConfig(resolution_m=0.003, max_nodes=1_000_000)
+    with pytest.raises(ValueError, match=r"needs [\d,]+ grid nodes, more than max_nodes 1,000,000"):
+        narrow_band_grid(ellipsoid_sdf, -np.ones(3), np.ones(3), config)
+
+
+def test_a_nearly_flat_sphere_fit_is_reconstructed_in_the_task_box():
+    from perception.priors import ElbowArmPrior
+
+    arm = ElbowArmPrior(0.31, 0.255, (0.05, 0.038, 0.027), 0.0)  # straight: a cylinder
+    rng = np.random.default_rng(2)
+    config = SurfaceServiceConfig(method="gp_sphere", register_from_probes=3)
+    service = SurfaceService(config, arm, np.eye(4), lambda p: np.ones(len(p), dtype=bool))
+    for x in np.linspace(-0.25, 0.2, 6):  # probes along the top of the arm
+        t = x + 0.01 * rng.uniform(-1, 1, 20)
+        u = rng.uniform(1.3, 1.85, 20)
+        r = np.interp(t, [-0.31, 0.0, 0.255], [0.05, 0.038, 0.027])
+        service.update_surface(np.column_stack([t, r * np.cos(u), r * np.sin(u)]), [0, 0, -1.0])
+    sphere_lower, _ = service._prior().bounds_m()
+    lower, upper = service._reconstruction_box()
+    task_lower, task_upper = PlacedPrior(arm, np.eye(4)).bounds_m()
+    assert np.all(lower >= task_lower - config.surface_margin_m - 1e-9)
+    assert np.all(upper <= task_upper + config.surface_margin_m + 1e-9)
+    assert (sphere_lower < lower - 0.1).any()  # the sphere's own box is far larger
+    vertices = service.reconstruct().vertices_base_m
+    assert len(vertices) and np.all(vertices >= lower - 0.02) and np.all(vertices <= upper + 0.02)
+    gaps = np.linalg.norm(service.contacts_base_m[:, None] - vertices[None], axis=2).min(axis=1)
+    assert np.median(gaps) < 0.005  # the surface passes through the contacts
