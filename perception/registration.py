@@ -258,6 +258,12 @@ def register_prior(
     return RegistrationResult(T, cost, rms, float(inlier.mean()))
 
 
+def _elbow_grid(arm: ElbowArmPrior, spacing_rad: float) -> np.ndarray:
+    """Flexions over the arm prior's bounds, at most `spacing_rad` apart, both ends included."""
+    lo, hi = arm.elbow_bounds_rad
+    return np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / spacing_rad)) + 1))
+
+
 def fit_elbow(
     arm: ElbowArmPrior,
     points_m: np.ndarray,
@@ -284,8 +290,7 @@ def fit_elbow(
         offset = (elbow_rad - nominal_elbow_rad) / config.elbow_sigma_rad
         return _robust_cost(residual, np.array([offset]), config.residual_scale_m, n_contacts)
 
-    lo, hi = arm.elbow_bounds_rad
-    grid = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / config.elbow_grid_rad)) + 1))
+    grid = _elbow_grid(arm, config.elbow_grid_rad)
     best = int(np.argmin([cost(a) for a in grid]))
     bracket = (grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)])
     refined = minimize_scalar(cost, bounds=bracket, method="bounded", options={"xatol": 1e-3})
@@ -307,10 +312,8 @@ def register_arm(
     refined by `fit_elbow` and the placement once more. Bending and placing one after the
     other does not work: the placement tilts a wrongly bent forearm onto the contacts and
     then holds the elbow where it was."""
-    lo, hi = arm.elbow_bounds_rad
-    grid = np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / (2 * config.elbow_grid_rad))) + 1))
     best = None
-    for elbow in grid:
+    for elbow in _elbow_grid(arm, 2 * config.elbow_grid_rad):
         bent = arm.with_elbow(float(elbow))
         result = register_prior(
             bent, points_m, T_base_prior_nominal, config, T_base_prior_start, False, outside_m

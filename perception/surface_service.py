@@ -142,9 +142,8 @@ class SurfaceService:
     def _surface_seeds(self, prior: SdfPrior, scale: float) -> np.ndarray:
         """Candidate seeds on the canonical prior, `candidate_spacing_m` apart once placed."""
         cfg = self.config
-        return surface_samples(prior, cfg.candidate_spacing_m / scale, cfg.max_candidates, seed=0)[
-            0
-        ]
+        seeds, _ = surface_samples(prior, cfg.candidate_spacing_m / scale, cfg.max_candidates, 0)
+        return seeds
 
     # ----- the field -------------------------------------------------------------------
     def _placed_seeds(self) -> np.ndarray:
@@ -333,6 +332,7 @@ class SurfaceService:
                 outside_m=self._outside,
             )
             if isinstance(self._canonical, ElbowArmPrior):
+                before = self._canonical.elbow_rad
                 result, self._canonical = register_arm(
                     self._canonical,
                     self._contacts,
@@ -342,7 +342,8 @@ class SurfaceService:
                     result.T_base_prior,
                     self._outside,
                 )
-                self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
+                if self._canonical.elbow_rad != before:  # the candidates' seeds move with it
+                    self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
             self.last_registration = result
             self._placed = PlacedPrior(self._canonical, result.T_base_prior)
         else:

@@ -19,7 +19,7 @@ from skills.base import Param, Skill, register
 from skills.poses import (
     approach_pose,
     finger_axis_points,
-    interpolated_poses,
+    poses_along,
     position_error_m,
     transit_pose,
     translated_along_tool_z,
@@ -64,8 +64,7 @@ def slowed_near_surface(
         if leg.joint or length < spacing_m:
             out.append(leg)
             continue
-        fractions = np.linspace(0.0, 1.0, int(np.ceil(length / spacing_m)) + 1)
-        poses = interpolated_poses(start, leg.pose, fractions)
+        poses = poses_along(start, leg.pose, spacing_m)
         points = np.concatenate([fingers(T) for T in poses])
         near = clearance(points).reshape(len(poses), -1).min(axis=1) < near_m
         # A stretch is near if either of its ends is; consecutive stretches alike are one leg.
@@ -324,11 +323,6 @@ class Press(MotionSkill):
         self.start_T_base_tcp = arm.state().T_base_tcp.copy()
         return translated_along_tool_z(self.start_T_base_tcp, self.params["max_depth_m"])
 
-    def fingertip_m(self, T_base_tcp: np.ndarray) -> np.ndarray:
-        """Where the fingertips are (on the MOE axis) for a TCP pose, base frame, m."""
-        tip = T_base_tcp @ self.context.T_tcp_moe @ [0.0, 0.0, self.context.finger_length_m, 1]
-        return tip[:3]
-
     def check(self, state: ArmState) -> Status | None:
         shape = self.read(keys.SHAPE)
         if shape is not None and shape.deflection_m >= self.params["contact_deflection_m"]:
@@ -342,9 +336,11 @@ class Press(MotionSkill):
         return None
 
     def arrived(self) -> Status:
-        end = self.context.rig.arm.state().T_base_tcp
-        path = np.array([self.fingertip_m(self.start_T_base_tcp), self.fingertip_m(end)])
-        self.write(keys.FREE_PATH, path)
+        context = self.context
+        ends = (self.start_T_base_tcp, context.rig.arm.state().T_base_tcp)
+        # The fingertips are the last point on the MOE axis.
+        path = [finger_axis_points(T, context.T_tcp_moe, context.finger_length_m)[-1] for T in ends]
+        self.write(keys.FREE_PATH, np.array(path))
         return self.fail_probe(f"no contact within {self.params['max_depth_m'] * 1e3:.0f} mm")
 
     def failed(self, message: str) -> Status:

@@ -19,8 +19,7 @@ from skills.poses import (
     approach_pose,
     finger_axis_points,
     gravity_in,
-    interpolated_poses,
-    position_error_m,
+    poses_along,
     transit_pose,
     translated_along_tool_z,
 )
@@ -274,8 +273,7 @@ class SelectProbe(BackgroundSkill):
         lift = [(transit_pose(arm.state().T_base_tcp, float(home[2, 3])), False)]
 
         def clear_way_down(above: np.ndarray, pose: np.ndarray) -> bool:
-            n = max(2, int(np.ceil(position_error_m(above, pose) / 0.01)) + 1)
-            poses = interpolated_poses(above, pose, np.linspace(0.0, 1.0, n))
+            poses = poses_along(above, pose, 0.01)
             fingers = [
                 finger_axis_points(T, context.T_tcp_moe, context.finger_length_m) for T in poses
             ]

@@ -65,6 +65,13 @@ def interpolated_poses(
     return poses
 
 
+def poses_along(T_start: np.ndarray, T_goal: np.ndarray, spacing_m: float) -> np.ndarray:
+    """(K, 4, 4) poses on the straight line from `T_start` to `T_goal`, both ends included,
+    at most `spacing_m` apart (K >= 2)."""
+    n = max(2, int(np.ceil(position_error_m(T_start, T_goal) / spacing_m)) + 1)
+    return interpolated_poses(T_start, T_goal, np.linspace(0.0, 1.0, n))
+
+
 def position_error_m(T_a: np.ndarray, T_b: np.ndarray) -> float:
     """Distance between the origins of two poses, m."""
     return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]))

@@ -636,9 +636,7 @@ class SimRig:
         if np.linalg.norm(centre_moe) < self._subject_radius + self._reach_m + (
             self.config.contact_margin_m
         ):
-            subject = self._subject
-            sdf = subject.sdf.moved(T_moe_base @ subject.T_base_subject)
-            contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
+            contact = self._contact_at(T_base_moe)
         key = (tuple(self.tendons.position), tuple(gravity_moe))
         free = self._free_result[1] if self._free_result and self._free_result[0] == key else None
         if free is not None:  # the free shape for these tendons: reuse it while untouched
@@ -672,6 +670,12 @@ class SimRig:
         }
         return result
 
+    def _contact_at(self, T_base_moe: np.ndarray) -> ContactSpec:
+        """The subject (its field and compliant layer) as the fingers see it from this pose."""
+        subject = self._subject
+        sdf = subject.sdf.moved(np.linalg.inv(T_base_moe) @ subject.T_base_subject)
+        return ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
+
     def _solve_by_continuation(
         self, T_base_moe: np.ndarray, gravity_moe: np.ndarray
     ) -> SolveResult | None:
@@ -681,17 +685,17 @@ class SimRig:
         newtons in the arm bench) reached the sensors."""
         start = self._warm_T_base_moe
         rotations = Slerp([0.0, 1.0], Rotation.from_matrix([start[:3, :3], T_base_moe[:3, :3]]))
-        subject = self._subject
         for n_steps in CONTINUATION_STEPS:
             warm, result = self._warm, None
             for fraction in np.arange(1, n_steps + 1) / n_steps:
                 T = np.eye(4)
                 T[:3, :3] = rotations([fraction]).as_matrix()[0]
                 T[:3, 3] = start[:3, 3] + fraction * (T_base_moe[:3, 3] - start[:3, 3])
-                sdf = subject.sdf.moved(np.linalg.inv(T) @ subject.T_base_subject)
-                contact = ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
                 result = self._model.solve(
-                    self.tendons.position, contact=contact, warm=warm, gravity_m_s2=gravity_moe
+                    self.tendons.position,
+                    contact=self._contact_at(T),
+                    warm=warm,
+                    gravity_m_s2=gravity_moe,
                 )
                 if not result.converged:
                     break
