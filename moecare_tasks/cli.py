@@ -160,10 +160,28 @@ def _bench_shape(args: argparse.Namespace) -> int:
     return _report_goals(shape.goals(rows))
 
 
+def _row_counts(text: str) -> tuple[int, int, int]:
+    """`--conditions`: three counts >= 0, for the bald, wig and arm rows."""
+    try:
+        counts = tuple(int(n) for n in text.split(","))
+    except ValueError:
+        counts = ()
+    if len(counts) != 3 or min(counts) < 0:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: needs three counts >= 0 for bald,wig,arm, e.g. 30,30,15"
+        )
+    return counts
+
+
 def _bench_contact(args: argparse.Namespace) -> int:
     from moecare_tasks.benches import contact
 
-    config = contact.ContactBenchConfig(checkpoint=args.checkpoint or "")
+    config = contact.ContactBenchConfig(
+        conditions=args.conditions,
+        head_seed=args.head_seed,
+        arm_seed=args.arm_seed,
+        checkpoint=args.checkpoint or "",
+    )
     rows = contact.run_contact_bench(config)
     _write_rows(args.json, rows)
     print(contact.format_table(rows))
@@ -330,13 +348,23 @@ def build_parser() -> argparse.ArgumentParser:
     shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
     shape.set_defaults(func=_bench_shape)
     contact_bench = benches.add_parser(
-        "contact", help="Table II: contact localisation, ours vs KNN"
+        "contact", help="Table II: contact localisation, ours vs KNN and the geometric extreme"
     )
     contact_bench.add_argument("--json", help="write the table's rows to this JSON file")
     contact_bench.add_argument(
         "--checkpoint",
         help="contact DGCNN checkpoint (default: the shipped one; the KNN baseline beside it)",
     )
+    contact_bench.add_argument(
+        "--conditions",
+        type=_row_counts,
+        default=(30, 30, 15),
+        help="contact conditions per row: bald,wig,arm (default 30,30,15)",
+    )
+    contact_bench.add_argument(
+        "--head-seed", type=int, default=7001, help="seed of the head (bald and wig rows)"
+    )
+    contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
     contact_bench.set_defaults(func=_bench_contact)
 
     surface_bench = benches.add_parser(

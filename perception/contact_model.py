@@ -37,6 +37,8 @@ class ContactModelConfig:
         min_points: when fewer vertices reach the threshold, the most probable ones up to this
             many are the contact points (call it on shapes known to be in contact, e.g. after
             the press saw the deflection; 0 allows an empty answer).
+        approach_moe: the direction the fingers move toward the subject while pressing, MOE
+            frame, for networks that take it (the probe cycle presses along the fingers, +z).
     """
 
     checkpoint: str = ""
@@ -44,6 +46,7 @@ class ContactModelConfig:
     threshold: float = 0.0
     threads: int = 0
     min_points: int = 1
+    approach_moe: tuple[float, float, float] = (0.0, 0.0, 1.0)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold < 1.0:
@@ -52,6 +55,8 @@ class ContactModelConfig:
             )
         if self.threads < 0 or self.min_points < 0:
             raise ValueError("threads and min_points must be >= 0")
+        if len(self.approach_moe) != 3 or not np.linalg.norm(self.approach_moe) > 0:
+            raise ValueError(f"approach_moe must be a non-zero 3-vector, got {self.approach_moe}")
 
 
 def _device(choice: str) -> torch.device:
@@ -82,6 +87,7 @@ class ContactEstimator:
         self.model, self.info = load_checkpoint(path, self.device)
         self.threshold = config.threshold or float(self.info["threshold"])
         self.min_points = config.min_points
+        self.approach_moe = np.asarray(config.approach_moe, dtype=float)
         self.path = path
 
     @property
@@ -90,28 +96,45 @@ class ContactEstimator:
         return self.model.n_vertices
 
     def estimate(
-        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+        self,
+        vertices_moe_m: np.ndarray,
+        free_vertices_moe_m: np.ndarray,
+        approach_moe: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """(probabilities (V,), force_moe_n (3,)) for one fitted shape and its free shape
-        (both (V, 3), MOE frame, m). The force is the net force the subject applies to the
-        fingers, N."""
+        (both (V, 3), MOE frame, m), pressed along `approach_moe` (default: the config's). The
+        force is the net force the subject applies to the fingers, N."""
+        approach = self.approach_moe if approach_moe is None else approach_moe
         probabilities, force = self.estimate_batch(
-            np.asarray(vertices_moe_m)[None], np.asarray(free_vertices_moe_m)[None]
+            np.asarray(vertices_moe_m)[None],
+            np.asarray(free_vertices_moe_m)[None],
+            np.asarray(approach, dtype=float)[None],
         )
         return probabilities[0], force[0]
 
     def estimate_batch(
-        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+        self,
+        vertices_moe_m: np.ndarray,
+        free_vertices_moe_m: np.ndarray,
+        approach_moe: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The same for (B, V, 3) shapes: probabilities (B, V), forces (B, 3)."""
+        """The same for (B, V, 3) shapes and (B, 3) approach directions (default: the
+        config's): probabilities (B, V), forces (B, 3)."""
         shape = (self.n_vertices, 3)
         for name, array in (("vertices_moe_m", vertices_moe_m), ("free", free_vertices_moe_m)):
             if np.ndim(array) != 3 or np.shape(array)[1:] != shape:
                 raise ValueError(f"{name} must be (B, {shape[0]}, 3), got {np.shape(array)}")
-        x = torch.as_tensor(np.asarray(vertices_moe_m, np.float32), device=self.device)
-        free = torch.as_tensor(np.asarray(free_vertices_moe_m, np.float32), device=self.device)
+        batch = len(vertices_moe_m)
+        if approach_moe is None:
+            approach_moe = np.tile(self.approach_moe, (batch, 1))
+        if np.shape(approach_moe) != (batch, 3):
+            raise ValueError(f"approach_moe must be ({batch}, 3), got {np.shape(approach_moe)}")
+        x, free, approach = (
+            torch.as_tensor(np.asarray(a, np.float32), device=self.device)
+            for a in (vertices_moe_m, free_vertices_moe_m, approach_moe)
+        )
         with torch.inference_mode():
-            logits, force = self.model(x, free)
+            logits, force = self.model(x, free, approach)
         return (
             torch.sigmoid(logits).cpu().numpy().astype(np.float64),
             force.cpu().numpy().astype(np.float64),
@@ -132,8 +155,12 @@ class ContactEstimator:
         return np.asarray(vertices_moe_m, dtype=float)[self.contact_mask(probabilities)]
 
     def estimate_contact(
-        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+        self,
+        vertices_moe_m: np.ndarray,
+        free_vertices_moe_m: np.ndarray,
+        approach_moe: np.ndarray | None = None,
     ) -> ContactEstimate:
-        """Contact points and net force (MOE frame) for one fitted shape and its free shape."""
-        probabilities, force = self.estimate(vertices_moe_m, free_vertices_moe_m)
+        """Contact points and net force (MOE frame) for one fitted shape and its free shape,
+        pressed along `approach_moe` (default: the config's)."""
+        probabilities, force = self.estimate(vertices_moe_m, free_vertices_moe_m, approach_moe)
         return ContactEstimate(self.contact_points(vertices_moe_m, probabilities), force)

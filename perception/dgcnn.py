@@ -3,7 +3,10 @@
 Plain torch, no torch-geometric. The fitted finger surface (both fingers, V vertices, MOE frame)
 is subsampled to a fixed set of template vertices (farthest-point sampling on the rest shape, so
 the set is the same for every shape); each point carries its position and, optionally, its
-displacement from the free (contact-free) shape for the same tendon state. EdgeConv layers
+displacement from the free (contact-free) shape for the same tendon state and, optionally, how
+far it lies behind the fingers' extreme along the approach (the direction the fingers move
+toward the subject, MOE frame) with that direction itself: a press touches first where the
+fingers reach furthest along it, which the shape alone does not tell. EdgeConv layers
 build a k-nearest-neighbour graph in their input feature space (recomputed per layer: the first
 on positions and displacements, later ones on learned features), apply a shared linear map,
 batch norm and leaky ReLU to the edge features [x_j - x_i, x_i] and max-pool over the k
@@ -36,8 +39,11 @@ class DgcnnConfig:
         global_channels: channels of the global (max-pooled) feature.
         head_channels: hidden channels of the segmentation and force heads.
         use_free_shape: add each vertex's displacement from the free shape as input.
+        use_approach: add each vertex's distance behind the fingers' extreme along the approach
+            direction and the direction (4 channels); the network then needs the direction.
         position_scale_m: positions are divided by this, m.
         displacement_scale_m: displacements from the free shape are divided by this, m.
+        approach_scale_m: distances behind the extreme along the approach are divided by this, m.
         force_scale_n: the force head predicts force / force_scale_n, N.
     """
 
@@ -47,8 +53,10 @@ class DgcnnConfig:
     global_channels: int = 128
     head_channels: int = 64
     use_free_shape: bool = True
+    use_approach: bool = True
     position_scale_m: float = 0.05
     displacement_scale_m: float = 0.005
+    approach_scale_m: float = 0.01
     force_scale_n: float = 1.0
 
     def __post_init__(self) -> None:
@@ -56,7 +64,8 @@ class DgcnnConfig:
             raise ValueError("need n_points >= 2, k >= 1 and at least one EdgeConv layer")
         if self.k > self.n_points:
             raise ValueError(f"k ({self.k}) must not exceed n_points ({self.n_points})")
-        if min(self.position_scale_m, self.displacement_scale_m, self.force_scale_n) <= 0:
+        scales = (self.position_scale_m, self.displacement_scale_m, self.approach_scale_m)
+        if min(*scales, self.force_scale_n) <= 0:
             raise ValueError("the scales must be > 0")
 
 
@@ -142,7 +151,7 @@ class ContactDgcnn(nn.Module):
         self.register_buffer("sample_ids", torch.tensor(sample, dtype=torch.long))
         self.register_buffer("interp_ids", torch.tensor(nearest, dtype=torch.long))
         self.register_buffer("interp_weights", torch.tensor(weight, dtype=torch.float32))
-        in_channels = 6 if config.use_free_shape else 3
+        in_channels = 3 + 3 * config.use_free_shape + 4 * config.use_approach
         layers, channels = [], in_channels
         for out in config.edge_channels:
             layers.append(EdgeConv(channels, out, config.k))
@@ -166,17 +175,37 @@ class ContactDgcnn(nn.Module):
         """V, the template's vertex count."""
         return len(self.rest_vertices_m)
 
-    def features(self, vertices_m: torch.Tensor, free_vertices_m: torch.Tensor) -> torch.Tensor:
-        """(B, C, n_points) network input from (B, V, 3) fitted and free shapes."""
+    def features(
+        self,
+        vertices_m: torch.Tensor,
+        free_vertices_m: torch.Tensor,
+        approach: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(B, C, n_points) network input from (B, V, 3) fitted and free shapes and (B, 3)
+        approach directions."""
         c = self.config
         x = vertices_m[:, self.sample_ids]
         parts = [x / c.position_scale_m]
         if c.use_free_shape:
             parts.append((x - free_vertices_m[:, self.sample_ids]) / c.displacement_scale_m)
+        if c.use_approach:
+            if approach is None or approach.shape != (len(x), 3):
+                raise ValueError(
+                    f"this network needs the approach direction, ({len(x)}, 3), got "
+                    f"{None if approach is None else tuple(approach.shape)}"
+                )
+            unit = approach / approach.norm(dim=1, keepdim=True).clamp_min(1e-9)
+            reach = (x * unit[:, None, :]).sum(dim=2)
+            behind = reach.max(dim=1, keepdim=True).values - reach
+            parts.append((behind / c.approach_scale_m).unsqueeze(2))
+            parts.append(unit[:, None, :].expand(-1, x.shape[1], -1))
         return torch.cat(parts, dim=2).transpose(1, 2)
 
     def forward(
-        self, vertices_m: torch.Tensor, free_vertices_m: torch.Tensor
+        self,
+        vertices_m: torch.Tensor,
+        free_vertices_m: torch.Tensor,
+        approach: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Contact logits (B, V) for every template vertex and net force (B, 3), N.
 
@@ -184,6 +213,8 @@ class ContactDgcnn(nn.Module):
             vertices_m: (B, V, 3) fitted shapes, MOE frame.
             free_vertices_m: (B, V, 3) free shapes for the same tendon states (ignored when the
                 config does not use them).
+            approach: (B, 3) directions the fingers moved toward the subject, MOE frame (needed
+                when the config uses them).
         """
         if vertices_m.ndim != 3 or vertices_m.shape[1:] != (self.n_vertices, 3):
             raise ValueError(
@@ -191,7 +222,7 @@ class ContactDgcnn(nn.Module):
             )
         if free_vertices_m.shape != vertices_m.shape:
             raise ValueError("free_vertices_m must have the shape of vertices_m")
-        x = self.features(vertices_m, free_vertices_m)
+        x = self.features(vertices_m, free_vertices_m, approach)
         outputs = []
         for layer in self.edge_convs:
             x = layer(x)
@@ -232,6 +263,7 @@ def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[ContactDg
         raise ValueError(f"{path} is not a contact DGCNN checkpoint (moecare-contact-dgcnn-1)")
     raw = dict(data["config"])
     raw["edge_channels"] = tuple(raw["edge_channels"])
+    raw.setdefault("use_approach", False)  # checkpoints from before the approach input
     config = DgcnnConfig(**raw)
     rest = data["state_dict"]["rest_vertices_m"].numpy()
     model = ContactDgcnn(rest, config)

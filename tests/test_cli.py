@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from moecare_tasks.cli import main
 from tests.conftest import MOCK_CONFIG, REPO
 
@@ -62,3 +64,11 @@ def test_run_on_the_mock_rig_and_bad_input(tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text())["status"] == "success"
     assert main(["run", "haircare", "--rig", "mock", "--set", "n_probes=ten"]) == 2
     assert "n_probes" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("counts", ["30,30", "3,x,1", "1,-1,1"])
+def test_bench_contact_refuses_bad_condition_counts(counts, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["bench", "contact", "--conditions", counts])
+    assert stop.value.code == 2
+    assert "needs three counts >= 0 for bald,wig,arm" in capsys.readouterr().err

@@ -51,7 +51,7 @@ def test_predicted_points_lie_near_the_true_contact_patch(chain):
             markers[rng.integers(len(markers))] = np.nan  # one marker missing
             arap.reset(free)
             fitted = arap.fit(markers, rest_vertices_m=free, iterations=40)
-            estimate = estimator.estimate_contact(fitted, free)
+            estimate = estimator.estimate_contact(fitted, free, approach_moe=direction)
             assert estimate.force_moe_n.shape == (3,)
             points = estimate.points_moe_m
             assert len(points) >= 1  # min_points: the shape is known to be in contact
@@ -83,10 +83,9 @@ def test_bench_rows_have_the_table_columns():
 
     rows = run_contact_bench(ContactBenchConfig(conditions=(1, 0, 1)))
     assert [(r["subject"], r["method"]) for r in rows] == [
-        ("bald", "ours"),
-        ("bald", "baseline"),
-        ("arm", "ours"),
-        ("arm", "baseline"),
+        (subject, method)
+        for subject in ("bald", "arm")
+        for method in ("ours", "baseline", "extreme")
     ]
     for r in rows:
         assert r["conditions"] == 1

@@ -79,11 +79,31 @@ def test_farthest_points_are_distinct_and_spread():
 def test_output_shapes_on_each_device(device):
     model = ContactDgcnn(_rest(), SMALL).to(device).eval()
     x = torch.tensor(_rest(), dtype=torch.float32, device=device).expand(3, -1, -1)
-    logits, force = model(x, x)
+    up = torch.tensor([[0.0, 0.0, 1.0]], device=device).expand(3, -1)
+    logits, force = model(x, x, up)
     assert logits.shape == (3, 120) and force.shape == (3, 3)
     assert logits.device.type == device and torch.all(torch.isfinite(logits))
     with pytest.raises(ValueError):
-        model(x[:, :100], x[:, :100])
+        model(x[:, :100], x[:, :100], up)
+    with pytest.raises(ValueError, match="needs the approach direction"):
+        model(x, x)
+
+
+def test_the_approach_input_is_the_distance_behind_the_extreme():
+    model = ContactDgcnn(_rest(), SMALL)
+    x = torch.tensor(_rest(), dtype=torch.float32)[None]
+    sampled = x[0, model.sample_ids].numpy()
+    for direction in ([0.0, 0.0, 1.0], [0.0, -2.0, 0.0]):
+        a = torch.tensor([direction])
+        features = model.features(x, x, a)[0].numpy()  # (C, n): pos, displacement, behind, dir
+        unit = np.asarray(direction) / np.linalg.norm(direction)
+        reach = sampled @ unit
+        expected = (reach.max() - reach) / SMALL.approach_scale_m
+        assert np.allclose(features[6], expected, atol=1e-4)
+        assert np.allclose(features[7:10], unit[:, None], atol=1e-6)
+    assert features.shape[0] == 10
+    without = ContactDgcnn(_rest(), DgcnnConfig(**{**SMALL.__dict__, "use_approach": False}))
+    assert without.features(x, x).shape[1] == 6
 
 
 def _tiny_set(n: int = 12, seed: int = 0):
@@ -102,12 +122,13 @@ def _tiny_set(n: int = 12, seed: int = 0):
         forces.append([0.0, -dent.sum() / 10.0, 0.0])
     t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
     free = torch.tensor(rest, dtype=torch.float32).expand(n, -1, -1)
-    return rest, t(xs), free, t(labels), t(forces)
+    approach = torch.tensor([[0.0, -1.0, 0.0]]).expand(n, -1)
+    return rest, t(xs), free, approach, t(labels), t(forces)
 
 
 def test_training_steps_lower_the_loss():
     torch.manual_seed(0)
-    rest, x, free, y, f = _tiny_set()
+    rest, x, free, a, y, f = _tiny_set()
     model = ContactDgcnn(rest, SMALL)
     optimiser = torch.optim.Adam(model.parameters(), lr=5e-3)
     pos_weight = torch.tensor(float((1 - y.mean()) / y.mean()))
@@ -115,14 +136,14 @@ def test_training_steps_lower_the_loss():
     def loss_now() -> float:
         model.eval()
         with torch.no_grad():
-            logits, force = model(x, free)
+            logits, force = model(x, free, a)
         model.train()
         bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, y, pos_weight=pos_weight)
         return float(bce + torch.nn.functional.mse_loss(force, f))
 
     before = loss_now()
     for _ in range(40):
-        logits, force = model(x, free)
+        logits, force = model(x, free, a)
         loss = torch.nn.functional.binary_cross_entropy_with_logits(
             logits, y, pos_weight=pos_weight
         ) + torch.nn.functional.mse_loss(force, f)
@@ -134,7 +155,7 @@ def test_training_steps_lower_the_loss():
 
 def test_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
-    rest, x, free, _, _ = _tiny_set(3)
+    rest, x, free, approach, _, _ = _tiny_set(3)
     model = ContactDgcnn(rest, SMALL).eval()
     path = tmp_path / "m.pt"
     save_checkpoint(path, model, 0.42, {"held_out_iou": 0.5}, {"epochs": 1})
@@ -142,9 +163,16 @@ def test_checkpoint_round_trip(tmp_path):
     assert info["threshold"] == pytest.approx(0.42) and info["metrics"]["held_out_iou"] == 0.5
     assert loaded.config == SMALL
     with torch.no_grad():
-        a, fa = model(x, free)
-        b, fb = loaded(x, free)
+        a, fa = model(x, free, approach)
+        b, fb = loaded(x, free, approach)
     assert torch.allclose(a, b) and torch.allclose(fa, fb)
+    # A checkpoint from before the approach input has neither key and loads without it.
+    shape_only = DgcnnConfig(**{**SMALL.__dict__, "use_approach": False})
+    save_checkpoint(path, ContactDgcnn(rest, shape_only), 0.5, {}, {})
+    older = torch.load(path, weights_only=False)
+    del older["config"]["use_approach"], older["config"]["approach_scale_m"]
+    torch.save(older, path)
+    assert load_checkpoint(path)[0].config == shape_only
     torch.save({"format": "other"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="not a contact DGCNN checkpoint"):
         load_checkpoint(tmp_path / "bad.pt")

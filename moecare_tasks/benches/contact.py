@@ -10,7 +10,10 @@ a random depth, in steps, stopping early when the true net force would pass the 
 Every frame is solved by the finger model, rendered by the simulated wrist camera (noise on,
 hair and gown in the scene), and goes through the whole chain: keypoints, marker tracking, ARAP
 (warm-started along the press, the free shape of the tendon state as rest shape), then the
-contact estimators on the last frame. The predicted points are registered in the base frame and
+contact estimators on the last frame, each told the direction MOE moved (in its own frame), as
+the probe cycle knows it: ours (the DGCNN), the baseline (KNN, after Zöller et al.) and, as a
+geometric reference, the fitted surface furthest along that direction (`TipContactEstimator`).
+The predicted points are registered in the base frame and
 pooled over a row's conditions; the figures are the average and maximum unidirectional Chamfer
 distance from them to the ground-truth bald surface (mm), as the paper reports, beside per-vertex
 precision, recall and IoU against the simulator's labels (pooled counts; for the baseline, the
@@ -45,6 +48,7 @@ from perception.keypoints import KeypointConfig, detect_markers
 from perception.knn_baseline import KnnContactBaseline
 from perception.marker_tracking import MarkerTracker, TrackingConfig
 from perception.metrics import distances_to, mask_scores
+from perception.tip_contact import TipContactEstimator
 
 # Table II of the paper: (subject, method) -> (avg CD, max CD), mm.
 PAPER_TABLE_II_MM = {
@@ -56,6 +60,7 @@ PAPER_TABLE_II_MM = {
     ("arm", "baseline"): (6.88, 14.45),
 }
 SUBJECTS = ("bald", "wig", "arm")
+METHODS = ("ours", "baseline", "extreme")
 
 
 @dataclass(frozen=True)
@@ -167,6 +172,7 @@ class _Chain:
     estimator: ArapShapeEstimator
     ours: ContactEstimator
     baseline: KnnContactBaseline
+    extreme: TipContactEstimator
     camera: CameraConfig
 
 
@@ -247,13 +253,17 @@ def _condition(
     truth, T_base_moe = last
     if not truth.contact_label.any():
         return None
+    approach_moe = T_base_moe[:3, :3].T @ direction
     start = time.process_time()
-    probabilities, force = chain.ours.estimate(fitted, free.surface_m)
+    probabilities, force = chain.ours.estimate(fitted, free.surface_m, approach_moe)
     seconds = time.process_time() - start
     ours = chain.ours.contact_points(fitted, probabilities)
     features = chain.baseline.features(fitted, free.surface_m)
     segment = int(chain.baseline.predict(features)[0])
     base_point = fitted[chain.baseline.vertex_classes == segment].mean(axis=0)
+    extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe)
+    if not extreme.any():  # no finger deflected past the estimator's threshold: both extremes
+        extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe, min_deflection_m=0.0)
 
     def to_base(points: np.ndarray) -> np.ndarray:
         return points @ T_base_moe[:3, :3].T + T_base_moe[:3, 3]
@@ -263,6 +273,8 @@ def _condition(
         "ours_mask": chain.ours.contact_mask(probabilities),
         "baseline_points": to_base(base_point[None]),
         "baseline_mask": chain.baseline.vertex_classes == segment,
+        "extreme_points": to_base(fitted[extreme]),
+        "extreme_mask": extreme,
         "label": truth.contact_label,
         "true_points": to_base(truth.surface_m[truth.contact_label]),
         "force_error_n": float(np.linalg.norm(force - truth.net_force_n)),
@@ -299,11 +311,11 @@ def run_row(name: str, n_conditions: int, chain: _Chain, config: ContactBenchCon
         results.append(result)
     true_d = distances_to(np.concatenate([r["true_points"] for r in results]), truth_mesh)
     rows = []
-    for method in ("ours", "baseline"):
+    for method in METHODS:
         points = [r[f"{method}_points"] for r in results]
         pooled = np.concatenate(points) if points else np.empty((0, 3))
         d = distances_to(pooled, truth_mesh) * 1e3 if len(pooled) else np.array([np.nan])
-        paper = PAPER_TABLE_II_MM[(name, method)]
+        paper = PAPER_TABLE_II_MM.get((name, method), (None, None))
         row = {
             "subject": name,
             "method": method,
@@ -330,7 +342,7 @@ def run_row(name: str, n_conditions: int, chain: _Chain, config: ContactBenchCon
 
 
 def run_contact_bench(config: ContactBenchConfig = ContactBenchConfig()) -> list[dict]:
-    """All rows: for each subject with conditions, ours then the baseline."""
+    """All rows: for each subject with conditions, one per method (METHODS order)."""
     model = MoeModel(MoeParams())
     anchors = np.flatnonzero(model.rest_surface_m[:, 2] < 1e-6)
     estimator = ArapShapeEstimator(
@@ -355,7 +367,9 @@ def run_contact_bench(config: ContactBenchConfig = ContactBenchConfig()) -> list
     )
     if not baseline_path.is_file():
         raise ValueError(f"no KNN baseline at {baseline_path}; `moecare train contact` writes one")
-    chain = _Chain(model, estimator, ours, KnnContactBaseline.load(baseline_path), config.camera)
+    knn = KnnContactBaseline.load(baseline_path)
+    extreme = TipContactEstimator(model.finger_of_vertex)
+    chain = _Chain(model, estimator, ours, knn, extreme, config.camera)
     rows = []
     for name, n in zip(SUBJECTS, config.conditions, strict=True):
         if n:
@@ -371,7 +385,11 @@ def format_table(rows: list[dict]) -> str:
     )
     lines = [head, "-" * len(head)]
     for r in rows:
-        paper = f"{r['paper_avg_cd_mm']:.2f}/{r['paper_max_cd_mm']:.2f}"
+        paper = (
+            f"{r['paper_avg_cd_mm']:.2f}/{r['paper_max_cd_mm']:.2f}"
+            if r["paper_avg_cd_mm"] is not None
+            else "—"
+        )
         force = (
             f"{r['force_error_mean_n']:7.2f}{r['force_error_p95_n']:7.2f}{r['ms_per_shape']:7.1f}"
             if "force_error_mean_n" in r

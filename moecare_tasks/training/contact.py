@@ -228,11 +228,13 @@ def prepare_arap_inputs(
 @dataclass
 class ContactData:
     """Training arrays (S samples, V vertices, MOE frame): shapes the network sees, free shapes,
-    labels, net forces (N), press ids (for the split), per-vertex contact forces (N), each
-    simulated vertex's distance to the object (m) and the mesh."""
+    approach directions (unit, the fingers' motion toward the object: the press direction
+    reversed), labels, net forces (N), press ids (for the split), per-vertex contact forces (N),
+    each simulated vertex's distance to the object (m) and the mesh."""
 
     vertices_m: np.ndarray
     free_m: np.ndarray
+    approach: np.ndarray
     label: np.ndarray
     force_n: np.ndarray
     press_id: np.ndarray
@@ -245,7 +247,9 @@ class ContactData:
 
 def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> ContactData:
     """All samples of one or more dataset directories (ARAP caches needed if use_arap_inputs)."""
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("x", "free", "y", "f", "p", "cf", "d")}
+    parts: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("x", "free", "a", "y", "f", "p", "cf", "d")
+    }
     mesh = None
     for n, shard in enumerate(_shards(data_dir)):
         with np.load(shard) as data:
@@ -262,6 +266,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
             press_id = n * 100_000 + data["press_index"].astype(np.int64)
             for key, array in (
                 ("free", data["free_surface_m"][data["press_index"]]),
+                ("a", -data["press_direction"]),
                 ("y", data["contact_label"]),
                 ("f", data["net_force_n"]),
                 ("p", press_id),
@@ -275,6 +280,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
     return ContactData(
         cat["x"].astype(np.float32),
         cat["free"].astype(np.float32),
+        cat["a"].astype(np.float32),
         cat["y"].astype(bool),
         cat["f"].astype(np.float32),
         cat["p"],
@@ -320,14 +326,20 @@ def _device(choice: str) -> torch.device:
     return torch.device(choice)
 
 
-def _predict(model: ContactDgcnn, x, free, device, batch: int) -> tuple[np.ndarray, np.ndarray]:
+def _predict(
+    model: ContactDgcnn, data: ContactData, ids: np.ndarray, device, batch: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Contact probabilities (len(ids), V) and net forces (len(ids), 3) of samples `ids`."""
     model.eval()
     probs, forces = [], []
     with torch.inference_mode():
-        for s in range(0, len(x), batch):
+        for s in range(0, len(ids), batch):
+            chunk = ids[s : s + batch]
             logits, force = model(
-                torch.as_tensor(x[s : s + batch], device=device),
-                torch.as_tensor(free[s : s + batch], device=device),
+                *(
+                    torch.as_tensor(array[chunk], device=device)
+                    for array in (data.vertices_m, data.free_m, data.approach)
+                )
             )
             probs.append(torch.sigmoid(logits).cpu().numpy())
             forces.append(force.cpu().numpy())
@@ -371,7 +383,7 @@ def select_points_threshold(
     """The contact points' threshold with the least held-out `object_distance_mm`, and the
     held-out figures at it."""
     model, _ = load_checkpoint(checkpoint, device)
-    probs, _ = _predict(model, data.vertices_m[held_ids], data.free_m[held_ids], device, batch)
+    probs, _ = _predict(model, data, held_ids, device, batch)
     candidates = np.linspace(0.3, 0.95, 14)
     distances = [object_distance_mm(probs, data, held_ids, t) for t in candidates]
     threshold = float(candidates[int(np.argmin(distances))])
@@ -472,6 +484,7 @@ def train_contact(
         for name, array in (
             ("x", data.vertices_m),
             ("free", data.free_m),
+            ("a", data.approach),
             ("y", data.label.astype(np.float32)),
             ("f", data.force_n),
         )
@@ -490,8 +503,8 @@ def train_contact(
             batch = order[s : s + config.batch_size]
             if len(batch) < 2:  # batch norm needs two shapes
                 continue
-            x, free, y, f = (tensors[k][batch].to(device) for k in ("x", "free", "y", "f"))
-            logits, force = model(x, free)
+            x, free, a, y, f = (tensors[k][batch].to(device) for k in ("x", "free", "a", "y", "f"))
+            logits, force = model(x, free, a)
             loss = segmentation_loss(logits, y, config.loss, pos_weight)
             loss = loss + config.force_weight * functional.huber_loss(force, f)
             optimiser.zero_grad()
@@ -499,9 +512,7 @@ def train_contact(
             optimiser.step()
             total, steps = total + loss.item(), steps + 1
         schedule.step()
-        probs, forces = _predict(
-            model, data.vertices_m[held_ids], data.free_m[held_ids], device, 4 * config.batch_size
-        )
+        probs, forces = _predict(model, data, held_ids, device, 4 * config.batch_size)
         labels = data.label[held_ids]
         scores = [segmentation_scores(probs, labels, t) for t in thresholds]
         pick = int(np.argmax([s["iou"] for s in scores]))
