@@ -405,7 +405,9 @@ class NewtonParams:
     """Newton solver settings.
 
     Attributes:
-        tolerance_n: converged when the largest free nodal force imbalance is below this, N.
+        tolerance_n: converged when the largest free nodal force imbalance is below this, N
+            (1e-4 against 1e-5 moved the dataset's surfaces by 2 um median, 61 um at most, and
+            its net forces by under 0.3 mN, for 1.3x the samples per second).
         stall_tolerance_n: also converged when the line search can make no more progress (the
             energy is flat to rounding, which the non-smooth contact penalty can cause) with
             the imbalance below this, N.
@@ -417,7 +419,7 @@ class NewtonParams:
             shrinks the residual below this fraction of the one before (0 disables reuse).
     """
 
-    tolerance_n: float = 1e-5
+    tolerance_n: float = 1e-4
     stall_tolerance_n: float = 1e-4
     max_iterations: int = 60
     max_step_m: float = 0.004
