@@ -139,8 +139,9 @@ class PerceptionConfig:
         backend: 'moecare' (the pipeline, default) or 'mock' (a geometric stand-in for tests
             and dry runs).
         task: the task: its prior (canonical head, nominal arm) and region (scalp, arm).
-        contact: the contact estimator: 'tip' (the fitted surface furthest along the approach)
-            or 'dgcnn' (the network trained in simulation, which also estimates the force).
+        contact: the contact estimator: 'dgcnn' (the network trained in simulation, which
+            also estimates the force; default) or 'tip' (the fitted surface furthest along the
+            approach, no training).
         contact_model: the network's checkpoint, device and threshold.
         smoothness: ARAP rotation-smoothness weight.
         keypoints, tracking: marker detection and identification.
@@ -149,7 +150,7 @@ class PerceptionConfig:
 
     backend: Literal["mock", "moecare"] = "moecare"
     task: Literal["haircare", "dressing"] = "haircare"
-    contact: Literal["tip", "dgcnn"] = "tip"
+    contact: Literal["tip", "dgcnn"] = "dgcnn"
     contact_model: ContactModelConfig = field(default_factory=ContactModelConfig)
     smoothness: float = 0.01
     keypoints: KeypointConfig = field(default_factory=KeypointConfig)

@@ -68,6 +68,11 @@ def test_estimator_checks_its_input(chain):
     _, _, estimator = chain
     with pytest.raises(ValueError, match="must be"):
         estimator.estimate(np.zeros((10, 3)), np.zeros((10, 3)))
+    V = estimator.n_vertices
+    with pytest.raises(ValueError, match="approach_moe must be"):
+        estimator.estimate_batch(np.zeros((2, V, 3)), np.zeros((2, V, 3)), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="non-zero 3-vector"):
+        ContactModelConfig(approach_moe=(0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="no contact checkpoint"):
         ContactEstimator(ContactModelConfig(checkpoint="/nonexistent/model.pt"))
 

@@ -33,6 +33,23 @@ def test_tip_contacts_come_from_the_deflected_finger_only():
     assert len(TipContactEstimator(finger)(free, free).points_moe_m) == 0
 
 
+def test_tip_contacts_lead_along_the_approach_direction():
+    finger = np.repeat([0, 1], 50)
+    free = np.zeros((100, 3))
+    free[:, 2] = np.tile(np.linspace(0.0, 0.08, 50), 2)
+    free[:50, 0], free[50:, 0] = -0.015, 0.015
+    fitted = free.copy()
+    fitted[:50, 1] += np.linspace(0.0, 0.003, 50)  # finger 0 bent toward +y
+    sideways = TipContactEstimator(finger).mask(fitted, free, approach_moe=np.array([0, 2.0, 0]))
+    along = TipContactEstimator(finger).mask(fitted, free)
+    reach = fitted[:, 1]
+    assert sideways.any() and np.all(reach[sideways] >= reach[:50].max() - 0.0015)
+    assert np.all(finger[sideways] == 0)
+    assert np.all(fitted[along, 2] >= 0.08 - 0.0015)  # default: along the fingers, +z
+    everywhere = TipContactEstimator(finger).mask(free, free, min_deflection_m=0.0)
+    assert set(finger[everywhere]) == {0, 1}
+
+
 def test_free_shapes_follow_gravity_in_the_moe_frame():
     shapes = FreeShapes(MoeModel())
     down = shapes(np.zeros(4), np.array([0.0, 0.0, 9.81]))

@@ -145,3 +145,19 @@ def test_bench_reports_rate_and_solve_statistics():
     for key in ("iterations", "residual_n", "max_penetration_m"):
         assert set(result[key]) == {"p50", "p95", "max"}
     assert result["max_penetration_m"]["max"] < 0.0005
+
+
+def test_training_reads_the_approach_as_the_press_direction_reversed(tmp_path):
+    """The fingers move against the object's press direction: the labelled contacts lead along
+    the approach the network is given."""
+    from moecare_tasks.training.contact import load_contact_data
+
+    generate_dataset(12, tmp_path / "data", shard_size=12, seed=3)
+    data = load_contact_data(tmp_path / "data", use_arap_inputs=False)
+    with np.load(tmp_path / "data" / "shard_00000.npz") as shard:
+        np.testing.assert_allclose(data.approach, -shard["press_direction"])
+    leads = []
+    for x, a, y in zip(data.vertices_m, data.approach, data.label, strict=True):
+        reach = x @ a
+        leads.append(np.mean(reach[y] > np.median(reach)))
+    assert np.mean(leads) > 0.9, leads
