@@ -19,11 +19,17 @@ from perception.tip_contact import TipContactEstimator
 from skills.poses import gravity_in
 
 
-def test_tip_contacts_come_from_the_deflected_finger_only():
+def _two_straight_fingers() -> tuple[np.ndarray, np.ndarray]:
+    """(finger of each vertex, free shape): two 80 mm lines of 50 vertices, 30 mm apart."""
     finger = np.repeat([0, 1], 50)
     free = np.zeros((100, 3))
     free[:, 2] = np.tile(np.linspace(0.0, 0.08, 50), 2)
     free[:50, 0], free[50:, 0] = -0.015, 0.015
+    return finger, free
+
+
+def test_tip_contacts_come_from_the_deflected_finger_only():
+    finger, free = _two_straight_fingers()
     fitted = free.copy()
     fitted[40:50, 0] += 0.004  # finger 0's tip pushed sideways by 4 mm
     estimate = TipContactEstimator(finger)(fitted, free)
@@ -34,10 +40,7 @@ def test_tip_contacts_come_from_the_deflected_finger_only():
 
 
 def test_tip_contacts_lead_along_the_approach_direction():
-    finger = np.repeat([0, 1], 50)
-    free = np.zeros((100, 3))
-    free[:, 2] = np.tile(np.linspace(0.0, 0.08, 50), 2)
-    free[:50, 0], free[50:, 0] = -0.015, 0.015
+    finger, free = _two_straight_fingers()
     fitted = free.copy()
     fitted[:50, 1] += np.linspace(0.0, 0.003, 50)  # finger 0 bent toward +y
     sideways = TipContactEstimator(finger).mask(fitted, free, approach_moe=np.array([0, 2.0, 0]))
