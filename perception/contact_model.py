@@ -36,9 +36,10 @@ class ContactModelConfig:
         threads: CPU threads torch may use for inference (0: torch's default).
         min_points: when fewer vertices reach the threshold, the most probable ones up to this
             many are the contact points (call it on shapes known to be in contact, e.g. after
-            the press saw the deflection; 0 allows an empty answer). The shipped model's 10
-            most probable vertices lie about as near the subject as those over its threshold
-            (often one or two), and give the surface model more of each patch.
+            the press saw the deflection; 0 allows an empty answer). Topping up to 10 put the
+            points further from the subject (contact bench 1.67 / 1.53 / 0.81 mm against
+            1.41 / 1.41 / 0.71 with 1) and the bald head's surface at 10 probes worse (3.11 mm
+            against 2.49).
         approach_moe: the direction the fingers move toward the subject while pressing, MOE
             frame, for networks that take it (the probe cycle presses along the fingers, +z).
     """
@@ -47,7 +48,7 @@ class ContactModelConfig:
     device: Literal["cpu", "cuda", "auto"] = "auto"
     threshold: float = 0.0
     threads: int = 0
-    min_points: int = 10
+    min_points: int = 1
     approach_moe: tuple[float, float, float] = (0.0, 0.0, 1.0)
 
     def __post_init__(self) -> None:
