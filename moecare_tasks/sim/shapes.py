@@ -209,7 +209,10 @@ class MeshSdf:
         R, t = self.pose[:3, :3], self.pose[:3, 3]
         local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
         q = self._o3d.core.Tensor(local)
-        d = self._scene.compute_signed_distance(q, nthreads=self.nthreads).numpy().astype(float)
+        # The sign is a majority over 3 rays: one ray's parity can miscount at an edge, which
+        # once put a finger point 94 mm inside the head form in one control step (667 N).
+        d = self._scene.compute_signed_distance(q, nthreads=self.nthreads, nsamples=3)
+        d = d.numpy().astype(float)
         closest = self._scene.compute_closest_points(q, nthreads=self.nthreads)
         c = closest["points"].numpy().astype(float)
         face_n = closest["primitive_normals"].numpy().astype(float)
