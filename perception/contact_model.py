@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from perception.dgcnn import load_checkpoint
-from perception.service import ContactEstimate
+from perception.service import PRESS_APPROACH_MOE, ContactEstimate
 
 MODELS_DIR = Path(__file__).parent / "models"
 DEFAULT_CHECKPOINT = MODELS_DIR / "contact_dgcnn.pt"
@@ -49,7 +49,7 @@ class ContactModelConfig:
     threshold: float = 0.0
     threads: int = 0
     min_points: int = 1
-    approach_moe: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    approach_moe: tuple[float, float, float] = PRESS_APPROACH_MOE
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.threshold < 1.0:
@@ -107,11 +107,10 @@ class ContactEstimator:
         """(probabilities (V,), force_moe_n (3,)) for one fitted shape and its free shape
         (both (V, 3), MOE frame, m), pressed along `approach_moe` (default: the config's). The
         force is the net force the subject applies to the fingers, N."""
-        approach = self.approach_moe if approach_moe is None else approach_moe
         probabilities, force = self.estimate_batch(
             np.asarray(vertices_moe_m)[None],
             np.asarray(free_vertices_moe_m)[None],
-            np.asarray(approach, dtype=float)[None],
+            None if approach_moe is None else np.asarray(approach_moe, dtype=float)[None],
         )
         return probabilities[0], force[0]
 

@@ -42,6 +42,11 @@ class FingerShape:
     deflection_m: float
 
 
+PRESS_APPROACH_MOE = (0.0, 0.0, 1.0)
+"""The direction the fingers move toward the subject in a probe's press, MOE frame: along the
+fingers (+z)."""
+
+
 @dataclass(frozen=True)
 class ContactEstimate:
     """Where and how hard the fingers touch, in the MOE frame.

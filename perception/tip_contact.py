@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from perception.service import ContactEstimate
+from perception.service import PRESS_APPROACH_MOE, ContactEstimate
 
 
 class TipContactEstimator:
@@ -41,7 +41,7 @@ class TipContactEstimator:
         direction the fingers moved, MOE frame; default +z); `min_deflection_m` overrides the
         estimator's (0: every finger counts)."""
         least = self.min_deflection_m if min_deflection_m is None else min_deflection_m
-        approach = np.array([0.0, 0.0, 1.0]) if approach_moe is None else np.asarray(approach_moe)
+        approach = np.asarray(PRESS_APPROACH_MOE if approach_moe is None else approach_moe)
         reach = vertices_moe_m @ (approach / np.linalg.norm(approach))
         displacement = np.linalg.norm(vertices_moe_m - free_moe_m, axis=1)
         mask = np.zeros(len(vertices_moe_m), dtype=bool)
