@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import Counter
 
@@ -145,6 +146,28 @@ def test_bench_reports_rate_and_solve_statistics():
     for key in ("iterations", "residual_n", "max_penetration_m"):
         assert set(result[key]) == {"p50", "p95", "max"}
     assert result["max_penetration_m"]["max"] < 0.0005
+    assert 0.0 <= result["fingers_touching"] <= 1.0
+
+
+def test_presses_with_the_fingers_bent_together_keep_them_apart(tmp_path):
+    """Tendons up to 6 mm bend the fingers into each other in some presses; no stored sample
+    has one finger's surface inside the other's (measured on the shard's own meshes)."""
+    import open3d as o3d
+
+    params = dataclasses.replace(SMALL, max_tendon_m=0.006)
+    generate_dataset(16, tmp_path, seed=5, shard_size=16, params=params)
+    shard = _load(shard_path(tmp_path, 0))
+    nv = int(np.sum(shard["finger_of_vertex"] == 0))
+    faces = shard["faces"][: len(shard["faces"]) // 2].astype(np.uint32)
+    gaps = []
+    for surface in shard["surface_m"]:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(surface[nv:]), o3d.core.Tensor(faces))
+        query = o3d.core.Tensor(surface[:nv].astype(np.float32))
+        gaps.append(scene.compute_signed_distance(query, nsamples=3).numpy().min())
+    gaps = np.asarray(gaps)
+    assert np.sum(gaps < 0.0005) >= 2, gaps  # the fingers touch in some samples
+    assert gaps.min() > -5e-5, gaps
 
 
 def test_training_reads_the_approach_as_the_press_direction_reversed(tmp_path):

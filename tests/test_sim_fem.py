@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 import trimesh
+from scipy.spatial import cKDTree
 
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.fem import (
     Cable,
     NeoHookean,
     SdfContact,
+    SurfaceContact,
     embedding_matrix,
     lame_parameters,
     onset_penalty,
@@ -291,3 +294,66 @@ def test_fem_building_blocks_validate_input():
     np.testing.assert_allclose(E @ rest.ravel(), rest.mean(axis=0))
     cable = Cable(np.array([0, 0]), np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]]), tets, 10.0, 0.5)
     assert cable.tension_n(rest) == pytest.approx(5.0)
+
+
+def test_finger_to_finger_contact_gradient_is_exact_internal_and_its_hessian_psd(model: MoeModel):
+    f0, f1 = model.fingers
+    zero = sp.csr_matrix(f0.surface_embed.shape)
+    embeds = (
+        sp.hstack([f0.surface_embed, zero], format="csr"),
+        sp.hstack([zero, f1.surface_embed], format="csr"),
+    )
+    term = SurfaceContact(embeds, model.mesh.vertex_area_m2, model.mesh.faces, 1e9, 2e-4)
+    # Finger 1 moved across to 0.1 mm from finger 0's inner face, inside the penalty's onset.
+    gap = model.params.finger_spacing_m - SMALL.width_m
+    rng = np.random.default_rng(3)
+    x = np.concatenate([f0.rest, f1.rest - [gap - 1e-4, 0.0, 0.0]])
+    x += rng.normal(scale=2e-5, size=x.shape)
+    energy, g, H = term.energy_grad_hess(x)
+    assert energy > 0 and 0 < term.gap_m(x) < 2e-4
+    moving = np.flatnonzero(np.abs(g.ravel()) > 1e-3 * np.abs(g).max())
+    idx = rng.choice(moving, 12, replace=False)
+    np.testing.assert_allclose(g.ravel()[idx], _fd_gradient(term, x, idx), rtol=1e-3, atol=1e-9)
+    # Equal and opposite: the fingers' contact adds no net force at the wrist.
+    np.testing.assert_allclose(g.sum(axis=0), 0.0, atol=1e-9 * np.abs(g).max())
+    assert np.linalg.eigvalsh(H.toarray()).min() > -1e-6 * abs(H).max()
+
+
+def _x_shift(model: MoeModel, result, finger: int) -> float:
+    ids = model.finger_of_vertex == finger
+    return float(np.max(np.abs(result.surface_m[ids, 0] - model.rest_surface_m[ids, 0])))
+
+
+def test_fingers_bent_into_each_other_meet_mirror_symmetric_without_overlap(model: MoeModel):
+    nv = model.vertices_per_finger
+    result = model.solve(np.array([0.003, 0.0, -0.003, 0.0]))
+    assert result.converged and -5e-5 < result.finger_gap_m < model.params.contact_onset_m
+    # Alone, each finger's tip would bend about 3 mm past the midline, into the other.
+    assert np.max(result.surface_m[:nv, 0]) < 0.0
+    flip = np.array([-1.0, 1.0, 1.0])
+    partner = cKDTree(model.rest_surface_m[nv:] * flip).query(model.rest_surface_m[:nv])[1]
+    mirrored = result.surface_m[nv:][partner] * flip
+    np.testing.assert_allclose(result.surface_m[:nv], mirrored, atol=1e-6)
+    np.testing.assert_allclose(result.net_force_n, 0.0)
+    # Pulled harder, the rounded tips slide past each other (frictionless): still no overlap.
+    harder = model.solve(np.array([0.005, 0.0, -0.005, 0.0]))
+    assert harder.converged and harder.finger_gap_m > -5e-5
+
+
+def test_one_finger_bent_against_the_other_pushes_it_aside(model: MoeModel):
+    straight = model.solve(np.zeros(4))
+    pushed = model.solve(np.array([0.006, 0.0, 0.0, 0.0]))
+    assert pushed.converged and pushed.finger_gap_m > -5e-5
+    assert _x_shift(model, straight, 1) < 1e-4
+    assert _x_shift(model, pushed, 1) > 0.0005
+
+
+def test_an_object_pressing_one_finger_into_the_other_bends_both(model: MoeModel):
+    warm, result = None, None
+    for depth in (0.004, 0.008, 0.012, 0.014):
+        spec = ContactSpec(_sphere_against_finger0_side(depth))
+        result = model.solve(np.zeros(4), spec, warm=warm)
+        warm = result.state
+    assert result.converged and result.finger_gap_m > -5e-5
+    assert result.max_penetration_m < 5e-4
+    assert _x_shift(model, result, 1) > 0.002

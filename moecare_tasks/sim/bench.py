@@ -24,9 +24,10 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
     Returns samples_per_s (accepted samples per wall second, including rejected work and the
     free solves) and samples_per_cpu_s (per second of this process's CPU time: the rate on a
     dedicated core, which a loaded machine's wall clock understates), the mesh sizes,
-    rejection counts, and percentiles of Newton iterations, residual (N) and penetration (m)
-    over the accepted samples. The model's grid of free shapes (built lazily over a dataset
-    run) is prepared first and timed apart (grid_seconds).
+    rejection counts, the share of accepted samples with the fingers touching each other, and
+    percentiles of Newton iterations, residual (N), penetration into the object and of one
+    finger into the other (m) over the accepted samples. The model's grid of free shapes
+    (built lazily over a dataset run) is prepared first and timed apart (grid_seconds).
     """
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1 (got {n_samples})")
@@ -63,6 +64,10 @@ def bench(n_samples: int = 50, seed: int = 0, params: DatasetParams | None = Non
         "tets_per_finger": len(model.mesh.tets),
         "surface_vertices": len(model.rest_surface_m),
         "rejected": dict(rejected),
+        "fingers_touching": float(
+            np.mean([r.finger_gap_m < params.model.contact_onset_m for r in accepted])
+        ),
+        "finger_penetration_m": _percentiles([max(0.0, -r.finger_gap_m) for r in accepted]),
         "iterations": _percentiles([r.iterations for r in accepted]),
         "free_iterations": _percentiles(free_iterations),
         "residual_n": _percentiles([r.residual_n for r in accepted]),

@@ -17,8 +17,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import open3d as o3d
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+import trimesh
 
 SdfFunction = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -398,6 +400,150 @@ class SdfContact:
         sub = self.embed[np.ravel(3 * active[:, None] + np.arange(3))]
         H = sub.T @ Hblk @ sub
         return float(np.dot(self.area, e)), grad.reshape(-1, 3), H
+
+
+class NodeBlock:
+    """An energy term of the nodes [start, start + n_nodes) of a larger system of n_total nodes
+    (one finger of two solved together)."""
+
+    def __init__(self, term: EnergyTerm, start: int, n_nodes: int, n_total: int):
+        self.term, self.start, self.stop = term, start, start + n_nodes
+        self._n_dof = 3 * n_total
+
+    def energy(self, x: np.ndarray) -> float:
+        return self.term.energy(x[self.start : self.stop])
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        e, g, H = self.term.energy_grad_hess(x[self.start : self.stop], project, hessian)
+        grad = np.zeros_like(x)
+        grad[self.start : self.stop] = g
+        if H is not None:
+            H, offset = H.tocoo(), 3 * self.start
+            H = sp.csr_matrix(
+                (H.data, (H.row + offset, H.col + offset)), shape=(self._n_dof, self._n_dof)
+            )
+        return e, grad, H
+
+
+class SurfaceContact:
+    """Frictionless contact between two embedded closed surfaces of one system (the two
+    fingers): every vertex of either surface against the triangles of the other, with the
+    onset penalty of SdfContact (stiffness Pa/m, onset m) on half of the vertex's area (the two
+    directions share the pressure).
+
+    A vertex's distance d is to its closest point on the other surface, negative behind that
+    triangle's outward face. Its gradient moves the vertex along the unit direction d grows in
+    and the triangle's corners by minus their barycentric shares of it, so each pair of forces
+    is equal and opposite and the pair adds no net force to the wrist. The Hessian is the
+    Gauss-Newton one. Vertices outside the other surface's bounding box grown by the onset
+    and ``reach_m`` are not looked at.
+
+    Args:
+        embeds: the two surfaces' vertices as (3V, 3N) maps of the system's node positions.
+        area_m2: (V,) vertex areas of each surface (both surfaces share ``faces``).
+        faces: (F, 3) outward triangles of each surface.
+    """
+
+    def __init__(
+        self,
+        embeds: tuple[sp.csr_matrix, sp.csr_matrix],
+        area_m2: np.ndarray,
+        faces: np.ndarray,
+        stiffness_pa_m: float,
+        onset_m: float,
+        reach_m: float = 0.001,
+    ):
+        self.embeds = embeds
+        self.half_area = 0.5 * np.asarray(area_m2, dtype=float)
+        self.faces = np.asarray(faces)
+        self.k, self.onset = stiffness_pa_m, onset_m
+        self.reach = onset_m + reach_m
+        self._stacked = sp.vstack(embeds, format="csr")
+        self._nv = len(self.half_area)
+
+    def _surfaces(self, x: np.ndarray) -> list[np.ndarray]:
+        return [(E @ x.ravel()).reshape(-1, 3) for E in self.embeds]
+
+    def _pairs(self, x: np.ndarray, within_m: float):
+        """Per direction (a, b): vertex ids of surface a, their signed distances d (m) to
+        surface b, unit normals, the closest triangles' corner ids and barycentric weights,
+        for the vertices with d < within_m that lie near b's bounding box."""
+        y = self._surfaces(x)
+        out = []
+        for a, b in ((0, 1), (1, 0)):
+            lo, hi = y[b].min(axis=0) - self.reach, y[b].max(axis=0) + self.reach
+            near = np.flatnonzero(np.all((y[a] > lo) & (y[a] < hi), axis=1))
+            if len(near) == 0:
+                continue
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(
+                o3d.core.Tensor(y[b].astype(np.float32)),
+                o3d.core.Tensor(self.faces.astype(np.uint32)),
+            )
+            query = o3d.core.Tensor(y[a][near].astype(np.float32))
+            face = scene.compute_closest_points(query)["primitive_ids"].numpy().astype(np.int64)
+            corners = self.faces[face]
+            tri = y[b][corners]
+            closest = trimesh.triangles.closest_point(tri, y[a][near])
+            weights = trimesh.triangles.points_to_barycentric(tri, closest)
+            diff = y[a][near] - closest
+            dist = np.linalg.norm(diff, axis=1)
+            face_normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            face_normal /= np.linalg.norm(face_normal, axis=1, keepdims=True)
+            sign = np.where(np.einsum("pi,pi->p", diff, face_normal) < 0, -1.0, 1.0)
+            tiny = dist < 1e-12
+            unit = diff / np.where(tiny, 1.0, dist)[:, None]
+            normal = np.where(tiny[:, None], face_normal, sign[:, None] * unit)
+            d = sign * dist
+            keep = d < within_m
+            out.append((a, b, near[keep], d[keep], normal[keep], corners[keep], weights[keep]))
+        return out
+
+    def gap_m(self, x: np.ndarray) -> float:
+        """Smallest signed distance between the surfaces (negative: overlapping), m; inf where
+        no vertex comes within the look-up reach of the other surface."""
+        gaps = [d.min() for *_, d, _, _, _ in self._pairs(x, np.inf) if len(d)]
+        return float(min(gaps)) if gaps else np.inf
+
+    def energy(self, x: np.ndarray) -> float:
+        total = 0.0
+        for _, _, ids, d, *_ in self._pairs(x, self.onset):
+            e, _, _ = onset_penalty(self.onset - d, self.k, self.onset)
+            total += float(np.dot(self.half_area[ids], e))
+        return total
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        nv = self._nv
+        g_surf = np.zeros((2 * nv, 3))  # gradient on the stacked surface vertices
+        energy, rows, weights_all = 0.0, [], []
+        for a, b, ids, d, normal, corners, weights in self._pairs(x, self.onset):
+            e, de, dde = onset_penalty(self.onset - d, self.k, self.onset)
+            area = self.half_area[ids]
+            energy += float(np.dot(area, e))
+            push = -(area * de)[:, None] * normal  # dE/dy of each vertex
+            np.add.at(g_surf, a * nv + ids, push)
+            for c in range(3):
+                np.add.at(g_surf, b * nv + corners[:, c], -weights[:, c, None] * push)
+            if hessian:
+                rows.append((a * nv + ids, b * nv + corners, weights, normal))
+                weights_all.append(area * dde)
+        grad = (self._stacked.T @ g_surf.ravel()).reshape(-1, 3)
+        if not rows:
+            return energy, grad, None
+        # Jacobian of each pair's d on the stacked surface coordinates, then on the nodes.
+        vertex = np.concatenate([r[0] for r in rows])
+        corner = np.concatenate([r[1] for r in rows])
+        w = np.concatenate([r[2] for r in rows])
+        n = np.concatenate([r[3] for r in rows])
+        q = len(vertex)
+        cols = np.concatenate([vertex[:, None], corner], axis=1)  # (Q, 4) stacked vertex ids
+        coef = np.concatenate([np.ones((q, 1)), -w], axis=1)  # (Q, 4)
+        data = (coef[:, :, None] * n[:, None, :]).ravel()
+        col_ids = (3 * cols[:, :, None] + np.arange(3)).ravel()
+        row_ids = np.repeat(np.arange(q), 12)
+        J = sp.csr_matrix((data, (row_ids, col_ids)), shape=(q, 6 * nv)) @ self._stacked
+        H = J.T @ sp.diags(np.concatenate(weights_all)) @ J
+        return energy, grad, H
 
 
 @dataclass(frozen=True)

@@ -22,14 +22,17 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from moecare_tasks.sim.fem import (
     Cable,
     Gravity,
     NeoHookean,
     NewtonParams,
+    NodeBlock,
     SdfContact,
     SdfFunction,
+    SurfaceContact,
     embedding_matrix,
     lame_parameters,
     lumped_masses,
@@ -44,6 +47,10 @@ WARM_START_MAX_PENETRATION_M = 0.00025
 """A warm-started contact solve leaving a surface point deeper than this inside the object is
 solved again from the free shape, m (pressed points rest tens of microns inside; a warm start
 from a far-off shape can leave the finger straddling a thin part with points trapped)."""
+
+JOINT_RAMP_STEP_M = 0.004
+"""Two free fingers that would touch are brought together by ramping the tendons from where
+they are apart in steps of at most this much tendon displacement, m."""
 
 
 @dataclass(frozen=True)
@@ -161,11 +168,14 @@ class SolveResult:
             MOE origin.
         marker_m: (2 * n_markers, 3) marker positions (finger 0 first).
         converged: both fingers reached the residual tolerance.
-        iterations: Newton iterations, summed over the fingers.
+        iterations: Newton iterations of this solve, summed over its free, contact and joint
+            solves.
         residual_n: largest free nodal force imbalance left, N.
         max_penetration_m: deepest vertex inside the rigid object (0 when none).
         tendon_tension_n: (8,) cable tensions, [f0 +x, f0 -x, f0 +y, f0 -y, f1 ...], N.
         min_det_f: smallest det F over all elements (> 0: nothing inverted).
+        finger_gap_m: smallest signed distance between the two fingers (negative: overlapping;
+            inf while they are more than about a millimetre apart), m.
         state: warm start for the next solve.
     """
 
@@ -182,6 +192,7 @@ class SolveResult:
     max_penetration_m: float
     tendon_tension_n: np.ndarray
     min_det_f: float
+    finger_gap_m: float
     state: SolveState
 
 
@@ -234,13 +245,11 @@ class _Finger:
     def surface(self, nodes: np.ndarray) -> np.ndarray:
         return (self.surface_embed @ nodes.ravel()).reshape(-1, 3)
 
-    def solve(
-        self,
-        pair_m: np.ndarray,
-        gravity: np.ndarray | None,
-        contact: SdfContact | None,
-        x0: np.ndarray,
-    ) -> _FingerSolve:
+    def terms(
+        self, pair_m: np.ndarray, gravity: np.ndarray | None, contact: SdfContact | None
+    ) -> list:
+        """Energy terms of the finger: elasticity, its four cables (+x, -x, +y, -y), then
+        gravity and the contact where given."""
         terms = [self.elastic]
         for i, cable in enumerate(self.cables):
             pull = pair_m[i // 2] * (1.0 if i % 2 == 0 else -1.0)
@@ -249,6 +258,16 @@ class _Finger:
             terms.append(Gravity(self.mass, gravity))
         if contact is not None:
             terms.append(contact)
+        return terms
+
+    def solve(
+        self,
+        pair_m: np.ndarray,
+        gravity: np.ndarray | None,
+        contact: SdfContact | None,
+        x0: np.ndarray,
+    ) -> _FingerSolve:
+        terms = self.terms(pair_m, gravity, contact)
         res = solve_equilibrium(x0, terms, self.free, self.newton)
         tensions = np.array([t.tension_n(res.x) for t in terms[1:5]])
         return _FingerSolve(res.x, res.converged, res.iterations, res.residual_n, tensions)
@@ -295,7 +314,20 @@ class MoeModel:
         self.finger_of_vertex = np.repeat([0, 1], nv)
         self.vertex_area_m2 = np.concatenate([self.mesh.vertex_area_m2] * 2)
         self._free_cache: OrderedDict = OrderedDict()
+        self._free_pairs: OrderedDict = OrderedDict()
         self._free_grid: dict = {}
+        self._n_nodes = len(self.fingers[0].rest)
+        zero = sp.csr_matrix((3 * nv, 3 * self._n_nodes))
+        self._mutual = SurfaceContact(
+            (
+                sp.hstack([self.fingers[0].surface_embed, zero], format="csr"),
+                sp.hstack([zero, self.fingers[1].surface_embed], format="csr"),
+            ),
+            self.mesh.vertex_area_m2,
+            self.mesh.faces,
+            params.contact_stiffness_pa_m,
+            params.contact_onset_m,
+        )
 
     def _gravity(self, gravity_m_s2) -> np.ndarray | None:
         if not self.params.gravity:
@@ -309,6 +341,15 @@ class MoeModel:
     def clear_cache(self) -> None:
         """Forget the cached free shapes (the grid of free shapes is kept: it is deterministic)."""
         self._free_cache.clear()
+        self._free_pairs.clear()
+
+    def finger_gap_m(self, nodes: tuple[np.ndarray, ...] | list[np.ndarray]) -> float:
+        """Smallest signed distance between the two fingers' surfaces for their coarse nodes
+        (negative: overlapping), m; inf while they are more than about a millimetre apart."""
+        return self._mutual.gap_m(np.concatenate(nodes))
+
+    def _touching(self, nodes) -> bool:
+        return self.finger_gap_m(nodes) < self.params.contact_onset_m
 
     # The fingers are one mesh translated, and gravity is uniform, so a free shape of one is
     # the free shape of the other translated: the cache and the grid keep finger 0's nodes.
@@ -362,6 +403,66 @@ class MoeModel:
                 self._free_cache.popitem(last=False)
         return out
 
+    def _solve_both(
+        self,
+        u: np.ndarray,
+        gravity,
+        contacts: list[SdfContact | None],
+        start: list[np.ndarray] | tuple[np.ndarray, ...],
+    ) -> list[_FingerSolve]:
+        """Both fingers in one solve, with their contact with each other (the joint solve's
+        iterations are counted on finger 0)."""
+        n = self._n_nodes
+        terms, cables = [self._mutual], []
+        for k, finger in enumerate(self.fingers):
+            own = finger.terms(u[2 * k : 2 * k + 2], gravity, contacts[k])
+            cables.append(own[1:5])
+            terms += [NodeBlock(t, k * n, n, 2 * n) for t in own]
+        free_nodes = np.concatenate([f.free for f in self.fingers])
+        res = solve_equilibrium(np.concatenate(start), terms, free_nodes, self.params.newton)
+        outs = []
+        for k in range(2):
+            nodes = res.x[k * n : (k + 1) * n]
+            tensions = np.array([c.tension_n(nodes) for c in cables[k]])
+            its = res.iterations if k == 0 else 0
+            outs.append(_FingerSolve(nodes, res.converged, its, res.residual_n, tensions))
+        return outs
+
+    def _free_pair(self, u: np.ndarray, gravity, x0s: list) -> list[_FingerSolve]:
+        """The contact-free equilibrium of both fingers: each on its own (``_free``) unless
+        they would touch; then solved together, reached by ramping the tendons from the largest
+        fraction of ``u`` at which they stay apart (cached per tendon state and gravity)."""
+        outs = [self._free(k, u[2 * k : 2 * k + 2], gravity, x0s[k]) for k in range(2)]
+        if not self._touching([o.nodes for o in outs]):
+            return outs
+        key = (tuple(float(v) for v in u), None if gravity is None else tuple(gravity))
+        hit = self._free_pairs.get(key)
+        if hit is not None:
+            self._free_pairs.move_to_end(key)
+            return [dataclasses.replace(o, iterations=0) for o in hit]
+        n_steps = max(2, int(np.ceil(np.abs(u).max() / JOINT_RAMP_STEP_M)))
+        fractions = np.arange(1, n_steps + 1) / n_steps
+        start, first = [f.rest for f in self.fingers], n_steps - 1
+        for i, t in enumerate(fractions[:-1]):
+            apart = [self._free(k, t * u[2 * k : 2 * k + 2], gravity, None) for k in range(2)]
+            if self._touching([o.nodes for o in apart]):
+                first = i
+                break
+            start = [o.nodes for o in apart]
+        iterations = 0
+        for t in fractions[first:]:
+            outs = self._solve_both(t * u, gravity, [None, None], start)
+            iterations += outs[0].iterations
+            if not outs[0].converged:
+                break
+            start = [o.nodes for o in outs]
+        outs[0] = dataclasses.replace(outs[0], iterations=iterations)
+        if outs[0].converged:
+            self._free_pairs[key] = outs
+            while len(self._free_pairs) > self.params.free_cache_size:
+                self._free_pairs.popitem(last=False)
+        return outs
+
     def solve(
         self,
         tendon_displacement_m: np.ndarray,
@@ -370,8 +471,9 @@ class MoeModel:
         gravity_m_s2: np.ndarray | None = None,
     ) -> SolveResult:
         """Quasi-static equilibrium of both fingers for a tendon state, optionally pressed
-        against an object. ``warm`` (a previous result's state) speeds up nearby solves;
-        ``gravity_m_s2`` overrides the configured gravity (MOE frame)."""
+        against an object; fingers that touch each other are solved together. ``warm`` (a
+        previous result's state) speeds up nearby solves; ``gravity_m_s2`` overrides the
+        configured gravity (MOE frame)."""
         u = np.asarray(tendon_displacement_m, dtype=float).reshape(-1)
         if u.shape != (4,) or not np.all(np.isfinite(u)):
             raise ValueError(
@@ -379,19 +481,21 @@ class MoeModel:
             )
         gravity = self._gravity(gravity_m_s2)
         nv = self.vertices_per_finger
-        surfaces, dists, forces, outs = [], [], [], []
         h = contact.layer_thickness_m if contact is not None else 0.0
+        x0s = []
         for k, finger in enumerate(self.fingers):
-            pair = u[2 * k : 2 * k + 2]
             x0 = warm.nodes_m[k] if warm is not None else None
-            if x0 is not None and finger.elastic.min_det_f(x0) <= 0:
-                x0 = None
-            free = self._free(k, pair, gravity, x0)
-            out, d, f = free, np.full(nv, np.inf), np.zeros((nv, 3))
-            if contact is not None:
-                d_free, _ = contact.sdf(finger.surface(free.nodes))
-                if np.min(d_free) < max(h, self.params.contact_onset_m):
-                    term = SdfContact(
+            x0s.append(None if x0 is not None and finger.elastic.min_det_f(x0) <= 0 else x0)
+        free = self._free_pair(u, gravity, x0s)
+        outs = list(free)
+        iterations = sum(o.iterations for o in outs)
+        terms: list[SdfContact | None] = [None, None]
+        dists = [np.full(nv, np.inf), np.full(nv, np.inf)]
+        if contact is not None:
+            for k, finger in enumerate(self.fingers):
+                dists[k], _ = contact.sdf(finger.surface(free[k].nodes))
+                if np.min(dists[k]) < max(h, self.params.contact_onset_m):
+                    terms[k] = SdfContact(
                         finger.surface_embed,
                         finger.area,
                         contact.sdf,
@@ -400,21 +504,46 @@ class MoeModel:
                         contact.layer_stiffness_pa_m,
                         self.params.contact_onset_m,
                     )
-                    start = free.nodes if x0 is None else x0
-                    out = finger.solve(pair, gravity, term, start)
-                    d, f = term.point_forces(out.nodes)
-                    # A warm start from far away can trap surface points inside the object
-                    # (an equilibrium of the penalty with huge forces): solve from free then.
-                    trapped = np.min(d) < -WARM_START_MAX_PENETRATION_M
-                    if (not out.converged or trapped) and start is not free.nodes:
-                        out = finger.solve(pair, gravity, term, free.nodes)
-                        d, f = term.point_forces(out.nodes)
-                else:
-                    d = d_free
-            surfaces.append(finger.surface(out.nodes))
-            dists.append(d)
+
+        def trapped(k: int, nodes: np.ndarray) -> bool:
+            # A warm start from far away can trap surface points inside the object (an
+            # equilibrium of the penalty with huge forces): solve from free then.
+            return np.min(terms[k].point_forces(nodes)[0]) < -WARM_START_MAX_PENETRATION_M
+
+        if any(t is not None for t in terms):
+            together = self._touching([o.nodes for o in free])
+            if not together:
+                for k, finger in enumerate(self.fingers):
+                    if terms[k] is None:
+                        continue
+                    pair = u[2 * k : 2 * k + 2]
+                    start = free[k].nodes if x0s[k] is None else x0s[k]
+                    out = finger.solve(pair, gravity, terms[k], start)
+                    iterations += out.iterations
+                    if (not out.converged or trapped(k, out.nodes)) and x0s[k] is not None:
+                        out = finger.solve(pair, gravity, terms[k], free[k].nodes)
+                        iterations += out.iterations
+                    outs[k] = out
+                # The object may push one finger against the other.
+                together = self._touching([o.nodes for o in outs])
+            if together:
+                warm_ok = all(x is not None for x in x0s) and (
+                    self.finger_gap_m(x0s) > -WARM_START_MAX_PENETRATION_M
+                )
+                start = x0s if warm_ok else [o.nodes for o in free]
+                outs = self._solve_both(u, gravity, terms, start)
+                iterations += outs[0].iterations
+                stuck = any(terms[k] is not None and trapped(k, outs[k].nodes) for k in (0, 1))
+                if (not outs[0].converged or stuck) and warm_ok:
+                    outs = self._solve_both(u, gravity, terms, [o.nodes for o in free])
+                    iterations += outs[0].iterations
+        surfaces, forces = [], []
+        for k, finger in enumerate(self.fingers):
+            f = np.zeros((nv, 3))
+            if terms[k] is not None:
+                dists[k], f = terms[k].point_forces(outs[k].nodes)
+            surfaces.append(finger.surface(outs[k].nodes))
             forces.append(f)
-            outs.append(out)
         surface = np.concatenate(surfaces)
         dist = np.concatenate(dists)
         force = np.concatenate(forces)
@@ -430,10 +559,11 @@ class MoeModel:
             net_torque_nm=net_torque,
             marker_m=surface[self.marker_vertex_ids],
             converged=all(o.converged for o in outs),
-            iterations=sum(o.iterations for o in outs),
+            iterations=iterations,
             residual_n=max(o.residual_n for o in outs),
             max_penetration_m=float(max(0.0, -np.min(dist))),
             tendon_tension_n=np.concatenate([o.tensions for o in outs]),
             min_det_f=min(f.elastic.min_det_f(n) for f, n in zip(self.fingers, nodes, strict=True)),
+            finger_gap_m=self.finger_gap_m(nodes),
             state=SolveState(nodes_m=nodes, tendon_displacement_m=u.copy()),
         )
