@@ -184,3 +184,21 @@ def test_training_reads_the_approach_as_the_press_direction_reversed(tmp_path):
         reach = x @ a
         leads.append(np.mean(reach[y] > np.median(reach)))
     assert np.mean(leads) > 0.9, leads
+
+
+def test_friction_leaves_the_presses_and_their_first_touch_alone(tmp_path):
+    """The friction coefficient is drawn apart from the press stream: the same presses come out,
+    identical at each press's first step (no anchors yet) and dragged after it."""
+    shards = {}
+    for mu in (0.0, 0.8):
+        params = dataclasses.replace(SMALL, friction_coefficient=(mu, mu), press_step_m=0.0015)
+        generate_dataset(10, tmp_path / str(mu), seed=3, shard_size=10, params=params)
+        shards[mu] = _load(shard_path(tmp_path / str(mu), 0))
+    plain, rough = shards[0.0], shards[0.8]
+    np.testing.assert_array_equal(plain["object_seed"], rough["object_seed"])
+    np.testing.assert_allclose(rough["friction_coefficient"], 0.8)
+    first = np.r_[True, np.diff(plain["press_index"]) != 0]
+    assert first.sum() < len(first)  # some presses have later steps
+    np.testing.assert_allclose(rough["surface_m"][first], plain["surface_m"][first], atol=1e-9)
+    moved = np.abs(rough["surface_m"][~first] - plain["surface_m"][~first]).max(axis=(1, 2))
+    assert moved.max() > 1e-5

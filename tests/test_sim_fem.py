@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.fem import (
     Cable,
+    LaggedFriction,
     NeoHookean,
     SdfContact,
     SurfaceContact,
@@ -357,3 +358,64 @@ def test_an_object_pressing_one_finger_into_the_other_bends_both(model: MoeModel
     assert result.converged and result.finger_gap_m > -5e-5
     assert result.max_penetration_m < 5e-4
     assert _x_shift(model, result, 1) > 0.002
+
+
+def test_friction_gradient_and_hessian_are_exact_and_the_hessian_psd(model: MoeModel):
+    finger = model.fingers[0]
+    rng = np.random.default_rng(4)
+    x = finger.rest + rng.normal(scale=3e-5, size=finger.rest.shape)
+    points = finger.surface(finger.rest)
+    normal = rng.normal(size=points.shape)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    # Some points within the slip distance of their anchors (sticking), some beyond (sliding).
+    anchors = points + rng.normal(scale=1e-4, size=points.shape)
+    force = np.where(rng.uniform(size=len(points)) < 0.5, 0.0, rng.uniform(0.01, 0.1, len(points)))
+    term = LaggedFriction(finger.surface_embed, anchors, normal, force, 0.6, 1e-4)
+    _, g, H = term.energy_grad_hess(x)
+    idx = rng.choice(np.flatnonzero(np.abs(g.ravel()) > 1e-6), 10, replace=False)
+    np.testing.assert_allclose(g.ravel()[idx], _fd_gradient(term, x, idx), rtol=1e-4, atol=1e-9)
+    for k in idx[:4]:
+        d = np.zeros(x.size)
+        d[k] = 1e-9
+        gp = term.energy_grad_hess(x + d.reshape(x.shape))[1].ravel()
+        gm = term.energy_grad_hess(x - d.reshape(x.shape))[1].ravel()
+        np.testing.assert_allclose(H[:, [k]].toarray().ravel(), (gp - gm) / 2e-9, atol=1e-2)
+    assert np.linalg.eigvalsh(H.toarray()).min() > -1e-8
+    # Coulomb's bound: no point's friction exceeds mu times its normal force.
+    bound = 0.6 * force[term.point_ids]
+    assert np.all(np.linalg.norm(term.point_forces(x), axis=1) <= bound * (1 + 1e-9))
+
+
+def _slab_against_finger0_side(depth_m: float) -> shapes.Box:
+    """A slab on finger 0's -x side from 15 to 35 mm height, 100 mm wide along y, pushed in by
+    depth_m: sliding it along y leaves its field unchanged, only friction sees the motion."""
+    pose = np.eye(4)
+    pose[:3, 3] = (-0.015 - SMALL.width_m / 2 - 0.01 + depth_m, 0.0, 0.025)
+    return shapes.Box(pose=pose, half_extents_m=(0.01, 0.05, 0.01))
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.5])
+def test_friction_sticks_then_slides_at_mu_times_the_normal_force(model: MoeModel, mu: float):
+    spec = ContactSpec(_slab_against_finger0_side(0.001), friction_coefficient=mu)
+    first = model.solve(np.zeros(4), spec)  # the first touch has no anchors yet
+    assert first.net_force_n[0] > 0.1 and first.net_force_n[1] == pytest.approx(0.0, abs=1e-9)
+    y0 = first.surface_m[first.contact_label, 1].mean()
+    warm, drag, bound, shift = first.state, [], [], []
+    for step_m in [2e-5] + [2e-4] * 12:  # the slab slides along +y
+        motion = np.eye(4)
+        motion[1, 3] = step_m
+        result = model.solve(np.zeros(4), spec, warm=warm, object_motion=motion)
+        assert result.converged and result.max_penetration_m < 5e-4
+        drag.append(result.net_force_n[1])
+        bound.append(mu * np.linalg.norm(warm.normal_force_n, axis=1).sum())
+        shift.append(result.surface_m[result.contact_label, 1].mean() - y0)
+        warm = result.state
+    if mu == 0:
+        np.testing.assert_allclose(drag, 0.0, atol=1e-9)
+        np.testing.assert_allclose(shift, 0.0, atol=1e-9)
+        return
+    # Sticking: the contact moves with the slab, well below the Coulomb bound.
+    assert shift[0] == pytest.approx(2e-5, rel=0.2) and drag[0] < 0.5 * bound[0]
+    # Then sliding, dragged at the bound; the contact lags behind the slab.
+    assert drag[-1] == pytest.approx(bound[-1], rel=0.02) and shift[-1] < 0.5 * 0.00242
+    assert np.all(np.diff(drag) > -1e-4) and np.all(np.asarray(drag) <= np.asarray(bound) * 1.001)

@@ -282,3 +282,35 @@ def test_an_unconverged_solve_is_retried_in_smaller_pose_steps(monkeypatch):
     assert rig._last_result.converged
     assert float(np.linalg.norm(rig._last_result.net_force_n)) < 5.0
     assert not rig.safety_events
+
+
+def test_friction_on_the_subject_holds_the_fingertips_while_the_arm_slides_on(tmp_path):
+    """On a flat top, frictionless fingertips slide along with the arm (4 mm here, measured);
+    with friction they stay where they touched and the soft fingers bend instead."""
+    import trimesh
+
+    slab = tmp_path / "slab.ply"
+    trimesh.creation.box(extents=(0.2, 0.2, 0.1)).export(slab)
+    subject = SubjectConfig(
+        kind="mesh",
+        mesh=str(slab),
+        pose=SubjectPose((0.5, 0.0, 0.15)),
+        hair_thickness_m=0.0,
+        friction_coefficient=0.8,
+    )
+    config = SimRigConfig(moe=MOE, camera=CameraConfig().resized(106, 60))
+    rig = SimRig(config, SafetyLimits(), pose(HOME), subject=subject)
+    top = np.array([0.5, 0.0, 0.2 + MOE.finger.length_m])
+    rig.arm.move_linear(pose(top + up(0.001)), 0.1, 0.5)
+    run_until_still(rig, 0.1)
+    rig.arm.move_linear(pose(top - up(0.002)), 0.02, 0.5)
+    run_until_still(rig, 0.1)
+    before = rig.ground_truth.contacts[-1]
+    rig.arm.move_linear(pose(top - up(0.002) + [0.004, 0.0, 0.0]), 0.01, 0.5)
+    run_until_still(rig, 0.1)
+    after = rig.ground_truth.contacts[-1]
+    # (The box's float32 mesh field leaves a force imbalance of a few 1e-4 N on flat faces.)
+    assert rig.last_solve["residual_n"] < 1e-3 and after.stamp_s > before.stamp_s + 0.3
+    travel = after.points_base_m.mean(axis=0) - before.points_base_m.mean(axis=0)
+    assert abs(travel[0]) < 0.001, travel
+    assert after.force_n[0] < -5e-4  # the bent fingers pull the tool back (about 1 mN)

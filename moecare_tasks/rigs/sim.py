@@ -650,7 +650,11 @@ class SimRig:
                     else dataclasses.replace(free, surface_distance_m=distance)
                 )
         result = self._model.solve(
-            self.tendons.position, contact=contact, warm=self._warm, gravity_m_s2=gravity_moe
+            self.tendons.position,
+            contact=contact,
+            warm=self._warm,
+            gravity_m_s2=gravity_moe,
+            object_motion=self._subject_motion(self._warm_T_base_moe, T_base_moe),
         )
         if not result.converged and contact is not None and self._warm_T_base_moe is not None:
             result = self._solve_by_continuation(T_base_moe, gravity_moe) or result
@@ -674,7 +678,17 @@ class SimRig:
         """The subject (its field and compliant layer) as the fingers see it from this pose."""
         subject = self._subject
         sdf = subject.sdf.moved(np.linalg.inv(T_base_moe) @ subject.T_base_subject)
-        return ContactSpec(sdf, layer_thickness_m=subject.layer_thickness_m)
+        return ContactSpec(
+            sdf,
+            layer_thickness_m=subject.layer_thickness_m,
+            friction_coefficient=self.subject_config.friction_coefficient,
+        )
+
+    @staticmethod
+    def _subject_motion(T_from: np.ndarray | None, T_to: np.ndarray) -> np.ndarray | None:
+        """The subject's motion in the MOE frame when the MOE moves from pose T_from to T_to
+        (base frame): the friction anchors of a solve at T_from, seen from T_to."""
+        return None if T_from is None else np.linalg.inv(T_to) @ T_from
 
     def _solve_by_continuation(
         self, T_base_moe: np.ndarray, gravity_moe: np.ndarray
@@ -686,7 +700,7 @@ class SimRig:
         start = self._warm_T_base_moe
         rotations = Slerp([0.0, 1.0], Rotation.from_matrix([start[:3, :3], T_base_moe[:3, :3]]))
         for n_steps in CONTINUATION_STEPS:
-            warm, result = self._warm, None
+            warm, result, T_warm = self._warm, None, start
             for fraction in np.arange(1, n_steps + 1) / n_steps:
                 T = np.eye(4)
                 T[:3, :3] = rotations([fraction]).as_matrix()[0]
@@ -696,10 +710,11 @@ class SimRig:
                     contact=self._contact_at(T),
                     warm=warm,
                     gravity_m_s2=gravity_moe,
+                    object_motion=self._subject_motion(T_warm, T),
                 )
                 if not result.converged:
                     break
-                warm = result.state
+                warm, T_warm = result.state, T
             if result is not None and result.converged:
                 return result
         return None

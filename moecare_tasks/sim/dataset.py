@@ -30,6 +30,7 @@ float32 unless noted):
   ``HeadShapeConfig()`` and ``default_rng(object_seed)``; others as in ``_draw_object``).
 - ``T_moe_object`` (S, 4, 4): object pose in the MOE frame (head frame / arm frame for those).
 - ``layer_thickness_m`` (S,): compliant layer (hair, gown) over the object.
+- ``friction_coefficient`` (S,): the fingers' friction on the object in that press.
 - ``press_direction`` (S, 3) unit, ``press_depth_m`` (S,): object motion from first touch.
 - ``press_finger`` (S,) int8, ``press_vertex`` (S,) int32: the finger and vertex aimed at.
 - ``press_index`` (S,) int32: row of ``free_surface_m`` (P, V, 3), the free shape of the
@@ -85,6 +86,9 @@ class DatasetParams:
         hair_thickness_m, gown_thickness_m: ranges of those layers, m.
         wrist_half_extents_m, wrist_centre_m: the wrist/camera body as a box below the base
             plane (MOE frame); an object reaching into it is rejected.
+        friction_coefficient: range of the fingers' friction coefficient on the object, drawn
+            per press from the object's seed (so the stream of presses is the same for any
+            range); friction is lagged and acts from a press's second step on.
         require_contact: reject samples with no labelled vertex.
         max_penetration_m: reject samples deeper inside the rigid object than this, m.
     """
@@ -107,6 +111,7 @@ class DatasetParams:
     gown_thickness_m: tuple[float, float] = (0.001, 0.003)
     wrist_half_extents_m: tuple[float, float, float] = (0.04, 0.035, 0.02)
     wrist_centre_m: tuple[float, float, float] = (0.0, 0.0, -0.02)
+    friction_coefficient: tuple[float, float] = (0.0, 0.0)
     require_contact: bool = True
     max_penetration_m: float = 0.0005
 
@@ -115,6 +120,10 @@ class DatasetParams:
             raise ValueError(
                 f"object_weights needs {len(OBJECT_KINDS)} values >= 0 for "
                 f"{', '.join(OBJECT_KINDS)}"
+            )
+        if not 0.0 <= self.friction_coefficient[0] <= self.friction_coefficient[1]:
+            raise ValueError(
+                "friction_coefficient must be a range (low, high) with 0 <= low <= high"
             )
         if self.press_step_m <= 0 or self.max_tendon_m < 0 or self.press_depth_m[0] <= 0:
             raise ValueError("press_step_m and press_depth_m must be > 0, max_tendon_m >= 0")
@@ -337,6 +346,7 @@ class PressSampler:
         rotated = local.moved(T)
         touch = free.surface_m[vertex] - _leading_point(rotated, direction)
         touch = _first_touch(local, T, touch, direction, free.surface_m, layer)
+        mu = float(np.random.default_rng([object_seed, 1]).uniform(*p.friction_coefficient))
         samples = []
         state, previous, last_depth, last_step = free.state, None, 0.0, 0.0
         for j, depth in enumerate(depths):
@@ -348,7 +358,10 @@ class PressSampler:
             warm = state
             if previous is not None:
                 warm = state.extrapolated(previous, (depth - last_depth) / last_step)
-            result = model.solve(u, ContactSpec(sdf, layer_thickness_m=layer), warm=warm)
+            motion = np.eye(4)
+            motion[:3, 3] = direction * (depth - last_depth)  # the object since `state`
+            spec = ContactSpec(sdf, layer_thickness_m=layer, friction_coefficient=mu)
+            result = model.solve(u, spec, warm=warm, object_motion=motion)
             if not result.converged:
                 rejected["no_convergence"] += n_steps - j
                 break
@@ -366,6 +379,7 @@ class PressSampler:
                 seed=object_seed,
                 T=T.copy(),
                 layer=layer,
+                friction=mu,
                 direction=direction,
                 depth=depth,
                 finger=int(model.finger_of_vertex[vertex]),
@@ -412,6 +426,7 @@ def _shard_arrays(model: MoeModel, presses: list[_Press], count: int) -> dict[st
         object_seed=stack(lambda r, i, k: i["seed"], np.int64),
         T_moe_object=stack(lambda r, i, k: i["T"]),
         layer_thickness_m=stack(lambda r, i, k: i["layer"]),
+        friction_coefficient=stack(lambda r, i, k: i["friction"]),
         press_direction=stack(lambda r, i, k: i["direction"]),
         press_depth_m=stack(lambda r, i, k: i["depth"]),
         press_finger=stack(lambda r, i, k: i["finger"], np.int8),

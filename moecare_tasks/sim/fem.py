@@ -1,5 +1,6 @@
 """Quasi-static hyperelastic finite elements: compressible neo-Hookean tetrahedra, unilateral
-cables through embedded points, signed-distance contact and gravity, solved to equilibrium by a
+cables through embedded points, signed-distance contact with lagged friction, contact between
+two embedded surfaces, and gravity, solved to equilibrium by a
 projected Newton method with a backtracking line search (scipy sparse LU).
 
 Energy terms share one small protocol: ``energy(x)`` returns the energy (J) of node positions
@@ -400,6 +401,88 @@ class SdfContact:
         sub = self.embed[np.ravel(3 * active[:, None] + np.arange(3))]
         H = sub.T @ Hblk @ sub
         return float(np.dot(self.area, e)), grad.reshape(-1, 3), H
+
+
+class LaggedFriction:
+    """Coulomb friction of embedded surface points on a rigid object, lagged as in incremental
+    potential contact (quasi-static): each point p carries from the previous solve its anchor
+    a_p (where it was, moved with the object into this solve's frame, m), the object's normal
+    n_p there and the normal force N_p it bore (N). The dissipation potential is
+    sum_p mu N_p f0(|T_p (y_p - a_p)|) with T_p = I - n_p n_p^T, and f0(s) = s^2/eps -
+    s^3/(3 eps^2) + eps/3 below the slip distance eps, s beyond (C1): a point sticks (a spring
+    of stiffness 2 mu N_p / eps) until it has slid eps, then drags with mu N_p against its
+    slip. Gradient and Hessian are exact (the Hessian is positive semi-definite).
+
+    Args:
+        embed: (3P, 3N) map of node positions to the points.
+        anchor_m, normal: (P, 3) anchors and unit normals; normal_force_n (P,) N.
+        coefficient: friction coefficient mu; slip_m: eps, m.
+    """
+
+    def __init__(
+        self,
+        embed: sp.csr_matrix,
+        anchor_m: np.ndarray,
+        normal: np.ndarray,
+        normal_force_n: np.ndarray,
+        coefficient: float,
+        slip_m: float,
+    ):
+        if coefficient < 0 or slip_m <= 0:
+            raise ValueError("need a friction coefficient >= 0 and slip_m > 0")
+        ids = np.flatnonzero(np.asarray(normal_force_n) > 0)
+        self.embed = embed[np.ravel(3 * ids[:, None] + np.arange(3))]
+        self.point_ids = ids
+        self.anchor, self.normal = anchor_m[ids], normal[ids]
+        self.weight = coefficient * np.asarray(normal_force_n)[ids]
+        self.eps = slip_m
+
+    def _slip(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Tangential slip (K, 3) of the points from their anchors and its length (K,), m."""
+        u = (self.embed @ x.ravel()).reshape(-1, 3) - self.anchor
+        u -= np.einsum("pi,pi->p", u, self.normal)[:, None] * self.normal
+        return u, np.linalg.norm(u, axis=1)
+
+    def _f0(self, s: np.ndarray) -> np.ndarray:
+        eps = self.eps
+        return np.where(s < eps, s**2 / eps - s**3 / (3 * eps**2) + eps / 3, s)
+
+    def energy(self, x: np.ndarray) -> float:
+        _, s = self._slip(x)
+        return float(np.dot(self.weight, self._f0(s)))
+
+    def _point_gradient(self, u: np.ndarray, s: np.ndarray) -> np.ndarray:
+        eps = self.eps
+        f1_over_s = np.where(s < eps, 2 / eps - s / eps**2, 1.0 / np.maximum(s, eps))
+        return (self.weight * f1_over_s)[:, None] * u
+
+    def point_forces(self, x: np.ndarray) -> np.ndarray:
+        """Friction force on each point (K, 3) of ``point_ids``, N."""
+        u, s = self._slip(x)
+        return -self._point_gradient(u, s)
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        u, s = self._slip(x)
+        energy = float(np.dot(self.weight, self._f0(s)))
+        grad = (self.embed.T @ self._point_gradient(u, s).ravel()).reshape(-1, 3)
+        if not hessian or len(s) == 0:
+            return energy, grad, None
+        eps = self.eps
+        sticking = s < eps
+        along = np.where(sticking, -s / eps**2, -1.0 / np.maximum(s, eps))  # f1' - f1/s
+        across = np.where(sticking, 2 / eps - s / eps**2, 1.0 / np.maximum(s, eps))  # f1/s
+        unit = u / np.maximum(s, 1e-15)[:, None]
+        tangent = np.eye(3) - np.einsum("pi,pj->pij", self.normal, self.normal)
+        blocks = self.weight[:, None, None] * (
+            across[:, None, None] * tangent
+            + along[:, None, None] * np.einsum("pi,pj->pij", unit, unit)
+        )
+        k = len(s)
+        rows = (3 * np.arange(k)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
+        H_points = sp.csr_matrix(
+            (blocks.ravel(), (rows.ravel(), rows.transpose(0, 2, 1).ravel())), shape=(3 * k, 3 * k)
+        )
+        return energy, grad, self.embed.T @ H_points @ self.embed
 
 
 class NodeBlock:

@@ -27,6 +27,7 @@ import scipy.sparse as sp
 from moecare_tasks.sim.fem import (
     Cable,
     Gravity,
+    LaggedFriction,
     NeoHookean,
     NewtonParams,
     NodeBlock,
@@ -104,6 +105,8 @@ class MoeParams:
         contact_stiffness_pa_m: rigid contact penalty (pressure per metre of penetration), Pa/m.
         contact_onset_m: the rigid contact penalty starts this far off the surface (smooth
             onset for Newton); pressed vertices rest up to about this far from it, m.
+        friction_slip_m: a vertex with friction sticks (elastically) until it has slid this
+            far over the object, then slides (see fem.LaggedFriction), m.
         label_tolerance_m: contact label distance tolerance (m), see the module docstring.
         newton: solver settings.
         free_cache_size: free (contact-free) shapes kept per tendon state.
@@ -119,6 +122,7 @@ class MoeParams:
     gravity_m_s2: tuple[float, float, float] = (0.0, 0.0, 9.81)
     contact_stiffness_pa_m: float = 1e9
     contact_onset_m: float = 0.0002
+    friction_slip_m: float = 0.0001
     label_tolerance_m: float = 0.0005
     newton: NewtonParams = field(default_factory=NewtonParams)
     free_cache_size: int = 256
@@ -134,25 +138,41 @@ class ContactSpec:
         layer_thickness_m: compliant layer (hair) over the object; 0 for a bare surface.
         layer_stiffness_pa_m: the layer's pressure per metre of compression (much softer than
             the rigid contact), Pa/m.
+        friction_coefficient: Coulomb friction of the fingers on the object (0: frictionless).
+            Friction is lagged: it acts from the second solve of a contact on, against the
+            slip since the warm state's solve (see MoeModel.solve's ``object_motion``).
     """
 
     sdf: SdfFunction
     layer_thickness_m: float = 0.0
     layer_stiffness_pa_m: float = 2e6
+    friction_coefficient: float = 0.0
 
 
 @dataclass(frozen=True)
 class SolveState:
-    """Coarse node positions of each finger (MOE frame, m): a warm start for the next solve."""
+    """What a quasi-static trajectory carries from one solve to the next (MOE frame).
+
+    Attributes:
+        nodes_m: coarse node positions of each finger (the warm start), m.
+        tendon_displacement_m: (4,) the tendon state solved, m.
+        contact_points_m: (V, 3) fine-surface vertices where the object pressed them, m, and
+        normal_force_n: (V, 3) the object's normal force on each, N; both None without
+            contact. The next solve's friction is anchored there.
+    """
 
     nodes_m: tuple[np.ndarray, ...]
     tendon_displacement_m: np.ndarray
+    contact_points_m: np.ndarray | None = None
+    normal_force_n: np.ndarray | None = None
 
     def extrapolated(self, previous: SolveState, ratio: float) -> SolveState:
-        """A predictor for the next solve of a trajectory: this state plus ``ratio`` times the
-        change from ``previous`` (an inverted start is replaced by the free shape in solve)."""
+        """A predictor for the next solve of a trajectory: this state's nodes plus ``ratio``
+        times their change from ``previous`` (an inverted start is replaced by the free shape
+        in solve); the friction anchors stay this state's."""
         pairs = zip(self.nodes_m, previous.nodes_m, strict=True)
-        return SolveState(tuple(a + ratio * (a - b) for a, b in pairs), self.tendon_displacement_m)
+        nodes = tuple(a + ratio * (a - b) for a, b in pairs)
+        return dataclasses.replace(self, nodes_m=nodes)
 
 
 @dataclass(frozen=True)
@@ -245,27 +265,19 @@ class _Finger:
     def surface(self, nodes: np.ndarray) -> np.ndarray:
         return (self.surface_embed @ nodes.ravel()).reshape(-1, 3)
 
-    def terms(
-        self, pair_m: np.ndarray, gravity: np.ndarray | None, contact: SdfContact | None
-    ) -> list:
+    def terms(self, pair_m: np.ndarray, gravity: np.ndarray | None, contact: list) -> list:
         """Energy terms of the finger: elasticity, its four cables (+x, -x, +y, -y), then
-        gravity and the contact where given."""
+        gravity where given and the contact terms (object contact, friction)."""
         terms = [self.elastic]
         for i, cable in enumerate(self.cables):
             pull = pair_m[i // 2] * (1.0 if i % 2 == 0 else -1.0)
             terms.append(cable.with_free_length(self.rest_cable_length[i] - pull))
         if gravity is not None:
             terms.append(Gravity(self.mass, gravity))
-        if contact is not None:
-            terms.append(contact)
-        return terms
+        return terms + list(contact)
 
     def solve(
-        self,
-        pair_m: np.ndarray,
-        gravity: np.ndarray | None,
-        contact: SdfContact | None,
-        x0: np.ndarray,
+        self, pair_m: np.ndarray, gravity: np.ndarray | None, contact: list, x0: np.ndarray
     ) -> _FingerSolve:
         terms = self.terms(pair_m, gravity, contact)
         res = solve_equilibrium(x0, terms, self.free, self.newton)
@@ -368,7 +380,7 @@ class MoeModel:
         x = grid[index] if index in grid else self.fingers[0].rest
         for index in reversed(chain):
             pair = np.asarray(index, dtype=float) * self.params.free_grid_step_m
-            out = self.fingers[0].solve(pair, gravity, None, x)
+            out = self.fingers[0].solve(pair, gravity, [], x)
             x = out.nodes if out.converged else x
             grid[index] = x
         return x
@@ -396,7 +408,7 @@ class MoeModel:
         if x0 is None:
             index = tuple(int(i) for i in np.round(pair / self.params.free_grid_step_m))
             x0 = self._grid_shape(index, gravity, g_key) + self._shift(k)
-        out = self.fingers[k].solve(pair, gravity, None, x0)
+        out = self.fingers[k].solve(pair, gravity, [], x0)
         if out.converged:
             self._free_cache[key] = dataclasses.replace(out, nodes=out.nodes - self._shift(k))
             while len(self._free_cache) > self.params.free_cache_size:
@@ -407,11 +419,12 @@ class MoeModel:
         self,
         u: np.ndarray,
         gravity,
-        contacts: list[SdfContact | None],
+        contacts: list[list],
         start: list[np.ndarray] | tuple[np.ndarray, ...],
     ) -> list[_FingerSolve]:
-        """Both fingers in one solve, with their contact with each other (the joint solve's
-        iterations are counted on finger 0)."""
+        """Both fingers in one solve, with their contact with each other; ``contacts`` holds
+        each finger's object contact terms (the joint solve's iterations are counted on
+        finger 0)."""
         n = self._n_nodes
         terms, cables = [self._mutual], []
         for k, finger in enumerate(self.fingers):
@@ -451,7 +464,7 @@ class MoeModel:
             start = [o.nodes for o in apart]
         iterations = 0
         for t in fractions[first:]:
-            outs = self._solve_both(t * u, gravity, [None, None], start)
+            outs = self._solve_both(t * u, gravity, [[], []], start)
             iterations += outs[0].iterations
             if not outs[0].converged:
                 break
@@ -463,17 +476,55 @@ class MoeModel:
                 self._free_pairs.popitem(last=False)
         return outs
 
+    def _friction(
+        self,
+        contact: ContactSpec | None,
+        warm: SolveState | None,
+        object_motion: np.ndarray | None,
+        terms: list[SdfContact | None],
+    ) -> list[LaggedFriction | None]:
+        """Each finger's friction on the object, anchored where the warm state's contact
+        points were, moved with the object; None without friction, contact or anchors."""
+        out: list[LaggedFriction | None] = [None, None]
+        if contact is None or contact.friction_coefficient <= 0:
+            return out
+        if warm is None or warm.normal_force_n is None:
+            return out
+        M = np.eye(4) if object_motion is None else np.asarray(object_motion, dtype=float)
+        if M.shape != (4, 4):
+            raise ValueError("object_motion must be a 4x4 rigid transform (MOE frame)")
+        anchors = warm.contact_points_m @ M[:3, :3].T + M[:3, 3]
+        forces = warm.normal_force_n @ M[:3, :3].T
+        nv = self.vertices_per_finger
+        for k, finger in enumerate(self.fingers):
+            f = forces[k * nv : (k + 1) * nv]
+            magnitude = np.linalg.norm(f, axis=1)
+            if terms[k] is None or not np.any(magnitude > 0):
+                continue
+            out[k] = LaggedFriction(
+                finger.surface_embed,
+                anchors[k * nv : (k + 1) * nv],
+                f / np.maximum(magnitude, 1e-300)[:, None],
+                magnitude,
+                contact.friction_coefficient,
+                self.params.friction_slip_m,
+            )
+        return out
+
     def solve(
         self,
         tendon_displacement_m: np.ndarray,
         contact: ContactSpec | None = None,
         warm: SolveState | None = None,
         gravity_m_s2: np.ndarray | None = None,
+        object_motion: np.ndarray | None = None,
     ) -> SolveResult:
         """Quasi-static equilibrium of both fingers for a tendon state, optionally pressed
         against an object; fingers that touch each other are solved together. ``warm`` (a
-        previous result's state) speeds up nearby solves; ``gravity_m_s2`` overrides the
-        configured gravity (MOE frame)."""
+        previous result's state) speeds up nearby solves and carries the friction anchors;
+        ``gravity_m_s2`` overrides the configured gravity (MOE frame); ``object_motion``
+        (4x4, MOE frame) is the object's rigid motion since ``warm`` was solved (identity
+        when None), which moves the anchors with it."""
         u = np.asarray(tendon_displacement_m, dtype=float).reshape(-1)
         if u.shape != (4,) or not np.all(np.isfinite(u)):
             raise ValueError(
@@ -505,6 +556,9 @@ class MoeModel:
                         self.params.contact_onset_m,
                     )
 
+        friction = self._friction(contact, warm, object_motion, terms)
+        extras = [[t for t in (terms[k], friction[k]) if t is not None] for k in (0, 1)]
+
         def trapped(k: int, nodes: np.ndarray) -> bool:
             # A warm start from far away can trap surface points inside the object (an
             # equilibrium of the penalty with huge forces): solve from free then.
@@ -518,10 +572,10 @@ class MoeModel:
                         continue
                     pair = u[2 * k : 2 * k + 2]
                     start = free[k].nodes if x0s[k] is None else x0s[k]
-                    out = finger.solve(pair, gravity, terms[k], start)
+                    out = finger.solve(pair, gravity, extras[k], start)
                     iterations += out.iterations
                     if (not out.converged or trapped(k, out.nodes)) and x0s[k] is not None:
-                        out = finger.solve(pair, gravity, terms[k], free[k].nodes)
+                        out = finger.solve(pair, gravity, extras[k], free[k].nodes)
                         iterations += out.iterations
                     outs[k] = out
                 # The object may push one finger against the other.
@@ -531,22 +585,28 @@ class MoeModel:
                     self.finger_gap_m(x0s) > -WARM_START_MAX_PENETRATION_M
                 )
                 start = x0s if warm_ok else [o.nodes for o in free]
-                outs = self._solve_both(u, gravity, terms, start)
+                outs = self._solve_both(u, gravity, extras, start)
                 iterations += outs[0].iterations
                 stuck = any(terms[k] is not None and trapped(k, outs[k].nodes) for k in (0, 1))
                 if (not outs[0].converged or stuck) and warm_ok:
-                    outs = self._solve_both(u, gravity, terms, [o.nodes for o in free])
+                    outs = self._solve_both(u, gravity, extras, [o.nodes for o in free])
                     iterations += outs[0].iterations
-        surfaces, forces = [], []
+        surfaces, normal_forces, forces = [], [], []
         for k, finger in enumerate(self.fingers):
             f = np.zeros((nv, 3))
             if terms[k] is not None:
                 dists[k], f = terms[k].point_forces(outs[k].nodes)
+            normal_forces.append(f)
+            if friction[k] is not None:
+                f = f.copy()
+                f[friction[k].point_ids] += friction[k].point_forces(outs[k].nodes)
             surfaces.append(finger.surface(outs[k].nodes))
             forces.append(f)
         surface = np.concatenate(surfaces)
         dist = np.concatenate(dists)
         force = np.concatenate(forces)
+        normal_force = np.concatenate(normal_forces)
+        pressed = contact is not None and bool(np.any(normal_force))
         net_force = force.sum(axis=0)
         net_torque = np.cross(surface, force).sum(axis=0)
         nodes = tuple(o.nodes for o in outs)
@@ -565,5 +625,10 @@ class MoeModel:
             tendon_tension_n=np.concatenate([o.tensions for o in outs]),
             min_det_f=min(f.elastic.min_det_f(n) for f, n in zip(self.fingers, nodes, strict=True)),
             finger_gap_m=self.finger_gap_m(nodes),
-            state=SolveState(nodes_m=nodes, tendon_displacement_m=u.copy()),
+            state=SolveState(
+                nodes_m=nodes,
+                tendon_displacement_m=u.copy(),
+                contact_points_m=surface if pressed else None,
+                normal_force_n=normal_force if pressed else None,
+            ),
         )

@@ -118,6 +118,9 @@ class SubjectConfig:
         hair_strand_height_m: range of how far strands arch above the hair surface, m.
         hair_tip_strands: most strands caught around each finger while it is in the hair.
         hair_tip_height_m: how far above the fingertip those strands reach, m.
+        friction_coefficient: Coulomb friction of the fingers on the subject's outer surface
+            (hair, skin or gown; 0: frictionless). Lagged: it acts from the second control
+            step of a contact on (see moe_model.ContactSpec).
         hair_rgb: hair colour, RGB in [0, 1].
         skin_rgb: skin colour, RGB in [0, 1].
         gown: cover the arm with a gown (kind 'arm').
@@ -141,6 +144,7 @@ class SubjectConfig:
     hair_strand_height_m: tuple[float, float] = (0.003, 0.025)
     hair_tip_strands: int = 3
     hair_tip_height_m: float = 0.02
+    friction_coefficient: float = 0.0
     hair_rgb: tuple[float, float, float] = (0.22, 0.14, 0.09)
     skin_rgb: tuple[float, float, float] = SKIN_RGB
     gown: bool = True
