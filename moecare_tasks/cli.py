@@ -109,6 +109,27 @@ def _skills(args: argparse.Namespace) -> int:
     return 0
 
 
+def _friction_range(text: str) -> tuple[float, float]:
+    """`--friction`: one coefficient, or a range LOW,HIGH drawn per press, all >= 0."""
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) == 1:
+        values = values * 2
+    if len(values) != 2 or not 0.0 <= values[0] <= values[1]:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: needs a coefficient or a range LOW,HIGH with 0 <= LOW <= HIGH, e.g. 0.3,0.8"
+        )
+    return values
+
+
+def _dataset_params(args: argparse.Namespace):
+    from moecare_tasks.sim.dataset import DatasetParams
+
+    return DatasetParams(friction_coefficient=args.friction)
+
+
 def _sim_dataset(args: argparse.Namespace) -> int:
     from moecare_tasks.sim.dataset import generate_dataset
 
@@ -116,7 +137,12 @@ def _sim_dataset(args: argparse.Namespace) -> int:
         print(line, file=sys.stderr, flush=True)
 
     report = generate_dataset(
-        args.n, Path(args.out), workers=args.workers, seed=args.seed, progress=show
+        args.n,
+        Path(args.out),
+        workers=args.workers,
+        seed=args.seed,
+        progress=show,
+        params=_dataset_params(args),
     )
     print(report)
     return 0
@@ -125,7 +151,7 @@ def _sim_dataset(args: argparse.Namespace) -> int:
 def _sim_bench(args: argparse.Namespace) -> int:
     from moecare_tasks.sim.bench import bench
 
-    result = bench(n_samples=args.n, seed=args.seed)
+    result = bench(n_samples=args.n, seed=args.seed, params=_dataset_params(args))
     print(json.dumps(result, indent=2))
     return 0
 
@@ -339,6 +365,15 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--n", type=int, default=50, help="samples to solve")
     bench.add_argument("--seed", type=int, default=0)
     bench.set_defaults(func=_sim_bench)
+    for command in (dataset, bench):
+        command.add_argument(
+            "--friction",
+            type=_friction_range,
+            default=(0.0, 0.0),
+            metavar="MU[,MU_MAX]",
+            help="the fingers' friction coefficient on the objects, or a range drawn per press "
+            "(default 0: frictionless)",
+        )
 
     benches = sub.add_parser("bench", help="the paper's evaluations, in simulation").add_subparsers(
         dest="bench_command", required=True

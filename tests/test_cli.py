@@ -72,3 +72,12 @@ def test_bench_contact_refuses_bad_condition_counts(counts, capsys):
         main(["bench", "contact", "--conditions", counts])
     assert stop.value.code == 2
     assert "needs three counts >= 0 for bald,wig,arm" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("friction", ["-0.1", "0.8,0.3", "a", "0.1,0.2,0.3"])
+def test_sim_dataset_refuses_a_bad_friction_range(friction, tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["sim", "dataset", "--n", "1", "--out", str(tmp_path), "--friction", friction])
+    assert stop.value.code == 2
+    assert "0 <= LOW <= HIGH" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
