@@ -1,7 +1,7 @@
 """Quasi-static hyperelastic finite elements: compressible neo-Hookean tetrahedra, unilateral
-cables through embedded points, signed-distance contact with lagged friction, contact between
-two embedded surfaces, and gravity, solved to equilibrium by a
-projected Newton method with a backtracking line search (scipy sparse LU).
+cables through embedded points, signed-distance contact with lagged friction, frictionless
+contact between two embedded surfaces, and gravity, solved to equilibrium by a projected
+Newton method with a backtracking line search (scipy sparse LU).
 
 Energy terms share one small protocol: ``energy(x)`` returns the energy (J) of node positions
 ``x`` (N, 3) in m (``inf`` where inadmissible, e.g. an inverted element), and
@@ -308,8 +308,9 @@ def onset_penalty(s: np.ndarray, k: float, onset: float):
 
 
 class SdfContact:
-    """Frictionless contact of embedded surface points with a rigid object given by its signed
-    distance d (m, negative inside) and an optional compliant layer of thickness h (m) on it.
+    """Normal contact of embedded surface points with a rigid object given by its signed
+    distance d (m, negative inside) and an optional compliant layer of thickness h (m) on it
+    (friction on it is LaggedFriction's).
 
     Energy per point of area a (m^2): a [P(onset - d; k_rigid, onset) + P(h - d; k_layer, h)]
     with P the C2 ``onset_penalty`` and stiffnesses in Pa/m (pressure per metre). The rigid

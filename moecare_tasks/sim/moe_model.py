@@ -8,6 +8,13 @@ x-pair, finger1 y-pair]; a positive value shortens the pair's + tendon (at +x or
 finger's centre line) and pays out the - tendon by as much (it goes slack as the finger bends),
 so a positive x-pair displacement bends that finger towards +x.
 
+Each finger is solved on its own while the two are apart; fingers that come within the contact
+onset of each other (bent together by their tendons, or one pushed into the other by the
+object) are solved as one system with frictionless contact between their surfaces, which adds
+no net force at the wrist. Contact with the object may have Coulomb friction
+(``ContactSpec.friction_coefficient``), lagged: each solve's friction is anchored where the
+warm state's contact points were, moved with the object.
+
 Contact labels: a fine vertex is in contact when its signed distance to the object is at most
 ``layer_thickness_m + label_tolerance_m`` (it touches the rigid surface or its compliant layer,
 within the tolerance; default 0.5 mm). The reported wrench is the total force the object
