@@ -37,6 +37,10 @@ from perception.service import ProbeTarget, Reconstruction, SurfaceSummary
 from perception.sphere_fit import SphereFitConfig, deformed_sphere_mesh, fit_sphere
 
 Method = Literal["sphere", "gp_sphere", "gp_prior"]
+
+SPHERE_MIN_CONTACTS = 4
+"""The sphere methods refit their sphere once there are this many contacts (a sphere's four
+unknowns); until then they keep the sphere around the task prior."""
 Region = Callable[[np.ndarray], np.ndarray]
 
 
@@ -245,7 +249,10 @@ class SurfaceService:
         prior_changed = self._update_prior()
         t1 = time.perf_counter()
         if cfg.method == "sphere":
-            self._sphere_mesh = deformed_sphere_mesh(self._contacts, cfg.sphere)[:2]
+            fitted = None
+            if len(self._contacts) < SPHERE_MIN_CONTACTS:
+                fitted = (np.asarray(self._sphere.center_m), self._sphere.radius_m)
+            self._sphere_mesh = deformed_sphere_mesh(self._contacts, cfg.sphere, fitted)[:2]
         else:
             if prior_changed and self._gp.n_points:
                 self._gp.set_prior_values(self._prior().sdf(self._gp.points_m))
@@ -346,9 +353,11 @@ class SurfaceService:
                     self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
             self.last_registration = result
             self._placed = PlacedPrior(self._canonical, result.T_base_prior)
-        else:
+        elif len(self._contacts) >= SPHERE_MIN_CONTACTS:
             centre, radius = fit_sphere(self._contacts)
             self._sphere = SpherePrior(tuple(centre), radius)
+        else:  # one contact a probe (the network's least) gives too few points for a sphere
+            return False
         return True
 
     # ----- probe selection -------------------------------------------------------------

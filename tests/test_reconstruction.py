@@ -135,3 +135,21 @@ def test_a_nearly_flat_sphere_fit_is_reconstructed_in_the_task_box():
     assert len(vertices) and np.all(vertices >= lower - 0.02) and np.all(vertices <= upper + 0.02)
     gaps = np.linalg.norm(service.contacts_base_m[:, None] - vertices[None], axis=2).min(axis=1)
     assert np.median(gaps) < 0.005  # the surface passes through the contacts
+
+
+@pytest.mark.parametrize("method", ["sphere", "gp_sphere"])
+def test_the_sphere_waits_for_four_contacts(method):
+    """One contact a probe (the contact network's least) gives three points after three probes:
+    too few for a sphere, so the starting sphere stays until the fourth."""
+    from perception.priors import ElbowArmPrior
+
+    arm = ElbowArmPrior(0.31, 0.255, (0.05, 0.038, 0.027), 0.0)
+    config = SurfaceServiceConfig(method=method, register_from_probes=3)
+    service = SurfaceService(config, arm, np.eye(4), lambda p: np.ones(len(p), dtype=bool))
+    start = service._prior()
+    for x in (-0.2, -0.1, 0.0):
+        service.update_surface(np.array([[x, 0.0, 0.045]]), [0, 0, -1.0])
+    assert service._prior() == start
+    assert len(service.reconstruct().vertices_base_m)  # no error for want of a sphere
+    service.update_surface(np.array([[0.1, 0.01, 0.035]]), [0, 0, -1.0])
+    assert service._prior() != start
