@@ -31,6 +31,10 @@ subject:
 perception:
   backend: moecare          # moecare (the pipeline) | mock (geometric stand-in)
   task: dressing
+  # The tip rule's contacts, not the network's: on the arm bench (10 active probes) the tip
+  # rule's surface came within 5.22 mm avg (3.91 over the covered part) and the network's
+  # one-vertex-a-probe points within 13.38 mm: too few points to place the bending arm prior.
+  contact: tip
 run:
   out_root: runs
   max_duration_s: 3600      # s of rig time
