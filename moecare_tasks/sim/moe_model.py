@@ -448,18 +448,21 @@ class MoeModel:
             outs.append(_FingerSolve(nodes, res.converged, its, res.residual_n, tensions))
         return outs
 
-    def _free_pair(self, u: np.ndarray, gravity, x0s: list) -> list[_FingerSolve]:
-        """The contact-free equilibrium of both fingers: each on its own (``_free``) unless
-        they would touch; then solved together, reached by ramping the tendons from the largest
-        fraction of ``u`` at which they stay apart (cached per tendon state and gravity)."""
+    def _free_pair(self, u: np.ndarray, gravity, x0s: list) -> tuple[list[_FingerSolve], float]:
+        """The contact-free equilibrium of both fingers and their gap (``finger_gap_m``): each
+        finger on its own (``_free``) unless they would touch; then solved together, reached by
+        ramping the tendons from the largest fraction of ``u`` at which they stay apart (cached
+        per tendon state and gravity)."""
         outs = [self._free(k, u[2 * k : 2 * k + 2], gravity, x0s[k]) for k in range(2)]
-        if not self._touching([o.nodes for o in outs]):
-            return outs
+        gap = self.finger_gap_m([o.nodes for o in outs])
+        if gap >= self.params.contact_onset_m:
+            return outs, gap
         key = (tuple(float(v) for v in u), None if gravity is None else tuple(gravity))
         hit = self._free_pairs.get(key)
         if hit is not None:
             self._free_pairs.move_to_end(key)
-            return [dataclasses.replace(o, iterations=0) for o in hit]
+            outs, gap = hit
+            return [dataclasses.replace(o, iterations=0) for o in outs], gap
         n_steps = max(2, int(np.ceil(np.abs(u).max() / JOINT_RAMP_STEP_M)))
         fractions = np.arange(1, n_steps + 1) / n_steps
         start, first = [f.rest for f in self.fingers], n_steps - 1
@@ -477,11 +480,12 @@ class MoeModel:
                 break
             start = [o.nodes for o in outs]
         outs[0] = dataclasses.replace(outs[0], iterations=iterations)
+        gap = self.finger_gap_m([o.nodes for o in outs])
         if outs[0].converged:
-            self._free_pairs[key] = outs
+            self._free_pairs[key] = (outs, gap)
             while len(self._free_pairs) > self.params.free_cache_size:
                 self._free_pairs.popitem(last=False)
-        return outs
+        return outs, gap
 
     def _friction(
         self,
@@ -544,7 +548,7 @@ class MoeModel:
         for k, finger in enumerate(self.fingers):
             x0 = warm.nodes_m[k] if warm is not None else None
             x0s.append(None if x0 is not None and finger.elastic.min_det_f(x0) <= 0 else x0)
-        free = self._free_pair(u, gravity, x0s)
+        free, gap = self._free_pair(u, gravity, x0s)
         outs = list(free)
         iterations = sum(o.iterations for o in outs)
         terms: list[SdfContact | None] = [None, None]
@@ -566,13 +570,22 @@ class MoeModel:
         friction = self._friction(contact, warm, object_motion, terms)
         extras = [[t for t in (terms[k], friction[k]) if t is not None] for k in (0, 1)]
 
+        evaluated: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
+
+        def object_forces(k: int, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """Finger k's signed distances and normal forces at its nodes, evaluated once."""
+            if k not in evaluated or evaluated[k][0] is not nodes:
+                evaluated[k] = (nodes, terms[k].point_forces(nodes))
+            return evaluated[k][1]
+
         def trapped(k: int, nodes: np.ndarray) -> bool:
             # A warm start from far away can trap surface points inside the object (an
             # equilibrium of the penalty with huge forces): solve from free then.
-            return np.min(terms[k].point_forces(nodes)[0]) < -WARM_START_MAX_PENETRATION_M
+            return np.min(object_forces(k, nodes)[0]) < -WARM_START_MAX_PENETRATION_M
 
+        onset = self.params.contact_onset_m
         if any(t is not None for t in terms):
-            together = self._touching([o.nodes for o in free])
+            together = gap < onset
             if not together:
                 for k, finger in enumerate(self.fingers):
                     if terms[k] is None:
@@ -586,7 +599,8 @@ class MoeModel:
                         iterations += out.iterations
                     outs[k] = out
                 # The object may push one finger against the other.
-                together = self._touching([o.nodes for o in outs])
+                gap = self.finger_gap_m([o.nodes for o in outs])
+                together = gap < onset
             if together:
                 warm_ok = all(x is not None for x in x0s) and (
                     self.finger_gap_m(x0s) > -WARM_START_MAX_PENETRATION_M
@@ -598,11 +612,12 @@ class MoeModel:
                 if (not outs[0].converged or stuck) and warm_ok:
                     outs = self._solve_both(u, gravity, extras, [o.nodes for o in free])
                     iterations += outs[0].iterations
+                gap = self.finger_gap_m([o.nodes for o in outs])
         surfaces, normal_forces, forces = [], [], []
         for k, finger in enumerate(self.fingers):
             f = np.zeros((nv, 3))
             if terms[k] is not None:
-                dists[k], f = terms[k].point_forces(outs[k].nodes)
+                dists[k], f = object_forces(k, outs[k].nodes)
             normal_forces.append(f)
             if friction[k] is not None:
                 f = f.copy()
@@ -631,7 +646,7 @@ class MoeModel:
             max_penetration_m=float(max(0.0, -np.min(dist))),
             tendon_tension_n=np.concatenate([o.tensions for o in outs]),
             min_det_f=min(f.elastic.min_det_f(n) for f, n in zip(self.fingers, nodes, strict=True)),
-            finger_gap_m=self.finger_gap_m(nodes),
+            finger_gap_m=gap,
             state=SolveState(
                 nodes_m=nodes,
                 tendon_displacement_m=u.copy(),
