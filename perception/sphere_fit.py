@@ -68,23 +68,23 @@ def fit_sphere(points_m: np.ndarray) -> tuple[np.ndarray, float]:
 def deformed_sphere_mesh(
     points_m: np.ndarray,
     config: SphereFitConfig = SphereFitConfig(),
-    sphere: tuple[np.ndarray, float] | None = None,
+    given_sphere: tuple[np.ndarray, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The baseline surface: fitted sphere, moved radially by the nearby contacts' residuals.
 
     Each sphere vertex takes the mean radial residual (|P - c| - r) of its k nearest contacts
     within `influence_radius_m`; the mesh is then Laplacian-smoothed (it stays watertight).
-    ``sphere`` (centre m, radius m), if given, is used instead of fitting one (which needs at
+    ``given_sphere`` (centre m, radius m), if given, is used instead of fitting one (which needs at
     least four points).
 
     Returns:
         vertices (V, 3) m, faces (F, 3), the sphere's centre (3,) m and radius m.
     """
-    points = _check_points(points_m, 1 if sphere is not None else 4)
-    if sphere is None:
+    points = _check_points(points_m, 1 if given_sphere is not None else 4)
+    if given_sphere is None:
         centre, radius = fit_sphere(points)
     else:
-        centre, radius = np.asarray(sphere[0], dtype=np.float64), float(sphere[1])
+        centre, radius = np.asarray(given_sphere[0], dtype=np.float64), float(given_sphere[1])
     sphere = trimesh.creation.icosphere(subdivisions=config.subdivisions, radius=radius)
     directions = sphere.vertices / radius
     vertices = sphere.vertices + centre

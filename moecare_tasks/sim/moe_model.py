@@ -272,7 +272,7 @@ class _Finger:
     def surface(self, nodes: np.ndarray) -> np.ndarray:
         return (self.surface_embed @ nodes.ravel()).reshape(-1, 3)
 
-    def terms(self, pair_m: np.ndarray, gravity: np.ndarray | None, contact: list) -> list:
+    def terms(self, pair_m: np.ndarray, gravity: np.ndarray | None, contact_terms: list) -> list:
         """Energy terms of the finger: elasticity, its four cables (+x, -x, +y, -y), then
         gravity where given and the contact terms (object contact, friction)."""
         terms = [self.elastic]
@@ -281,12 +281,12 @@ class _Finger:
             terms.append(cable.with_free_length(self.rest_cable_length[i] - pull))
         if gravity is not None:
             terms.append(Gravity(self.mass, gravity))
-        return terms + list(contact)
+        return terms + list(contact_terms)
 
     def solve(
-        self, pair_m: np.ndarray, gravity: np.ndarray | None, contact: list, x0: np.ndarray
+        self, pair_m: np.ndarray, gravity: np.ndarray | None, contact_terms: list, x0: np.ndarray
     ) -> _FingerSolve:
-        terms = self.terms(pair_m, gravity, contact)
+        terms = self.terms(pair_m, gravity, contact_terms)
         res = solve_equilibrium(x0, terms, self.free, self.newton)
         tensions = np.array([t.tension_n(res.x) for t in terms[1:5]])
         return _FingerSolve(res.x, res.converged, res.iterations, res.residual_n, tensions)
