@@ -4,6 +4,8 @@
 #   ./moecare.sh run haircare     the haircare task on the simulated rig (any `moecare` command works)
 #   ./moecare.sh test [ARGS]      the test suite (pytest ARGS; the default skips tests marked slow)
 #
+# MOECARE_EXTRAS (default "dev") names the optional extras to install, e.g. "dev,viz,cluster".
+#
 # Set-up: system libraries (libusb-1.0-0 for open3d, graphviz for tree pictures) when missing
 # and we are root; a virtual environment in .venv; the CPU build of torch first (so pip never
 # pulls a CUDA build), then this project with its dependencies. Re-runs only when
@@ -30,16 +32,18 @@ system_packages() {
 }
 
 python_env() {
-    local stamp=.venv/.installed
-    if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$(sha256sum pyproject.toml | cut -d' ' -f1)" ]; then
+    local stamp=.venv/.installed extras=${MOECARE_EXTRAS:-dev}
+    local want
+    want="$(sha256sum pyproject.toml | cut -d' ' -f1) $extras"
+    if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
         return
     fi
     echo "moecare.sh: setting up .venv (first run takes a few minutes)" >&2
     [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
     .venv/bin/python -m pip install -q --upgrade pip
     .venv/bin/python -m pip install -q "$TORCH_PIN"
-    .venv/bin/python -m pip install -q -e ".[dev]"
-    sha256sum pyproject.toml | cut -d' ' -f1 > "$stamp"
+    .venv/bin/python -m pip install -q -e ".[$extras]"
+    echo "$want" > "$stamp"
 }
 
 system_packages
