@@ -4,11 +4,11 @@
     moecare tree validate FILE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
     moecare skills [--json]
-    moecare sim dataset --n N --out DIR [--workers W] [--seed S]
+    moecare sim dataset --n N --out DIR [--workers W] [--seed S] [--backend local|ray] [--address A]
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
-    moecare train contact --data DIR [--data DIR ...] --out FILE
+    moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
 Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
@@ -130,6 +130,17 @@ def _dataset_params(args: argparse.Namespace):
     return DatasetParams(friction_coefficient=args.friction)
 
 
+def _backend(args: argparse.Namespace) -> dict:
+    """The shard executor's settings from --backend/--address, checked (exit 2 if unusable)."""
+    from moecare_tasks.sim.executors import BackendUnavailable, make_executor
+
+    try:
+        make_executor(args.backend, max(args.workers, 1), args.address)
+    except (BackendUnavailable, ValueError) as error:
+        raise InputError(str(error)) from error
+    return {"backend": args.backend, "address": args.address}
+
+
 def _sim_dataset(args: argparse.Namespace) -> int:
     from moecare_tasks.sim.dataset import generate_dataset
 
@@ -143,6 +154,7 @@ def _sim_dataset(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=show,
         params=_dataset_params(args),
+        **_backend(args),
     )
     print(report)
     return 0
@@ -281,7 +293,12 @@ def _train_contact(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     data = [Path(d) for d in args.data]
     metrics = train_contact(
-        data if len(data) > 1 else data[0], Path(args.out), config, show, args.workers
+        data if len(data) > 1 else data[0],
+        Path(args.out),
+        config,
+        show,
+        args.workers,
+        **_backend(args),
     )
     print(json.dumps(metrics, indent=2))
     return 0
@@ -313,6 +330,19 @@ def _record(args: argparse.Namespace) -> int:
         rig.close()
     print(f"recorded {n} frames to {args.out}")
     return 0
+
+
+def _add_backend_arguments(command: argparse.ArgumentParser, what: str) -> None:
+    command.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help=f"where {what} are made: local processes (default) or Ray tasks (pip install "
+        "'moecare-tasks[cluster]'); a local Ray of --workers CPUs unless --address is given",
+    )
+    command.add_argument(
+        "--address", help="a running Ray cluster: HOST:PORT of its head, or 'auto' (with ray)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -360,6 +390,7 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--out", required=True, help="dataset folder")
     dataset.add_argument("--workers", type=int, default=1)
     dataset.add_argument("--seed", type=int, default=0)
+    _add_backend_arguments(dataset, "shards")
     dataset.set_defaults(func=_sim_dataset)
     bench = sim.add_parser("bench", help="solver speed and statistics")
     bench.add_argument("--n", type=int, default=50, help="samples to solve")
@@ -435,6 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_contact.add_argument(
         "--workers", type=int, default=1, help="processes preparing the ARAP inputs"
     )
+    _add_backend_arguments(train_contact, "the ARAP inputs' shards")
     train_contact.set_defaults(func=_train_contact)
 
     calibrate = sub.add_parser("calibrate", help="calibrations on a known object").add_subparsers(

@@ -81,19 +81,19 @@ def test_dataset_is_deterministic_per_seed(tmp_path):
 
 
 def test_dataset_resumes_after_an_interruption(tmp_path, monkeypatch):
-    real = dataset._make_shard
+    real = dataset.make_shard
 
-    def interrupted(task):
-        if task[1] == 1:
+    def interrupted(task, tick):
+        if task.index == 1:
             raise KeyboardInterrupt
-        return real(task)
+        return real(task, tick)
 
-    monkeypatch.setattr(dataset, "_make_shard", interrupted)
+    monkeypatch.setattr(dataset, "make_shard", interrupted)
     with pytest.raises(KeyboardInterrupt):
         generate_dataset(8, tmp_path, seed=1, shard_size=4, params=SMALL)
     assert shard_path(tmp_path, 0).exists() and not shard_path(tmp_path, 1).exists()
     first = _load(shard_path(tmp_path, 0))
-    monkeypatch.setattr(dataset, "_make_shard", real)
+    monkeypatch.setattr(dataset, "make_shard", real)
     report = generate_dataset(8, tmp_path, seed=1, shard_size=4, params=SMALL)
     assert report.shards_kept == 1 and report.shards_written == 1
     np.testing.assert_array_equal(_load(shard_path(tmp_path, 0))["surface_m"], first["surface_m"])

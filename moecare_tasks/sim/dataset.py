@@ -11,9 +11,10 @@ press trajectory seen from the MOE frame.
 Layout of ``out_dir``: ``shard_00000.npz`` ... (``np.savez_compressed``) and ``manifest.json``.
 Shard i holds samples [i * shard_size, min(n, (i + 1) * shard_size)) and is drawn from its own
 seed ``SeedSequence([seed, i])``, so shards are independent, reproducible and resumable (a shard
-already on disk with the same fingerprint is kept). Arrays in a shard (S samples, P presses,
-V fine vertices of both fingers, M markers of both fingers; positions in the MOE frame, m;
-float32 unless noted):
+already on disk with the same fingerprint is kept), and the same whichever executor makes them
+(inline, a local process pool, or Ray tasks: `moecare_tasks.sim.executors`). Arrays in a shard
+(S samples, P presses, V fine vertices of both fingers, M markers of both fingers; positions in
+the MOE frame, m; float32 unless noted):
 
 - ``surface_m`` (S, V, 3): deformed fine-surface vertices.
 - ``contact_label`` (S, V) bool: vertex within label tolerance of the object (or its layer).
@@ -42,14 +43,12 @@ float32 unless noted):
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
-import multiprocessing as mp
 import os
-import queue
 import time
+import zipfile
 from collections import Counter
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -59,6 +58,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.sim import shapes
+from moecare_tasks.sim.executors import InlineExecutor, ProgressMeter, make_executor
 from moecare_tasks.sim.finger_mesh import vertex_normals
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
 
@@ -456,53 +456,67 @@ def _read_shard_meta(path: Path) -> tuple[str, int, dict[str, int]] | None:
                 len(data["press_index"]),
                 json.loads(str(data["rejected_json"])),
             )
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
         return None
 
 
-_WORKER: dict = {}
+_MODEL: dict[str, MoeModel] = {}
 
 
-def _init_worker(params: DatasetParams, progress_queue) -> None:
-    _WORKER["model"] = MoeModel(params.model)
-    _WORKER["params"] = params
-    _WORKER["queue"] = progress_queue
+def _model(params: MoeParams) -> MoeModel:
+    """This process's model for `params`, built once (shard jobs clear its caches)."""
+    key = json.dumps(dataclasses.asdict(params), sort_keys=True, default=str)
+    if key not in _MODEL:
+        _MODEL.clear()
+        _MODEL[key] = MoeModel(params)
+    return _MODEL[key]
 
 
-def _make_shard(task: tuple[Path, int, int, int, str]) -> tuple[int, int, dict[str, int]]:
-    """Generate and atomically write one shard; returns (index, samples, rejections)."""
-    out_dir, index, count, seed, fingerprint = task
-    model, params, q = _WORKER["model"], _WORKER["params"], _WORKER["queue"]
-    sampler = PressSampler(model, params)
+@dataclass(frozen=True)
+class ShardTask:
+    """One shard to make: everything a worker needs, so any executor gives the same shard."""
+
+    out_dir: Path
+    index: int
+    count: int
+    seed: int
+    fingerprint: str
+    params: DatasetParams
+
+
+def make_shard(task: ShardTask, tick: Callable[[int], None]) -> tuple[int, int, dict[str, int]]:
+    """Generate and atomically write one shard; returns (index, samples, rejections).
+    `tick(n)` is told of every 20 samples or so made."""
+    model = _model(task.params.model)
+    sampler = PressSampler(model, task.params)
     model.clear_cache()
-    rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
+    rng = np.random.default_rng(np.random.SeedSequence([task.seed, task.index]))
     presses, have, rejected, reported = [], 0, Counter(), 0
-    max_presses = 50 * count + 100
+    max_presses = 50 * task.count + 100
     for press in sampler.stream(rng):
         presses.append(press)
         have += len(press.samples)
         rejected.update(press.rejected)
-        if q is not None and have - reported >= 20:
-            q.put(have - reported)
-            reported = have
-        if have >= count:
+        if have >= task.count:
             break
+        if have - reported >= 20:
+            tick(have - reported)
+            reported = have
         if len(presses) > max_presses:
             raise RuntimeError(
-                f"shard {index}: too many rejections {dict(rejected)}; check "
+                f"shard {task.index}: too many rejections {dict(rejected)}; check "
                 "DatasetParams (object sizes, press depths, wrist box)"
             )
-    if q is not None and count > reported:
-        q.put(count - reported)
-    arrays = _shard_arrays(model, presses, count)
+    arrays = _shard_arrays(model, presses, task.count)
     arrays["rejected_json"] = np.asarray(json.dumps(dict(rejected)))
-    arrays["fingerprint"] = np.asarray(fingerprint)
-    path = shard_path(out_dir, index)
+    arrays["fingerprint"] = np.asarray(task.fingerprint)
+    path = shard_path(task.out_dir, task.index)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)
     os.replace(tmp, path)
-    return index, count, dict(rejected)
+    tick(task.count - reported)
+    return task.index, task.count, dict(rejected)
 
 
 def generate_dataset(
@@ -513,16 +527,26 @@ def generate_dataset(
     shard_size: int = 500,
     progress: Callable[[str], None] | None = None,
     params: DatasetParams | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    bar: bool | None = None,
 ) -> DatasetReport:
     """Write `n` samples as shards in `out_dir` (see the module docstring), resuming: shards
-    already there with the same fingerprint are kept. `progress` receives status lines."""
+    already there with the same fingerprint are kept. The shards are made on `backend`
+    ('local': `workers` processes; 'ray': Ray tasks on a local Ray of `workers` CPUs, or on the
+    cluster at `address`, whose nodes must all see `out_dir`); they are the same whatever the
+    backend and the workers. `progress` receives status lines; `bar` draws a tqdm bar instead
+    of the periodic ones (None: when stderr is a terminal). One run writes a folder at a time."""
     if n < 1 or workers < 1 or shard_size < 1:
         raise ValueError(
             f"need n >= 1, workers >= 1, shard_size >= 1 (got {n}, {workers}, {shard_size})"
         )
+    executor = make_executor(backend, workers, address, start_method="fork")
     params = params or DatasetParams()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob(".shard_*.tmp"):  # left by a killed run
+        stale.unlink(missing_ok=True)
     fingerprint = _fingerprint(params, seed, shard_size)
     n_shards = (n + shard_size - 1) // shard_size
     counts = [min(shard_size, n - i * shard_size) for i in range(n_shards)]
@@ -539,49 +563,35 @@ def generate_dataset(
             )
         if meta is not None and meta[1] == count:
             done[i] = meta[2]
-    todo = [(out_dir, i, c, seed, fingerprint) for i, c in enumerate(counts) if i not in done]
+    todo = [
+        ShardTask(out_dir, i, c, seed, fingerprint, params)
+        for i, c in enumerate(counts)
+        if i not in done
+    ]
     kept = len(done)
     start = time.monotonic()
     say = progress or (lambda line: None)
-    say(f"{n} samples in {n_shards} shards: {kept} kept, {len(todo)} to make, {workers} workers")
-    total_todo = sum(t[2] for t in todo)
-    made = 0
-    last_say = 0.0
-
-    def report_progress(force: bool = False) -> None:
-        nonlocal last_say
-        now = time.monotonic()
-        if not force and now - last_say < 5.0:
-            return
-        last_say = now
-        elapsed = now - start
-        rate = made / elapsed if elapsed > 0 else 0.0
-        eta = (total_todo - made) / rate if rate > 0 else float("inf")
-        say(f"{made}/{total_todo} samples, {rate:.1f}/s, eta {eta:.0f} s")
-
-    if workers == 1 or len(todo) <= 1:
-        _init_worker(params, None)
-        for task in todo:
-            index, count, rejected = _make_shard(task)
-            done[index] = rejected
-            made += count
-            report_progress(force=True)
-    else:
-        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        progress_queue = ctx.Queue()
-        with ctx.Pool(min(workers, len(todo)), _init_worker, (params, progress_queue)) as pool:
-            pending = [pool.apply_async(_make_shard, (task,)) for task in todo]
-            while pending:
-                with contextlib.suppress(queue.Empty):
-                    made += progress_queue.get(timeout=0.5)
-                report_progress()
-                for job in [j for j in pending if j.ready()]:
-                    index, _, rejected = job.get()
-                    done[index] = rejected
-                    pending.remove(job)
-            while not progress_queue.empty():
-                made += progress_queue.get()
-        report_progress(force=True)
+    if len(todo) <= 1 and backend == "local":
+        executor = InlineExecutor()
+    with executor:
+        say(
+            f"{n} samples in {n_shards} shards: {kept} kept, {len(todo)} to make, "
+            f"{executor.description}"
+        )
+        meter = ProgressMeter(sum(t.count for t in todo), "samples", "dataset", say, bar)
+        try:
+            for index, _, rejected in executor.map_unordered(make_shard, todo, meter.update):
+                done[index] = rejected
+        finally:
+            meter.close()
+    missing = [
+        shard_path(out_dir, t.index).name for t in todo if not shard_path(out_dir, t.index).exists()
+    ]
+    if missing:
+        raise RuntimeError(
+            f"the workers wrote {missing[:3]} where this machine cannot see them: on a cluster, "
+            f"{out_dir} must be one shared path on every node"
+        )
     rejected = Counter()
     for counts_i in done.values():
         rejected.update(counts_i)

@@ -21,10 +21,9 @@ import json
 import math
 import os
 import time
+import zipfile
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Literal
 
@@ -32,6 +31,7 @@ import numpy as np
 import torch
 from torch.nn import functional
 
+from moecare_tasks.sim.executors import InlineExecutor, ProgressMeter, make_executor
 from perception.arap import ArapShapeEstimator
 from perception.dgcnn import ContactDgcnn, DgcnnConfig, load_checkpoint, save_checkpoint
 from perception.knn_baseline import KnnContactBaseline, contact_class, segment_classes
@@ -151,9 +151,20 @@ def _arap_fingerprint(config: ArapInputConfig, shard: Path) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def fit_arap_shard(shard: Path, config: ArapInputConfig) -> dict[str, np.ndarray]:
+def _cached_fingerprint(path: Path) -> str | None:
+    """The fingerprint of an ARAP cache, None if there is none or it is unreadable."""
+    try:
+        with np.load(path) as cached:
+            return str(cached["fingerprint"])
+    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def fit_arap_shard(
+    shard: Path, config: ArapInputConfig, tick: Callable[[int], None] | None = None
+) -> dict[str, np.ndarray]:
     """ARAP fits to one shard's perturbed markers: fitted_m (variants, S, V, 3) and
-    visible (variants, S, M)."""
+    visible (variants, S, M). `tick(n)` is told of every 20 fits or so."""
     with np.load(shard) as data:
         rest, faces = data["rest_surface_m"].astype(float), data["faces"]
         ids, markers = data["marker_vertex_ids"], data["marker_m"].astype(float)
@@ -180,16 +191,30 @@ def fit_arap_shard(shard: Path, config: ArapInputConfig) -> dict[str, np.ndarray
             iterations = config.first_iterations if first else config.iterations
             fitted[v, i] = estimator.fit(observed, rest_vertices_m=rest_i, iterations=iterations)
             last = press[i]
+            if tick is not None and i % 20 == 19:
+                tick(20)
+        if tick is not None and len(press) % 20:
+            tick(len(press) % 20)
     return {"fitted_m": fitted, "visible": visible}
 
 
-def _fit_and_write(shard: Path, config: ArapInputConfig, fingerprint: str) -> Path:
-    """Fit one shard and write its cache atomically; returns the cache path."""
-    path = arap_path(shard)
-    arrays = fit_arap_shard(shard, config)
+@dataclass(frozen=True)
+class ArapTask:
+    """One shard's ARAP inputs to fit and write."""
+
+    shard: Path
+    config: ArapInputConfig
+    fingerprint: str
+
+
+def fit_and_write(task: ArapTask, tick: Callable[[int], None]) -> Path:
+    """Fit one shard and write its cache atomically (a shard job for the executors); returns
+    the cache path."""
+    path = arap_path(task.shard)
+    arrays = fit_arap_shard(task.shard, task.config, tick)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, fingerprint=np.asarray(fingerprint), **arrays)
+        np.savez_compressed(fh, fingerprint=np.asarray(task.fingerprint), **arrays)
     os.replace(tmp, path)
     return path
 
@@ -199,29 +224,45 @@ def prepare_arap_inputs(
     config: ArapInputConfig = ArapInputConfig(),
     progress: Progress | None = None,
     workers: int = 1,
+    backend: str = "local",
+    address: str | None = None,
+    bar: bool | None = None,
 ) -> list[Path]:
     """Fit ARAP to every shard's perturbed markers and cache the fits beside the shards
-    (``arap_*.npz``), in `workers` processes; caches made with the same settings are kept.
-    Returns the cache paths."""
+    (``arap_*.npz``) on `backend` ('local': `workers` processes; 'ray': a local Ray of
+    `workers` CPUs or the cluster at `address`, whose nodes must all see the shards); caches
+    made with the same settings are kept. `progress` receives status lines; `bar` draws a tqdm
+    bar instead (None: when stderr is a terminal). Returns the cache paths."""
     say = progress or (lambda line: None)
-    start = time.monotonic()
+    executor = make_executor(backend, workers, address, start_method="spawn")
     shards = _shards(data_dir)
-    todo = []
+    todo, fits = [], 0
     for shard in shards:
         path = arap_path(shard)
         fingerprint = _arap_fingerprint(config, shard)
-        if path.is_file():
-            with np.load(path) as cached:
-                if str(cached["fingerprint"]) == fingerprint:
-                    continue
-        todo.append((shard, fingerprint))
-    if todo:
-        say(f"ARAP inputs: {len(todo)} of {len(shards)} shards to fit, {workers} worker(s)")
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_fit_and_write, shard, config, f) for shard, f in todo]
-        for done, future in enumerate(as_completed(futures), 1):
-            future.result()
-            say(f"ARAP inputs: shard {done}/{len(todo)} ({time.monotonic() - start:.0f} s)")
+        if _cached_fingerprint(path) == fingerprint:
+            continue
+        todo.append(ArapTask(shard, config, fingerprint))
+        with np.load(shard) as data:
+            fits += config.variants * len(data["press_index"])
+    if not todo:
+        return [arap_path(shard) for shard in shards]
+    if len(todo) == 1 and backend == "local":
+        executor = InlineExecutor()
+    with executor:
+        say(f"ARAP inputs: {len(todo)} of {len(shards)} shards to fit, {executor.description}")
+        meter = ProgressMeter(fits, "fits", "ARAP inputs", say, bar)
+        try:
+            for _ in executor.map_unordered(fit_and_write, todo, meter.update):
+                pass
+        finally:
+            meter.close()
+    missing = [arap_path(t.shard).name for t in todo if not arap_path(t.shard).is_file()]
+    if missing:
+        raise RuntimeError(
+            f"the workers wrote {missing[:3]} where this machine cannot see them: on a cluster, "
+            "the dataset folders must be shared paths on every node"
+        )
     return [arap_path(shard) for shard in shards]
 
 
@@ -448,11 +489,14 @@ def train_contact(
     config: TrainConfig = TrainConfig(),
     progress: Progress | None = None,
     workers: int = 1,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict:
     """Train the contact DGCNN on one or more dataset directories and write, beside `out_file` (the
     checkpoint, .pt): `<stem>.json` (config and metrics), `<stem>_curve.json` and
     `<stem>_curve.png` (learning curve), `<stem>_knn.npz` (the KNN baseline). Returns the
-    metrics. ARAP inputs are prepared first when missing (in `workers` processes)."""
+    metrics. ARAP inputs are prepared first when missing (on `backend`: see
+    `prepare_arap_inputs`)."""
     say = progress or print
     out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
@@ -460,7 +504,7 @@ def train_contact(
     if config.threads:
         torch.set_num_threads(config.threads)
     if config.use_arap_inputs:
-        prepare_arap_inputs(data_dir, config.arap, say, workers)
+        prepare_arap_inputs(data_dir, config.arap, say, workers, backend, address)
     data = load_contact_data(data_dir, config.use_arap_inputs)
     held = split_presses(data.press_id, config.held_out_fraction, config.seed)
     train = ~held
