@@ -17,8 +17,10 @@ Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from moecare_tasks.errors import InputError
@@ -109,6 +111,17 @@ def _skills(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """A count >= 1 (samples, workers, shard size)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: needs a whole number >= 1")
+    return value
+
+
 def _friction_range(text: str) -> tuple[float, float]:
     """`--friction`: one coefficient, or a range LOW,HIGH drawn per press, all >= 0."""
     try:
@@ -130,15 +143,20 @@ def _dataset_params(args: argparse.Namespace):
     return DatasetParams(friction_coefficient=args.friction)
 
 
-def _backend(args: argparse.Namespace) -> dict:
-    """The shard executor's settings from --backend/--address, checked (exit 2 if unusable)."""
+@contextlib.contextmanager
+def _backend(args: argparse.Namespace) -> Iterator[dict]:
+    """The shard executor's settings from --backend/--address, checked first; a backend that
+    is missing or cannot start (Ray absent, its cluster unreachable) is bad input: exit 2."""
     from moecare_tasks.sim.executors import BackendUnavailable, make_executor
 
     try:
         make_executor(args.backend, max(args.workers, 1), args.address)
     except (BackendUnavailable, ValueError) as error:
         raise InputError(str(error)) from error
-    return {"backend": args.backend, "address": args.address}
+    try:
+        yield {"backend": args.backend, "address": args.address}
+    except BackendUnavailable as error:
+        raise InputError(str(error)) from error
 
 
 def _sim_dataset(args: argparse.Namespace) -> int:
@@ -147,15 +165,17 @@ def _sim_dataset(args: argparse.Namespace) -> int:
     def show(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    report = generate_dataset(
-        args.n,
-        Path(args.out),
-        workers=args.workers,
-        seed=args.seed,
-        progress=show,
-        params=_dataset_params(args),
-        **_backend(args),
-    )
+    with _backend(args) as backend:
+        report = generate_dataset(
+            args.n,
+            Path(args.out),
+            workers=args.workers,
+            seed=args.seed,
+            shard_size=args.shard_size,
+            progress=show,
+            params=_dataset_params(args),
+            **backend,
+        )
     print(report)
     return 0
 
@@ -292,14 +312,15 @@ def _train_contact(args: argparse.Namespace) -> int:
     changes = {"epochs": args.epochs, "max_minutes": args.minutes, "threads": args.threads}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     data = [Path(d) for d in args.data]
-    metrics = train_contact(
-        data if len(data) > 1 else data[0],
-        Path(args.out),
-        config,
-        show,
-        args.workers,
-        **_backend(args),
-    )
+    with _backend(args) as backend:
+        metrics = train_contact(
+            data if len(data) > 1 else data[0],
+            Path(args.out),
+            config,
+            show,
+            args.workers,
+            **backend,
+        )
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -386,10 +407,13 @@ def build_parser() -> argparse.ArgumentParser:
         dest="sim_command", required=True
     )
     dataset = sim.add_parser("dataset", help="generate the contact dataset (resumable)")
-    dataset.add_argument("--n", type=int, required=True, help="number of samples")
+    dataset.add_argument("--n", type=_positive_int, required=True, help="number of samples")
     dataset.add_argument("--out", required=True, help="dataset folder")
-    dataset.add_argument("--workers", type=int, default=1)
+    dataset.add_argument("--workers", type=_positive_int, default=1)
     dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument(
+        "--shard-size", type=_positive_int, default=500, help="samples per shard, the unit of work"
+    )
     _add_backend_arguments(dataset, "shards")
     dataset.set_defaults(func=_sim_dataset)
     bench = sim.add_parser("bench", help="solver speed and statistics")

@@ -50,6 +50,16 @@ class ShardExecutor(Protocol):
         ...
 
 
+def run_job(fn: Job, task: Any, tick: Tick) -> Any:
+    """One job, its numerical libraries (BLAS, OpenMP) held to one thread: a worker is one CPU,
+    as a Ray task's is, and on the shards' small matrices BLAS threads cost more than they
+    gain (README, "Datasets on a cluster"); the results do not depend on it."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return fn(task, tick)
+
+
 class InlineExecutor:
     """Runs the jobs one after the other in this process."""
 
@@ -63,7 +73,7 @@ class InlineExecutor:
 
     def map_unordered(self, fn: Job, tasks: Sequence[Any], on_tick: Tick) -> Iterator[Any]:
         for task in tasks:
-            yield fn(task, on_tick)
+            yield run_job(fn, task, on_tick)
 
 
 _POOL_TICKS: dict[str, Any] = {}
@@ -74,8 +84,7 @@ def _pool_init(ticks) -> None:
 
 
 def _pool_call(fn: Job, task: Any) -> Any:
-    ticks = _POOL_TICKS["queue"]
-    return fn(task, ticks.put)
+    return run_job(fn, task, _POOL_TICKS["queue"].put)
 
 
 class PoolExecutor:
@@ -125,8 +134,12 @@ class PoolExecutor:
             drain()
 
 
+_RAY_CLUSTER_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+_UNSET = object()
+
+
 def _ray_call(fn: Job, task: Any, ticks) -> Any:
-    return fn(task, ticks.put)
+    return run_job(fn, task, ticks.put)
 
 
 class RayExecutor:
@@ -148,32 +161,41 @@ class RayExecutor:
         self._started = False
         self._ray: Any = None
         self._saved_cluster_flag: bool | None = None
+        self._saved_env: Any = _UNSET
 
     def __enter__(self) -> RayExecutor:
         if self.address is None:
             # Ray binds its servers to the node's address; without clusters enabled that is
-            # loopback. Read when Ray is first imported, so set before and patched after.
-            os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+            # loopback. Read by Ray's processes as they import it (the ones ray.init starts
+            # inherit it), and patched here in case this process imported Ray before.
+            self._saved_env = os.environ.get(_RAY_CLUSTER_ENV)
+            os.environ[_RAY_CLUSTER_ENV] = "0"
         try:
             import ray
         except ImportError as error:
+            self._restore()
             raise BackendUnavailable(f"--backend ray needs Ray: {CLUSTER_EXTRA}") from error
         self._ray = ray
         if ray.is_initialized():
+            self._restore()
             return self
         if self.address is None:
             from ray._private import ray_constants
 
             self._saved_cluster_flag = ray_constants.ENABLE_RAY_CLUSTER
             ray_constants.ENABLE_RAY_CLUSTER = False
-            ray.init(
-                num_cpus=self.workers,
-                num_gpus=0,
-                object_store_memory=LOCAL_OBJECT_STORE_BYTES,
-                include_dashboard=False,
-                log_to_driver=False,
-                configure_logging=False,
-            )
+            try:
+                ray.init(
+                    num_cpus=self.workers,
+                    num_gpus=0,
+                    object_store_memory=LOCAL_OBJECT_STORE_BYTES,
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    configure_logging=False,
+                )
+            except BaseException:
+                self._restore()
+                raise
         else:
             try:
                 ray.init(address=self.address, log_to_driver=False, configure_logging=False)
@@ -190,6 +212,16 @@ class RayExecutor:
         if self._started:
             self._ray.shutdown()
             self._started = False
+        self._restore()
+
+    def _restore(self) -> None:
+        """Undo the loopback settings for whatever this process does with Ray next."""
+        if self._saved_env is not _UNSET:
+            if self._saved_env is None:
+                os.environ.pop(_RAY_CLUSTER_ENV, None)
+            else:
+                os.environ[_RAY_CLUSTER_ENV] = self._saved_env
+            self._saved_env = _UNSET
         if self._saved_cluster_flag is not None:
             from ray._private import ray_constants
 
@@ -289,7 +321,7 @@ class ProgressMeter:
         if bar and total > 0:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, unit=f" {unit}", desc=label, file=sys.stderr)
+            self._bar = tqdm(total=total, unit=unit, desc=label, file=sys.stderr)
 
     def update(self, n: int) -> None:
         """Add `n` units (capped at the total: a retried job reports its units again)."""
