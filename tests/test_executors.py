@@ -133,9 +133,9 @@ def test_progress_is_plain_lines_off_a_terminal():
     meter = ProgressMeter(10, "samples", "dataset", lines.append, bar=None, every_s=0.0)
     meter.update(4)
     meter.update(20)  # a retried job's units again: capped at the total
-    meter.close()
-    assert meter.done == 10
-    assert lines[0].startswith("dataset: 4/10 samples") and lines[-1].startswith("dataset: 10/10")
+    meter.close()  # the last line is said once
+    assert meter.done == 10 and len(lines) == 2
+    assert lines[0].startswith("dataset: 4/10 samples") and lines[1].startswith("dataset: 10/10")
 
 
 def test_backend_errors_name_the_fix(monkeypatch, tmp_path, capsys):

@@ -313,6 +313,7 @@ class ProgressMeter:
         self._clock = time.monotonic
         self.total, self.unit, self.label, self.say = total, unit, label, say
         self.done = 0
+        self._said = -1  # units done at the last line
         self.every_s = every_s
         self._start = self._last = self._clock()
         self._bar = None
@@ -333,7 +334,7 @@ class ProgressMeter:
             self._line()
 
     def _line(self) -> None:
-        self._last = self._clock()
+        self._last, self._said = self._clock(), self.done
         elapsed = self._last - self._start
         rate = self.done / elapsed if elapsed > 0 else 0.0
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
@@ -346,5 +347,5 @@ class ProgressMeter:
         if self._bar is not None:
             self._bar.close()
             self._bar = None
-        elif self.total > 0:
+        elif self.total > 0 and self._said != self.done:
             self._line()
