@@ -186,6 +186,7 @@ class RayExecutor:
             ray_constants.ENABLE_RAY_CLUSTER = False
             try:
                 ray.init(
+                    address="local",  # a new Ray here, never one named by RAY_ADDRESS
                     num_cpus=self.workers,
                     num_gpus=0,
                     object_store_memory=LOCAL_OBJECT_STORE_BYTES,
