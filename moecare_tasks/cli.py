@@ -4,7 +4,8 @@
     moecare tree validate FILE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
     moecare skills [--json]
-    moecare sim dataset --n N --out DIR [--workers W] [--seed S] [--backend local|ray] [--address A]
+    moecare sim dataset --n N --out DIR [--workers W] [--seed S] [--shard-size K]
+                        [--backend local|ray] [--address A]
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
