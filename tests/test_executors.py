@@ -95,7 +95,7 @@ generate_dataset(8, Path(sys.argv[1]), seed=2, shard_size=2, params=SMALL, worke
 
 
 def test_a_killed_run_resumes_to_the_same_shards(tmp_path):
-    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     run = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(_KILLED_RUN), str(tmp_path / "killed")],
         env=env,
