@@ -4,11 +4,12 @@
     moecare tree validate FILE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
     moecare skills [--json]
-    moecare sim dataset --n N --out DIR [--workers W] [--seed S]
+    moecare sim dataset --n N --out DIR [--workers W] [--seed S] [--shard-size K]
+                        [--backend local|ray] [--address A]
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
-    moecare train contact --data DIR [--data DIR ...] --out FILE
+    moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
 Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
@@ -17,8 +18,10 @@ Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from moecare_tasks.errors import InputError
@@ -109,6 +112,17 @@ def _skills(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    """A count >= 1 (samples, workers, shard size)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: needs a whole number >= 1")
+    return value
+
+
 def _friction_range(text: str) -> tuple[float, float]:
     """`--friction`: one coefficient, or a range LOW,HIGH drawn per press, all >= 0."""
     try:
@@ -130,20 +144,39 @@ def _dataset_params(args: argparse.Namespace):
     return DatasetParams(friction_coefficient=args.friction)
 
 
+@contextlib.contextmanager
+def _backend(args: argparse.Namespace) -> Iterator[dict]:
+    """The shard executor's settings from --backend/--address, checked first; a backend that
+    is missing or cannot start (Ray absent, its cluster unreachable) is bad input: exit 2."""
+    from moecare_tasks.sim.executors import BackendUnavailable, make_executor
+
+    try:
+        make_executor(args.backend, max(args.workers, 1), args.address)
+    except (BackendUnavailable, ValueError) as error:
+        raise InputError(str(error)) from error
+    try:
+        yield {"backend": args.backend, "address": args.address}
+    except BackendUnavailable as error:
+        raise InputError(str(error)) from error
+
+
 def _sim_dataset(args: argparse.Namespace) -> int:
     from moecare_tasks.sim.dataset import generate_dataset
 
     def show(line: str) -> None:
         print(line, file=sys.stderr, flush=True)
 
-    report = generate_dataset(
-        args.n,
-        Path(args.out),
-        workers=args.workers,
-        seed=args.seed,
-        progress=show,
-        params=_dataset_params(args),
-    )
+    with _backend(args) as backend:
+        report = generate_dataset(
+            args.n,
+            Path(args.out),
+            workers=args.workers,
+            seed=args.seed,
+            shard_size=args.shard_size,
+            progress=show,
+            params=_dataset_params(args),
+            **backend,
+        )
     print(report)
     return 0
 
@@ -280,9 +313,15 @@ def _train_contact(args: argparse.Namespace) -> int:
     changes = {"epochs": args.epochs, "max_minutes": args.minutes, "threads": args.threads}
     config = dataclasses.replace(config, **{k: v for k, v in changes.items() if v is not None})
     data = [Path(d) for d in args.data]
-    metrics = train_contact(
-        data if len(data) > 1 else data[0], Path(args.out), config, show, args.workers
-    )
+    with _backend(args) as backend:
+        metrics = train_contact(
+            data if len(data) > 1 else data[0],
+            Path(args.out),
+            config,
+            show,
+            args.workers,
+            **backend,
+        )
     print(json.dumps(metrics, indent=2))
     return 0
 
@@ -313,6 +352,19 @@ def _record(args: argparse.Namespace) -> int:
         rig.close()
     print(f"recorded {n} frames to {args.out}")
     return 0
+
+
+def _add_backend_arguments(command: argparse.ArgumentParser, what: str) -> None:
+    command.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help=f"where {what} are made: local processes (default) or Ray tasks (pip install "
+        "'moecare-tasks[cluster]'); a local Ray of --workers CPUs unless --address is given",
+    )
+    command.add_argument(
+        "--address", help="a running Ray cluster: HOST:PORT of its head, or 'auto' (with ray)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -356,10 +408,14 @@ def build_parser() -> argparse.ArgumentParser:
         dest="sim_command", required=True
     )
     dataset = sim.add_parser("dataset", help="generate the contact dataset (resumable)")
-    dataset.add_argument("--n", type=int, required=True, help="number of samples")
+    dataset.add_argument("--n", type=_positive_int, required=True, help="number of samples")
     dataset.add_argument("--out", required=True, help="dataset folder")
-    dataset.add_argument("--workers", type=int, default=1)
+    dataset.add_argument("--workers", type=_positive_int, default=1)
     dataset.add_argument("--seed", type=int, default=0)
+    dataset.add_argument(
+        "--shard-size", type=_positive_int, default=500, help="samples per shard, the unit of work"
+    )
+    _add_backend_arguments(dataset, "shards")
     dataset.set_defaults(func=_sim_dataset)
     bench = sim.add_parser("bench", help="solver speed and statistics")
     bench.add_argument("--n", type=int, default=50, help="samples to solve")
@@ -435,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_contact.add_argument(
         "--workers", type=int, default=1, help="processes preparing the ARAP inputs"
     )
+    _add_backend_arguments(train_contact, "the ARAP inputs' shards")
     train_contact.set_defaults(func=_train_contact)
 
     calibrate = sub.add_parser("calibrate", help="calibrations on a known object").add_subparsers(
