@@ -1,6 +1,7 @@
 """The `moecare` command line.
 
-    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME]
+    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME] [--rerun FILE]
+    moecare view RUN_DIR [--out FILE]
     moecare tree validate FILE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
     moecare skills [--json]
@@ -27,14 +28,24 @@ EXIT_BAD_INPUT = 2
 
 
 def _run(args: argparse.Namespace) -> int:
-    from moecare_tasks.runner import print_progress, run_task
+    from moecare_tasks.progress import ProbeProgress
+    from moecare_tasks.runner import run_task
 
     assignments = list(args.set or [])
     if args.rig:
         assignments.append(f"rig.backend={args.rig}")
         if args.rig == "mock" and not args.config:
             args.config = Path(__file__).resolve().parent.parent / "configs" / "mock.yaml"
-    outcome = run_task(args.tree, args.config, assignments, args.out, print_progress)
+    bar = ProbeProgress()
+    observers: list = [bar]
+    if args.rerun:
+        from moecare_tasks.viz import require_rerun
+
+        require_rerun("--rerun")
+        from moecare_tasks.viz.live import RerunRecorder
+
+        observers.append(RerunRecorder(args.rerun))
+    outcome = run_task(args.tree, args.config, assignments, args.out, bar.line, observers)
     metrics = outcome.metrics
     print(
         f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
@@ -44,7 +55,21 @@ def _run(args: argparse.Namespace) -> int:
     if metrics.get("message"):
         print(f"  {metrics['message']}")
     print(f"  run folder: {outcome.folder}")
+    if args.rerun:
+        print(f"  recording: {args.rerun} (open it with: rerun {args.rerun})")
     return outcome.exit_code
+
+
+def _view(args: argparse.Namespace) -> int:
+    from moecare_tasks.viz import require_rerun
+
+    require_rerun("moecare view")
+    from moecare_tasks.viz.from_folder import record_folder
+
+    out = Path(args.out) if args.out else Path(args.run_dir) / "recording.rrd"
+    record_folder(args.run_dir, out)
+    print(f"wrote {out} (open it with: rerun {out})")
+    return 0
 
 
 def _calibrate_contact_offset(args: argparse.Namespace) -> int:
@@ -332,7 +357,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--rig", choices=["sim", "mock", "real"], help="shortcut for --set rig.backend=NAME"
     )
+    run.add_argument(
+        "--rerun", metavar="FILE.rrd", help="record the run for the rerun viewer (extra [viz])"
+    )
     run.set_defaults(func=_run)
+
+    view = sub.add_parser("view", help="a finished run folder as a rerun recording (extra [viz])")
+    view.add_argument("run_dir", help="the run folder")
+    view.add_argument("--out", help="recording to write (default RUN_DIR/recording.rrd)")
+    view.set_defaults(func=_view)
 
     tree = sub.add_parser("tree", help="validate or draw tree files").add_subparsers(
         dest="tree_command", required=True

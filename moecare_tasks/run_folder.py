@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from moecare_tasks.progress import format_duration
+
 
 def write_atomic(path: Path, data: bytes | str) -> None:
     """Write `data` to `path` so that readers see the old or the new file, never a part."""
@@ -138,9 +140,14 @@ class RunFolder:
         if self.progress:
             total = f"/{self.n_probes_planned}" if self.n_probes_planned else ""
             outcome = f"ok, {len(points)} contacts" if ok else f"failed: {reason}"
+            eta = ""
+            if self.n_probes_planned and probe["index"] < self.n_probes_planned:
+                per_probe_s = (time.monotonic() - self.started_wall_s) / probe["index"]
+                left_s = per_probe_s * (self.n_probes_planned - probe["index"])
+                eta = f", ETA {format_duration(left_s)}"
             self.progress(
                 f"probe {probe['index']}{total} {outcome}; max force so far "
-                f"{self.metrics['max_force_n']:.2f} N"
+                f"{self.metrics['max_force_n']:.2f} N; rig {self.clock():.1f} s{eta}"
             )
         self.flush()
 

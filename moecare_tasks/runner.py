@@ -8,7 +8,7 @@ and the run folder keeps everything measured so far.
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
@@ -22,6 +22,7 @@ from py_trees.common import Status
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.errors import InputError, InputErrors, did_you_mean
 from moecare_tasks.evaluation import error_picture, evaluate
+from moecare_tasks.observers import RunObserver
 from moecare_tasks.rigs.factory import make_perception, make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
 from moecare_tasks.run_folder import RunFolder
@@ -150,7 +151,8 @@ class Session:
     """One run, prepared: config and tree validated, rig, perception and tree built.
 
     `run()` ticks it to the end; tests may instead call `tick()` and `step()` themselves and
-    `finish()` at the end.
+    `finish()` at the end. `observers` (a recording, a progress bar) are told of the start,
+    every step and the end; the report sheet (`report.png`) is always one of them.
 
     Raises:
         InputError: the tree, config or an override is invalid (nothing has been built, so
@@ -164,6 +166,7 @@ class Session:
         assignments: list[str] | None = None,
         out_dir: str | Path | None = None,
         progress: Callable[[str], None] | None = None,
+        observers: Sequence[RunObserver] = (),
     ):
         tree_overrides, config_overrides = split_overrides(assignments or [])
         self.spec = spec = load_tree(resolve_tree(tree), tree_overrides)
@@ -205,6 +208,11 @@ class Session:
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
         self.safety_logged = 0
+        from moecare_tasks.report import ReportSheet
+
+        self.observers: list[RunObserver] = [ReportSheet(), *observers]
+        for observer in self.observers:
+            observer.started(self)
 
     def node(self, name: str) -> py_trees.behaviour.Behaviour:
         """The first behaviour called `name` (for tests and tools)."""
@@ -230,6 +238,8 @@ class Session:
         if self.ticks % self.readings_every == 0:
             state, wrench = self.rig.arm.state(), self.rig.arm.wrench()
             self.folder.event("reading", tcp_m=state.T_base_tcp[:3, 3], force_n=wrench.force_n)
+        for observer in self.observers:
+            observer.ticked(self)
 
     def run(self) -> RunOutcome:
         """Tick until the tree ends, the time limit passes, the rig faults or Ctrl-C."""
@@ -292,6 +302,8 @@ class Session:
         if self.executor:
             self.executor.shutdown(wait=False, cancel_futures=True)
         metrics = self.folder.finish(status, message)
+        for observer in self.observers:
+            observer.finished(self)
         rig.close()
         exit_code = EXIT_SUCCESS if status == "success" else EXIT_FAILURE
         return RunOutcome(status, exit_code, self.folder.path, metrics)
@@ -303,13 +315,14 @@ def run_task(
     assignments: list[str] | None = None,
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
+    observers: Sequence[RunObserver] = (),
 ) -> RunOutcome:
     """Load, validate and run a tree; write its run folder.
 
     Raises:
         InputError: the tree, config or an override is invalid (nothing has moved).
     """
-    return Session(tree, config_path, assignments, out_dir, progress).run()
+    return Session(tree, config_path, assignments, out_dir, progress, observers).run()
 
 
 def print_progress(line: str) -> None:
