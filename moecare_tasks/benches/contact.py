@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import (
     CameraConfig,
     SceneMesh,
@@ -301,14 +302,18 @@ def run_row(name: str, n_conditions: int, chain: _Chain, config: ContactBenchCon
     truth_mesh = (np.asarray(surface.vertices), np.asarray(surface.faces))
     results = []
     skipped = 0
+    bar = progress_bar(n_conditions, f"contact bench, {name}", "press")
     while len(results) < n_conditions:
         result = _condition(chain, subject, hair, config, rng, scene, strands)
         if result is None:
             skipped += 1
+            bar.set_postfix_str(f"{skipped} without contact")
             if skipped > 3 * n_conditions + 10:
                 raise RuntimeError(f"{name}: too many presses without contact")
             continue
         results.append(result)
+        bar.update(1)
+    bar.close()
     true_d = distances_to(np.concatenate([r["true_points"] for r in results]), truth_mesh)
     rows = []
     for method in METHODS:

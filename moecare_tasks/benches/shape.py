@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import open3d as o3d
 
+from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import (
     CameraConfig,
     HairStrands,
@@ -189,7 +190,10 @@ def run_row(
     warm = None
     ours_s, theirs_s, keypoints_s, errors, visible, deflection = [], [], [], [], [], []
     marker_errors: list[float] = []
+    label = f"shape bench, {condition}, {markers_per_finger} markers{', hair' if hair else ''}"
+    bar = progress_bar(len(travel), label, "frame")
     for depth in travel:
+        bar.update(1)
         plate = Plane(pose=_plate_pose(normal, touch + depth * normal))
         truth = model.solve(tendons, ContactSpec(plate), warm=warm)
         warm = truth.state
@@ -222,6 +226,7 @@ def run_row(
         deflection.append(np.linalg.norm(truth.surface_m - free, axis=1).max())
         hidden = _hidden_samples(truth.surface_m, faces, T_moe_cam[:3, 3], config)
         errors.append([distances_to(hidden, (shape, faces)) for shape in (ours, theirs, free)])
+    bar.close()
     if not errors:
         raise RuntimeError(f"the {condition} plate never touched the fingers: nothing measured")
     per_frame = np.array([[d.mean() for d in e] for e in errors]) * 1e3  # (frames, 3) mm

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -34,6 +34,7 @@ import numpy as np
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.perception_setup import make_surface_service
+from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.subjects import build_subject
 
 # Table III of the paper: (subject, method) -> (avg CD, max CD) over the whole head, mm.
@@ -171,14 +172,21 @@ def _probe_in_worker(spec: RunSpec, folder: Path) -> Path:
 def probe_all(specs: list[RunSpec], out_dir: Path, workers: int) -> dict[str, Path]:
     """Run (or keep) every probing run; returns run folders by run name."""
     folders = {spec.name: out_dir / spec.name for spec in specs}
+    bar = progress_bar(len(specs), "surface bench, probing", "run")
     if workers == 1:
         for spec in specs:
+            bar.set_postfix_str(spec.name)
             probe_subject(spec, folders[spec.name])
+            bar.update(1)
+        bar.close()
         return folders
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(_probe_in_worker, s, folders[s.name]) for s in specs]
-        for future in futures:
+        futures = {pool.submit(_probe_in_worker, s, folders[s.name]): s for s in specs}
+        for future in as_completed(futures):
             future.result()
+            bar.set_postfix_str(f"{futures[future].name} done")
+            bar.update(1)
+    bar.close()
     return folders
 
 
@@ -400,8 +408,12 @@ def run_surface_bench(config: SurfaceBenchConfig, out_dir: Path) -> list[dict]:
     specs = [run_spec(s, k, config) for s in config.subjects for k in config.strategies]
     folders = probe_all(specs, out_dir, config.workers)
     rows: list[dict] = []
+    bar = progress_bar(len(specs), "surface bench, replaying", "run")
     for spec in specs:
+        bar.set_postfix_str(spec.name)
         rows += evaluate_run(spec, folders[spec.name], config)
         write_atomic(out_dir / "rows.json", json.dumps(rows, indent=2))
+        bar.update(1)
+    bar.close()
     plot_curves(rows, out_dir / "error_vs_probes.png")
     return rows

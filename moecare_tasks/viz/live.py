@@ -29,6 +29,8 @@ if TYPE_CHECKING:
 
 CAMERA_PERIOD_S = 0.5
 """Camera frames are recorded at most this often (rig time): frames are large, s."""
+SHAPE_PERIOD_S = 0.1
+"""Finger shapes, markers and contact estimates are recorded at most this often (rig time), s."""
 RECENT_FRAMES = 8
 """Frames kept to match the markers found in them."""
 
@@ -94,9 +96,15 @@ class RerunRecorder:
         camera_period_s: least rig time between recorded camera frames, s.
     """
 
-    def __init__(self, path: str | Path, camera_period_s: float = CAMERA_PERIOD_S):
+    def __init__(
+        self,
+        path: str | Path,
+        camera_period_s: float = CAMERA_PERIOD_S,
+        shape_period_s: float = SHAPE_PERIOD_S,
+    ):
         self.path = Path(path)
         self.camera_period_s = camera_period_s
+        self.shape_period_s = shape_period_s
 
     def started(self, session: Session) -> None:
         self.scene = scene = RerunScene(self.path, session.folder.path.name)
@@ -110,7 +118,7 @@ class RerunRecorder:
             self.board.register_key(key, access=py_trees.common.Access.READ)
         self.seen: dict[str, Any] = {}
         self.frames: OrderedDict[int, tuple[Any, np.ndarray]] = OrderedDict()
-        self.camera_s = -np.inf
+        self.camera_s = self.shape_s = self.markers_s = self.estimate_s = -np.inf
         self.statuses: dict[Any, str] = {}
         self.n_targets = self.n_closed = self.n_truth = self.n_safety = 0
         self.contacts: list[np.ndarray] = []
@@ -206,10 +214,12 @@ class RerunRecorder:
                 self.camera_s = frame.stamp_s
                 scene.camera(frame.stamp_s, frame.color, frame.depth_m, frame.K, frame.T_tcp_cam)
         shape = self._changed(keys.SHAPE)
-        if shape is not None:
+        if shape is not None and now >= self.shape_s + self.shape_period_s:
+            self.shape_s = now
             scene.fingers(now, shape.vertices_moe_m, shape.faces)
         points = self._changed(keys.CONTACT_POINTS)
-        if points is not None:
+        if points is not None and now >= self.estimate_s + self.shape_period_s:
+            self.estimate_s = now
             scene.contact_estimate(now, points)
         force = self._changed(keys.CONTACT_FORCE)
         if force is not None:
@@ -223,6 +233,9 @@ class RerunRecorder:
                 if color_id not in self.frames:
                     continue
                 frame, T_base_tcp = self.frames[color_id]
+                if frame.stamp_s < self.markers_s + self.shape_period_s:
+                    continue
+                self.markers_s = frame.stamp_s
                 T_base_cam = T_base_tcp @ frame.T_tcp_cam
                 seen = markers.visible
                 scene.markers(frame.stamp_s, markers.positions_cam_m, seen, K, T_base_cam)

@@ -83,6 +83,7 @@ class RerunScene:
         self.rec.send_recording_name(name)
         self.rec.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._styled: set[str] = set()
+        self._finger_faces = False
         self._path_points: list[np.ndarray] = []
         self._path_times: list[float] = []
 
@@ -135,17 +136,16 @@ class RerunScene:
             self.rec.log(TCP_PATH, rr.LineStrips3D([strip], radii=0.001))
 
     def fingers(self, t_s: float, vertices_moe_m: np.ndarray, faces: np.ndarray) -> None:
-        """Both fitted finger surfaces (MOE frame)."""
+        """Both fitted finger surfaces (MOE frame); the template's triangles are logged once
+        (static), the vertices at every call."""
+        faces = np.asarray(faces, np.uint32).reshape(-1, 3)
+        if len(faces) and not self._finger_faces:
+            style = rr.Mesh3D.from_fields(triangle_indices=faces, albedo_factor=(230, 200, 170))
+            self.rec.log(FINGERS, style, static=True)
+            self._finger_faces = True
         self.at(t_s)
-        faces = np.asarray(faces).reshape(-1, 3)
-        self.rec.log(
-            FINGERS,
-            rr.Mesh3D(
-                vertex_positions=np.asarray(vertices_moe_m, float),
-                triangle_indices=faces if len(faces) else None,
-                albedo_factor=(230, 200, 170),
-            ),
-        )
+        vertices = np.asarray(vertices_moe_m, float)
+        self.rec.log(FINGERS, rr.Mesh3D.from_fields(vertex_positions=vertices))
 
     def fingertips_series(self, entity: str, t_s: np.ndarray, tips_m: np.ndarray) -> None:
         """Fingertip positions over time, (N, 2, 3), at `entity` (FINGERTIPS or the truth's)."""
@@ -164,14 +164,15 @@ class RerunScene:
         K: np.ndarray,
         T_tcp_cam: np.ndarray,
     ) -> None:
-        """One wrist-camera frame: pose, intrinsics, colour (JPEG) and depth."""
+        """One wrist-camera frame: pose, intrinsics, colour (JPEG) and depth (whole mm)."""
         self.at(t_s)
         height, width = np.asarray(depth_m).shape[:2]
         self.rec.log(CAMERA, _mat(T_tcp_cam))
         pinhole = rr.Pinhole(image_from_camera=np.asarray(K), resolution=[width, height])
         self.rec.log(CAMERA, pinhole)
         self.rec.log(COLOR, rr.Image(np.ascontiguousarray(color)).compress(jpeg_quality=80))
-        self.rec.log(DEPTH, rr.DepthImage(np.asarray(depth_m, np.float32), meter=1.0))
+        depth_mm = np.clip(np.rint(1e3 * np.asarray(depth_m, float)), 0, np.iinfo(np.uint16).max)
+        self.rec.log(DEPTH, rr.DepthImage(depth_mm.astype(np.uint16), meter=1000.0))
 
     def markers(
         self,
