@@ -14,6 +14,7 @@ Layout:
                     the unit direction the fingers moved in
     surface.ply     the reconstructed surface (base frame, m), once reconstructed
     surface_error.png   on a simulated rig: the true surface coloured by the reconstruction error
+    report.png      the report sheet (moecare_tasks.report), written when the run ends
     tree.yaml       the tree as run (subtrees inlined, parameters resolved)
     tree.dot / tree.png   its picture (png when graphviz is installed)
 """
