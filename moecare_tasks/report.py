@@ -35,7 +35,8 @@ class ReportData:
     Attributes:
         vertices_m, faces: the reconstruction ((V, 3), (F, 3)), or None if there is none.
         std_m: (V,) standard deviation of the signed distance at each vertex, or None.
-        error_m: (V,) distance of each vertex to the true surface (simulated rig), or None.
+        error_m: (V,) distance of each vertex to the true surface (simulated rig; NaN where
+            not scored, drawn grey), or None.
         contacts_m: (N, 3) contact points conditioned on.
         targets_m: (P, 3) probe targets; `target_ok` (P,) whether each probe succeeded.
         force_t_s, force_n: the force the guard saw over rig time (the larger of the wrist
@@ -127,13 +128,16 @@ def surface_std_m(perception: Any, vertices_m: np.ndarray) -> np.ndarray:
 
 
 def error_to_truth_m(ground_truth: Any, vertices_m: np.ndarray) -> np.ndarray:
-    """Distance of base points to the true (bald) surface, m (simulated rig only)."""
+    """Distance of base points to the true (bald) surface, m (simulated rig only); NaN
+    outside the region the accuracy figures cover (below the neck)."""
+    from moecare_tasks.evaluation import regions
     from perception.metrics import distances_to
 
+    points = np.asarray(vertices_m, float).reshape(-1, 3)
     truth = ground_truth.surface_base()
-    return distances_to(
-        np.asarray(vertices_m, float), (np.asarray(truth.vertices), np.asarray(truth.faces))
-    )
+    error = distances_to(points, (np.asarray(truth.vertices), np.asarray(truth.faces)))
+    whole, _ = regions(ground_truth)
+    return np.where(whole(points), error, np.nan)
 
 
 def _broken_at_gaps(t_s: np.ndarray, values: np.ndarray, gap_s: float = 0.5):
@@ -160,10 +164,12 @@ def _surface_panel(figure, spec, data: ReportData, values_m, title, elevation, a
     shown = [data.contacts_m, data.targets_m]
     if data.vertices_m is not None and values_m is not None and len(data.vertices_m):
         step = max(1, len(data.vertices_m) // MAX_POINTS)
-        points = data.vertices_m[::step]
+        points, values = data.vertices_m[::step], values_m[::step]
+        known = np.isfinite(values)
+        axes.scatter(*points[~known].T, c="lightgrey", s=2, linewidths=0)
         axes.scatter(
-            *points.T,
-            c=np.clip(1e3 * values_m[::step], 0.0, COLOUR_RANGE_MM),
+            *points[known].T,
+            c=np.clip(1e3 * values[known], 0.0, COLOUR_RANGE_MM),
             cmap="viridis",
             vmin=0.0,
             vmax=COLOUR_RANGE_MM,
@@ -228,7 +234,12 @@ def draw_report(data: ReportData, path: Path) -> None:
     table_axes.set_axis_off()
     cells = _metric_rows(data.metrics)
     if cells:
-        table = table_axes.table(cellText=cells, colLabels=("metric", "value"), loc="upper center")
+        table = table_axes.table(
+            cellText=cells,
+            colLabels=("metric", "value"),
+            colWidths=(0.75, 0.25),
+            loc="upper center",
+        )
         table.auto_set_font_size(False)
         table.set_fontsize(7)
         table.scale(1.0, 1.1)

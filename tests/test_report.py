@@ -19,6 +19,7 @@ from moecare_tasks.report import (
     surface_std_m,
 )
 from moecare_tasks.runner import Session
+from moecare_tasks.sim.subjects import GroundTruth
 
 
 def synthetic(error: bool) -> ReportData:
@@ -49,12 +50,10 @@ def test_the_sheet_of_a_simulated_run_adds_the_error_panels(tmp_path):
 
 
 def test_error_and_uncertainty_of_the_surface():
-    class Truth:
-        def surface_base(self):
-            return trimesh.creation.icosphere(subdivisions=4, radius=0.1)
-
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.1)
+    truth = GroundTruth("arm", np.eye(4), sphere, np.ones(len(sphere.vertices), bool), {})
     points = trimesh.creation.icosphere(subdivisions=2, radius=0.102).vertices
-    np.testing.assert_allclose(error_to_truth_m(Truth(), points), 0.002, atol=3e-4)
+    np.testing.assert_allclose(error_to_truth_m(truth, points), 0.002, atol=3e-4)
     perception = MockPerception([0.0, 0.0, 0.0], 0.1, 0.08, distance_std_m=0.004)
     np.testing.assert_allclose(surface_std_m(perception, points), 0.004)
 

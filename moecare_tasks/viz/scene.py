@@ -53,11 +53,13 @@ SERIES = {
 
 
 def value_colours(values_m: np.ndarray, range_m: float = COLOUR_RANGE_M) -> np.ndarray:
-    """(N, 3) uint8 viridis colours of values from 0 to `range_m`."""
+    """(N, 3) uint8 viridis colours of values from 0 to `range_m`; NaN (not scored) grey."""
     from matplotlib import colormaps
 
-    scaled = np.clip(np.asarray(values_m, float) / range_m, 0.0, 1.0)
-    return (255 * colormaps["viridis"](scaled)[:, :3]).astype(np.uint8)
+    values = np.asarray(values_m, float)
+    colours = colormaps["viridis"](np.clip(np.nan_to_num(values) / range_m, 0.0, 1.0))[:, :3]
+    colours[~np.isfinite(values)] = 0.75
+    return (255 * colours).astype(np.uint8)
 
 
 def _mat(T: np.ndarray) -> rr.Transform3D:
