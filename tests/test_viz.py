@@ -165,3 +165,31 @@ def test_the_flags_without_the_extra_say_what_to_install(monkeypatch, tmp_path, 
     assert main([*argv, "--rerun", str(tmp_path / "x.rrd")]) == 2
     assert "pip install -e .[viz]" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_perception_in_the_background_is_recorded_too(tmp_path):
+    """With perception on a worker thread (the real rig's setting) the wrapper only queues;
+    the runner's thread logs the markers, contacts and surface estimates."""
+    pytest.importorskip("rerun")
+    recording = tmp_path / "run.rrd"
+    argv = ["run", "haircare", "--rig", "mock", "--set", f"n_probes={N_PROBES}"]
+    argv += ["--set", "run.background=thread", "--out", str(tmp_path / "run")]
+    assert main([*argv, "--rerun", str(recording)]) == 0
+    counts = rows(recording)
+    assert counts["/world/contacts/conditioned"] == N_PROBES
+    assert counts["/world/surface/estimate"] == N_PROBES
+    assert counts["/world/markers"] > 0
+
+
+@pytest.mark.slow
+def test_a_simulated_runs_recording_holds_the_ground_truth(tmp_path):
+    pytest.importorskip("rerun")
+    recording = tmp_path / "run.rrd"
+    argv = ["run", "haircare", "--set", "n_probes=1", "--out", str(tmp_path / "run")]
+    assert main([*argv, "--rerun", str(recording)]) == 0
+    found = entities(recording)
+    truth = {"/world/truth/surface", "/world/truth/contacts", "/force/true"}
+    assert truth <= found
+    assert found - truth == FOLDER_ENTITIES | LIVE_ONLY | {"/force/deformation"}
+    counts = rows(recording)
+    assert counts["/world/truth/contacts"] > 0 and counts["/world/tcp/camera/color"] > 0
