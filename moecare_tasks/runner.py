@@ -23,6 +23,7 @@ from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.errors import InputError, InputErrors, did_you_mean
 from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.observers import RunObserver
+from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.factory import make_perception, make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
 from moecare_tasks.run_folder import RunFolder
@@ -208,8 +209,6 @@ class Session:
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
         self.safety_logged = 0
-        from moecare_tasks.report import ReportSheet
-
         self.observers: list[RunObserver] = [ReportSheet(), *observers]
         for observer in self.observers:
             observer.started(self)
