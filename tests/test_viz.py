@@ -131,7 +131,7 @@ def test_view_reads_a_trajectory_file_when_there_is_one(mock_run, tmp_path):
     np.savez(
         copy / "trajectory.npz",
         t_s=t_s,
-        phase=np.zeros(n, int),
+        phase=np.repeat(["approach", "press"], n // 2),
         T_base_tcp=T,
         fingertips_base_m=tips,
         force_wrist_n=np.ones((n, 3)),
@@ -145,7 +145,11 @@ def test_view_reads_a_trajectory_file_when_there_is_one(mock_run, tmp_path):
     assert entities(out) == FOLDER_ENTITIES | extra
     assert extra <= documented_entities()
     assert "Transform3D:mat3x3" in " ".join(schema(out).column_names())
-    assert rows(out)["/force/true"] == n
+    counts = rows(out)
+    assert counts["/force/true"] == n
+    plain = tmp_path / "plain.rrd"
+    assert main(["view", str(folder), "--out", str(plain)]) == 0
+    assert counts["/tree/events"] == rows(plain)["/tree/events"] + 2  # the two phases
 
 
 def test_view_of_a_folder_that_is_not_a_run_exits_2(tmp_path, capsys):

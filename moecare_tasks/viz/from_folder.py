@@ -2,7 +2,8 @@
 
 Reads what the folder holds: `log.jsonl` (statuses, readings, probes, safety events),
 `metrics.json` (probe targets), `probe_contacts.npz`, `surface.ply`, `tree.yaml` (the force
-limit) and, when present, `trajectory.npz` (per control step: `t_s`, `T_base_tcp` (T, 4, 4),
+limit) and, when present, `trajectory.npz` (per control step: `t_s`, `phase` (its changes go
+to `tree/events`), `T_base_tcp` (T, 4, 4),
 `fingertips_base_m` (T, 2, 3), `force_wrist_n` and `force_deformation_n` (T, 3), and the
 truth's `fingertips_true_base_m`, `force_true_n`). Entities whose data the folder lacks are
 left out; the camera, markers, finger meshes and per-update surface estimates exist only in a
@@ -65,6 +66,11 @@ def _trajectory(scene: RerunScene, path: Path) -> bool:
             values = _norms(arrays[name])
             keep = np.isfinite(values)
             scene.scalar_series(entity, t_s[keep], values[keep])
+    if "phase" in arrays:
+        phase = arrays["phase"]
+        changes = np.flatnonzero(np.r_[True, phase[1:] != phase[:-1]])
+        for i in changes:
+            scene.text(entities.EVENTS, float(t_s[i]), f"phase: {phase[i]}")
     if "T_base_tcp" in arrays:
         scene.tcp_series(t_s, arrays["T_base_tcp"])
         return True
