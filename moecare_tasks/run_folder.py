@@ -14,6 +14,7 @@ Layout:
                     the unit direction the fingers moved in
     surface.ply     the reconstructed surface (base frame, m), once reconstructed
     surface_error.png   on a simulated rig: the true surface coloured by the reconstruction error
+    report.png      the report sheet (moecare_tasks.report), written when the run ends
     tree.yaml       the tree as run (subtrees inlined, parameters resolved)
     tree.dot / tree.png   its picture (png when graphviz is installed)
 """
@@ -31,6 +32,8 @@ from typing import Any
 
 import numpy as np
 import trimesh
+
+from moecare_tasks.progress import format_duration
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -138,9 +141,14 @@ class RunFolder:
         if self.progress:
             total = f"/{self.n_probes_planned}" if self.n_probes_planned else ""
             outcome = f"ok, {len(points)} contacts" if ok else f"failed: {reason}"
+            eta = ""
+            if self.n_probes_planned and probe["index"] < self.n_probes_planned:
+                per_probe_s = (time.monotonic() - self.started_wall_s) / probe["index"]
+                left_s = per_probe_s * (self.n_probes_planned - probe["index"])
+                eta = f", ETA {format_duration(left_s)}"
             self.progress(
                 f"probe {probe['index']}{total} {outcome}; max force so far "
-                f"{self.metrics['max_force_n']:.2f} N"
+                f"{self.metrics['max_force_n']:.2f} N; rig {self.clock():.1f} s{eta}"
             )
         self.flush()
 
