@@ -1,6 +1,7 @@
 """The `moecare` command line.
 
-    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME]
+    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR [--overwrite]] [--rig NAME]
+    moecare run TREE --check [...]
     moecare tree validate FILE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
     moecare skills [--json]
@@ -8,6 +9,7 @@
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
+    moecare bench faults [--runs N] [--seed S] [--json FILE]
     moecare train contact --data DIR [--data DIR ...] --out FILE
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
@@ -34,7 +36,11 @@ def _run(args: argparse.Namespace) -> int:
         assignments.append(f"rig.backend={args.rig}")
         if args.rig == "mock" and not args.config:
             args.config = Path(__file__).resolve().parent.parent / "configs" / "mock.yaml"
-    outcome = run_task(args.tree, args.config, assignments, args.out, print_progress)
+    if args.check:
+        return _run_check(args, assignments)
+    outcome = run_task(
+        args.tree, args.config, assignments, args.out, print_progress, overwrite=args.overwrite
+    )
     metrics = outcome.metrics
     print(
         f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
@@ -42,9 +48,28 @@ def _run(args: argparse.Namespace) -> int:
         f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time"
     )
     if metrics.get("message"):
-        print(f"  {metrics['message']}")
+        label = "cause" if outcome.status != "success" else "note"
+        print(f"  {label}: {metrics['message']}")
     print(f"  run folder: {outcome.folder}")
     return outcome.exit_code
+
+
+def _run_check(args: argparse.Namespace, assignments: list[str]) -> int:
+    """`moecare run TREE --check`: validate everything a run would use; build nothing."""
+    from moecare_tasks.run_folder import check_run_folder
+    from moecare_tasks.runner import check_task
+
+    spec, config = check_task(args.tree, args.config, assignments)
+    if args.out:
+        check_run_folder(Path(args.out), args.overwrite)
+    limits = config.rig.limits
+    print(
+        f"{spec.name} ({spec.file}): valid on the {config.rig.backend} rig; force ceiling "
+        f"{limits.force_ceiling_n} N, speed {limits.speed_mps} m/s; subject {config.subject.kind}"
+        f"{f' ({config.subject.mesh})' if config.subject.mesh else ''}; perception "
+        f"{config.perception.backend}"
+    )
+    return 0
 
 
 def _calibrate_contact_offset(args: argparse.Namespace) -> int:
@@ -329,6 +354,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a tree parameter (n_probes=10) or a config key (rig.tick_hz=100)",
     )
     run.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
+    run.add_argument(
+        "--overwrite", action="store_true", help="replace the run already in the --out folder"
+    )
+    run.add_argument(
+        "--check",
+        action="store_true",
+        help="validate the tree, config, the files they name and the limits; run nothing "
+        "(exit 0 or 2)",
+    )
     run.add_argument(
         "--rig", choices=["sim", "mock", "real"], help="shortcut for --set rig.backend=NAME"
     )

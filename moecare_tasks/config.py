@@ -6,12 +6,14 @@ keys are errors with file:line; `--set a.b=value` overrides any key from the com
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import yaml
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.rigs.interfaces import SafetyLimits
@@ -92,14 +94,8 @@ class MockRigConfig:
 
 @dataclass(frozen=True)
 class LimitsConfig(SafetyLimits):
-    """The rig's own safety limits (see moecare_tasks.rigs.interfaces.SafetyLimits)."""
-
-    def __post_init__(self) -> None:
-        for name in ("speed_mps", "accel_mps2", "force_ceiling_n", "sensor_max_age_s"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive")
-        if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
-            raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
+    """The rig's own safety limits, each at most its hard maximum (see
+    moecare_tasks.rigs.interfaces.SafetyLimits and HARD_MAXIMA)."""
 
 
 @dataclass(frozen=True)
@@ -212,3 +208,24 @@ def load_config(
     if overrides:
         node = apply_overrides(node, overrides)
     return build(AppConfig, node, path)
+
+
+def _plain(value: object) -> object:
+    """A config value as YAML writes it: tuples as lists, paths as strings."""
+    if isinstance(value, dict):
+        return {key: _plain(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(item) for item in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def dump_config(config: AppConfig, source: str = "") -> str:
+    """YAML of the resolved config (every key, overrides applied); `load_config` reads it back
+    to an equal config. `source` names where it came from, for the header comment."""
+    header = f"# the config as run{f', from {source}' if source else ''}: every key, overrides applied\n"
+    body = yaml.safe_dump(
+        _plain(dataclasses.asdict(config)), sort_keys=False, default_flow_style=None, width=100
+    )
+    return header + body

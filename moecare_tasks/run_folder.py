@@ -15,6 +15,7 @@ Layout:
     surface.ply     the reconstructed surface (base frame, m), once reconstructed
     surface_error.png   on a simulated rig: the true surface coloured by the reconstruction error
     tree.yaml       the tree as run (subtrees inlined, parameters resolved)
+    config.yaml     the config as run (every key, overrides applied; loads again as a config)
     tree.dot / tree.png   its picture (png when graphviz is installed)
 """
 
@@ -31,6 +32,60 @@ from typing import Any
 
 import numpy as np
 import trimesh
+
+from moecare_tasks.errors import InputError
+
+RUN_FILES = (
+    "metrics.json",
+    "log.jsonl",
+    "contacts.ply",
+    "probe_contacts.npz",
+    "surface.ply",
+    "surface_error.png",
+    "tree.yaml",
+    "config.yaml",
+    "tree.dot",
+    "tree.png",
+)
+"""The files a run writes into its folder."""
+
+
+def check_run_folder(path: Path, overwrite: bool = False) -> None:
+    """Refuse a run folder that cannot be one: a file, a path under a file, or (unless
+    `overwrite`) a folder that holds an earlier run. Creates nothing.
+
+    Raises:
+        InputError: what is wrong and what to do.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(
+            f"--out {path} is a file, not a folder", hint="give a new folder's path for the run"
+        )
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(
+                    f"--out {path}: {parent} is a file, so the folder cannot be made",
+                    hint="give a path whose parent is a folder",
+                )
+            if not os.access(parent, os.W_OK | os.X_OK) and not path.exists():
+                raise InputError(f"--out {path}: cannot create a folder in {parent}")
+            break
+    if path.is_dir() and not overwrite:
+        earlier = [name for name in RUN_FILES if (path / name).exists()]
+        if earlier:
+            raise InputError(
+                f"--out {path} already holds a run ({', '.join(earlier[:3])}"
+                f"{', ...' if len(earlier) > 3 else ''})",
+                hint="give another folder, or --overwrite to replace that run",
+            )
+
+
+def clear_run_folder(path: Path) -> None:
+    """Remove an earlier run's files from `path` (the names in RUN_FILES, nothing else)."""
+    for name in RUN_FILES:
+        (Path(path) / name).unlink(missing_ok=True)
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -113,6 +168,7 @@ class RunFolder:
                 "score": float(target.score),
                 "started_s": self.clock(),
                 "ok": None,
+                "max_force_n": 0.0,
             }
         )
         self.metrics["n_probes"] = index
@@ -144,9 +200,18 @@ class RunFolder:
             )
         self.flush()
 
+    def observe_force(self, force_n: float) -> None:
+        """A contact force the rig measured (wrist sensor, or the fingers' deformation), N:
+        the run's and the open probe's `max_force_n` keep the largest."""
+        force_n = float(force_n)
+        if not np.isfinite(force_n):
+            return
+        self.metrics["max_force_n"] = max(self.metrics["max_force_n"], force_n)
+        if self.probes and self.probes[-1]["ok"] is None:
+            probe = self.probes[-1]
+            probe["max_force_n"] = max(probe.get("max_force_n", 0.0), force_n)
+
     def event(self, kind: str, **fields: Any) -> None:
-        if kind == "force":
-            self.metrics["max_force_n"] = max(self.metrics["max_force_n"], float(fields["force_n"]))
         record = {"t_s": round(self.clock(), 6), "event": kind, **_jsonable(fields)}
         self.log.write(json.dumps(record) + "\n")
 
@@ -191,6 +256,9 @@ class RunFolder:
 
     def failed_probes(self) -> int:
         return int(self.metrics["n_probes_failed"])
+
+    def n_contact_probes(self) -> int:
+        return sum(len(points) > 0 for points in self.contacts)
 
     # -- the runner's side ----------------------------------------------------------------
     def write_text(self, name: str, text: str | bytes) -> None:

@@ -7,8 +7,11 @@ and the run folder keeps everything measured so far.
 
 from __future__ import annotations
 
+import contextlib
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
@@ -19,12 +22,12 @@ import numpy as np
 import py_trees
 from py_trees.common import Status
 
-from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
+from moecare_tasks.config import REPO_ROOT, AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors, did_you_mean
 from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.rigs.factory import make_perception, make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
-from moecare_tasks.run_folder import RunFolder
+from moecare_tasks.run_folder import RunFolder, check_run_folder, clear_run_folder
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
 from moecare_tasks.tree_render import render_dot, render_png
 from moecare_tasks.typed_yaml import parse_assignments
@@ -91,6 +94,78 @@ def check_against_rig(spec: TreeSpec, config: AppConfig) -> None:
         raise InputErrors(errors)
 
 
+def check_references(config: AppConfig) -> None:
+    """Load every file the config names, whichever rig runs (nothing is built that moves).
+
+    Raises:
+        InputError: a file is missing or not what its key needs (names the key).
+    """
+    subject = config.subject
+    if subject.kind == "mesh":
+        from moecare_tasks.sim.subjects import load_subject_mesh
+
+        try:
+            load_subject_mesh(subject.mesh)
+        except InputError as exc:
+            raise InputError(f"subject.mesh: {exc.message}", exc.mark, exc.hint) from None
+    perception = config.perception
+    if perception.backend == "moecare" and perception.contact == "dgcnn":
+        from perception.contact_model import DEFAULT_CHECKPOINT
+        from perception.dgcnn import load_checkpoint
+
+        path = Path(perception.contact_model.checkpoint or DEFAULT_CHECKPOINT)
+        key = "perception.contact_model.checkpoint"
+        if not path.is_file():
+            raise InputError(
+                f"{key}: no checkpoint at {path}",
+                hint="train one with `moecare train contact`, or leave the key empty for the "
+                "shipped one",
+            )
+        try:
+            load_checkpoint(path)
+        except ValueError as exc:
+            raise InputError(f"{key}: {exc}") from None
+    real = config.rig.real
+    if config.rig.backend == "real" and real.camera_backend == "replay":
+        if not Path(real.replay_folder).is_dir():
+            raise InputError(
+                f"rig.real.replay_folder: no recording at {real.replay_folder}",
+                hint="record one with `moecare record --out FOLDER`",
+            )
+
+
+def check_task(
+    tree: str, config_path: str | Path | None = None, assignments: list[str] | None = None
+) -> tuple[TreeSpec, AppConfig]:
+    """Load and validate a tree, its config with the overrides, every file they name and the
+    tree's limits against the rig's; builds nothing (`moecare run TREE --check`).
+
+    Raises:
+        InputError: the first problem found (or all of a tree's, together).
+    """
+    tree_overrides, config_overrides = split_overrides(assignments or [])
+    spec = load_tree(resolve_tree(tree), tree_overrides)
+    config = load_config(config_path or spec.config, config_overrides)
+    check_against_rig(spec, config)
+    check_references(config)
+    return spec, config
+
+
+@contextlib.contextmanager
+def deferred_interrupts(on_interrupt: Callable[[], None]) -> Iterator[None]:
+    """Within the block, Ctrl-C (SIGINT) calls `on_interrupt` instead of raising
+    KeyboardInterrupt, so that the clean-up it would cut short (the retract, the final
+    metrics) finishes. Only the main thread receives signals; elsewhere this does nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: on_interrupt())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def inline_submit(fn: Callable[..., Any], *args: Any) -> Future:
     """Run `fn` now and return its settled Future (deterministic, for simulated rigs)."""
     future: Future = Future()
@@ -117,11 +192,16 @@ class StatusLog:
     def __init__(self, folder: RunFolder):
         self.folder = folder
         self.last: dict[Any, Status] = {}
+        self.cause = ""
+        """The latest failure with a message ('node: message'), deepest node last: why a
+        failed run failed."""
 
     def __call__(self, tree: py_trees.trees.BehaviourTree) -> None:
         for behaviour in tree.root.iterate():
             if self.last.get(behaviour.id) != behaviour.status:
                 self.last[behaviour.id] = behaviour.status
+                if behaviour.status == Status.FAILURE and behaviour.feedback_message:
+                    self.cause = f"{behaviour.name}: {behaviour.feedback_message}"
                 self.folder.event(
                     "status",
                     node=behaviour.name,
@@ -130,8 +210,19 @@ class StatusLog:
                 )
 
 
-def safe_retract(rig: Rig, standoff: np.ndarray | None, dt_s: float) -> str:
-    """Stop the arm and back off: to the probe's stand-off if known, else 3 cm up the tool."""
+def safe_retract(
+    rig: Rig,
+    standoff: np.ndarray | None,
+    dt_s: float,
+    step: Callable[[], None] | None = None,
+    abort: Callable[[], bool] = lambda: False,
+) -> str:
+    """Stop the arm and back off: to the probe's stand-off if known, else 3 cm up the tool.
+
+    Args:
+        step: advances the rig one control period (default `rig.step(dt_s)`).
+        abort: polled every period; True stops the arm where it is (a second Ctrl-C).
+    """
     rig.arm.stop()
     here = rig.arm.state().T_base_tcp
     goal = standoff if standoff is not None else translated_along_tool_z(here, -0.03)
@@ -141,7 +232,10 @@ def safe_retract(rig: Rig, standoff: np.ndarray | None, dt_s: float) -> str:
         return f"retract refused: {exc}"
     deadline = rig.clock.now() + RETRACT_TIMEOUT_S
     while rig.arm.state().moving and rig.clock.now() < deadline:
-        rig.step(dt_s)
+        if abort():
+            rig.arm.stop()
+            return "stopped: interrupted again during the retract"
+        (step or (lambda: rig.step(dt_s)))()
     rig.arm.stop()
     return "retracted"
 
@@ -164,14 +258,15 @@ class Session:
         assignments: list[str] | None = None,
         out_dir: str | Path | None = None,
         progress: Callable[[str], None] | None = None,
+        overwrite: bool = False,
     ):
-        tree_overrides, config_overrides = split_overrides(assignments or [])
-        self.spec = spec = load_tree(resolve_tree(tree), tree_overrides)
-        self.config = config = load_config(config_path or spec.config, config_overrides)
-        check_against_rig(spec, config)
+        self.spec, self.config = spec, config = check_task(tree, config_path, assignments)
         if out_dir is None:
             stamp = datetime.now().strftime("%Y%m%d-%H%M%S-%f")
             out_dir = config.run.out_root / f"{spec.name}-{stamp}"
+        check_run_folder(Path(out_dir), overwrite)
+        if overwrite:
+            clear_run_folder(Path(out_dir))
 
         py_trees.blackboard.Blackboard.clear()
         self.rig = rig = make_rig(config)
@@ -179,6 +274,7 @@ class Session:
         n_planned = spec.parameters.get("n_probes")
         self.folder = folder = RunFolder(Path(out_dir), spec.name, rig.clock.now, n_planned, show)
         folder.write_text("tree.yaml", dump_resolved(spec))
+        folder.write_text("config.yaml", dump_config(config, str(config_path or spec.config or "")))
         folder.write_text("tree.dot", render_dot(spec))
         try:
             render_png(spec, folder.path / "tree.png")
@@ -197,10 +293,13 @@ class Session:
             home_T_base_tcp=config.rig.home_T_base_tcp,
         )
         self.tree = py_trees.trees.BehaviourTree(build_tree(spec, self.context))
-        self.tree.add_post_tick_handler(StatusLog(folder))
+        self.status_log = StatusLog(folder)
+        self.tree.add_post_tick_handler(self.status_log)
         self.tree.setup(timeout=15.0)
         self.watcher = py_trees.blackboard.Client(name="runner")
         self.watcher.register_key(keys.PROBE_STANDOFF, access=py_trees.common.Access.READ)
+        self.watcher.register_key(keys.CONTACT_FORCE, access=py_trees.common.Access.READ)
+        self.interrupts_in_cleanup = 0
         self.dt_s = 1.0 / config.rig.tick_hz
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
@@ -226,10 +325,23 @@ class Session:
         for message in events[self.safety_logged :]:
             self.folder.event("rig_safety_stop", message=message)
         self.safety_logged = len(events)
+        self.observe_force()
         self.ticks += 1
         if self.ticks % self.readings_every == 0:
             state, wrench = self.rig.arm.state(), self.rig.arm.wrench()
             self.folder.event("reading", tcp_m=state.T_base_tcp[:3, 3], force_n=wrench.force_n)
+
+    def observe_force(self) -> None:
+        """Record the contact force the rig measures, whatever the tree does: the wrist
+        sensor's, or the fingers' deformation estimate when it is larger (the run's and the open
+        probe's max_force_n)."""
+        force_n = self.rig.arm.wrench().force_magnitude_n
+        estimate = (
+            self.watcher.get(keys.CONTACT_FORCE) if self.watcher.exists(keys.CONTACT_FORCE) else None
+        )
+        if estimate is not None:
+            force_n = max(force_n, float(np.linalg.norm(estimate[0])))
+        self.folder.observe_force(force_n)
 
     def run(self) -> RunOutcome:
         """Tick until the tree ends, the time limit passes, the rig faults or Ctrl-C."""
@@ -240,6 +352,8 @@ class Session:
                 if root_status in (Status.SUCCESS, Status.FAILURE):
                     status = "success" if root_status == Status.SUCCESS else "failure"
                     message = self.tree.root.feedback_message
+                    if status == "failure":
+                        message = message or self.status_log.cause
                     break
                 if self.rig.clock.now() >= self.config.run.max_duration_s:
                     limit = self.config.run.max_duration_s
@@ -272,7 +386,17 @@ class Session:
             folder.event("evaluation_failed", error=str(exc))
 
     def finish(self, status: str, message: str = "") -> RunOutcome:
-        """Stop the arm, retract if the tree did not end by itself, write the final metrics."""
+        """Stop the arm, retract if the tree did not end by itself, write the final metrics.
+
+        Ctrl-C meanwhile does not cut this short: it stops the retract where it is, and the
+        final metrics are written all the same."""
+        with deferred_interrupts(self._interrupted_in_cleanup):
+            return self._finish(status, message)
+
+    def _interrupted_in_cleanup(self) -> None:
+        self.interrupts_in_cleanup += 1
+
+    def _finish(self, status: str, message: str) -> RunOutcome:
         rig = self.rig
         rig.arm.stop()
         if status not in ("success", "failure"):
@@ -283,7 +407,10 @@ class Session:
                 else None
             )
             try:
-                self.folder.event("safe_retract", outcome=safe_retract(rig, standoff, self.dt_s))
+                outcome = safe_retract(
+                    rig, standoff, self.dt_s, self.step, lambda: self.interrupts_in_cleanup > 0
+                )
+                self.folder.event("safe_retract", outcome=outcome)
             except (RigFault, KeyboardInterrupt) as exc:
                 rig.arm.stop()
                 self.folder.event("safe_retract", outcome=f"aborted: {exc}")
@@ -291,6 +418,8 @@ class Session:
         self.evaluate()
         if self.executor:
             self.executor.shutdown(wait=False, cancel_futures=True)
+        if self.interrupts_in_cleanup:
+            self.folder.event("interrupted_in_cleanup", times=self.interrupts_in_cleanup)
         metrics = self.folder.finish(status, message)
         rig.close()
         exit_code = EXIT_SUCCESS if status == "success" else EXIT_FAILURE
@@ -303,13 +432,15 @@ def run_task(
     assignments: list[str] | None = None,
     out_dir: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
+    overwrite: bool = False,
 ) -> RunOutcome:
-    """Load, validate and run a tree; write its run folder.
+    """Load, validate and run a tree; write its run folder (`overwrite`: replace a run there).
 
     Raises:
-        InputError: the tree, config or an override is invalid (nothing has moved).
+        InputError: the tree, config, an override or the run folder is invalid (nothing has
+            moved).
     """
-    return Session(tree, config_path, assignments, out_dir, progress).run()
+    return Session(tree, config_path, assignments, out_dir, progress, overwrite).run()
 
 
 def print_progress(line: str) -> None:
@@ -317,4 +448,12 @@ def print_progress(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-__all__ = ["EXIT_BAD_INPUT", "RunOutcome", "Session", "print_progress", "resolve_tree", "run_task"]
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "RunOutcome",
+    "Session",
+    "check_task",
+    "print_progress",
+    "resolve_tree",
+    "run_task",
+]

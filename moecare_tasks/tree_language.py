@@ -27,7 +27,10 @@ settings in a mapping under the kind key; skills and subtrees name what they run
 Any value may be `$param`, a parameter of the file it is written in (`$$` writes a literal
 `$`). Loading checks everything (kinds, keys, skills and their parameter types and ranges,
 subtrees, references, overrides) and reports every error with its file, line and column
-before anything is built, so a bad tree never moves the arm.
+before anything is built, so a bad tree never moves the arm. A skill that moves the fingers
+into a person (`TOUCHES_PERSON`: press, and the care motions) must run under a `parallel`
+beside a force guard (`GUARD`: check_force), a direct child of that parallel; otherwise the
+tree is refused.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ from moecare_tasks.tree_nodes import Ensure, Timeout
 from moecare_tasks.yaml_source import (
     describe,
     load_node,
+    load_text,
     mapping_items,
     mark_of,
     sequence_items,
@@ -180,6 +184,29 @@ def validate_files(paths: list[str]) -> list[InputError]:
 def iter_skills(spec: TreeSpec) -> Iterator[NodeSpec]:
     """Every skill node of the tree, depth first in file order."""
     return (node for node in iter_nodes(spec.root) if node.kind == "skill")
+
+
+def unguarded_contact_skills(root: NodeSpec) -> list[NodeSpec]:
+    """The skill nodes that move the fingers into a person (`TOUCHES_PERSON`) with no force
+    guard (`GUARD` skill) as a direct child of a `parallel` above them, on another branch."""
+    found: list[NodeSpec] = []
+
+    def is_guard(node: NodeSpec) -> bool:
+        return node.kind == "skill" and skills.REGISTRY[node.skill].GUARD
+
+    def walk(node: NodeSpec, guarded: bool) -> None:
+        if node.kind == "skill":
+            if skills.REGISTRY[node.skill].TOUCHES_PERSON and not guarded:
+                found.append(node)
+            return
+        for child in node.children:
+            beside = node.kind == "parallel" and any(
+                is_guard(other) for other in node.children if other is not child
+            )
+            walk(child, guarded or beside)
+
+    walk(root, False)
+    return found
 
 
 def iter_nodes(node: NodeSpec) -> Iterator[NodeSpec]:
@@ -348,6 +375,16 @@ class _Loader:
         root = self.root(scope, doc.name)
         if root is None or self.errors:
             return None
+        for node in unguarded_contact_skills(root):
+            self.error(
+                f"'{node.name}' ({node.skill}) moves the fingers into a person but has no force "
+                "guard beside it",
+                node.mark,
+                "run it under a parallel beside check_force: parallel: {policy: one, children: "
+                f"[{{skill: check_force, with: {{force_limit_n: 3.0}}}}, {{skill: {node.skill}}}]}}",
+            )
+        if self.errors:
+            return None
         values = {key: bound.value for key, bound in params.items()}
         return TreeSpec(doc.name, path, values, root, doc.description, doc.config)
 
@@ -498,7 +535,7 @@ class _Loader:
                 value: Any = text  # a string parameter takes the text as it is
             else:
                 try:
-                    value = yaml.safe_load(text)
+                    value = load_text(text)
                 except yaml.YAMLError as exc:
                     self.error(f"{flag}: the value is not valid YAML ({exc})", None)
                     continue

@@ -3,6 +3,10 @@
 The tree language and the config loader both read YAML through here so that every error can
 name the file, line and column of the offending value. Documents are composed into PyYAML
 nodes (which carry their marks) and converted to Python values only after validation.
+
+Numbers are read as YAML 1.2's core schema reads them (`1e-7`, `1.0e12`, `5E3`, `0o17`,
+`0x1F`, `.inf`); PyYAML alone follows YAML 1.1, where `1e-7` (no dot) is a string and `010` is
+octal. Everything else (strings, booleans, null) is as PyYAML reads it.
 """
 
 from __future__ import annotations
@@ -10,9 +14,58 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import re
+
 import yaml
 
 from moecare_tasks.errors import InputError, Mark
+
+_INT_12 = re.compile(r"^(?:[-+]?[0-9]+|0o[0-7]+|0x[0-9a-fA-F]+)$")
+_FLOAT_12 = re.compile(
+    r"^(?:[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)(?:[eE][-+]?[0-9]+)?"
+    r"|[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$"
+)
+_NUMBER_TAGS = ("tag:yaml.org,2002:int", "tag:yaml.org,2002:float")
+
+
+class Yaml12Loader(yaml.SafeLoader):
+    """PyYAML's safe loader with YAML 1.2 core-schema numbers (see the module docstring)."""
+
+    yaml_implicit_resolvers = {
+        first: [(tag, regexp) for tag, regexp in resolvers if tag not in _NUMBER_TAGS]
+        for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+    }
+
+    def construct_yaml_int(self, node: yaml.Node) -> int:
+        text = self.construct_scalar(node)
+        if text.startswith(("0o", "0x")):
+            return int(text[2:], 8 if text[1] == "o" else 16)
+        return int(text, 10)
+
+    def construct_yaml_float(self, node: yaml.Node) -> float:
+        text = str(self.construct_scalar(node))
+        sign = -1.0 if text.startswith("-") else 1.0
+        body = text.lstrip("+-").lower()
+        if body == ".inf":
+            return sign * float("inf")
+        if body == ".nan":
+            return float("nan")
+        return float(text)
+
+
+Yaml12Loader.add_implicit_resolver("tag:yaml.org,2002:int", _INT_12, list("-+0123456789"))
+Yaml12Loader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT_12, list("-+0123456789."))
+Yaml12Loader.add_constructor("tag:yaml.org,2002:int", Yaml12Loader.construct_yaml_int)
+Yaml12Loader.add_constructor("tag:yaml.org,2002:float", Yaml12Loader.construct_yaml_float)
+
+
+def load_text(text: str) -> object:
+    """The Python value of one YAML document in `text` (YAML 1.2 numbers).
+
+    Raises:
+        yaml.YAMLError: the text is not valid YAML.
+    """
+    return yaml.load(text, Loader=Yaml12Loader)
 
 
 def mark_of(node: yaml.Node, file: str | Path) -> Mark:
@@ -42,7 +95,7 @@ def load_node(path: str | Path) -> yaml.Node:
 def compose_text(text: str, file: str | Path) -> yaml.Node:
     """Compose YAML `text` (named `file` in errors) into a node tree."""
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        node = yaml.compose(text, Loader=Yaml12Loader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = Mark(str(file), mark.line + 1, mark.column + 1) if mark else None
@@ -94,8 +147,8 @@ def sequence_items(node: yaml.Node, file: str | Path, what: str) -> list[yaml.No
 
 
 def to_python(node: yaml.Node) -> Any:
-    """The plain Python value of a node (scalars typed by YAML's core schema)."""
-    return yaml.SafeLoader(" ").construct_document(node)
+    """The plain Python value of a node (scalars typed by YAML 1.2's core schema)."""
+    return Yaml12Loader(" ").construct_document(node)
 
 
 def describe(node: yaml.Node) -> str:

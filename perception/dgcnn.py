@@ -20,6 +20,7 @@ fingers (N, MOE frame).
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from dataclasses import dataclass
 
 import numpy as np
@@ -249,16 +250,44 @@ def save_checkpoint(
             "config": dataclasses.asdict(model.config),
             "state_dict": {k: v.cpu() for k, v in model.state_dict().items()},
             "threshold": float(threshold),
-            "metrics": metrics,
-            "train_config": train_config,
+            "metrics": _plain(metrics),
+            "train_config": _plain(train_config),
         },
         path,
     )
 
 
+def _plain(value):
+    """`value` with numpy scalars and arrays as Python numbers and lists, tuples as lists, so
+    that the checkpoint loads with `weights_only=True`."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    return value
+
+
 def load_checkpoint(path, device: str | torch.device = "cpu") -> tuple[ContactDgcnn, dict]:
-    """(model in eval mode on `device`, the checkpoint's other entries)."""
-    data = torch.load(path, map_location="cpu", weights_only=False)
+    """(model in eval mode on `device`, the checkpoint's other entries).
+
+    Only tensors and plain containers are read (`torch.load(weights_only=True)`): a file that
+    pickles anything else, which loading would execute, is refused.
+
+    Raises:
+        ValueError: the file is not a weights-only contact DGCNN checkpoint (names the file).
+    """
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(
+            f"refusing to load {path}: it pickles more than tensors and plain values, and "
+            "loading it would run code from the file; use a checkpoint written by "
+            "`moecare train contact`"
+        ) from None
+    except (RuntimeError, EOFError, OSError) as exc:
+        raise ValueError(f"cannot read the checkpoint {path}: {exc}") from None
     if not isinstance(data, dict) or data.get("format") != "moecare-contact-dgcnn-1":
         raise ValueError(f"{path} is not a contact DGCNN checkpoint (moecare-contact-dgcnn-1)")
     raw = dict(data["config"])

@@ -138,6 +138,10 @@ class Recorder(Protocol):
         """How many probes have failed so far."""
         ...
 
+    def n_contact_probes(self) -> int:
+        """How many probes so far conditioned the surface on at least one contact point."""
+        ...
+
 
 @dataclass
 class SkillContext:
@@ -166,12 +170,18 @@ class SkillContext:
 class Skill(py_trees.behaviour.Behaviour):
     """Base of every registered skill.
 
-    Subclasses set `NAME`, `PARAMS`, `READS`, `WRITES` and a one-line class docstring, and
-    implement the py_trees hooks. `update()` must not block; `terminate()` must stop anything
+    Subclasses set `NAME`, `PARAMS`, `READS`, `WRITES` (and `TOUCHES_PERSON` or `GUARD` where
+    they apply) and a one-line class docstring, and implement the py_trees hooks. `update()` must not block; `terminate()` must stop anything
     the skill started.
     """
 
     NAME: ClassVar[str]
+    TOUCHES_PERSON: ClassVar[bool] = False
+    """The skill moves the fingers into a person (press, and the care motions): a tree is
+    refused at load time unless it runs under a `parallel` beside a guard (GUARD)."""
+    GUARD: ClassVar[bool] = False
+    """The skill is a force guard: it stops the arm and fails when a reading is over the limit
+    or stale, so a `parallel` beside it stops every sibling."""
     PARAMS: ClassVar[dict[str, Param]] = {}
     READS: ClassVar[dict[str, str]] = {}
     WRITES: ClassVar[dict[str, str]] = {}

@@ -19,6 +19,7 @@ class CheckForce(Skill):
     """
 
     NAME = "check_force"
+    GUARD = True
     PARAMS = {
         "force_limit_n": Param(float, 3.0, "N", 0.1, 20.0, doc="largest allowed contact force"),
         "max_age_s": Param(float, 0.5, "s", 0.01, 5.0, doc="readings older than this are stale"),

@@ -298,6 +298,7 @@ class Press(MotionSkill):
     press force is reached (success), or the depth limit passes without contact (failure)."""
 
     NAME = "press"
+    TOUCHES_PERSON = True
     STOPPED = "the press was stopped before its depth limit"
     PARAMS = {
         "speed_mps": Param(float, 0.005, "m/s", 0.0005, 0.02, doc="approach speed"),

@@ -345,9 +345,22 @@ class ReconstructSurface(BackgroundSkill):
     """Reconstruct the hidden surface from all contacts so far."""
 
     NAME = "reconstruct_surface"
+    PARAMS = {
+        "min_contacts": Param(
+            int, 3, "", 1, 1000, doc="probes with contact needed; fewer fail the reconstruction"
+        ),
+    }
     WRITES = {keys.RECONSTRUCTION: "the reconstructed surface"}
 
     def start(self) -> Any:
+        had, needed = self.context.recorder.n_contact_probes(), self.params["min_contacts"]
+        if had < needed:
+            self.feedback_message = (
+                f"too few contacts to reconstruct the surface: {had} probe(s) with contact, "
+                f"{needed} needed (the surface would be the prior alone)"
+            )
+            self.context.recorder.event("reconstruction_refused", had=had, needed=needed)
+            return Status.FAILURE
         return self.context.perception.reconstruct
 
     def finish(self, reconstruction: Any) -> Status:

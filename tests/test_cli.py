@@ -57,7 +57,18 @@ def test_tree_show_text_and_dot(capsys):
 def test_run_on_the_mock_rig_and_bad_input(tmp_path, capsys):
     out = tmp_path / "run"
     code = main(
-        ["run", "haircare", "--config", str(MOCK_CONFIG), "--set", "n_probes=2", "--out", str(out)]
+        [
+            "run",
+            "haircare",
+            "--config",
+            str(MOCK_CONFIG),
+            "--set",
+            "n_probes=2",
+            "--set",
+            "min_contacts=2",
+            "--out",
+            str(out),
+        ]
     )
     assert code == 0
     assert "haircare: success — 2 probes (0 failed)" in capsys.readouterr().out

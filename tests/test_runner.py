@@ -57,7 +57,7 @@ def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
 
 
 def test_probe_cycle_order_tick_by_tick(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
     seen = []
     for _ in range(5000):
         status = session.tick()
@@ -80,12 +80,12 @@ def test_probe_cycle_order_tick_by_tick(mock_session):
 
 
 def test_force_spike_stops_the_arm_in_the_same_tick_and_retracts(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=2", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     arm = session.rig.raw_arm
     now = session.rig.clock.now()
     arm.config = dataclasses.replace(
-        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.2
+        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.1
     )
     tip_before = arm.fingertip_m()
     n_commands = len(arm.commands)
@@ -112,13 +112,13 @@ def test_force_spike_stops_the_arm_in_the_same_tick_and_retracts(mock_session):
         if outcome_status != Status.RUNNING:
             break
         session.step()
-    # one failed probe is tolerated; the tree goes on to reconstruct and succeeds
+    # one failed probe is tolerated; the second touches, so the tree reconstructs and succeeds
     assert outcome_status == Status.SUCCESS
     assert session.finish("success").metrics["n_probes_failed"] == 1
 
 
 def test_stale_wrench_fails_the_guard(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=2", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     arm = session.rig.raw_arm
     arm.config = dataclasses.replace(arm.config, wrench_stale_after_s=session.rig.clock.now())
@@ -135,7 +135,7 @@ def test_stale_wrench_fails_the_guard(mock_session):
 
 
 def test_stale_camera_fails_the_guard(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=2", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     session.rig.camera.stale_after_s = session.rig.clock.now()
     tick_until(session, lambda: session.folder.probes[0]["ok"] is not None)
@@ -143,7 +143,7 @@ def test_stale_camera_fails_the_guard(mock_session):
 
 
 def test_preemption_terminates_the_press_and_stops_motion(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     arm = session.rig.raw_arm
     assert arm.motion is not None
@@ -237,7 +237,7 @@ def test_unknown_tree_name_suggests_the_nearest():
 def test_a_refused_probe_is_closed_and_not_chosen_again(mock_session):
     from moecare_tasks.rigs.interfaces import MotionRefused
 
-    session = mock_session("haircare", "n_probes=3")
+    session = mock_session("haircare", "n_probes=3", "min_contacts=2")
     arm = session.rig.arm
     original = arm.move_linear
     refused, calls = [], []
@@ -261,7 +261,7 @@ def test_a_refused_probe_is_closed_and_not_chosen_again(mock_session):
 
 
 def test_move_home_rises_before_moving_across(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
     arm = session.rig.raw_arm
     start = arm.T[:3, 3].copy()
     arm.T[:3, 3] = start + np.array([0.1, -0.1, -0.15])
@@ -298,13 +298,13 @@ def test_a_press_that_touches_nothing_tells_the_surface_model_its_path(mock_sess
 
 
 def test_a_force_on_the_way_in_stops_the_approach(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
     probe = session.node("probe")
     tick_until(session, lambda: probe.status == Status.RUNNING and probe.moving)
     arm = session.rig.raw_arm
     now = session.rig.clock.now()
     arm.config = dataclasses.replace(
-        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.2
+        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.1
     )
     n_commands = len(arm.commands)
     session.tick()
@@ -314,7 +314,7 @@ def test_a_force_on_the_way_in_stops_the_approach(mock_session):
 
 
 def test_the_way_in_slows_where_the_fingers_come_near_the_surface_estimate(mock_session):
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
     probe, arm = session.node("probe"), session.rig.raw_arm
     perception = session.context.perception
     near_m, near_speed = probe.params["near_clearance_m"], probe.params["near_speed_mps"]

@@ -9,6 +9,7 @@ parameters:
   force_limit_n: 3.0        # N, gentle on the arm under the gown
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
+  min_contacts: 3           # probes with contact the reconstruction needs, else it fails
 subtrees:
   probe_cycle: subtrees/probe_cycle.yaml
 root:
@@ -41,5 +42,6 @@ root:
                               press_force_n: $press_force_n
                               standoff_m: $standoff_m
       - skill: reconstruct_surface
+        with: {min_contacts: $min_contacts}
       - skill: save_results
       - skill: move_home

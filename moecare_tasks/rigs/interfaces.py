@@ -191,9 +191,30 @@ class Rig(Protocol):
         ...
 
 
+HARD_MAXIMA: dict[str, tuple[float, str, str]] = {
+    "speed_mps": (0.25, "m/s", "ISO 10218-1's reduced speed for collaborative operation"),
+    "accel_mps2": (1.5, "m/s^2", "the skills' largest acceleration"),
+    "force_ceiling_n": (
+        10.0,
+        "N",
+        "the paper keeps forces on the head under 3 N; ISO/TS 15066's lowest quasi-static "
+        "limit for the regions care touches is 65 N (face)",
+    ),
+    "sensor_max_age_s": (0.5, "s", "an older reading no longer guards the motion"),
+}
+"""The largest value each rig limit may be configured to: (maximum, unit, reference)."""
+WORKSPACE_HARD_MAX_M = 2.0
+"""No workspace corner may lie farther than this from the base on any axis (a UR20 reaches
+1.75 m), m."""
+
+
 @dataclass(frozen=True)
 class SafetyLimits:
     """Limits the rig layer enforces itself; trees may tighten, never loosen, them.
+
+    Every limit is positive and at most its hard maximum (`HARD_MAXIMA`,
+    `WORKSPACE_HARD_MAX_M`); construction raises ValueError otherwise, so no config, override
+    or caller can loosen them past it.
 
     Attributes:
         speed_mps: largest TCP speed a move may request, m/s.
@@ -209,6 +230,25 @@ class SafetyLimits:
     workspace_min_m: tuple[float, float, float] = (-0.8, -0.8, 0.0)
     workspace_max_m: tuple[float, float, float] = (0.8, 0.8, 1.0)
     sensor_max_age_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name, (maximum, unit, reference) in HARD_MAXIMA.items():
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"{name} must be positive, got {value} {unit}")
+            if value > maximum:
+                raise ValueError(
+                    f"{name} = {value} {unit} is above its hard maximum of {maximum} {unit} "
+                    f"({reference})"
+                )
+        lo, hi = self.workspace_min_m, self.workspace_max_m
+        if any(a >= b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError("workspace_min_m must be below workspace_max_m on every axis")
+        if max(abs(v) for v in (*lo, *hi)) > WORKSPACE_HARD_MAX_M:
+            raise ValueError(
+                f"workspace_max_m/workspace_min_m: the box {list(lo)}..{list(hi)} m reaches "
+                f"beyond its hard maximum of {WORKSPACE_HARD_MAX_M} m from the base on an axis"
+            )
 
     def in_workspace(self, position_m: np.ndarray) -> bool:
         lo, hi = np.asarray(self.workspace_min_m), np.asarray(self.workspace_max_m)

@@ -161,6 +161,11 @@ class SubjectConfig:
             raise ValueError("hair_thickness_m, gown_thickness_m and gown_gap_m must be >= 0")
         if self.n_hair_strands < 0:
             raise ValueError("n_hair_strands must be >= 0")
+        if self.mesh and self.kind != "mesh":
+            raise ValueError(
+                f"mesh is set ({self.mesh}) but kind is '{self.kind}', which never reads it: "
+                "set subject.kind=mesh to use the file, or drop subject.mesh"
+            )
 
 
 @dataclass(frozen=True)
