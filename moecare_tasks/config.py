@@ -224,7 +224,8 @@ def _plain(value: object) -> object:
 def dump_config(config: AppConfig, source: str = "") -> str:
     """YAML of the resolved config (every key, overrides applied); `load_config` reads it back
     to an equal config. `source` names where it came from, for the header comment."""
-    header = f"# the config as run{f', from {source}' if source else ''}: every key, overrides applied\n"
+    origin = f", from {source}" if source else ""
+    header = f"# the config as run{origin}: every key, overrides applied\n"
     body = yaml.safe_dump(
         _plain(dataclasses.asdict(config)), sort_keys=False, default_flow_style=None, width=100
     )

@@ -126,12 +126,12 @@ def check_references(config: AppConfig) -> None:
         except ValueError as exc:
             raise InputError(f"{key}: {exc}") from None
     real = config.rig.real
-    if config.rig.backend == "real" and real.camera_backend == "replay":
-        if not Path(real.replay_folder).is_dir():
-            raise InputError(
-                f"rig.real.replay_folder: no recording at {real.replay_folder}",
-                hint="record one with `moecare record --out FOLDER`",
-            )
+    replay = config.rig.backend == "real" and real.camera_backend == "replay"
+    if replay and not Path(real.replay_folder).is_dir():
+        raise InputError(
+            f"rig.real.replay_folder: no recording at {real.replay_folder}",
+            hint="record one with `moecare record --out FOLDER`",
+        )
 
 
 def check_task(
@@ -336,9 +336,8 @@ class Session:
         sensor's, or the fingers' deformation estimate when it is larger (the run's and the open
         probe's max_force_n)."""
         force_n = self.rig.arm.wrench().force_magnitude_n
-        estimate = (
-            self.watcher.get(keys.CONTACT_FORCE) if self.watcher.exists(keys.CONTACT_FORCE) else None
-        )
+        watcher = self.watcher
+        estimate = watcher.get(keys.CONTACT_FORCE) if watcher.exists(keys.CONTACT_FORCE) else None
         if estimate is not None:
             force_n = max(force_n, float(np.linalg.norm(estimate[0])))
         self.folder.observe_force(force_n)

@@ -381,7 +381,8 @@ class _Loader:
                 "guard beside it",
                 node.mark,
                 "run it under a parallel beside check_force: parallel: {policy: one, children: "
-                f"[{{skill: check_force, with: {{force_limit_n: 3.0}}}}, {{skill: {node.skill}}}]}}",
+                "[{skill: check_force, with: {force_limit_n: 3.0}}, "
+                f"{{skill: {node.skill}}}]}}",
             )
         if self.errors:
             return None

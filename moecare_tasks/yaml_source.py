@@ -11,10 +11,9 @@ octal. Everything else (strings, booleans, null) is as PyYAML reads it.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
-
-import re
 
 import yaml
 

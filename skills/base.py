@@ -171,8 +171,8 @@ class Skill(py_trees.behaviour.Behaviour):
     """Base of every registered skill.
 
     Subclasses set `NAME`, `PARAMS`, `READS`, `WRITES` (and `TOUCHES_PERSON` or `GUARD` where
-    they apply) and a one-line class docstring, and implement the py_trees hooks. `update()` must not block; `terminate()` must stop anything
-    the skill started.
+    they apply) and a one-line class docstring, and implement the py_trees hooks. `update()`
+    must not block; `terminate()` must stop anything the skill started.
     """
 
     NAME: ClassVar[str]
