@@ -9,7 +9,7 @@
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
-    moecare bench faults [--runs N] [--seed S] [--json FILE]
+    moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
     moecare train contact --data DIR [--data DIR ...] --out FILE
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
@@ -239,6 +239,21 @@ def _bench_contact(args: argparse.Namespace) -> int:
     return _report_goals(contact.goals(rows))
 
 
+def _bench_faults(args: argparse.Namespace) -> int:
+    from moecare_tasks.benches import faults
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    sim_runs = args.runs // 10 if args.sim_runs is None else args.sim_runs
+    if not 0 <= sim_runs <= args.runs:
+        raise InputError(f"--sim-runs {sim_runs} must be within 0..--runs ({args.runs})")
+    table, _ = faults.run_campaign(args.runs - sim_runs, sim_runs, args.seed, show)
+    _write_rows(args.json, table)
+    print(faults.format_table(table))
+    return _report_goals(faults.goals(table))
+
+
 def _bench_surface(args: argparse.Namespace) -> int:
     from datetime import datetime
 
@@ -435,6 +450,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
     contact_bench.set_defaults(func=_bench_contact)
+
+    faults_bench = benches.add_parser(
+        "faults", help="the fault campaign: faults injected into runs, the safety promise checked"
+    )
+    faults_bench.add_argument(
+        "--runs", type=int, default=220, help="injections in all, one per run (default 220)"
+    )
+    faults_bench.add_argument(
+        "--sim-runs", type=int, help="of them on the simulated rig (default a tenth; the rest mock)"
+    )
+    faults_bench.add_argument("--seed", type=int, default=0)
+    faults_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    faults_bench.set_defaults(func=_bench_faults)
 
     surface_bench = benches.add_parser(
         "surface", help="Table III: surface reconstruction, three methods, active vs fixed"

@@ -29,8 +29,8 @@ Any value may be `$param`, a parameter of the file it is written in (`$$` writes
 subtrees, references, overrides) and reports every error with its file, line and column
 before anything is built, so a bad tree never moves the arm. A skill that moves the fingers
 into a person (`TOUCHES_PERSON`: press, and the care motions) must run under a `parallel`
-beside a force guard (`GUARD`: check_force), a direct child of that parallel; otherwise the
-tree is refused.
+beside a force guard (`GUARD`: check_force), a direct child of that parallel before it;
+otherwise the tree is refused.
 """
 
 from __future__ import annotations
@@ -188,7 +188,8 @@ def iter_skills(spec: TreeSpec) -> Iterator[NodeSpec]:
 
 def unguarded_contact_skills(root: NodeSpec) -> list[NodeSpec]:
     """The skill nodes that move the fingers into a person (`TOUCHES_PERSON`) with no force
-    guard (`GUARD` skill) as a direct child of a `parallel` above them, on another branch."""
+    guard (`GUARD` skill) as a direct child of a `parallel` above them, on an earlier branch
+    (ticked first, so that a tripped guard stops the tick before the skill moves)."""
     found: list[NodeSpec] = []
 
     def is_guard(node: NodeSpec) -> bool:
@@ -200,9 +201,8 @@ def unguarded_contact_skills(root: NodeSpec) -> list[NodeSpec]:
                 found.append(node)
             return
         for child in node.children:
-            beside = node.kind == "parallel" and any(
-                is_guard(other) for other in node.children if other is not child
-            )
+            index = node.children.index(child)
+            beside = node.kind == "parallel" and any(map(is_guard, node.children[:index]))
             walk(child, guarded or beside)
 
     walk(root, False)

@@ -11,8 +11,8 @@ from skills.base import Param, Skill, register
 
 @register
 class CheckForce(Skill):
-    """Guard: RUNNING while the contact force is within the limit and the readings are fresh;
-    otherwise stops the arm in the same tick and fails.
+    """Guard: RUNNING while the contact force is within the limit and the readings are fresh
+    and valid; otherwise stops the arm in the same tick and fails.
 
     The force is the more cautious (larger) of the wrist sensor's and the one estimated from
     the fingers' deformation, when perception provides it.
@@ -27,6 +27,9 @@ class CheckForce(Skill):
     }
     READS = {keys.CONTACT_FORCE: "force estimated from finger deformation, with its stamp"}
     WRITES = {keys.PROBE_FAILURE: "why the guard tripped"}
+
+    def initialise(self) -> None:
+        self.checked_stamp_s: float | None = None
 
     def update(self) -> Status:
         rig = self.context.rig
@@ -43,6 +46,10 @@ class CheckForce(Skill):
                 return self._trip(
                     f"stale camera frame: {now - frame.stamp_s:.2f} s old (limit {max_age} s)"
                 )
+            if frame.stamp_s != self.checked_stamp_s:
+                self.checked_stamp_s = frame.stamp_s
+                if not np.isfinite(frame.depth_m).all():
+                    return self._trip("camera frame with non-finite depth (NaN or inf)")
         force_n = wrench.force_magnitude_n
         source = "wrist sensor"
         estimate = self.read(keys.CONTACT_FORCE)

@@ -115,8 +115,17 @@ class MotionSkill(Skill):
         self.feedback_message = message
         return Status.FAILURE
 
+    def probe_failed(self) -> str:
+        """Why the current probe has failed ('' if it has not), for skills that can fail it:
+        a guard ticked before this skill may have tripped in this very tick."""
+        return self.read(keys.PROBE_FAILURE) or "" if keys.PROBE_FAILURE in self.WRITES else ""
+
     def initialise(self) -> None:
         self.moving, self.goal = False, None
+        if self.probe_failed():
+            self.feedback_message = f"not started: {self.probe_failed()}"
+            self.legs = []
+            return
         self.legs = self.motion_legs() or []
         if self.legs:
             self._start_leg()
@@ -137,6 +146,11 @@ class MotionSkill(Skill):
 
     def update(self) -> Status:
         if self.goal is None:
+            return Status.FAILURE
+        if self.probe_failed():
+            # Stopped already by the guard that failed the probe; start no further leg.
+            self.stop_motion()
+            self.feedback_message = f"stopped: {self.probe_failed()}"
             return Status.FAILURE
         state = self.context.rig.arm.state()
         if state.fault:
@@ -271,22 +285,35 @@ class Probe(MotionSkill):
 @register
 class Retract(MotionSkill):
     """Back off to the current probe's stand-off pose; runs after every press. Without a
-    stand-off (the probe never reached it) there is nothing to back off from: it succeeds."""
+    stand-off (the approach was stopped on its way, say by its force guard) it backs off
+    `backoff_m` up the tool axis from where the arm is, the way the fingers came."""
 
     NAME = "retract"
-    PARAMS = {"speed_mps": SPEED, "accel_mps2": ACCEL}
+    PARAMS = {
+        "speed_mps": SPEED,
+        "accel_mps2": ACCEL,
+        "backoff_m": Param(
+            float, 0.03, "m", 0.0, 0.1, doc="back-off up the tool axis without a stand-off"
+        ),
+    }
     READS = {keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe"}
 
     def initialise(self) -> None:
-        self.nothing_to_do = self.read(keys.PROBE_STANDOFF) is None
+        self.nothing_to_do = (
+            self.read(keys.PROBE_STANDOFF) is None and self.params["backoff_m"] <= 0
+        )
         if self.nothing_to_do:
-            self.feedback_message = "no stand-off reached: nothing to back off from"
+            self.feedback_message = "no stand-off reached and no back-off: nothing to do"
             self.goal, self.moving = None, False
             return
         super().initialise()
 
     def motion_goal(self) -> np.ndarray:
-        return np.asarray(self.read(keys.PROBE_STANDOFF), float)
+        standoff = self.read(keys.PROBE_STANDOFF)
+        if standoff is not None:
+            return np.asarray(standoff, float)
+        here = self.context.rig.arm.state().T_base_tcp
+        return translated_along_tool_z(here, -self.params["backoff_m"])
 
     def update(self) -> Status:
         return Status.SUCCESS if self.nothing_to_do else super().update()
