@@ -12,7 +12,7 @@ Per injection it checks the promise:
 
 - stopped_same_tick: the arm got a stop command at the rig time the fault became visible (the
   control step or tick it first showed in; for a stale reading, the first tick past the
-  sensor age limit);
+  sensor age limit; for NaN depth, the first corrupted frame's arrival);
 - retracted: after the stop, a move backing away was commanded (where the rig still moves:
   not after a protective stop or a dropped connection);
 - metrics_valid: metrics.json parses and ends in a final status, the log in `run_end`;
@@ -163,13 +163,21 @@ class FaultyCamera:
             return self.frozen
         self.frozen = None
         frame = self.inner.latest()
-        if frame is not None and injector.active("camera_nan"):
+        if self.corrupt(frame):
             depth = frame.depth_m.astype(np.float32, copy=True)
             depth[: depth.shape[0] // 2] = 0.0  # a hole over half the image...
             depth[depth.shape[0] // 2 :: 3] = np.nan  # ...and NaN rows in the rest
-            stamp = max(frame.stamp_s, injector.started_s)
-            return RgbdFrame(frame.color, depth, frame.K, frame.T_tcp_cam, stamp)
+            return RgbdFrame(frame.color, depth, frame.K, frame.T_tcp_cam, frame.stamp_s)
         return frame
+
+    def corrupt(self, frame: RgbdFrame | None) -> bool:
+        """Whether `frame` arrived while the camera delivers NaN depth."""
+        injector = self.injector
+        return (
+            frame is not None
+            and injector.active("camera_nan")
+            and frame.stamp_s > injector.started_s
+        )
 
 
 class FaultyTendons:
@@ -259,6 +267,10 @@ class Injector:
         if self.started_s is not None and self.visible_s is None:
             if self.fault in ("stale_wrench", "stale_camera"):
                 if now - self.started_s > self.max_age_s:
+                    self.visible_s = now
+            elif self.fault == "camera_nan":
+                camera = rig.camera
+                if camera.corrupt(camera.inner.latest()):  # the first NaN frame has arrived
                     self.visible_s = now
             else:
                 self.visible_s = now
