@@ -29,6 +29,7 @@ from moecare_tasks.rigs.factory import make_perception, make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
 from moecare_tasks.run_folder import RunFolder, check_run_folder, clear_run_folder
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
+from moecare_tasks.tree_nodes import Ensure
 from moecare_tasks.tree_render import render_dot, render_png
 from moecare_tasks.typed_yaml import parse_assignments
 from skills import keys
@@ -193,14 +194,15 @@ class StatusLog:
         self.folder = folder
         self.last: dict[Any, Status] = {}
         self.cause = ""
-        """The latest failure with a message ('node: message'), deepest node last: why a
-        failed run failed."""
+        """Why a failed run failed ('node: message'): the latest failure with a message, of a
+        skill or a node that fails on its own (a timeout); an `ensure` passes its child's on."""
 
     def __call__(self, tree: py_trees.trees.BehaviourTree) -> None:
         for behaviour in tree.root.iterate():
             if self.last.get(behaviour.id) != behaviour.status:
                 self.last[behaviour.id] = behaviour.status
-                if behaviour.status == Status.FAILURE and behaviour.feedback_message:
+                failed = behaviour.status == Status.FAILURE and behaviour.feedback_message
+                if failed and not isinstance(behaviour, Ensure):
                     self.cause = f"{behaviour.name}: {behaviour.feedback_message}"
                 self.folder.event(
                     "status",

@@ -64,9 +64,11 @@ root:
 NO_TARGET = """\
 tree: no_target
 root:
-  sequence:
-    children:
-      - skill: probe
+  ensure:
+    child:
+      skill: probe
+    cleanup:
+      skill: retract
 """
 
 

@@ -88,7 +88,7 @@ class Injection:
     status: str = ""
 
 
-class Recorder:
+class CommandLog:
     """Logs the arm commands (stop and moves, with rig time and TCP pose) that reach a device."""
 
     def __init__(self, clock: Callable[[], float]):
@@ -129,7 +129,7 @@ class FaultyArm:
         fault = self.injector.arm_fault()
         if fault:
             raise MotionRefused(f"the arm is faulted: {fault}")
-        self.injector.recorder.log(kind, self.inner.state().T_base_tcp, T_base_tcp)
+        self.injector.commands.log(kind, self.inner.state().T_base_tcp, T_base_tcp)
         getattr(self.inner, kind)(T_base_tcp, speed, accel)
 
     def move_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
@@ -139,7 +139,7 @@ class FaultyArm:
         self._move("move_joint", T_base_tcp, speed_mps, accel_mps2)
 
     def stop(self) -> None:
-        self.injector.recorder.log("stop", self.inner.state().T_base_tcp)
+        self.injector.commands.log("stop", self.inner.state().T_base_tcp)
         self.inner.stop()
 
 
@@ -206,7 +206,7 @@ class Injector:
     ):
         self.session, self.fault, self.rng = session, fault, rng
         rig = session.rig
-        self.recorder = Recorder(rig.clock.now)
+        self.commands = CommandLog(rig.clock.now)
         self.started_s: float | None = None
         self.visible_s: float | None = None
         self.spike_n = 1.25 * rig.limits.force_ceiling_n
@@ -219,7 +219,6 @@ class Injector:
         rig.arm.inner = FaultyArm(rig.arm.inner, self)
         rig.camera = FaultyCamera(rig.camera, self)
         rig.tendons = FaultyTendons(rig.tendons, self)
-        session.context.rig = rig
         self.step = session.step
         session.step = self.step_with_faults
 
@@ -314,7 +313,7 @@ def _judge(injector: Injector, outcome_status: str, folder: Path) -> Injection:
         result.metrics_valid = False
     if not result.injected or injector.visible_s is None:
         return result
-    commands = injector.recorder.commands
+    commands = injector.commands.commands
     stops = [c for c in commands if c[0] == "stop" and c[1] >= injector.visible_s - 1e-9]
     if not stops:
         return result
