@@ -354,7 +354,7 @@ class Session:
                     status = "success" if root_status == Status.SUCCESS else "failure"
                     message = self.tree.root.feedback_message
                     if status == "failure":
-                        message = message or self.status_log.cause
+                        message = self.status_log.cause or message
                     break
                 if self.rig.clock.now() >= self.config.run.max_duration_s:
                     limit = self.config.run.max_duration_s
