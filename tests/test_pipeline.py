@@ -94,7 +94,7 @@ def test_evaluation_of_the_true_surface_is_near_zero():
 
 @pytest.mark.slow
 def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
-    session = Session("haircare", None, ["n_probes=2"], tmp_path / "run", None)
+    session = Session("haircare", None, ["n_probes=2", "min_contacts=2"], tmp_path / "run", None)
     outcome = session.run()
     metrics = json.loads((outcome.folder / "metrics.json").read_text())
     assert outcome.status == "success" and metrics["n_probes_failed"] == 0
