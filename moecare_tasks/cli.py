@@ -1,6 +1,8 @@
 """The `moecare` command line.
 
-    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME] [--rerun FILE]
+    moecare run TREE [--config FILE] [--set k=v ...] [--out DIR [--overwrite]] [--rig NAME]
+        [--rerun FILE]
+    moecare run TREE --check [...]
     moecare view RUN_DIR [--out FILE]
     moecare tree validate FILE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
@@ -10,6 +12,7 @@
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
+    moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
@@ -39,6 +42,8 @@ def _run(args: argparse.Namespace) -> int:
         assignments.append(f"rig.backend={args.rig}")
         if args.rig == "mock" and not args.config:
             args.config = Path(__file__).resolve().parent.parent / "configs" / "mock.yaml"
+    if args.check:
+        return _run_check(args, assignments)
     bar = ProbeProgress()
     observers: list = [bar]
     if args.rerun:
@@ -48,7 +53,15 @@ def _run(args: argparse.Namespace) -> int:
         from moecare_tasks.viz.live import RerunRecorder
 
         observers.append(RerunRecorder(args.rerun))
-    outcome = run_task(args.tree, args.config, assignments, args.out, bar.line, observers)
+    outcome = run_task(
+        args.tree,
+        args.config,
+        assignments,
+        args.out,
+        bar.line,
+        observers,
+        overwrite=args.overwrite,
+    )
     metrics = outcome.metrics
     print(
         f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
@@ -56,7 +69,8 @@ def _run(args: argparse.Namespace) -> int:
         f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time"
     )
     if metrics.get("message"):
-        print(f"  {metrics['message']}")
+        label = "cause" if outcome.status != "success" else "note"
+        print(f"  {label}: {metrics['message']}")
     print(f"  run folder: {outcome.folder}")
     if args.rerun:
         print(f"  recording: {args.rerun} (open it with: rerun {args.rerun})")
@@ -72,6 +86,24 @@ def _view(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.run_dir) / "recording.rrd"
     record_folder(args.run_dir, out)
     print(f"wrote {out} (open it with: rerun {out})")
+    return 0
+
+
+def _run_check(args: argparse.Namespace, assignments: list[str]) -> int:
+    """`moecare run TREE --check`: validate everything a run would use; build nothing."""
+    from moecare_tasks.run_folder import check_run_folder
+    from moecare_tasks.runner import check_task
+
+    spec, config = check_task(args.tree, args.config, assignments)
+    if args.out:
+        check_run_folder(Path(args.out), args.overwrite)
+    limits = config.rig.limits
+    print(
+        f"{spec.name} ({spec.file}): valid on the {config.rig.backend} rig; force ceiling "
+        f"{limits.force_ceiling_n} N, speed {limits.speed_mps} m/s; subject {config.subject.kind}"
+        f"{f' ({config.subject.mesh})' if config.subject.mesh else ''}; perception "
+        f"{config.perception.backend}"
+    )
     return 0
 
 
@@ -272,6 +304,21 @@ def _bench_contact(args: argparse.Namespace) -> int:
     return _report_goals(contact.goals(rows))
 
 
+def _bench_faults(args: argparse.Namespace) -> int:
+    from moecare_tasks.benches import faults
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    sim_runs = args.runs // 10 if args.sim_runs is None else args.sim_runs
+    if not 0 <= sim_runs <= args.runs:
+        raise InputError(f"--sim-runs {sim_runs} must be within 0..--runs ({args.runs})")
+    table, _ = faults.run_campaign(args.runs - sim_runs, sim_runs, args.seed, show)
+    _write_rows(args.json, table)
+    print(faults.format_table(table))
+    return _report_goals(faults.goals(table))
+
+
 def _bench_surface(args: argparse.Namespace) -> int:
     from datetime import datetime
 
@@ -407,6 +454,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
     run.add_argument(
+        "--overwrite", action="store_true", help="replace the run already in the --out folder"
+    )
+    run.add_argument(
+        "--check",
+        action="store_true",
+        help="validate the tree, config, the files they name and the limits; run nothing "
+        "(exit 0 or 2)",
+    )
+    run.add_argument(
         "--rig", choices=["sim", "mock", "real"], help="shortcut for --set rig.backend=NAME"
     )
     run.add_argument(
@@ -490,6 +546,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
     contact_bench.set_defaults(func=_bench_contact)
+
+    faults_bench = benches.add_parser(
+        "faults", help="the fault campaign: faults injected into runs, the safety promise checked"
+    )
+    faults_bench.add_argument(
+        "--runs", type=int, default=220, help="injections in all, one per run (default 220)"
+    )
+    faults_bench.add_argument(
+        "--sim-runs", type=int, help="of them on the simulated rig (default a tenth; the rest mock)"
+    )
+    faults_bench.add_argument("--seed", type=int, default=0)
+    faults_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    faults_bench.set_defaults(func=_bench_faults)
 
     surface_bench = benches.add_parser(
         "surface", help="Table III: surface reconstruction, three methods, active vs fixed"

@@ -11,14 +11,15 @@ from skills.base import Param, Skill, register
 
 @register
 class CheckForce(Skill):
-    """Guard: RUNNING while the contact force is within the limit and the readings are fresh;
-    otherwise stops the arm in the same tick and fails.
+    """Guard: RUNNING while the contact force is within the limit and the readings are fresh
+    and valid; otherwise stops the arm in the same tick and fails.
 
     The force is the more cautious (larger) of the wrist sensor's and the one estimated from
     the fingers' deformation, when perception provides it.
     """
 
     NAME = "check_force"
+    GUARD = True
     PARAMS = {
         "force_limit_n": Param(float, 3.0, "N", 0.1, 20.0, doc="largest allowed contact force"),
         "max_age_s": Param(float, 0.5, "s", 0.01, 5.0, doc="readings older than this are stale"),
@@ -26,6 +27,9 @@ class CheckForce(Skill):
     }
     READS = {keys.CONTACT_FORCE: "force estimated from finger deformation, with its stamp"}
     WRITES = {keys.PROBE_FAILURE: "why the guard tripped"}
+
+    def initialise(self) -> None:
+        self.checked_stamp_s: float | None = None
 
     def update(self) -> Status:
         rig = self.context.rig
@@ -42,6 +46,10 @@ class CheckForce(Skill):
                 return self._trip(
                     f"stale camera frame: {now - frame.stamp_s:.2f} s old (limit {max_age} s)"
                 )
+            if frame.stamp_s != self.checked_stamp_s:
+                self.checked_stamp_s = frame.stamp_s
+                if not np.isfinite(frame.depth_m).all():
+                    return self._trip("camera frame with non-finite depth (NaN or inf)")
         force_n = wrench.force_magnitude_n
         source = "wrist sensor"
         estimate = self.read(keys.CONTACT_FORCE)
