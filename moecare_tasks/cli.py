@@ -1,7 +1,7 @@
 """The `moecare` command line.
 
     moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME]
-    moecare tree validate FILE...
+    moecare tree validate TREE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
     moecare skills [--json]
     moecare sim dataset --n N --out DIR [--workers W] [--seed S]
@@ -66,9 +66,16 @@ def _calibrate_contact_offset(args: argparse.Namespace) -> int:
 
 
 def _tree_validate(args: argparse.Namespace) -> int:
+    from moecare_tasks.runner import resolve_tree
     from moecare_tasks.tree_language import validate_files
 
-    errors = validate_files(args.files)
+    errors, files = [], []
+    for name in args.files:  # paths, or names in trees/ as `run` and `show` take them
+        try:
+            files.append(str(resolve_tree(name)))
+        except InputError as exc:
+            errors.append(exc)
+    errors += validate_files(files)
     for error in errors:
         print(error.format(), file=sys.stderr)
     if not errors:
@@ -338,7 +345,7 @@ def build_parser() -> argparse.ArgumentParser:
         dest="tree_command", required=True
     )
     validate = tree.add_parser("validate", help="check tree files; exit 0 if valid, 2 if not")
-    validate.add_argument("files", nargs="+")
+    validate.add_argument("files", nargs="+", help="tree files, or names in trees/")
     validate.set_defaults(func=_tree_validate)
     show = tree.add_parser("show", help="print or draw a tree")
     show.add_argument("file", help="tree file, or a name in trees/")

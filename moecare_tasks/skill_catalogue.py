@@ -3,11 +3,18 @@
 from __future__ import annotations
 
 import inspect
+import textwrap
 from typing import Any
 
 import skills
 from moecare_tasks.tree_language import COMPOSITES, DECORATORS, KIND_DOCS
 from skills.base import REQUIRED, Param
+
+NODE_NAME_NOTE = (
+    "Every node also takes `name` (a composite or decorator under its kind key, a skill or "
+    "subtree beside it); a tree file has `tree`, `description`, `parameters`, `subtrees`, "
+    "`config` and `root` (see the README's 'Writing trees')."
+)
 
 
 def _params(declared: dict[str, Param]) -> list[dict[str, Any]]:
@@ -34,6 +41,12 @@ def node_kinds() -> list[dict[str, Any]]:
     ]
 
 
+def skill_doc(cls: type) -> str:
+    """A skill's whole docstring as one paragraph per blank-line-separated block."""
+    paragraphs = (inspect.getdoc(cls) or "").split("\n\n")
+    return "\n\n".join(" ".join(p.split()) for p in paragraphs if p.strip())
+
+
 def catalogue() -> list[dict[str, Any]]:
     """Every registered skill as a plain dict, sorted by name."""
     entries = []
@@ -41,7 +54,7 @@ def catalogue() -> list[dict[str, Any]]:
         entries.append(
             {
                 "name": name,
-                "doc": inspect.getdoc(cls).split("\n\n")[0].replace("\n", " "),
+                "doc": skill_doc(cls),
                 "parameters": _params(cls.PARAMS),
                 "reads": dict(cls.READS),
                 "writes": dict(cls.WRITES),
@@ -64,7 +77,10 @@ def format_catalogue() -> str:
     """The catalogue as text for a terminal: skills, then node kinds."""
     lines = ["Skills", ""]
     for entry in catalogue():
-        lines.append(f"{entry['name']}: {entry['doc']}")
+        for i, paragraph in enumerate(entry["doc"].split("\n\n")):
+            text = f"{entry['name']}: {paragraph}" if i == 0 else paragraph
+            first = "" if i == 0 else "  "
+            lines.extend(textwrap.wrap(text, 100, initial_indent=first, subsequent_indent="  "))
         lines.extend(_format_params(entry["parameters"]))
         for key, doc in entry["reads"].items():
             lines.append(f"    reads  {key} — {doc}")
@@ -73,6 +89,7 @@ def format_catalogue() -> str:
         lines.append("")
     lines += ["Node kinds", ""]
     for entry in node_kinds():
-        lines.append(f"{entry['kind']}: {entry['doc']}")
+        lines.extend(textwrap.wrap(f"{entry['kind']}: {entry['doc']}", 100, subsequent_indent="  "))
         lines.extend(_format_params(entry["settings"]))
+    lines += ["", *textwrap.wrap(NODE_NAME_NOTE, 100)]
     return "\n".join(lines).rstrip() + "\n"

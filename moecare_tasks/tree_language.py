@@ -89,7 +89,8 @@ KIND_DOCS: dict[str, str] = {
     "fail": "success is failure",
     "running_is_failure": "fail instead of running",
     "running_is_success": "succeed instead of running",
-    "ensure": "run `child`, then always run `cleanup` to completion; the child's status",
+    "ensure": "run `child`, then always run `cleanup` to completion; ends with the child's "
+    "status once the cleanup succeeded, failure if the cleanup failed",
     "skill": "a registered skill, parameters under `with`",
     "subtree": "a tree from another file, parameters under `with`",
 }

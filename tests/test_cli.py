@@ -81,3 +81,30 @@ def test_sim_dataset_refuses_a_bad_friction_range(friction, tmp_path, capsys):
     assert stop.value.code == 2
     assert "0 <= LOW <= HIGH" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_tree_validate_takes_names_like_run(capsys):
+    assert main(["tree", "validate", "haircare", "dressing"]) == 0
+    assert "2 tree file(s) valid" in capsys.readouterr().out
+    assert main(["tree", "validate", "haircar"]) == 2
+    assert "did you mean 'haircare'" in capsys.readouterr().err
+
+
+def test_skills_descriptions_are_whole(capsys):
+    assert main(["skills", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    entries = {e["name"]: e for e in listing["skills"]}
+    # check_force's second paragraph (which force it takes) is kept
+    assert "more cautious (larger)" in entries["check_force"]["doc"]
+    kinds = {k["kind"]: k["doc"] for k in listing["node_kinds"]}
+    assert kinds["ensure"].endswith("failure if the cleanup failed")
+
+
+def test_readme_writing_trees_names_every_skill_and_node_kind():
+    from moecare_tasks.tree_language import KIND_DOCS, TOP_KEYS
+    from skills import REGISTRY
+
+    readme = (REPO / "README.md").read_text(encoding="utf-8")
+    section = readme.split("## Writing trees", 1)[1].split("\n## ", 1)[0]
+    for name in (*REGISTRY, *KIND_DOCS, *TOP_KEYS, "name", "with"):
+        assert f"`{name}" in section, name
