@@ -30,10 +30,13 @@ from moecare_tasks.tree_render import render_dot, render_png
 from moecare_tasks.typed_yaml import parse_assignments
 from skills import keys
 from skills.base import SkillContext
+from skills.io import unclosed_probe_outcome
 from skills.poses import translated_along_tool_z
 
 TREES_DIR = REPO_ROOT / "trees"
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+PROBE_OUTCOME_KEYS = (keys.PROBE_OK, keys.PROBE_FAILURE, keys.CONTACT_POINTS)
+"""Blackboard keys that say how an open probe ended (skills.io.unclosed_probe_outcome)."""
 RETRACT_TIMEOUT_S = 20.0
 """Longest rig time the safe retract after an interruption may take, s."""
 
@@ -200,11 +203,16 @@ class Session:
         self.tree.add_post_tick_handler(StatusLog(folder))
         self.tree.setup(timeout=15.0)
         self.watcher = py_trees.blackboard.Client(name="runner")
-        self.watcher.register_key(keys.PROBE_STANDOFF, access=py_trees.common.Access.READ)
+        for key in (keys.PROBE_STANDOFF, *PROBE_OUTCOME_KEYS):
+            self.watcher.register_key(key, access=py_trees.common.Access.READ)
         self.dt_s = 1.0 / config.rig.tick_hz
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
         self.safety_logged = 0
+
+    def watched(self, key: str) -> Any:
+        """The runner's view of a blackboard key it watches (None while unset)."""
+        return self.watcher.get(key) if self.watcher.exists(key) else None
 
     def node(self, name: str) -> py_trees.behaviour.Behaviour:
         """The first behaviour called `name` (for tests and tools)."""
@@ -287,6 +295,8 @@ class Session:
             except (RigFault, KeyboardInterrupt) as exc:
                 rig.arm.stop()
                 self.folder.event("safe_retract", outcome=f"aborted: {exc}")
+        else:  # the tree ended by itself: a probe it left open ends as the tree left it
+            self.folder.end_probe(*unclosed_probe_outcome(self.watched))
         self.tree.shutdown()
         self.evaluate()
         if self.executor:

@@ -26,8 +26,9 @@ settings in a mapping under the kind key; skills and subtrees name what they run
 
 Any value may be `$param`, a parameter of the file it is written in (`$$` writes a literal
 `$`). Loading checks everything (kinds, keys, skills and their parameter types and ranges,
-subtrees, references, overrides) and reports every error with its file, line and column
-before anything is built, so a bad tree never moves the arm.
+subtrees, references, overrides), then the whole tree (moecare_tasks.tree_checks: blackboard
+data flow, guards) and reports every error with its file, line and column before anything is
+built, so a bad tree never moves the arm.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ import yaml
 
 import skills
 from moecare_tasks.errors import InputError, InputErrors, Mark, did_you_mean
+from moecare_tasks.tree_checks import check_tree
 from moecare_tasks.tree_nodes import Ensure, Timeout
 from moecare_tasks.yaml_source import (
     describe,
@@ -157,6 +159,8 @@ def load_tree(path: str | Path, overrides: dict[str, str] | None = None) -> Tree
     """
     loader = _Loader()
     spec = loader.load(Path(path), overrides or {})
+    if spec is not None and not loader.errors:
+        loader.errors.extend(check_tree(spec))
     if len(loader.errors) == 1:
         raise loader.errors[0]
     if loader.errors:

@@ -4,7 +4,10 @@ A skill is a py_trees behaviour that declares
 
 - `PARAMS`: its parameters, each a `Param` (type, unit, default, range), validated when a tree
   is loaded so that nothing moves before every value is known to be valid;
-- `READS` / `WRITES`: the blackboard keys it reads and writes, with a description each.
+- `READS` / `WRITES`: the blackboard keys it reads and writes, with a description each;
+  `NEEDS`: the keys among `READS` it cannot run without (a tree that may start the skill
+  before one is written does not load, see moecare_tasks.data_flow); `CLEARS`: the keys among
+  `WRITES` it resets to nothing.
 
 Skills get the rig, the perception service and the run recorder from a `SkillContext` given at
 construction; they never know whether the rig is simulated or real.
@@ -119,7 +122,7 @@ class Recorder(Protocol):
         ...
 
     def end_probe(self, ok: bool, reason: str, contacts_base_m: Any) -> None:
-        """Close the open probe record and flush the run folder."""
+        """Close the open probe record and flush the run folder (nothing if none is open)."""
         ...
 
     def event(self, kind: str, **fields: Any) -> None:
@@ -175,6 +178,8 @@ class Skill(py_trees.behaviour.Behaviour):
     PARAMS: ClassVar[dict[str, Param]] = {}
     READS: ClassVar[dict[str, str]] = {}
     WRITES: ClassVar[dict[str, str]] = {}
+    NEEDS: ClassVar[frozenset[str]] = frozenset()
+    CLEARS: ClassVar[frozenset[str]] = frozenset()
 
     def __init__(self, name: str, context: SkillContext, **params: Any):
         super().__init__(name=name)
@@ -185,6 +190,12 @@ class Skill(py_trees.behaviour.Behaviour):
             self.blackboard.register_key(key=key, access=py_trees.common.Access.READ)
         for key in self.WRITES:
             self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
+
+    @classmethod
+    def is_guard(cls, params: dict[str, Any]) -> bool:
+        """Whether the skill, with these parameters, is a guard: it stays RUNNING while all
+        is well and only ends by failing, so it belongs beside other nodes in a parallel."""
+        return False
 
     @classmethod
     def resolve_params(cls, given: dict[str, Any]) -> dict[str, Any]:
@@ -231,6 +242,8 @@ def register(cls: type[Skill]) -> type[Skill]:
     """Class decorator: add a skill to the registry under its NAME."""
     if cls.NAME in REGISTRY and REGISTRY[cls.NAME] is not cls:
         raise ValueError(f"skill name {cls.NAME!r} registered twice")
+    if not set(cls.READS) >= cls.NEEDS or not set(cls.WRITES) >= cls.CLEARS:
+        raise ValueError(f"skill {cls.NAME}: NEEDS must be among READS, CLEARS among WRITES")
     REGISTRY[cls.NAME] = cls
     return cls
 

@@ -12,7 +12,9 @@ from skills.base import Param, Skill, register
 @register
 class CheckForce(Skill):
     """Guard: RUNNING while the contact force is within the limit and the readings are fresh;
-    otherwise stops the arm in the same tick and fails.
+    otherwise stops the arm in the same tick and fails. Run it in a parallel beside the motion
+    it guards; with `condition: true` it checks once instead (SUCCESS at once when the force
+    is fine), for use as a condition anywhere.
 
     The force is the more cautious (larger) of the wrist sensor's and the one estimated from
     the fingers' deformation, when perception provides it.
@@ -23,6 +25,7 @@ class CheckForce(Skill):
         "force_limit_n": Param(float, 3.0, "N", 0.1, 20.0, doc="largest allowed contact force"),
         "max_age_s": Param(float, 0.5, "s", 0.01, 5.0, doc="readings older than this are stale"),
         "require_camera": Param(bool, True, doc="also fail on a stale camera frame"),
+        "condition": Param(bool, False, doc="check once: SUCCESS if fine (else a guard)"),
     }
     READS = {keys.CONTACT_FORCE: "force estimated from finger deformation, with its stamp"}
     WRITES = {keys.PROBE_FAILURE: "why the guard tripped"}
@@ -55,7 +58,11 @@ class CheckForce(Skill):
                 f"force {force_n:.2f} N ({source}) above the limit {self.params['force_limit_n']} N"
             )
         self.feedback_message = f"{force_n:.2f} N"
-        return Status.RUNNING
+        return Status.SUCCESS if self.params["condition"] else Status.RUNNING
+
+    @classmethod
+    def is_guard(cls, params: dict) -> bool:
+        return not params["condition"]
 
     def _trip(self, message: str) -> Status:
         self.context.rig.arm.stop()

@@ -2,10 +2,24 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 from py_trees.common import Status
 
 from skills import keys
 from skills.base import Param, Skill, register
+
+
+def unclosed_probe_outcome(read: Callable[[str], Any]) -> tuple[bool, str, Any]:
+    """(ok, reason, contacts) of a probe record that no `end_probe` closed, from the
+    blackboard (`read(key)`, None when unset), when the tree has moved on from it: the next
+    `select_probe` or the tree's end closes it. It succeeded if the surface took its contacts
+    or if no skill recorded a failure (it touched and retracted in a tree without
+    `update_surface`); a probe that a failure or the run's interruption cut short is failed."""
+    failure = read(keys.PROBE_FAILURE) or ""
+    ok = bool(read(keys.PROBE_OK)) or not failure
+    return ok, failure, read(keys.CONTACT_POINTS)
 
 
 @register

@@ -221,6 +221,7 @@ class Probe(MotionSkill):
         ),
     }
     READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
+    NEEDS = frozenset({keys.PROBE_TARGET})
     WRITES = {
         keys.PROBE_STANDOFF: "the stand-off TCP pose, once reached (retract returns here)",
         keys.PROBE_FAILURE: "why the probe failed",

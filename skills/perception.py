@@ -15,6 +15,7 @@ from py_trees.common import Status
 
 from skills import keys
 from skills.base import Param, Skill, register
+from skills.io import unclosed_probe_outcome
 from skills.poses import (
     approach_pose,
     finger_axis_points,
@@ -110,6 +111,7 @@ class EstimateShape(BackgroundSkill):
 
     NAME = "estimate_shape"
     READS = {keys.FRAME: "the captured RGB-D frame"}
+    NEEDS = frozenset({keys.FRAME})
     WRITES = {keys.SHAPE: "the fitted finger shape"}
 
     def start(self) -> Any:
@@ -142,6 +144,7 @@ class EstimateContact(BackgroundSkill):
 
     NAME = "estimate_contact"
     READS = {keys.SHAPE: "the fitted finger shape", keys.FRAME: "the frame it came from"}
+    NEEDS = frozenset({keys.SHAPE})
     WRITES = {
         keys.CONTACT_POINTS: "contact points in the base frame",
         keys.CONTACT_FORCE: "force from deformation (base frame) and its stamp",
@@ -251,6 +254,9 @@ class SelectProbe(BackgroundSkill):
         keys.CONTACT_FORCE: "cleared",
         keys.FREE_PATH: "cleared",
     }
+    CLEARS = frozenset(
+        {keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE, keys.FREE_PATH}
+    )
 
     EXCLUSION_M = 0.01
     """Candidates this close to a target that failed before are not offered again, m."""
@@ -297,19 +303,15 @@ class SelectProbe(BackgroundSkill):
         return lambda: context.perception.select_probe(here, allowed)
 
     def finish(self, target: Any) -> Status:
+        # The previous probe is over; close its record if no end_probe did.
+        self.context.recorder.end_probe(*unclosed_probe_outcome(self.read))
         if target is None:
             self.feedback_message = "no reachable probe candidate left"
             return Status.FAILURE
         self.write(keys.PROBE_TARGET, target)
         self.write(keys.PROBE_OK, False)
         self.write(keys.PROBE_FAILURE, "")
-        for key in (
-            keys.PROBE_STANDOFF,
-            keys.SHAPE,
-            keys.CONTACT_POINTS,
-            keys.CONTACT_FORCE,
-            keys.FREE_PATH,
-        ):
+        for key in sorted(self.CLEARS):
             self.write(key, None)
         index = self.context.recorder.begin_probe(target)
         self.feedback_message = f"probe {index}: score {target.score:.3g}"
