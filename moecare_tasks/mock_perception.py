@@ -14,6 +14,8 @@ from collections.abc import Callable
 import numpy as np
 import trimesh
 
+from perception.priors import SpherePrior
+from perception.regions import ProbeRegion, region_mask
 from perception.service import (
     ContactEstimate,
     FingerShape,
@@ -99,6 +101,11 @@ class MockPerception:
         """The stand-in keeps no free space: it records the path and reports its summary."""
         self.free_paths.append((np.asarray(start_base_m), np.asarray(end_base_m)))
         return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
+
+    def region_mask(self, points_base_m: np.ndarray, region: ProbeRegion) -> np.ndarray:
+        """Regions of the sphere as a head: subject frame at its centre, axes as the base's."""
+        points = np.asarray(points_base_m, float).reshape(-1, 3) - self.center
+        return region_mask(region, points, SpherePrior((0.0, 0.0, 0.0), self.radius))
 
     def surface_clearance(self, points_base_m: np.ndarray, n_std: float = 2.0) -> np.ndarray:
         """Distance to the known sphere less `n_std` times the fixed `distance_std_m`."""

@@ -12,6 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
+from perception.regions import ProbeRegion
+
 
 @dataclass(frozen=True)
 class Markers:
@@ -149,6 +151,11 @@ class PerceptionService(Protocol):
         """(N,) cautious distance (m) from base points to the hidden surface: the estimate's
         signed distance less `n_std` standard deviations of it; below 0, a point may be in
         or on the subject."""
+        ...
+
+    def region_mask(self, points_base_m: np.ndarray, region: ProbeRegion) -> np.ndarray:
+        """(N,) bool: which base-frame points lie in `region` of the subject as currently
+        registered (a name of perception.regions, or a sphere in the subject frame)."""
         ...
 
     def select_probe(

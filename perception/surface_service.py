@@ -27,6 +27,7 @@ from perception.probe_selection import (
     project_to_surface,
 )
 from perception.reconstruction import ReconstructionConfig, mesh_from_sdf
+from perception.regions import ProbeRegion, region_mask
 from perception.registration import (
     RegistrationConfig,
     RegistrationResult,
@@ -163,6 +164,10 @@ class SurfaceService:
     def canonical_prior(self) -> SdfPrior:
         """The task prior in its own frame, as registered (an arm's elbow bent to the contacts)."""
         return self._canonical
+
+    def region_mask(self, points_base_m: np.ndarray, region: ProbeRegion) -> np.ndarray:
+        """(N,) bool: the points in `region` of the prior as registered (perception.regions)."""
+        return region_mask(region, self._placed.to_prior(points_base_m), self._canonical)
 
     @property
     def T_base_prior(self) -> np.ndarray:

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
+from perception.regions import REGION_NAMES, ProbeRegion, SphereRegion
 from skills import keys
 from skills.base import Param, Skill, register
 from skills.io import unclosed_probe_outcome
@@ -228,6 +229,10 @@ class UpdateFreeSpace(BackgroundSkill):
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
+    With `region` it probes only there: a named part of the subject (head: crown, forehead,
+    temples, back, nape; arm: shoulder, upper_arm, elbow, forearm, wrist; see
+    perception.regions), or a sphere in the subject frame.
+
     Candidates are skipped unless the arm can take the probe skill's way in from here (up to
     the home height, joint moves home and to above the stand-off, the straight line down) and
     then the press, and unless the surface estimate leaves the fingers clear of the subject
@@ -243,6 +248,16 @@ class SelectProbe(BackgroundSkill):
         "min_clearance_m": Param(
             float, 0.0, "m", -0.05, 0.1, doc="fingers' least distance to the estimate on the way"
         ),
+        "region": Param(
+            str,
+            "task",
+            choices=("task", "sphere", *REGION_NAMES),
+            doc="where to probe: the whole task region, a sphere, or a part of the subject",
+        ),
+        "sphere_center_m": Param(
+            list, [0.0, 0.0, 0.0], "m", length=3, doc="region: sphere: its centre, subject frame"
+        ),
+        "sphere_radius_m": Param(float, 0.05, "m", 0.005, 0.5, doc="region: sphere: its radius"),
     }
     WRITES = {
         keys.PROBE_TARGET: "the chosen target (the previous one is excluded if it failed)",
@@ -286,7 +301,11 @@ class SelectProbe(BackgroundSkill):
             clearance = context.perception.surface_clearance(np.concatenate(fingers), 0.0)
             return bool(clearance.min() >= self.params["min_clearance_m"])
 
+        region = self.region()
+
         def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
+            if region is not None and not context.perception.region_mask(point, region)[0]:
+                return False
             if len(failed) and np.linalg.norm(failed - point, axis=1).min() < self.EXCLUSION_M:
                 return False
             pose = approach_pose(
@@ -302,11 +321,22 @@ class SelectProbe(BackgroundSkill):
 
         return lambda: context.perception.select_probe(here, allowed)
 
+    def region(self) -> ProbeRegion | None:
+        """The region probes are limited to (None: the whole task region)."""
+        name = self.params["region"]
+        if name == "task":
+            return None
+        if name == "sphere":
+            center = tuple(self.params["sphere_center_m"])
+            return SphereRegion(center, self.params["sphere_radius_m"])
+        return name
+
     def finish(self, target: Any) -> Status:
         # The previous probe is over; close its record if no end_probe did.
         self.context.recorder.end_probe(*unclosed_probe_outcome(self.read))
         if target is None:
-            self.feedback_message = "no reachable probe candidate left"
+            where = "" if self.params["region"] == "task" else f" in region {self.params['region']}"
+            self.feedback_message = f"no reachable probe candidate left{where}"
             return Status.FAILURE
         self.write(keys.PROBE_TARGET, target)
         self.write(keys.PROBE_OK, False)

@@ -15,12 +15,13 @@ parameters:
   travel_speed_mps: 0.05    # m/s
   contact_deflection_m: 0.003   # m, finger deflection that counts as contact
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
+  region: task              # where to probe: the task region or a part of it (`moecare skills`)
 root:
   sequence:
     name: probe_cycle
     children:
       - skill: select_probe
-        with: {standoff_m: $standoff_m, press_depth_m: $max_depth_m}
+        with: {standoff_m: $standoff_m, press_depth_m: $max_depth_m, region: $region}
       - ensure:
           name: probe_and_retract
           child:
