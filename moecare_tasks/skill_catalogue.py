@@ -7,6 +7,7 @@ import textwrap
 from typing import Any
 
 import skills
+from moecare_tasks.skill_plugins import load_skill_plugins, skill_source
 from moecare_tasks.tree_language import COMPOSITES, DECORATORS, KIND_DOCS
 from skills.base import REQUIRED, Param
 
@@ -48,7 +49,8 @@ def skill_doc(cls: type) -> str:
 
 
 def catalogue() -> list[dict[str, Any]]:
-    """Every registered skill as a plain dict, sorted by name."""
+    """Every registered skill (plugins' included) as a plain dict, sorted by name."""
+    load_skill_plugins()
     entries = []
     for name, cls in sorted(skills.REGISTRY.items()):
         entries.append(
@@ -58,6 +60,8 @@ def catalogue() -> list[dict[str, Any]]:
                 "parameters": _params(cls.PARAMS),
                 "reads": dict(cls.READS),
                 "writes": dict(cls.WRITES),
+                "needs": sorted(cls.NEEDS),
+                "source": skill_source(name),
             }
         )
     return entries
@@ -77,13 +81,15 @@ def format_catalogue() -> str:
     """The catalogue as text for a terminal: skills, then node kinds."""
     lines = ["Skills", ""]
     for entry in catalogue():
+        source = "" if entry["source"] == "moecare" else f" [{entry['source']}]"
         for i, paragraph in enumerate(entry["doc"].split("\n\n")):
-            text = f"{entry['name']}: {paragraph}" if i == 0 else paragraph
+            text = f"{entry['name']}{source}: {paragraph}" if i == 0 else paragraph
             first = "" if i == 0 else "  "
             lines.extend(textwrap.wrap(text, 100, initial_indent=first, subsequent_indent="  "))
         lines.extend(_format_params(entry["parameters"]))
         for key, doc in entry["reads"].items():
-            lines.append(f"    reads  {key} — {doc}")
+            needed = " (needed)" if key in entry["needs"] else ""
+            lines.append(f"    reads  {key}{needed} — {doc}")
         for key, doc in entry["writes"].items():
             lines.append(f"    writes {key} — {doc}")
         lines.append("")

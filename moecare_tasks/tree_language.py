@@ -45,6 +45,7 @@ import yaml
 
 import skills
 from moecare_tasks.errors import InputError, InputErrors, Mark, did_you_mean
+from moecare_tasks.skill_plugins import load_skill_plugins
 from moecare_tasks.tree_checks import check_tree
 from moecare_tasks.tree_nodes import Ensure, Timeout
 from moecare_tasks.yaml_source import (
@@ -157,6 +158,7 @@ def load_tree(path: str | Path, overrides: dict[str, str] | None = None) -> Tree
     Raises:
         InputError: the one error found; InputErrors: all of them, when several.
     """
+    load_skill_plugins()
     loader = _Loader()
     spec = loader.load(Path(path), overrides or {})
     if spec is not None and not loader.errors:
