@@ -3,6 +3,7 @@
     moecare run TREE [--config FILE] [--set k=v ...] [--out DIR] [--rig NAME]
     moecare tree validate TREE...
     moecare tree show FILE [--format text|dot|png] [--out FILE]
+    moecare tree export FILE [--format btcpp|yaml] [--out FILE]
     moecare skills [--json]
     moecare sim dataset --n N --out DIR [--workers W] [--seed S]
     moecare sim bench [--n N] [--seed S]
@@ -103,6 +104,28 @@ def _tree_show(args: argparse.Namespace) -> int:
         print(f"wrote {args.out}")
     else:
         print(text)
+    return 0
+
+
+def _tree_export(args: argparse.Namespace) -> int:
+    from moecare_tasks.btcpp_xml import export_btcpp
+    from moecare_tasks.runner import resolve_tree
+    from moecare_tasks.tree_language import dump_resolved, load_tree
+
+    path = resolve_tree(args.file)
+    spec = load_tree(path)  # only a valid tree is exported
+    out = Path(args.out) if args.out else None
+    if args.format == "yaml":
+        text = dump_resolved(spec)
+    else:
+        if path.suffix.lower() == ".xml":
+            raise InputError(f"{path} is BT.CPP XML already", hint="--format yaml writes YAML")
+        text = export_btcpp(path, out.parent if out else None)
+    if out:
+        out.write_text(text, encoding="utf-8")
+        print(f"wrote {out}")
+    else:
+        print(text, end="")
     return 0
 
 
@@ -352,6 +375,16 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--format", choices=["text", "dot", "png"], default="text")
     show.add_argument("--out", help="write to this file")
     show.set_defaults(func=_tree_show)
+    export = tree.add_parser("export", help="write a tree as BT.CPP v4 XML (Groot2) or YAML")
+    export.add_argument("file", help="tree file (YAML or BT.CPP XML), or a name in trees/")
+    export.add_argument(
+        "--format",
+        choices=["btcpp", "yaml"],
+        default="btcpp",
+        help="btcpp: BT.CPP v4 XML with its TreeNodesModel; yaml: the tree as run (inlined)",
+    )
+    export.add_argument("--out", help="write to this file (default: stdout)")
+    export.set_defaults(func=_tree_export)
 
     skills = sub.add_parser(
         "skills", help="list every skill with its parameters and blackboard keys"

@@ -1,6 +1,7 @@
 """The YAML behaviour-tree language: load and validate a tree file, then build py_trees.
 
-A tree file is a mapping::
+A tree file is a mapping (or BT.CPP v4 XML, read into the same nodes by
+moecare_tasks.btcpp_xml)::
 
     tree: haircare                                    # the tree's name
     description: one line                             # optional
@@ -44,6 +45,7 @@ import py_trees
 import yaml
 
 import skills
+from moecare_tasks.btcpp_xml import split_source, tree_source_exists, xml_document
 from moecare_tasks.errors import InputError, InputErrors, Mark, did_you_mean
 from moecare_tasks.skill_plugins import load_skill_plugins
 from moecare_tasks.tree_checks import check_tree
@@ -372,7 +374,7 @@ class _Loader:
         """The parsed file (cached); None if it could not be read (errors recorded)."""
         key = path.resolve()
         if key not in self.docs:
-            if not must_exist and not path.is_file():
+            if not must_exist and not tree_source_exists(path):
                 self.docs[key] = None  # reported where the subtree is declared
             else:
                 try:
@@ -385,7 +387,7 @@ class _Loader:
         return self.docs[key]
 
     def parse(self, path: Path) -> _Doc:
-        node = load_node(path)
+        node = xml_document(path) if split_source(path) else load_node(path)
         mark = mark_of(node, path)
         doc = _Doc(path, mark, path.stem, "", {}, {}, None)
         items = mapping_items(node, path, "a tree file")
@@ -474,7 +476,7 @@ class _Loader:
                 relative = self.text(value_node, file, f"the path of subtree '{key}'")
                 path = Path(os.path.normpath(file.parent / relative))
                 declared[key] = (path, mark_of(value_node, file))
-                if not path.is_file():
+                if not tree_source_exists(path):
                     raise self.error(
                         f"subtree file not found: {path}",
                         mark_of(value_node, file),

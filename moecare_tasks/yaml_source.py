@@ -19,7 +19,8 @@ def mark_of(node: yaml.Node, file: str | Path) -> Mark:
     """The 1-based position where `node` starts in `file` (or in the command-line override
     it came from, see typed_yaml.apply_overrides)."""
     name = node.start_mark.name
-    source = name if name.startswith("--set ") else str(file)
+    # An XML tree's nodes carry their own file (its subtrees are addressed as FILE.xml#ID).
+    source = name if name.startswith("--set ") or name.lower().endswith(".xml") else str(file)
     return Mark(source, node.start_mark.line + 1, node.start_mark.column + 1)
 
 

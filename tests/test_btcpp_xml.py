@@ -1,0 +1,167 @@
+"""BehaviorTree.CPP v4 XML both ways: export, the model Groot2 reads, loading XML through the
+same validation (file:line errors), and YAML -> XML -> YAML on every shipped tree."""
+
+from __future__ import annotations
+
+import textwrap
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from moecare_tasks.btcpp_xml import export_btcpp
+from moecare_tasks.cli import main
+from moecare_tasks.errors import InputError, InputErrors
+from moecare_tasks.tree_language import dump_resolved, load_tree
+from skills import REGISTRY
+from tests.conftest import MOCK_CONFIG, REPO
+
+TREES = [*sorted((REPO / "trees").glob("*.yaml")), REPO / "tests/trees_ok/probe_loop.yaml"]
+
+
+def exported(tree: Path, tmp_path: Path) -> Path:
+    out = tmp_path / f"{tree.stem}.xml"
+    out.write_text(export_btcpp(tree, tmp_path), encoding="utf-8")
+    return out
+
+
+def body(spec) -> str:
+    """The tree as run, without the header naming its file."""
+    return dump_resolved(spec).split("\n", 1)[1]
+
+
+@pytest.mark.parametrize("tree", TREES, ids=lambda p: p.stem)
+def test_yaml_to_xml_to_yaml_keeps_the_tree(tree: Path, tmp_path):
+    original = load_tree(tree)
+    again = load_tree(exported(tree, tmp_path))
+    assert body(again) == body(original)
+    assert (again.name, again.parameters, again.description) == (
+        original.name,
+        original.parameters,
+        original.description,
+    )
+    assert again.config == original.config or again.config.resolve() == original.config.resolve()
+
+
+def test_the_export_is_btcpp_v4_with_subtrees_remapping_and_a_full_model(tmp_path):
+    root = ET.parse(exported(REPO / "trees/haircare.yaml", tmp_path)).getroot()
+    assert root.tag == "root" and root.attrib == {
+        "BTCPP_format": "4",
+        "main_tree_to_execute": "haircare",
+    }
+    trees = {tree.attrib["ID"]: tree for tree in root.findall("BehaviorTree")}
+    assert set(trees) == {"haircare", "probe_cycle"}
+    (call,) = trees["haircare"].iter("SubTree")
+    assert call.attrib["ID"] == "probe_cycle" and call.attrib["force_limit_n"] == "{force_limit_n}"
+    press = next(trees["probe_cycle"].iter("press"))
+    assert press.attrib["speed_mps"] == "{press_speed_mps}"
+    model = root.find("TreeNodesModel")
+    declared = {node.attrib["ID"]: node for node in model if node.tag in ("Action", "Condition")}
+    assert set(declared) == set(REGISTRY)
+    assert declared["surface_converged"].tag == "Condition"
+    port = declared["check_force"].find("input_port[@name='force_limit_n']")
+    assert port.attrib == {"name": "force_limit_n", "type": "double", "default": "3.0"}
+    assert "unit N" in port.text and "range [0.1, 20]" in port.text
+    assert {node.attrib["ID"] for node in model if node.tag in ("Control", "Decorator")} == {
+        "Ensure",
+        "RigTimeout",
+        "RunningIsFailure",
+        "RunningIsSuccess",
+    }
+    parameters = model.find("SubTree[@ID='haircare']")
+    assert parameters.find("input_port[@name='n_probes']").attrib["default"] == "30"
+
+
+def write(tmp_path: Path, text: str, name: str = "tree.xml") -> Path:
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text).lstrip(), encoding="utf-8")
+    return path
+
+
+def errors_of(path: Path) -> list[InputError]:
+    with pytest.raises(InputError) as info:
+        load_tree(path)
+    error = info.value
+    return error.errors if isinstance(error, InputErrors) else [error]
+
+
+def test_groot_style_xml_loads_with_autoremap_action_ids_and_reactive_nodes(tmp_path):
+    path = write(
+        tmp_path,
+        """
+        <root BTCPP_format="4" main_tree_to_execute="main">
+          <BehaviorTree ID="main">
+            <ReactiveSequence name="top">
+              <Action ID="move_home" speed_mps="0.04"/>
+              <SubTree ID="sub" _autoremap="true"/>
+              <RigTimeout seconds="{limit_s}">
+                <wait seconds="$$"/>
+              </RigTimeout>
+            </ReactiveSequence>
+          </BehaviorTree>
+          <BehaviorTree ID="sub">
+            <set_fingers displacement_m="{posture_m}"/>
+          </BehaviorTree>
+          <TreeNodesModel>
+            <SubTree ID="main">
+              <input_port name="limit_s" default="5"/>
+              <input_port name="posture_m" default="0.0;0.001;0.0;-0.001"/>
+            </SubTree>
+            <SubTree ID="sub"><input_port name="posture_m" default="0;0;0;0"/></SubTree>
+          </TreeNodesModel>
+        </root>
+        """,
+    )
+    with pytest.raises(InputError, match=r"wait\.seconds: expected a number"):
+        load_tree(path)  # "$$" is a literal string here, as `$$$$` would be in YAML
+    path.write_text(path.read_text().replace('seconds="$$"', 'seconds="0.5"'))
+    spec = load_tree(path)
+    top = spec.root
+    assert (top.kind, top.name, top.params) == ("sequence", "top", {"memory": False})
+    home, posture, timeout = top.children
+    assert home.skill == "move_home" and home.params["speed_mps"] == 0.04
+    assert posture.params["displacement_m"] == [0.0, 0.001, 0.0, -0.001]  # remapped
+    assert timeout.kind == "timeout" and timeout.params["seconds"] == 5.0
+
+
+def test_xml_errors_name_the_xml_file_line_and_column(tmp_path):
+    path = write(
+        tmp_path,
+        """
+        <root BTCPP_format="4" main_tree_to_execute="t">
+          <BehaviorTree ID="t">
+            <Sequence>
+              <move_home speed_mps="0.05" lift_frist="true"/>
+              <press speed_mps="1.0"/>
+              <probe/>
+            </Sequence>
+          </BehaviorTree>
+        </root>
+        """,
+    )
+    errors = errors_of(path)
+    messages = {(e.mark.line, e.mark.column): e.message for e in errors}
+    assert all(e.mark.file == str(path) for e in errors)
+    assert "skill 'move_home' has no parameter 'lift_frist'" in messages[(4, 35)]
+    assert "press.speed_mps: 1.0 m/s is above the maximum" in messages[(5, 14)]
+    # once those are fixed, the data-flow check points at the probe's element
+    path.write_text(path.read_text().replace(' lift_frist="true"', "").replace("1.0", "0.005"))
+    (error,) = errors_of(path)
+    assert (error.mark.line, error.mark.column) == (6, 7) and "/probe/target" in error.message
+    path.write_text("<root BTCPP_format='4'>\n  <BehaviorTree ID='t'>\n</root>\n")
+    (error,) = errors_of(path)
+    assert "invalid XML: mismatched tag" in error.message and error.mark.line == 3
+
+
+def test_the_cli_exports_validates_shows_and_runs_xml(tmp_path, capsys):
+    out = tmp_path / "haircare.xml"
+    assert main(["tree", "export", "haircare", "--format", "btcpp", "--out", str(out)]) == 0
+    assert main(["tree", "validate", str(out)]) == 0
+    assert main(["tree", "show", str(out)]) == 0
+    assert "subtree probe_cycle" in capsys.readouterr().out
+    run = tmp_path / "run"
+    args = ["run", str(out), "--config", str(MOCK_CONFIG), "--set", "n_probes=1", "--out", str(run)]
+    assert main(args) == 0
+    assert "haircare: success — 1 probes (0 failed)" in capsys.readouterr().out
+    assert main(["tree", "export", str(out), "--format", "yaml"]) == 0
+    assert capsys.readouterr().out.startswith("# haircare as run")
