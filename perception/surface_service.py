@@ -167,7 +167,8 @@ class SurfaceService:
 
     def region_mask(self, points_base_m: np.ndarray, region: ProbeRegion) -> np.ndarray:
         """(N,) bool: the points in `region` of the prior as registered (perception.regions)."""
-        return region_mask(region, self._placed.to_prior(points_base_m), self._canonical)
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        return region_mask(region, self._placed.to_prior(points), self._canonical)
 
     @property
     def T_base_prior(self) -> np.ndarray:

@@ -57,6 +57,7 @@ def test_a_sphere_region_and_the_service_maps_base_points_into_the_subject_frame
     points = np.array([[0.572, 0.0, 0.254], [0.5, 0.0, 0.29], [0.41, 0.0, 0.2]])
     assert service.region_mask(points, "forehead").tolist() == [True, False, False]
     assert service.region_mask(points, "crown").tolist() == [False, True, False]
+    assert service.region_mask(points[0], "forehead").tolist() == [True]  # one point, as (3,)
     sphere = SphereRegion((-0.09, 0.0, 0.0), 0.02)
     assert service.region_mask(points, sphere).tolist() == [False, False, True]
     with pytest.raises(ValueError):
