@@ -114,13 +114,20 @@ class MockPerception:
         return distance - n_std * self.distance_std_m
 
     def select_probe(
-        self, current_tcp_base_m: np.ndarray, allowed: Callable[[np.ndarray, np.ndarray], bool]
+        self,
+        current_tcp_base_m: np.ndarray,
+        allowed: Callable[[np.ndarray, np.ndarray], bool],
+        region: ProbeRegion | None = None,
     ) -> ProbeTarget | None:
         variance = self._variance(self.candidates)
+        on_sphere = self.center + self.radius * self.candidates
+        inside = (
+            np.ones(len(on_sphere), bool) if region is None else self.region_mask(on_sphere, region)
+        )
         for index in np.argsort(-variance, kind="stable"):
             direction = self.candidates[index]
-            point = self.center + self.radius * direction
-            if allowed(point, direction):
+            point = on_sphere[index]
+            if inside[index] and allowed(point, direction):
                 return ProbeTarget(point, direction.copy(), float(variance[index]))
         return None
 

@@ -125,11 +125,8 @@ class MoeCarePipeline:
     def surface_clearance(self, points_base_m, n_std=2.0):
         return self.surface.surface_clearance(points_base_m, n_std)
 
-    def region_mask(self, points_base_m, region):
-        return self.surface.region_mask(points_base_m, region)
-
-    def select_probe(self, current_tcp_base_m, allowed):
-        return self.surface.select_probe(current_tcp_base_m, allowed)
+    def select_probe(self, current_tcp_base_m, allowed, region=None):
+        return self.surface.select_probe(current_tcp_base_m, allowed, region)
 
     def reconstruct(self):
         return self.surface.reconstruct()

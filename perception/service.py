@@ -153,15 +153,11 @@ class PerceptionService(Protocol):
         or on the subject."""
         ...
 
-    def region_mask(self, points_base_m: np.ndarray, region: ProbeRegion) -> np.ndarray:
-        """(N,) bool: which base-frame points lie in `region` of the subject as currently
-        registered (a name of perception.regions, or a sphere in the subject frame)."""
-        ...
-
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,
         allowed: Callable[[np.ndarray, np.ndarray], bool],
+        region: ProbeRegion | None = None,
     ) -> ProbeTarget | None:
         """The next point to probe inside the task region, or None if no candidate is left.
 
@@ -169,6 +165,8 @@ class PerceptionService(Protocol):
             current_tcp_base_m: (3,) where the TCP is now, for the travel cost.
             allowed: `allowed(point_base_m, normal_base)` says whether the arm can reach and
                 may take the stand-off pose for that candidate.
+            region: only candidates in this part of the subject as currently registered (a
+                name of perception.regions, or a sphere in the subject frame); None: all.
         """
         ...
 

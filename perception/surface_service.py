@@ -397,12 +397,18 @@ class SurfaceService:
         return float(variance[in_region].max()) if in_region.any() else 0.0
 
     def select_probe(
-        self, current_tcp_base_m: np.ndarray, allowed: Callable[[np.ndarray, np.ndarray], bool]
+        self,
+        current_tcp_base_m: np.ndarray,
+        allowed: Callable[[np.ndarray, np.ndarray], bool],
+        region: ProbeRegion | None = None,
     ) -> ProbeTarget | None:
-        """The next point to probe inside the region, or None if no candidate is allowed."""
+        """The next point to probe inside the task region (and `region`, when given), or None
+        if no candidate is allowed."""
         if self.config.selection.strategy == "fixed":
-            return self._next_fixed_probe(allowed)
+            return self._next_fixed_probe(allowed, region)
         points, normals, variance, in_region = self._candidate_set()
+        if region is not None:  # before the checks' budget, which the best candidates fill
+            in_region = in_region & self.region_mask(points, region)
         picked = choose(
             points, normals, variance, in_region, current_tcp_base_m, allowed, self.config.selection
         )
@@ -411,11 +417,14 @@ class SurfaceService:
         return ProbeTarget(points[picked.index].copy(), normals[picked.index].copy(), picked.score)
 
     def _next_fixed_probe(
-        self, allowed: Callable[[np.ndarray, np.ndarray], bool]
+        self,
+        allowed: Callable[[np.ndarray, np.ndarray], bool],
+        region: ProbeRegion | None = None,
     ) -> ProbeTarget | None:
         """The fixed-grid baseline: the next point of a plan over the region on the placed
         prior, made at the first call (before any contact, so on the nominal placement) in
-        farthest-point order; points that `allowed` refuses are skipped for good."""
+        farthest-point order; points that `allowed` refuses are skipped for good, points
+        outside `region` are kept for later calls."""
         if self._fixed_plan is None:
             seeds = self._placed_seeds()
             normals = self._placed.gradient(seeds)
@@ -424,11 +433,17 @@ class SurfaceService:
             seeds, normals = seeds[keep], normals[keep]
             order = fixed_grid(seeds, len(seeds)) if len(seeds) else np.zeros(0, int)
             self._fixed_plan = [(seeds[i], normals[i]) for i in order]
+        elsewhere: list[tuple[np.ndarray, np.ndarray]] = []
+        target = None
         while self._fixed_plan:
             point, normal = self._fixed_plan.pop(0)
-            if allowed(point, normal):
-                return ProbeTarget(point.copy(), normal.copy(), 0.0)
-        return None
+            if region is not None and not self.region_mask(point, region)[0]:
+                elsewhere.append((point, normal))
+            elif allowed(point, normal):
+                target = ProbeTarget(point.copy(), normal.copy(), 0.0)
+                break
+        self._fixed_plan = elsewhere + self._fixed_plan
+        return target
 
     # ----- reconstruction --------------------------------------------------------------
     def _reconstruction_box(self) -> tuple[np.ndarray, np.ndarray]:

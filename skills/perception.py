@@ -301,11 +301,7 @@ class SelectProbe(BackgroundSkill):
             clearance = context.perception.surface_clearance(np.concatenate(fingers), 0.0)
             return bool(clearance.min() >= self.params["min_clearance_m"])
 
-        region = self.region()
-
         def allowed(point: np.ndarray, normal: np.ndarray) -> bool:
-            if region is not None and not context.perception.region_mask(point, region)[0]:
-                return False
             if len(failed) and np.linalg.norm(failed - point, axis=1).min() < self.EXCLUSION_M:
                 return False
             pose = approach_pose(
@@ -319,7 +315,8 @@ class SelectProbe(BackgroundSkill):
                 and arm.can_reach(pressed, via=[*lift, (home, True), (above, True), (pose, False)])
             )
 
-        return lambda: context.perception.select_probe(here, allowed)
+        region = self.region()
+        return lambda: context.perception.select_probe(here, allowed, region)
 
     def region(self) -> ProbeRegion | None:
         """The region probes are limited to (None: the whole task region)."""

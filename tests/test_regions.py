@@ -83,3 +83,22 @@ def test_a_region_with_no_candidate_fails_the_probe_with_its_name(moecare_sessio
     session = moecare_session(str(tree))
     assert session.run() == "failure"  # the mock candidates cover the upper half only
     assert "in region nape" in session.metrics["message"]
+
+
+@pytest.mark.parametrize("strategy", ["variance", "fixed"])
+def test_the_surface_service_selects_in_the_region_before_its_checks_budget(strategy):
+    from perception.probe_selection import ProbeSelectionConfig
+
+    config = SurfaceServiceConfig(
+        candidate_spacing_m=0.02,
+        register_from_probes=99,
+        selection=ProbeSelectionConfig(strategy=strategy, max_allowed_checks=1),
+    )
+    service = SurfaceService(
+        config, SpherePrior((0.0, 0.0, 0.0), 0.09), np.eye(4), lambda p: np.ones(len(p), bool)
+    )
+    target = service.select_probe(np.zeros(3), lambda p, n: True, "forehead")
+    direction = target.point_base_m / np.linalg.norm(target.point_base_m)
+    assert direction[0] >= 0.5 and direction[2] >= 0.25
+    # what lies outside the region stays for later probes (the fixed plan keeps it)
+    assert service.select_probe(np.zeros(3), lambda p, n: True) is not None
