@@ -165,3 +165,37 @@ def test_the_cli_exports_validates_shows_and_runs_xml(tmp_path, capsys):
     assert "haircare: success — 1 probes (0 failed)" in capsys.readouterr().out
     assert main(["tree", "export", str(out), "--format", "yaml"]) == 0
     assert capsys.readouterr().out.startswith("# haircare as run")
+
+
+def test_every_node_kind_and_literal_dollars_survive_the_round_trip(tmp_path):
+    tree = tmp_path / "kinds.yaml"
+    tree.write_text(
+        textwrap.dedent(
+            """
+            tree: kinds
+            description: every kind once
+            parameters: {limit_s: 2.5, label: $$literal, posture_m: [0.0, 0.001, 0.0, -0.001]}
+            root:
+              sequence:
+                memory: false
+                children:
+                  - timeout: {seconds: $limit_s, child: {skill: wait, with: {seconds: 0.1}}}
+                  - invert: {child: {fail: {child: {skill: move_home}}}}
+                  - running_is_success: {child: {skill: wait}}
+                  - running_is_failure: {name: quick, child: {skill: wait, with: {seconds: 0.0}}}
+                  - parallel:
+                      policy: all
+                      synchronise: false
+                      children: [{skill: set_fingers, with: {displacement_m: $posture_m}}]
+                  - selector:
+                      children:
+                        - retry: {times: 2, child: {skill: probe_budget, with: {max_failed: 3}}}
+                        - repeat: {times: 2, child: {skill: save_results, name: save}}
+            """
+        ).lstrip(),
+        encoding="utf-8",
+    )
+    original = load_tree(tree)
+    again = load_tree(exported(tree, tmp_path))
+    assert body(again) == body(original)
+    assert again.parameters["label"] == "$literal" and again.description == "every kind once"
