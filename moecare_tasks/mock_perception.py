@@ -14,6 +14,8 @@ from collections.abc import Callable
 import numpy as np
 import trimesh
 
+from perception.priors import SpherePrior
+from perception.regions import ProbeRegion, region_mask
 from perception.service import (
     ContactEstimate,
     FingerShape,
@@ -100,6 +102,11 @@ class MockPerception:
         self.free_paths.append((np.asarray(start_base_m), np.asarray(end_base_m)))
         return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
 
+    def region_mask(self, points_base_m: np.ndarray, region: ProbeRegion) -> np.ndarray:
+        """Regions of the sphere as a head: subject frame at its centre, axes as the base's."""
+        points = np.asarray(points_base_m, float).reshape(-1, 3) - self.center
+        return region_mask(region, points, SpherePrior((0.0, 0.0, 0.0), self.radius))
+
     def surface_clearance(self, points_base_m: np.ndarray, n_std: float = 2.0) -> np.ndarray:
         """Distance to the known sphere less `n_std` times the fixed `distance_std_m`."""
         points = np.asarray(points_base_m, float).reshape(-1, 3)
@@ -107,13 +114,20 @@ class MockPerception:
         return distance - n_std * self.distance_std_m
 
     def select_probe(
-        self, current_tcp_base_m: np.ndarray, allowed: Callable[[np.ndarray, np.ndarray], bool]
+        self,
+        current_tcp_base_m: np.ndarray,
+        allowed: Callable[[np.ndarray, np.ndarray], bool],
+        region: ProbeRegion | None = None,
     ) -> ProbeTarget | None:
         variance = self._variance(self.candidates)
+        on_sphere = self.center + self.radius * self.candidates
+        inside = (
+            np.ones(len(on_sphere), bool) if region is None else self.region_mask(on_sphere, region)
+        )
         for index in np.argsort(-variance, kind="stable"):
             direction = self.candidates[index]
-            point = self.center + self.radius * direction
-            if allowed(point, direction):
+            point = on_sphere[index]
+            if inside[index] and allowed(point, direction):
                 return ProbeTarget(point, direction.copy(), float(variance[index]))
         return None
 

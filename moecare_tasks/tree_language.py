@@ -1,6 +1,7 @@
 """The YAML behaviour-tree language: load and validate a tree file, then build py_trees.
 
-A tree file is a mapping::
+A tree file is a mapping (or BT.CPP v4 XML, read into the same nodes by
+moecare_tasks.btcpp_xml)::
 
     tree: haircare                                    # the tree's name
     description: one line                             # optional
@@ -26,11 +27,10 @@ settings in a mapping under the kind key; skills and subtrees name what they run
 
 Any value may be `$param`, a parameter of the file it is written in (`$$` writes a literal
 `$`). Loading checks everything (kinds, keys, skills and their parameter types and ranges,
-subtrees, references, overrides) and reports every error with its file, line and column
-before anything is built, so a bad tree never moves the arm. A skill that moves the fingers
-into a person (`TOUCHES_PERSON`: press, and the care motions) must run under a `parallel`
-beside a force guard (`GUARD`: check_force), a direct child of that parallel before it;
-otherwise the tree is refused.
+subtrees, references, overrides), then the whole tree (moecare_tasks.tree_checks: blackboard
+data flow, guards, and that every skill moving the fingers into a person runs beside a force
+guard) and reports every error with its file, line and column before anything is built, so a
+bad tree never moves the arm.
 """
 
 from __future__ import annotations
@@ -46,7 +46,10 @@ import py_trees
 import yaml
 
 import skills
+from moecare_tasks.btcpp_xml import split_source, tree_source_exists, xml_document
 from moecare_tasks.errors import InputError, InputErrors, Mark, did_you_mean
+from moecare_tasks.skill_plugins import load_skill_plugins
+from moecare_tasks.tree_checks import check_tree
 from moecare_tasks.tree_nodes import Ensure, Timeout
 from moecare_tasks.yaml_source import (
     describe,
@@ -93,7 +96,8 @@ KIND_DOCS: dict[str, str] = {
     "fail": "success is failure",
     "running_is_failure": "fail instead of running",
     "running_is_success": "succeed instead of running",
-    "ensure": "run `child`, then always run `cleanup` to completion; the child's status",
+    "ensure": "run `child`, then always run `cleanup` to completion; ends with the child's "
+    "status once the cleanup succeeded, failure if the cleanup failed",
     "skill": "a registered skill, parameters under `with`",
     "subtree": "a tree from another file, parameters under `with`",
 }
@@ -158,8 +162,11 @@ def load_tree(path: str | Path, overrides: dict[str, str] | None = None) -> Tree
     Raises:
         InputError: the one error found; InputErrors: all of them, when several.
     """
+    load_skill_plugins()
     loader = _Loader()
     spec = loader.load(Path(path), overrides or {})
+    if spec is not None and not loader.errors:
+        loader.errors.extend(check_tree(spec))
     if len(loader.errors) == 1:
         raise loader.errors[0]
     if loader.errors:
@@ -184,29 +191,6 @@ def validate_files(paths: list[str]) -> list[InputError]:
 def iter_skills(spec: TreeSpec) -> Iterator[NodeSpec]:
     """Every skill node of the tree, depth first in file order."""
     return (node for node in iter_nodes(spec.root) if node.kind == "skill")
-
-
-def unguarded_contact_skills(root: NodeSpec) -> list[NodeSpec]:
-    """The skill nodes that move the fingers into a person (`TOUCHES_PERSON`) with no force
-    guard (`GUARD` skill) as a direct child of a `parallel` above them, on an earlier branch
-    (ticked first, so that a tripped guard stops the tick before the skill moves)."""
-    found: list[NodeSpec] = []
-
-    def is_guard(node: NodeSpec) -> bool:
-        return node.kind == "skill" and skills.REGISTRY[node.skill].GUARD
-
-    def walk(node: NodeSpec, guarded: bool) -> None:
-        if node.kind == "skill":
-            if skills.REGISTRY[node.skill].TOUCHES_PERSON and not guarded:
-                found.append(node)
-            return
-        for child in node.children:
-            index = node.children.index(child)
-            beside = node.kind == "parallel" and any(map(is_guard, node.children[:index]))
-            walk(child, guarded or beside)
-
-    walk(root, False)
-    return found
 
 
 def iter_nodes(node: NodeSpec) -> Iterator[NodeSpec]:
@@ -375,17 +359,6 @@ class _Loader:
         root = self.root(scope, doc.name)
         if root is None or self.errors:
             return None
-        for node in unguarded_contact_skills(root):
-            self.error(
-                f"'{node.name}' ({node.skill}) moves the fingers into a person but has no force "
-                "guard beside it",
-                node.mark,
-                "run it under a parallel beside check_force: parallel: {policy: one, children: "
-                "[{skill: check_force, with: {force_limit_n: 3.0}}, "
-                f"{{skill: {node.skill}}}]}}",
-            )
-        if self.errors:
-            return None
         values = {key: bound.value for key, bound in params.items()}
         return TreeSpec(doc.name, path, values, root, doc.description, doc.config)
 
@@ -403,7 +376,7 @@ class _Loader:
         """The parsed file (cached); None if it could not be read (errors recorded)."""
         key = path.resolve()
         if key not in self.docs:
-            if not must_exist and not path.is_file():
+            if not must_exist and not tree_source_exists(path):
                 self.docs[key] = None  # reported where the subtree is declared
             else:
                 try:
@@ -416,7 +389,7 @@ class _Loader:
         return self.docs[key]
 
     def parse(self, path: Path) -> _Doc:
-        node = load_node(path)
+        node = xml_document(path) if split_source(path) else load_node(path)
         mark = mark_of(node, path)
         doc = _Doc(path, mark, path.stem, "", {}, {}, None)
         items = mapping_items(node, path, "a tree file")
@@ -505,7 +478,7 @@ class _Loader:
                 relative = self.text(value_node, file, f"the path of subtree '{key}'")
                 path = Path(os.path.normpath(file.parent / relative))
                 declared[key] = (path, mark_of(value_node, file))
-                if not path.is_file():
+                if not tree_source_exists(path):
                     raise self.error(
                         f"subtree file not found: {path}",
                         mark_of(value_node, file),

@@ -12,6 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
+from perception.regions import ProbeRegion
+
 
 @dataclass(frozen=True)
 class Markers:
@@ -155,6 +157,7 @@ class PerceptionService(Protocol):
         self,
         current_tcp_base_m: np.ndarray,
         allowed: Callable[[np.ndarray, np.ndarray], bool],
+        region: ProbeRegion | None = None,
     ) -> ProbeTarget | None:
         """The next point to probe inside the task region, or None if no candidate is left.
 
@@ -162,6 +165,8 @@ class PerceptionService(Protocol):
             current_tcp_base_m: (3,) where the TCP is now, for the travel cost.
             allowed: `allowed(point_base_m, normal_base)` says whether the arm can reach and
                 may take the stand-off pose for that candidate.
+            region: only candidates in this part of the subject as currently registered (a
+                name of perception.regions, or a sphere in the subject frame); None: all.
         """
         ...
 

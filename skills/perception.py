@@ -13,8 +13,10 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
+from perception.regions import REGION_NAMES, ProbeRegion, SphereRegion
 from skills import keys
 from skills.base import Param, Skill, register
+from skills.io import unclosed_probe_outcome
 from skills.poses import (
     approach_pose,
     finger_axis_points,
@@ -110,6 +112,7 @@ class EstimateShape(BackgroundSkill):
 
     NAME = "estimate_shape"
     READS = {keys.FRAME: "the captured RGB-D frame"}
+    NEEDS = frozenset({keys.FRAME})
     WRITES = {keys.SHAPE: "the fitted finger shape"}
 
     def start(self) -> Any:
@@ -142,6 +145,7 @@ class EstimateContact(BackgroundSkill):
 
     NAME = "estimate_contact"
     READS = {keys.SHAPE: "the fitted finger shape", keys.FRAME: "the frame it came from"}
+    NEEDS = frozenset({keys.SHAPE})
     WRITES = {
         keys.CONTACT_POINTS: "contact points in the base frame",
         keys.CONTACT_FORCE: "force from deformation (base frame) and its stamp",
@@ -225,6 +229,10 @@ class UpdateFreeSpace(BackgroundSkill):
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
+    With `region` it probes only there: a named part of the subject (head: crown, forehead,
+    temples, back, nape; arm: shoulder, upper_arm, elbow, forearm, wrist; see
+    perception.regions), or a sphere in the subject frame.
+
     Candidates are skipped unless the arm can take the probe skill's way in from here (up to
     the home height, joint moves home and to above the stand-off, the straight line down) and
     then the press, and unless the surface estimate leaves the fingers clear of the subject
@@ -240,6 +248,16 @@ class SelectProbe(BackgroundSkill):
         "min_clearance_m": Param(
             float, 0.0, "m", -0.05, 0.1, doc="fingers' least distance to the estimate on the way"
         ),
+        "region": Param(
+            str,
+            "task",
+            choices=("task", "sphere", *REGION_NAMES),
+            doc="where to probe: the whole task region, a sphere, or a part of the subject",
+        ),
+        "sphere_center_m": Param(
+            list, [0.0, 0.0, 0.0], "m", length=3, doc="region: sphere: its centre, subject frame"
+        ),
+        "sphere_radius_m": Param(float, 0.05, "m", 0.005, 0.5, doc="region: sphere: its radius"),
     }
     WRITES = {
         keys.PROBE_TARGET: "the chosen target (the previous one is excluded if it failed)",
@@ -251,6 +269,9 @@ class SelectProbe(BackgroundSkill):
         keys.CONTACT_FORCE: "cleared",
         keys.FREE_PATH: "cleared",
     }
+    CLEARS = frozenset(
+        {keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE, keys.FREE_PATH}
+    )
 
     EXCLUSION_M = 0.01
     """Candidates this close to a target that failed before are not offered again, m."""
@@ -294,22 +315,30 @@ class SelectProbe(BackgroundSkill):
                 and arm.can_reach(pressed, via=[*lift, (home, True), (above, True), (pose, False)])
             )
 
-        return lambda: context.perception.select_probe(here, allowed)
+        region = self.region()
+        return lambda: context.perception.select_probe(here, allowed, region)
+
+    def region(self) -> ProbeRegion | None:
+        """The region probes are limited to (None: the whole task region)."""
+        name = self.params["region"]
+        if name == "task":
+            return None
+        if name == "sphere":
+            center = tuple(self.params["sphere_center_m"])
+            return SphereRegion(center, self.params["sphere_radius_m"])
+        return name
 
     def finish(self, target: Any) -> Status:
+        # The previous probe is over; close its record if no end_probe did.
+        self.context.recorder.end_probe(*unclosed_probe_outcome(self.read))
         if target is None:
-            self.feedback_message = "no reachable probe candidate left"
+            where = "" if self.params["region"] == "task" else f" in region {self.params['region']}"
+            self.feedback_message = f"no reachable probe candidate left{where}"
             return Status.FAILURE
         self.write(keys.PROBE_TARGET, target)
         self.write(keys.PROBE_OK, False)
         self.write(keys.PROBE_FAILURE, "")
-        for key in (
-            keys.PROBE_STANDOFF,
-            keys.SHAPE,
-            keys.CONTACT_POINTS,
-            keys.CONTACT_FORCE,
-            keys.FREE_PATH,
-        ):
+        for key in sorted(self.CLEARS):
             self.write(key, None)
         index = self.context.recorder.begin_probe(target)
         self.feedback_message = f"probe {index}: score {target.score:.3g}"
