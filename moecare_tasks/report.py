@@ -228,7 +228,8 @@ def draw_report(data: ReportData, path: Path) -> None:
     axes.set_xlabel("rig time (s)")
     axes.set_ylabel("force (N)")
     axes.set_title("force over time", fontsize=9)
-    axes.legend(loc="upper right", fontsize=8)
+    if axes.get_legend_handles_labels()[0]:
+        axes.legend(loc="upper right", fontsize=8)
     axes.grid(alpha=0.3)
     table_axes = figure.add_subplot(grid[:, 2])
     table_axes.set_axis_off()
