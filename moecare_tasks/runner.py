@@ -359,12 +359,20 @@ class Session:
             force_n = max(force_n, float(np.linalg.norm(estimate[0])))
         self.folder.observe_force(force_n)
 
-    def run(self) -> RunOutcome:
-        """Tick until the tree ends, the time limit passes, the rig faults or Ctrl-C."""
+    def run(
+        self, max_ticks: int | None = None, after_tick: Callable[[], None] | None = None
+    ) -> RunOutcome:
+        """Tick until the tree ends, the time limit passes, the rig faults or Ctrl-C (or, for
+        tests, `max_ticks` ticks have run: status interrupted); `after_tick` runs after each
+        tick."""
         status, message = "failure", ""
+        ticks = 0
         try:
             while True:
                 root_status = self.tick()
+                ticks += 1
+                if after_tick is not None:
+                    after_tick()
                 if root_status in (Status.SUCCESS, Status.FAILURE):
                     status = "success" if root_status == Status.SUCCESS else "failure"
                     message = self.tree.root.feedback_message
@@ -374,6 +382,9 @@ class Session:
                 if self.rig.clock.now() >= self.config.run.max_duration_s:
                     limit = self.config.run.max_duration_s
                     status, message = "timeout", f"stopped after {limit} s of rig time"
+                    break
+                if max_ticks is not None and ticks >= max_ticks:
+                    status, message = "interrupted", f"stopped after {max_ticks} ticks"
                     break
                 self.step()
         except KeyboardInterrupt:

@@ -131,36 +131,10 @@ class TreeSession:
         """Tick the tree to its end and write the run folder; the final status: success,
         failure, timeout (the config's rig-time limit), fault (a rig fault) or interrupted
         (after `max_ticks` ticks; the arm is stopped and retracted as after Ctrl-C)."""
-        from py_trees.common import Status
-
-        from moecare_tasks.rigs.interfaces import RigFault
-
         if self.status is not None:
             raise RuntimeError("this session has run; make another")
-        runner, status, message = self.runner, "failure", ""
-        ticks = 0
-        try:
-            while True:
-                root_status = runner.tick()
-                ticks += 1
-                self._call_starts()
-                if root_status in (Status.SUCCESS, Status.FAILURE):
-                    status = root_status.value.lower()
-                    message = runner.tree.root.feedback_message
-                    break
-                if runner.rig.clock.now() >= runner.config.run.max_duration_s:
-                    status = "timeout"
-                    message = f"stopped after {runner.config.run.max_duration_s} s of rig time"
-                    break
-                if max_ticks is not None and ticks >= max_ticks:
-                    status, message = "interrupted", f"stopped by the test after {max_ticks} ticks"
-                    break
-                runner.step()
-        except RigFault as exc:
-            status, message = "fault", str(exc)
-        finally:
-            outcome = runner.finish(status, message)
-        self.status, self.message = outcome.status, message
+        outcome = self.runner.run(max_ticks, after_tick=self._call_starts)
+        self.status, self.message = outcome.status, outcome.metrics.get("message", "")
         return outcome.status
 
     @property

@@ -144,10 +144,12 @@ def test_xml_errors_name_the_xml_file_line_and_column(tmp_path):
     assert all(e.mark.file == str(path) for e in errors)
     assert "skill 'move_home' has no parameter 'lift_frist'" in messages[(4, 35)]
     assert "press.speed_mps: 1.0 m/s is above the maximum" in messages[(5, 14)]
-    # once those are fixed, the data-flow check points at the probe's element
+    # once those are fixed, the whole-tree checks point at the press and the probe's elements
     path.write_text(path.read_text().replace(' lift_frist="true"', "").replace("1.0", "0.005"))
-    (error,) = errors_of(path)
-    assert (error.mark.line, error.mark.column) == (6, 7) and "/probe/target" in error.message
+    messages = {(e.mark.line, e.mark.column): e.message for e in errors_of(path)}
+    assert set(messages) == {(5, 7), (6, 7)}
+    assert "no force guard beside it" in messages[(5, 7)]
+    assert "/probe/target" in messages[(6, 7)]
     path.write_text("<root BTCPP_format='4'>\n  <BehaviorTree ID='t'>\n</root>\n")
     (error,) = errors_of(path)
     assert "invalid XML: mismatched tag" in error.message and error.mark.line == 3
@@ -161,6 +163,7 @@ def test_the_cli_exports_validates_shows_and_runs_xml(tmp_path, capsys):
     assert "subtree probe_cycle" in capsys.readouterr().out
     run = tmp_path / "run"
     args = ["run", str(out), "--config", str(MOCK_CONFIG), "--set", "n_probes=1", "--out", str(run)]
+    args += ["--set", "min_contacts=1"]
     assert main(args) == 0
     assert "haircare: success — 1 probes (0 failed)" in capsys.readouterr().out
     assert main(["tree", "export", str(out), "--format", "yaml"]) == 0

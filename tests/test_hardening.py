@@ -61,15 +61,25 @@ root:
       - skill: press
 """
 
-NO_TARGET = """\
-tree: no_target
+GUARD_TRIPS = """\
+tree: guard_trips
 root:
   ensure:
     child:
-      skill: probe
+      sequence:
+        children:
+          - skill: select_probe
+          - parallel:
+              policy: one
+              children:
+                - skill: check_force
+                  with: {force_limit_n: 3.0}
+                - skill: probe
     cleanup:
       skill: retract
 """
+SPIKE = ["rig.mock.force_spike_n=5", "rig.mock.force_spike_start_s=0"]
+SPIKE += ["rig.mock.force_spike_end_s=1e9"]
 
 
 def write(tmp_path: Path, name: str, text: str) -> Path:
@@ -170,8 +180,7 @@ def test_a_tree_file_reads_exponent_numbers(tmp_path):
 
 def test_a_run_without_enough_contacts_fails_and_says_why(tmp_path, capsys):
     out = tmp_path / "run"
-    spike = ["rig.mock.force_spike_n=5", "rig.mock.force_spike_start_s=0"]
-    spike += ["rig.mock.force_spike_end_s=1e9", "n_probes=2"]
+    spike = [*SPIKE, "n_probes=2"]
     args = ["run", "haircare", "--rig", "mock", "--out", str(out)]
     assert main(args + [a for s in spike for a in ("--set", s)]) == 1
     stdout = capsys.readouterr().out
@@ -184,9 +193,12 @@ def test_a_run_without_enough_contacts_fails_and_says_why(tmp_path, capsys):
 
 
 def test_a_failed_run_prints_its_cause(tmp_path, capsys):
-    tree = write(tmp_path, "t.yaml", NO_TARGET)
-    assert main(["run", str(tree), "--rig", "mock", "--out", str(tmp_path / "run")]) == 1
-    assert "cause: probe: no probe target on the blackboard" in capsys.readouterr().out
+    tree = write(tmp_path, "t.yaml", GUARD_TRIPS)
+    args = ["run", str(tree), "--rig", "mock", "--out", str(tmp_path / "run")]
+    assert main(args + [a for s in SPIKE for a in ("--set", s)]) == 1
+    assert "cause: probe: not started: force 5.00 N (wrist sensor) above the limit" in (
+        capsys.readouterr().out
+    )
 
 
 # 5. Ctrl-C during the clean-up of a first Ctrl-C.

@@ -19,7 +19,7 @@ moecare_session = testing.moecare_session
 
 
 def test_a_session_runs_a_named_tree_and_exposes_metrics_and_events(moecare_session):
-    session = moecare_session("haircare", overrides={"n_probes": 2})
+    session = moecare_session("haircare", overrides={"n_probes": 2, "min_contacts": 2})
     assert session.run() == "success"
     assert session.metrics["n_probes"] == 2 and session.metrics["n_probes_failed"] == 0
     kinds = [e["event"] for e in session.events]
@@ -27,7 +27,9 @@ def test_a_session_runs_a_named_tree_and_exposes_metrics_and_events(moecare_sess
 
 
 def test_scripted_outcomes_per_activation(moecare_session):
-    session = moecare_session("haircare", overrides={"n_probes": 3, "max_failed_probes": 5})
+    session = moecare_session(
+        "haircare", overrides={"n_probes": 3, "max_failed_probes": 5, "min_contacts": 2}
+    )
     session.script("press", "real", "failure", "real")
     assert session.run() == "success"
     probes = session.metrics["probes"]
@@ -36,11 +38,12 @@ def test_scripted_outcomes_per_activation(moecare_session):
 
 
 def test_a_scripted_fault_when_a_node_starts(moecare_session):
-    session = moecare_session("haircare", overrides={"n_probes": 1})
+    session = moecare_session("haircare", overrides={"n_probes": 1, "min_contacts": 1})
     session.on_start("press", lambda s: s.force_spike(5.0, duration_s=0.2))
-    assert session.run() == "success"  # the tree tolerates a failed probe
+    assert session.run() == "failure"  # the tree goes on past the probe, but has no contact
     (probe,) = session.metrics["probes"]
     assert not probe["ok"] and "above the limit" in probe["reason"]
+    assert "too few contacts" in session.metrics["message"]
     assert any(e["event"] == "guard_tripped" for e in session.events)
 
 
@@ -73,8 +76,9 @@ def test_the_plugin_gives_a_users_test_the_fixture(tmp_path):
             def test_my_tree(moecare_session):
                 session = moecare_session("dressing", overrides={"n_probes": 1})
                 session.script("select_probe", "failure")
-                assert session.run() == "success"
+                assert session.run() == "failure"  # nothing probed: no surface to give
                 assert session.metrics["n_probes"] == 0
+                assert "too few contacts" in session.metrics["message"]
             """
         )
     )

@@ -80,6 +80,7 @@ def mock_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("viz")
     folder, recording = root / "run", root / "run.rrd"
     argv = ["run", "haircare", "--rig", "mock", "--set", f"n_probes={N_PROBES}"]
+    argv += ["--set", f"min_contacts={N_PROBES}"]
     assert main([*argv, "--out", str(folder), "--rerun", str(recording)]) == 0
     return folder, recording
 
@@ -177,6 +178,7 @@ def test_perception_in_the_background_is_recorded_too(tmp_path):
     pytest.importorskip("rerun")
     recording = tmp_path / "run.rrd"
     argv = ["run", "haircare", "--rig", "mock", "--set", f"n_probes={N_PROBES}"]
+    argv += ["--set", f"min_contacts={N_PROBES}"]
     argv += ["--set", "run.background=thread", "--out", str(tmp_path / "run")]
     assert main([*argv, "--rerun", str(recording)]) == 0
     counts = rows(recording)
