@@ -77,7 +77,7 @@ def _tree_validate(args: argparse.Namespace) -> int:
 
 
 def _tree_show(args: argparse.Namespace) -> int:
-    from moecare_tasks.runner import resolve_tree
+    from moecare_tasks.tree_files import resolve_tree
     from moecare_tasks.tree_language import load_tree
     from moecare_tasks.tree_render import render_dot, render_png, render_text
 

@@ -19,12 +19,13 @@ import numpy as np
 import py_trees
 from py_trees.common import Status
 
-from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
-from moecare_tasks.errors import InputError, InputErrors, did_you_mean
+from moecare_tasks.config import AppConfig, load_config
+from moecare_tasks.errors import InputError, InputErrors
 from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.rigs.factory import make_perception, make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
 from moecare_tasks.run_folder import RunFolder
+from moecare_tasks.tree_files import resolve_tree
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
 from moecare_tasks.tree_render import render_dot, render_png
 from moecare_tasks.typed_yaml import parse_assignments
@@ -32,22 +33,9 @@ from skills import keys
 from skills.base import SkillContext
 from skills.poses import translated_along_tool_z
 
-TREES_DIR = REPO_ROOT / "trees"
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 RETRACT_TIMEOUT_S = 20.0
 """Longest rig time the safe retract after an interruption may take, s."""
-
-
-def resolve_tree(tree: str) -> Path:
-    """A tree file from a path or a name in trees/ ('haircare' → trees/haircare.yaml)."""
-    path = Path(tree)
-    if path.is_file():
-        return path
-    named = TREES_DIR / f"{tree}.yaml"
-    if named.is_file():
-        return named
-    names = [p.stem for p in TREES_DIR.glob("*.yaml")]
-    raise InputError(f"no tree file or tree named '{tree}'", hint=did_you_mean(tree, names))
 
 
 def split_overrides(assignments: list[str]) -> tuple[dict[str, str], dict[str, str]]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 
 def approach_pose(
@@ -57,6 +56,8 @@ def interpolated_poses(
     T_start: np.ndarray, T_goal: np.ndarray, fractions: np.ndarray
 ) -> np.ndarray:
     """(K, 4, 4) poses on the straight line from `T_start` to `T_goal` (rotation by slerp)."""
+    from scipy.spatial.transform import Rotation, Slerp  # scipy loads slowly: only here
+
     fractions = np.asarray(fractions, float)
     slerp = Slerp([0.0, 1.0], Rotation.from_matrix([T_start[:3, :3], T_goal[:3, :3]]))
     poses = np.tile(np.eye(4), (len(fractions), 1, 1))
