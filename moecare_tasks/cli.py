@@ -39,7 +39,8 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
         f"({metrics['n_probes_failed']} failed), max force {metrics['max_force_n']:.2f} N, "
-        f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time"
+        f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time "
+        f"(real-time factor {metrics['real_time_factor']:.2f})"
     )
     if metrics.get("message"):
         print(f"  {metrics['message']}")

@@ -5,7 +5,8 @@ the end of every probe, so a run that fails or is interrupted keeps all it measu
 
 Layout:
     metrics.json    summary figures (tree, status, n_probes, n_probes_failed, max_force_n,
-                    wall_time_s, sim_time_s, per-probe records, accuracy figures when known)
+                    wall_time_s, sim_time_s, real_time_factor (rig time over wall time),
+                    per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
     probe_contacts.npz  the same per probe, as conditioned on, for replaying a run into
@@ -161,6 +162,11 @@ class RunFolder:
     def flush(self) -> None:
         self.metrics["wall_time_s"] = round(time.monotonic() - self.started_wall_s, 3)
         self.metrics["sim_time_s"] = round(self.clock(), 6)
+        wall = self.metrics["wall_time_s"]
+        # Rig time over wall time: 1.0 or more keeps up with a real rig.
+        self.metrics["real_time_factor"] = (
+            round(self.metrics["sim_time_s"] / wall, 3) if wall else 0.0
+        )
         self.metrics["probes"] = self.probes
         write_atomic(self.path / "metrics.json", json.dumps(_jsonable(self.metrics), indent=2))
         if self.contacts:
