@@ -8,6 +8,7 @@
     moecare sim bench [--n N] [--seed S]
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
+    moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
@@ -185,6 +186,27 @@ def _bench_shape(args: argparse.Namespace) -> int:
         _write_rows(args.json, rows)
     print(shape.format_table(rows))
     return _report_goals(shape.goals(rows))
+
+
+def _bench_pipeline(args: argparse.Namespace) -> int:
+    import dataclasses
+    import os
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # before open3d loads: one-core timings
+    from moecare_tasks.benches import pipeline
+
+    config = pipeline.PipelineBenchConfig()
+    if args.presses:
+        config = dataclasses.replace(config, presses=args.presses)
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    rows, agreement = pipeline.run_pipeline_bench(config, show)
+    _write_rows(args.json, rows)
+    print(pipeline.format_table(rows))
+    print(f"fast vs reference: {json.dumps(agreement)}")
+    return _report_goals(pipeline.goals(rows, agreement))
 
 
 def _row_counts(text: str) -> tuple[int, int, int]:
@@ -383,6 +405,12 @@ def build_parser() -> argparse.ArgumentParser:
     shape.add_argument("--json", help="write the table's rows to this JSON file")
     shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
     shape.set_defaults(func=_bench_shape)
+    pipeline_bench = benches.add_parser(
+        "pipeline", help="the per-frame perception chain on one core, reference vs fast path"
+    )
+    pipeline_bench.add_argument("--json", help="write the rows to this JSON file")
+    pipeline_bench.add_argument("--presses", type=int, help="recorded presses (default 4)")
+    pipeline_bench.set_defaults(func=_bench_pipeline)
     contact_bench = benches.add_parser(
         "contact", help="Table II: contact localisation, ours vs KNN and the geometric extreme"
     )

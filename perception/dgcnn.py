@@ -106,8 +106,15 @@ class EdgeConv(nn.Module):
 
     The linear map of the edge features splits as W [x_j - x_i; x_i] = W_a x_j + (W_b - W_a) x_i,
     so it is applied per point and only its output is gathered along the edges (the same
-    function as applying it per edge, k times cheaper).
+    function as applying it per edge, k times cheaper). In eval mode batch norm is a fixed
+    affine map per channel and leaky ReLU is increasing, so the max over the edges of
+    act(norm(e)) is act(norm(max e)) where the channel's scale is positive and act(norm(min e))
+    where it is negative: inference pools the gathered features first and normalises N points
+    instead of N k edges (`pool_first`; training always takes the edge-wise path).
     """
+
+    pool_first = True
+    """Eval-mode inference pools before normalising (False: the edge-wise reference)."""
 
     def __init__(self, in_channels: int, out_channels: int, k: int) -> None:
         super().__init__()
@@ -121,8 +128,20 @@ class EdgeConv(nn.Module):
         """(B, C, N) -> (B, out_channels, N)."""
         idx = knn_indices(x, self.k)
         a = self.neighbour(x)
-        edges = gather_neighbours(a, idx) + (self.centre(x) - a).unsqueeze(3)
-        return self.act(self.norm(edges)).max(dim=-1).values
+        centre = self.centre(x) - a
+        if self.training or not self.pool_first:
+            edges = gather_neighbours(a, idx) + centre.unsqueeze(3)
+            return self.act(self.norm(edges)).max(dim=-1).values
+        B, C, N = a.shape
+        flat = (idx + (torch.arange(B, device=a.device) * N).view(B, 1, 1)).reshape(-1)
+        picked = a.transpose(1, 2).reshape(B * N, C)[flat].view(B, N, self.k, C)
+        norm = self.norm
+        scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+        # (B, N, C), channels contiguous (amax and amin run much faster than aminmax here).
+        pooled = torch.where(scale >= 0, picked.amax(dim=2), picked.amin(dim=2))
+        pooled = pooled.transpose(1, 2) + centre
+        shift = norm.bias - norm.running_mean * scale
+        return self.act(pooled * scale.view(1, -1, 1) + shift.view(1, -1, 1))
 
 
 class ContactDgcnn(nn.Module):

@@ -8,6 +8,10 @@ camera frame where depth is valid (depth holes contribute no points), and cluste
 the slant of the disc) and its spread fit a disc of the marker radius; its centre is the mean of
 its points near their per-axis median. Specks of red elsewhere are too small or too large.
 Detections are unordered; `marker_tracking` gives them identities.
+
+Only a small part of the image can hold the markers: given where they are expected
+(`marker_regions`), detection looks only inside rectangles around them, which the colour
+conversion, masks and pixel lists then cover instead of the whole frame.
 """
 
 from __future__ import annotations
@@ -40,6 +44,9 @@ class KeypointConfig:
         max_spread_fraction: largest RMS spread along the main axis as a fraction of the marker
             radius (a disc has 0.5).
         min_depth_m, max_depth_m: depth range of marker points, m.
+        roi_margin_m: a tracker that knows where the markers should be looks only within this
+            distance of them (`marker_regions`; it keeps the marker gate, the disc and the
+            cleaning inside), m; 0 searches the whole frame.
     """
 
     hue_max_deg: float = 12.0
@@ -57,6 +64,55 @@ class KeypointConfig:
     max_spread_fraction: float = 0.8
     min_depth_m: float = 0.02
     max_depth_m: float = 0.6
+    roi_margin_m: float = 0.012
+
+    def __post_init__(self) -> None:
+        if self.roi_margin_m < 0:
+            raise ValueError(
+                f"roi_margin_m must be >= 0 (0: the whole frame), got {self.roi_margin_m}"
+            )
+
+
+Region = tuple[int, int, int, int]
+"""An image rectangle (v0, v1, u0, u1): rows v0..v1-1, columns u0..u1-1, px."""
+
+
+def marker_regions(
+    expected_cam_m: np.ndarray, K: np.ndarray, image_shape: tuple[int, int], margin_m: float
+) -> list[Region]:
+    """Rectangles that hold every point within `margin_m` of the expected marker centres
+    (M, 3) (camera frame, m; NaN rows ignored) in an image of `image_shape` (H, W), merged where
+    they overlap. Empty when no centre lies in front of the camera."""
+    H, W = image_shape
+    centres = np.asarray(expected_cam_m, dtype=float).reshape(-1, 3)
+    centres = centres[np.all(np.isfinite(centres), axis=1) & (centres[:, 2] > margin_m)]
+    x, y, z = centres.T
+    # Within margin_m of a centre at depth z, X/Z stays within margin_m (1 + |x/z|) / (z -
+    # margin_m) of x/z (the same for y).
+    reach = margin_m / (z - margin_m)
+    u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+    du, dv = K[0, 0] * reach * (1 + np.abs(x / z)), K[1, 1] * reach * (1 + np.abs(y / z))
+    v_range = np.clip([np.floor(v - dv), np.ceil(v + dv) + 1], 0, H).astype(int)
+    u_range = np.clip([np.floor(u - du), np.ceil(u + du) + 1], 0, W).astype(int)
+    boxes = [
+        [v0, v1, u0, u1]
+        for v0, v1, u0, u1 in zip(*v_range, *u_range, strict=True)
+        if v1 > v0 and u1 > u0
+    ]
+    merged = True
+    while merged:  # merge overlapping rectangles until none overlap
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                if a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]:
+                    boxes[i] = [min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])]
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [tuple(b) for b in boxes]
 
 
 def red_mask(color: np.ndarray, config: KeypointConfig = KeypointConfig()) -> np.ndarray:
@@ -103,11 +159,36 @@ def _dbscan_labels(points: np.ndarray, config: KeypointConfig) -> np.ndarray:
     return np.asarray(labels)[inverse]
 
 
+def _marker_masks(
+    color: np.ndarray,
+    depth_m: np.ndarray,
+    config: KeypointConfig,
+    regions: list[Region] | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(red mask, red-with-depth mask (both HxW), their pixels (N, 2) as (v, u), depths (N,))
+    over the whole image (regions None) or inside the given rectangles only."""
+    if regions is None:
+        red = red_mask(color, config)
+        mask = red & (depth_m > config.min_depth_m) & (depth_m < config.max_depth_m)
+        return red, mask, np.argwhere(mask), depth_m[mask]
+    red = np.zeros(depth_m.shape, dtype=bool)
+    mask = np.zeros(depth_m.shape, dtype=bool)
+    pixels, depths = [np.empty((0, 2), np.int64)], [np.empty(0, depth_m.dtype)]
+    for v0, v1, u0, u1 in regions:
+        r = red[v0:v1, u0:u1] = red_mask(np.ascontiguousarray(color[v0:v1, u0:u1]), config)
+        d = depth_m[v0:v1, u0:u1]
+        m = mask[v0:v1, u0:u1] = r & (d > config.min_depth_m) & (d < config.max_depth_m)
+        pixels.append(np.argwhere(m) + np.array([v0, u0]))
+        depths.append(d[m])
+    return red, mask, np.concatenate(pixels), np.concatenate(depths)
+
+
 def detect_markers(
     color: np.ndarray,
     depth_m: np.ndarray,
     K: np.ndarray,
     config: KeypointConfig = KeypointConfig(),
+    regions: list[Region] | None = None,
 ) -> np.ndarray:
     """Centres (N, 3) of the red markers seen in one frame, camera frame, m (unordered).
 
@@ -116,15 +197,15 @@ def detect_markers(
         depth_m: HxW depth aligned with `color`, m, 0 where there is no reading.
         K: 3x3 pinhole intrinsics, px.
         config: detection settings.
+        regions: look only inside these rectangles (`marker_regions`, not overlapping); None:
+            the whole image.
     """
     if depth_m.shape != color.shape[:2]:
         raise ValueError(f"depth_m {depth_m.shape} must match the colour image {color.shape[:2]}")
-    red = red_mask(color, config)
-    mask = red & (depth_m > config.min_depth_m) & (depth_m < config.max_depth_m)
-    pixels = np.argwhere(mask)
+    red, mask, pixels, z = _marker_masks(color, depth_m, config, regions)
     if len(pixels) < config.min_points:
         return np.empty((0, 3))
-    z = depth_m[mask].astype(float)
+    z = z.astype(float)
     points = back_project(pixels, z, K)
     labels = _dbscan_labels(points, config)
     footprint_m2 = z**2 / (K[0, 0] * K[1, 1])  # area a pixel covers facing the camera

@@ -80,6 +80,23 @@ class MarkerTracker:
                 prediction[i] += (self._last[nbrs] - self._anchor[i, nbrs]).mean(axis=0)
         return prediction
 
+    @property
+    def n_tracked(self) -> int:
+        """How many markers were seen in the last frame (all of them after a reset)."""
+        return int(self._tracked.sum())
+
+    def prediction(self, predicted_cam_m: np.ndarray | None = None) -> np.ndarray:
+        """(M, 3) where `update` will look for each marker: `predict()`, replaced by the rows
+        of `predicted_cam_m` (M, 3) that are finite."""
+        prediction = self.predict()
+        if predicted_cam_m is not None:
+            given = np.asarray(predicted_cam_m, dtype=float)
+            if given.shape != prediction.shape:
+                raise ValueError(f"predicted_cam_m must be {prediction.shape}, got {given.shape}")
+            usable = np.all(np.isfinite(given), axis=1)
+            prediction[usable] = given[usable]
+        return prediction
+
     def update(
         self, detections_cam_m: np.ndarray, predicted_cam_m: np.ndarray | None = None
     ) -> Markers:
@@ -94,13 +111,7 @@ class MarkerTracker:
             The markers of this frame: positions (NaN where missing) and visibility.
         """
         detections = np.asarray(detections_cam_m, dtype=float).reshape(-1, 3)
-        prediction = self.predict()
-        if predicted_cam_m is not None:
-            given = np.asarray(predicted_cam_m, dtype=float)
-            if given.shape != prediction.shape:
-                raise ValueError(f"predicted_cam_m must be {prediction.shape}, got {given.shape}")
-            usable = np.all(np.isfinite(given), axis=1)
-            prediction[usable] = given[usable]
+        prediction = self.prediction(predicted_cam_m)
         M = len(prediction)
         positions = np.full((M, 3), np.nan)
         visible = np.zeros(M, dtype=bool)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.arap import ArapShapeEstimator, deflection_m
-from perception.keypoints import KeypointConfig, detect_markers
+from perception.keypoints import KeypointConfig, detect_markers, marker_regions
 from perception.marker_tracking import MarkerTracker, TrackingConfig
 from perception.service import ContactEstimate, FingerShape, Markers
 from perception.surface_service import SurfaceService
@@ -73,6 +73,12 @@ class MoeCarePipeline:
         self.contact = contact
         self.surface = surface
         self.keypoints = keypoints
+        least = tracking.reacquire_gate_m + keypoints.marker_radius_m
+        if 0 < keypoints.roi_margin_m < least:
+            raise ValueError(
+                f"keypoints.roi_margin_m ({keypoints.roi_margin_m} m) must be 0 (the whole frame) "
+                f"or beyond the tracker's gate plus the marker radius ({least} m)"
+            )
         self.T_cam_moe = np.linalg.inv(template.T_moe_cam)
         self.arap = ArapShapeEstimator(
             template.rest_vertices_m,
@@ -87,12 +93,30 @@ class MoeCarePipeline:
         self.last_free: np.ndarray = template.rest_vertices_m
 
     def find_markers(self, color: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Markers:
-        detections = detect_markers(color, depth_m, K, self.keypoints)
-        predicted = None
-        if self.last_fit is not None:
-            handles = self.last_fit[self.template.marker_vertex_ids]
-            predicted = _apply(self.T_cam_moe, handles)
-        return self.tracker.update(detections, predicted)
+        return self.identify(self.detect(color, depth_m, K))
+
+    def detect(self, color: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """The frame's marker centres (N, 3), camera frame, unordered: within
+        `KeypointConfig.roi_margin_m` of where the tracker will look for each marker (the whole
+        frame when the margin is 0). A margin beyond the tracker's gates and the marker disc
+        keeps every detection the tracker could accept, so identities are those of a
+        whole-frame search."""
+        margin = self.keypoints.roi_margin_m
+        regions = None
+        if margin > 0:
+            expected = self.tracker.prediction(self._predicted_markers())
+            regions = marker_regions(expected, K, depth_m.shape, margin)
+        return detect_markers(color, depth_m, K, self.keypoints, regions)
+
+    def identify(self, detections_cam_m: np.ndarray) -> Markers:
+        """Marker identities for one frame's detections (camera frame)."""
+        return self.tracker.update(detections_cam_m, self._predicted_markers())
+
+    def _predicted_markers(self) -> np.ndarray | None:
+        """The handle vertices of the last fit in the camera frame (None before a fit)."""
+        if self.last_fit is None:
+            return None
+        return _apply(self.T_cam_moe, self.last_fit[self.template.marker_vertex_ids])
 
     def reset_tracking(
         self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
