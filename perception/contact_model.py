@@ -33,7 +33,9 @@ class ContactModelConfig:
         device: 'cpu', 'cuda', or 'auto' (CUDA when available, else CPU).
         threshold: contact probability a vertex needs to count as a contact point, in (0, 1);
             0 uses the checkpoint's threshold (tuned on its held-out split).
-        threads: CPU threads torch may use for inference (0: torch's default).
+        threads: CPU threads torch may use for inference (0: torch's default). One keeps a
+            frame's inference on one core, beside the camera and the simulator, rather than
+            contending with them for the machine's cores.
         min_points: when fewer vertices reach the threshold, the most probable ones up to this
             many are the contact points (call it on shapes known to be in contact, e.g. after
             the press saw the deflection; 0 allows an empty answer). Topping up to 10 put the
@@ -47,7 +49,7 @@ class ContactModelConfig:
     checkpoint: str = ""
     device: Literal["cpu", "cuda", "auto"] = "auto"
     threshold: float = 0.0
-    threads: int = 0
+    threads: int = 1
     min_points: int = 1
     approach_moe: tuple[float, float, float] = PRESS_APPROACH_MOE
 

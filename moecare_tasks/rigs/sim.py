@@ -5,7 +5,7 @@ straight-line trapezoidal profile, servos the tendons, re-solves both fingers ag
 subject (warm-started; the contact is skipped while the subject is out of reach of the
 fingers), feeds the contact wrench through the wrist-sensor model and checks the force ceiling
 (`SafeArm.watch`). The camera renders lazily: frames are taken at the camera's frame rate and
-rendered when `latest()` asks for them.
+rendered when their pixels are first read (the force guard reads only their stamps).
 
 Default placement (SubjectConfig.pose): the head centre 0.5 m in front of the robot base (+x),
 0.165 m above the base plane (the table) so the neck rests on it, face turned away from the
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +41,7 @@ from moecare_tasks.sim.camera import (
     CameraConfig,
     HairStrands,
     SceneMesh,
+    StaticScene,
     finger_mesh,
     render,
 )
@@ -452,6 +453,8 @@ class SimCamera:
         self.frame: _FrameState | None = None
         self._cached: RgbdFrame | None = None
         self._cached_index = -1
+        self._static: StaticScene | None = None
+        self._static_near = np.zeros(0, dtype=bool)
         self.K = config.K()
 
     def capture(self, frame: _FrameState) -> None:
@@ -459,27 +462,73 @@ class SimCamera:
         self.frame = frame
 
     def latest(self) -> RgbdFrame | None:
+        """The newest frame; its pixels are rendered when first read (the force guard reads
+        only its stamp)."""
         if self.frame is None:
             return None
         if self._cached_index != self.frame.index:
             frame = self.frame
-            finger_moe = finger_mesh(
-                frame.finger_surface_m, self.finger_faces, self.finger_rest_m, self.marker_rest_m
-            )
-            finger = finger_moe.transformed(frame.T_base_moe)
-            meshes = [finger, *self.scene]
-            if self.strands is not None:
-                meshes.append(self.strands.draped_over(finger).mesh())
-            if frame.caught_strands is not None:
-                caught = frame.caught_strands.draped_over(finger_moe)
-                meshes.append(caught.transformed(frame.T_base_moe).mesh())
-            rng = np.random.default_rng([self.seed, frame.index])
-            color, depth = render(self.config, frame.T_base_cam, meshes, rng)
-            self._cached = RgbdFrame(
-                color, depth, self.K.copy(), self.T_tcp_cam.copy(), frame.stamp_s
+            self._cached = _RenderedOnRead(
+                lambda: self._render(frame), self.K.copy(), self.T_tcp_cam.copy(), frame.stamp_s
             )
             self._cached_index = frame.index
         return self._cached
+
+    def _render(self, frame: _FrameState) -> tuple[np.ndarray, np.ndarray]:
+        """The frame: the fingers, the strands they may push and the locks caught around them
+        move; the rest of the scene (subject, table, the other strands) is cast as a static
+        scene, rebuilt only when the set of strands near the fingers changes."""
+        finger_moe = finger_mesh(
+            frame.finger_surface_m, self.finger_faces, self.finger_rest_m, self.marker_rest_m
+        )
+        finger = finger_moe.transformed(frame.T_base_moe)
+        meshes = [finger]
+        near = np.zeros(0, dtype=bool)
+        if self.strands is not None:
+            near = self.strands.near(finger)
+            if near.any():
+                meshes.append(self.strands.subset(near).draped_over(finger).mesh())
+        if self._static is None or not np.array_equal(near, self._static_near):
+            static = list(self.scene)
+            if self.strands is not None and not near.all():
+                static.append(self.strands.subset(~near).mesh())
+            self._static, self._static_near = StaticScene(static), near
+        if frame.caught_strands is not None:
+            caught = frame.caught_strands.draped_over(finger_moe)
+            meshes.append(caught.transformed(frame.T_base_moe).mesh())
+        rng = np.random.default_rng([self.seed, frame.index])
+        return render(self.config, frame.T_base_cam, meshes, rng, static=self._static)
+
+
+class _RenderedOnRead(RgbdFrame):
+    """An RgbdFrame whose colour and depth are rendered when first read (then kept); the
+    frame's content is fixed when it is taken, so when it is rendered changes nothing."""
+
+    def __init__(
+        self,
+        render_fn: Callable[[], tuple[np.ndarray, np.ndarray]],
+        K: np.ndarray,
+        T_tcp_cam: np.ndarray,
+        stamp_s: float,
+    ) -> None:
+        for name, value in (("K", K), ("T_tcp_cam", T_tcp_cam), ("stamp_s", stamp_s)):
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "_render_fn", render_fn)
+        object.__setattr__(self, "_pixels", None)
+
+    def _rendered(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._pixels is None:
+            object.__setattr__(self, "_pixels", self._render_fn())
+            object.__setattr__(self, "_render_fn", None)
+        return self._pixels
+
+    @property
+    def color(self) -> np.ndarray:
+        return self._rendered()[0]
+
+    @property
+    def depth_m(self) -> np.ndarray:
+        return self._rendered()[1]
 
 
 class SimRig:

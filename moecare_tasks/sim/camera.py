@@ -132,6 +132,18 @@ class HairStrands:
         c = self.centrelines_m @ T_a_b[:3, :3].T + T_a_b[:3, 3]
         return replace(self, centrelines_m=c)
 
+    def near(self, obstacle: SceneMesh) -> np.ndarray:
+        """(S,) bool: the strands `draped_over(obstacle)` may move (a centreline point within
+        the obstacle's box grown by two radii); the others it leaves as they are."""
+        lo = obstacle.vertices_m.min(axis=0) - 2 * self.radius_m
+        hi = obstacle.vertices_m.max(axis=0) + 2 * self.radius_m
+        inside = np.all((self.centrelines_m >= lo) & (self.centrelines_m <= hi), axis=2)
+        return inside.any(axis=1)
+
+    def subset(self, keep: np.ndarray) -> HairStrands:
+        """The strands where `keep` (S,) is True."""
+        return replace(self, centrelines_m=self.centrelines_m[keep], colors=self.colors[keep])
+
     def draped_over(self, obstacle: SceneMesh) -> HairStrands:
         """The strands pushed out of a closed mesh (the fingers pressing into the hair): every
         centreline point inside or within a radius of it moves onto its surface, so the strands
@@ -279,19 +291,67 @@ def _marker_faces(mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: i
     return near
 
 
+class StaticScene:
+    """Meshes that stay put from frame to frame (the subject, the table), with their
+    ray-casting scene and face colours built once. Markers are painted on moving meshes only.
+
+    Args:
+        meshes: the static part of the scene (one frame for all of them).
+    """
+
+    def __init__(self, meshes: list[SceneMesh]) -> None:
+        if any(m.marker_centres_rest_m is not None for m in meshes):
+            raise ValueError("static meshes carry no markers: give marked meshes per frame")
+        sizes = np.cumsum([0] + [len(m.vertices_m) for m in meshes])
+        vertices = np.concatenate([m.vertices_m for m in meshes]).astype(np.float32)
+        faces = np.concatenate([m.faces + sizes[k] for k, m in enumerate(meshes)])
+        colors = np.concatenate([m.colors for m in meshes]).astype(np.float32)
+        self.face_rgb = colors[faces].mean(axis=1)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            o3d.core.Tensor(vertices), o3d.core.Tensor(faces.astype(np.uint32))
+        )
+
+
+def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
+    """Ray-cast (..., 6) rays; t_hit (inf: no hit), primitive ids, uvs and normals."""
+    hit = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
+    keys = ("t_hit", "primitive_ids", "primitive_uvs", "primitive_normals")
+    return {k: hit[k].numpy() for k in keys}
+
+
+def _image_box(config: CameraConfig, T_world_cam: np.ndarray, vertices_m: np.ndarray):
+    """Rows and columns (v0, v1, u0, u1) that the meshes with these vertices can cover in the
+    image (the whole image when a vertex lies at or behind the camera plane)."""
+    H, W = config.height_px, config.width_px
+    T_cam_world = np.linalg.inv(T_world_cam)
+    cam = vertices_m @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if len(cam) == 0 or cam[:, 2].min() <= 1e-6:
+        return 0, H, 0, W
+    u = config.fx_px * cam[:, 0] / cam[:, 2] + config.cx_px
+    v = config.fy_px * cam[:, 1] / cam[:, 2] + config.cy_px
+    v0, v1 = int(np.clip(np.floor(v.min()) - 1, 0, H)), int(np.clip(np.ceil(v.max()) + 2, 0, H))
+    u0, u1 = int(np.clip(np.floor(u.min()) - 1, 0, W)), int(np.clip(np.ceil(u.max()) + 2, 0, W))
+    return v0, v1, u0, u1
+
+
 def render(
     config: CameraConfig,
     T_world_cam: np.ndarray,
     meshes: list[SceneMesh],
     rng: np.random.Generator | None = None,
+    static: StaticScene | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render colour (HxWx3 uint8) and depth (HxW float32, m, 0 = invalid).
 
     Args:
         config: camera model.
         T_world_cam: camera pose in the frame the meshes are given in.
-        meshes: the scene; nearest hit wins (occlusion).
+        meshes: the scene (with `static`, its moving part); nearest hit wins (occlusion).
         rng: noise source; None renders without noise.
+        static: the scene's static part, built once; `meshes` are then cast only on the
+            pixels they can cover, and the nearer hit of the two wins. The frame is the one
+            the whole scene would give.
     """
     H, W = config.height_px, config.width_px
     sizes = np.cumsum([0] + [len(m.vertices_m) for m in meshes])
@@ -306,18 +366,33 @@ def render(
     rays = np.empty((H, W, 6), dtype=np.float32)
     rays[..., :3] = T_world_cam[:3, 3]
     rays[..., 3:] = dirs_cam @ R.T  # z = 1 in the camera: the hit parameter is the depth
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
-    depth = hit["t_hit"].numpy()
+    if static is None:
+        hit = _cast(scene, rays)
+        moving = np.ones((H, W), dtype=bool)
+    else:
+        hit = _cast(static.scene, rays)
+        v0, v1, u0, u1 = _image_box(config, T_world_cam, vertices)
+        near = _cast(scene, rays[v0:v1, u0:u1])
+        moving = np.zeros((H, W), dtype=bool)
+        moving[v0:v1, u0:u1] = near["t_hit"] < hit["t_hit"][v0:v1, u0:u1]
+        for key, values in near.items():
+            hit[key][v0:v1, u0:u1][moving[v0:v1, u0:u1]] = values[moving[v0:v1, u0:u1]]
+    depth = hit["t_hit"]
     valid = np.isfinite(depth)
 
-    prim = hit["primitive_ids"].numpy()[valid].astype(np.int64)
+    prim = hit["primitive_ids"][valid].astype(np.int64)
+    mine = moving[valid]  # hits on `meshes` (the rest are on the static scene)
     # Flat colour per face (the meshes are fine; marker discs are painted per pixel below).
-    rgb = colors[faces].mean(axis=1)[prim]
+    rgb = np.empty((len(prim), 3), dtype=np.float32)
+    rgb[mine] = colors[faces].mean(axis=1)[prim[mine]]
+    if static is not None:
+        rgb[~mine] = static.face_rgb[prim[~mine]]
     for k, mesh in enumerate(meshes):
         if mesh.marker_centres_rest_m is None or mesh.rest_vertices_m is None:
             continue
-        on = np.flatnonzero(_marker_faces(mesh, config.marker_radius_m, face_sizes, k)[prim])
-        uv = hit["primitive_uvs"].numpy()[valid][on]
+        near_marker = _marker_faces(mesh, config.marker_radius_m, face_sizes, k)
+        on = np.flatnonzero(mine & near_marker[np.where(mine, prim, 0)])
+        uv = hit["primitive_uvs"][valid][on]
         u, v = uv[:, 0:1], uv[:, 1:2]
         local = faces[prim[on]] - sizes[k]
         rest_v = mesh.rest_vertices_m
@@ -327,7 +402,7 @@ def render(
         d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
         rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = MARKER_RGB
     # Two-sided Lambert shading with the light at the camera.
-    normals_cam = hit["primitive_normals"].numpy()[valid] @ R
+    normals_cam = hit["primitive_normals"][valid] @ R
     cos = np.abs(np.sum(normals_cam * unit_cam[valid], axis=-1, keepdims=True))
     color = np.empty((H, W, 3), dtype=np.float32)
     color[:] = BACKGROUND_RGB * 255.0

@@ -1,0 +1,46 @@
+"""The rig's layered render (a static scene built once, the moving meshes cast only where they
+can appear) gives the frame the whole scene gives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from moecare_tasks.sim.camera import CameraConfig, StaticScene, finger_mesh, render
+from moecare_tasks.sim.moe_model import MoeModel, MoeParams
+from moecare_tasks.sim.subjects import SubjectConfig, build_subject
+from tests.test_sim_camera import scalp_pose
+
+CAMERA = CameraConfig().resized(424, 240)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    model = MoeModel(MoeParams())
+    result = model.solve(np.zeros(4))
+    hairy = build_subject(SubjectConfig(seed=1, n_hair_strands=300))
+    markers = model.rest_surface_m[model.marker_vertex_ids]
+    moe = finger_mesh(result.surface_m, model.surface_faces, model.rest_surface_m, markers)
+    return hairy, moe.transformed(scalp_pose(hairy)), scalp_pose(hairy) @ CAMERA.T_moe_cam()
+
+
+def test_layered_render_is_the_whole_scene_render(scene):
+    hairy, fingers, T_s_cam = scene
+    near = hairy.strands.near(fingers)
+    assert near.any() and not near.all()
+    draped = hairy.strands.draped_over(fingers)
+    # draped_over moves only the strands `near` picks out.
+    assert np.array_equal(draped.centrelines_m[~near], hairy.strands.centrelines_m[~near])
+    whole = [fingers, *hairy.visuals, draped.mesh()]
+    color, depth = render(CAMERA, T_s_cam, whole, np.random.default_rng(4))
+    static = StaticScene([*hairy.visuals, hairy.strands.subset(~near).mesh()])
+    moving = [fingers, hairy.strands.subset(near).draped_over(fingers).mesh()]
+    color2, depth2 = render(CAMERA, T_s_cam, moving, np.random.default_rng(4), static=static)
+    # The same frame: each ray meets the same triangles whichever scene holds them.
+    assert np.array_equal(color, color2) and np.array_equal(depth, depth2)
+
+
+def test_static_scenes_carry_no_markers(scene):
+    _, fingers, _ = scene
+    with pytest.raises(ValueError, match="no markers"):
+        StaticScene([fingers])
