@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -190,9 +191,7 @@ def _bench_shape(args: argparse.Namespace) -> int:
 
 def _bench_pipeline(args: argparse.Namespace) -> int:
     import dataclasses
-    import os
 
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # before open3d loads: one-core timings
     from moecare_tasks.benches import pipeline
 
     config = pipeline.PipelineBenchConfig()
@@ -494,8 +493,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_thread_per_pool() -> None:
+    """Keep BLAS and OpenMP pools (numpy, scipy, open3d, torch) to one thread unless the
+    environment says otherwise: the simulator's and perception's matrices are small, and
+    threads that wait for each other on a busy 2-core machine cost more than they give.
+    Set before those libraries load (the commands import them lazily)."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _one_thread_per_pool()
     try:
         return args.func(args)
     except InputError as error:

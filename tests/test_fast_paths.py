@@ -75,3 +75,25 @@ def test_fast_and_reference_paths_agree_on_recorded_presses(reference_edge_conv)
         assert 0 < r["ms_median"] <= r["ms_p95"] and r["frames"] == 4
     assert bench.goals(rows, agreement)["fast path agrees with the reference"]
     assert "424x240" in bench.format_table(rows)
+
+
+def test_mesh_sdf_is_open3d_signed_distance():
+    import open3d as o3d
+    import trimesh
+
+    from moecare_tasks.sim.shapes import MeshSdf
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    sdf = MeshSdf(sphere.vertices, sphere.faces)
+    points = np.random.default_rng(2).normal(0.0, 0.04, (500, 3))
+    d, normals = sdf(points)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(sphere.vertices.astype(np.float32)),
+        o3d.core.Tensor(sphere.faces.astype(np.uint32)),
+    )
+    query = o3d.core.Tensor(points.astype(np.float32))
+    expected = scene.compute_signed_distance(query, nthreads=1, nsamples=3).numpy()
+    assert np.array_equal(d, expected.astype(float))
+    assert (d < 0).any() and (d > 0).any()
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)

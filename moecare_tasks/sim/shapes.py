@@ -209,12 +209,16 @@ class MeshSdf:
         R, t = self.pose[:3, :3], self.pose[:3, 3]
         local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
         q = self._o3d.core.Tensor(local)
+        closest = self._scene.compute_closest_points(q, nthreads=self.nthreads)
+        c32 = closest["points"].numpy()
         # The sign is a majority over 3 rays: one ray's parity can miscount at an edge, which
         # once put a finger point 94 mm inside the head form in one control step (667 N).
-        d = self._scene.compute_signed_distance(q, nthreads=self.nthreads, nsamples=3)
-        d = d.numpy().astype(float)
-        closest = self._scene.compute_closest_points(q, nthreads=self.nthreads)
-        c = closest["points"].numpy().astype(float)
+        # (open3d's compute_signed_distance is this distance with this sign, bit for bit, but
+        # finds the closest points a second time.)
+        inside = self._scene.compute_occupancy(q, nthreads=self.nthreads, nsamples=3).numpy()
+        d = np.linalg.norm(local - c32, axis=1) * np.where(inside > 0.5, -1.0, 1.0)
+        d = d.astype(np.float32).astype(float)
+        c = c32.astype(float)
         face_n = closest["primitive_normals"].numpy().astype(float)
         v = (local - c) * np.sign(d)[:, None]
         vn = np.linalg.norm(v, axis=1)
