@@ -80,11 +80,6 @@ class MarkerTracker:
                 prediction[i] += (self._last[nbrs] - self._anchor[i, nbrs]).mean(axis=0)
         return prediction
 
-    @property
-    def n_tracked(self) -> int:
-        """How many markers were seen in the last frame (all of them after a reset)."""
-        return int(self._tracked.sum())
-
     def prediction(self, predicted_cam_m: np.ndarray | None = None) -> np.ndarray:
         """(M, 3) where `update` will look for each marker: `predict()`, replaced by the rows
         of `predicted_cam_m` (M, 3) that are finite."""
