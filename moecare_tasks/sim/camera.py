@@ -280,14 +280,26 @@ def _pixel_rays(config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     return dirs, unit
 
 
+_MARKER_FACES: dict[tuple, tuple] = {}
+"""Marked faces per (rest vertices, faces, marker centres, radius): the rest shape of a marked
+mesh is the same in every frame. Keyed by the arrays' ids, which the entry keeps alive."""
+
+
 def _marker_faces(mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: int) -> np.ndarray:
     """(total faces,) bool: the faces of scene mesh k that a marker disc may reach (at rest)."""
-    rest = mesh.rest_vertices_m[mesh.faces]  # (F, 3 corners, 3)
-    centre = rest.mean(axis=1)
-    reach = radius_m + np.linalg.norm(rest - centre[:, None], axis=2).max(axis=1)
-    d2 = ((centre[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
+    arrays = (mesh.rest_vertices_m, mesh.faces, mesh.marker_centres_rest_m)
+    key = (*map(id, arrays), radius_m)
+    cached = _MARKER_FACES.get(key)
+    if cached is None or any(a is not b for a, b in zip(cached[0], arrays, strict=True)):
+        rest = mesh.rest_vertices_m[mesh.faces]  # (F, 3 corners, 3)
+        centre = rest.mean(axis=1)
+        reach = radius_m + np.linalg.norm(rest - centre[:, None], axis=2).max(axis=1)
+        d2 = ((centre[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
+        if len(_MARKER_FACES) >= 8:
+            _MARKER_FACES.clear()
+        cached = _MARKER_FACES[key] = (arrays, d2.min(axis=1) < reach**2)
     near = np.zeros(face_sizes[-1], dtype=bool)
-    near[face_sizes[k] : face_sizes[k + 1]] = d2.min(axis=1) < reach**2
+    near[face_sizes[k] : face_sizes[k + 1]] = cached[1]
     return near
 
 
