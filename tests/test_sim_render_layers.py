@@ -44,3 +44,29 @@ def test_static_scenes_carry_no_markers(scene):
     _, fingers, _ = scene
     with pytest.raises(ValueError, match="no markers"):
         StaticScene([fingers])
+
+
+def test_rig_frames_render_when_their_pixels_are_read(monkeypatch):
+    import moecare_tasks.rigs.sim as sim_rig
+    from tests.test_sim_rig import make_rig
+
+    calls = []
+    real_render = sim_rig.render
+
+    def counted(*args, **kwargs):
+        calls.append(args[0])
+        return real_render(*args, **kwargs)
+
+    monkeypatch.setattr(sim_rig, "render", counted)
+    rig = make_rig()
+    for _ in range(3):
+        rig.step(0.04)
+        frame = rig.camera.latest()
+        assert frame.stamp_s <= rig.clock.now()  # the guard's read: no pixels
+    assert calls == []
+    color = frame.color
+    assert len(calls) == 1 and frame.depth_m.shape == color.shape[:2] and len(calls) == 1
+    # The frame is what rendering its scene at once gives.
+    camera = rig.camera
+    eager = camera._render(camera.frame)
+    assert np.array_equal(eager[0], color) and np.array_equal(eager[1], frame.depth_m)
