@@ -50,7 +50,8 @@ def calibrate_contact_offset(
         RuntimeError: the run ended without any contact to calibrate on.
     """
     from moecare_tasks.config import load_config
-    from moecare_tasks.runner import Session, resolve_tree, split_overrides
+    from moecare_tasks.runner import Session, split_overrides
+    from moecare_tasks.tree_files import resolve_tree
     from moecare_tasks.tree_language import load_tree
 
     tree_overrides, config_overrides = split_overrides(assignments)

@@ -14,6 +14,7 @@
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
     moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
+    moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -67,7 +69,8 @@ def _run(args: argparse.Namespace) -> int:
     print(
         f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
         f"({metrics['n_probes_failed']} failed), max force {metrics['max_force_n']:.2f} N, "
-        f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time"
+        f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time "
+        f"(real-time factor {metrics['real_time_factor']:.2f})"
     )
     if metrics.get("message"):
         label = "cause" if outcome.status != "success" else "note"
@@ -127,7 +130,7 @@ def _calibrate_contact_offset(args: argparse.Namespace) -> int:
 
 
 def _tree_validate(args: argparse.Namespace) -> int:
-    from moecare_tasks.runner import resolve_tree
+    from moecare_tasks.tree_files import resolve_tree
     from moecare_tasks.tree_language import validate_files
 
     errors, files = [], []
@@ -145,7 +148,7 @@ def _tree_validate(args: argparse.Namespace) -> int:
 
 
 def _tree_show(args: argparse.Namespace) -> int:
-    from moecare_tasks.runner import resolve_tree
+    from moecare_tasks.tree_files import resolve_tree
     from moecare_tasks.tree_language import load_tree
     from moecare_tasks.tree_render import render_dot, render_png, render_text
 
@@ -169,7 +172,7 @@ def _tree_show(args: argparse.Namespace) -> int:
 
 def _tree_export(args: argparse.Namespace) -> int:
     from moecare_tasks.btcpp_xml import export_btcpp
-    from moecare_tasks.runner import resolve_tree
+    from moecare_tasks.tree_files import resolve_tree
     from moecare_tasks.tree_language import dump_resolved, load_tree
 
     path = resolve_tree(args.file)
@@ -304,6 +307,25 @@ def _bench_shape(args: argparse.Namespace) -> int:
         _write_rows(args.json, rows)
     print(shape.format_table(rows))
     return _report_goals(shape.goals(rows))
+
+
+def _bench_pipeline(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import pipeline
+
+    config = pipeline.PipelineBenchConfig()
+    if args.presses:
+        config = dataclasses.replace(config, presses=args.presses)
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    rows, agreement = pipeline.run_pipeline_bench(config, show)
+    _write_rows(args.json, rows)
+    print(pipeline.format_table(rows))
+    print(f"fast vs reference: {json.dumps(agreement)}")
+    return _report_goals(pipeline.goals(rows, agreement))
 
 
 def _row_counts(text: str) -> tuple[int, int, int]:
@@ -567,6 +589,12 @@ def build_parser() -> argparse.ArgumentParser:
     shape.add_argument("--json", help="write the table's rows to this JSON file")
     shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
     shape.set_defaults(func=_bench_shape)
+    pipeline_bench = benches.add_parser(
+        "pipeline", help="the per-frame perception chain on one core, reference vs fast path"
+    )
+    pipeline_bench.add_argument("--json", help="write the rows to this JSON file")
+    pipeline_bench.add_argument("--presses", type=int, help="recorded presses (default 4)")
+    pipeline_bench.set_defaults(func=_bench_pipeline)
     contact_bench = benches.add_parser(
         "contact", help="Table II: contact localisation, ours vs KNN and the geometric extreme"
     )
@@ -664,8 +692,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_thread_per_pool() -> None:
+    """Keep BLAS and OpenMP pools (numpy, scipy, open3d, torch) to one thread unless the
+    environment says otherwise: the simulator's and perception's matrices are small, and
+    threads that wait for each other on a busy 2-core machine cost more than they give.
+    Set before those libraries load (the commands import them lazily)."""
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    _one_thread_per_pool()
     try:
         return args.func(args)
     except InputError as error:
