@@ -14,10 +14,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from perception.priors import SdfPrior
+if TYPE_CHECKING:  # the priors load open3d, which the CLI's light commands must not
+    from perception.priors import SdfPrior
 
 
 @dataclass(frozen=True)
