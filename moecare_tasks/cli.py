@@ -436,9 +436,9 @@ def _report_goals(goals: dict[str, bool]) -> int:
 
 def _record(args: argparse.Namespace) -> int:
     from moecare_tasks.config import load_config
-    from moecare_tasks.rigs.factory import make_rig
     from moecare_tasks.rigs.recording import record
     from moecare_tasks.typed_yaml import parse_assignments
+    from moecare_tasks.wiring import make_rig
 
     config = load_config(args.config, parse_assignments(args.set or []))
     rig = make_rig(config)

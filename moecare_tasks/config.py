@@ -14,9 +14,9 @@ from typing import Literal
 
 import numpy as np
 import yaml
-from scipy.spatial.transform import Rotation
 
-from moecare_tasks.rigs.interfaces import SafetyLimits
+from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits, pose_from
+from moecare_tasks.rigs.mock import MockRigConfig
 from moecare_tasks.rigs.real import RealRigConfig
 from moecare_tasks.rigs.sim import SimRigConfig
 from moecare_tasks.sim.subjects import SubjectConfig
@@ -29,67 +29,6 @@ from perception.surface_service import SurfaceServiceConfig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "configs" / "sim.yaml"
-
-
-def pose_from(position_m: tuple[float, ...], rpy_rad: tuple[float, ...]) -> np.ndarray:
-    """A 4x4 pose from a position (m) and roll-pitch-yaw angles (rad, extrinsic xyz)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy_rad).as_matrix()
-    T[:3, 3] = position_m
-    return T
-
-
-@dataclass(frozen=True)
-class MountConfig:
-    """Where MOE sits on the TCP and how long its fingers are.
-
-    Attributes:
-        tcp_to_moe_m: position of the MOE base in the TCP frame, m.
-        tcp_to_moe_rpy_rad: orientation of the MOE base in the TCP frame, rad.
-        finger_length_m: MOE base to fingertips along MOE z, m.
-    """
-
-    tcp_to_moe_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    tcp_to_moe_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    finger_length_m: float = 0.08
-
-    def __post_init__(self) -> None:
-        if not 0.01 <= self.finger_length_m <= 0.3:
-            raise ValueError("finger_length_m must be within [0.01, 0.3] m")
-
-    @property
-    def T_tcp_moe(self) -> np.ndarray:
-        return pose_from(self.tcp_to_moe_m, self.tcp_to_moe_rpy_rad)
-
-
-@dataclass(frozen=True)
-class MockRigConfig:
-    """The scripted, deterministic mock rig: a rigid sphere subject and scripted faults.
-
-    Attributes:
-        subject_center_m, subject_radius_m: the sphere the fingertips touch (base frame), m.
-        contact_stiffness_n_per_m: wrench per metre of fingertip penetration, N/m.
-        force_spike_n: extra force added between force_spike_start_s and force_spike_end_s.
-        wrench_stale_after_s, camera_stale_after_s: the sensor stops updating after this rig
-            time, s (negative: never).
-        tendon_time_constant_s: first-order servo response, s.
-    """
-
-    subject_center_m: tuple[float, float, float] = (0.5, 0.0, 0.2)
-    subject_radius_m: float = 0.09
-    contact_stiffness_n_per_m: float = 200.0
-    force_spike_n: float = 0.0
-    force_spike_start_s: float = -1.0
-    force_spike_end_s: float = -1.0
-    wrench_stale_after_s: float = -1.0
-    camera_stale_after_s: float = -1.0
-    tendon_time_constant_s: float = 0.05
-
-    def __post_init__(self) -> None:
-        if self.subject_radius_m <= 0:
-            raise ValueError("subject_radius_m must be positive")
-        if self.contact_stiffness_n_per_m <= 0:
-            raise ValueError("contact_stiffness_n_per_m must be positive")
 
 
 @dataclass(frozen=True)

@@ -27,13 +27,13 @@ from moecare_tasks.errors import InputError, InputErrors, did_you_mean
 from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.observers import RunObserver
 from moecare_tasks.report import ReportSheet
-from moecare_tasks.rigs.factory import make_perception, make_rig
-from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault
+from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
 from moecare_tasks.run_folder import RunFolder, check_run_folder, clear_run_folder
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
 from moecare_tasks.tree_nodes import Ensure
 from moecare_tasks.tree_render import render_dot, render_png
 from moecare_tasks.typed_yaml import parse_assignments
+from moecare_tasks.wiring import make_perception, make_rig
 from skills import keys
 from skills.base import SkillContext
 from skills.io import unclosed_probe_outcome
@@ -337,7 +337,7 @@ class Session:
     def step(self) -> None:
         """Advance the rig one control period; log its safety stops and, now and then, a reading."""
         self.rig.step(self.dt_s)
-        events = getattr(self.rig, "safety_events", [])
+        events = self.rig.safety_events
         for message in events[self.safety_logged :]:
             self.folder.event("rig_safety_stop", message=message)
         self.safety_logged = len(events)
@@ -386,9 +386,9 @@ class Session:
 
     def evaluate(self) -> None:
         """On a simulated rig, score the run against its ground truth (metrics + picture)."""
-        ground_truth = getattr(self.rig, "ground_truth", None)
-        if ground_truth is None:
+        if not isinstance(self.rig, SimulatedRig):
             return
+        ground_truth = self.rig.ground_truth
         folder = self.folder
         contacts = np.vstack(folder.contacts) if folder.contacts else np.zeros((0, 3))
         try:

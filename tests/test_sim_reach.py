@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from moecare_tasks.config import load_config
-from moecare_tasks.rigs.factory import make_rig
 from moecare_tasks.rigs.interfaces import MotionRefused
+from moecare_tasks.wiring import make_rig
 from skills.poses import approach_pose, transit_pose, translated_along_tool_z
 
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 class RigFault(RuntimeError):
@@ -172,6 +173,8 @@ class Rig(Protocol):
     Attributes:
         arm, tendons, camera, clock: the devices.
         limits: the safety limits this rig enforces itself.
+        safety_events: messages of the stops the rig made itself (force ceiling, workspace),
+            appended as they happen; the runner logs them.
     """
 
     arm: Arm
@@ -179,6 +182,7 @@ class Rig(Protocol):
     camera: Camera
     clock: Clock
     limits: SafetyLimits
+    safety_events: list[str]
 
     def step(self, dt_s: float) -> None:
         """Advance one control period: a simulated rig integrates `dt_s` of simulated time;
@@ -189,6 +193,18 @@ class Rig(Protocol):
     def close(self) -> None:
         """Stop motion and release the devices."""
         ...
+
+
+@runtime_checkable
+class SimulatedRig(Rig, Protocol):
+    """A rig that also knows the truth it simulates, for evaluation only: the runner scores a
+    run against it; skills and perception never read it.
+
+    Attributes:
+        ground_truth: the subject's true surface, task region and contacts (base frame).
+    """
+
+    ground_truth: Any
 
 
 HARD_MAXIMA: dict[str, tuple[float, str, str]] = {
@@ -253,3 +269,34 @@ class SafetyLimits:
     def in_workspace(self, position_m: np.ndarray) -> bool:
         lo, hi = np.asarray(self.workspace_min_m), np.asarray(self.workspace_max_m)
         return bool(np.all(position_m >= lo) and np.all(position_m <= hi))
+
+
+def pose_from(position_m: tuple[float, ...], rpy_rad: tuple[float, ...]) -> np.ndarray:
+    """A 4x4 pose from a position (m) and roll-pitch-yaw angles (rad, extrinsic xyz)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy_rad).as_matrix()
+    T[:3, 3] = position_m
+    return T
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """Where MOE sits on the TCP and how long its fingers are.
+
+    Attributes:
+        tcp_to_moe_m: position of the MOE base in the TCP frame, m.
+        tcp_to_moe_rpy_rad: orientation of the MOE base in the TCP frame, rad.
+        finger_length_m: MOE base to fingertips along MOE z, m.
+    """
+
+    tcp_to_moe_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    tcp_to_moe_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    finger_length_m: float = 0.08
+
+    def __post_init__(self) -> None:
+        if not 0.01 <= self.finger_length_m <= 0.3:
+            raise ValueError("finger_length_m must be within [0.01, 0.3] m")
+
+    @property
+    def T_tcp_moe(self) -> np.ndarray:
+        return pose_from(self.tcp_to_moe_m, self.tcp_to_moe_rpy_rad)

@@ -8,17 +8,54 @@ blank frames. Faults are scripted in MockRigConfig (a force spike, a sensor goin
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from moecare_tasks.config import MockRigConfig, MountConfig
 from moecare_tasks.rigs.clock import SimClock
-from moecare_tasks.rigs.interfaces import ArmState, RgbdFrame, SafetyLimits, TendonState, Wrench
+from moecare_tasks.rigs.interfaces import (
+    ArmState,
+    MountConfig,
+    RgbdFrame,
+    SafetyLimits,
+    TendonState,
+    Wrench,
+)
 from moecare_tasks.rigs.safety import SafeArm
 
 REACH_M = 0.85
 """Largest distance from the base origin the mock arm reaches (about a UR5e's), m."""
+
+
+@dataclass(frozen=True)
+class MockRigConfig:
+    """The scripted, deterministic mock rig: a rigid sphere subject and scripted faults.
+
+    Attributes:
+        subject_center_m, subject_radius_m: the sphere the fingertips touch (base frame), m.
+        contact_stiffness_n_per_m: wrench per metre of fingertip penetration, N/m.
+        force_spike_n: extra force added between force_spike_start_s and force_spike_end_s.
+        wrench_stale_after_s, camera_stale_after_s: the sensor stops updating after this rig
+            time, s (negative: never).
+        tendon_time_constant_s: first-order servo response, s.
+    """
+
+    subject_center_m: tuple[float, float, float] = (0.5, 0.0, 0.2)
+    subject_radius_m: float = 0.09
+    contact_stiffness_n_per_m: float = 200.0
+    force_spike_n: float = 0.0
+    force_spike_start_s: float = -1.0
+    force_spike_end_s: float = -1.0
+    wrench_stale_after_s: float = -1.0
+    camera_stale_after_s: float = -1.0
+    tendon_time_constant_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.subject_radius_m <= 0:
+            raise ValueError("subject_radius_m must be positive")
+        if self.contact_stiffness_n_per_m <= 0:
+            raise ValueError("contact_stiffness_n_per_m must be positive")
 
 
 class MockArm:

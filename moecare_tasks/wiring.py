@@ -1,4 +1,7 @@
-"""Build the rig and the perception service that a config names."""
+"""Wire the application: the rig and the perception service that a config names.
+
+This sits above both the rigs and perception (they never import the application).
+"""
 
 from __future__ import annotations
 

@@ -1,0 +1,97 @@
+"""The import graph points down (see DESIGN.md): parsed from every module's source with ast,
+lazy imports inside functions included."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+OURS = ("moecare_tasks", "perception", "skills")
+
+LOW = ("moecare_tasks.rigs", "moecare_tasks.sim", "moecare_tasks.errors")
+"""What rigs/ and sim/ may import of ours: each other and the shared error type."""
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imports_of(path: Path) -> list[tuple[str, list[str], int]]:
+    """(module, imported names, line) for every absolute import of our packages in `path`."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found += [(alias.name, [], node.lineno) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.append((node.module, [alias.name for alias in node.names], node.lineno))
+        elif isinstance(node, ast.ImportFrom):
+            raise AssertionError(f"{path}:{node.lineno}: use absolute imports")
+    return [item for item in found if item[0].split(".")[0] in OURS]
+
+
+def modules(package: str) -> list[Path]:
+    return sorted((ROOT / package).rglob("*.py"))
+
+
+def under(name: str, prefixes: tuple[str, ...]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def violations(package: str, allowed) -> list[str]:
+    bad = []
+    for path in modules(package):
+        for module, names, line in imports_of(path):
+            if not allowed(module, names):
+                bad.append(f"{path.relative_to(ROOT)}:{line} imports {module}")
+    return bad
+
+
+def test_the_graph_is_parsed():
+    names = {module_name(p) for p in modules("moecare_tasks")}
+    assert {"moecare_tasks.config", "moecare_tasks.rigs.sim", "moecare_tasks.wiring"} <= names
+    assert any(
+        m == "moecare_tasks.rigs.interfaces" for m, _, _ in imports_of(ROOT / "skills/base.py")
+    )
+
+
+def test_perception_imports_nothing_of_ours_but_itself():
+    assert violations("perception", lambda module, _: under(module, ("perception",))) == []
+
+
+def test_skills_see_rigs_only_through_their_interfaces():
+    def allowed(module: str, _names: list[str]) -> bool:
+        if under(module, ("skills", "perception")):
+            return True
+        return module == "moecare_tasks.rigs.interfaces"
+
+    assert violations("skills", allowed) == []
+
+
+@pytest.mark.parametrize("package", ["moecare_tasks/rigs", "moecare_tasks/sim"])
+def test_rigs_and_the_simulator_never_import_the_application(package):
+    assert violations(package, lambda module, _: under(module, LOW)) == []
+
+
+def test_the_simulator_never_imports_perception():
+    def allowed(module: str, _names: list[str]) -> bool:
+        return not under(module, ("perception", "skills"))
+
+    assert violations("moecare_tasks/sim", allowed) == []
+    assert violations("moecare_tasks/rigs", allowed) == []
+
+
+def test_config_takes_only_config_types_from_rigs_and_the_simulator():
+    """The rig and simulator sections of the config are declared beside their rigs; config.py
+    composes them and takes nothing else from below."""
+    bad = []
+    for module, names, line in imports_of(ROOT / "moecare_tasks/config.py"):
+        if not under(module, ("moecare_tasks.rigs", "moecare_tasks.sim")):
+            continue
+        for name in names:
+            if not (name.endswith("Config") or name in {"SafetyLimits", "pose_from"}):
+                bad.append(f"config.py:{line} imports {name} from {module}")
+    assert bad == []
