@@ -31,7 +31,7 @@ import skills
 from moecare_tasks.errors import InputError
 
 if TYPE_CHECKING:
-    from moecare_tasks.tree_language import NodeSpec, TreeSpec
+    from moecare_tasks.tree_spec import NodeSpec, TreeSpec
 
 Keys = frozenset[str] | None
 """Keys certainly set at a point of the tree; None where the point is unreachable."""

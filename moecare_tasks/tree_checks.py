@@ -19,7 +19,7 @@ from moecare_tasks.data_flow import check_data_flow
 from moecare_tasks.errors import InputError
 
 if TYPE_CHECKING:
-    from moecare_tasks.tree_language import NodeSpec, TreeSpec
+    from moecare_tasks.tree_spec import NodeSpec, TreeSpec
 
 ENDS_RUNNING = ("timeout", "running_is_success", "running_is_failure")
 """Decorators that end a child which stays RUNNING."""

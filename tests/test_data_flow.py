@@ -128,7 +128,7 @@ def test_ensure_cleanup_runs_after_a_failure_too(tmp_path):
 def test_keys_provided_before_the_tree_starts(tmp_path):
     path = write(tmp_path, "tree: t\nroot:\n  skill: estimate_shape\n")
     assert "/camera/frame" in errors_of(path)[0].message
-    from moecare_tasks.tree_language import _Loader
+    from moecare_tasks.tree_loader import _Loader
 
     spec = _Loader().load(path, {})
     assert check_data_flow(spec, provided=[keys.FRAME]) == []
