@@ -1,6 +1,7 @@
 """The application config: YAML validated into typed objects.
 
-`configs/sim.yaml` is the default. Every key carries its unit when it is not obvious; unknown
+`configs/sim.yaml` is the default. A file may extend a base (`extends: sim.yaml`, see
+moecare_tasks.config_source). Every key carries its unit when it is not obvious; unknown
 keys are errors with file:line; `--set a.b=value` overrides any key from the command line.
 """
 
@@ -15,13 +16,13 @@ from typing import Literal
 import numpy as np
 import yaml
 
+from moecare_tasks.config_source import load_config_node
 from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits, pose_from
 from moecare_tasks.rigs.mock import MockRigConfig
 from moecare_tasks.rigs.real import RealRigConfig
 from moecare_tasks.rigs.sim import SimRigConfig
 from moecare_tasks.sim.subjects import SubjectConfig
 from moecare_tasks.typed_yaml import apply_overrides, build
-from moecare_tasks.yaml_source import load_node
 from perception.contact_model import ContactModelConfig
 from perception.keypoints import KeypointConfig
 from perception.marker_tracking import TrackingConfig
@@ -143,7 +144,7 @@ def load_config(
         InputError: the file or an override is invalid (names file, line and what is valid).
     """
     path = Path(path) if path else DEFAULT_CONFIG
-    node = load_node(path)
+    node = load_config_node(path)
     if overrides:
         node = apply_overrides(node, overrides)
     return build(AppConfig, node, path)

@@ -68,11 +68,13 @@ def load_text(text: str) -> object:
 
 
 def mark_of(node: yaml.Node, file: str | Path) -> Mark:
-    """The 1-based position where `node` starts in `file` (or in the command-line override
-    it came from, see typed_yaml.apply_overrides)."""
+    """The 1-based position where `node` starts in `file`, or in the source the node itself
+    names: the command-line override it came from (typed_yaml.apply_overrides), the XML tree
+    it was read from (subtrees are addressed as FILE.xml#ID), the config file it was merged
+    from (config_source)."""
     name = node.start_mark.name
-    # An XML tree's nodes carry their own file (its subtrees are addressed as FILE.xml#ID).
-    source = name if name.startswith("--set ") or name.lower().endswith(".xml") else str(file)
+    # PyYAML names a stream it was not given a name for '<unicode string>', '<file>', ...
+    source = str(file) if name.startswith("<") else name
     return Mark(source, node.start_mark.line + 1, node.start_mark.column + 1)
 
 
