@@ -535,98 +535,135 @@ class MoeModel:
         previous result's state) speeds up nearby solves and carries the friction anchors;
         ``gravity_m_s2`` overrides the configured gravity (MOE frame); ``object_motion``
         (4x4, MOE frame) is the object's rigid motion since ``warm`` was solved (identity
-        when None), which moves the anchors with it."""
+        when None), which moves the anchors with it.
+
+        In steps: the free shapes, the object's contact terms where the free fingers come
+        near it, then each finger pressed on its own or, where they touch, both together."""
         u = np.asarray(tendon_displacement_m, dtype=float).reshape(-1)
         if u.shape != (4,) or not np.all(np.isfinite(u)):
             raise ValueError(
                 "tendon_displacement_m must be 4 finite values [f0 x, f0 y, f1 x, f1 y]"
             )
         gravity = self._gravity(gravity_m_s2)
-        nv = self.vertices_per_finger
-        h = contact.layer_thickness_m if contact is not None else 0.0
+        x0s = self._warm_starts(warm)
+        free, gap = self._free_pair(u, gravity, x0s)
+        outs = list(free)
+        iterations = sum(o.iterations for o in outs)
+        terms, dists = self._object_terms(contact, free)
+        friction = self._friction(contact, warm, object_motion, terms)
+        extras = [[t for t in (terms[k], friction[k]) if t is not None] for k in (0, 1)]
+        forces = _ObjectForces(terms)
+        if any(t is not None for t in terms):
+            press = _Press(u, gravity, free, x0s, extras, forces)
+            together = gap < self.params.contact_onset_m
+            if not together:
+                outs, iterations = self._press_apart(press, outs, iterations)
+                # The object may push one finger against the other.
+                gap = self.finger_gap_m([o.nodes for o in outs])
+                together = gap < self.params.contact_onset_m
+            if together:
+                outs, iterations = self._press_together(press, iterations)
+                gap = self.finger_gap_m([o.nodes for o in outs])
+        return self._result(u, contact, outs, dists, forces, friction, iterations, gap)
+
+    def _warm_starts(self, warm: SolveState | None) -> list[np.ndarray | None]:
+        """Each finger's warm start, None where there is none or it is inverted."""
         x0s = []
         for k, finger in enumerate(self.fingers):
             x0 = warm.nodes_m[k] if warm is not None else None
             x0s.append(None if x0 is not None and finger.elastic.min_det_f(x0) <= 0 else x0)
-        free, gap = self._free_pair(u, gravity, x0s)
-        outs = list(free)
-        iterations = sum(o.iterations for o in outs)
+        return x0s
+
+    def _object_terms(
+        self, contact: ContactSpec | None, free: list[_FingerSolve]
+    ) -> tuple[list[SdfContact | None], list[np.ndarray]]:
+        """Each finger's contact term with the object (None unless its free surface comes
+        within the layer or the contact onset of it) and its free surface's distances."""
+        nv = self.vertices_per_finger
+        h = contact.layer_thickness_m if contact is not None else 0.0
         terms: list[SdfContact | None] = [None, None]
         dists = [np.full(nv, np.inf), np.full(nv, np.inf)]
-        if contact is not None:
-            for k, finger in enumerate(self.fingers):
-                dists[k], _ = contact.sdf(finger.surface(free[k].nodes))
-                if np.min(dists[k]) < max(h, self.params.contact_onset_m):
-                    terms[k] = SdfContact(
-                        finger.surface_embed,
-                        finger.area,
-                        contact.sdf,
-                        self.params.contact_stiffness_pa_m,
-                        h,
-                        contact.layer_stiffness_pa_m,
-                        self.params.contact_onset_m,
-                    )
-
-        friction = self._friction(contact, warm, object_motion, terms)
-        extras = [[t for t in (terms[k], friction[k]) if t is not None] for k in (0, 1)]
-
-        evaluated: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
-
-        def object_forces(k: int, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """Finger k's signed distances and normal forces at its nodes, evaluated once."""
-            if k not in evaluated or evaluated[k][0] is not nodes:
-                evaluated[k] = (nodes, terms[k].point_forces(nodes))
-            return evaluated[k][1]
-
-        def trapped(k: int, nodes: np.ndarray) -> bool:
-            # A warm start from far away can trap surface points inside the object (an
-            # equilibrium of the penalty with huge forces): solve from free then.
-            return np.min(object_forces(k, nodes)[0]) < -WARM_START_MAX_PENETRATION_M
-
-        onset = self.params.contact_onset_m
-        if any(t is not None for t in terms):
-            together = gap < onset
-            if not together:
-                for k, finger in enumerate(self.fingers):
-                    if terms[k] is None:
-                        continue
-                    pair = u[2 * k : 2 * k + 2]
-                    start = free[k].nodes if x0s[k] is None else x0s[k]
-                    out = finger.solve(pair, gravity, extras[k], start)
-                    iterations += out.iterations
-                    if (not out.converged or trapped(k, out.nodes)) and x0s[k] is not None:
-                        out = finger.solve(pair, gravity, extras[k], free[k].nodes)
-                        iterations += out.iterations
-                    outs[k] = out
-                # The object may push one finger against the other.
-                gap = self.finger_gap_m([o.nodes for o in outs])
-                together = gap < onset
-            if together:
-                warm_ok = all(x is not None for x in x0s) and (
-                    self.finger_gap_m(x0s) > -WARM_START_MAX_PENETRATION_M
+        if contact is None:
+            return terms, dists
+        for k, finger in enumerate(self.fingers):
+            dists[k], _ = contact.sdf(finger.surface(free[k].nodes))
+            if np.min(dists[k]) < max(h, self.params.contact_onset_m):
+                terms[k] = SdfContact(
+                    finger.surface_embed,
+                    finger.area,
+                    contact.sdf,
+                    self.params.contact_stiffness_pa_m,
+                    h,
+                    contact.layer_stiffness_pa_m,
+                    self.params.contact_onset_m,
                 )
-                start = x0s if warm_ok else [o.nodes for o in free]
-                outs = self._solve_both(u, gravity, extras, start)
-                iterations += outs[0].iterations
-                stuck = any(terms[k] is not None and trapped(k, outs[k].nodes) for k in (0, 1))
-                if (not outs[0].converged or stuck) and warm_ok:
-                    outs = self._solve_both(u, gravity, extras, [o.nodes for o in free])
-                    iterations += outs[0].iterations
-                gap = self.finger_gap_m([o.nodes for o in outs])
-        surfaces, normal_forces, forces = [], [], []
+        return terms, dists
+
+    def _press_apart(
+        self, press: _Press, outs: list[_FingerSolve], iterations: int
+    ) -> tuple[list[_FingerSolve], int]:
+        """Each finger with an object term pressed on its own: from its warm start, else (or
+        when that fails or is trapped) from its free shape."""
+        for k, finger in enumerate(self.fingers):
+            if press.forces.terms[k] is None:
+                continue
+            pair, x0 = press.u[2 * k : 2 * k + 2], press.x0s[k]
+            start = press.free[k].nodes if x0 is None else x0
+            out = finger.solve(pair, press.gravity, press.extras[k], start)
+            iterations += out.iterations
+            if (not out.converged or press.forces.trapped(k, out.nodes)) and x0 is not None:
+                out = finger.solve(pair, press.gravity, press.extras[k], press.free[k].nodes)
+                iterations += out.iterations
+            outs[k] = out
+        return outs, iterations
+
+    def _press_together(self, press: _Press, iterations: int) -> tuple[list[_FingerSolve], int]:
+        """Both fingers pressed in one solve: from the warm starts unless they overlap, else
+        (or when that fails or is trapped) from the free shapes."""
+        x0s, free = press.x0s, press.free
+        warm_ok = all(x is not None for x in x0s) and (
+            self.finger_gap_m(x0s) > -WARM_START_MAX_PENETRATION_M
+        )
+        start = x0s if warm_ok else [o.nodes for o in free]
+        outs = self._solve_both(press.u, press.gravity, press.extras, start)
+        iterations += outs[0].iterations
+        forces = press.forces
+        stuck = any(
+            forces.terms[k] is not None and forces.trapped(k, outs[k].nodes) for k in (0, 1)
+        )
+        if (not outs[0].converged or stuck) and warm_ok:
+            outs = self._solve_both(press.u, press.gravity, press.extras, [o.nodes for o in free])
+            iterations += outs[0].iterations
+        return outs, iterations
+
+    def _result(
+        self,
+        u: np.ndarray,
+        contact: ContactSpec | None,
+        outs: list[_FingerSolve],
+        dists: list[np.ndarray],
+        forces: _ObjectForces,
+        friction: list[LaggedFriction | None],
+        iterations: int,
+        gap: float,
+    ) -> SolveResult:
+        """The result of the solved fingers: surfaces, labels, forces, wrench and state."""
+        nv = self.vertices_per_finger
+        h = contact.layer_thickness_m if contact is not None else 0.0
+        surfaces, normal_forces, point_forces = [], [], []
         for k, finger in enumerate(self.fingers):
             f = np.zeros((nv, 3))
-            if terms[k] is not None:
-                dists[k], f = object_forces(k, outs[k].nodes)
+            if forces.terms[k] is not None:
+                dists[k], f = forces.at(k, outs[k].nodes)
             normal_forces.append(f)
             if friction[k] is not None:
                 f = f.copy()
                 f[friction[k].point_ids] += friction[k].point_forces(outs[k].nodes)
             surfaces.append(finger.surface(outs[k].nodes))
-            forces.append(f)
+            point_forces.append(f)
         surface = np.concatenate(surfaces)
         dist = np.concatenate(dists)
-        force = np.concatenate(forces)
+        force = np.concatenate(point_forces)
         normal_force = np.concatenate(normal_forces)
         pressed = contact is not None and bool(np.any(normal_force))
         net_force = force.sum(axis=0)
@@ -654,3 +691,35 @@ class MoeModel:
                 normal_force_n=normal_force if pressed else None,
             ),
         )
+
+
+class _ObjectForces:
+    """Each finger's signed distances and normal forces on the object at its nodes, evaluated
+    once per node array (the last one asked for)."""
+
+    def __init__(self, terms: list[SdfContact | None]):
+        self.terms = terms
+        self._evaluated: dict[int, tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = {}
+
+    def at(self, k: int, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if k not in self._evaluated or self._evaluated[k][0] is not nodes:
+            self._evaluated[k] = (nodes, self.terms[k].point_forces(nodes))
+        return self._evaluated[k][1]
+
+    def trapped(self, k: int, nodes: np.ndarray) -> bool:
+        """Whether finger k's surface is trapped inside the object: a warm start from far away
+        can give an equilibrium of the penalty with huge forces (then solve from free)."""
+        return np.min(self.at(k, nodes)[0]) < -WARM_START_MAX_PENETRATION_M
+
+
+@dataclass(frozen=True)
+class _Press:
+    """What the press steps of one solve share: the tendon state (4,), gravity, the free
+    shapes, the warm starts, each finger's object terms (contact, friction) and forces."""
+
+    u: np.ndarray
+    gravity: np.ndarray | None
+    free: list[_FingerSolve]
+    x0s: list[np.ndarray | None]
+    extras: list[list]
+    forces: _ObjectForces
