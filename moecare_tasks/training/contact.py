@@ -483,6 +483,208 @@ def _plot_curve(curve: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+@dataclass
+class _Split:
+    """The training data and how it is used: the held-out presses, the fraction of contact
+    vertices in training, the positive-class weight and the device."""
+
+    data: ContactData
+    train: np.ndarray
+    held: np.ndarray
+    positives: float
+    pos_weight: float
+    device: torch.device
+
+    @property
+    def train_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.train)
+
+    @property
+    def held_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.held)
+
+
+def _prepare(
+    data_dir: DataDirs,
+    config: TrainConfig,
+    say: Progress,
+    workers: int,
+    backend: str,
+    address: str | None,
+) -> _Split:
+    """Seed, prepare the ARAP inputs when missing, load the data and hold presses out."""
+    torch.manual_seed(config.seed)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if config.use_arap_inputs:
+        prepare_arap_inputs(data_dir, config.arap, say, workers, backend, address)
+    data = load_contact_data(data_dir, config.use_arap_inputs)
+    held = split_presses(data.press_id, config.held_out_fraction, config.seed)
+    train = ~held
+    positives = float(data.label[train].mean())
+    pos_weight = config.pos_weight or math.sqrt((1.0 - positives) / max(positives, 1e-6))
+    device = _device(config.device)
+    say(
+        f"{len(data.label)} samples ({int(train.sum())} train, {int(held.sum())} held out, "
+        f"{len(np.unique(data.press_id))} presses), {data.label.shape[1]} vertices, "
+        f"{100 * positives:.2f}% contact vertices, pos_weight {pos_weight:.1f}, device {device}"
+    )
+    return _Split(data, train, held, positives, pos_weight, device)
+
+
+def _tensors(data: ContactData) -> dict[str, torch.Tensor]:
+    """The network's inputs and targets as tensors: shapes, free shapes, approach, labels,
+    forces."""
+    return {
+        name: torch.as_tensor(array)
+        for name, array in (
+            ("x", data.vertices_m),
+            ("free", data.free_m),
+            ("a", data.approach),
+            ("y", data.label.astype(np.float32)),
+            ("f", data.force_n),
+        )
+    }
+
+
+def _train_epoch(
+    model: ContactDgcnn,
+    optimiser: torch.optim.Optimizer,
+    tensors: dict[str, torch.Tensor],
+    order: np.ndarray,
+    config: TrainConfig,
+    split: _Split,
+) -> float:
+    """One pass over the training samples in `order`; the mean training loss."""
+    model.train()
+    total, steps = 0.0, 0
+    for s in range(0, len(order), config.batch_size):
+        batch = order[s : s + config.batch_size]
+        if len(batch) < 2:  # batch norm needs two shapes
+            continue
+        x, free, a, y, f = (
+            tensors[k][batch].to(split.device) for k in ("x", "free", "a", "y", "f")
+        )
+        logits, force = model(x, free, a)
+        loss = segmentation_loss(logits, y, config.loss, split.pos_weight)
+        loss = loss + config.force_weight * functional.huber_loss(force, f)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        total, steps = total + loss.item(), steps + 1
+    return total / max(steps, 1)
+
+
+EPOCH_THRESHOLDS = np.linspace(0.1, 0.9, 17)
+"""The segmentation thresholds scored on the held-out presses after each epoch."""
+
+
+def _evaluate_epoch(model: ContactDgcnn, config: TrainConfig, split: _Split) -> dict:
+    """The held-out figures after an epoch: loss, the best threshold's precision, recall and
+    IoU, the IoU at 0.5 and the force errors."""
+    data, held_ids = split.data, split.held_ids
+    probs, forces = _predict(model, data, held_ids, split.device, 4 * config.batch_size)
+    labels = data.label[held_ids]
+    scores = [segmentation_scores(probs, labels, t) for t in EPOCH_THRESHOLDS]
+    pick = int(np.argmax([s["iou"] for s in scores]))
+    with torch.inference_mode():
+        p_t = torch.as_tensor(probs).clamp(1e-6, 1 - 1e-6)
+        held_loss = float(
+            segmentation_loss(
+                torch.logit(p_t),
+                torch.as_tensor(labels, dtype=torch.float32),
+                config.loss,
+                split.pos_weight,
+            )
+        )
+    errors = force_errors(forces, data.force_n[held_ids])
+    return {
+        "held_out_loss": held_loss,
+        "threshold": float(EPOCH_THRESHOLDS[pick]),
+        "held_out_precision": scores[pick]["precision"],
+        "held_out_recall": scores[pick]["recall"],
+        "held_out_iou": scores[pick]["iou"],
+        "held_out_iou_at_0.5": segmentation_scores(probs, labels, 0.5)["iou"],
+        "held_out_force_error_mean_n": errors["force_error_mean_n"],
+        "held_out_force_error_p95_n": errors["force_error_p95_n"],
+    }
+
+
+def _epochs(
+    out_file: Path, config: TrainConfig, split: _Split, say: Progress
+) -> tuple[list[dict], dict]:
+    """Train epoch by epoch within the time budget, checkpointing the best held-out IoU;
+    the learning curve and the best epoch's row."""
+    model = ContactDgcnn(split.data.rest_m, config.network).to(split.device)
+    optimiser = torch.optim.Adam(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimiser, T_max=config.epochs, eta_min=0.05 * config.learning_rate
+    )
+    tensors = _tensors(split.data)
+    train_ids = split.train_ids
+    rng = np.random.default_rng(config.seed)
+    curve: list[dict] = []
+    best: dict | None = None
+    start = time.monotonic()
+    for epoch in range(1, config.epochs + 1):
+        train_loss = _train_epoch(
+            model, optimiser, tensors, rng.permutation(train_ids), config, split
+        )
+        schedule.step()
+        figures = _evaluate_epoch(model, config, split)
+        row = {
+            "epoch": epoch,
+            "seconds": time.monotonic() - start,
+            "train_loss": train_loss,
+            **figures,
+        }
+        curve.append(row)
+        say(
+            f"epoch {epoch}/{config.epochs} ({row['seconds']:.0f} s): train loss "
+            f"{row['train_loss']:.4f}, held-out loss {row['held_out_loss']:.4f}, "
+            f"IoU {row['held_out_iou']:.3f} "
+            f"(P {row['held_out_precision']:.2f} R {row['held_out_recall']:.2f} at "
+            f"{row['threshold']:.2f}), force error {row['held_out_force_error_mean_n']:.3f} N mean"
+        )
+        if best is None or row["held_out_iou"] > best["held_out_iou"]:
+            best = row
+            save_checkpoint(out_file, model, row["threshold"], row, dataclasses.asdict(config))
+        if row["seconds"] > 60.0 * config.max_minutes:
+            say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
+            break
+    assert best is not None
+    return curve, best
+
+
+def _points_threshold(
+    out_file: Path, config: TrainConfig, split: _Split, best: dict, say: Progress
+) -> dict:
+    """Re-save the best checkpoint with the threshold that places contact points best; the
+    best row with its figures."""
+    threshold, figures = select_points_threshold(
+        out_file, split.data, split.held_ids, split.device, 4 * config.batch_size
+    )
+    best = {**best, **figures}
+    best_model, _ = load_checkpoint(out_file, split.device)
+    save_checkpoint(out_file, best_model, threshold, best, dataclasses.asdict(config))
+    say(
+        f"points threshold {threshold:.2f}: held-out distance of the points to the object "
+        f"{figures['held_out_object_distance_mm']:.2f} mm"
+    )
+    return best
+
+
+def _write_outputs(out_file: Path, config: TrainConfig, metrics: dict, curve: list[dict]) -> None:
+    """`<stem>.json` (config and metrics), `<stem>_curve.json` and `<stem>_curve.png`."""
+    body = {"checkpoint": out_file.name, "config": dataclasses.asdict(config), "metrics": metrics}
+    out_file.with_suffix(".json").write_text(json.dumps(body, indent=2))
+    curve_path = out_file.with_name(f"{out_file.stem}_curve.json")
+    curve_path.write_text(json.dumps(curve, indent=2))
+    _plot_curve(curve, out_file.with_name(f"{out_file.stem}_curve.png"))
+
+
 def train_contact(
     data_dir: DataDirs,
     out_file: Path,
@@ -500,119 +702,13 @@ def train_contact(
     say = progress or print
     out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(config.seed)
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    if config.use_arap_inputs:
-        prepare_arap_inputs(data_dir, config.arap, say, workers, backend, address)
-    data = load_contact_data(data_dir, config.use_arap_inputs)
-    held = split_presses(data.press_id, config.held_out_fraction, config.seed)
-    train = ~held
-    positives = float(data.label[train].mean())
-    pos_weight = config.pos_weight or math.sqrt((1.0 - positives) / max(positives, 1e-6))
-    device = _device(config.device)
-    say(
-        f"{len(data.label)} samples ({int(train.sum())} train, {int(held.sum())} held out, "
-        f"{len(np.unique(data.press_id))} presses), {data.label.shape[1]} vertices, "
-        f"{100 * positives:.2f}% contact vertices, pos_weight {pos_weight:.1f}, device {device}"
-    )
-    model = ContactDgcnn(data.rest_m, config.network).to(device)
-    optimiser = torch.optim.Adam(
-        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
-    )
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimiser, T_max=config.epochs, eta_min=0.05 * config.learning_rate
-    )
-    tensors = {
-        name: torch.as_tensor(array)
-        for name, array in (
-            ("x", data.vertices_m),
-            ("free", data.free_m),
-            ("a", data.approach),
-            ("y", data.label.astype(np.float32)),
-            ("f", data.force_n),
-        )
-    }
-    train_ids, held_ids = np.flatnonzero(train), np.flatnonzero(held)
-    rng = np.random.default_rng(config.seed)
-    thresholds = np.linspace(0.1, 0.9, 17)
-    curve: list[dict] = []
-    best: dict | None = None
-    start = time.monotonic()
-    for epoch in range(1, config.epochs + 1):
-        model.train()
-        total, steps = 0.0, 0
-        order = rng.permutation(train_ids)
-        for s in range(0, len(order), config.batch_size):
-            batch = order[s : s + config.batch_size]
-            if len(batch) < 2:  # batch norm needs two shapes
-                continue
-            x, free, a, y, f = (tensors[k][batch].to(device) for k in ("x", "free", "a", "y", "f"))
-            logits, force = model(x, free, a)
-            loss = segmentation_loss(logits, y, config.loss, pos_weight)
-            loss = loss + config.force_weight * functional.huber_loss(force, f)
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            total, steps = total + loss.item(), steps + 1
-        schedule.step()
-        probs, forces = _predict(model, data, held_ids, device, 4 * config.batch_size)
-        labels = data.label[held_ids]
-        scores = [segmentation_scores(probs, labels, t) for t in thresholds]
-        pick = int(np.argmax([s["iou"] for s in scores]))
-        with torch.inference_mode():
-            p_t = torch.as_tensor(probs).clamp(1e-6, 1 - 1e-6)
-            held_loss = float(
-                segmentation_loss(
-                    torch.logit(p_t),
-                    torch.as_tensor(labels, dtype=torch.float32),
-                    config.loss,
-                    pos_weight,
-                )
-            )
-        errors = force_errors(forces, data.force_n[held_ids])
-        row = {
-            "epoch": epoch,
-            "seconds": time.monotonic() - start,
-            "train_loss": total / max(steps, 1),
-            "held_out_loss": held_loss,
-            "threshold": float(thresholds[pick]),
-            "held_out_precision": scores[pick]["precision"],
-            "held_out_recall": scores[pick]["recall"],
-            "held_out_iou": scores[pick]["iou"],
-            "held_out_iou_at_0.5": segmentation_scores(probs, labels, 0.5)["iou"],
-            "held_out_force_error_mean_n": errors["force_error_mean_n"],
-            "held_out_force_error_p95_n": errors["force_error_p95_n"],
-        }
-        curve.append(row)
-        say(
-            f"epoch {epoch}/{config.epochs} ({row['seconds']:.0f} s): train loss "
-            f"{row['train_loss']:.4f}, held-out loss {held_loss:.4f}, "
-            f"IoU {row['held_out_iou']:.3f} "
-            f"(P {row['held_out_precision']:.2f} R {row['held_out_recall']:.2f} at "
-            f"{row['threshold']:.2f}), force error {errors['force_error_mean_n']:.3f} N mean"
-        )
-        if best is None or row["held_out_iou"] > best["held_out_iou"]:
-            best = row
-            save_checkpoint(out_file, model, row["threshold"], row, dataclasses.asdict(config))
-        if row["seconds"] > 60.0 * config.max_minutes:
-            say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
-            break
-    assert best is not None
-    threshold, figures = select_points_threshold(
-        out_file, data, held_ids, device, 4 * config.batch_size
-    )
-    best = {**best, **figures}
-    best_model, _ = load_checkpoint(out_file, device)
-    save_checkpoint(out_file, best_model, threshold, best, dataclasses.asdict(config))
-    say(
-        f"points threshold {threshold:.2f}: held-out distance of the points to the object "
-        f"{figures['held_out_object_distance_mm']:.2f} mm"
-    )
+    split = _prepare(data_dir, config, say, workers, backend, address)
+    curve, best = _epochs(out_file, config, split, say)
+    best = _points_threshold(out_file, config, split, best, say)
+    data, train = split.data, split.train
     length_m = float(data.rest_m[:, 2].max())
     knn, knn_metrics = fit_knn_baseline(data, train, config, length_m)
-    knn_path = out_file.with_name(f"{out_file.stem}_knn.npz")
-    knn.save(knn_path)
+    knn.save(out_file.with_name(f"{out_file.stem}_knn.npz"))
     metrics = {
         **{k: v for k, v in best.items() if k != "seconds"},
         "best_epoch": best["epoch"],
@@ -620,17 +716,13 @@ def train_contact(
         "train_seconds": curve[-1]["seconds"],
         "samples": len(data.label),
         "train_samples": int(train.sum()),
-        "held_out_samples": int(held.sum()),
-        "contact_vertex_fraction": positives,
-        "pos_weight": pos_weight,
-        "device": str(device),
+        "held_out_samples": int(split.held.sum()),
+        "contact_vertex_fraction": split.positives,
+        "pos_weight": split.pos_weight,
+        "device": str(split.device),
         "data_dirs": [str(d) for d in _dirs(data_dir)],
         **knn_metrics,
     }
-    body = {"checkpoint": out_file.name, "config": dataclasses.asdict(config), "metrics": metrics}
-    out_file.with_suffix(".json").write_text(json.dumps(body, indent=2))
-    curve_path = out_file.with_name(f"{out_file.stem}_curve.json")
-    curve_path.write_text(json.dumps(curve, indent=2))
-    _plot_curve(curve, out_file.with_name(f"{out_file.stem}_curve.png"))
+    _write_outputs(out_file, config, metrics, curve)
     say(f"best epoch {best['epoch']}: held-out IoU {best['held_out_iou']:.3f}; wrote {out_file}")
     return metrics
