@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from perception import poses
 from perception.metrics import chamfer_mm, distances_to
 
 
 def _to_subject(ground_truth, points_base_m: np.ndarray) -> np.ndarray:
-    T = np.linalg.inv(ground_truth.T_base_subject)
-    return points_base_m @ T[:3, :3].T + T[:3, 3]
+    return poses.apply(poses.invert(ground_truth.T_base_subject), points_base_m)
 
 
 def regions(ground_truth):

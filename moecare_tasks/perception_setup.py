@@ -14,6 +14,7 @@ from moecare_tasks.sim.subjects import (
     canonical_head_subject_frame,
     head_hair_weight,
 )
+from perception import poses
 from perception.contact_model import ContactEstimator
 from perception.pipeline import FingerTemplate, MoeCarePipeline
 from perception.priors import ElbowArmPrior, MeshPrior, SdfPrior
@@ -62,8 +63,7 @@ class TaskRegion:
         points = np.asarray(points_base_m, float).reshape(-1, 3)
         if self.task == "dressing":
             return np.ones(len(points), bool)
-        T_prior_base = np.linalg.inv(self.service.T_base_prior)
-        local = points @ T_prior_base[:3, :3].T + T_prior_base[:3, 3]
+        local = poses.apply(poses.invert(self.service.T_base_prior), points)
         return head_hair_weight(local) > 0.5
 
 

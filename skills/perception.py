@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
+from perception import poses
 from perception.regions import REGION_NAMES, ProbeRegion, SphereRegion
 from skills import keys
 from skills.base import Param, Skill, register
@@ -25,11 +26,6 @@ from skills.poses import (
     transit_pose,
     translated_along_tool_z,
 )
-
-
-def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 transform to (N, 3) points."""
-    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def moe_gravity(context: Any) -> np.ndarray:
@@ -127,7 +123,7 @@ class EstimateShape(BackgroundSkill):
 
         def work():
             markers = perception.find_markers(frame.color, frame.depth_m, frame.K)
-            markers_moe = transform_points(T_moe_cam, markers.positions_cam_m)
+            markers_moe = poses.apply(T_moe_cam, markers.positions_cam_m)
             markers_moe[~markers.visible] = np.nan
             return perception.estimate_shape(markers_moe, tendon_m, gravity)
 
@@ -163,7 +159,7 @@ class EstimateContact(BackgroundSkill):
         return lambda: perception.estimate_contact(shape)
 
     def finish(self, estimate: Any) -> Status:
-        points = transform_points(self.T_base_moe, np.asarray(estimate.points_moe_m).reshape(-1, 3))
+        points = poses.apply(self.T_base_moe, np.asarray(estimate.points_moe_m).reshape(-1, 3))
         self.write(keys.CONTACT_POINTS, points)
         if estimate.force_moe_n is not None:
             force = self.T_base_moe[:3, :3] @ np.asarray(estimate.force_moe_n)

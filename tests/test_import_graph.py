@@ -12,7 +12,14 @@ ROOT = Path(__file__).resolve().parent.parent
 OURS = ("moecare_tasks", "perception", "skills")
 
 LOW = ("moecare_tasks.rigs", "moecare_tasks.sim", "moecare_tasks.errors")
-"""What rigs/ and sim/ may import of ours: each other and the shared error type."""
+"""What rigs/ and sim/ may import of ours: each other and the shared error type (and the
+pose helpers, see `is_pose_helpers`)."""
+
+
+def is_pose_helpers(module: str, names: list[str]) -> bool:
+    """perception.poses: pure numpy pose arithmetic, the one part of perception that every
+    floor uses (it reads no data, so the simulator's ground truth stays apart)."""
+    return module == "perception.poses" or (module == "perception" and names == ["poses"])
 
 
 def module_name(path: Path) -> str:
@@ -73,12 +80,15 @@ def test_skills_see_rigs_only_through_their_interfaces():
 
 @pytest.mark.parametrize("package", ["moecare_tasks/rigs", "moecare_tasks/sim"])
 def test_rigs_and_the_simulator_never_import_the_application(package):
-    assert violations(package, lambda module, _: under(module, LOW)) == []
+    def allowed(module: str, names: list[str]) -> bool:
+        return under(module, LOW) or is_pose_helpers(module, names)
+
+    assert violations(package, allowed) == []
 
 
 def test_the_simulator_never_imports_perception():
-    def allowed(module: str, _names: list[str]) -> bool:
-        return not under(module, ("perception", "skills"))
+    def allowed(module: str, names: list[str]) -> bool:
+        return is_pose_helpers(module, names) or not under(module, ("perception", "skills"))
 
     assert violations("moecare_tasks/sim", allowed) == []
     assert violations("moecare_tasks/rigs", allowed) == []

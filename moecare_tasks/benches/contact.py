@@ -43,6 +43,7 @@ from moecare_tasks.sim.subjects import (
     build_subject,
     caught_hair_locks,
 )
+from perception import poses
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, ContactModelConfig
 from perception.keypoints import KeypointConfig, detect_markers
@@ -139,8 +140,8 @@ def _pose(z_base: np.ndarray, spin_rad: float, origin_base_m: np.ndarray) -> np.
 
 def _clearance(subject: Subject, T_base_moe: np.ndarray, surface_moe_m: np.ndarray) -> float:
     """Smallest distance of the finger surface outside the subject's layer, m."""
-    T = np.linalg.inv(subject.T_base_subject) @ T_base_moe
-    points = surface_moe_m @ T[:3, :3].T + T[:3, 3]
+    T = poses.compose(poses.invert(subject.T_base_subject), T_base_moe)
+    points = poses.apply(T, surface_moe_m)
     return float(np.min(subject.sdf(points)[0])) - subject.layer_thickness_m
 
 
@@ -211,18 +212,16 @@ def _condition(
         [[-config.start_clearance_m], deepest * np.arange(1, n_steps + 1) / n_steps]
     )
     T_moe_cam = cam.T_moe_cam()
-    T_cam_moe = np.linalg.inv(T_moe_cam)
+    T_cam_moe = poses.invert(T_moe_cam)
     ids = model.marker_vertex_ids
-    tracker = MarkerTracker(
-        free.marker_m @ T_cam_moe[:3, :3].T + T_cam_moe[:3, 3], TrackingConfig()
-    )
+    tracker = MarkerTracker(poses.apply(T_cam_moe, free.marker_m), TrackingConfig())
     chain.estimator.reset(free.surface_m)
     K = cam.K()
     warm, last, fitted, visible, caught = None, None, None, [], None
     for j, s in enumerate(travels):
         T_base_moe = T0.copy()
         T_base_moe[:3, 3] += s * direction
-        T_moe_subject = np.linalg.inv(T_base_moe) @ subject.T_base_subject
+        T_moe_subject = poses.compose(poses.invert(T_base_moe), subject.T_base_subject)
         spec = ContactSpec(subject.sdf.moved(T_moe_subject), subject.layer_thickness_m)
         truth = model.solve(u, spec, warm=warm)
         if last is not None and np.linalg.norm(truth.net_force_n) > config.force_limit_n:
@@ -244,7 +243,7 @@ def _condition(
                 meshes.append(caught.draped_over(fingers_moe).transformed(T_base_moe).mesh())
         color, depth = render(cam, T_base_moe @ T_moe_cam, meshes, rng)
         markers = tracker.update(detect_markers(color, depth, K, KeypointConfig()))
-        markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
+        markers_moe = poses.apply(T_moe_cam, markers.positions_cam_m)
         visible.append(markers.visible.mean())
         fitted = chain.estimator.fit(
             markers_moe,
@@ -267,7 +266,7 @@ def _condition(
         extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe, min_deflection_m=0.0)
 
     def to_base(points: np.ndarray) -> np.ndarray:
-        return points @ T_base_moe[:3, :3].T + T_base_moe[:3, 3]
+        return poses.apply(T_base_moe, points)
 
     return {
         "ours_points": to_base(ours),

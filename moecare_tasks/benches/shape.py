@@ -31,6 +31,7 @@ from moecare_tasks.sim.camera import (
 )
 from moecare_tasks.sim.moe_model import ContactSpec, FingerParams, MoeModel, MoeParams
 from moecare_tasks.sim.shapes import Plane
+from perception import poses
 from perception.arap import ArapShapeEstimator
 from perception.keypoints import KeypointConfig, detect_markers
 from perception.marker_tracking import MarkerTracker, TrackingConfig
@@ -179,9 +180,9 @@ def run_row(
         iterations=config.iterations,
     )
     T_moe_cam = camera.T_moe_cam()
-    T_cam_moe = np.linalg.inv(T_moe_cam)
+    T_cam_moe = poses.invert(T_moe_cam)
     K = camera.K()
-    tracker = MarkerTracker(free[ids] @ T_cam_moe[:3, :3].T + T_cam_moe[:3, 3], TrackingConfig())
+    tracker = MarkerTracker(poses.apply(T_cam_moe, free[ids]), TrackingConfig())
     normal, touch = _plate(condition, params, np.deg2rad(config.plate_angle_deg))
     strands = _hair(params) if hair else None
     rng = np.random.default_rng(config.seed)
@@ -208,7 +209,7 @@ def run_row(
         markers = tracker.update(detect_markers(color, depth_m, K, KeypointConfig()))
         keypoints_s.append(time.process_time() - start)
         seen = markers.visible
-        markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
+        markers_moe = poses.apply(T_moe_cam, markers.positions_cam_m)
         marker_errors.extend(np.linalg.norm(markers_moe[seen] - truth.marker_m[seen], axis=1))
         start = time.process_time()
         ours = estimator.fit(markers_moe, rest_vertices_m=free)

@@ -47,6 +47,7 @@ from moecare_tasks.sim.fem import (
     solve_equilibrium,
 )
 from moecare_tasks.sim.finger_mesh import FingerMesh, build_finger_mesh, locate_points
+from perception import poses
 
 XC330_TICKS_PER_REV = 4096
 
@@ -504,8 +505,8 @@ class MoeModel:
         M = np.eye(4) if object_motion is None else np.asarray(object_motion, dtype=float)
         if M.shape != (4, 4):
             raise ValueError("object_motion must be a 4x4 rigid transform (MOE frame)")
-        anchors = warm.contact_points_m @ M[:3, :3].T + M[:3, 3]
-        forces = warm.normal_force_n @ M[:3, :3].T
+        anchors = poses.apply(M, warm.contact_points_m)
+        forces = poses.rotate(M, warm.normal_force_n)
         nv = self.vertices_per_finger
         for k, finger in enumerate(self.fingers):
             f = forces[k * nv : (k + 1) * nv]

@@ -30,6 +30,7 @@ from moecare_tasks.errors import InputError
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fingers
 from moecare_tasks.sim.fem import SdfFunction
+from perception import poses
 
 if TYPE_CHECKING:
     from moecare_tasks.sim.moe_model import MoeParams
@@ -212,7 +213,7 @@ class GroundTruth:
     def region_points_base_m(self) -> np.ndarray:
         """Task-region vertices in the base frame, (K, 3) m."""
         v = self.surface.vertices[self.region_mask]
-        return v @ self.T_base_subject[:3, :3].T + self.T_base_subject[:3, 3]
+        return poses.apply(self.T_base_subject, v)
 
     def record(self, stamp_s: float, points_base_m: np.ndarray, force_n: np.ndarray) -> None:
         """Append the true contact of one step."""

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import rerun as rr
 
+from perception import poses
+
 APP_ID = "moecare"
 TIMELINE = "rig_time"
 
@@ -193,8 +195,7 @@ class RerunScene:
         pixels = points @ np.asarray(K).T
         pixels = pixels[:, :2] / np.maximum(pixels[:, 2:3], 1e-9)
         self.rec.log(MARKERS_IMAGE, rr.Points2D(pixels, labels=labels, radii=3.0))
-        T = np.asarray(T_base_cam, float)
-        base = points @ T[:3, :3].T + T[:3, 3]
+        base = poses.apply(np.asarray(T_base_cam, float), points)
         self.rec.log(MARKERS, rr.Points3D(base, labels=labels, radii=0.001, colors=(220, 30, 30)))
 
     # ----- probes, contacts, surfaces ------------------------------------------------------
