@@ -7,17 +7,13 @@ from functools import lru_cache
 
 import numpy as np
 
+from moecare_tasks.canonical_head import canonical_head_subject_frame, head_hair_weight
 from moecare_tasks.config import AppConfig
 from moecare_tasks.sim.moe_model import MoeModel
-from moecare_tasks.sim.subjects import (
-    ArmShapeConfig,
-    canonical_head_subject_frame,
-    head_hair_weight,
-)
-from perception import poses
+from perception import poses, task_priors
 from perception.contact_model import ContactEstimator
 from perception.pipeline import FingerTemplate, MoeCarePipeline
-from perception.priors import ElbowArmPrior, MeshPrior, SdfPrior
+from perception.priors import SdfPrior
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
 from perception.tip_contact import TipContactEstimator
 
@@ -68,16 +64,10 @@ class TaskRegion:
 
 
 def task_prior(task: str) -> SdfPrior:
-    """The canonical prior of a task in the subject frame: the fsaverage head, or an adult arm
-    (the middle of the simulator's adult ranges)."""
-    if task == "haircare":
-        return MeshPrior(*canonical_head_subject_frame())
-    ranges = ArmShapeConfig()
-    middle = {name: 0.5 * (lo + hi) for name, (lo, hi) in vars(ranges).items()}
-    radii = (middle["shoulder_radius_m"], middle["elbow_radius_m"], middle["wrist_radius_m"])
-    return ElbowArmPrior(
-        middle["upper_length_m"], middle["forearm_length_m"], radii, middle["elbow_flexion_rad"]
-    )
+    """The canonical prior of a task in the subject frame: the fsaverage head, or a nominal
+    adult arm (perception.task_priors)."""
+    head = canonical_head_subject_frame() if task == "haircare" else None
+    return task_priors.task_prior(task, head)
 
 
 def camera_on_moe(config: AppConfig) -> np.ndarray:

@@ -11,9 +11,14 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 OURS = ("moecare_tasks", "perception", "skills")
 
-LOW = ("moecare_tasks.rigs", "moecare_tasks.sim", "moecare_tasks.errors")
-"""What rigs/ and sim/ may import of ours: each other and the shared error type (and the
-pose helpers, see `is_pose_helpers`)."""
+LOW = (
+    "moecare_tasks.rigs",
+    "moecare_tasks.sim",
+    "moecare_tasks.errors",
+    "moecare_tasks.canonical_head",
+)
+"""What rigs/ and sim/ may import of ours: each other, the shared error type and the canonical
+head (and the pose helpers, see `is_pose_helpers`)."""
 
 
 def is_pose_helpers(module: str, names: list[str]) -> bool:
@@ -105,3 +110,13 @@ def test_config_takes_only_config_types_from_rigs_and_the_simulator():
             if not (name.endswith("Config") or name in {"SafetyLimits", "pose_from"}):
                 bad.append(f"config.py:{line} imports {name} from {module}")
     assert bad == []
+
+
+def test_the_canonical_head_and_the_perception_wiring_stay_off_the_simulator():
+    """The real rig's perception needs the canonical head and the task priors, not the
+    simulator (the finger model, MoeModel, is still the simulator's)."""
+    head = imports_of(ROOT / "moecare_tasks/canonical_head.py")
+    assert head == []
+    wiring = imports_of(ROOT / "moecare_tasks/perception_setup.py")
+    from_sim = {module for module, _, _ in wiring if under(module, ("moecare_tasks.sim",))}
+    assert from_sim == {"moecare_tasks.sim.moe_model"}
