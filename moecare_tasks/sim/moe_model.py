@@ -20,6 +20,10 @@ Contact labels: a fine vertex is in contact when its signed distance to the obje
 within the tolerance; default 0.5 mm). The reported wrench is the total force the object
 applies to the MOE and its torque about the MOE origin (MOE frame): what a wrist sensor reads
 after taring out the MOE's own weight.
+
+Over 600 lines for a reason: the parameters, the one-finger solve and the two-finger model with
+its free-shape caches are one model whose parts share its state and its invariants (one mesh
+translated, uniform gravity); the finite-element terms themselves are in sim.fem.
 """
 
 from __future__ import annotations
