@@ -1,11 +1,7 @@
 """Training the contact DGCNN (and fitting the KNN baseline) on the simulator's contact dataset.
 
-At run time the network only sees ARAP fits to tracked markers, so it is trained on those:
-`prepare_arap_inputs` perturbs each sample's simulated markers (Gaussian noise, randomly missing
-markers), fits the smoothed ARAP estimator to them with the free shape of the same tendon state
-as rest shape (warm-started along each press, as frames come in at run time) and caches the
-fitted vertices beside the shards: ``arap_00000.npz`` ... with ``fitted_m`` (variants, S, V, 3)
-float32, ``visible`` (variants, S, M) bool and a ``fingerprint`` of the settings.
+At run time the network only sees ARAP fits to tracked markers, so it is trained on those
+(prepared first when missing, see moecare_tasks.training.arap_inputs).
 `train_contact` splits the presses into training and held-out sets, trains with class-weighted
 BCE (or focal loss) on the per-vertex labels plus a Huber loss on the net contact force, keeps
 the epoch with the best held-out IoU, sets the contact points' threshold to the one whose
@@ -16,12 +12,9 @@ a JSON of its config and metrics, and the learning curve (JSON and PNG).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
-import os
 import time
-import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,40 +24,19 @@ import numpy as np
 import torch
 from torch.nn import functional
 
-from moecare_tasks.sim.executors import InlineExecutor, ProgressMeter, make_executor
-from perception.arap import ArapShapeEstimator
+from moecare_tasks.training.arap_inputs import (
+    ArapInputConfig,
+    DataDirs,
+    arap_path,
+    dataset_dirs,
+    dataset_shards,
+    prepare_arap_inputs,
+)
 from perception.dgcnn import ContactDgcnn, DgcnnConfig, load_checkpoint, save_checkpoint
 from perception.knn_baseline import KnnContactBaseline, contact_class, segment_classes
 from perception.metrics import mask_scores
 
 Progress = Callable[[str], None]
-
-
-@dataclass(frozen=True)
-class ArapInputConfig:
-    """How training shapes are made from the simulated markers.
-
-    Attributes:
-        marker_noise_m: standard deviation of the noise added to each marker coordinate, m.
-        drop_probability: chance that a marker is missing in a sample.
-        smoothness: ARAP rotation-smoothness weight (as the shape stage uses it).
-        iterations: ARAP iterations per sample (warm-started along the press).
-        first_iterations: ARAP iterations for a press's first sample (from the free shape).
-        variants: perturbed copies of each sample (each its own noise and missing markers).
-        seed: noise seed.
-    """
-
-    marker_noise_m: float = 0.0004
-    drop_probability: float = 0.1
-    smoothness: float = 0.01
-    iterations: int = 8
-    first_iterations: int = 30
-    variants: int = 1
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.variants < 1 or self.marker_noise_m < 0 or not 0 <= self.drop_probability < 1:
-            raise ValueError("need variants >= 1, marker_noise_m >= 0, drop_probability in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -117,155 +89,6 @@ class TrainConfig:
             raise ValueError("need epochs >= 1, batch_size >= 1 and max_minutes > 0")
 
 
-DataDirs = Path | str | list[Path] | list[str] | tuple[Path, ...]
-
-
-def _dirs(data_dirs: DataDirs) -> list[Path]:
-    return [Path(d) for d in ([data_dirs] if isinstance(data_dirs, str | Path) else data_dirs)]
-
-
-def _shards(data_dirs: DataDirs) -> list[Path]:
-    """The shards of one or more dataset directories, in manifest order."""
-    shards = []
-    for data_dir in _dirs(data_dirs):
-        manifest = data_dir / "manifest.json"
-        if not manifest.is_file():
-            raise ValueError(f"{data_dir} holds no manifest.json: not a contact dataset directory")
-        listed = [data_dir / name for name in json.loads(manifest.read_text())["shards"]]
-        missing = [s.name for s in listed if not s.is_file()]
-        if missing:
-            raise ValueError(f"{data_dir} lacks shards {missing[:3]}: finish generating it")
-        shards += listed
-    return shards
-
-
-def arap_path(shard: Path) -> Path:
-    """The ARAP cache file beside a shard."""
-    return shard.with_name(shard.name.replace("shard_", "arap_"))
-
-
-def _arap_fingerprint(config: ArapInputConfig, shard: Path) -> str:
-    with np.load(shard) as data:
-        shard_print = str(data["fingerprint"])
-    text = json.dumps([dataclasses.asdict(config), shard.name, shard_print], sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def _cached_fingerprint(path: Path) -> str | None:
-    """The fingerprint of an ARAP cache, None if there is none or it is unreadable."""
-    try:
-        with np.load(path) as cached:
-            return str(cached["fingerprint"])
-    except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile):
-        return None
-
-
-def fit_arap_shard(
-    shard: Path, config: ArapInputConfig, tick: Callable[[int], None] | None = None
-) -> dict[str, np.ndarray]:
-    """ARAP fits to one shard's perturbed markers: fitted_m (variants, S, V, 3) and
-    visible (variants, S, M). `tick(n)` is told of every 20 fits or so."""
-    with np.load(shard) as data:
-        rest, faces = data["rest_surface_m"].astype(float), data["faces"]
-        ids, markers = data["marker_vertex_ids"], data["marker_m"].astype(float)
-        free, press = data["free_surface_m"].astype(float), data["press_index"]
-        shard_print = int(str(data["fingerprint"]), 16)
-    anchors = np.flatnonzero(rest[:, 2] < 1e-6)
-    estimator = ArapShapeEstimator(
-        rest, faces, ids, anchor_vertex_ids=anchors, smoothness=config.smoothness
-    )
-    seed = np.random.SeedSequence([config.seed, shard_print, int(shard.stem[-5:])])
-    rng = np.random.default_rng(seed)
-    shape = (config.variants, len(press))
-    fitted = np.empty((*shape, len(rest), 3), dtype=np.float32)
-    visible = rng.uniform(size=(*shape, markers.shape[1])) >= config.drop_probability
-    for v in range(config.variants):
-        last = -1
-        for i in range(len(press)):
-            observed = markers[i] + rng.normal(0.0, config.marker_noise_m, markers[i].shape)
-            observed[~visible[v, i]] = np.nan
-            rest_i = free[press[i]]
-            first = press[i] != last
-            if first:
-                estimator.reset(rest_i)
-            iterations = config.first_iterations if first else config.iterations
-            fitted[v, i] = estimator.fit(observed, rest_vertices_m=rest_i, iterations=iterations)
-            last = press[i]
-            if tick is not None and i % 20 == 19:
-                tick(20)
-        if tick is not None and len(press) % 20:
-            tick(len(press) % 20)
-    return {"fitted_m": fitted, "visible": visible}
-
-
-@dataclass(frozen=True)
-class ArapTask:
-    """One shard's ARAP inputs to fit and write."""
-
-    shard: Path
-    config: ArapInputConfig
-    fingerprint: str
-
-
-def fit_and_write(task: ArapTask, tick: Callable[[int], None]) -> Path:
-    """Fit one shard and write its cache atomically (a shard job for the executors); returns
-    the cache path."""
-    path = arap_path(task.shard)
-    arrays = fit_arap_shard(task.shard, task.config, tick)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, fingerprint=np.asarray(task.fingerprint), **arrays)
-    os.replace(tmp, path)
-    return path
-
-
-def prepare_arap_inputs(
-    data_dir: DataDirs,
-    config: ArapInputConfig = ArapInputConfig(),
-    progress: Progress | None = None,
-    workers: int = 1,
-    backend: str = "local",
-    address: str | None = None,
-    bar: bool | None = None,
-) -> list[Path]:
-    """Fit ARAP to every shard's perturbed markers and cache the fits beside the shards
-    (``arap_*.npz``) on `backend` ('local': `workers` processes; 'ray': a local Ray of
-    `workers` CPUs or the cluster at `address`, whose nodes must all see the shards); caches
-    made with the same settings are kept. `progress` receives status lines; `bar` draws a tqdm
-    bar instead (None: when stderr is a terminal). Returns the cache paths."""
-    say = progress or (lambda line: None)
-    executor = make_executor(backend, workers, address, start_method="spawn")
-    shards = _shards(data_dir)
-    todo, fits = [], 0
-    for shard in shards:
-        path = arap_path(shard)
-        fingerprint = _arap_fingerprint(config, shard)
-        if _cached_fingerprint(path) == fingerprint:
-            continue
-        todo.append(ArapTask(shard, config, fingerprint))
-        with np.load(shard) as data:
-            fits += config.variants * len(data["press_index"])
-    if not todo:
-        return [arap_path(shard) for shard in shards]
-    if len(todo) == 1 and backend == "local":
-        executor = InlineExecutor()
-    with executor:
-        say(f"ARAP inputs: {len(todo)} of {len(shards)} shards to fit, {executor.description}")
-        meter = ProgressMeter(fits, "fits", "ARAP inputs", say, bar)
-        try:
-            for _ in executor.map_unordered(fit_and_write, todo, meter.update):
-                pass
-        finally:
-            meter.close()
-    missing = [arap_path(t.shard).name for t in todo if not arap_path(t.shard).is_file()]
-    if missing:
-        raise RuntimeError(
-            f"the workers wrote {missing[:3]} where this machine cannot see them: on a cluster, "
-            "the dataset folders must be shared paths on every node"
-        )
-    return [arap_path(shard) for shard in shards]
-
-
 @dataclass
 class ContactData:
     """Training arrays (S samples, V vertices, MOE frame): shapes the network sees, free shapes,
@@ -292,7 +115,7 @@ def load_contact_data(data_dir: DataDirs, use_arap_inputs: bool = True) -> Conta
         k: [] for k in ("x", "free", "a", "y", "f", "p", "cf", "d")
     }
     mesh = None
-    for n, shard in enumerate(_shards(data_dir)):
+    for n, shard in enumerate(dataset_shards(data_dir)):
         with np.load(shard) as data:
             if use_arap_inputs:
                 if not arap_path(shard).is_file():
@@ -483,6 +306,208 @@ def _plot_curve(curve: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+@dataclass
+class _Split:
+    """The training data and how it is used: the held-out presses, the fraction of contact
+    vertices in training, the positive-class weight and the device."""
+
+    data: ContactData
+    train: np.ndarray
+    held: np.ndarray
+    positives: float
+    pos_weight: float
+    device: torch.device
+
+    @property
+    def train_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.train)
+
+    @property
+    def held_ids(self) -> np.ndarray:
+        return np.flatnonzero(self.held)
+
+
+def _prepare(
+    data_dir: DataDirs,
+    config: TrainConfig,
+    say: Progress,
+    workers: int,
+    backend: str,
+    address: str | None,
+) -> _Split:
+    """Seed, prepare the ARAP inputs when missing, load the data and hold presses out."""
+    torch.manual_seed(config.seed)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if config.use_arap_inputs:
+        prepare_arap_inputs(data_dir, config.arap, say, workers, backend, address)
+    data = load_contact_data(data_dir, config.use_arap_inputs)
+    held = split_presses(data.press_id, config.held_out_fraction, config.seed)
+    train = ~held
+    positives = float(data.label[train].mean())
+    pos_weight = config.pos_weight or math.sqrt((1.0 - positives) / max(positives, 1e-6))
+    device = _device(config.device)
+    say(
+        f"{len(data.label)} samples ({int(train.sum())} train, {int(held.sum())} held out, "
+        f"{len(np.unique(data.press_id))} presses), {data.label.shape[1]} vertices, "
+        f"{100 * positives:.2f}% contact vertices, pos_weight {pos_weight:.1f}, device {device}"
+    )
+    return _Split(data, train, held, positives, pos_weight, device)
+
+
+def _tensors(data: ContactData) -> dict[str, torch.Tensor]:
+    """The network's inputs and targets as tensors: shapes, free shapes, approach, labels,
+    forces."""
+    return {
+        name: torch.as_tensor(array)
+        for name, array in (
+            ("x", data.vertices_m),
+            ("free", data.free_m),
+            ("a", data.approach),
+            ("y", data.label.astype(np.float32)),
+            ("f", data.force_n),
+        )
+    }
+
+
+def _train_epoch(
+    model: ContactDgcnn,
+    optimiser: torch.optim.Optimizer,
+    tensors: dict[str, torch.Tensor],
+    order: np.ndarray,
+    config: TrainConfig,
+    split: _Split,
+) -> float:
+    """One pass over the training samples in `order`; the mean training loss."""
+    model.train()
+    total, steps = 0.0, 0
+    for s in range(0, len(order), config.batch_size):
+        batch = order[s : s + config.batch_size]
+        if len(batch) < 2:  # batch norm needs two shapes
+            continue
+        x, free, a, y, f = (
+            tensors[k][batch].to(split.device) for k in ("x", "free", "a", "y", "f")
+        )
+        logits, force = model(x, free, a)
+        loss = segmentation_loss(logits, y, config.loss, split.pos_weight)
+        loss = loss + config.force_weight * functional.huber_loss(force, f)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        total, steps = total + loss.item(), steps + 1
+    return total / max(steps, 1)
+
+
+EPOCH_THRESHOLDS = np.linspace(0.1, 0.9, 17)
+"""The segmentation thresholds scored on the held-out presses after each epoch."""
+
+
+def _evaluate_epoch(model: ContactDgcnn, config: TrainConfig, split: _Split) -> dict:
+    """The held-out figures after an epoch: loss, the best threshold's precision, recall and
+    IoU, the IoU at 0.5 and the force errors."""
+    data, held_ids = split.data, split.held_ids
+    probs, forces = _predict(model, data, held_ids, split.device, 4 * config.batch_size)
+    labels = data.label[held_ids]
+    scores = [segmentation_scores(probs, labels, t) for t in EPOCH_THRESHOLDS]
+    pick = int(np.argmax([s["iou"] for s in scores]))
+    with torch.inference_mode():
+        p_t = torch.as_tensor(probs).clamp(1e-6, 1 - 1e-6)
+        held_loss = float(
+            segmentation_loss(
+                torch.logit(p_t),
+                torch.as_tensor(labels, dtype=torch.float32),
+                config.loss,
+                split.pos_weight,
+            )
+        )
+    errors = force_errors(forces, data.force_n[held_ids])
+    return {
+        "held_out_loss": held_loss,
+        "threshold": float(EPOCH_THRESHOLDS[pick]),
+        "held_out_precision": scores[pick]["precision"],
+        "held_out_recall": scores[pick]["recall"],
+        "held_out_iou": scores[pick]["iou"],
+        "held_out_iou_at_0.5": segmentation_scores(probs, labels, 0.5)["iou"],
+        "held_out_force_error_mean_n": errors["force_error_mean_n"],
+        "held_out_force_error_p95_n": errors["force_error_p95_n"],
+    }
+
+
+def _epochs(
+    out_file: Path, config: TrainConfig, split: _Split, say: Progress
+) -> tuple[list[dict], dict]:
+    """Train epoch by epoch within the time budget, checkpointing the best held-out IoU;
+    the learning curve and the best epoch's row."""
+    model = ContactDgcnn(split.data.rest_m, config.network).to(split.device)
+    optimiser = torch.optim.Adam(
+        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimiser, T_max=config.epochs, eta_min=0.05 * config.learning_rate
+    )
+    tensors = _tensors(split.data)
+    train_ids = split.train_ids
+    rng = np.random.default_rng(config.seed)
+    curve: list[dict] = []
+    best: dict | None = None
+    start = time.monotonic()
+    for epoch in range(1, config.epochs + 1):
+        train_loss = _train_epoch(
+            model, optimiser, tensors, rng.permutation(train_ids), config, split
+        )
+        schedule.step()
+        figures = _evaluate_epoch(model, config, split)
+        row = {
+            "epoch": epoch,
+            "seconds": time.monotonic() - start,
+            "train_loss": train_loss,
+            **figures,
+        }
+        curve.append(row)
+        say(
+            f"epoch {epoch}/{config.epochs} ({row['seconds']:.0f} s): train loss "
+            f"{row['train_loss']:.4f}, held-out loss {row['held_out_loss']:.4f}, "
+            f"IoU {row['held_out_iou']:.3f} "
+            f"(P {row['held_out_precision']:.2f} R {row['held_out_recall']:.2f} at "
+            f"{row['threshold']:.2f}), force error {row['held_out_force_error_mean_n']:.3f} N mean"
+        )
+        if best is None or row["held_out_iou"] > best["held_out_iou"]:
+            best = row
+            save_checkpoint(out_file, model, row["threshold"], row, dataclasses.asdict(config))
+        if row["seconds"] > 60.0 * config.max_minutes:
+            say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
+            break
+    assert best is not None
+    return curve, best
+
+
+def _points_threshold(
+    out_file: Path, config: TrainConfig, split: _Split, best: dict, say: Progress
+) -> dict:
+    """Re-save the best checkpoint with the threshold that places contact points best; the
+    best row with its figures."""
+    threshold, figures = select_points_threshold(
+        out_file, split.data, split.held_ids, split.device, 4 * config.batch_size
+    )
+    best = {**best, **figures}
+    best_model, _ = load_checkpoint(out_file, split.device)
+    save_checkpoint(out_file, best_model, threshold, best, dataclasses.asdict(config))
+    say(
+        f"points threshold {threshold:.2f}: held-out distance of the points to the object "
+        f"{figures['held_out_object_distance_mm']:.2f} mm"
+    )
+    return best
+
+
+def _write_outputs(out_file: Path, config: TrainConfig, metrics: dict, curve: list[dict]) -> None:
+    """`<stem>.json` (config and metrics), `<stem>_curve.json` and `<stem>_curve.png`."""
+    body = {"checkpoint": out_file.name, "config": dataclasses.asdict(config), "metrics": metrics}
+    out_file.with_suffix(".json").write_text(json.dumps(body, indent=2))
+    curve_path = out_file.with_name(f"{out_file.stem}_curve.json")
+    curve_path.write_text(json.dumps(curve, indent=2))
+    _plot_curve(curve, out_file.with_name(f"{out_file.stem}_curve.png"))
+
+
 def train_contact(
     data_dir: DataDirs,
     out_file: Path,
@@ -500,119 +525,13 @@ def train_contact(
     say = progress or print
     out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(config.seed)
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    if config.use_arap_inputs:
-        prepare_arap_inputs(data_dir, config.arap, say, workers, backend, address)
-    data = load_contact_data(data_dir, config.use_arap_inputs)
-    held = split_presses(data.press_id, config.held_out_fraction, config.seed)
-    train = ~held
-    positives = float(data.label[train].mean())
-    pos_weight = config.pos_weight or math.sqrt((1.0 - positives) / max(positives, 1e-6))
-    device = _device(config.device)
-    say(
-        f"{len(data.label)} samples ({int(train.sum())} train, {int(held.sum())} held out, "
-        f"{len(np.unique(data.press_id))} presses), {data.label.shape[1]} vertices, "
-        f"{100 * positives:.2f}% contact vertices, pos_weight {pos_weight:.1f}, device {device}"
-    )
-    model = ContactDgcnn(data.rest_m, config.network).to(device)
-    optimiser = torch.optim.Adam(
-        model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
-    )
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(
-        optimiser, T_max=config.epochs, eta_min=0.05 * config.learning_rate
-    )
-    tensors = {
-        name: torch.as_tensor(array)
-        for name, array in (
-            ("x", data.vertices_m),
-            ("free", data.free_m),
-            ("a", data.approach),
-            ("y", data.label.astype(np.float32)),
-            ("f", data.force_n),
-        )
-    }
-    train_ids, held_ids = np.flatnonzero(train), np.flatnonzero(held)
-    rng = np.random.default_rng(config.seed)
-    thresholds = np.linspace(0.1, 0.9, 17)
-    curve: list[dict] = []
-    best: dict | None = None
-    start = time.monotonic()
-    for epoch in range(1, config.epochs + 1):
-        model.train()
-        total, steps = 0.0, 0
-        order = rng.permutation(train_ids)
-        for s in range(0, len(order), config.batch_size):
-            batch = order[s : s + config.batch_size]
-            if len(batch) < 2:  # batch norm needs two shapes
-                continue
-            x, free, a, y, f = (tensors[k][batch].to(device) for k in ("x", "free", "a", "y", "f"))
-            logits, force = model(x, free, a)
-            loss = segmentation_loss(logits, y, config.loss, pos_weight)
-            loss = loss + config.force_weight * functional.huber_loss(force, f)
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            total, steps = total + loss.item(), steps + 1
-        schedule.step()
-        probs, forces = _predict(model, data, held_ids, device, 4 * config.batch_size)
-        labels = data.label[held_ids]
-        scores = [segmentation_scores(probs, labels, t) for t in thresholds]
-        pick = int(np.argmax([s["iou"] for s in scores]))
-        with torch.inference_mode():
-            p_t = torch.as_tensor(probs).clamp(1e-6, 1 - 1e-6)
-            held_loss = float(
-                segmentation_loss(
-                    torch.logit(p_t),
-                    torch.as_tensor(labels, dtype=torch.float32),
-                    config.loss,
-                    pos_weight,
-                )
-            )
-        errors = force_errors(forces, data.force_n[held_ids])
-        row = {
-            "epoch": epoch,
-            "seconds": time.monotonic() - start,
-            "train_loss": total / max(steps, 1),
-            "held_out_loss": held_loss,
-            "threshold": float(thresholds[pick]),
-            "held_out_precision": scores[pick]["precision"],
-            "held_out_recall": scores[pick]["recall"],
-            "held_out_iou": scores[pick]["iou"],
-            "held_out_iou_at_0.5": segmentation_scores(probs, labels, 0.5)["iou"],
-            "held_out_force_error_mean_n": errors["force_error_mean_n"],
-            "held_out_force_error_p95_n": errors["force_error_p95_n"],
-        }
-        curve.append(row)
-        say(
-            f"epoch {epoch}/{config.epochs} ({row['seconds']:.0f} s): train loss "
-            f"{row['train_loss']:.4f}, held-out loss {held_loss:.4f}, "
-            f"IoU {row['held_out_iou']:.3f} "
-            f"(P {row['held_out_precision']:.2f} R {row['held_out_recall']:.2f} at "
-            f"{row['threshold']:.2f}), force error {errors['force_error_mean_n']:.3f} N mean"
-        )
-        if best is None or row["held_out_iou"] > best["held_out_iou"]:
-            best = row
-            save_checkpoint(out_file, model, row["threshold"], row, dataclasses.asdict(config))
-        if row["seconds"] > 60.0 * config.max_minutes:
-            say(f"stopping after epoch {epoch}: the {config.max_minutes} min budget is spent")
-            break
-    assert best is not None
-    threshold, figures = select_points_threshold(
-        out_file, data, held_ids, device, 4 * config.batch_size
-    )
-    best = {**best, **figures}
-    best_model, _ = load_checkpoint(out_file, device)
-    save_checkpoint(out_file, best_model, threshold, best, dataclasses.asdict(config))
-    say(
-        f"points threshold {threshold:.2f}: held-out distance of the points to the object "
-        f"{figures['held_out_object_distance_mm']:.2f} mm"
-    )
+    split = _prepare(data_dir, config, say, workers, backend, address)
+    curve, best = _epochs(out_file, config, split, say)
+    best = _points_threshold(out_file, config, split, best, say)
+    data, train = split.data, split.train
     length_m = float(data.rest_m[:, 2].max())
     knn, knn_metrics = fit_knn_baseline(data, train, config, length_m)
-    knn_path = out_file.with_name(f"{out_file.stem}_knn.npz")
-    knn.save(knn_path)
+    knn.save(out_file.with_name(f"{out_file.stem}_knn.npz"))
     metrics = {
         **{k: v for k, v in best.items() if k != "seconds"},
         "best_epoch": best["epoch"],
@@ -620,17 +539,13 @@ def train_contact(
         "train_seconds": curve[-1]["seconds"],
         "samples": len(data.label),
         "train_samples": int(train.sum()),
-        "held_out_samples": int(held.sum()),
-        "contact_vertex_fraction": positives,
-        "pos_weight": pos_weight,
-        "device": str(device),
-        "data_dirs": [str(d) for d in _dirs(data_dir)],
+        "held_out_samples": int(split.held.sum()),
+        "contact_vertex_fraction": split.positives,
+        "pos_weight": split.pos_weight,
+        "device": str(split.device),
+        "data_dirs": [str(d) for d in dataset_dirs(data_dir)],
         **knn_metrics,
     }
-    body = {"checkpoint": out_file.name, "config": dataclasses.asdict(config), "metrics": metrics}
-    out_file.with_suffix(".json").write_text(json.dumps(body, indent=2))
-    curve_path = out_file.with_name(f"{out_file.stem}_curve.json")
-    curve_path.write_text(json.dumps(curve, indent=2))
-    _plot_curve(curve, out_file.with_name(f"{out_file.stem}_curve.png"))
+    _write_outputs(out_file, config, metrics, curve)
     say(f"best epoch {best['epoch']}: held-out IoU {best['held_out_iou']:.3f}; wrote {out_file}")
     return metrics
