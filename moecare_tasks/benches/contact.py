@@ -29,14 +29,18 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from moecare_tasks.progress import progress_bar
-from moecare_tasks.sim.camera import (
-    CameraConfig,
-    SceneMesh,
-    finger_mesh,
-    render,
+from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_II_MM
+from moecare_tasks.benches.pressing import (
+    MarkerCamera,
+    fingers_mesh,
+    first_touch,
+    moved_along,
+    press_pose,
+    solve_against,
 )
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams
+from moecare_tasks.progress import progress_bar
+from moecare_tasks.sim.camera import CameraConfig, SceneMesh
+from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import (
     Subject,
     SubjectConfig,
@@ -45,21 +49,10 @@ from moecare_tasks.sim.subjects import (
 )
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, ContactModelConfig
-from perception.keypoints import KeypointConfig, detect_markers
 from perception.knn_baseline import KnnContactBaseline
-from perception.marker_tracking import MarkerTracker, TrackingConfig
 from perception.metrics import distances_to, mask_scores
 from perception.tip_contact import TipContactEstimator
 
-# Table II of the paper: (subject, method) -> (avg CD, max CD), mm.
-PAPER_TABLE_II_MM = {
-    ("bald", "ours"): (6.58, 13.88),
-    ("bald", "baseline"): (7.76, 12.81),
-    ("wig", "ours"): (12.22, 21.54),
-    ("wig", "baseline"): (13.73, 23.74),
-    ("arm", "ours"): (6.24, 16.56),
-    ("arm", "baseline"): (6.88, 14.45),
-}
 SUBJECTS = ("bald", "wig", "arm")
 METHODS = ("ours", "baseline", "extreme")
 
@@ -125,46 +118,6 @@ def subject_config(name: str, config: ContactBenchConfig) -> SubjectConfig:
     raise ValueError(f"unknown bench subject {name!r}; valid: {', '.join(SUBJECTS)}")
 
 
-def _pose(z_base: np.ndarray, spin_rad: float, origin_base_m: np.ndarray) -> np.ndarray:
-    """T_base_moe with the MOE z axis along `z_base`, turned by `spin_rad` about it."""
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z_base[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(helper, z_base)
-    x /= np.linalg.norm(x)
-    R = np.column_stack([x, np.cross(z_base, x), z_base])
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(spin_rad * z_base).as_matrix() @ R
-    T[:3, 3] = origin_base_m
-    return T
-
-
-def _clearance(subject: Subject, T_base_moe: np.ndarray, surface_moe_m: np.ndarray) -> float:
-    """Smallest distance of the finger surface outside the subject's layer, m."""
-    T = np.linalg.inv(subject.T_base_subject) @ T_base_moe
-    points = surface_moe_m @ T[:3, :3].T + T[:3, 3]
-    return float(np.min(subject.sdf(points)[0])) - subject.layer_thickness_m
-
-
-def _first_touch(subject, T0: np.ndarray, direction: np.ndarray, free_m: np.ndarray) -> float:
-    """Travel (m) along `direction` from T0 at which the free fingers first touch the layer."""
-
-    def at(s: float) -> np.ndarray:
-        T = T0.copy()
-        T[:3, 3] += s * direction
-        return T
-
-    lo, hi = 0.0, 0.01
-    while _clearance(subject, at(lo), free_m) <= 0.0:
-        lo -= 0.01
-    while _clearance(subject, at(hi), free_m) > 0.0:
-        lo, hi = hi, hi + 0.01
-        if hi > 0.3:
-            raise RuntimeError("the fingers never reach the subject on this approach")
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _clearance(subject, at(mid), free_m) > 0.0 else (lo, mid)
-    return lo
-
-
 @dataclass
 class _Chain:
     """The perception chain of the bench: tracker, ARAP, estimators."""
@@ -201,36 +154,25 @@ def _condition(
     u = rng.uniform(-config.max_tendon_m, config.max_tendon_m, 4)
     free = model.solve(u)
     tip = free.surface_m[int(rng.choice(np.flatnonzero(free.surface_m[:, 2] > 0.06)))]
-    T0 = _pose(axis, rng.uniform(0.0, 2.0 * np.pi), np.zeros(3))
+    T0 = press_pose(axis, rng.uniform(0.0, 2.0 * np.pi), np.zeros(3))
     T0[:3, 3] = target + 0.03 * normal - T0[:3, :3] @ tip
     direction = -normal
-    touch = _first_touch(subject, T0, direction, free.surface_m)
+    touch = first_touch(subject, T0, direction, free.surface_m)
     deepest = rng.uniform(*config.press_depth_m)
     n_steps = int(np.ceil(deepest / config.press_step_m))
     travels = touch + np.concatenate(
         [[-config.start_clearance_m], deepest * np.arange(1, n_steps + 1) / n_steps]
     )
-    T_moe_cam = cam.T_moe_cam()
-    T_cam_moe = np.linalg.inv(T_moe_cam)
-    ids = model.marker_vertex_ids
-    tracker = MarkerTracker(
-        free.marker_m @ T_cam_moe[:3, :3].T + T_cam_moe[:3, 3], TrackingConfig()
-    )
+    view = MarkerCamera(cam, free.marker_m)
     chain.estimator.reset(free.surface_m)
-    K = cam.K()
     warm, last, fitted, visible, caught = None, None, None, [], None
     for j, s in enumerate(travels):
-        T_base_moe = T0.copy()
-        T_base_moe[:3, 3] += s * direction
-        T_moe_subject = np.linalg.inv(T_base_moe) @ subject.T_base_subject
-        spec = ContactSpec(subject.sdf.moved(T_moe_subject), subject.layer_thickness_m)
-        truth = model.solve(u, spec, warm=warm)
+        T_base_moe = moved_along(T0, direction, s)
+        truth = solve_against(model, u, subject, T_base_moe, warm)
         if last is not None and np.linalg.norm(truth.net_force_n) > config.force_limit_n:
             break  # the force guard would stop the press here
         warm, last = truth.state, (truth, T_base_moe)
-        fingers_moe = finger_mesh(
-            truth.surface_m, model.surface_faces, model.rest_surface_m, model.rest_surface_m[ids]
-        )
+        fingers_moe = fingers_mesh(model, truth.surface_m)
         fingers = fingers_moe.transformed(T_base_moe)
         meshes = [fingers, *scene]
         if strands is not None:
@@ -242,12 +184,10 @@ def _condition(
                 caught = caught_hair_locks(rng, hair, model.params)
             if caught is not None:
                 meshes.append(caught.draped_over(fingers_moe).transformed(T_base_moe).mesh())
-        color, depth = render(cam, T_base_moe @ T_moe_cam, meshes, rng)
-        markers = tracker.update(detect_markers(color, depth, K, KeypointConfig()))
-        markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
+        markers = view.see(meshes, rng, T_base_moe)
         visible.append(markers.visible.mean())
         fitted = chain.estimator.fit(
-            markers_moe,
+            markers.positions_moe_m,
             rest_vertices_m=free.surface_m,
             iterations=3 * config.arap_iterations if j == 0 else config.arap_iterations,
         )
@@ -415,14 +355,16 @@ def format_table(rows: list[dict]) -> str:
 
 
 def goals(rows: list[dict]) -> dict[str, bool]:
-    """Issue 5's goals, each met or not: ours at least 30% below the paper's average CD on every
-    row, below our baseline's average CD on every row, and at most 50 ms per shape on CPU."""
+    """The contact goals (`goals.GOALS['contact.*']`), each met or not: ours' average CD
+    against the paper's on every row, below our baseline's on every row, and the network's
+    time per shape."""
     ours = {r["subject"]: r for r in rows if r["method"] == "ours"}
     base = {r["subject"]: r for r in rows if r["method"] == "baseline"}
+    share, ms = GOALS["contact.avg_cd_vs_paper"], GOALS["contact.ms_per_shape"]
     return {
         "avg_cd_30pct_below_paper": bool(ours)
-        and all(r["avg_cd_mm"] <= 0.7 * r["paper_avg_cd_mm"] for r in ours.values()),
+        and all(share.met(r["avg_cd_mm"] / r["paper_avg_cd_mm"]) for r in ours.values()),
         "avg_cd_below_baseline": bool(ours)
         and all(ours[s]["avg_cd_mm"] < base[s]["avg_cd_mm"] for s in ours if s in base),
-        "ms_per_shape_le_50": bool(ours) and all(r["ms_per_shape"] <= 50.0 for r in ours.values()),
+        "ms_per_shape_le_50": bool(ours) and all(ms.met(r["ms_per_shape"]) for r in ours.values()),
     }

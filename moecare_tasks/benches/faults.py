@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 from py_trees.common import Status
 
+from moecare_tasks.benches.goals import GOALS
 from moecare_tasks.config import REPO_ROOT
 from moecare_tasks.rigs.interfaces import MotionRefused, RgbdFrame, RigFault, TendonState, Wrench
 
@@ -458,11 +459,18 @@ def format_table(table: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def goals(table: list[dict[str, Any]], min_total: int = 200, min_sim: int = 20) -> dict:
-    """The campaign's goals: 100% on every column, enough injections on each rig."""
+def goals(
+    table: list[dict[str, Any]],
+    min_total: int = int(GOALS["faults.injections"].value),
+    min_sim: int = int(GOALS["faults.sim_injections"].value),
+) -> dict:
+    """The campaign's goals (`goals.GOALS['faults.*']`): 100% on every column, enough
+    injections in all and on the simulated rig."""
     columns = ("stopped_same_tick", "retracted", "metrics_valid", "no_move_after_stop")
+    kept = GOALS["faults.promises_kept"]
     complete = all(
-        row["injected"] == row["attempts"] and all(row[c] is None or row[c] == 1.0 for c in columns)
+        row["injected"] == row["attempts"]
+        and all(row[c] is None or kept.met(row[c]) for c in columns)
         for row in table
     )
     total = sum(row["injected"] for row in table)

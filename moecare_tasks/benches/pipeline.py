@@ -27,10 +27,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from moecare_tasks.benches.contact import ContactBenchConfig, _first_touch, _pose, subject_config
+from moecare_tasks.benches.contact import ContactBenchConfig, subject_config
+from moecare_tasks.benches.goals import GOALS
+from moecare_tasks.benches.pressing import (
+    fingers_mesh,
+    first_touch,
+    moved_along,
+    press_pose,
+    solve_against,
+)
 from moecare_tasks.perception_setup import BASE_ANCHOR_M
-from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams
+from moecare_tasks.sim.camera import CameraConfig, render
+from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import build_subject
 from perception.contact_model import ContactEstimator, ContactModelConfig
 from perception.dgcnn import EdgeConv
@@ -107,7 +115,6 @@ def record_presses(config: PipelineBenchConfig, model: MoeModel) -> list[Recorde
     gt = subject.ground_truth
     region = np.flatnonzero(gt.region_mask)
     R_bs, t_bs = subject.T_base_subject[:3, :3], subject.T_base_subject[:3, 3]
-    ids = model.marker_vertex_ids
     presses = []
     while len(presses) < config.presses:
         vertex = int(rng.choice(region))
@@ -116,10 +123,12 @@ def record_presses(config: PipelineBenchConfig, model: MoeModel) -> list[Recorde
         tendon = rng.uniform(-config.max_tendon_m, config.max_tendon_m, 4)
         free = model.solve(tendon)
         tip = free.surface_m[int(np.argmax(free.surface_m[:, 2]))]
-        T0 = _pose(-normal, rng.uniform(0.0, 2.0 * np.pi), np.zeros(3))  # fingers along -normal
+        T0 = press_pose(
+            -normal, rng.uniform(0.0, 2.0 * np.pi), np.zeros(3)
+        )  # fingers along -normal
         T0[:3, 3] = target + 0.03 * normal - T0[:3, :3] @ tip
         try:
-            touch = _first_touch(subject, T0, -normal, free.surface_m)
+            touch = first_touch(subject, T0, -normal, free.surface_m)
         except RuntimeError:
             continue
         travels = touch + np.concatenate(
@@ -128,17 +137,10 @@ def record_presses(config: PipelineBenchConfig, model: MoeModel) -> list[Recorde
         frames: dict[tuple[int, int], list] = {size: [] for size in views}
         truths, warm = [], None
         for s in travels:
-            T_base_moe = T0.copy()
-            T_base_moe[:3, 3] -= s * normal
-            moved = subject.sdf.moved(np.linalg.inv(T_base_moe) @ subject.T_base_subject)
-            truth = model.solve(tendon, ContactSpec(moved, subject.layer_thickness_m), warm=warm)
+            T_base_moe = moved_along(T0, -normal, s)
+            truth = solve_against(model, tendon, subject, T_base_moe, warm)
             warm = truth.state
-            fingers = finger_mesh(
-                truth.surface_m,
-                model.surface_faces,
-                model.rest_surface_m,
-                model.rest_surface_m[ids],
-            ).transformed(T_base_moe)
+            fingers = fingers_mesh(model, truth.surface_m).transformed(T_base_moe)
             meshes = [fingers, *scene, strands.draped_over(fingers).mesh()]
             for size, camera in views.items():
                 frames[size].append(render(camera, T_base_moe @ camera.T_moe_cam(), meshes, rng))
@@ -345,20 +347,26 @@ def format_table(rows: list[dict]) -> str:
 
 
 def goals(rows: list[dict], agreement: dict) -> dict[str, bool]:
-    """Issue 15's goals: the fast path's total at 848x480 within 33 ms median (30 Hz) and 50 ms
-    p95, and the paths agree (same visible markers and contact points, shapes within 1 µm,
-    force within 1 mN)."""
+    """The pipeline goals (`goals.GOALS['pipeline.*']`): the fast path's total at 848x480,
+    median and 95th percentile, and the paths agree (same visible markers and contact points,
+    shapes and forces within the agreement bounds)."""
     total = {r["resolution"]: r for r in rows if r["path"] == "fast" and r["stage"] == "total"}.get(
         "848x480"
     )
+    median, p95, shape, force = (
+        GOALS[f"pipeline.{k}"]
+        for k in ("median_848x480", "p95_848x480", "shape_agreement", "force_agreement")
+    )
     return {
-        "848x480 total median <= 33 ms": total is not None and total["ms_median"] <= 33.0,
-        "848x480 total p95 <= 50 ms": total is not None and total["ms_p95"] <= 50.0,
+        f"848x480 total median {median.bound}": (
+            total is not None and median.met(total["ms_median"])
+        ),
+        f"848x480 total p95 {p95.bound}": total is not None and p95.met(total["ms_p95"]),
         "fast path agrees with the reference": all(
             a["visibility_flags_differing"] == 0
             and a["frames_with_other_contacts"] == 0
-            and a["shape_max_diff_m"] <= 1e-6
-            and a["force_max_diff_n"] <= 1e-3
+            and shape.met(a["shape_max_diff_m"])
+            and force.met(a["force_max_diff_n"])
             for a in agreement.values()
         ),
     }

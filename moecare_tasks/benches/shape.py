@@ -21,28 +21,15 @@ from dataclasses import dataclass, replace
 import numpy as np
 import open3d as o3d
 
+from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_I_MM
+from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
 from moecare_tasks.progress import progress_bar
-from moecare_tasks.sim.camera import (
-    CameraConfig,
-    HairStrands,
-    SceneMesh,
-    finger_mesh,
-    render,
-)
+from moecare_tasks.sim.camera import CameraConfig, HairStrands, SceneMesh
 from moecare_tasks.sim.moe_model import ContactSpec, FingerParams, MoeModel, MoeParams
 from moecare_tasks.sim.shapes import Plane
 from perception.arap import ArapShapeEstimator
-from perception.keypoints import KeypointConfig, detect_markers
-from perception.marker_tracking import MarkerTracker, TrackingConfig
 from perception.metrics import distances_to, sample_mesh
 
-# Table I of the paper: (condition, markers per finger) -> (avg CD, max CD), mm.
-PAPER_TABLE_I_MM = {
-    ("side", 7): (1.16, 3.19),
-    ("side", 4): (1.23, 3.47),
-    ("back", 7): (1.17, 3.18),
-    ("back", 4): (1.19, 3.35),
-}
 DEFAULT_ROWS = (("side", 7, False), ("side", 4, False), ("back", 7, False), ("back", 4, False))
 HAIR_ROW = ("back", 4, True)
 HAIR_RGB = (0.22, 0.14, 0.09)
@@ -178,10 +165,8 @@ def run_row(
         smoothness=config.smoothness,
         iterations=config.iterations,
     )
-    T_moe_cam = camera.T_moe_cam()
-    T_cam_moe = np.linalg.inv(T_moe_cam)
-    K = camera.K()
-    tracker = MarkerTracker(free[ids] @ T_cam_moe[:3, :3].T + T_cam_moe[:3, 3], TrackingConfig())
+    view = MarkerCamera(camera, free[ids])
+    T_moe_cam = view.T_moe_cam
     normal, touch = _plate(condition, params, np.deg2rad(config.plate_angle_deg))
     strands = _hair(params) if hair else None
     rng = np.random.default_rng(config.seed)
@@ -197,18 +182,14 @@ def run_row(
         plate = Plane(pose=_plate_pose(normal, touch + depth * normal))
         truth = model.solve(tendons, ContactSpec(plate), warm=warm)
         warm = truth.state
-        fingers = finger_mesh(
-            truth.surface_m, faces, model.rest_surface_m, model.rest_surface_m[ids]
-        )
+        fingers = fingers_mesh(model, truth.surface_m)
         scene: list[SceneMesh] = [fingers]
         if strands is not None:
             scene.append(strands.draped_over(fingers).mesh())
-        color, depth_m = render(camera, T_moe_cam, scene, rng)
-        start = time.process_time()
-        markers = tracker.update(detect_markers(color, depth_m, K, KeypointConfig()))
-        keypoints_s.append(time.process_time() - start)
+        markers = view.see(scene, rng)
+        keypoints_s.append(markers.keypoint_seconds)
         seen = markers.visible
-        markers_moe = markers.positions_cam_m @ T_moe_cam[:3, :3].T + T_moe_cam[:3, 3]
+        markers_moe = markers.positions_moe_m
         marker_errors.extend(np.linalg.norm(markers_moe[seen] - truth.marker_m[seen], axis=1))
         start = time.process_time()
         ours = estimator.fit(markers_moe, rest_vertices_m=free)
@@ -290,15 +271,18 @@ def format_table(rows: list[dict]) -> str:
 
 
 def goals(rows: list[dict]) -> dict[str, bool]:
-    """Issue 4's goals, each met or not: <= 1.0 mm average CD with four markers per finger
-    (hair rows included), <= 10 ms per frame, and >= 5x faster than open3d at equal or better
-    accuracy, on every row."""
+    """The shape goals (`goals.GOALS['shape.*']`), each met or not on every row: the average
+    CD with four markers per finger (hair rows included), the time per frame, the speed-up
+    over open3d, and accuracy at least open3d's."""
     four = [r for r in rows if r["markers_per_finger"] == 4]
+    cd, ms, speedup = (
+        GOALS[f"shape.{k}"] for k in ("avg_cd_4_markers", "ms_per_frame", "speedup_vs_open3d")
+    )
     return {
-        "avg_cd_4_markers_le_1mm": bool(four) and all(r["avg_cd_mm"] <= 1.0 for r in four),
-        "ms_per_frame_le_10": all(r["ms_per_frame"] <= 10.0 for r in rows),
+        "avg_cd_4_markers_le_1mm": bool(four) and all(cd.met(r["avg_cd_mm"]) for r in four),
+        "ms_per_frame_le_10": all(ms.met(r["ms_per_frame"]) for r in rows),
         "speedup_ge_5x_vs_open3d": all(
-            r["ms_per_frame_open3d"] >= 5.0 * r["ms_per_frame"] for r in rows
+            speedup.met(r["ms_per_frame_open3d"] / r["ms_per_frame"]) for r in rows
         ),
         "accuracy_ge_open3d": all(r["avg_cd_mm"] <= r["avg_cd_mm_open3d"] for r in rows),
     }

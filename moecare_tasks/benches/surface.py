@@ -31,21 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_III_MM
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.evaluation import error_picture, evaluate
 from moecare_tasks.perception_setup import make_surface_service
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.subjects import build_subject
 
-# Table III of the paper: (subject, method) -> (avg CD, max CD) over the whole head, mm.
-PAPER_TABLE_III_MM = {
-    ("bald", "gp_prior"): (3.64, 16.15),
-    ("wig", "gp_prior"): (3.62, 16.36),
-    ("bald", "gp_sphere"): (13.83, 35.75),
-    ("wig", "gp_sphere"): (14.41, 37.78),
-    ("bald", "sphere"): (16.01, 36.59),
-    ("wig", "sphere"): (16.05, 38.38),
-}
 SUBJECTS = ("bald", "wig", "arm")
 STRATEGIES = ("active", "fixed")
 METHODS = ("gp_prior", "gp_sphere", "sphere")
@@ -346,9 +338,13 @@ def _at(rows: list[dict], subject: str, region: str, strategy: str, n: int) -> d
 
 
 def goals(rows: list[dict]) -> dict[str, bool]:
-    """The issue's goals on the heads, at the active runs' final probe count (named in the
-    goal when a failed probe left it short of the budget): whole-head avg <= 2.5 mm and
-    max <= 12 mm, scalp avg <= 1.5 mm; <= 3.6 mm whole-head avg within 10 probes."""
+    """The surface goals (`goals.GOALS['surface.*']`) on the heads, at the active runs' final
+    probe count (named in the goal when a failed probe left it short of the budget): the
+    whole head's average and maximum CD and the scalp's average, and the whole head's average
+    within 10 probes."""
+    whole_avg, whole_max, scalp_avg, early_avg = (
+        GOALS[f"surface.{k}"] for k in ("whole_avg", "whole_max", "scalp_avg", "avg_10_probes")
+    )
     result = {}
     for subject in ("bald", "wig"):
         whole = _at(rows, subject, "whole", "active", 10**6)
@@ -357,11 +353,13 @@ def goals(rows: list[dict]) -> dict[str, bool]:
         if whole is None or scalp is None:
             continue
         n = f" ({whole['n_probes']} probes)"
-        result[f"{subject} whole avg <= 2.5 mm{n}"] = whole["avg_cd_mm"] <= 2.5
-        result[f"{subject} whole max <= 12 mm{n}"] = whole["max_cd_mm"] <= 12.0
-        result[f"{subject} scalp avg <= 1.5 mm{n}"] = scalp["avg_cd_mm"] <= 1.5
+        result[f"{subject} whole avg {whole_avg.bound}{n}"] = whole_avg.met(whole["avg_cd_mm"])
+        result[f"{subject} whole max {whole_max.bound}{n}"] = whole_max.met(whole["max_cd_mm"])
+        result[f"{subject} scalp avg {scalp_avg.bound}{n}"] = scalp_avg.met(scalp["avg_cd_mm"])
         if early is not None:
-            result[f"{subject} <= 3.6 mm within 10 probes"] = early["avg_cd_mm"] <= 3.6
+            result[f"{subject} {early_avg.bound} within 10 probes"] = early_avg.met(
+                early["avg_cd_mm"]
+            )
     return result
 
 
