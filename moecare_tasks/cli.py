@@ -17,6 +17,7 @@
     moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
+    moecare results [--from DIR] [--out FILE] [--check]
 
 Exit codes: 0 success, 1 the tree (or a bench goal) failed, 2 bad input.
 """
@@ -287,6 +288,14 @@ def _write_rows(path: str | None, rows: list[dict]) -> None:
         write_atomic(Path(path), json.dumps(rows, indent=2))
 
 
+def _results(args: argparse.Namespace) -> int:
+    from moecare_tasks import results
+
+    source = Path(args.source) if args.source else results.RESULTS_DIR
+    out = Path(args.out) if args.out else results.RESULTS_PAGE
+    return results.write_or_check(source, out, args.check)
+
+
 def _bench_shape(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -526,6 +535,16 @@ def build_parser() -> argparse.ArgumentParser:
     view.add_argument("run_dir", help="the run folder")
     view.add_argument("--out", help="recording to write (default RUN_DIR/recording.rrd)")
     view.set_defaults(func=_view)
+
+    results_cmd = sub.add_parser("results", help="docs/RESULTS.md from the benches' JSON")
+    results_cmd.add_argument(
+        "--from", dest="source", help="folder of results JSON (default docs/results)"
+    )
+    results_cmd.add_argument("--out", help="page to write (default docs/RESULTS.md)")
+    results_cmd.add_argument(
+        "--check", action="store_true", help="write nothing; exit 1 if the page is stale"
+    )
+    results_cmd.set_defaults(func=_results)
 
     tree = sub.add_parser("tree", help="validate or draw tree files").add_subparsers(
         dest="tree_command", required=True
