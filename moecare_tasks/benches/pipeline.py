@@ -11,8 +11,8 @@ perception pipeline the rig uses (`perception.pipeline.MoeCarePipeline`), frame 
 - arap: the smoothed-rotation ARAP fit of both fingers,
 - contact: the contact network, its contact points and its force.
 
-Two paths run on the same frames in the same process: `reference`, the chain as it was
-before the fast path (whole-frame detection, the edge-wise EdgeConv), and `fast`, the default
+Two paths run on the same frames in the same process: `reference`, the plain chain the fast
+path must agree with (whole-frame detection, the edge-wise EdgeConv), and `fast`, the default
 (detection inside rectangles around the tracker's expected markers, EdgeConv pooling before
 its batch norm). ARAP is the same in both. Stage times are the process's CPU time per call with
 torch, OpenCV and OpenMP held to one thread, so they read as time on one core and hardly move
