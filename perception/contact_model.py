@@ -38,10 +38,8 @@ class ContactModelConfig:
             contending with them for the machine's cores.
         min_points: when fewer vertices reach the threshold, the most probable ones up to this
             many are the contact points (call it on shapes known to be in contact, e.g. after
-            the press saw the deflection; 0 allows an empty answer). Topping up to 10 put the
-            points further from the subject (contact bench 1.67 / 1.53 / 0.81 mm against
-            1.41 / 1.41 / 0.71 with 1) and the bald head's surface at 10 probes worse (3.11 mm
-            against 2.49).
+            the press saw the deflection; 0 allows an empty answer). Keep it small: the
+            topped-up vertices are the less probable ones, further from the subject.
         approach_moe: the direction the fingers move toward the subject while pressing, MOE
             frame, for networks that take it (the probe cycle presses along the fingers, +z).
     """

@@ -636,8 +636,8 @@ class NewtonParams:
 
     Attributes:
         tolerance_n: converged when the largest free nodal force imbalance is below this, N
-            (1e-4 against 1e-5 moved the dataset's surfaces by 2 um median, 61 um at most, and
-            its net forces by under 0.3 mN, for 1.3x the samples per second).
+            (well below the contact forces the dataset labels, so the surfaces stay at the
+            micrometre level of a tighter tolerance while each solve ends sooner).
         stall_tolerance_n: also converged when the line search can make no more progress (the
             energy is flat to rounding, which the non-smooth contact penalty can cause) with
             the imbalance below this, N.
