@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 class RigFault(RuntimeError):
@@ -274,6 +273,8 @@ class SafetyLimits:
 def pose_from(position_m: tuple[float, ...], rpy_rad: tuple[float, ...]) -> np.ndarray:
     """A 4x4 pose from a position (m) and roll-pitch-yaw angles (rad, extrinsic xyz)."""
     T = np.eye(4)
+    from scipy.spatial.transform import Rotation  # here: the CLI's light commands load no scipy
+
     T[:3, :3] = Rotation.from_euler("xyz", rpy_rad).as_matrix()
     T[:3, 3] = position_m
     return T
