@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from perception import poses
+
 
 def approach_pose(
     point_m: np.ndarray,
@@ -33,7 +35,7 @@ def approach_pose(
     T_base_moe[:3, :3] = np.column_stack([x, y, z])
     tip = np.asarray(point_m, float) + standoff_m * n
     T_base_moe[:3, 3] = tip - finger_length_m * z
-    return T_base_moe @ np.linalg.inv(T_tcp_moe)
+    return poses.compose(T_base_moe, poses.invert(T_tcp_moe))
 
 
 def translated_along_tool_z(T_base_tcp: np.ndarray, distance_m: float) -> np.ndarray:
