@@ -50,7 +50,7 @@ class CheckForce(Skill):
                 )
             if frame.stamp_s != self.checked_stamp_s:
                 self.checked_stamp_s = frame.stamp_s
-                if not np.isfinite(frame.depth_m).all():
+                if not frame.depth_is_finite():
                     return self._trip("camera frame with non-finite depth (NaN or inf)")
         force_n = wrench.force_magnitude_n
         source = "wrist sensor"

@@ -62,7 +62,8 @@ def test_rig_frames_render_when_their_pixels_are_read(monkeypatch):
     for _ in range(3):
         rig.step(0.04)
         frame = rig.camera.latest()
-        assert frame.stamp_s <= rig.clock.now()  # the guard's read: no pixels
+        assert frame.stamp_s <= rig.clock.now()  # the guard's reads: no pixels
+        assert frame.depth_is_finite()
     assert calls == []
     color = frame.color
     assert len(calls) == 1 and frame.depth_m.shape == color.shape[:2] and len(calls) == 1
@@ -70,3 +71,5 @@ def test_rig_frames_render_when_their_pixels_are_read(monkeypatch):
     camera = rig.camera
     eager = camera._render(camera.frame)
     assert np.array_equal(eager[0], color) and np.array_equal(eager[1], frame.depth_m)
+    # What depth_is_finite promises unrendered: misses and out-of-range pixels read 0.
+    assert np.isfinite(frame.depth_m).all() and (frame.depth_m == 0).any()

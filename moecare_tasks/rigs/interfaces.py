@@ -79,6 +79,10 @@ class RgbdFrame:
     T_tcp_cam: np.ndarray
     stamp_s: float
 
+    def depth_is_finite(self) -> bool:
+        """Whether every depth reading is finite (no NaN or inf): what the force guard checks."""
+        return bool(np.isfinite(self.depth_m).all())
+
 
 @runtime_checkable
 class Clock(Protocol):

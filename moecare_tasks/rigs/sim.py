@@ -522,6 +522,11 @@ class _RenderedOnRead(RgbdFrame):
             object.__setattr__(self, "_render_fn", None)
         return self._pixels
 
+    def depth_is_finite(self) -> bool:
+        """True without rendering: `render` writes 0 where there is no reading, never NaN or
+        inf, so the guard's per-frame check need not render every frame."""
+        return True
+
     @property
     def color(self) -> np.ndarray:
         return self._rendered()[0]
