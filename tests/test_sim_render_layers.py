@@ -40,6 +40,23 @@ def test_layered_render_is_the_whole_scene_render(scene):
     assert np.array_equal(color, color2) and np.array_equal(depth, depth2)
 
 
+def test_the_kept_static_layer_gives_the_frame_a_fresh_one_gives(scene):
+    hairy, fingers, T_s_cam = scene
+    near = hairy.strands.near(fingers)
+    static_meshes = [*hairy.visuals, hairy.strands.subset(~near).mesh()]
+    moving = [fingers, hairy.strands.subset(near).draped_over(fingers).mesh()]
+    kept = StaticScene(static_meshes)
+    moved = T_s_cam.copy()
+    moved[:3, 3] += (0.002, -0.001, 0.003)
+    for k, T in enumerate([T_s_cam, T_s_cam, moved, moved, T_s_cam]):
+        rng = np.random.default_rng(k)
+        frame = render(CAMERA, T, moving, rng, static=kept)
+        fresh = render(
+            CAMERA, T, moving, np.random.default_rng(k), static=StaticScene(static_meshes)
+        )
+        assert all(np.array_equal(a, b) for a, b in zip(frame, fresh, strict=True))
+
+
 def test_static_scenes_carry_no_markers(scene):
     _, fingers, _ = scene
     with pytest.raises(ValueError, match="no markers"):

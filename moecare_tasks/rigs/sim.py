@@ -53,6 +53,8 @@ from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
 FREE_CLEARANCE_M = 0.003
 """The free finger shape is reused while every vertex is this far outside the subject's layer."""
+FREE_CELL_M = 0.01
+"""Cell size of the vertex groups the free shape's clearance is bounded over, m."""
 GRAVITY_STEP_M_S2 = 0.05
 """Gravity in the MOE frame is rounded to this step per axis before the fingers are solved, so
 the free shape is solved again only when the wrist has turned by about 0.3 degrees, not at
@@ -603,7 +605,7 @@ class SimRig:
         self.last_solve: dict[str, float | bool] = {}
         self._warm = None
         self._warm_T_base_moe: np.ndarray | None = None
-        self._free_result: tuple[tuple, SolveResult] | None = None
+        self._free_result: tuple[tuple, SolveResult, _VertexGroups] | None = None
         self._last_result: SolveResult | None = None
         self._last_solve_s = 0.0
         self._hair_episode = 0
@@ -692,11 +694,16 @@ class SimRig:
         ):
             contact = self._contact_at(T_base_moe)
         key = (tuple(self.tendons.position), tuple(gravity_moe))
-        free = self._free_result[1] if self._free_result and self._free_result[0] == key else None
-        if free is not None:  # the free shape for these tendons: reuse it while untouched
-            distance = None if contact is None else contact.sdf(free.surface_m)[0]
-            if distance is None or distance.min() > contact.layer_thickness_m + FREE_CLEARANCE_M:
+        reuse = self._free_result if self._free_result and self._free_result[0] == key else None
+        if reuse is not None:  # the free shape for these tendons: reuse it while untouched
+            free, groups = reuse[1], reuse[2]
+            distance = None
+            if contact is not None:
+                clear_m = contact.layer_thickness_m + FREE_CLEARANCE_M
+                distance = groups.distances(contact.sdf, free.surface_m, clear_m)
+            if distance is None or distance.min() > clear_m:
                 # The next contact starts from the free shape, not from the last press's.
+                # Its distances are exact where a vertex may be near (`_VertexGroups`).
                 self._warm, self._warm_T_base_moe = free.state, None
                 return (
                     free
@@ -716,7 +723,7 @@ class SimRig:
             result.surface_distance_m.min() > contact.layer_thickness_m + FREE_CLEARANCE_M
         )
         if untouched:
-            self._free_result = (key, result)
+            self._free_result = (key, result, _VertexGroups(result.surface_m, FREE_CELL_M))
         if result.converged:
             self._warm, self._warm_T_base_moe = result.state, T_base_moe.copy()
         self.last_solve = {
@@ -772,6 +779,41 @@ class SimRig:
             if result is not None and result.converged:
                 return result
         return None
+
+
+class _VertexGroups:
+    """The vertices of a shape grouped in cubic cells, each group's centre and radius, for
+    bounding their distances to a subject from the distances of the centres alone.
+
+    Args:
+        points_m: (N, 3) vertices, m.
+        cell_m: cell size, m.
+    """
+
+    def __init__(self, points_m: np.ndarray, cell_m: float) -> None:
+        _, self.group = np.unique(np.floor(points_m / cell_m), axis=0, return_inverse=True)
+        self.group = self.group.ravel()
+        count = np.bincount(self.group)
+        self.centres_m = np.stack(
+            [np.bincount(self.group, points_m[:, k]) / count for k in range(3)], axis=1
+        )
+        spread = np.linalg.norm(points_m - self.centres_m[self.group], axis=1)
+        self.radii_m = np.zeros(len(count))
+        np.maximum.at(self.radii_m, self.group, spread)
+
+    def distances(self, sdf, points_m: np.ndarray, clear_m: float) -> np.ndarray:
+        """Signed distances of `points_m` (these vertices) to `sdf` where one may be within
+        `clear_m`; elsewhere a lower bound above `clear_m` (its centre's distance less its
+        radius: a distance exact outside the surface changes no faster than the point). So
+        the minimum and whether it exceeds any level up to `clear_m` are those of the
+        distances themselves. Exact everywhere for a distance not known to be exact."""
+        if not getattr(sdf, "exact_outside", False):
+            return sdf(points_m)[0]
+        bound = (sdf(self.centres_m)[0] - self.radii_m)[self.group]
+        near = bound <= clear_m
+        if near.any():
+            bound[near] = sdf(points_m[near])[0]
+        return bound
 
 
 def _reach_radius(model: MoeModel) -> float:

@@ -305,7 +305,9 @@ def _marker_faces(mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: i
 
 class StaticScene:
     """Meshes that stay put from frame to frame (the subject, the table), with their
-    ray-casting scene and face colours built once. Markers are painted on moving meshes only.
+    ray-casting scene and face colours built once, and the layer of the last camera pose
+    (cast and shaded; the wrist camera often holds still between frames). Markers are
+    painted on moving meshes only.
 
     Args:
         meshes: the static part of the scene (one frame for all of them).
@@ -323,6 +325,37 @@ class StaticScene:
         self.scene.add_triangles(
             o3d.core.Tensor(vertices), o3d.core.Tensor(faces.astype(np.uint32))
         )
+        self._layer_key: tuple | None = None
+        self._layer: tuple[np.ndarray, np.ndarray] | None = None
+
+    def layer(self, config: CameraConfig, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Depth (HxW, float32, m; inf: no hit) and noiseless colour (HxWx3 float32, 0..255)
+        of the static scene seen from `T_world_cam`; the last pose's is kept."""
+        key = (config, np.asarray(T_world_cam, float).tobytes())
+        if self._layer is None or key != self._layer_key:
+            hit = _cast(self.scene, _rays(config, T_world_cam))
+            depth = hit["t_hit"]
+            color = np.empty((*depth.shape, 3), dtype=np.float32)
+            color[:] = BACKGROUND_RGB * 255.0
+            valid = np.isfinite(depth)
+            rgb = self.face_rgb[hit["primitive_ids"][valid].astype(np.int64)]
+            color[valid] = _shade(config, T_world_cam, hit, valid, rgb)
+            depth.flags.writeable = color.flags.writeable = False
+            self._layer_key, self._layer = key, (depth, color)
+        return self._layer
+
+
+def _rays(
+    config: CameraConfig, T_world_cam: np.ndarray, box: tuple[int, int, int, int] | None = None
+) -> np.ndarray:
+    """(h, w, 6) rays (origin, direction with z = 1 in the camera, so the hit parameter is the
+    depth) of the pixels in `box` (v0, v1, u0, u1), or of the whole image."""
+    v0, v1, u0, u1 = (0, config.height_px, 0, config.width_px) if box is None else box
+    dirs_cam = _pixel_rays(config)[0][v0:v1, u0:u1]
+    rays = np.empty((*dirs_cam.shape[:2], 6), dtype=np.float32)
+    rays[..., :3] = T_world_cam[:3, 3]
+    rays[..., 3:] = dirs_cam @ T_world_cam[:3, :3].astype(np.float32).T
+    return rays
 
 
 def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
@@ -330,6 +363,31 @@ def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
     hit = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
     keys = ("t_hit", "primitive_ids", "primitive_uvs", "primitive_normals")
     return {k: hit[k].numpy() for k in keys}
+
+
+def _shade(
+    config: CameraConfig,
+    T_world_cam: np.ndarray,
+    hit: dict[str, np.ndarray],
+    where: np.ndarray,
+    rgb: np.ndarray,
+    box: tuple[int, int, int, int] | None = None,
+) -> np.ndarray:
+    """Two-sided Lambert shading with the light at the camera: colours (N, 3) in 0..255 of
+    the hit pixels `where` (a mask over `hit`, which covers `box` of the image, or all of
+    it) with surface colours `rgb` (N, 3). Per pixel, so it gives each pixel the same value
+    whichever pixels it is given with."""
+    R = T_world_cam[:3, :3].astype(np.float32)
+    n = hit["primitive_normals"][where]
+    normals_cam = n[:, 0:1] * R[0] + n[:, 1:2] * R[1] + n[:, 2:3] * R[2]
+    unit_cam = _pixel_rays(config)[1]
+    if box is not None:
+        v0, v1, u0, u1 = box
+        unit_cam = unit_cam[v0:v1, u0:u1]
+    unit = unit_cam[where]
+    dot = normals_cam[:, 0] * unit[:, 0] + normals_cam[:, 1] * unit[:, 1]
+    cos = np.abs(dot + normals_cam[:, 2] * unit[:, 2])[:, None]
+    return rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
 
 
 def _image_box(config: CameraConfig, T_world_cam: np.ndarray, vertices_m: np.ndarray):
@@ -361,9 +419,9 @@ def render(
         T_world_cam: camera pose in the frame the meshes are given in.
         meshes: the scene (with `static`, its moving part); nearest hit wins (occlusion).
         rng: noise source; None renders without noise.
-        static: the scene's static part, built once; `meshes` are then cast only on the
-            pixels they can cover, and the nearer hit of the two wins. The frame is the one
-            the whole scene would give.
+        static: the scene's static part, built once; `meshes` are then cast and shaded only
+            on the pixels they can cover and laid over its layer where nearer. The frame is
+            the one the whole scene would give.
     """
     H, W = config.height_px, config.width_px
     sizes = np.cumsum([0] + [len(m.vertices_m) for m in meshes])
@@ -373,38 +431,28 @@ def render(
     colors = np.concatenate([m.colors for m in meshes]).astype(np.float32)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices), o3d.core.Tensor(faces.astype(np.uint32)))
-    dirs_cam, unit_cam = _pixel_rays(config)
-    R = T_world_cam[:3, :3].astype(np.float32)
-    rays = np.empty((H, W, 6), dtype=np.float32)
-    rays[..., :3] = T_world_cam[:3, 3]
-    rays[..., 3:] = dirs_cam @ R.T  # z = 1 in the camera: the hit parameter is the depth
     if static is None:
-        hit = _cast(scene, rays)
-        moving = np.ones((H, W), dtype=bool)
+        box = (0, H, 0, W)
+        depth = np.full((H, W), np.inf, dtype=np.float32)
+        color = np.empty((H, W, 3), dtype=np.float32)
+        color[:] = BACKGROUND_RGB * 255.0
     else:
-        hit = _cast(static.scene, rays)
-        v0, v1, u0, u1 = _image_box(config, T_world_cam, vertices)
-        near = _cast(scene, rays[v0:v1, u0:u1])
-        moving = np.zeros((H, W), dtype=bool)
-        moving[v0:v1, u0:u1] = near["t_hit"] < hit["t_hit"][v0:v1, u0:u1]
-        for key, values in near.items():
-            hit[key][v0:v1, u0:u1][moving[v0:v1, u0:u1]] = values[moving[v0:v1, u0:u1]]
-    depth = hit["t_hit"]
-    valid = np.isfinite(depth)
+        box = _image_box(config, T_world_cam, vertices)
+        static_depth, static_color = static.layer(config, T_world_cam)
+        depth, color = static_depth.copy(), static_color.copy()
+    v0, v1, u0, u1 = box
+    near = _cast(scene, _rays(config, T_world_cam, box))
+    mine = near["t_hit"] < depth[v0:v1, u0:u1]  # pixels where `meshes` are nearest
 
-    prim = hit["primitive_ids"][valid].astype(np.int64)
-    mine = moving[valid]  # hits on `meshes` (the rest are on the static scene)
+    prim = near["primitive_ids"][mine].astype(np.int64)
     # Flat colour per face (the meshes are fine; marker discs are painted per pixel below).
-    rgb = np.empty((len(prim), 3), dtype=np.float32)
-    rgb[mine] = colors[faces].mean(axis=1)[prim[mine]]
-    if static is not None:
-        rgb[~mine] = static.face_rgb[prim[~mine]]
+    rgb = colors[faces].mean(axis=1)[prim]
     for k, mesh in enumerate(meshes):
         if mesh.marker_centres_rest_m is None or mesh.rest_vertices_m is None:
             continue
         near_marker = _marker_faces(mesh, config.marker_radius_m, face_sizes, k)
-        on = np.flatnonzero(mine & near_marker[np.where(mine, prim, 0)])
-        uv = hit["primitive_uvs"][valid][on]
+        on = np.flatnonzero(near_marker[prim])
+        uv = near["primitive_uvs"][mine][on]
         u, v = uv[:, 0:1], uv[:, 1:2]
         local = faces[prim[on]] - sizes[k]
         rest_v = mesh.rest_vertices_m
@@ -413,12 +461,9 @@ def render(
         )
         d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
         rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = MARKER_RGB
-    # Two-sided Lambert shading with the light at the camera.
-    normals_cam = hit["primitive_normals"][valid] @ R
-    cos = np.abs(np.sum(normals_cam * unit_cam[valid], axis=-1, keepdims=True))
-    color = np.empty((H, W, 3), dtype=np.float32)
-    color[:] = BACKGROUND_RGB * 255.0
-    color[valid] = rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
+    depth[v0:v1, u0:u1][mine] = near["t_hit"][mine]
+    color[v0:v1, u0:u1][mine] = _shade(config, T_world_cam, near, mine, rgb, box)
+    valid = np.isfinite(depth)
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
     if rng is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 import numpy as np
 
@@ -29,8 +30,13 @@ def _check_pose(T: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Shape:
-    """Base of the analytic shapes: applies the pose around ``_local``."""
+    """Base of the analytic shapes: applies the pose around ``_local``.
 
+    ``exact_outside``: the distance is the true distance to the surface wherever it is
+    positive, so it changes by at most |p - q| from q to p there (callers may bound it).
+    """
+
+    exact_outside: ClassVar[bool] = False
     pose: np.ndarray = field(default_factory=lambda: np.eye(4))
 
     def __post_init__(self) -> None:
@@ -53,6 +59,8 @@ class Shape:
 @dataclass(frozen=True)
 class Sphere(Shape):
     """Sphere of ``radius_m`` centred on the shape origin (exact)."""
+
+    exact_outside: ClassVar[bool] = True
 
     radius_m: float = 0.05
 
@@ -89,6 +97,8 @@ class Ellipsoid(Shape):
 class Capsule(Shape):
     """Capsule: segment from z = -half_length_m to +half_length_m with radius_m (exact)."""
 
+    exact_outside: ClassVar[bool] = True
+
     radius_m: float = 0.02
     half_length_m: float = 0.05
 
@@ -105,6 +115,8 @@ class TaperedCapsule(Shape):
     """Round cone: spheres of radius_0_m at z = 0 and radius_1_m at z = length_m joined by their
     common tangent cone (exact outside and on the surface; inside near the ends it is the
     distance to the nearer of the sphere or the cone side)."""
+
+    exact_outside: ClassVar[bool] = True
 
     radius_0_m: float = 0.05
     radius_1_m: float = 0.035
@@ -139,6 +151,8 @@ class TaperedCapsule(Shape):
 class Box(Shape):
     """Box with half extents ``half_extents_m`` (x, y, z) centred on the origin (exact)."""
 
+    exact_outside: ClassVar[bool] = True
+
     half_extents_m: tuple[float, float, float] = (0.03, 0.02, 0.01)
 
     def _local(self, p):
@@ -159,6 +173,8 @@ class Box(Shape):
 class Plane(Shape):
     """Half space z <= 0 of the shape frame (the plane z = 0, normal +z)."""
 
+    exact_outside: ClassVar[bool] = True
+
     def _local(self, p):
         n = np.zeros_like(p)
         n[:, 2] = 1.0
@@ -175,6 +191,8 @@ class MeshSdf:
         pose: T_frame_mesh.
         nthreads: open3d threads per query (1 avoids TBB overhead on small machines).
     """
+
+    exact_outside = True
 
     def __init__(
         self,
@@ -231,6 +249,10 @@ class Union:
     """Union of several SDFs (minimum distance, normal of the nearest member)."""
 
     members: Sequence
+
+    @property
+    def exact_outside(self) -> bool:
+        return all(getattr(m, "exact_outside", False) for m in self.members)
 
     def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         results = [m(points_m) for m in self.members]
