@@ -335,11 +335,13 @@ class StaticScene:
         if self._layer is None or key != self._layer_key:
             hit = _cast(self.scene, _rays(config, T_world_cam))
             depth = hit["t_hit"]
-            color = np.empty((*depth.shape, 3), dtype=np.float32)
-            color[:] = BACKGROUND_RGB * 255.0
             valid = np.isfinite(depth)
-            rgb = self.face_rgb[hit["primitive_ids"][valid].astype(np.int64)]
-            color[valid] = _shade(config, T_world_cam, hit, valid, rgb)
+            # Shaded everywhere (cheaper than gathering the hits), the misses then cleared.
+            rgb = self.face_rgb[np.where(valid, hit["primitive_ids"], 0)]
+            unit_cam = _pixel_rays(config)[1]
+            shaded = _shade(config, T_world_cam, hit["primitive_normals"], unit_cam, rgb)
+            background = (BACKGROUND_RGB * 255.0).astype(np.float32)
+            color = np.where(valid[..., None], shaded, background)
             depth.flags.writeable = color.flags.writeable = False
             self._layer_key, self._layer = key, (depth, color)
         return self._layer
@@ -368,25 +370,19 @@ def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
 def _shade(
     config: CameraConfig,
     T_world_cam: np.ndarray,
-    hit: dict[str, np.ndarray],
-    where: np.ndarray,
+    normals: np.ndarray,
+    unit_cam: np.ndarray,
     rgb: np.ndarray,
-    box: tuple[int, int, int, int] | None = None,
 ) -> np.ndarray:
-    """Two-sided Lambert shading with the light at the camera: colours (N, 3) in 0..255 of
-    the hit pixels `where` (a mask over `hit`, which covers `box` of the image, or all of
-    it) with surface colours `rgb` (N, 3). Per pixel, so it gives each pixel the same value
-    whichever pixels it is given with."""
+    """Two-sided Lambert shading with the light at the camera: colours (..., 3) in 0..255 of
+    surfaces with world-frame normals `normals` (..., 3) and colours `rgb` (..., 3) seen
+    along unit camera-frame rays `unit_cam` (..., 3). Elementwise, so each pixel gets the
+    same value whichever pixels it is shaded with."""
     R = T_world_cam[:3, :3].astype(np.float32)
-    n = hit["primitive_normals"][where]
-    normals_cam = n[:, 0:1] * R[0] + n[:, 1:2] * R[1] + n[:, 2:3] * R[2]
-    unit_cam = _pixel_rays(config)[1]
-    if box is not None:
-        v0, v1, u0, u1 = box
-        unit_cam = unit_cam[v0:v1, u0:u1]
-    unit = unit_cam[where]
-    dot = normals_cam[:, 0] * unit[:, 0] + normals_cam[:, 1] * unit[:, 1]
-    cos = np.abs(dot + normals_cam[:, 2] * unit[:, 2])[:, None]
+    n = normals
+    normals_cam = n[..., 0:1] * R[0] + n[..., 1:2] * R[1] + n[..., 2:3] * R[2]
+    dot = normals_cam[..., 0] * unit_cam[..., 0] + normals_cam[..., 1] * unit_cam[..., 1]
+    cos = np.abs(dot + normals_cam[..., 2] * unit_cam[..., 2])[..., None]
     return rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
 
 
@@ -462,7 +458,9 @@ def render(
         d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
         rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = MARKER_RGB
     depth[v0:v1, u0:u1][mine] = near["t_hit"][mine]
-    color[v0:v1, u0:u1][mine] = _shade(config, T_world_cam, near, mine, rgb, box)
+    unit_cam = _pixel_rays(config)[1][v0:v1, u0:u1][mine]
+    normals = near["primitive_normals"][mine]
+    color[v0:v1, u0:u1][mine] = _shade(config, T_world_cam, normals, unit_cam, rgb)
     valid = np.isfinite(depth)
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
