@@ -61,3 +61,25 @@ def test_elbow_limit_excludes_solutions_beyond_pi():
     q = np.array([0.2, -1.0, 1.5, -1.0, -1.5, 0.0])  # elbow at 1.5 rad > 0.5 rad limit
     q_ik = robot.ik(UR5e().fk(q), q)
     assert q_ik is None or abs(q_ik[2]) <= 0.5
+
+
+def test_ik_is_the_nearest_branch_whose_fk_matches():
+    """ik checks FK cheapest-first; the reference checks every branch and keeps the nearest."""
+    kin, rng = UR5e(), np.random.default_rng(3)
+    for _ in range(40):
+        T = kin.fk(rng.uniform(-np.pi, np.pi, 6))
+        q_near = rng.uniform(-np.pi, np.pi, 6)
+        best, best_cost = None, np.inf
+        for q in kin.ik_all(T):
+            shifted = q + 2 * np.pi * np.round((q_near - q) / (2 * np.pi))
+            shifted = np.where(shifted > kin.joint_limits_rad, shifted - 2 * np.pi, shifted)
+            shifted = np.where(shifted < -kin.joint_limits_rad, shifted + 2 * np.pi, shifted)
+            if np.any(np.abs(shifted) > kin.joint_limits_rad + 1e-12):
+                continue
+            fk = kin.fk(shifted)
+            if np.linalg.norm(fk[:3, 3] - T[:3, 3]) >= 1e-6 or np.linalg.norm(fk - T) >= 1e-4:
+                continue
+            cost = float(np.sum((shifted - q_near) ** 2))
+            if cost < best_cost:
+                best, best_cost = shifted, cost
+        assert best is not None and np.array_equal(kin.ik(T, q_near), best)

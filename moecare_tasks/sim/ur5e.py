@@ -120,7 +120,7 @@ class UR5e:
         that the limits allow; a solution is kept only if its FK matches the pose to `tol_m`.
         """
         q_near = np.asarray(q_near_rad, dtype=float)
-        best, best_cost = None, np.inf
+        candidates = []
         for q in self.ik_all(T_base_tcp):
             shifted = q + 2 * np.pi * np.round((q_near - q) / (2 * np.pi))
             for i in range(6):  # pull back inside the limits if the nearest copy is outside
@@ -130,12 +130,12 @@ class UR5e:
                     shifted[i] += 2 * np.pi
             if np.any(np.abs(shifted) > self.joint_limits_rad + 1e-12):
                 continue
-            if not _pose_close(self.fk(shifted), T_base_tcp, tol_m):
-                continue
-            cost = float(np.sum((shifted - q_near) ** 2))
-            if cost < best_cost:
-                best, best_cost = shifted, cost
-        return best
+            candidates.append((float(np.sum((shifted - q_near) ** 2)), len(candidates), shifted))
+        # Cheapest first (the earlier branch on ties): the first whose FK matches is the one.
+        for _, _, shifted in sorted(candidates, key=lambda c: c[:2]):
+            if _pose_close(self.fk(shifted), T_base_tcp, tol_m):
+                return shifted
+        return None
 
     def reachable(self, T_base_tcp: np.ndarray, q_near_rad: np.ndarray | None = None) -> bool:
         """Whether some joint configuration within the limits reaches the TCP pose."""
