@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception import poses
 from perception.arap import ArapShapeEstimator, deflection_m
 from perception.keypoints import KeypointConfig, detect_markers, marker_regions
 from perception.marker_tracking import MarkerTracker, TrackingConfig
@@ -40,10 +41,6 @@ class FingerTemplate:
     marker_vertex_ids: np.ndarray
     anchor_vertex_ids: np.ndarray
     T_moe_cam: np.ndarray
-
-
-def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    return points @ T[:3, :3].T + T[:3, 3]
 
 
 class MoeCarePipeline:
@@ -79,7 +76,7 @@ class MoeCarePipeline:
                 f"keypoints.roi_margin_m ({keypoints.roi_margin_m} m) must be 0 (the whole frame) "
                 f"or beyond the tracker's gate plus the marker radius ({least} m)"
             )
-        self.T_cam_moe = np.linalg.inv(template.T_moe_cam)
+        self.T_cam_moe = poses.invert(template.T_moe_cam)
         self.arap = ArapShapeEstimator(
             template.rest_vertices_m,
             template.faces,
@@ -88,7 +85,7 @@ class MoeCarePipeline:
             smoothness=smoothness,
         )
         rest_markers = template.rest_vertices_m[template.marker_vertex_ids]
-        self.tracker = MarkerTracker(_apply(self.T_cam_moe, rest_markers), tracking)
+        self.tracker = MarkerTracker(poses.apply(self.T_cam_moe, rest_markers), tracking)
         self.last_fit: np.ndarray | None = None
         self.last_free: np.ndarray = template.rest_vertices_m
 
@@ -116,13 +113,13 @@ class MoeCarePipeline:
         """The handle vertices of the last fit in the camera frame (None before a fit)."""
         if self.last_fit is None:
             return None
-        return _apply(self.T_cam_moe, self.last_fit[self.template.marker_vertex_ids])
+        return poses.apply(self.T_cam_moe, self.last_fit[self.template.marker_vertex_ids])
 
     def reset_tracking(
         self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
     ) -> None:
         free = self.free_shape(np.asarray(tendon_displacement_m, float), gravity_moe_m_s2)
-        self.tracker.reset(_apply(self.T_cam_moe, free[self.template.marker_vertex_ids]))
+        self.tracker.reset(poses.apply(self.T_cam_moe, free[self.template.marker_vertex_ids]))
         self.arap.reset(free)
         self.last_fit, self.last_free = None, free
 

@@ -49,6 +49,7 @@ from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams, SolveR
 from moecare_tasks.sim.subjects import SubjectConfig, build_subject, caught_hair_locks
 from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
+from perception import poses
 
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
 FREE_CLEARANCE_M = 0.003
@@ -648,7 +649,7 @@ class SimRig:
         self.tendons.sense(result.tendon_tension_n)
         if np.any(result.contact_label):
             points = result.surface_m[result.contact_label]
-            points_base = points @ T_base_moe[:3, :3].T + T_base_moe[:3, 3]
+            points_base = poses.apply(T_base_moe, points)
             self.ground_truth.record(self.clock.now(), points_base, T_base_tcp[:3, :3] @ force_tcp)
         self._catch_hair(result)
         if now >= self._next_frame_s - 1e-9:
@@ -684,7 +685,7 @@ class SimRig:
             self._caught_strands = caught_hair_locks(rng, hair, self.config.moe)
 
     def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
-        T_moe_base = np.linalg.inv(T_base_moe)
+        T_moe_base = poses.invert(T_base_moe)
         gravity_moe = T_moe_base[:3, :3] @ GRAVITY_BASE_M_S2
         gravity_moe = GRAVITY_STEP_M_S2 * np.round(gravity_moe / GRAVITY_STEP_M_S2)
         centre_moe = T_moe_base[:3, :3] @ self._subject_centre + T_moe_base[:3, 3]
@@ -738,7 +739,7 @@ class SimRig:
     def _contact_at(self, T_base_moe: np.ndarray) -> ContactSpec:
         """The subject (its field and compliant layer) as the fingers see it from this pose."""
         subject = self._subject
-        sdf = subject.sdf.moved(np.linalg.inv(T_base_moe) @ subject.T_base_subject)
+        sdf = subject.sdf.moved(poses.compose(poses.invert(T_base_moe), subject.T_base_subject))
         return ContactSpec(
             sdf,
             layer_thickness_m=subject.layer_thickness_m,
@@ -749,7 +750,7 @@ class SimRig:
     def _subject_motion(T_from: np.ndarray | None, T_to: np.ndarray) -> np.ndarray | None:
         """The subject's motion in the MOE frame when the MOE moves from pose T_from to T_to
         (base frame): the friction anchors of a solve at T_from, seen from T_to."""
-        return None if T_from is None else np.linalg.inv(T_to) @ T_from
+        return None if T_from is None else poses.compose(poses.invert(T_to), T_from)
 
     def _solve_by_continuation(
         self, T_base_moe: np.ndarray, gravity_moe: np.ndarray

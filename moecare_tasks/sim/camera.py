@@ -16,6 +16,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import open3d as o3d
 
+from perception import poses
+
 
 @dataclass(frozen=True)
 class CameraConfig:
@@ -109,7 +111,7 @@ class SceneMesh:
 
     def transformed(self, T_a_b: np.ndarray) -> SceneMesh:
         """This mesh with vertices mapped from frame b to frame a."""
-        v = self.vertices_m @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+        v = poses.apply(T_a_b, self.vertices_m)
         return replace(self, vertices_m=v)
 
 
@@ -129,7 +131,7 @@ class HairStrands:
 
     def transformed(self, T_a_b: np.ndarray) -> HairStrands:
         """These strands mapped from frame b to frame a."""
-        c = self.centrelines_m @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+        c = poses.apply(T_a_b, self.centrelines_m)
         return replace(self, centrelines_m=c)
 
     def near(self, obstacle: SceneMesh) -> np.ndarray:
@@ -390,8 +392,7 @@ def _image_box(config: CameraConfig, T_world_cam: np.ndarray, vertices_m: np.nda
     """Rows and columns (v0, v1, u0, u1) that the meshes with these vertices can cover in the
     image (the whole image when a vertex lies at or behind the camera plane)."""
     H, W = config.height_px, config.width_px
-    T_cam_world = np.linalg.inv(T_world_cam)
-    cam = vertices_m @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    cam = poses.apply(poses.invert(T_world_cam), vertices_m)
     if len(cam) == 0 or cam[:, 2].min() <= 1e-6:
         return 0, H, 0, W
     u = config.fx_px * cam[:, 0] / cam[:, 2] + config.cx_px
