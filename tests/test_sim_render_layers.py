@@ -64,7 +64,7 @@ def test_static_scenes_carry_no_markers(scene):
 
 
 def test_rig_frames_render_when_their_pixels_are_read(monkeypatch):
-    import moecare_tasks.rigs.sim as sim_rig
+    import moecare_tasks.rigs.sim.camera as sim_rig
     from tests.test_sim_rig import make_rig
 
     calls = []

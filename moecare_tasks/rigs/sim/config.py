@@ -1,0 +1,90 @@
+"""The simulated rig's settings: the arm's motion, the tendon servos, the whole rig."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from moecare_tasks.sim.camera import (
+    CameraConfig,
+)
+from moecare_tasks.sim.moe_model import MoeParams
+from moecare_tasks.sim.wrist_sensor import WristSensorConfig
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Line moves of the simulated UR5e.
+
+    Attributes:
+        rotation_radius_m: a rotation of theta rad counts as theta x this much path, so
+            rotations are speed-limited too, m.
+        path_check_step_m: spacing of the IK checks along a requested line, m.
+        max_joint_step_rad: a larger joint change between two checks means the line crosses a
+            singularity or a joint limit, and the move is refused, rad.
+    """
+
+    rotation_radius_m: float = 0.1
+    path_check_step_m: float = 0.01
+    max_joint_step_rad: float = 0.5
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """The four XC330 tendon servos.
+
+    Attributes:
+        time_constant_s: first-order response towards the goal, s.
+        max_speed_mps: speed limit as tendon speed (XC330-M288 ~100 rpm x 5 mm spool), m/s.
+        limit_m: tendon displacement range, +-m (goals are clamped to it).
+        torque_constant_nm_per_a: servo torque per ampere (current = torque / this).
+        idle_current_a: current drawn without load, A.
+    """
+
+    time_constant_s: float = 0.05
+    max_speed_mps: float = 0.05
+    limit_m: float = 0.008
+    torque_constant_nm_per_a: float = 0.5
+    idle_current_a: float = 0.05
+
+
+@dataclass(frozen=True)
+class SimRigConfig:
+    """The simulated rig.
+
+    The subject is configured apart (`SubjectConfig`, passed to `SimRig`).
+
+    Attributes:
+        camera: the wrist D405 model.
+        wrist_sensor: the F/T sensor error model ('addon' by default; 'ur_builtin' is coarse).
+        moe: the MOE fingers and their solver.
+        seed: seeds sensor noise and camera noise (the subject has its own seed).
+        flange_to_tcp_m: TCP position in the flange frame (MOE and camera mount), m.
+        seed_joints_rad: joint angles that choose the IK branch of the home pose, rad.
+        motion: the arm's line moves.
+        servos: the tendon servos.
+        contact_margin_m: skip the contact solve while the subject is this much farther than
+            the fingers can reach, m.
+        solve_period_s: re-solve the fingers at most this often, s (0 = every control step);
+            between solves the shape and true wrench hold. Trades fidelity for speed.
+        table: render the table plane z = 0 of the base frame.
+    """
+
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    wrist_sensor: WristSensorConfig = field(default_factory=WristSensorConfig)
+    moe: MoeParams = field(default_factory=MoeParams)
+    seed: int = 0
+    flange_to_tcp_m: tuple[float, float, float] = (0.0, 0.0, 0.06)
+    seed_joints_rad: tuple[float, float, float, float, float, float] = (
+        math.pi,
+        -math.pi / 2,
+        math.pi / 2,
+        -math.pi / 2,
+        -math.pi / 2,
+        0.0,
+    )
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    servos: ServoConfig = field(default_factory=ServoConfig)
+    contact_margin_m: float = 0.02
+    solve_period_s: float = 0.0
+    table: bool = True
