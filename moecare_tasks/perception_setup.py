@@ -95,18 +95,24 @@ def make_surface_service(
     return service
 
 
-def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
-    """The perception pipeline for the configured task and rig."""
-    settings = config.perception
-    model = MoeModel(config.sim.moe)
+def finger_template(model: MoeModel, T_moe_cam: np.ndarray) -> FingerTemplate:
+    """What ARAP fits: the finger model's rest surface, its markers, the vertices held at the
+    base, and the camera on the MOE frame."""
     rest = model.rest_surface_m
-    template = FingerTemplate(
+    return FingerTemplate(
         rest_vertices_m=rest,
         faces=model.surface_faces,
         marker_vertex_ids=model.marker_vertex_ids,
         anchor_vertex_ids=np.flatnonzero(rest[:, 2] <= BASE_ANCHOR_M),
-        T_moe_cam=camera_on_moe(config),
+        T_moe_cam=T_moe_cam,
     )
+
+
+def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
+    """The perception pipeline for the configured task and rig."""
+    settings = config.perception
+    model = MoeModel(config.sim.moe)
+    template = finger_template(model, camera_on_moe(config))
     surface = make_surface_service(config)
     if settings.contact == "dgcnn":
         contact = ContactEstimator(settings.contact_model).estimate_contact

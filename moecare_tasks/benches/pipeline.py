@@ -36,7 +36,7 @@ from moecare_tasks.benches.pressing import (
     press_pose,
     solve_against,
 )
-from moecare_tasks.perception_setup import BASE_ANCHOR_M
+from moecare_tasks.perception_setup import finger_template
 from moecare_tasks.sim.camera import CameraConfig, render
 from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import build_subject
@@ -44,7 +44,7 @@ from perception import poses
 from perception.contact_model import ContactEstimator, ContactModelConfig
 from perception.dgcnn import EdgeConv
 from perception.keypoints import KeypointConfig
-from perception.pipeline import FingerTemplate, MoeCarePipeline
+from perception.pipeline import MoeCarePipeline
 
 STAGES = ("keypoints", "identities", "arap", "contact")
 PATHS = ("reference", "fast")
@@ -156,13 +156,7 @@ def make_pipeline(
     """The rig's perception pipeline for one path (`replay` gives it each press's free
     shape; the bench never touches its surface model)."""
     rest = model.rest_surface_m
-    template = FingerTemplate(
-        rest_vertices_m=rest,
-        faces=model.surface_faces,
-        marker_vertex_ids=model.marker_vertex_ids,
-        anchor_vertex_ids=np.flatnonzero(rest[:, 2] <= BASE_ANCHOR_M),
-        T_moe_cam=camera.T_moe_cam(),
-    )
+    template = finger_template(model, camera.T_moe_cam())
     keypoints = KeypointConfig() if path == "fast" else KeypointConfig(roi_margin_m=0.0)
     return MoeCarePipeline(
         template, lambda *_: rest, contact.estimate_contact, surface=None, keypoints=keypoints
