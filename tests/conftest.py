@@ -1,4 +1,5 @@
-"""Shared fixtures: sessions on the mock rig, written into a temporary folder."""
+"""Shared fixtures and helpers: sessions on the mock rig written into a temporary folder, and
+the errors of a tree that must not load."""
 
 from __future__ import annotations
 
@@ -7,10 +8,24 @@ from pathlib import Path
 import pytest
 import torch
 
+from moecare_tasks.errors import InputError, InputErrors
 from moecare_tasks.runner import Session
+from moecare_tasks.tree_language import load_tree
 
 REPO = Path(__file__).resolve().parent.parent
 MOCK_CONFIG = REPO / "configs" / "mock.yaml"
+
+
+def all_errors(error: InputError) -> list[InputError]:
+    """The errors an InputError carries (several, for InputErrors)."""
+    return error.errors if isinstance(error, InputErrors) else [error]
+
+
+def load_error(path: Path, overrides: dict[str, str] | None = None) -> list[InputError]:
+    """Every error loading the tree at `path` raises (the test fails if it loads)."""
+    with pytest.raises(InputError) as info:
+        load_tree(path, overrides)
+    return all_errors(info.value)
 
 
 @pytest.fixture

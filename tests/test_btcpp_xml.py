@@ -11,10 +11,10 @@ import pytest
 
 from moecare_tasks.btcpp_xml import export_btcpp
 from moecare_tasks.cli import main
-from moecare_tasks.errors import InputError, InputErrors
+from moecare_tasks.errors import InputError
 from moecare_tasks.tree_language import dump_resolved, load_tree
 from skills import REGISTRY
-from tests.conftest import MOCK_CONFIG, REPO
+from tests.conftest import MOCK_CONFIG, REPO, load_error
 
 TREES = [*sorted((REPO / "trees").glob("*.yaml")), REPO / "tests/trees_ok/probe_loop.yaml"]
 
@@ -78,13 +78,6 @@ def write(tmp_path: Path, text: str, name: str = "tree.xml") -> Path:
     return path
 
 
-def errors_of(path: Path) -> list[InputError]:
-    with pytest.raises(InputError) as info:
-        load_tree(path)
-    error = info.value
-    return error.errors if isinstance(error, InputErrors) else [error]
-
-
 def test_groot_style_xml_loads_with_autoremap_action_ids_and_reactive_nodes(tmp_path):
     path = write(
         tmp_path,
@@ -139,19 +132,19 @@ def test_xml_errors_name_the_xml_file_line_and_column(tmp_path):
         </root>
         """,
     )
-    errors = errors_of(path)
+    errors = load_error(path)
     messages = {(e.mark.line, e.mark.column): e.message for e in errors}
     assert all(e.mark.file == str(path) for e in errors)
     assert "skill 'move_home' has no parameter 'lift_frist'" in messages[(4, 35)]
     assert "press.speed_mps: 1.0 m/s is above the maximum" in messages[(5, 14)]
     # once those are fixed, the whole-tree checks point at the press and the probe's elements
     path.write_text(path.read_text().replace(' lift_frist="true"', "").replace("1.0", "0.005"))
-    messages = {(e.mark.line, e.mark.column): e.message for e in errors_of(path)}
+    messages = {(e.mark.line, e.mark.column): e.message for e in load_error(path)}
     assert set(messages) == {(5, 7), (6, 7)}
     assert "no force guard beside it" in messages[(5, 7)]
     assert "/probe/target" in messages[(6, 7)]
     path.write_text("<root BTCPP_format='4'>\n  <BehaviorTree ID='t'>\n</root>\n")
-    (error,) = errors_of(path)
+    (error,) = load_error(path)
     assert "invalid XML: mismatched tag" in error.message and error.mark.line == 3
 
 

@@ -9,23 +9,15 @@ from pathlib import Path
 import pytest
 
 from moecare_tasks.data_flow import check_data_flow, writers_of
-from moecare_tasks.errors import InputError, InputErrors
 from moecare_tasks.tree_language import load_tree
 from skills import keys
-from tests.conftest import REPO
+from tests.conftest import REPO, load_error
 
 
 def write(tmp_path: Path, body: str) -> Path:
     path = tmp_path / "tree.yaml"
     path.write_text(textwrap.dedent(body).lstrip(), encoding="utf-8")
     return path
-
-
-def errors_of(path: Path) -> list[InputError]:
-    with pytest.raises(InputError) as info:
-        load_tree(path)
-    error = info.value
-    return error.errors if isinstance(error, InputErrors) else [error]
 
 
 def line_of(path: Path, text: str) -> int:
@@ -54,7 +46,7 @@ def test_probe_without_select_probe_names_the_key_and_its_writer(tmp_path):
                       name: approach
         """,
     )
-    (error,) = errors_of(path)
+    (error,) = load_error(path)
     assert error.mark.file == str(path) and error.mark.line == line_of(path, "skill: probe")
     assert "skill 'probe' ('approach') needs /probe/target" in error.message
     assert "written by select_probe" in error.hint
@@ -75,7 +67,7 @@ def test_a_writer_on_one_branch_of_a_selector_is_not_enough(tmp_path):
               - skill: probe
         """,
     )
-    (error,) = errors_of(path)
+    (error,) = load_error(path)
     assert "/probe/target" in error.message and error.mark.line == line_of(path, "skill: probe")
     # ...but writers on both of its branches are
     path.write_text(path.read_text().replace("surface_converged", "select_probe"))
@@ -101,7 +93,7 @@ def test_a_parallel_sibling_does_not_count_and_a_clear_undoes_a_write(tmp_path):
               - skill: estimate_contact
         """,
     )
-    errors = errors_of(path)
+    errors = load_error(path)
     assert [(e.mark.line, keys.FRAME in e.message or keys.SHAPE in e.message) for e in errors] == [
         (line_of(path, "- skill: estimate_shape"), True),
         (line_of(path, "estimate_contact"), True),
@@ -121,13 +113,13 @@ def test_ensure_cleanup_runs_after_a_failure_too(tmp_path):
             cleanup: {skill: probe}
         """,
     )
-    (error,) = errors_of(path)
+    (error,) = load_error(path)
     assert "/probe/target" in error.message
 
 
 def test_keys_provided_before_the_tree_starts(tmp_path):
     path = write(tmp_path, "tree: t\nroot:\n  skill: estimate_shape\n")
-    assert "/camera/frame" in errors_of(path)[0].message
+    assert "/camera/frame" in load_error(path)[0].message
     from moecare_tasks.tree_loader import _Loader
 
     spec = _Loader().load(path, {})
@@ -146,7 +138,7 @@ def test_check_force_outside_a_parallel_says_why_or_works_as_a_condition(tmp_pat
               - skill: check_force
         """,
     )
-    (error,) = errors_of(path)
+    (error,) = load_error(path)
     assert "is a guard: it stays RUNNING" in error.message and "condition: true" in error.hint
     assert error.mark.line == line_of(path, "check_force")
     path.write_text(path.read_text() + "        with: {condition: true}\n")
@@ -162,7 +154,7 @@ def test_check_force_outside_a_parallel_says_why_or_works_as_a_condition(tmp_pat
             children: [{skill: check_force}, {skill: move_home}]
         """,
     )
-    assert "is a guard" in errors_of(all_policy)[0].message
+    assert "is a guard" in load_error(all_policy)[0].message
 
 
 def test_check_force_as_a_condition_ends_at_once(mock_session, tmp_path):

@@ -9,7 +9,7 @@ import py_trees
 import pytest
 from py_trees.common import Status
 
-from moecare_tasks.errors import InputError, InputErrors
+from moecare_tasks.errors import InputErrors
 from moecare_tasks.tree_language import (
     NodeSpec,
     build_tree,
@@ -21,6 +21,7 @@ from moecare_tasks.tree_language import (
 )
 from moecare_tasks.tree_nodes import Ensure, Timeout
 from skills.base import REGISTRY, Param, Skill, SkillContext
+from tests.conftest import load_error
 
 HERE = Path(__file__).parent
 MALFORMED = HERE / "malformed_trees"
@@ -125,16 +126,6 @@ def write(tmp_path: Path, text: str, name: str = "tree.yaml") -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text, encoding="utf-8")
     return path
-
-
-def all_errors(error: InputError) -> list[InputError]:
-    return error.errors if isinstance(error, InputErrors) else [error]
-
-
-def load_error(path: Path, overrides: dict[str, str] | None = None) -> list[InputError]:
-    with pytest.raises(InputError) as info:
-        load_tree(path, overrides)
-    return all_errors(info.value)
 
 
 # ---- malformed trees: message, file, line and column, hint; nothing constructed ----------
