@@ -187,6 +187,9 @@ class Skill(py_trees.behaviour.Behaviour):
     WRITES: ClassVar[dict[str, str]] = {}
     NEEDS: ClassVar[frozenset[str]] = frozenset()
     CLEARS: ClassVar[frozenset[str]] = frozenset()
+    PHASE: ClassVar[str | None] = None
+    """What the arm is doing while this skill runs (`travel`, `approach`, `press`, `stroke`,
+    `pat`, `dress`, `retract`, ...), for the run's trajectory; None for skills that do not move."""
 
     def __init__(self, name: str, context: SkillContext, **params: Any):
         super().__init__(name=name)
@@ -197,6 +200,10 @@ class Skill(py_trees.behaviour.Behaviour):
             self.blackboard.register_key(key=key, access=py_trees.common.Access.READ)
         for key in self.WRITES:
             self.blackboard.register_key(key=key, access=py_trees.common.Access.WRITE)
+
+    def phase(self) -> str | None:
+        """The motion phase now (`PHASE` unless the skill moves through several)."""
+        return self.PHASE
 
     @classmethod
     def is_guard(cls, params: dict[str, Any]) -> bool:

@@ -189,6 +189,7 @@ class MoveHome(MotionSkill):
     fingers leave the subject the way they came), then a joint-space move across to home."""
 
     NAME = "move_home"
+    PHASE = "travel"
     PARAMS = {
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
@@ -219,6 +220,7 @@ class Probe(MotionSkill):
     """
 
     NAME = "probe"
+    PHASE = "travel"
     PARAMS = {
         "standoff_m": Param(
             float, 0.03, "m", 0.005, 0.2, doc="fingertip clearance above the target"
@@ -278,6 +280,10 @@ class Probe(MotionSkill):
             self.params["near_speed_mps"],
         )
 
+    def phase(self) -> str:
+        """`approach` on the last leg (down to the stand-off), `travel` before it."""
+        return "approach" if self.moving and not self.legs else "travel"
+
     def arrived(self) -> Status:
         self.write(keys.PROBE_STANDOFF, self.goal)
         return Status.SUCCESS
@@ -290,6 +296,7 @@ class Retract(MotionSkill):
     `backoff_m` up the tool axis from where the arm is, the way the fingers came."""
 
     NAME = "retract"
+    PHASE = "retract"
     PARAMS = {
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
@@ -326,6 +333,7 @@ class Press(MotionSkill):
     press force is reached (success), or the depth limit passes without contact (failure)."""
 
     NAME = "press"
+    PHASE = "press"
     TOUCHES_PERSON = True
     STOPPED = "the press was stopped before its depth limit"
     PARAMS = {
@@ -386,6 +394,7 @@ class SetFingers(Skill):
     """Command the tendon posture and wait until the servos settle."""
 
     NAME = "set_fingers"
+    PHASE = "fingers"
     PARAMS = {
         "displacement_m": Param(
             list,
