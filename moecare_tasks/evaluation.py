@@ -94,3 +94,48 @@ def error_picture(ground_truth, reconstruction, path: Path, max_error_mm: float 
     figure.colorbar(mappable, ax=figure.axes, label="distance to reconstruction (mm)", shrink=0.7)
     figure.savefig(path, dpi=90)
     plt.close(figure)
+
+
+SCALP_NEAR_M = 0.003
+"""Fingertips within this of the bald scalp count as through the hair, m."""
+
+
+def evaluate_strokes(
+    ground_truth, strokes: list[dict], force_n: float, finger_width_m: float = 0.02
+) -> dict[str, float]:
+    """The comb strokes against the truth, from the true contacts of the control steps while
+    each stroke slid (`slide_s` of its record).
+
+    Returns keys `stroke_true_force_in_band_fraction` (true force within ±50% of `force_n`,
+    over the steps in true contact), `stroke_true_max_force_n`, `stroke_true_contact_fraction`
+    (steps of the sliding in true contact), `stroke_scalp_distance_mm` (mean over those steps
+    of the fingers' nearest contact point to the bald scalp), `stroke_scalp_within_3mm_fraction`
+    and `scalp_coverage_true_fraction` (task-region vertices within `finger_width_m` of a true
+    contact point while stroking); empty without strokes that slid.
+    """
+    windows = [r["slide_s"] for r in strokes if len(r.get("slide_s", [])) == 2]
+    if not windows:
+        return {}
+    records = [c for c in ground_truth.contacts if any(t0 <= c.stamp_s <= t1 for t0, t1 in windows)]
+    n_steps = sum(r["n_steps"] for r in strokes if len(r.get("slide_s", [])) == 2)
+    figures = {"stroke_true_contact_fraction": len(records) / max(n_steps, 1)}
+    if not records:
+        return figures
+    force = np.array([np.linalg.norm(c.force_n) for c in records])
+    figures["stroke_true_force_in_band_fraction"] = float(
+        np.mean(np.abs(force - force_n) <= 0.5 * force_n)
+    )
+    figures["stroke_true_max_force_n"] = float(force.max())
+    truth = ground_truth.surface_base()
+    shape = (np.asarray(truth.vertices), np.asarray(truth.faces))
+    points = np.vstack([c.points_base_m for c in records])
+    step = np.repeat(np.arange(len(records)), [len(c.points_base_m) for c in records])
+    distance = distances_to(points, shape)
+    nearest = np.full(len(records), np.inf)
+    np.minimum.at(nearest, step, distance)
+    figures["stroke_scalp_distance_mm"] = float(1e3 * nearest.mean())
+    figures["stroke_scalp_within_3mm_fraction"] = float(np.mean(nearest <= SCALP_NEAR_M))
+    region = ground_truth.region_points_base_m()
+    covered = cKDTree(points).query(region)[0] <= finger_width_m
+    figures["scalp_coverage_true_fraction"] = float(covered.mean())
+    return figures

@@ -55,6 +55,7 @@ class MockPerception:
         self.points = np.zeros((0, 3))
         self.free_paths: list[tuple[np.ndarray, np.ndarray]] = []
         self.candidates = self._upper_hemisphere(200)
+        self.n_surface = max(200, int(2 * np.pi * radius_m**2 / 0.005**2))
 
     def _upper_hemisphere(self, n: int) -> np.ndarray:
         """Unit directions spread over the upper hemisphere (Fibonacci lattice)."""
@@ -112,6 +113,17 @@ class MockPerception:
         points = np.asarray(points_base_m, float).reshape(-1, 3)
         distance = np.linalg.norm(points - self.center, axis=1) - self.radius
         return distance - n_std * self.distance_std_m
+
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """The candidates' hemisphere, densely sampled (about 5 mm apart on the mock head)."""
+        directions = self._upper_hemisphere(self.n_surface)
+        return self.center + self.radius * directions, directions
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Radially onto the known sphere."""
+        offset = np.asarray(points_base_m, float).reshape(-1, 3) - self.center
+        normals = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-12)
+        return self.center + self.radius * normals, normals
 
     def select_probe(
         self,

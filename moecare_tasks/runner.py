@@ -24,7 +24,7 @@ from py_trees.common import Status
 
 from moecare_tasks.config import AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors
-from moecare_tasks.evaluation import error_picture, evaluate
+from moecare_tasks.evaluation import error_picture, evaluate, evaluate_strokes
 from moecare_tasks.observers import RunObserver
 from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
@@ -393,6 +393,11 @@ class Session:
         try:
             for key, value in evaluate(ground_truth, folder.reconstruction, contacts).items():
                 folder.set_result(key, value)
+            strokes = folder.metrics.get("strokes", [])
+            if strokes:
+                truth = evaluate_strokes(ground_truth, strokes, strokes[0]["force_n"])
+                for key, value in truth.items():
+                    folder.set_result(key, value)
             if folder.reconstruction is not None:
                 error_picture(
                     ground_truth, folder.reconstruction, folder.path / "surface_error.png"

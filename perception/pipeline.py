@@ -146,6 +146,12 @@ class MoeCarePipeline:
     def surface_clearance(self, points_base_m, n_std=2.0):
         return self.surface.surface_clearance(points_base_m, n_std)
 
+    def task_surface(self):
+        return self.surface.task_surface()
+
+    def project_to_surface(self, points_base_m):
+        return self.surface.project_to_surface(points_base_m)
+
     def select_probe(self, current_tcp_base_m, allowed, region=None):
         return self.surface.select_probe(current_tcp_base_m, allowed, region)
 

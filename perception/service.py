@@ -153,6 +153,16 @@ class PerceptionService(Protocol):
         or on the subject."""
         ...
 
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """Points (K, 3) on the current surface estimate inside the task region, spread
+        evenly (a few mm apart), and their unit outward normals (K, 3), base frame."""
+        ...
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Base points (N, 3) moved onto the current surface estimate, and the unit outward
+        normals there (N, 3)."""
+        ...
+
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,

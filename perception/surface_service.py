@@ -226,6 +226,25 @@ class SurfaceService:
             spread = cKDTree(self._contacts).query(on_sphere)[0]
         return distance - radius - n_std * spread
 
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """Points on the current estimate inside the task region, `candidate_spacing_m` apart
+        (the probe candidates), and their outward normals, base frame."""
+        points, normals, _, in_region = self._candidate_set()
+        return points[in_region].copy(), normals[in_region].copy()
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Base points moved onto the current estimate (Newton steps on the posterior mean;
+        radially onto the sphere of the 'sphere' method) and the outward normals there."""
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        if self.config.method == "sphere":
+            centre, radius = np.asarray(self._sphere.center_m), self._sphere.radius_m
+            offset = points - centre
+            normals = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-12)
+            return centre + radius * normals, normals
+        return project_to_surface(
+            points, self.posterior_sdf_and_gradient, self.config.selection.newton_iterations
+        )
+
     def _require_gp(self) -> None:
         if self.config.method == "sphere":
             raise ValueError("the 'sphere' method has no posterior field; use a 'gp_*' method")

@@ -23,3 +23,8 @@ SURFACE = "/surface/summary"
 """perception.service.SurfaceSummary after the latest update."""
 RECONSTRUCTION = "/surface/reconstruction"
 """perception.service.Reconstruction of the hidden surface."""
+CARE_PLAN = "/care/plan"
+"""skills.care.CarePlan: the care motions still to do (stroke lanes or pat points), those
+dropped and why, and the records of those done."""
+CARE_LANE = "/care/lane"
+"""skills.care.Lane: the current stroke lane (or pat point), on the latest surface estimate."""

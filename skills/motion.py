@@ -183,6 +183,33 @@ def lifted_to(T_base_tcp: np.ndarray, height_m: float) -> Leg | None:
     return Leg(transit_pose(T_base_tcp, height_m))
 
 
+def transit_legs(
+    here: np.ndarray, standoff: np.ndarray, home: np.ndarray, via_home: bool
+) -> list[Leg]:
+    """The way to a stand-off pose at the home height (taken to be clear of the subject):
+    straight up from `here`, a joint move (through `home` when `via_home`) to above the
+    stand-off, straight down to it."""
+    height = float(home[2, 3])
+    lift = lifted_to(here, height)
+    above = transit_pose(standoff, height)
+    legs = [Leg(home, joint=True)] if via_home else []
+    legs.append(Leg(above, joint=True))
+    if above[2, 3] > standoff[2, 3]:
+        legs.append(Leg(standoff))
+    if lift is not None:
+        legs.insert(0, lift)
+    return legs
+
+
+def can_take(arm: Any, legs: list[Leg], then: list[tuple[np.ndarray, bool]] = ()) -> bool:
+    """Whether the arm accepts the legs from where it is, and then the `then` moves
+    ((pose, joint) pairs)."""
+    moves = [*((leg.pose, leg.joint) for leg in legs), *then]
+    if not moves:
+        return True
+    return bool(arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
+
+
 @register
 class MoveHome(MotionSkill):
     """Move the TCP to the configured home pose: first straight up to the home height (so the
@@ -228,6 +255,9 @@ class Probe(MotionSkill):
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
         "transit": Param(bool, True, doc="travel at the home height (else one straight line)"),
+        "via_home": Param(
+            bool, True, doc="transit through the home pose (else straight across when the arm can)"
+        ),
         "near_clearance_m": Param(
             float, 0.04, "m", 0.0, 0.3, doc="slow down where the fingers come this close"
         ),
@@ -263,13 +293,11 @@ class Probe(MotionSkill):
             legs = [Leg(standoff)]
         else:
             home = np.asarray(self.context.home_T_base_tcp, float)
-            lift = lifted_to(here, float(home[2, 3]))
-            above = transit_pose(standoff, float(home[2, 3]))
-            legs = [Leg(home, joint=True), Leg(above, joint=True)]
-            if above[2, 3] > standoff[2, 3]:
-                legs.append(Leg(standoff))
-            if lift is not None:
-                legs.insert(0, lift)
+            legs = transit_legs(here, standoff, home, via_home=True)
+            if not self.params["via_home"]:
+                direct = transit_legs(here, standoff, home, via_home=False)
+                if can_take(self.context.rig.arm, direct):
+                    legs = direct
         context, n_std = self.context, self.params["clearance_std"]
         return slowed_near_surface(
             here,

@@ -156,7 +156,7 @@ def test_the_cli_exports_validates_shows_and_runs_xml(tmp_path, capsys):
     assert "subtree probe_cycle" in capsys.readouterr().out
     run = tmp_path / "run"
     args = ["run", str(out), "--config", str(MOCK_CONFIG), "--set", "n_probes=1", "--out", str(run)]
-    args += ["--set", "min_contacts=1"]
+    args += ["--set", "min_contacts=1", "--set", "max_strokes=1"]
     assert main(args) == 0
     assert "haircare: success — 1 probes (0 failed)" in capsys.readouterr().out
     assert main(["tree", "export", str(out), "--format", "yaml"]) == 0

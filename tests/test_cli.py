@@ -66,6 +66,8 @@ def test_run_on_the_mock_rig_and_bad_input(tmp_path, capsys):
             "n_probes=2",
             "--set",
             "min_contacts=2",
+            "--set",
+            "max_strokes=1",
             "--out",
             str(out),
         ]

@@ -113,7 +113,7 @@ def test_an_unguarded_press_is_refused_at_load_time_with_its_line(tmp_path):
 
 
 def test_max_force_comes_from_the_rig_whatever_the_tree_reports(mock_session):
-    session = mock_session("haircare", "n_probes=3")
+    session = mock_session("haircare", "n_probes=3", "max_strokes=1")
     recorder_event = session.folder.event
     session.folder.event = lambda kind, **fields: (
         None if kind == "force" else recorder_event(kind, **fields)
@@ -264,6 +264,7 @@ def test_an_out_that_is_a_file_is_refused_before_anything_is_built(tmp_path, cap
 def test_a_run_folder_is_not_reused_unless_overwrite(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["run", "haircare", "--rig", "mock", "--set", "n_probes=3", "--out", str(out)]
+    args += ["--set", "max_strokes=1"]
     assert main(args) == 0
     (out / "surface.ply").write_text("the earlier run's")
     assert main(args) == 2
@@ -316,7 +317,9 @@ def test_run_check_validates_everything_and_builds_nothing(tmp_path, capsys, not
 
 
 def test_the_run_folder_holds_the_resolved_config(mock_session):
-    session = mock_session("haircare", "n_probes=3", "rig.tick_hz=40", "run.max_duration_s=5e3")
+    session = mock_session(
+        "haircare", "n_probes=3", "max_strokes=1", "rig.tick_hz=40", "run.max_duration_s=5e3"
+    )
     outcome = session.run()
     again = load_config(outcome.folder / "config.yaml")
     assert again == session.config

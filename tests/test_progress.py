@@ -39,7 +39,7 @@ def test_a_run_shows_its_probes_force_and_rig_time(mock_session):
     terminal = Terminal()
     display = ProbeProgress(terminal)
     lines: list[str] = []
-    session = mock_session("haircare", "n_probes=2", progress=lines.append)
+    session = mock_session("haircare", "n_probes=2", "max_strokes=1", progress=lines.append)
     session.observers.append(display)
     display.started(session)
     session.run()
@@ -52,7 +52,7 @@ def test_a_run_shows_its_probes_force_and_rig_time(mock_session):
 def test_a_run_off_a_terminal_shows_no_bar(mock_session):
     stream = io.StringIO()
     display = ProbeProgress(stream)
-    session = mock_session("haircare", "n_probes=1")
+    session = mock_session("haircare", "n_probes=1", "max_strokes=1")
     display.started(session)
     assert display.bar is None
     display.line("probe 1/1 ok")

@@ -59,7 +59,7 @@ def test_error_and_uncertainty_of_the_surface():
 
 
 def test_a_mock_run_writes_its_report_sheet(mock_session):
-    session = mock_session("haircare", "n_probes=2", "min_contacts=2")
+    session = mock_session("haircare", "n_probes=2", "max_strokes=1", "min_contacts=2")
     session.run()
     folder = session.folder.path
     picture = imread(folder / "report.png")

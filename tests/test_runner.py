@@ -36,7 +36,8 @@ def pressing(session: Session) -> bool:
 
 @pytest.mark.parametrize("tree", ["haircare", "dressing"])
 def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
-    session = mock_session(tree, "n_probes=4")
+    combing = ["max_strokes=2"] if tree == "haircare" else []
+    session = mock_session(tree, "n_probes=4", *combing)
     outcome = session.run()
     assert outcome.status == "success" and outcome.exit_code == 0
     metrics = json.loads((outcome.folder / "metrics.json").read_text())
@@ -57,12 +58,15 @@ def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
     targets = np.array([p["target_m"] for p in metrics["probes"]])
     gaps = np.linalg.norm(targets[:, None] - targets[None], axis=2) + np.eye(len(targets))
     assert gaps.min() > 0.02
+    if combing:  # then it combed two lanes of the plan, in contact
+        assert metrics["n_strokes"] == 2 and all(r["ok"] for r in metrics["strokes"])
+        assert metrics["stroke_contact_fraction"] > 0.95
 
 
 def test_probe_cycle_order_tick_by_tick(mock_session):
-    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=1", "min_contacts=1", "max_strokes=1")
     seen = []
-    for _ in range(5000):
+    for _ in range(10000):
         status = session.tick()
         running = [b.name for b in session.tree.root.iterate() if b.status == Status.RUNNING]
         leaf = next((n for n in ("probe", "press", "retract", "move_home") if n in running), None)
@@ -83,12 +87,12 @@ def test_probe_cycle_order_tick_by_tick(mock_session):
 
 
 def test_force_spike_stops_the_arm_in_the_same_tick_and_retracts(mock_session):
-    session = mock_session("haircare", "n_probes=2", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=2", "max_strokes=1", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     arm = session.rig.raw_arm
     now = session.rig.clock.now()
     arm.config = dataclasses.replace(
-        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.1
+        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.04
     )
     tip_before = arm.fingertip_m()
     n_commands = len(arm.commands)
@@ -121,7 +125,7 @@ def test_force_spike_stops_the_arm_in_the_same_tick_and_retracts(mock_session):
 
 
 def test_stale_wrench_fails_the_guard(mock_session):
-    session = mock_session("haircare", "n_probes=2", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=2", "max_strokes=1", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     arm = session.rig.raw_arm
     arm.config = dataclasses.replace(arm.config, wrench_stale_after_s=session.rig.clock.now())
@@ -138,7 +142,7 @@ def test_stale_wrench_fails_the_guard(mock_session):
 
 
 def test_stale_camera_fails_the_guard(mock_session):
-    session = mock_session("haircare", "n_probes=2", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=2", "max_strokes=1", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     session.rig.camera.stale_after_s = session.rig.clock.now()
     tick_until(session, lambda: session.folder.probes[0]["ok"] is not None)
@@ -146,7 +150,7 @@ def test_stale_camera_fails_the_guard(mock_session):
 
 
 def test_preemption_terminates_the_press_and_stops_motion(mock_session):
-    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=1", "max_strokes=1", "min_contacts=1")
     tick_until(session, lambda: pressing(session))
     arm = session.rig.raw_arm
     assert arm.motion is not None
@@ -166,7 +170,9 @@ def test_interrupted_run_keeps_a_valid_partial_metrics(mock_session):
         if len(calls) == 2:
             raise KeyboardInterrupt
 
-    session = mock_session("haircare", "n_probes=10", progress=interrupt_on_second_probe)
+    session = mock_session(
+        "haircare", "n_probes=10", "max_strokes=1", progress=interrupt_on_second_probe
+    )
     outcome = session.run()
     assert outcome.status == "interrupted" and outcome.exit_code == 1
     metrics = json.loads((outcome.folder / "metrics.json").read_text())
@@ -240,7 +246,7 @@ def test_unknown_tree_name_suggests_the_nearest():
 def test_a_refused_probe_is_closed_and_not_chosen_again(mock_session):
     from moecare_tasks.rigs.interfaces import MotionRefused
 
-    session = mock_session("haircare", "n_probes=3", "min_contacts=2")
+    session = mock_session("haircare", "n_probes=3", "max_strokes=1", "min_contacts=2")
     arm = session.rig.arm
     original = arm.move_linear
     refused, calls = [], []
@@ -264,7 +270,7 @@ def test_a_refused_probe_is_closed_and_not_chosen_again(mock_session):
 
 
 def test_move_home_rises_before_moving_across(mock_session):
-    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=1", "max_strokes=1", "min_contacts=1")
     arm = session.rig.raw_arm
     start = arm.T[:3, 3].copy()
     arm.T[:3, 3] = start + np.array([0.1, -0.1, -0.15])
@@ -285,7 +291,7 @@ def test_move_home_rises_before_moving_across(mock_session):
 
 
 def test_a_press_that_touches_nothing_tells_the_surface_model_its_path(mock_session):
-    session = mock_session("haircare", "n_probes=2")
+    session = mock_session("haircare", "n_probes=2", "max_strokes=1")
     arm = session.rig.raw_arm  # the subject is smaller than the perception expects
     arm.config = dataclasses.replace(arm.config, subject_radius_m=0.03)
     outcome = session.run()
@@ -301,13 +307,13 @@ def test_a_press_that_touches_nothing_tells_the_surface_model_its_path(mock_sess
 
 
 def test_a_force_on_the_way_in_stops_the_approach(mock_session):
-    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=1", "max_strokes=1", "min_contacts=1")
     probe = session.node("probe")
     tick_until(session, lambda: probe.status == Status.RUNNING and probe.moving)
     arm = session.rig.raw_arm
     now = session.rig.clock.now()
     arm.config = dataclasses.replace(
-        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.1
+        arm.config, force_spike_n=5.0, force_spike_start_s=now, force_spike_end_s=now + 0.04
     )
     n_commands = len(arm.commands)
     session.tick()
@@ -317,7 +323,7 @@ def test_a_force_on_the_way_in_stops_the_approach(mock_session):
 
 
 def test_the_way_in_slows_where_the_fingers_come_near_the_surface_estimate(mock_session):
-    session = mock_session("haircare", "n_probes=1", "min_contacts=1")
+    session = mock_session("haircare", "n_probes=1", "max_strokes=1", "min_contacts=1")
     probe, arm = session.node("probe"), session.rig.raw_arm
     perception = session.context.perception
     near_m, near_speed = probe.params["near_clearance_m"], probe.params["near_speed_mps"]
@@ -337,7 +343,7 @@ def test_the_way_in_slows_where_the_fingers_come_near_the_surface_estimate(mock_
 
 
 def test_a_candidate_whose_way_down_meets_the_surface_estimate_is_skipped(mock_session):
-    session = mock_session("haircare", "n_probes=3")
+    session = mock_session("haircare", "n_probes=3", "max_strokes=1")
     perception = session.context.perception
     wall_x = float(perception.center[0])
 

@@ -19,7 +19,9 @@ moecare_session = testing.moecare_session
 
 
 def test_a_session_runs_a_named_tree_and_exposes_metrics_and_events(moecare_session):
-    session = moecare_session("haircare", overrides={"n_probes": 2, "min_contacts": 2})
+    session = moecare_session(
+        "haircare", overrides={"n_probes": 2, "min_contacts": 2, "max_strokes": 1}
+    )
     assert session.run() == "success"
     assert session.metrics["n_probes"] == 2 and session.metrics["n_probes_failed"] == 0
     kinds = [e["event"] for e in session.events]
@@ -28,7 +30,8 @@ def test_a_session_runs_a_named_tree_and_exposes_metrics_and_events(moecare_sess
 
 def test_scripted_outcomes_per_activation(moecare_session):
     session = moecare_session(
-        "haircare", overrides={"n_probes": 3, "max_failed_probes": 5, "min_contacts": 2}
+        "haircare",
+        overrides={"n_probes": 3, "max_failed_probes": 5, "min_contacts": 2, "max_strokes": 1},
     )
     session.script("press", "real", "failure", "real")
     assert session.run() == "success"

@@ -1,16 +1,24 @@
-# Haircare: probe the scalp through the hair until the surface model is certain enough or the
-# probe budget is spent, then reconstruct the head and save the results.
+# Haircare: map the scalp through the hair with at most n_probes probes (fewer if the surface
+# model is certain enough first), then comb the whole hair region along lanes planned on the
+# map, in contact and under force control, the strokes' contacts refining the map as they go;
+# then reconstruct the head again (the refined map) and save the results.
 tree: haircare
 parameters:
-  n_probes: 30              # probe budget
-  max_failed_probes: 10     # a failed probe is skipped; the budget counts it
+  n_probes: 10              # probe budget
+  max_failed_probes: 5      # a failed probe is skipped; the budget counts it
   variance_target: 1.0e-6   # m^2, stop early below this posterior variance
   force_limit_n: 3.0        # N, the paper kept forces on the head under 3 N
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
+  travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
+  stroke_force_n: 0.5       # N, the contact force the strokes hold
+  stroke_speed_mps: 0.02    # m/s, along a lane
+  lane_spacing_m: 0.02      # m, about a finger's width
+  max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
 subtrees:
   probe_cycle: subtrees/probe_cycle.yaml
+  stroke_cycle: subtrees/stroke_cycle.yaml
 root:
   sequence:
     name: haircare
@@ -40,6 +48,34 @@ root:
                               force_limit_n: $force_limit_n
                               press_force_n: $press_force_n
                               standoff_m: $standoff_m
+                              travel_speed_mps: $travel_speed_mps
+                              via_home: false
+      - skill: reconstruct_surface
+        name: reconstruct_map
+        with: {min_contacts: $min_contacts}
+      - skill: plan_strokes
+        with: {spacing_m: $lane_spacing_m, standoff_m: $standoff_m}
+      - succeed:
+          name: until_all_combed
+          child:
+            repeat:
+              name: combing
+              times: $max_strokes
+              child:
+                sequence:
+                  name: next_stroke
+                  children:
+                    - skill: lanes_left
+                    - succeed:
+                        name: tolerate_failed_stroke
+                        child:
+                          subtree: stroke_cycle
+                          with:
+                            force_limit_n: $force_limit_n
+                            force_n: $stroke_force_n
+                            speed_mps: $stroke_speed_mps
+                            standoff_m: $standoff_m
+                            travel_speed_mps: $travel_speed_mps
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

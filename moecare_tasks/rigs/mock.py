@@ -65,6 +65,7 @@ class MockArm:
         self, clock: SimClock, config: MockRigConfig, mount: MountConfig, T_base_tcp: np.ndarray
     ):
         self.clock, self.config, self.mount = clock, config, mount
+        self.tip_tcp = mount.T_tcp_moe @ np.array([0.0, 0.0, mount.finger_length_m, 1.0])
         self.T = T_base_tcp.copy()
         self.motion: tuple[np.ndarray, np.ndarray, Slerp, float, float] | None = None
         self.travelled_m = 0.0
@@ -114,8 +115,7 @@ class MockArm:
             self.motion = None
 
     def fingertip_m(self) -> np.ndarray:
-        tip_moe = np.array([0.0, 0.0, self.mount.finger_length_m, 1.0])
-        return (self.T @ self.mount.T_tcp_moe @ tip_moe)[:3]
+        return (self.T @ self.tip_tcp)[:3]
 
     def contact_force_n(self) -> np.ndarray:
         """The true force on the fingertip from the sphere and any scripted spike, N."""

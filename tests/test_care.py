@@ -1,0 +1,199 @@
+"""The care motions on the mock rig: comb lanes planned on the estimate, the stroke's force
+loop over a true surface that rises and falls under the estimate, a force spike mid-stroke,
+contact lost for good, and pats."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from moecare_tasks.testing import TreeSession
+from perception.care_paths import covered_fraction, lane_paths, spread_points
+from skills.care import Lane
+
+CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
+RADIUS = 0.09
+STIFFNESS = 200.0
+QUICK = {"n_probes": 1, "min_contacts": 1, "max_strokes": 1}
+
+
+def sphere_cap(n: int = 3000, min_z: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    i = np.arange(n) + 0.5
+    z = 1.0 - i / n * (1.0 - min_z)
+    phi = np.pi * (1 + 5**0.5) * i
+    r = np.sqrt(1 - z**2)
+    normals = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    return CENTRE + RADIUS * normals, normals
+
+
+def test_lanes_run_front_to_back_side_by_side_and_cover_the_region():
+    points, normals = sphere_cap()
+    lanes = lane_paths(points, normals, np.array([-1.0, 0.0, 0.0]), 0.02, 0.005)
+    assert len(lanes) >= 5
+    offsets = [lane.offset_m for lane in lanes]
+    assert np.allclose(np.diff(offsets), 0.02)
+    for lane in lanes:
+        xs = lane.points_m[:, 0]
+        assert xs[0] > xs[-1]  # from the front (+x) towards the back
+        steps = np.linalg.norm(np.diff(lane.points_m, axis=0), axis=1)
+        assert steps.max() < 0.02
+    paths = [lane.points_m for lane in lanes]
+    assert covered_fraction(points, paths, 0.02) > 0.9
+    assert covered_fraction(points, paths[:1], 0.02) < 0.4
+
+
+def test_spread_points_start_near_and_spread():
+    points, _ = sphere_cap()
+    chosen = spread_points(points, 6, start_m=points[100])
+    assert chosen[0] == 100 and len(set(chosen)) == 6
+    gaps = np.linalg.norm(points[chosen][:, None] - points[chosen][None], axis=2)
+    assert gaps[~np.eye(6, dtype=bool)].min() > 0.03
+
+
+def test_a_lane_interpolates_and_finds_the_progress_of_a_point():
+    x = np.linspace(0.0, 0.1, 11)
+    lane = Lane(1, np.column_stack([x, 0 * x, 0 * x]), np.tile([0.0, 0.0, 1.0], (11, 1)))
+    assert lane.length_m == pytest.approx(0.1)
+    point, normal = lane.at(0.055)
+    assert point == pytest.approx([0.055, 0.0, 0.0]) and normal == pytest.approx([0, 0, 1])
+    assert lane.progress(np.array([0.031, 0.002, 0.01]), 0.03) == pytest.approx(0.031)
+
+
+def scripted_surface(session: TreeSession, radius_of) -> None:
+    """The mock rig's true subject: a sphere around CENTRE whose radius `radius_of(tip)`
+    varies, so the estimate (the plain sphere) is wrong by as much."""
+    arm = session.runner.rig.raw_arm
+    plain = arm.contact_force_n
+
+    def force() -> np.ndarray:
+        offset = arm.fingertip_m() - CENTRE
+        distance = float(np.linalg.norm(offset))
+        spike = plain() - _sphere_force(arm.fingertip_m())
+        depth = radius_of(arm.fingertip_m()) - distance
+        return spike + (STIFFNESS * depth * offset / distance if depth > 0 else 0.0)
+
+    arm.contact_force_n = force
+
+
+def _sphere_force(tip: np.ndarray) -> np.ndarray:
+    offset = tip - CENTRE
+    distance = float(np.linalg.norm(offset))
+    depth = RADIUS - distance
+    return STIFFNESS * depth * offset / distance if depth > 0 else np.zeros(3)
+
+
+def quick_session(tmp_path, tree: str = "haircare", **overrides) -> TreeSession:
+    quick = QUICK if tree == "haircare" else {"n_probes": 1}
+    return TreeSession(tree, tmp_path / "run", overrides={**quick, **overrides})
+
+
+def forces_while(session: TreeSession, node: str) -> list[float]:
+    """The guard's force events while `node` ran (from its start to its end)."""
+    events, out, running = session.events, [], False
+    for e in events:
+        if e["event"] == "status" and e["node"] == node:
+            running = e["status"] == "RUNNING"
+        elif running and e["event"] == "force":
+            out.append(e["force_n"])
+    return out
+
+
+def test_the_stroke_holds_the_force_over_a_surface_that_rises_and_falls(tmp_path):
+    session = quick_session(tmp_path)
+    # 3 mm above and below the estimate, every 12 cm along the lanes (base x).
+    scripted_surface(session, lambda tip: RADIUS + 0.003 * np.sin(2 * np.pi * tip[0] / 0.12))
+    assert session.run() == "success"
+    metrics = session.metrics
+    (stroke,) = metrics["strokes"]
+    assert stroke["ok"], stroke["reason"]
+    assert stroke["length_m"] > 0.15
+    assert metrics["n_strokes"] == 1
+    assert metrics["stroke_contact_fraction"] >= 0.95
+    assert metrics["stroke_force_in_band_fraction"] >= 0.9
+    assert metrics["stroke_max_force_n"] < 1.0
+    # The fingertips followed the true surface, not the estimate: their distance to the
+    # centre went up and down with it.
+    path = np.asarray(stroke["contact_path_m"])
+    truth = RADIUS + 0.003 * np.sin(2 * np.pi * path[:, 0] / 0.12)
+    distance = np.linalg.norm(path - CENTRE, axis=1)
+    assert np.ptp(distance) > 0.004
+    assert np.abs(distance - (truth - 0.5 / STIFFNESS)).max() < 0.002
+    # The strokes' contacts conditioned the surface model (the mock's contacts grew).
+    assert len(session.runner.context.perception.points) > 1
+    assert metrics["scalp_coverage_fraction"] > 0.0
+
+
+def test_a_force_spike_mid_stroke_stops_the_arm_in_the_same_tick_and_lifts(tmp_path):
+    session = quick_session(tmp_path)
+    spikes = []
+
+    def spike_later(s: TreeSession) -> None:
+        start = s.runner.rig.clock.now() + 9.0  # descend ~6 s, then sliding
+        spikes.append(start)
+        s.force_spike(5.0, duration_s=0.2, start_s=start)
+
+    session.on_start("stroke", spike_later)
+    session.run()
+    metrics = session.metrics
+    (stroke,) = metrics["strokes"]
+    assert not stroke["ok"] and "above the limit" in stroke["reason"]
+    assert 0.01 < stroke["progress_m"] < stroke["length_m"]
+    trip = next(e for e in session.events if e["event"] == "guard_tripped")
+    assert trip["t_s"] == pytest.approx(spikes[0], abs=0.021)
+    commands = session.runner.rig.raw_arm.commands
+    assert ("stop", pytest.approx(trip["t_s"], abs=1e-6)) in commands
+    # The lift ran after it, and ended clear of the subject.
+    lifts = [e for e in session.events if e["event"] == "status" and e["node"] == "lift"]
+    assert [e["status"] for e in lifts if e["t_s"] >= trip["t_s"]][:2] == ["RUNNING", "SUCCESS"]
+    tip = session.runner.rig.raw_arm.fingertip_m()
+    assert np.linalg.norm(tip - CENTRE) - RADIUS > 0.02
+
+
+def test_contact_lost_for_a_short_dip_is_reacquired(tmp_path):
+    session = quick_session(tmp_path)
+    # A 6 mm dip 2 cm long across the lanes' way.
+    dip = lambda tip: RADIUS - (0.006 if 0.49 < tip[0] < 0.51 else 0.0)  # noqa: E731
+    scripted_surface(session, dip)
+    assert session.run() == "success"
+    (stroke,) = session.metrics["strokes"]
+    assert stroke["ok"], stroke["reason"]
+    assert stroke["n_contact_steps"] < stroke["n_steps"]  # it was out of contact for a while
+    assert session.metrics["stroke_contact_fraction"] > 0.8
+
+
+def test_contact_lost_for_good_ends_the_stroke_with_the_reason_and_lifts(tmp_path):
+    session = quick_session(tmp_path)
+    # Past x = 0.5 the subject falls 5 cm away (beyond the stroke's 2 cm depth limit).
+    scripted_surface(session, lambda tip: RADIUS - (0.05 if tip[0] < 0.5 else 0.0))
+    session.run()
+    (stroke,) = session.metrics["strokes"]
+    assert not stroke["ok"]
+    assert "lost contact" in stroke["reason"] and "found none within 20 mm" in stroke["reason"]
+    assert 0.0 < stroke["progress_m"] < stroke["length_m"]
+    assert session.runner.rig.raw_arm.fingertip_m()[2] > CENTRE[2] + RADIUS - 0.05
+
+
+def test_head_pat_pats_each_point_to_its_force(tmp_path):
+    session = quick_session(tmp_path, "head_pat", n_pats=3)
+    assert session.run() == "success"
+    metrics = session.metrics
+    assert metrics["n_pats"] == 3
+    assert all(p["ok"] for p in metrics["pats"])
+    assert 0.5 <= metrics["pat_max_force_n"] < 0.75
+    assert metrics["pat_force_in_band_fraction"] > 0.9
+
+
+def test_lanes_the_arm_cannot_take_are_dropped_with_the_reason(tmp_path):
+    # The arm reaches no TCP pose beyond x = 0.5 m: the front half of the head.
+    session = quick_session(tmp_path, max_strokes=30)
+    session.runner.rig.raw_arm.can_reach = lambda T, joint=False, via=(): bool(T[0, 3] < 0.5)
+    session.run()
+    metrics = session.metrics
+    dropped = metrics["strokes_dropped"]
+    kept = metrics["strokes_planned"] - len(dropped)
+    assert kept >= 1
+    assert all("the arm refuses the stroke" in d["reason"] for d in dropped)
+    # Every kept lane was cut to where the arm can take it: the back half.
+    for stroke in metrics["strokes"]:
+        assert np.asarray(stroke["contact_path_m"])[:, 0].max() < 0.5 + 0.01
+        assert stroke["length_m"] > 0.03

@@ -1,0 +1,67 @@
+# Head patting: map the scalp through the hair with a few probes, then pat gently at points
+# spread over the hair region, each to a force target, under force control.
+tree: head_pat
+parameters:
+  n_probes: 6               # probe budget
+  max_failed_probes: 3      # a failed probe is skipped; the budget counts it
+  force_limit_n: 3.0        # N
+  press_force_n: 1.5        # N
+  standoff_m: 0.03          # m
+  travel_speed_mps: 0.1     # m/s
+  n_pats: 6                 # pats planned over the hair region
+  pat_force_n: 0.5          # N
+  hold_s: 0.5               # s, rest at the force
+subtrees:
+  probe_cycle: subtrees/probe_cycle.yaml
+  pat_cycle: subtrees/pat_cycle.yaml
+root:
+  sequence:
+    name: head_pat
+    children:
+      - skill: move_home
+      - skill: set_fingers
+        with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
+      - repeat:
+          name: probing
+          times: $n_probes
+          child:
+            sequence:
+              name: next_probe
+              children:
+                - skill: probe_budget
+                  with: {max_failed: $max_failed_probes}
+                - succeed:
+                    name: tolerate_failed_probe
+                    child:
+                      subtree: probe_cycle
+                      with:
+                        force_limit_n: $force_limit_n
+                        press_force_n: $press_force_n
+                        standoff_m: $standoff_m
+                        travel_speed_mps: $travel_speed_mps
+                        via_home: false
+      - skill: plan_pats
+        with: {n_pats: $n_pats, standoff_m: $standoff_m}
+      - succeed:
+          name: until_all_patted
+          child:
+            repeat:
+              name: patting
+              times: $n_pats
+              child:
+                sequence:
+                  name: next_pat
+                  children:
+                    - skill: lanes_left
+                    - succeed:
+                        name: tolerate_failed_pat
+                        child:
+                          subtree: pat_cycle
+                          with:
+                            force_limit_n: $force_limit_n
+                            force_n: $pat_force_n
+                            hold_s: $hold_s
+                            standoff_m: $standoff_m
+                            travel_speed_mps: $travel_speed_mps
+      - skill: save_results
+      - skill: move_home
