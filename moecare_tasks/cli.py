@@ -14,6 +14,7 @@
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
     moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
+    moecare bench haircare [--heads N] [--probes P] [--strokes S] [--json FILE]
     moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
@@ -365,6 +366,31 @@ def _bench_contact(args: argparse.Namespace) -> int:
     return _report_goals(contact.goals(rows))
 
 
+def _bench_haircare(args: argparse.Namespace) -> int:
+    import time
+
+    from moecare_tasks.benches import haircare
+    from moecare_tasks.runner import print_progress
+
+    try:
+        config = haircare.HaircareBenchConfig(
+            heads=args.heads,
+            first_seed=args.seed,
+            n_probes=args.probes,
+            max_strokes=args.strokes,
+            variants=tuple(args.variants.split(",")),
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"bench-haircare-{stamp}"
+    rows = haircare.run_haircare_bench(config, out, print_progress)
+    _write_rows(args.json, rows)
+    print(haircare.format_table(rows))
+    return 0
+
+
 def _bench_faults(args: argparse.Namespace) -> int:
     from moecare_tasks.benches import faults
 
@@ -633,6 +659,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
     contact_bench.set_defaults(func=_bench_contact)
+
+    haircare_bench = benches.add_parser(
+        "haircare", help="comb strokes on seeded heads: on the map, the prior alone, the hair"
+    )
+    haircare_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    haircare_bench.add_argument("--heads", type=int, default=2, help="seeded heads (default 2)")
+    haircare_bench.add_argument("--seed", type=int, default=101, help="first head's seed")
+    haircare_bench.add_argument("--probes", type=int, default=6, help="probes of the map rows")
+    haircare_bench.add_argument("--strokes", type=int, default=2, help="strokes per run")
+    haircare_bench.add_argument(
+        "--variants", default="mapped,prior,hair", help="rows per head (default all three)"
+    )
+    haircare_bench.add_argument("--out", help="folder for the runs (default runs/bench-haircare-*)")
+    haircare_bench.set_defaults(func=_bench_haircare)
 
     faults_bench = benches.add_parser(
         "faults", help="the fault campaign: faults injected into runs, the safety promise checked"

@@ -520,7 +520,8 @@ MAX_AGE = Param(float, 0.5, "s", 0.01, 5.0, doc="an older deformation estimate i
 @register
 class Stroke(CareMotion):
     """Comb along the current lane in contact: from the stand-off above its start, descend
-    along the normal until the fingers touch (deflection or force), then slide along the lane
+    along the normal (at `descend_speed_mps` from `slow_from_m` above the estimate) until
+    the fingers touch (deflection or force), then slide along the lane
     while a closed loop, every tick, moves the pressing depth (below the estimate) to hold the
     contact force at `force_n`; lift to the stand-off at the end. Contact lost (the force
     below `lost_fraction` of the target) holds the progress along the lane and presses deeper
@@ -535,6 +536,9 @@ class Stroke(CareMotion):
         "speed_mps": Param(float, 0.02, "m/s", 0.002, 0.05, doc="sliding speed along the lane"),
         "descend_speed_mps": Param(
             float, 0.005, "m/s", 0.0005, 0.02, doc="speed along the normal to the first contact"
+        ),
+        "slow_from_m": Param(
+            float, 0.01, "m", 0.0, 0.2, doc="descend slowly from this far above the estimate"
         ),
         "accel_mps2": Param(
             float, 0.5, "m/s^2", 0.01, 1.5, doc="TCP acceleration (each re-target starts at rest)"
@@ -576,10 +580,17 @@ class Stroke(CareMotion):
         self.samples: list[tuple[float, float, float, bool]] = []  # t, s, force, in contact
         self.path: list[np.ndarray] = []
         self.keep_standoff(0.0)
-        refused = self.go(lane_pose(self.context, lane, 0.0, self.params["max_depth_m"]),
-                          self.params["descend_speed_mps"])  # fmt: skip
+        # Down at the sliding speed to `slow_from_m` above the estimate, then slowly on.
+        self.slow_started = False
+        above = lane_pose(self.context, lane, 0.0, -self.params["slow_from_m"])
+        refused = self.go(above, self.params["speed_mps"])
         if refused:
             self.finish(Status.FAILURE, refused)
+
+    def descend_slowly(self) -> str | None:
+        self.slow_started = True
+        pressed = lane_pose(self.context, self.lane, 0.0, self.params["max_depth_m"])
+        return self.go(pressed, self.params["descend_speed_mps"])
 
     def update(self) -> Status:
         if self.outcome is not None:
@@ -603,6 +614,9 @@ class Stroke(CareMotion):
                 self.depth = float(-(fingertip(context, state.T_base_tcp) - point) @ normal)
                 self.target_depth = self.depth
                 self.moving = state.moving
+            elif not state.moving and not self.slow_started:
+                refused = self.descend_slowly()
+                return self.finish(Status.FAILURE, refused) if refused else Status.RUNNING
             elif not state.moving:
                 return self.finish(
                     Status.FAILURE,

@@ -358,7 +358,9 @@ class Retract(MotionSkill):
 @register
 class Press(MotionSkill):
     """Advance along the approach (tool +z) until contact shows in the finger shape, the
-    press force is reached (success), or the depth limit passes without contact (failure)."""
+    press force is reached (success), or the depth limit passes without contact (failure).
+    With `free_speed_mps` above `speed_mps` it goes faster where the surface estimate leaves
+    the fingers clear, and at `speed_mps` from where contact may come."""
 
     NAME = "press"
     PHASE = "press"
@@ -371,6 +373,15 @@ class Press(MotionSkill):
         "press_force_n": Param(float, 1.5, "N", 0.1, 10.0, doc="force at which the press is done"),
         "contact_deflection_m": Param(
             float, 0.003, "m", 0.0002, 0.02, doc="finger deflection that counts as contact"
+        ),
+        "free_speed_mps": Param(
+            float, 0.005, "m/s", 0.0005, 0.05, doc="speed while clear of the estimate"
+        ),
+        "near_clearance_m": Param(
+            float, 0.01, "m", 0.0, 0.1, doc="below this clearance the press goes at speed_mps"
+        ),
+        "clearance_std": Param(
+            float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
     }
     READS = {
@@ -387,6 +398,25 @@ class Press(MotionSkill):
         arm.zero_wrench()
         self.start_T_base_tcp = arm.state().T_base_tcp.copy()
         return translated_along_tool_z(self.start_T_base_tcp, self.params["max_depth_m"])
+
+    def motion_legs(self) -> list[Leg]:
+        """One straight line; where the fingers are farther from the surface estimate than
+        `near_clearance_m` (less `clearance_std` of its standard deviations) it goes at
+        `free_speed_mps`, nearer at `speed_mps` (the speed at which contact may come)."""
+        goal = self.motion_goal()
+        params, context = self.params, self.context
+        if params["free_speed_mps"] <= params["speed_mps"]:
+            return [Leg(goal)]
+        n_std = params["clearance_std"]
+        return slowed_near_surface(
+            self.start_T_base_tcp,
+            [Leg(goal, speed_mps=params["free_speed_mps"])],
+            lambda points: context.perception.surface_clearance(points, n_std),
+            lambda T: finger_axis_points(T, context.T_tcp_moe, context.finger_length_m),
+            params["near_clearance_m"],
+            params["speed_mps"],
+            spacing_m=0.002,
+        )
 
     def check(self, state: ArmState) -> Status | None:
         shape = self.read(keys.SHAPE)

@@ -50,6 +50,8 @@ root:
                               standoff_m: $standoff_m
                               travel_speed_mps: $travel_speed_mps
                               via_home: false
+                              near_clearance_m: 0.02
+                              free_press_speed_mps: 0.02
       - skill: reconstruct_surface
         name: reconstruct_map
         with: {min_contacts: $min_contacts}

@@ -40,6 +40,8 @@ root:
                         standoff_m: $standoff_m
                         travel_speed_mps: $travel_speed_mps
                         via_home: false
+                        near_clearance_m: 0.02
+                        free_press_speed_mps: 0.02
       - skill: plan_pats
         with: {n_pats: $n_pats, standoff_m: $standoff_m}
       - succeed:

@@ -14,6 +14,9 @@ parameters:
   standoff_m: 0.03          # m, fingertip clearance above the target
   travel_speed_mps: 0.05    # m/s
   via_home: true            # travel through the home pose (false: straight across where the arm can)
+  near_clearance_m: 0.04    # m, the approach slows where the fingers may come this close to the estimate
+  near_speed_mps: 0.01      # m/s, ...to this speed
+  free_press_speed_mps: 0.005   # m/s, the press where the estimate leaves the fingers clear
   contact_deflection_m: 0.003   # m, finger deflection that counts as contact
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
   region: task              # where to probe: the task region or a part of it (`moecare skills`)
@@ -37,7 +40,12 @@ root:
                         name: approach_force_guard
                         with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
                       - skill: probe
-                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps, via_home: $via_home}
+                        with:
+                          standoff_m: $standoff_m
+                          speed_mps: $travel_speed_mps
+                          via_home: $via_home
+                          near_clearance_m: $near_clearance_m
+                          near_speed_mps: $near_speed_mps
                 - skill: reset_tracking
                 - parallel:
                     name: guarded_press
@@ -61,6 +69,7 @@ root:
                           max_depth_m: $max_depth_m
                           press_force_n: $press_force_n
                           contact_deflection_m: $contact_deflection_m
+                          free_speed_mps: $free_press_speed_mps
                 - skill: update_surface
           cleanup:
             ensure:

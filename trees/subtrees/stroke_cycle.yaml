@@ -31,7 +31,8 @@ root:
                         with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
                       - skill: probe
                         name: to_lane
-                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps, via_home: false}
+                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps, via_home: false,
+                               near_clearance_m: 0.02}
                 - skill: reset_tracking
                 - parallel:
                     name: guarded_stroke

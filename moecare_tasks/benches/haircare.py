@@ -1,0 +1,213 @@
+"""The haircare bench: comb strokes on seeded simulated heads, and what the map is worth.
+
+Per head (the default config's head drawn with another seed, under 5 mm of hair), three rows,
+each a run on the simulated rig through the whole perception chain, the strokes planned by
+`plan_strokes` on a different surface:
+
+- mapped: the haircare tree: `--probes` probes, then the strokes on the mapped estimate;
+- prior: no probes: the strokes on the task prior at its nominal placement alone;
+- hair: no probes: the strokes on the visible hair surface (the true hair's outer surface,
+  what a planner from the hair's appearance would follow; the bench reads it from the truth).
+
+The rows give the run's stroke figures and their truth (see README: haircare care motions):
+contact and force as the robot measured them, and the true contact, force, fingertips' distance
+to the bald scalp and covered area. `--strokes` bounds the strokes per run (the coverage grows
+with it: the full session is the tree's default, 30).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from moecare_tasks.config import REPO_ROOT
+
+VARIANTS = ("mapped", "prior", "hair")
+FIGURES = (
+    "n_strokes",
+    "stroke_contact_fraction",
+    "stroke_force_in_band_fraction",
+    "stroke_max_force_n",
+    "stroke_true_contact_fraction",
+    "stroke_true_force_in_band_fraction",
+    "stroke_true_max_force_n",
+    "stroke_scalp_distance_mm",
+    "stroke_scalp_within_3mm_fraction",
+    "scalp_coverage_fraction",
+    "scalp_coverage_true_fraction",
+)
+COMB_ONLY = """\
+# The haircare bench's comb without a map: the strokes planned on the surface model as it is.
+tree: comb_only
+parameters:
+  force_limit_n: 3.0
+  standoff_m: 0.03
+  travel_speed_mps: 0.1
+  stroke_force_n: 0.5
+  stroke_speed_mps: 0.02
+  lane_spacing_m: 0.02
+  max_strokes: 30
+subtrees:
+  stroke_cycle: {stroke_cycle}
+root:
+  sequence:
+    children:
+      - skill: move_home
+      - skill: set_fingers
+        with: {{displacement_m: [0.0, 0.0, 0.0, 0.0]}}
+      - skill: plan_strokes
+        with: {{spacing_m: $lane_spacing_m, standoff_m: $standoff_m}}
+      - succeed:
+          child:
+            repeat:
+              times: $max_strokes
+              child:
+                sequence:
+                  children:
+                    - skill: lanes_left
+                    - succeed:
+                        child:
+                          subtree: stroke_cycle
+                          with:
+                            force_limit_n: $force_limit_n
+                            force_n: $stroke_force_n
+                            speed_mps: $stroke_speed_mps
+                            standoff_m: $standoff_m
+                            travel_speed_mps: $travel_speed_mps
+      - skill: save_results
+"""
+
+
+@dataclass(frozen=True)
+class HaircareBenchConfig:
+    """What the bench runs.
+
+    Attributes:
+        heads: seeded heads, seeds `first_seed`, `first_seed + 1`, ...
+        first_seed: the first head's seed.
+        n_probes: probes of the mapped rows.
+        max_strokes: strokes per run.
+        variants: rows per head, from VARIANTS.
+    """
+
+    heads: int = 2
+    first_seed: int = 101
+    n_probes: int = 6
+    max_strokes: int = 2
+    variants: tuple[str, ...] = VARIANTS
+
+    def __post_init__(self) -> None:
+        if self.heads < 1 or self.n_probes < 1 or self.max_strokes < 1:
+            raise ValueError("--heads, --probes and --strokes must be at least 1")
+        unknown = set(self.variants) - set(VARIANTS)
+        if unknown:
+            raise ValueError(f"unknown variants {sorted(unknown)}; valid: {', '.join(VARIANTS)}")
+
+
+class HairSurfaceView:
+    """A perception service whose surface estimate, for planning, is the visible hair: the
+    true bald surface pushed out by the hair's thickness (evaluation code only). Everything
+    else is the wrapped service's."""
+
+    def __init__(self, service: Any, ground_truth: Any, thickness_m: float):
+        self._service = service
+        bald = ground_truth.surface_base()
+        normals = np.asarray(bald.vertex_normals)
+        self._hair = trimesh.Trimesh(
+            np.asarray(bald.vertices) + thickness_m * normals, bald.faces, process=False
+        )
+        from moecare_tasks.evaluation import regions
+
+        _, task = regions(ground_truth)
+        vertices = np.asarray(self._hair.vertices)
+        inside = task(np.asarray(bald.vertices))
+        self._region = (vertices[inside], normals[inside])
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._service, name)
+
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._region[0].copy(), self._region[1].copy()
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        points = np.asarray(points_base_m, float).reshape(-1, 3)
+        closest, _, faces = trimesh.proximity.closest_point(self._hair, points)
+        return closest, np.asarray(self._hair.face_normals)[faces]
+
+
+def run_haircare_bench(
+    config: HaircareBenchConfig, out: Path, progress: Callable[[str], None] | None = None
+) -> list[dict[str, Any]]:
+    """Run every row (head x variant) into `out`; the rows, in order."""
+    from moecare_tasks.runner import Session
+
+    out.mkdir(parents=True, exist_ok=True)
+    comb_only = out / "comb_only.yaml"
+    stroke_cycle = REPO_ROOT / "trees" / "subtrees" / "stroke_cycle.yaml"
+    comb_only.write_text(COMB_ONLY.format(stroke_cycle=stroke_cycle), encoding="utf-8")
+    rows = []
+    for seed in range(config.first_seed, config.first_seed + config.heads):
+        for variant in config.variants:
+            tree = "haircare" if variant == "mapped" else str(comb_only)
+            assignments = [
+                f"subject.seed={seed}",
+                f"max_strokes={config.max_strokes}",
+                "run.progress=false",
+            ]
+            if variant == "mapped":
+                assignments.append(f"n_probes={config.n_probes}")
+            started = time.monotonic()
+            session = Session(
+                tree, None, assignments, out / f"head{seed}-{variant}", None, (), True
+            )
+            if variant == "hair":
+                thickness = session.config.subject.hair_thickness_m
+                perception = session.context.perception
+                session.context.perception = HairSurfaceView(
+                    perception, session.rig.ground_truth, thickness
+                )
+            outcome = session.run()
+            metrics = outcome.metrics
+            row = {"head_seed": seed, "variant": variant, "status": outcome.status}
+            row.update({key: metrics.get(key) for key in FIGURES})
+            row["n_probes"] = metrics.get("n_probes", 0)
+            row["rig_time_s"] = metrics.get("sim_time_s")
+            row["wall_s"] = round(time.monotonic() - started, 1)
+            rows.append(row)
+            if progress:
+                progress(f"head {seed} {variant}: {outcome.status}, {row['wall_s']} s wall")
+    return rows
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """The rows as a plain-text table (fractions in %, forces in N, distances in mm)."""
+    columns = [
+        ("head", "head_seed", "{}"),
+        ("surface", "variant", "{}"),
+        ("strokes", "n_strokes", "{}"),
+        ("contact %", "stroke_contact_fraction", "{:.0%}"),
+        ("in band %", "stroke_force_in_band_fraction", "{:.0%}"),
+        ("max N", "stroke_max_force_n", "{:.2f}"),
+        ("true contact %", "stroke_true_contact_fraction", "{:.0%}"),
+        ("true in band %", "stroke_true_force_in_band_fraction", "{:.0%}"),
+        ("true max N", "stroke_true_max_force_n", "{:.2f}"),
+        ("scalp mm", "stroke_scalp_distance_mm", "{:.1f}"),
+        ("<=3 mm %", "stroke_scalp_within_3mm_fraction", "{:.0%}"),
+        ("covered %", "scalp_coverage_true_fraction", "{:.0%}"),
+        ("rig s", "rig_time_s", "{:.0f}"),
+    ]
+    lines = ["  ".join(title for title, _, _ in columns)]
+    for row in rows:
+        cells = []
+        for title, key, fmt in columns:
+            value = row.get(key)
+            cell = "-" if value is None else fmt.format(value)
+            cells.append(cell.rjust(len(title)))
+        lines.append("  ".join(cells))
+    return "\n".join(lines)
