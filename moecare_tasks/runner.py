@@ -29,6 +29,8 @@ from moecare_tasks.observers import RunObserver
 from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
 from moecare_tasks.run_folder import RunFolder, check_run_folder, clear_run_folder
+from moecare_tasks.trajectory import FILE_NAME as TRAJECTORY_FILE
+from moecare_tasks.trajectory import TrajectoryRecorder
 from moecare_tasks.tree_files import resolve_tree
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
 from moecare_tasks.tree_nodes import Ensure
@@ -294,14 +296,16 @@ class Session:
         self.tree.add_post_tick_handler(self.status_log)
         self.tree.setup(timeout=15.0)
         self.watcher = py_trees.blackboard.Client(name="runner")
-        for key in (keys.PROBE_STANDOFF, keys.CONTACT_FORCE, *PROBE_OUTCOME_KEYS):
+        for key in (keys.PROBE_STANDOFF, keys.CONTACT_FORCE, keys.SHAPE, *PROBE_OUTCOME_KEYS):
             self.watcher.register_key(key, access=py_trees.common.Access.READ)
         self.interrupts_in_cleanup = 0
         self.dt_s = 1.0 / config.rig.tick_hz
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
         self.safety_logged = 0
-        self.observers: list[RunObserver] = [ReportSheet(), *observers]
+        self.retracting_safely = False
+        self.trajectory = TrajectoryRecorder(folder.path / TRAJECTORY_FILE)
+        self.observers: list[RunObserver] = [ReportSheet(), self.trajectory, *observers]
         for observer in self.observers:
             observer.started(self)
 
@@ -417,6 +421,7 @@ class Session:
         if status not in ("success", "failure"):
             self.preempt()
             standoff = self.watched(keys.PROBE_STANDOFF)
+            self.retracting_safely = True
             try:
                 outcome = safe_retract(
                     rig, standoff, self.dt_s, self.step, lambda: self.interrupts_in_cleanup > 0

@@ -101,3 +101,14 @@ def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
     assert metrics["contact_to_surface_mean_mm"] < 8.0  # hair layer 5 mm + fit error
     assert metrics["max_force_n"] < 3.0
     assert (outcome.folder / "surface_error.png").stat().st_size > 0
+    with np.load(outcome.folder / "trajectory.npz", allow_pickle=False) as data:
+        trajectory = {name: data[name] for name in data.files}
+    n_rows = len(trajectory["t_s"])
+    assert trajectory["fingertips_true_base_m"].shape == (n_rows, 2, 3)
+    assert trajectory["force_true_n"].shape == (n_rows, 3)
+    pressing = trajectory["phase"] == "press"
+    assert pressing.any() and np.isfinite(trajectory["force_deformation_n"][pressing]).any()
+    # the fitted fingertips follow the true ones (shape fit, one frame of lag)
+    gap = trajectory["fingertips_base_m"][pressing] - trajectory["fingertips_true_base_m"][pressing]
+    assert np.nanmedian(np.linalg.norm(gap, axis=2)) < 0.003
+    assert np.linalg.norm(trajectory["force_true_n"][pressing], axis=1).max() < 3.0

@@ -182,6 +182,16 @@ class ContactRecord:
     force_n: np.ndarray
 
 
+@dataclass(frozen=True)
+class ToolTruth:
+    """The fingers as simulated at the latest control step: both fingertips (base frame, m)
+    and the true contact force on the tool (base frame, N; zero out of contact)."""
+
+    stamp_s: float
+    fingertips_base_m: np.ndarray
+    force_n: np.ndarray
+
+
 class GroundTruth:
     """What only evaluation may read: the bald surface, the task region and the true contacts.
 
@@ -192,6 +202,7 @@ class GroundTruth:
         region_mask: (V,) bool, vertices of `surface` in the task region (scalp, covered arm).
         params: the drawn shape parameters (scales, radii, angles), for reports.
         contacts: true contacts, one record per control step in contact.
+        tool: the fingers at the latest control step (None before the first).
     """
 
     def __init__(
@@ -208,6 +219,7 @@ class GroundTruth:
         self.region_mask = region_mask
         self.params = params
         self.contacts: list[ContactRecord] = []
+        self.tool: ToolTruth | None = None
 
     def surface_base(self) -> trimesh.Trimesh:
         """The bald surface in the base frame."""

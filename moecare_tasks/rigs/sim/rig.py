@@ -22,7 +22,12 @@ from moecare_tasks.sim.camera import (
     SceneMesh,
 )
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, SolveResult
-from moecare_tasks.sim.subjects import SubjectConfig, build_subject, caught_hair_locks
+from moecare_tasks.sim.subjects import (
+    SubjectConfig,
+    ToolTruth,
+    build_subject,
+    caught_hair_locks,
+)
 from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.wrist_sensor import WristSensor
 from perception import poses
@@ -86,6 +91,7 @@ class SimRig:
         self._subject = subject
         self.ground_truth = subject.ground_truth
         self._model = MoeModel(config.moe)
+        self._tip_ids = _fingertip_ids(self._model.rest_surface_m)
         self._reach_m = _reach_radius(self._model)
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
@@ -151,10 +157,13 @@ class SimRig:
         torque_tcp = R_tcp_moe @ result.net_torque_nm + np.cross(p_tcp_moe, force_tcp)
         self._raw_arm.sense(force_tcp, torque_tcp, dt_s)
         self.tendons.sense(result.tendon_tension_n)
+        force_base = T_base_tcp[:3, :3] @ force_tcp
+        tips_base = poses.apply(T_base_moe, result.surface_m[self._tip_ids])
+        self.ground_truth.tool = ToolTruth(now, tips_base, force_base)
         if np.any(result.contact_label):
             points = result.surface_m[result.contact_label]
             points_base = poses.apply(T_base_moe, points)
-            self.ground_truth.record(self.clock.now(), points_base, T_base_tcp[:3, :3] @ force_tcp)
+            self.ground_truth.record(now, points_base, force_base)
         self._catch_hair(result)
         if now >= self._next_frame_s - 1e-9:
             self.camera.capture(
@@ -319,6 +328,13 @@ class _VertexGroups:
         if near.any():
             bound[near] = sdf(points_m[near])[0]
         return bound
+
+
+def _fingertip_ids(rest_surface_m: np.ndarray) -> np.ndarray:
+    """The vertex at each finger's tip (highest at rest; finger 0's vertices first), (2,)."""
+    half = len(rest_surface_m) // 2
+    tips = np.argmax(rest_surface_m[:half, 2]), half + np.argmax(rest_surface_m[half:, 2])
+    return np.array(tips)
 
 
 def _reach_radius(model: MoeModel) -> float:
