@@ -20,6 +20,7 @@ FOLDER_ENTITIES = {
     "/world",
     "/world/tcp",
     "/world/tcp_path",
+    "/world/fingertips",
     "/world/probes/targets",
     "/world/contacts/conditioned",
     "/world/surface/reconstruction",
@@ -148,8 +149,11 @@ def test_view_reads_a_trajectory_file_when_there_is_one(mock_run, tmp_path):
     assert "Transform3D:mat3x3" in " ".join(schema(out).column_names())
     counts = rows(out)
     assert counts["/force/true"] == n
+    without = tmp_path / "without"
+    shutil.copytree(folder, without)
+    (without / "trajectory.npz").unlink()
     plain = tmp_path / "plain.rrd"
-    assert main(["view", str(folder), "--out", str(plain)]) == 0
+    assert main(["view", str(without), "--out", str(plain)]) == 0
     assert counts["/tree/events"] == rows(plain)["/tree/events"] + 2  # the two phases
 
 

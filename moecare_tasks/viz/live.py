@@ -152,6 +152,7 @@ class RerunRecorder:
         self._truth(now)
         self._readings(session, now)
         scene.tcp_path(now)
+        self._fingertips(session)
         surface = session.folder.reconstruction
         if surface is not None and len(surface.faces):
             values = (
@@ -248,6 +249,17 @@ class RerunRecorder:
             else:
                 t_s, vertices, faces, std_m = item
                 scene.surface(entities.SURFACE_ESTIMATE, t_s, vertices, faces, std_m)
+
+    def _fingertips(self, session: Session) -> None:
+        """The fitted (and true) fingertips of every control step, from the run's trajectory."""
+        arrays = session.trajectory.arrays()
+        t_s = arrays["t_s"]
+        for name, entity in (
+            ("fingertips_base_m", entities.FINGERTIPS),
+            ("fingertips_true_base_m", entities.TRUTH_FINGERTIPS),
+        ):
+            if name in arrays:
+                self.scene.fingertips_series(entity, t_s, arrays[name])
 
     def _truth(self, now: float) -> None:
         if self.truth is None:
