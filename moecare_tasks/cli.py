@@ -172,7 +172,7 @@ def _tree_show(args: argparse.Namespace) -> int:
 
 
 def _tree_export(args: argparse.Namespace) -> int:
-    from moecare_tasks.btcpp_xml import export_btcpp
+    from moecare_tasks.btcpp_writer import export_btcpp
     from moecare_tasks.tree_files import resolve_tree
     from moecare_tasks.tree_language import dump_resolved, load_tree
 

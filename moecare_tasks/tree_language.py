@@ -1,7 +1,7 @@
 """The YAML behaviour-tree language: load and validate a tree file, then build py_trees.
 
 A tree file is a mapping (or BT.CPP v4 XML, read into the same nodes by
-moecare_tasks.btcpp_xml)::
+moecare_tasks.btcpp_reader)::
 
     tree: haircare                                    # the tree's name
     description: one line                             # optional

@@ -16,7 +16,7 @@ from typing import Any
 import yaml
 
 import skills
-from moecare_tasks.btcpp_xml import split_source, tree_source_exists, xml_document
+from moecare_tasks.btcpp_reader import split_source, tree_source_exists, xml_document
 from moecare_tasks.errors import InputError, InputErrors, Mark, did_you_mean
 from moecare_tasks.skill_plugins import load_skill_plugins
 from moecare_tasks.tree_checks import check_tree

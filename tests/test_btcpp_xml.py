@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from moecare_tasks.btcpp_xml import export_btcpp
+from moecare_tasks.btcpp_writer import export_btcpp
 from moecare_tasks.cli import main
 from moecare_tasks.errors import InputError
 from moecare_tasks.tree_language import dump_resolved, load_tree
