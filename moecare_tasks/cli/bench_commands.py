@@ -1,0 +1,238 @@
+"""`bench shape|pipeline|contact|faults|surface` (the paper's evaluations, in simulation)
+and `results` (the results page from their JSON)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from moecare_tasks.cli.common import report_goals, write_rows
+from moecare_tasks.errors import InputError
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add this module's commands to the `moecare` parser."""
+    results_cmd = sub.add_parser("results", help="docs/RESULTS.md from the benches' JSON")
+    results_cmd.add_argument(
+        "--from", dest="source", help="folder of results JSON (default docs/results)"
+    )
+    results_cmd.add_argument("--out", help="page to write (default docs/RESULTS.md)")
+    results_cmd.add_argument(
+        "--check", action="store_true", help="write nothing; exit 1 if the page is stale"
+    )
+    results_cmd.set_defaults(func=_results)
+
+    benches = sub.add_parser("bench", help="the paper's evaluations, in simulation").add_subparsers(
+        dest="bench_command", required=True
+    )
+    shape = benches.add_parser("shape", help="Table I: finger shape estimation (ARAP) vs open3d")
+    shape.add_argument("--json", help="write the table's rows to this JSON file")
+    shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
+    shape.set_defaults(func=_bench_shape)
+    pipeline_bench = benches.add_parser(
+        "pipeline", help="the per-frame perception chain on one core, reference vs fast path"
+    )
+    pipeline_bench.add_argument("--json", help="write the rows to this JSON file")
+    pipeline_bench.add_argument("--presses", type=int, help="recorded presses (default 4)")
+    pipeline_bench.set_defaults(func=_bench_pipeline)
+    contact_bench = benches.add_parser(
+        "contact", help="Table II: contact localisation, ours vs KNN and the geometric extreme"
+    )
+    contact_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    contact_bench.add_argument(
+        "--checkpoint",
+        help="contact DGCNN checkpoint (default: the shipped one; the KNN baseline beside it)",
+    )
+    contact_bench.add_argument(
+        "--conditions",
+        type=_row_counts,
+        default=(30, 30, 15),
+        help="contact conditions per row: bald,wig,arm (default 30,30,15)",
+    )
+    contact_bench.add_argument(
+        "--head-seed", type=int, default=7001, help="seed of the head (bald and wig rows)"
+    )
+    contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
+    contact_bench.set_defaults(func=_bench_contact)
+
+    faults_bench = benches.add_parser(
+        "faults", help="the fault campaign: faults injected into runs, the safety promise checked"
+    )
+    faults_bench.add_argument(
+        "--runs", type=int, default=220, help="injections in all, one per run (default 220)"
+    )
+    faults_bench.add_argument(
+        "--sim-runs", type=int, help="of them on the simulated rig (default a tenth; the rest mock)"
+    )
+    faults_bench.add_argument("--seed", type=int, default=0)
+    faults_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    faults_bench.set_defaults(func=_bench_faults)
+
+    surface_bench = benches.add_parser(
+        "surface", help="Table III: surface reconstruction, three methods, active vs fixed"
+    )
+    surface_bench.add_argument("--json", help="write all rows (table and curves) to this file")
+    surface_bench.add_argument("--out", help="bench folder (runs kept; rerun to resume)")
+    surface_bench.add_argument("--subjects", default="bald,wig,arm", help="comma-separated")
+    surface_bench.add_argument("--strategies", default="active,fixed", help="comma-separated")
+    surface_bench.add_argument("--probes", type=int, default=30, help="probe budget per run")
+    surface_bench.add_argument(
+        "--fixed-probes", type=int, default=0, help="probe budget of the fixed runs (0: --probes)"
+    )
+    surface_bench.add_argument("--workers", type=int, default=1, help="runs in parallel")
+    surface_bench.add_argument(
+        "--set", action="append", metavar="KEY=VALUE", help="override for every run"
+    )
+    surface_bench.add_argument(
+        "--perf", action="store_true", help="time the GP update and scoring vs an exact refit"
+    )
+    surface_bench.add_argument("--threads", type=int, default=2, help="torch threads (--perf)")
+    surface_bench.set_defaults(func=_bench_surface)
+
+
+def _row_counts(text: str) -> tuple[int, int, int]:
+    """`--conditions`: three counts >= 0, for the bald, wig and arm rows."""
+    try:
+        counts = tuple(int(n) for n in text.split(","))
+    except ValueError:
+        counts = ()
+    if len(counts) != 3 or min(counts) < 0:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: needs three counts >= 0 for bald,wig,arm, e.g. 30,30,15"
+        )
+    return counts
+
+
+def _bench_shape(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import shape
+
+    config = shape.ShapeBenchConfig()
+    if args.frames:
+        config = dataclasses.replace(config, frames=args.frames)
+    rows: list[dict] = []
+    for condition, markers, hair in (*shape.DEFAULT_ROWS, shape.HAIR_ROW):
+        rows.append(shape.run_row(condition, markers, hair, config))
+        print(
+            f"  {condition}, {markers} markers/finger{', hair' if hair else ''}: "
+            f"{rows[-1]['avg_cd_mm']:.2f} mm avg",
+            file=sys.stderr,
+            flush=True,
+        )
+        write_rows(args.json, rows)
+    print(shape.format_table(rows))
+    return report_goals(shape.goals(rows))
+
+
+def _bench_pipeline(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import pipeline
+
+    config = pipeline.PipelineBenchConfig()
+    if args.presses:
+        config = dataclasses.replace(config, presses=args.presses)
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    rows, agreement = pipeline.run_pipeline_bench(config, show)
+    write_rows(args.json, rows)
+    print(pipeline.format_table(rows))
+    print(f"fast vs reference: {json.dumps(agreement)}")
+    return report_goals(pipeline.goals(rows, agreement))
+
+
+def _bench_contact(args: argparse.Namespace) -> int:
+    from moecare_tasks.benches import contact
+
+    config = contact.ContactBenchConfig(
+        conditions=args.conditions,
+        head_seed=args.head_seed,
+        arm_seed=args.arm_seed,
+        checkpoint=args.checkpoint or "",
+    )
+    rows = contact.run_contact_bench(config)
+    write_rows(args.json, rows)
+    print(contact.format_table(rows))
+    return report_goals(contact.goals(rows))
+
+
+def _bench_faults(args: argparse.Namespace) -> int:
+    from moecare_tasks.benches import faults
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    sim_runs = args.runs // 10 if args.sim_runs is None else args.sim_runs
+    if not 0 <= sim_runs <= args.runs:
+        raise InputError(f"--sim-runs {sim_runs} must be within 0..--runs ({args.runs})")
+    table, _ = faults.run_campaign(args.runs - sim_runs, sim_runs, args.seed, show)
+    write_rows(args.json, table)
+    print(faults.format_table(table))
+    return report_goals(faults.goals(table))
+
+
+def _bench_surface(args: argparse.Namespace) -> int:
+    from datetime import datetime
+
+    from moecare_tasks.benches import surface
+
+    if args.perf:
+        return _surface_perf(args)
+    config = surface.SurfaceBenchConfig(
+        subjects=tuple(args.subjects.split(",")),
+        strategies=tuple(args.strategies.split(",")),
+        n_probes=args.probes,
+        fixed_probes=args.fixed_probes,
+        workers=args.workers,
+        settings=tuple(args.set or ()),
+    )
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"bench-surface-{stamp}"
+    print(f"bench folder: {out} (rerun with --out {out} to resume)", file=sys.stderr)
+    rows = surface.run_surface_bench(config, out)
+    write_rows(args.json, rows)
+    print(surface.format_table(rows))
+    return report_goals(surface.goals(rows))
+
+
+def _surface_perf(args: argparse.Namespace) -> int:
+    import torch
+
+    from perception.gp_surface import perf_report
+
+    torch.set_num_threads(args.threads)
+    report = perf_report()
+    rows = [report]
+    write_rows(args.json, rows)
+    print(
+        f"GP surface speed, {report['n_points']} contacts in {report['n_probes']} probes, "
+        f"{report['n_candidates']} candidates, {report['torch_threads']} torch threads, "
+        f"{report['device']}:"
+    )
+    print(f"{'model':8} {'obs':>6} {'update ms':>10} {'exact refit ms':>15} {'variance ms':>12}")
+    for label in ("raw", "merged", "coarse"):
+        print(
+            f"{label:8} {report[f'{label}_observations']:6d} {report[f'{label}_update_ms']:10.1f} "
+            f"{report[f'{label}_refit_ms']:15.1f} {report[f'{label}_variance_ms']:12.1f}"
+        )
+    goals = {
+        # The surface service merges contacts per voxel before they reach the GP ('merged').
+        "update <= 50 ms at 3,000 contacts (merged)": report["merged_update_ms"] <= 50.0,
+        "update faster than the exact refit": report["merged_update_ms"]
+        < report["merged_refit_ms"],
+        "candidate scoring <= 100 ms (coarse twin)": report["coarse_variance_ms"] <= 100.0,
+    }
+    return report_goals(goals)
+
+
+def _results(args: argparse.Namespace) -> int:
+    from moecare_tasks import results
+
+    source = Path(args.source) if args.source else results.RESULTS_DIR
+    out = Path(args.out) if args.out else results.RESULTS_PAGE
+    return results.write_or_check(source, out, args.check)

@@ -1,0 +1,45 @@
+"""`calibrate`: calibrations on a known object."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add this module's commands to the `moecare` parser."""
+    calibrate = sub.add_parser("calibrate", help="calibrations on a known object").add_subparsers(
+        dest="calibrate_command", required=True
+    )
+    offset = calibrate.add_parser(
+        "contact-offset",
+        help="how far contacts lie outside the surface (hair), on the canonical head form",
+    )
+    offset.add_argument("tree", nargs="?", default="haircare", help="probing tree (haircare)")
+    offset.add_argument("--config", help="config file (default: the tree's, or configs/sim.yaml)")
+    offset.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override (subject.hair_thickness_m=...)",
+    )
+    offset.add_argument("--probes", type=int, default=8, help="probes on the form")
+    offset.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
+    offset.set_defaults(func=_calibrate_contact_offset)
+
+
+def _calibrate_contact_offset(args: argparse.Namespace) -> int:
+    from moecare_tasks.calibration import calibrate_contact_offset
+    from moecare_tasks.runner import print_progress
+
+    assignments = [f"n_probes={args.probes}", *(args.set or [])]
+    fit, folder = calibrate_contact_offset(
+        args.tree, args.config, assignments, args.out, print_progress
+    )
+    per_probe = ", ".join(f"{1e3 * v:.2f}" for v in fit.per_probe_m)
+    print(
+        f"contact offset {1e3 * fit.offset_m:.2f} mm (spread {1e3 * fit.spread_m:.2f} mm over "
+        f"{len(fit.per_probe_m)} probes, {fit.n_contacts} contacts); per probe: {per_probe} mm"
+    )
+    print(f"  use it: --set perception.surface.contact_offset_m={fit.offset_m:.5f}")
+    print(f"  run folder: {folder}")
+    return 0
