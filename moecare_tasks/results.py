@@ -4,7 +4,8 @@ Each `docs/results/NAME.json` is one measurement: an object with
 
 - `title`: the section's heading;
 - `provenance`: `command` (what gives the figures), `date`, `machine`, `source` (a bench's
-  `--json` file, or the README's figures where the bench's JSON was not kept);
+  `--json` output, which writes the whole document, or the README's figures where an earlier
+  bench's JSON was not kept);
 - `rows`: a list of objects, one table row each (a bench's `--json` rows as written);
 - optional `columns`: the row keys to show, in order (default: every key, first seen first);
 - optional `notes`: text under the table;
@@ -17,6 +18,7 @@ The page ends with the benches' goals (`moecare_tasks.benches.goals.GOALS`).
 from __future__ import annotations
 
 import json
+from datetime import date
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +36,46 @@ HEADER = (
     "`moecare results`). Each section says which command gives its figures, when and where "
     "they were measured, and where the JSON came from."
 )
+
+
+def this_machine() -> str:
+    """The machine a bench runs on, in words: CPU cores, system and any CUDA device."""
+    import os
+    import platform
+
+    device = "no GPU"
+    try:
+        import torch
+
+        if torch.cuda.is_available():
+            device = torch.cuda.get_device_name(0)
+    except ImportError:
+        pass
+    return f"{os.cpu_count()} CPU cores, {platform.system()} {platform.machine()}, {device}"
+
+
+def results_document(
+    title: str, command: str, rows: list[dict], previous: Path | None = None
+) -> dict[str, Any]:
+    """A results file's content for rows a bench has just measured; the title, order,
+    columns and notes of a readable results file at `previous` are kept."""
+    document: dict[str, Any] = {"title": title}
+    if previous is not None and previous.is_file():
+        try:
+            old = json.loads(previous.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+        if isinstance(old, dict):
+            keep = ("title", "order", "columns", "notes")
+            document.update({k: old[k] for k in keep if k in old})
+    document["provenance"] = {
+        "command": command,
+        "date": date.today().isoformat(),
+        "machine": this_machine(),
+        "source": "the bench's --json output",
+    }
+    document["rows"] = rows
+    return document
 
 
 def cell(value: Any) -> str:

@@ -25,7 +25,9 @@ def test_bench_faults_command_writes_its_rows(tmp_path, capsys):
     out = tmp_path / "faults.json"
     code = main(["bench", "faults", "--runs", "2", "--sim-runs", "0", "--json", str(out)])
     assert code == 1  # two injections fall short of the campaign's 200
-    rows = json.loads(out.read_text())
+    document = json.loads(out.read_text())
+    assert document["provenance"]["command"].startswith("moecare bench faults --runs 2")
+    rows = document["rows"]
     keys = {"fault", "injected", "stopped_same_tick", "retracted", "metrics_valid"}
     assert [row["fault"] for row in rows] == ["spike_approach", "spike_press"]
     assert all(keys <= set(row) and row["stopped_same_tick"] == 1.0 for row in rows)

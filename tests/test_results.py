@@ -90,3 +90,25 @@ def test_the_repository_page_is_current():
 def test_every_goal_names_its_bound_and_source():
     for name, goal in GOALS.items():
         assert name.split(".")[0] == goal.bench and goal.op in ("<=", ">=") and goal.source
+
+
+def test_a_bench_writes_a_results_document_that_keeps_the_old_sections_settings(tmp_path):
+    _write(
+        tmp_path,
+        "shape",
+        title="Old title",
+        order=7,
+        notes="kept",
+        provenance=PROVENANCE,
+        rows=[{"a": 1}],
+    )
+    path = tmp_path / "shape.json"
+    document = results.results_document("New title", "moecare bench x", [{"a": 2}], path)
+    assert document["title"] == "Old title" and document["order"] == 7
+    assert document["notes"] == "kept" and document["rows"] == [{"a": 2}]
+    provenance = document["provenance"]
+    assert provenance["command"] == "moecare bench x" and "CPU cores" in provenance["machine"]
+    path.write_text(json.dumps(document))
+    assert results.load(path) == document  # a valid results file as it is
+    fresh = results.results_document("New title", "moecare bench x", [{"a": 2}], tmp_path / "n")
+    assert fresh["title"] == "New title" and "order" not in fresh

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 
 from moecare_tasks.cli import (
@@ -63,7 +64,9 @@ def _one_thread_per_pool() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    args.command_line = shlex.join(["moecare", *argv])
     _one_thread_per_pool()
     try:
         return args.func(args)

@@ -122,7 +122,7 @@ def _bench_shape(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-        write_rows(args.json, rows)
+        write_rows(args, rows, "Shape estimation (the paper's Table I)")
     print(shape.format_table(rows))
     return report_goals(shape.goals(rows))
 
@@ -140,7 +140,7 @@ def _bench_pipeline(args: argparse.Namespace) -> int:
         print(f"  {line}", file=sys.stderr, flush=True)
 
     rows, agreement = pipeline.run_pipeline_bench(config, show)
-    write_rows(args.json, rows)
+    write_rows(args, rows, "Per-frame perception on one core")
     print(pipeline.format_table(rows))
     print(f"fast vs reference: {json.dumps(agreement)}")
     return report_goals(pipeline.goals(rows, agreement))
@@ -156,7 +156,7 @@ def _bench_contact(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint or "",
     )
     rows = contact.run_contact_bench(config)
-    write_rows(args.json, rows)
+    write_rows(args, rows, "Contact estimation (the paper's Table II)")
     print(contact.format_table(rows))
     return report_goals(contact.goals(rows))
 
@@ -171,7 +171,7 @@ def _bench_faults(args: argparse.Namespace) -> int:
     if not 0 <= sim_runs <= args.runs:
         raise InputError(f"--sim-runs {sim_runs} must be within 0..--runs ({args.runs})")
     table, _ = faults.run_campaign(args.runs - sim_runs, sim_runs, args.seed, show)
-    write_rows(args.json, table)
+    write_rows(args, table, "Fault campaign")
     print(faults.format_table(table))
     return report_goals(faults.goals(table))
 
@@ -195,7 +195,7 @@ def _bench_surface(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"bench-surface-{stamp}"
     print(f"bench folder: {out} (rerun with --out {out} to resume)", file=sys.stderr)
     rows = surface.run_surface_bench(config, out)
-    write_rows(args.json, rows)
+    write_rows(args, rows, "Surface reconstruction (the paper's Table III)")
     print(surface.format_table(rows))
     return report_goals(surface.goals(rows))
 
@@ -208,7 +208,7 @@ def _surface_perf(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     report = perf_report()
     rows = [report]
-    write_rows(args.json, rows)
+    write_rows(args, rows, "GP update and scoring")
     print(
         f"GP surface speed, {report['n_points']} contacts in {report['n_probes']} probes, "
         f"{report['n_candidates']} candidates, {report['torch_threads']} torch threads, "

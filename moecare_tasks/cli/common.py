@@ -40,12 +40,19 @@ def shard_backend(args: argparse.Namespace) -> Iterator[dict]:
         raise InputError(str(error)) from error
 
 
-def write_rows(path: str | None, rows: list[dict]) -> None:
-    """Write bench rows as JSON (atomically), so an interrupted bench keeps what it measured."""
-    if path:
-        from moecare_tasks.run_folder import write_atomic
+def write_rows(args: argparse.Namespace, rows: list[dict], title: str) -> None:
+    """Write a bench's rows to `--json` (atomically, so an interrupted bench keeps what it
+    measured) as a results document (`moecare_tasks.results`): its title, the provenance of
+    this run (the command line, the date, the machine) and the rows. Written over a results
+    document already there, it keeps that one's title, order, columns and notes."""
+    if not args.json:
+        return
+    from moecare_tasks.results import results_document
+    from moecare_tasks.run_folder import write_atomic
 
-        write_atomic(Path(path), json.dumps(rows, indent=2))
+    path = Path(args.json)
+    document = results_document(title, args.command_line, rows, previous=path)
+    write_atomic(path, json.dumps(document, indent=2) + "\n")
 
 
 def report_goals(goals: dict[str, bool]) -> int:
