@@ -282,6 +282,27 @@ def _pixel_rays(config: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     return dirs, unit
 
 
+_WORLD_RAYS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+"""Pixel rays turned into the world frame per (camera, rotation): the wrist holds its
+orientation while it moves along a press, so the rays change only by their origin."""
+
+
+def _world_rays(config: CameraConfig, R_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel ray directions in the world frame (HxWx3, float32): with camera z = 1 (the
+    hit parameter is the depth) and unit length (for shading)."""
+    R = np.asarray(R_world_cam, dtype=np.float32)
+    key = (config, R.tobytes())
+    cached = _WORLD_RAYS.get(key)
+    if cached is None:
+        dirs_cam, unit_cam = _pixel_rays(config)
+        dirs, unit = dirs_cam @ R.T, unit_cam @ R.T
+        dirs.flags.writeable = unit.flags.writeable = False
+        if len(_WORLD_RAYS) >= 8:
+            _WORLD_RAYS.clear()
+        cached = _WORLD_RAYS[key] = (dirs, unit)
+    return cached
+
+
 _MARKER_FACES: dict[tuple, tuple] = {}
 """Marked faces per (rest vertices, faces, marker centres, radius): the rest shape of a marked
 mesh is the same in every frame. Keyed by the arrays' ids, which the entry keeps alive."""
@@ -340,8 +361,8 @@ class StaticScene:
             valid = np.isfinite(depth)
             # Shaded everywhere (cheaper than gathering the hits), the misses then cleared.
             rgb = self.face_rgb[np.where(valid, hit["primitive_ids"], 0)]
-            unit_cam = _pixel_rays(config)[1]
-            shaded = _shade(config, T_world_cam, hit["primitive_normals"], unit_cam, rgb)
+            unit = _world_rays(config, T_world_cam[:3, :3])[1]
+            shaded = _shade(config, hit["primitive_normals"], unit, rgb)
             background = (BACKGROUND_RGB * 255.0).astype(np.float32)
             color = np.where(valid[..., None], shaded, background)
             depth.flags.writeable = color.flags.writeable = False
@@ -355,10 +376,10 @@ def _rays(
     """(h, w, 6) rays (origin, direction with z = 1 in the camera, so the hit parameter is the
     depth) of the pixels in `box` (v0, v1, u0, u1), or of the whole image."""
     v0, v1, u0, u1 = (0, config.height_px, 0, config.width_px) if box is None else box
-    dirs_cam = _pixel_rays(config)[0][v0:v1, u0:u1]
-    rays = np.empty((*dirs_cam.shape[:2], 6), dtype=np.float32)
+    dirs = _world_rays(config, T_world_cam[:3, :3])[0][v0:v1, u0:u1]
+    rays = np.empty((*dirs.shape[:2], 6), dtype=np.float32)
     rays[..., :3] = T_world_cam[:3, 3]
-    rays[..., 3:] = dirs_cam @ T_world_cam[:3, :3].astype(np.float32).T
+    rays[..., 3:] = dirs
     return rays
 
 
@@ -370,21 +391,14 @@ def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _shade(
-    config: CameraConfig,
-    T_world_cam: np.ndarray,
-    normals: np.ndarray,
-    unit_cam: np.ndarray,
-    rgb: np.ndarray,
+    config: CameraConfig, normals: np.ndarray, unit: np.ndarray, rgb: np.ndarray
 ) -> np.ndarray:
     """Two-sided Lambert shading with the light at the camera: colours (..., 3) in 0..255 of
-    surfaces with world-frame normals `normals` (..., 3) and colours `rgb` (..., 3) seen
-    along unit camera-frame rays `unit_cam` (..., 3). Elementwise, so each pixel gets the
-    same value whichever pixels it is shaded with."""
-    R = T_world_cam[:3, :3].astype(np.float32)
-    n = normals
-    normals_cam = n[..., 0:1] * R[0] + n[..., 1:2] * R[1] + n[..., 2:3] * R[2]
-    dot = normals_cam[..., 0] * unit_cam[..., 0] + normals_cam[..., 1] * unit_cam[..., 1]
-    cos = np.abs(dot + normals_cam[..., 2] * unit_cam[..., 2])[..., None]
+    surfaces with normals `normals` (..., 3) and colours `rgb` (..., 3) seen along unit rays
+    `unit` (..., 3), both in the world frame. Elementwise, so each pixel gets the same value
+    whichever pixels it is shaded with."""
+    dot = normals[..., 0] * unit[..., 0] + normals[..., 1] * unit[..., 1]
+    cos = np.abs(dot + normals[..., 2] * unit[..., 2])[..., None]
     return rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
 
 
@@ -459,16 +473,18 @@ def render(
         d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
         rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = MARKER_RGB
     depth[v0:v1, u0:u1][mine] = near["t_hit"][mine]
-    unit_cam = _pixel_rays(config)[1][v0:v1, u0:u1][mine]
+    unit = _world_rays(config, T_world_cam[:3, :3])[1][v0:v1, u0:u1][mine]
     normals = near["primitive_normals"][mine]
-    color[v0:v1, u0:u1][mine] = _shade(config, T_world_cam, normals, unit_cam, rgb)
+    color[v0:v1, u0:u1][mine] = _shade(config, normals, unit, rgb)
     valid = np.isfinite(depth)
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
     if rng is not None:
         noise = rng.standard_normal(depth.shape, dtype=np.float32)
         depth = depth + noise * depth_noise_std_m(config, np.where(valid, depth, 0.0))
-        color += rng.standard_normal(color.shape, dtype=np.float32) * config.color_noise_std
+        noise = rng.standard_normal(color.shape, dtype=np.float32)
+        noise *= config.color_noise_std
+        color += noise
     depth_out = np.where(in_range, depth, 0.0).astype(np.float32)
-    color_out = np.clip(np.round(color), 0, 255).astype(np.uint8)
-    return color_out, depth_out
+    np.rint(color, out=color)
+    return np.clip(color, 0, 255, out=color).astype(np.uint8), depth_out
