@@ -5,7 +5,9 @@ with segments base, middle and tip (thirds of the finger length on the rest shap
 Its features are the keypoint (marker) positions as the shape stage gives them: the fitted
 shape's marker vertices (the observed markers where seen, ARAP's estimate where missing), minus
 the free shape's, flattened, so that the tendon state's own bending does not dominate. The single
-contact point is the centroid of the predicted segment's vertices on the fitted shape.
+contact point lies on the fitted finger's surface, as a contact does: the predicted segment's
+vertex furthest along the direction MOE moved (the side of the segment that leads the press).
+The segment's centroid would lie inside the finger, half a finger width from any contact.
 """
 
 from __future__ import annotations
@@ -43,6 +45,16 @@ def contact_class(
     score = np.bincount(vertex_classes, force, n_classes)
     count = np.bincount(vertex_classes[label], minlength=n_classes)
     return int(np.lexsort((count, score))[-1])
+
+
+def segment_point(
+    vertices_moe_m: np.ndarray, segment_mask: np.ndarray, approach_moe: np.ndarray
+) -> np.ndarray:
+    """(3,) the vertex of a segment (`segment_mask`, (V,) bool) furthest along `approach_moe`."""
+    ids = np.flatnonzero(segment_mask)
+    if not len(ids):
+        raise ValueError("the segment has no vertex")
+    return vertices_moe_m[ids[np.argmax(vertices_moe_m[ids] @ approach_moe)]].copy()
 
 
 class KnnContactBaseline:
@@ -105,12 +117,18 @@ class KnnContactBaseline:
         return out
 
     def contact_point(
-        self, vertices_moe_m: np.ndarray, free_vertices_moe_m: np.ndarray
+        self,
+        vertices_moe_m: np.ndarray,
+        free_vertices_moe_m: np.ndarray,
+        approach_moe: np.ndarray,
     ) -> np.ndarray:
-        """(3,) the single contact point, MOE frame: centroid of the predicted segment's
-        vertices on the fitted shape."""
+        """(3,) the single contact point, MOE frame: the predicted segment's vertex on the
+        fitted shape furthest along `approach_moe` (the direction MOE moved, any length)."""
+        approach = np.asarray(approach_moe, dtype=float).reshape(3)
+        if not np.linalg.norm(approach) > 0:
+            raise ValueError(f"approach_moe must be a non-zero 3-vector, got {approach_moe}")
         c = int(self.predict(self.features(vertices_moe_m, free_vertices_moe_m))[0])
-        return np.asarray(vertices_moe_m, dtype=float)[self.vertex_classes == c].mean(axis=0)
+        return segment_point(np.asarray(vertices_moe_m, float), self.vertex_classes == c, approach)
 
     def save(self, path: Path) -> None:
         """Write the fitted baseline (npz)."""

@@ -44,7 +44,7 @@ def test_contact_class_follows_the_force():
         contact_class(classes, force, np.zeros(20, bool))
 
 
-def test_knn_assigns_the_segment_of_similar_deformations_and_its_centroid():
+def test_knn_assigns_the_segment_of_similar_deformations_and_a_point_on_its_surface():
     rest, finger, markers = _mesh()
     classes = segment_classes(rest, finger, LENGTH_M)
     knn = KnnContactBaseline(classes, markers, k=3)
@@ -62,8 +62,13 @@ def test_knn_assigns_the_segment_of_similar_deformations_and_its_centroid():
     pressed[markers[4], 1] += 0.003  # finger 1's middle marker moved
     assert np.array_equal(knn.features(pressed, free), (pressed - free)[markers].ravel())
     assert knn.predict(knn.features(pressed, free))[0] == 4
-    point = knn.contact_point(pressed, free)
-    assert np.allclose(point, pressed[classes == 4].mean(axis=0))
+    point = knn.contact_point(pressed, free, np.array([0.0, 1.0, 0.0]))
+    assert np.allclose(point, pressed[markers[4]])  # the segment's vertex furthest along +y
+    lowest = knn.contact_point(pressed, free, np.array([0.0, 0.0, -2.0]))
+    segment = pressed[classes == 4]
+    assert np.allclose(lowest, segment[np.argmin(segment[:, 2])])
+    with pytest.raises(ValueError, match="non-zero"):
+        knn.contact_point(pressed, free, np.zeros(3))
 
 
 def test_save_and_load_round_trip(tmp_path):

@@ -11,7 +11,8 @@ Every frame is solved by the finger model, rendered by the simulated wrist camer
 hair and gown in the scene), and goes through the whole chain: keypoints, marker tracking, ARAP
 (warm-started along the press, the free shape of the tendon state as rest shape), then the
 contact estimators on the last frame, each told the direction MOE moved (in its own frame), as
-the probe cycle knows it: ours (the DGCNN), the baseline (KNN, after Zöller et al.) and, as a
+the probe cycle knows it: ours (the DGCNN), the baseline (KNN, after Zöller et al.; its point the
+predicted segment's surface vertex furthest along that direction) and, as a
 geometric reference, the fitted surface furthest along that direction (`TipContactEstimator`).
 The predicted points are registered in the base frame and
 pooled over a row's conditions; the figures are the average and maximum unidirectional Chamfer
@@ -50,7 +51,7 @@ from moecare_tasks.sim.subjects import (
 from perception import poses
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, ContactModelConfig
-from perception.knn_baseline import KnnContactBaseline
+from perception.knn_baseline import KnnContactBaseline, segment_point
 from perception.metrics import distances_to, mask_scores
 from perception.tip_contact import TipContactEstimator
 
@@ -202,7 +203,8 @@ def _condition(
     ours = chain.ours.contact_points(fitted, probabilities)
     features = chain.baseline.features(fitted, free.surface_m)
     segment = int(chain.baseline.predict(features)[0])
-    base_point = fitted[chain.baseline.vertex_classes == segment].mean(axis=0)
+    segment_mask = chain.baseline.vertex_classes == segment
+    base_point = segment_point(fitted, segment_mask, approach_moe)
     extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe)
     if not extreme.any():  # no finger deflected past the estimator's threshold: both extremes
         extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe, min_deflection_m=0.0)
@@ -214,7 +216,7 @@ def _condition(
         "ours_points": to_base(ours),
         "ours_mask": chain.ours.contact_mask(probabilities),
         "baseline_points": to_base(base_point[None]),
-        "baseline_mask": chain.baseline.vertex_classes == segment,
+        "baseline_mask": segment_mask,
         "extreme_points": to_base(fitted[extreme]),
         "extreme_mask": extreme,
         "label": truth.contact_label,
