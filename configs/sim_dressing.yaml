@@ -4,7 +4,7 @@
 extends: sim.yaml           # the default simulator config; only what differs is below
 subject:
   kind: arm                 # head | arm | mesh (with `mesh: PATH`, metres)
-  gown: true
+  cover: gown               # hair | gown | none (default: gown for arms, hair for heads and meshes)
 perception:
   task: dressing
   # The tip rule's contacts, not the network's: too few of the network's contact points

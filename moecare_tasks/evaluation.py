@@ -64,6 +64,25 @@ def evaluate(ground_truth, reconstruction, contacts_base_m: np.ndarray) -> dict[
     return figures
 
 
+def sleeve_figures(sleeve) -> dict[str, float]:
+    """The sleeve's truth over a run (the simulated rig's `sleeve`), {} if it was never held:
+    `dressed_fraction_true` (share of the arm, wrist to shoulder, the opening passed),
+    `sleeve_max_tension_true_n`, `sleeve_max_force_true_n` (its largest force on the arm),
+    `n_catches_true` and `path_clearance_min_mm` (the fingers' least distance to the skin
+    while the arm was in the opening)."""
+    if sleeve is None or sleeve.held_steps == 0:
+        return {}
+    figures = {
+        "dressed_fraction_true": sleeve.dressed_fraction,
+        "sleeve_max_tension_true_n": sleeve.max_tension_n,
+        "sleeve_max_force_true_n": sleeve.max_force_n,
+        "n_catches_true": float(sleeve.n_catches),
+    }
+    if np.isfinite(sleeve.min_finger_clearance_m):
+        figures["path_clearance_min_mm"] = 1e3 * sleeve.min_finger_clearance_m
+    return figures
+
+
 def error_picture(ground_truth, reconstruction, path: Path, max_error_mm: float = 10.0) -> None:
     """A PNG of the ground-truth surface coloured by its distance to the reconstruction (mm),
     seen from above and from the side."""

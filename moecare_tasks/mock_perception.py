@@ -113,6 +113,10 @@ class MockPerception:
         distance = np.linalg.norm(points - self.center, axis=1) - self.radius
         return distance - n_std * self.distance_std_m
 
+    def arm_axis(self) -> None:
+        """The stand-in's subject is a sphere, not an arm."""
+        return None
+
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,

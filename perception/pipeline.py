@@ -146,6 +146,9 @@ class MoeCarePipeline:
     def surface_clearance(self, points_base_m, n_std=2.0):
         return self.surface.surface_clearance(points_base_m, n_std)
 
+    def arm_axis(self):
+        return self.surface.arm_axis()
+
     def select_probe(self, current_tcp_base_m, allowed, region=None):
         return self.surface.select_probe(current_tcp_base_m, allowed, region)
 

@@ -153,6 +153,11 @@ class PerceptionService(Protocol):
         or on the subject."""
         ...
 
+    def arm_axis(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The arm as the task prior is registered now: axis points (wrist, elbow, shoulder)
+        (3, 3) and radii (3,), base frame, m; None when the task is not on an arm."""
+        ...
+
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,

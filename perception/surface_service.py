@@ -170,6 +170,15 @@ class SurfaceService:
         points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
         return region_mask(region, self._placed.to_prior(points), self._canonical)
 
+    def arm_axis(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The arm prior as registered: its axis (wrist, elbow, shoulder) (3, 3) and radii
+        (3,) in the base frame, m; None when the task prior is not an arm."""
+        if not isinstance(self._canonical, ElbowArmPrior):
+            return None
+        placed = self._placed
+        axis = placed.scale * self._canonical.axis_m @ placed.rotation.T + placed.translation_m
+        return axis[::-1].copy(), placed.scale * self._canonical.radii_m[::-1].copy()
+
     @property
     def T_base_prior(self) -> np.ndarray:
         """The current (registered) placement of the task prior."""

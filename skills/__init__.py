@@ -1,6 +1,6 @@
 """py_trees skills for MOE-Care trees, one module per family; importing this registers them."""
 
-from skills import force, io, motion, perception
+from skills import dressing, force, io, motion, perception
 from skills.base import REGISTRY, Param, Skill, SkillContext, get_skill
 
 __all__ = [
@@ -8,6 +8,7 @@ __all__ = [
     "Param",
     "Skill",
     "SkillContext",
+    "dressing",
     "force",
     "get_skill",
     "io",

@@ -31,7 +31,7 @@ def test_the_dressing_config_is_the_default_with_its_differences():
         DEFAULT_CONFIG,
         {
             "subject.kind": "arm",
-            "subject.gown": "true",
+            "subject.cover": "gown",
             "perception.task": "dressing",
             "perception.contact": "tip",
         },

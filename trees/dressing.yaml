@@ -1,17 +1,23 @@
 # Dressing: probe the arm through the gown until the surface model is certain enough or the
-# probe budget is spent, then reconstruct the arm and save the results.
+# probe budget is spent, reconstruct the arm, then pull a sleeve along it: close the fingers on
+# the sleeve's edge, plan its path from beyond the hand to the shoulder on the mapped arm and
+# follow it with the force guard beside; whatever happens, let go of the sleeve and go home.
 tree: dressing
 config: ../configs/sim_dressing.yaml   # the simulated arm under a gown, unless --config is given
 parameters:
-  n_probes: 20              # probe budget
-  max_failed_probes: 10     # a failed probe is skipped; the budget counts it
+  n_probes: 10              # probe budget
+  max_failed_probes: 5      # a failed probe is skipped; the budget counts it
   variance_target: 1.0e-6   # m^2, stop early below this posterior variance
-  force_limit_n: 3.0        # N, gentle on the arm under the gown
+  force_limit_n: 3.0        # N, gentle on the arm under the gown (probing and dressing)
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
+  clearance_m: 0.015        # m, the sleeve's held edge above the mapped arm
+  dress_speed_mps: 0.03     # m/s along the arm
+  backoff_force_n: 2.2      # N, the sleeve's tension at which it backs off and re-plans
 subtrees:
   probe_cycle: subtrees/probe_cycle.yaml
+  dress: subtrees/dress.yaml
 root:
   sequence:
     name: dressing
@@ -45,3 +51,9 @@ root:
         with: {min_contacts: $min_contacts}
       - skill: save_results
       - skill: move_home
+      - subtree: dress
+        with:
+          force_limit_n: $force_limit_n
+          clearance_m: $clearance_m
+          speed_mps: $dress_speed_mps
+          backoff_force_n: $backoff_force_n

@@ -9,8 +9,9 @@ Each subject gives three things, kept apart:
 Subject frames. Head: x towards the nose, y towards the left ear, z up, origin near the centre
 of the head, the neck 0.164 m below it (the fsaverage frame turned -90 degrees about z). Arm:
 origin at the elbow centre, upper arm along -x, forearm in the x-y plane at the elbow flexion
-angle, z up. Mesh: the file's own frame. `SubjectConfig.pose` places the subject frame in the
-robot base frame.
+angle, z up. Mesh: the file's own frame, which must be the head frame for a mesh under hair
+and the arm frame for a mesh under a gown (metres). `SubjectConfig.pose` places the subject
+frame in the robot base frame.
 """
 
 from __future__ import annotations
@@ -111,6 +112,11 @@ class SubjectConfig:
     Attributes:
         kind: 'head' (a random adult head, fsaverage-based), 'arm' (an arm under a gown) or
             'mesh' (the closed mesh file `mesh`, in metres).
+        cover: what covers the subject: 'hair', 'gown' or 'none'; '' takes the kind's
+            default (hair for heads and meshes, gown for arms). A mesh under a gown is an
+            arm in the arm frame (elbow at the origin, shoulder along -x, forearm in the x-y
+            plane); a mesh under hair is a head in the head frame (x to the nose, y to the
+            left ear, z up).
         seed: draws the head or arm shape, the hair strands and the gown folds.
         mesh: path of a closed PLY/OBJ/STL mesh in metres (kind 'mesh').
         pose: the subject frame in the robot base frame (see SubjectPose for the default).
@@ -127,7 +133,6 @@ class SubjectConfig:
             step of a contact on (see moe_model.ContactSpec).
         hair_rgb: hair colour, RGB in [0, 1].
         skin_rgb: skin colour, RGB in [0, 1].
-        gown: cover the arm with a gown (kind 'arm').
         gown_thickness_m: compressed fabric layer the fingers press through, m.
         gown_gap_m: mean looseness of the gown over the skin, m.
         gown_fold_amplitude_m: amplitude of the gown's folds, m.
@@ -138,6 +143,7 @@ class SubjectConfig:
     """
 
     kind: Literal["head", "arm", "mesh"] = "head"
+    cover: Literal["", "hair", "gown", "none"] = ""
     seed: int = 0
     mesh: str = ""
     pose: SubjectPose = field(default_factory=SubjectPose)
@@ -151,7 +157,6 @@ class SubjectConfig:
     friction_coefficient: float = 0.0
     hair_rgb: tuple[float, float, float] = (0.22, 0.14, 0.09)
     skin_rgb: tuple[float, float, float] = SKIN_RGB
-    gown: bool = True
     gown_thickness_m: float = 0.0015
     gown_gap_m: float = 0.008
     gown_fold_amplitude_m: float = 0.005
@@ -170,6 +175,19 @@ class SubjectConfig:
                 f"mesh is set ({self.mesh}) but kind is '{self.kind}', which never reads it: "
                 "set subject.kind=mesh to use the file, or drop subject.mesh"
             )
+        cover = self.resolved_cover
+        if (self.kind == "head" and cover == "gown") or (self.kind == "arm" and cover == "hair"):
+            raise ValueError(
+                f"subject.cover '{cover}' does not fit kind '{self.kind}': valid covers are "
+                "hair or none for a head, gown or none for an arm, any for a mesh"
+            )
+
+    @property
+    def resolved_cover(self) -> str:
+        """The cover in effect: `cover`, or the kind's default (gown for arms, else hair)."""
+        if self.cover:
+            return self.cover
+        return "gown" if self.kind == "arm" else "hair"
 
 
 @dataclass(frozen=True)
@@ -235,6 +253,8 @@ class Subject:
         strands: loose hair strands for the camera (subject frame), or None.
         T_base_subject: subject pose in the base frame.
         ground_truth: the bald surface and task region (for evaluation only).
+        axis_m: an arm's axis (K, 3) in the subject frame, its distal end first (the wrist
+            of the parametric arm), for the sleeve; None for heads.
     """
 
     sdf: shapes.MeshSdf | shapes.Union
@@ -243,6 +263,7 @@ class Subject:
     T_base_subject: np.ndarray
     ground_truth: GroundTruth
     strands: HairStrands | None = None
+    axis_m: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -329,6 +350,8 @@ def _build_head(config: SubjectConfig) -> Subject:
 
 def _build_mesh(config: SubjectConfig) -> Subject:
     surface = load_subject_mesh(config.mesh)
+    if config.resolved_cover == "gown":
+        return _build_mesh_arm(config, surface)
     hair = _upward_weight(surface.vertex_normals)
     region = hair > 0.5
     return _finish_haired(config, surface, hair, region, config.pose.matrix(), {})
@@ -370,7 +393,7 @@ def load_subject_mesh(path: str) -> trimesh.Trimesh:
     if not 0.01 <= extent <= 3.0:
         raise InputError(
             f"subject mesh {file} is {extent:g} units across; it must be in metres",
-            hint="scale it to metres (a head is about 0.2 m across)",
+            hint="scale it to metres (a head is about 0.2 m across, an arm about 0.6 m long)",
         )
     if mesh.volume < 0:
         mesh.invert()
@@ -387,7 +410,7 @@ def _finish_haired(
 ) -> Subject:
     """Subject from a bald surface and where hair grows on it."""
     rng = np.random.default_rng([config.seed, 1])
-    t = config.hair_thickness_m
+    t = config.hair_thickness_m if config.resolved_cover == "hair" else 0.0
     skin, hair_rgb = np.asarray(config.skin_rgb), np.asarray(config.hair_rgb)
     weight = hair_weight if t > 0 else np.zeros(len(surface.vertices))
     outer = surface.vertices + surface.vertex_normals * (t * weight)[:, None]
@@ -480,17 +503,76 @@ def _build_arm(config: SubjectConfig) -> Subject:
     lo = np.minimum.reduce([shoulder, elbow, wrist]) - margin
     hi = np.maximum.reduce([shoulder, elbow, wrist]) + margin
     surface = _mesh_of_sdf(sdf, lo, hi, 0.004)
+    axis = np.stack([wrist, elbow, shoulder])
+    return _finish_gowned(config, surface, sdf, axis, (lo, hi), params, rng)
+
+
+def _build_mesh_arm(config: SubjectConfig, surface: trimesh.Trimesh) -> Subject:
+    """A user's arm mesh (arm frame) under a gown."""
+    axis = mesh_arm_axis(surface, config.mesh)
+    sdf = shapes.MeshSdf(surface.vertices, surface.faces)
+    params = {
+        "forearm_length_m": float(np.linalg.norm(axis[0])),
+        "upper_length_m": float(np.linalg.norm(axis[2])),
+        "elbow_flexion_rad": float(np.arctan2(axis[0, 1], axis[0, 0])),
+    }
+    margin = config.gown_gap_m + config.gown_fold_amplitude_m
+    box = (surface.bounds[0] - margin, surface.bounds[1] + margin)
+    rng = np.random.default_rng(config.seed)
+    return _finish_gowned(config, surface, sdf, axis, box, params, rng)
+
+
+def mesh_arm_axis(surface: trimesh.Trimesh, name: str = "the mesh") -> np.ndarray:
+    """An arm mesh's axis in the arm frame, (wrist end, elbow, shoulder end) (3, 3) m: the
+    upper arm is the part within 45 degrees of -x, the forearm the rest beyond 6 cm of the
+    elbow, its direction their mean direction in the x-y plane; each ends where the mesh does.
+
+    Raises:
+        InputError: the mesh has no upper arm or no forearm where the arm frame puts them.
+    """
+    v = np.asarray(surface.vertices, float)
+    r = np.linalg.norm(v, axis=1)
+    unit = v / np.maximum(r, 1e-9)[:, None]
+    upper = unit[:, 0] < -np.cos(np.pi / 4)
+    fore = ~upper & (r > 0.06)
+    if upper.sum() < 10 or fore.sum() < 10:
+        raise InputError(
+            f"subject mesh {name} does not look like an arm in the arm frame",
+            hint="under a gown a mesh must be an arm with the elbow at the origin, the "
+            "shoulder along -x and the forearm in the x-y plane, in metres",
+        )
+    direction = unit[fore].mean(axis=0)
+    direction[2] = 0.0
+    direction /= np.linalg.norm(direction)
+    wrist = float((v[fore] @ direction).max()) * direction
+    shoulder = np.array([float(v[upper, 0].min()), 0.0, 0.0])
+    return np.stack([wrist, np.zeros(3), shoulder])
+
+
+def _finish_gowned(
+    config: SubjectConfig,
+    surface: trimesh.Trimesh,
+    sdf,
+    axis_m: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
+    params: dict,
+    rng: np.random.Generator,
+) -> Subject:
+    """Subject from an arm's skin (mesh and field) and its axis (wrist, elbow, shoulder),
+    under a gown (meshed within `box`, m) unless the cover is 'none'."""
+    wrist, elbow = axis_m[0], axis_m[1]
+    forearm_m = float(np.linalg.norm(wrist - elbow))
     along = _forearm_coordinate(surface.vertices, elbow, wrist)
-    covered = along < params["forearm_length_m"] - config.gown_sleeve_end_m
+    covered = along < forearm_m - config.gown_sleeve_end_m
     skin = np.broadcast_to(np.asarray(config.skin_rgb), surface.vertices.shape)
     visuals = [SceneMesh(np.asarray(surface.vertices), np.asarray(surface.faces), skin.copy())]
     layer = 0.0
-    if config.gown:
-        visuals.append(_gown(config, sdf, (lo, hi), elbow, wrist, params, rng))
+    if config.resolved_cover == "gown":
+        visuals.append(_gown(config, sdf, box, elbow, wrist, forearm_m, rng))
         layer = config.gown_thickness_m
     T_base_subject = config.pose.matrix()
     ground_truth = GroundTruth("arm", T_base_subject, surface, covered, params)
-    return Subject(sdf, layer, visuals, T_base_subject, ground_truth)
+    return Subject(sdf, layer, visuals, T_base_subject, ground_truth, axis_m=axis_m)
 
 
 def _segment_capsule(
@@ -519,7 +601,7 @@ def _gown(
     box: tuple[np.ndarray, np.ndarray],
     elbow: np.ndarray,
     wrist: np.ndarray,
-    params: dict[str, float],
+    forearm_m: float,
     rng: np.random.Generator,
 ) -> SceneMesh:
     """A loose sleeve: the arm's offset surface with smooth folds, open at the sleeve end."""
@@ -536,9 +618,7 @@ def _gown(
 
     mesh = _mesh_of_sdf(gown_sdf, *box, 0.005)
     centres = mesh.triangles_center
-    keep = _forearm_coordinate(centres, elbow, wrist) < (
-        params["forearm_length_m"] - config.gown_sleeve_end_m
-    )
+    keep = _forearm_coordinate(centres, elbow, wrist) < forearm_m - config.gown_sleeve_end_m
     faces = np.asarray(mesh.faces)[keep]
     colors = np.broadcast_to(np.asarray(config.gown_rgb), mesh.vertices.shape).copy()
     return SceneMesh(np.asarray(mesh.vertices), faces, colors)

@@ -22,6 +22,7 @@ from moecare_tasks.sim.camera import (
     SceneMesh,
 )
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, SolveResult
+from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
 from moecare_tasks.sim.subjects import SubjectConfig, build_subject, caught_hair_locks
 from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.wrist_sensor import WristSensor
@@ -56,6 +57,8 @@ class SimRig:
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
         ground_truth: the subject's bald surface, task region and true contacts (evaluation only).
+        sleeve: the gown sleeve handed to the fingers on an arm subject, its state the truth
+            (evaluation only); None on other subjects or with `sleeve.enabled` false.
         safety_events: messages of force-ceiling trips.
         last_solve: convergence figures of the latest finger solve (iterations, residual_n,
             converged, max_penetration_m).
@@ -118,6 +121,17 @@ class SimRig:
         self._caught_strands: HairStrands | None = None
         self._frame_index = 0
         self._next_frame_s = 0.0
+        self.sleeve: Sleeve | None = None
+        if config.sleeve.enabled and subject.axis_m is not None:
+            self.sleeve = Sleeve(
+                config.sleeve,
+                subject.sdf,
+                subject.layer_thickness_m,
+                ArmAxis(subject.axis_m),
+                subject.T_base_subject,
+            )
+        tip = np.array([0.0, 0.0, float(self._model.rest_surface_m[:, 2].max()), 1.0])
+        self._p_tcp_tip = (self.T_tcp_moe @ tip)[:3]
         self._update(0.0)
 
     def step(self, dt_s: float) -> None:
@@ -149,6 +163,10 @@ class SimRig:
         R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
         force_tcp = R_tcp_moe @ result.net_force_n
         torque_tcp = R_tcp_moe @ result.net_torque_nm + np.cross(p_tcp_moe, force_tcp)
+        if self.sleeve is not None:
+            sleeve_tcp = self._pull_sleeve(T_base_tcp, result, dt_s)
+            force_tcp = force_tcp + sleeve_tcp
+            torque_tcp = torque_tcp + np.cross(self._p_tcp_tip, sleeve_tcp)
         self._raw_arm.sense(force_tcp, torque_tcp, dt_s)
         self.tendons.sense(result.tendon_tension_n)
         if np.any(result.contact_label):
@@ -170,6 +188,16 @@ class SimRig:
             self._frame_index += 1
             period = 1.0 / self.config.camera.fps
             self._next_frame_s = max(self._next_frame_s + period, now + 0.5 * period)
+
+    def _pull_sleeve(self, T_base_tcp: np.ndarray, result: SolveResult, dt_s: float) -> np.ndarray:
+        """Step the sleeve with its edge at the fingertips, held while the fingers are closed
+        on it; its force on the tool in the TCP frame, N."""
+        u = self.tendons.position
+        held = 0.5 * (u[0] - u[2]) >= self.config.sleeve.grasp_displacement_m
+        tip_base = T_base_tcp[:3, :3] @ self._p_tcp_tip + T_base_tcp[:3, 3]
+        force_base = self.sleeve.step(bool(held), tip_base, dt_s)
+        self.sleeve.observe_finger_clearance(float(np.min(result.surface_distance_m)))
+        return T_base_tcp[:3, :3].T @ force_base
 
     def _catch_hair(self, result: SolveResult) -> None:
         """Catch new locks of hair around the fingers when they enter the hair; drop them when
