@@ -11,11 +11,12 @@
     moecare sim dataset --n N --out DIR [--workers W] [--seed S] [--shard-size K]
                         [--backend local|ray] [--address A]
     moecare sim bench [--n N] [--seed S]
-    moecare bench shape [--json FILE] [--frames N]
-    moecare bench contact [--json FILE]
+    moecare bench shape [--json FILE] [--frames N] [--variation SEED [--factor NAME]]
+    moecare bench contact [--json FILE] [--variation SEED [--factor NAME]]
     moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
     moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
+    moecare calibrate template [--config FILE] [--set k=v ...] [--out FILE]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
     moecare results [--from DIR] [--out FILE] [--check]
 
@@ -127,6 +128,21 @@ def _calibrate_contact_offset(args: argparse.Namespace) -> int:
     )
     print(f"  use it: --set perception.surface.contact_offset_m={fit.offset_m:.5f}")
     print(f"  run folder: {folder}")
+    return 0
+
+
+def _calibrate_template(args: argparse.Namespace) -> int:
+    from moecare_tasks.runner import print_progress
+    from moecare_tasks.template_calibration import calibrate_template
+
+    cal = calibrate_template(args.config, args.set or [], args.out, print_progress)
+    moved_mm = 1e3 * max(sum(v * v for v in row) ** 0.5 for row in cal.marker_offsets_m)
+    print(
+        f"template: length x{cal.length_scale:.4f}, stiffness x{cal.youngs_scale:.3f}, markers "
+        f"moved {moved_mm:.2f} mm at most; "
+        f"{cal.residual_mm:.3f} mm RMS over {cal.n_views} views"
+    )
+    print(f"  use it: --set perception.template={args.out}")
     return 0
 
 
@@ -701,6 +717,15 @@ def build_parser() -> argparse.ArgumentParser:
     offset.add_argument("--probes", type=int, default=8, help="probes on the form")
     offset.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
     offset.set_defaults(func=_calibrate_contact_offset)
+    template = calibrate.add_parser(
+        "template",
+        help="fit the finger template (markers, length, stiffness, camera mount) to the free "
+        "fingers as the camera sees them: the bring-up step before the first press",
+    )
+    template.add_argument("--config", help="config file (default configs/sim.yaml)")
+    template.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a key")
+    template.add_argument("--out", default="template.json", help="calibration file to write")
+    template.set_defaults(func=_calibrate_template)
 
     rec = sub.add_parser("record", help="record wrist-camera frames to a folder (for replay)")
     rec.add_argument("--out", required=True, help="folder to write")

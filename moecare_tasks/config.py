@@ -82,6 +82,9 @@ class PerceptionConfig:
         smoothness: ARAP rotation-smoothness weight.
         keypoints, tracking: marker detection and identification.
         surface: the surface model (method, GP, registration, reconstruction, selection).
+        template: a finger-template calibration (`moecare calibrate template`) to fit instead
+            of the nominal template: its marker positions, finger length, stiffness and
+            camera-to-MOE transform; None: the nominal template.
     """
 
     backend: Literal["mock", "moecare"] = "moecare"
@@ -92,6 +95,7 @@ class PerceptionConfig:
     keypoints: KeypointConfig = field(default_factory=KeypointConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     surface: SurfaceServiceConfig = field(default_factory=SurfaceServiceConfig)
+    template: Path | None = None
 
 
 @dataclass(frozen=True)

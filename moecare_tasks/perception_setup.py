@@ -10,6 +10,11 @@ import numpy as np
 from moecare_tasks.canonical_head import canonical_head_subject_frame, head_hair_weight
 from moecare_tasks.config import AppConfig
 from moecare_tasks.sim.moe_model import MoeModel
+from moecare_tasks.template_calibration import (
+    MarkerFrames,
+    calibrated_surface,
+    load_template_calibration,
+)
 from perception import poses, task_priors
 from perception.contact_model import ContactEstimator
 from perception.pipeline import FingerTemplate, MoeCarePipeline
@@ -24,18 +29,30 @@ BASE_ANCHOR_M = 1e-6
 class FreeShapes:
     """Contact-free finger surfaces per tendon state and gravity (MOE frame), from the finger
     model; cached on a grid of `resolution_m` of tendon and `gravity_step_m_s2` of gravity
-    (0.2 m/s^2 is about 1.2 degrees of wrist tilt)."""
+    (0.2 m/s^2 is about 1.2 degrees of wrist tilt). With `marker_offsets_m` (a template
+    calibration's), each marker vertex sits on its calibrated marker."""
 
-    def __init__(self, model: MoeModel, resolution_m: float = 1e-5, gravity_step_m_s2: float = 0.2):
+    def __init__(
+        self,
+        model: MoeModel,
+        resolution_m: float = 1e-5,
+        gravity_step_m_s2: float = 0.2,
+        marker_offsets_m: np.ndarray | None = None,
+    ):
         self.model = model
         self.resolution_m = resolution_m
         self.gravity_step = gravity_step_m_s2
+        self.marker_offsets_m = marker_offsets_m
+        self._frames = _marker_frames(model) if marker_offsets_m is not None else None
         self._solve = lru_cache(maxsize=256)(self._free)
 
     def _free(self, tendon_key: tuple[int, ...], gravity_key: tuple[int, ...]) -> np.ndarray:
         displacement = np.asarray(tendon_key, float) * self.resolution_m
         gravity = np.asarray(gravity_key, float) * self.gravity_step
-        return self.model.solve(displacement, gravity_m_s2=gravity).surface_m
+        surface = self.model.solve(displacement, gravity_m_s2=gravity).surface_m
+        if self._frames is None:
+            return surface
+        return calibrated_surface(self._frames, surface, self.marker_offsets_m)
 
     def __call__(
         self, tendon_displacement_m: np.ndarray, gravity_moe_m_s2: np.ndarray
@@ -95,10 +112,19 @@ def make_surface_service(
     return service
 
 
-def finger_template(model: MoeModel, T_moe_cam: np.ndarray) -> FingerTemplate:
-    """What ARAP fits: the finger model's rest surface, its markers, the vertices held at the
+def _marker_frames(model: MoeModel) -> MarkerFrames:
+    return MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
+
+
+def finger_template(
+    model: MoeModel, T_moe_cam: np.ndarray, marker_offsets_m: np.ndarray | None = None
+) -> FingerTemplate:
+    """What ARAP fits: the finger model's rest surface, its markers (each marker vertex moved
+    onto its calibrated marker where `marker_offsets_m` is given), the vertices held at the
     base, and the camera on the MOE frame."""
     rest = model.rest_surface_m
+    if marker_offsets_m is not None:
+        rest = calibrated_surface(_marker_frames(model), rest, marker_offsets_m)
     return FingerTemplate(
         rest_vertices_m=rest,
         faces=model.surface_faces,
@@ -108,11 +134,25 @@ def finger_template(model: MoeModel, T_moe_cam: np.ndarray) -> FingerTemplate:
     )
 
 
+def template_model(
+    config: AppConfig,
+) -> tuple[MoeModel, np.ndarray, np.ndarray | None]:
+    """The finger model perception fits, the camera's pose on the MOE and the marker offsets:
+    the nominal template, or the calibration `perception.template` names (InputError when
+    it is missing, malformed or made for another template)."""
+    nominal = config.sim.moe
+    if config.perception.template is None:
+        return MoeModel(nominal), camera_on_moe(config), None
+    calibration = load_template_calibration(config.perception.template, nominal)
+    model = MoeModel(calibration.moe_params(nominal))
+    return model, calibration.T_moe_cam, calibration.marker_offsets_m
+
+
 def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
     """The perception pipeline for the configured task and rig."""
     settings = config.perception
-    model = MoeModel(config.sim.moe)
-    template = finger_template(model, camera_on_moe(config))
+    model, T_moe_cam, offsets = template_model(config)
+    template = finger_template(model, T_moe_cam, offsets)
     surface = make_surface_service(config)
     if settings.contact == "dgcnn":
         contact = ContactEstimator(settings.contact_model).estimate_contact
@@ -120,7 +160,7 @@ def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
         contact = TipContactEstimator(model.finger_of_vertex)
     return MoeCarePipeline(
         template,
-        FreeShapes(model),
+        FreeShapes(model, marker_offsets_m=offsets),
         contact,
         surface,
         settings.keypoints,

@@ -84,10 +84,14 @@ def solve_against(
     return model.solve(tendon_m, spec, warm=warm)
 
 
-def fingers_mesh(model: MoeModel, surface_m: np.ndarray) -> SceneMesh:
-    """The fingers at `surface_m` (MOE frame) as the camera sees them, markers painted on."""
+def fingers_mesh(
+    model: MoeModel, surface_m: np.ndarray, marker_rest_m: np.ndarray | None = None
+) -> SceneMesh:
+    """The fingers at `surface_m` (MOE frame) as the camera sees them, markers painted on
+    around `marker_rest_m` (rest shape; default: the model's marker vertices)."""
     rest = model.rest_surface_m
-    return finger_mesh(surface_m, model.surface_faces, rest, rest[model.marker_vertex_ids])
+    markers = rest[model.marker_vertex_ids] if marker_rest_m is None else marker_rest_m
+    return finger_mesh(surface_m, model.surface_faces, rest, markers)
 
 
 @dataclass
@@ -107,11 +111,20 @@ class SeenMarkers:
 
 class MarkerCamera:
     """The wrist camera over one press: renders each frame, detects the red markers and
-    tracks their identities from the free shape's markers."""
+    tracks their identities from the free shape's markers. Perception takes the camera to be
+    at `T_moe_cam` (default: the camera model's pose); it renders from `T_moe_cam_true`
+    (default: the same), where a varied MOE's camera really is."""
 
-    def __init__(self, camera: CameraConfig, free_markers_moe_m: np.ndarray) -> None:
+    def __init__(
+        self,
+        camera: CameraConfig,
+        free_markers_moe_m: np.ndarray,
+        T_moe_cam: np.ndarray | None = None,
+        T_moe_cam_true: np.ndarray | None = None,
+    ) -> None:
         self.camera = camera
-        self.T_moe_cam = camera.T_moe_cam()
+        self.T_moe_cam = camera.T_moe_cam() if T_moe_cam is None else T_moe_cam
+        self.T_moe_cam_true = self.T_moe_cam if T_moe_cam_true is None else T_moe_cam_true
         T_cam_moe = poses.invert(self.T_moe_cam)
         self.K = camera.K()
         self.tracker = MarkerTracker(poses.apply(T_cam_moe, free_markers_moe_m), TrackingConfig())
@@ -124,7 +137,8 @@ class MarkerCamera:
     ) -> SeenMarkers:
         """Render `meshes` (base frame; MOE frame when `T_base_moe` is None) with camera noise
         from `rng`, detect and track the markers."""
-        T_world_cam = self.T_moe_cam if T_base_moe is None else T_base_moe @ self.T_moe_cam
+        T_true = self.T_moe_cam_true
+        T_world_cam = T_true if T_base_moe is None else T_base_moe @ T_true
         color, depth_m = render(self.camera, T_world_cam, meshes, rng)
         start = time.process_time()
         markers = self.tracker.update(detect_markers(color, depth_m, self.K, KeypointConfig()))

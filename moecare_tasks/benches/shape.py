@@ -23,10 +23,12 @@ import open3d as o3d
 
 from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_I_MM
 from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
+from moecare_tasks.benches.varied import bench_moe
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import CameraConfig, HairStrands, SceneMesh
-from moecare_tasks.sim.moe_model import ContactSpec, FingerParams, MoeModel, MoeParams
+from moecare_tasks.sim.moe_model import ContactSpec, FingerParams, MoeParams
 from moecare_tasks.sim.shapes import Plane
+from moecare_tasks.sim.variation import VariationConfig
 from perception.arap import ArapShapeEstimator
 from perception.metrics import distances_to, sample_mesh
 
@@ -144,31 +146,38 @@ def run_row(
     hair: bool,
     config: ShapeBenchConfig = ShapeBenchConfig(),
     camera: CameraConfig | None = None,
+    variation: VariationConfig = VariationConfig(),
+    calibrated: bool = False,
 ) -> dict:
     """Press, render, detect, track and fit one row; returns its figures (units in names).
 
-    `camera` defaults to the simulated D405 (CameraConfig()).
+    `camera` defaults to the simulated D405 (CameraConfig()). With `variation` on, the
+    simulated MOE differs from the template that perception fits; with `calibrated`, the
+    template is first calibrated on that MOE's free fingers (`benches.varied`).
     """
     camera = camera or CameraConfig()
     params = MoeParams(finger=replace(FingerParams(), n_markers=markers_per_finger))
-    model = MoeModel(params)
+    moe = bench_moe(params, camera, variation, calibrated, config.seed)
+    model = moe.truth
     faces = model.surface_faces
     tendons = np.zeros(4)
-    free = model.solve(tendons).surface_m
-    ids = model.marker_vertex_ids
-    anchors = np.flatnonzero(model.rest_surface_m[:, 2] < 1e-6) if config.anchor_base else None
+    free = moe.template_free(tendons)
+    ids = moe.template.marker_vertex_ids
+    rest = moe.template_rest()
+    anchors = np.flatnonzero(rest[:, 2] < 1e-6) if config.anchor_base else None
     estimator = ArapShapeEstimator(
-        model.rest_surface_m,
+        rest,
         faces,
         ids,
         anchor_vertex_ids=anchors,
         smoothness=config.smoothness,
         iterations=config.iterations,
     )
-    view = MarkerCamera(camera, free[ids])
-    T_moe_cam = view.T_moe_cam
-    normal, touch = _plate(condition, params, np.deg2rad(config.plate_angle_deg))
-    strands = _hair(params) if hair else None
+    view = MarkerCamera(moe.camera, free[ids], moe.T_moe_cam, moe.T_moe_cam_true)
+    T_moe_cam = moe.T_moe_cam_true
+    marker_rest = moe.markers.at(model.rest_surface_m)
+    normal, touch = _plate(condition, model.params, np.deg2rad(config.plate_angle_deg))
+    strands = _hair(model.params) if hair else None
     rng = np.random.default_rng(config.seed)
     steps = np.arange(1, config.frames + 1) / config.frames
     travel = np.concatenate([[-0.002], config.press_depth_m * steps])  # first frame: no contact
@@ -180,9 +189,9 @@ def run_row(
     for depth in travel:
         bar.update(1)
         plate = Plane(pose=_plate_pose(normal, touch + depth * normal))
-        truth = model.solve(tendons, ContactSpec(plate), warm=warm)
+        truth = model.solve(moe.tendon_true(tendons), ContactSpec(plate), warm=warm)
         warm = truth.state
-        fingers = fingers_mesh(model, truth.surface_m)
+        fingers = fingers_mesh(model, truth.surface_m, marker_rest)
         scene: list[SceneMesh] = [fingers]
         if strands is not None:
             scene.append(strands.draped_over(fingers).mesh())
@@ -190,7 +199,8 @@ def run_row(
         keypoints_s.append(markers.keypoint_seconds)
         seen = markers.visible
         markers_moe = markers.positions_moe_m
-        marker_errors.extend(np.linalg.norm(markers_moe[seen] - truth.marker_m[seen], axis=1))
+        true_markers = moe.markers.at(truth.surface_m)
+        marker_errors.extend(np.linalg.norm(markers_moe[seen] - true_markers[seen], axis=1))
         start = time.process_time()
         ours = estimator.fit(markers_moe, rest_vertices_m=free)
         ours_s.append(time.process_time() - start)
@@ -217,6 +227,14 @@ def run_row(
         "condition": condition,
         "markers_per_finger": markers_per_finger,
         "hair": hair,
+        "variation": variation.seed,
+        "factor": variation.factor,
+        "calibrated": calibrated,
+        **(
+            {}
+            if moe.calibration is None
+            else {"calibration_residual_mm": moe.calibration.residual_mm}
+        ),
         "frames_in_contact": len(errors),
         "surface_vertices": len(free),
         "markers_visible_fraction": float(np.mean(visible)),

@@ -38,6 +38,10 @@ class CameraConfig:
         marker_radius_m: radius of the red marker discs, m.
         ambient: ambient share of the shading, 0..1 (rest is a light at the camera).
         fps: frame rate; frames are stamped at multiples of 1/fps, Hz.
+        marker_rgb: the markers' colour, RGB in [0, 1].
+        light_gain: the light's strength (1: nominal); scales the shaded colour.
+        depth_holes_per_m2: a depth pixel at depth z reads 0 with probability min(1, this z^2)
+            (0: no holes beyond the range limits), 1/m^2.
     """
 
     width_px: int = 848
@@ -56,6 +60,9 @@ class CameraConfig:
     marker_radius_m: float = 0.0025
     ambient: float = 0.35
     fps: float = 30.0
+    marker_rgb: tuple[float, float, float] = (0.85, 0.08, 0.06)
+    light_gain: float = 1.0
+    depth_holes_per_m2: float = 0.0
 
     def K(self) -> np.ndarray:
         """3x3 pinhole intrinsics, px."""
@@ -238,7 +245,6 @@ def strands_around_fingers(
     return HairStrands(np.asarray(curves), radius_m, colors)
 
 
-MARKER_RGB = np.array([0.85, 0.08, 0.06])
 FINGER_RGB = np.array([0.90, 0.88, 0.82])
 BACKGROUND_RGB = np.array([0.30, 0.30, 0.33])
 
@@ -385,7 +391,8 @@ def _shade(
     normals_cam = n[..., 0:1] * R[0] + n[..., 1:2] * R[1] + n[..., 2:3] * R[2]
     dot = normals_cam[..., 0] * unit_cam[..., 0] + normals_cam[..., 1] * unit_cam[..., 1]
     cos = np.abs(dot + normals_cam[..., 2] * unit_cam[..., 2])[..., None]
-    return rgb * (config.ambient + (1.0 - config.ambient) * cos) * 255.0
+    light = config.light_gain * 255.0
+    return rgb * (config.ambient + (1.0 - config.ambient) * cos) * light
 
 
 def _image_box(config: CameraConfig, T_world_cam: np.ndarray, vertices_m: np.ndarray):
@@ -457,7 +464,7 @@ def render(
             (1.0 - u - v) * rest_v[local[:, 0]] + u * rest_v[local[:, 1]] + v * rest_v[local[:, 2]]
         )
         d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
-        rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = MARKER_RGB
+        rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = config.marker_rgb
     depth[v0:v1, u0:u1][mine] = near["t_hit"][mine]
     unit_cam = _pixel_rays(config)[1][v0:v1, u0:u1][mine]
     normals = near["primitive_normals"][mine]
@@ -469,6 +476,9 @@ def render(
         noise = rng.standard_normal(depth.shape, dtype=np.float32)
         depth = depth + noise * depth_noise_std_m(config, np.where(valid, depth, 0.0))
         color += rng.standard_normal(color.shape, dtype=np.float32) * config.color_noise_std
+        if config.depth_holes_per_m2 > 0:
+            hole = rng.random(depth.shape, dtype=np.float32) < config.depth_holes_per_m2 * depth**2
+            in_range &= ~hole
     depth_out = np.where(in_range, depth, 0.0).astype(np.float32)
     color_out = np.clip(np.round(color), 0, 255).astype(np.uint8)
     return color_out, depth_out

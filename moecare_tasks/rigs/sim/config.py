@@ -9,6 +9,7 @@ from moecare_tasks.sim.camera import (
     CameraConfig,
 )
 from moecare_tasks.sim.moe_model import MoeParams
+from moecare_tasks.sim.variation import VariationConfig
 from moecare_tasks.sim.wrist_sensor import WristSensorConfig
 
 
@@ -68,6 +69,8 @@ class SimRigConfig:
         solve_period_s: re-solve the fingers at most this often, s (0 = every control step);
             between solves the shape and true wrench hold. Trades fidelity for speed.
         table: render the table plane z = 0 of the base frame.
+        variation: how the simulated MOE differs from the template perception fits (fingers,
+            markers, tendon zero, camera mount, colour, light, depth); off by default.
     """
 
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -88,3 +91,4 @@ class SimRigConfig:
     contact_margin_m: float = 0.02
     solve_period_s: float = 0.0
     table: bool = True
+    variation: VariationConfig = field(default_factory=VariationConfig)

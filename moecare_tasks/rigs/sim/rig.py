@@ -24,6 +24,7 @@ from moecare_tasks.sim.camera import (
 from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim.subjects import SubjectConfig, build_subject, caught_hair_locks
 from moecare_tasks.sim.ur5e import UR5e
+from moecare_tasks.sim.variation import Variation, draw_variation
 from moecare_tasks.sim.wrist_sensor import WristSensor
 from perception import poses
 
@@ -56,6 +57,8 @@ class SimRig:
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
         ground_truth: the subject's bald surface, task region and true contacts (evaluation only).
+        variation: how the simulated MOE differs from its template (`config.variation`; all
+            identity when off).
         safety_events: messages of force-ceiling trips.
         last_solve: convergence figures of the latest finger solve (iterations, residual_n,
             converged, max_penetration_m).
@@ -85,7 +88,13 @@ class SimRig:
         subject = build_subject(self.subject_config)
         self._subject = subject
         self.ground_truth = subject.ground_truth
-        self._model = MoeModel(config.moe)
+        nominal = MoeModel(config.moe)
+        variation = draw_variation(config.variation, len(nominal.marker_vertex_ids)) or Variation()
+        self.variation = variation
+        self._model = (
+            MoeModel(variation.moe_params(config.moe)) if config.variation.enabled else nominal
+        )
+        self._tendon_zero_m = variation.tendon_zero_m
         self._reach_m = _reach_radius(self._model)
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
@@ -93,9 +102,11 @@ class SimRig:
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
         self.arm = SafeArm(self._raw_arm, limits)
         self.tendons = SimTendons(self.clock, config.servos, config.moe.finger.spool_radius_m)
+        # The camera reports the mount as configured; it sees from where it really sits.
         T_tcp_cam = self.T_tcp_moe @ config.camera.T_moe_cam()
+        self._T_tcp_cam_true = self.T_tcp_moe @ variation.T_moe_cam(config.camera)
         self.camera = SimCamera(
-            config.camera,
+            variation.camera(config.camera),
             T_tcp_cam,
             _scene_meshes(subject, config.table),
             None
@@ -103,7 +114,7 @@ class SimRig:
             else subject.strands.transformed(subject.T_base_subject),
             self._model.surface_faces,
             self._model.rest_surface_m,
-            self._model.rest_surface_m[self._model.marker_vertex_ids],
+            variation.marker_points(self._model).at(self._model.rest_surface_m),
             seed=config.seed,
         )
         self.safety_events: list[str] = []
@@ -162,7 +173,7 @@ class SimRig:
                     self._frame_index,
                     now,
                     T_base_moe,
-                    T_base_tcp @ self.camera.T_tcp_cam,
+                    T_base_tcp @ self._T_tcp_cam_true,
                     result.surface_m,
                     self._caught_strands,
                 )
@@ -216,7 +227,7 @@ class SimRig:
                     else dataclasses.replace(free, surface_distance_m=distance)
                 )
         result = self._model.solve(
-            self.tendons.position,
+            self.tendons.position + self._tendon_zero_m,
             contact=contact,
             warm=self._warm,
             gravity_m_s2=gravity_moe,
@@ -272,7 +283,7 @@ class SimRig:
                 T[:3, :3] = rotations([fraction]).as_matrix()[0]
                 T[:3, 3] = start[:3, 3] + fraction * (T_base_moe[:3, 3] - start[:3, 3])
                 result = self._model.solve(
-                    self.tendons.position,
+                    self.tendons.position + self._tendon_zero_m,
                     contact=self._contact_at(T),
                     warm=warm,
                     gravity_m_s2=gravity_moe,

@@ -1,0 +1,155 @@
+"""A bench's MOE as simulated and as perceived: the varied MOE the simulator presses and
+renders, and the template perception fits (nominal, or calibrated on the varied MOE's free
+fingers through the wrist camera).
+
+The calibration views are the free fingers at `POSTURES` (tendon states, m) under each of
+`GRAVITIES` (m/s^2, MOE frame: the wrist straight down and tilted by one radian about x and
+y), rendered with camera noise, detected and identified against the nominal template's
+markers, and fitted by `template_calibration.fit_template`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
+from moecare_tasks.sim.moe_model import MoeModel, MoeParams
+from moecare_tasks.sim.variation import MarkerPoints, Variation, VariationConfig, draw_variation
+from moecare_tasks.template_calibration import (
+    MarkerFrames,
+    TemplateCalibration,
+    TemplateView,
+    calibrated_surface,
+    fit_template,
+    identify_markers,
+)
+from perception import poses
+from perception.keypoints import KeypointConfig, detect_markers
+
+POSTURES = (
+    (0.0, 0.0, 0.0, 0.0),
+    (0.002, 0.0, -0.002, 0.0),
+    (0.0, 0.002, 0.0, -0.002),
+    (-0.002, 0.001, 0.002, 0.001),
+)
+_TILT = 1.0
+GRAVITIES = (
+    (0.0, 0.0, 9.81),
+    (0.0, 9.81 * np.sin(_TILT), 9.81 * np.cos(_TILT)),
+    (9.81 * np.sin(_TILT), 0.0, 9.81 * np.cos(_TILT)),
+)
+IDENTIFY_GATE_M = 0.004
+"""A detection is a template marker's when within this of where the nominal template puts it."""
+
+
+@dataclass
+class BenchMoe:
+    """The truth side and the perception side of a bench's MOE.
+
+    Attributes:
+        truth: the finger model the simulator solves (varied).
+        markers: where the markers sit on `truth`'s fingers.
+        variation: the drawn variation (identity when off).
+        camera: the camera model as rendered (colour, light, depth varied).
+        T_moe_cam_true: where the camera really is on the MOE.
+        template: the finger model perception fits.
+        offsets_m: the template's marker offsets (a calibration's), None: on the vertices.
+        T_moe_cam: where perception believes the camera is.
+        calibration: the calibration used, None when uncalibrated.
+    """
+
+    truth: MoeModel
+    markers: MarkerPoints
+    variation: Variation
+    camera: CameraConfig
+    T_moe_cam_true: np.ndarray
+    template: MoeModel
+    offsets_m: np.ndarray | None
+    T_moe_cam: np.ndarray
+    calibration: TemplateCalibration | None = None
+
+    def tendon_true(self, tendon_m: np.ndarray) -> np.ndarray:
+        """The tendon state the fingers really have when the servos read `tendon_m`."""
+        return np.asarray(tendon_m, float) + self.variation.tendon_zero_m
+
+    def template_rest(self) -> np.ndarray:
+        return self.template_surface(self.template.rest_surface_m)
+
+    def template_surface(self, surface_m: np.ndarray) -> np.ndarray:
+        """A template surface with the marker vertices on their calibrated markers."""
+        if self.offsets_m is None:
+            return surface_m
+        frames = MarkerFrames(
+            self.template.rest_surface_m,
+            self.template.surface_faces,
+            self.template.marker_vertex_ids,
+        )
+        return calibrated_surface(frames, surface_m, self.offsets_m)
+
+    def template_free(self, tendon_m: np.ndarray, gravity_m_s2=None) -> np.ndarray:
+        free = self.template.solve(np.asarray(tendon_m, float), gravity_m_s2=gravity_m_s2)
+        return self.template_surface(free.surface_m)
+
+
+def bench_moe(
+    params: MoeParams,
+    camera: CameraConfig,
+    variation: VariationConfig,
+    calibrated: bool,
+    seed: int = 0,
+) -> BenchMoe:
+    """The bench's MOE for nominal `params`: varied by `variation` (identity when its seed is
+    None) and, when `calibrated`, perceived through a template calibrated on it."""
+    n_markers = 2 * params.finger.n_markers
+    drawn = draw_variation(variation, n_markers) or Variation()
+    truth = MoeModel(drawn.moe_params(params)) if variation.enabled else MoeModel(params)
+    nominal = MoeModel(params)
+    moe = BenchMoe(
+        truth,
+        drawn.marker_points(truth),
+        drawn,
+        drawn.camera(camera),
+        drawn.T_moe_cam(camera),
+        nominal,
+        None,
+        camera.T_moe_cam(),
+    )
+    if calibrated:
+        views = calibration_views(moe, np.random.default_rng([seed, 18]))
+        calibration = fit_template(views, params, camera.T_moe_cam())
+        moe.template = MoeModel(calibration.moe_params(params))
+        moe.offsets_m = calibration.marker_offsets_m
+        moe.T_moe_cam = calibration.T_moe_cam
+        moe.calibration = calibration
+    return moe
+
+
+def calibration_views(moe: BenchMoe, rng: np.random.Generator) -> list[TemplateView]:
+    """The free varied fingers at each posture and gravity, through the camera: the markers
+    detected and identified against the nominal template's (see the module docstring)."""
+    K = moe.camera.K()
+    T_cam_moe_nominal = poses.invert(moe.T_moe_cam)
+    views = []
+    for gravity in GRAVITIES:
+        g = np.asarray(gravity)
+        for posture in POSTURES:
+            u = np.asarray(posture)
+            surface = moe.truth.solve(moe.tendon_true(u), gravity_m_s2=g).surface_m
+            mesh = finger_mesh(
+                surface,
+                moe.truth.surface_faces,
+                moe.truth.rest_surface_m,
+                moe.markers.at(moe.truth.rest_surface_m),
+            )
+            color, depth = render(moe.camera, moe.T_moe_cam_true, [mesh], rng)
+            detections = detect_markers(color, depth, K, KeypointConfig())
+            expected = moe.template.solve(u, gravity_m_s2=g).surface_m[
+                moe.template.marker_vertex_ids
+            ]
+            seen = identify_markers(
+                detections, poses.apply(T_cam_moe_nominal, expected), IDENTIFY_GATE_M
+            )
+            views.append(TemplateView(u, g, seen))
+    return views

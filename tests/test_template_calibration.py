@@ -1,0 +1,112 @@
+"""The finger-template calibration: recovering known marker offsets and camera mount from views
+of the free fingers, the calibration file and its refusals, and the template perception fits."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from moecare_tasks.errors import InputError
+from moecare_tasks.sim.camera import CameraConfig
+from moecare_tasks.sim.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.sim.variation import VariationConfig, draw_variation
+from moecare_tasks.template_calibration import (
+    MarkerFrames,
+    TemplateCalibration,
+    TemplateView,
+    fit_markers_and_mount,
+    identify_markers,
+    load_template_calibration,
+    template_fingerprint,
+)
+from perception import poses
+
+POSTURES = [np.zeros(4), np.array([0.002, 0.0, -0.002, 0.0]), np.array([0.0, 0.002, 0.0, -0.002])]
+GRAVITIES = [np.array([0.0, 0.0, 9.81]), np.array([0.0, 8.0, 5.7]), np.array([8.0, 0.0, 5.7])]
+
+
+def _views(model, points, T_moe_cam, rng, noise_m=5e-5):
+    """Views of the free fingers with the markers at `points` seen from `T_moe_cam`, and the
+    free surfaces."""
+    views, surfaces = [], []
+    for g in GRAVITIES:
+        for u in POSTURES:
+            surface = model.solve(u, gravity_m_s2=g).surface_m
+            seen = poses.apply(poses.invert(T_moe_cam), points.at(surface))
+            seen = seen + rng.normal(0.0, noise_m, seen.shape)
+            seen[rng.random(len(seen)) < 0.1] = np.nan  # some markers hidden
+            views.append(TemplateView(u, g, seen))
+            surfaces.append(surface)
+    return views, surfaces
+
+
+@pytest.fixture(scope="module")
+def recovered():
+    """Markers and mount varied (the default magnitudes, 0.7 mm and 1 mm / 0.5 deg per axis),
+    the fingers' size and stiffness nominal, fitted from nine noisy views."""
+    # A coarse free-shape grid: each posture solved in one step from the straight fingers.
+    params = MoeParams(
+        finger=dataclasses.replace(FingerParams(), n_markers=4), free_grid_step_m=0.002
+    )
+    model = MoeModel(params)
+    camera = CameraConfig()
+    drawn = draw_variation(VariationConfig(seed=5), len(model.marker_vertex_ids))
+    points = drawn.marker_points(model)
+    T_true = drawn.T_moe_cam(camera)
+    views, surfaces = _views(model, points, T_true, np.random.default_rng(0))
+    frames = MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
+    fit = fit_markers_and_mount(frames, surfaces, views, camera.T_moe_cam())
+    return model, frames, fit, points, T_true, camera
+
+
+def test_calibration_recovers_marker_offsets_and_the_camera_mount(recovered):
+    model, frames, fit, points, T_true, camera = recovered
+    estimated = frames.points(frames.offsets(fit.coefficients)).at(model.rest_surface_m)
+    truth = points.at(model.rest_surface_m)
+    nominal_error = np.linalg.norm(model.rest_surface_m[model.marker_vertex_ids] - truth, axis=1)
+    assert nominal_error.max() > 0.4e-3  # the variation moved the markers
+    assert np.linalg.norm(estimated - truth, axis=1).max() < 0.2e-3
+    delta = poses.invert(fit.T_moe_cam) @ T_true
+    assert np.linalg.norm(delta[:3, 3]) < 0.3e-3
+    assert np.rad2deg(Rotation.from_matrix(delta[:3, :3]).magnitude()) < 0.2
+    start = poses.invert(camera.T_moe_cam()) @ T_true
+    assert np.linalg.norm(start[:3, 3]) > 0.5e-3  # it started a millimetre off
+    assert np.sqrt(np.mean(fit.residual**2)) < 1e-4
+
+
+def test_a_calibration_file_round_trips_and_mismatches_are_refused(recovered, tmp_path):
+    model, frames, fit, *_ = recovered
+    offsets = frames.offsets(fit.coefficients)
+    calibration = TemplateCalibration(
+        0.99, 0.9, offsets, fit.T_moe_cam, template_fingerprint(model.params), 0.05, 9
+    )
+    path = tmp_path / "template.json"
+    calibration.save(path)
+    loaded = load_template_calibration(path, model.params)
+    assert np.allclose(loaded.marker_offsets_m, offsets, atol=1e-6)
+    assert np.allclose(loaded.T_moe_cam, fit.T_moe_cam, atol=1e-8)
+    assert loaded.moe_params(model.params).finger.length_m == pytest.approx(0.99 * 0.08)
+    with pytest.raises(InputError, match=r"made for another finger template.*n_markers"):
+        load_template_calibration(path, MoeParams())  # seven markers per finger, not four
+    with pytest.raises(InputError, match="no calibration file"):
+        load_template_calibration(tmp_path / "missing.json", model.params)
+    (tmp_path / "other.json").write_text(json.dumps({"format": "contact-offset"}))
+    with pytest.raises(InputError, match="not a template calibration"):
+        load_template_calibration(tmp_path / "other.json", model.params)
+    data = json.loads(path.read_text())
+    data["marker_offsets_m"] = data["marker_offsets_m"][:3]
+    (tmp_path / "short.json").write_text(json.dumps(data))
+    with pytest.raises(InputError, match="marker_offsets_m must be 8"):
+        load_template_calibration(tmp_path / "short.json", model.params)
+
+
+def test_markers_are_identified_by_the_nearest_expected_marker_within_the_gate():
+    expected = np.array([[0.0, 0.0, 0.1], [0.01, 0.0, 0.1], [0.02, 0.0, 0.1]])
+    detections = np.array([[0.0102, 0.0, 0.1], [0.0003, 0.0, 0.1], [0.05, 0.0, 0.1]])
+    seen = identify_markers(detections, expected, gate_m=0.004)
+    assert np.allclose(seen[0], detections[1]) and np.allclose(seen[1], detections[0])
+    assert np.isnan(seen[2]).all()  # the far detection is nobody's
