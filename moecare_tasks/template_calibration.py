@@ -450,7 +450,10 @@ def record_template_views(
             goal = np.asarray(posture, dtype=float)
             rig.tendons.set_goal(goal)
             _wait(
-                rig, dt_s, 5.0, lambda g=goal: np.abs(rig.tendons.state().displacement_m - g).max() < 2e-5
+                rig,
+                dt_s,
+                5.0,
+                lambda g=goal: np.abs(rig.tendons.state().displacement_m - g).max() < 2e-5,
             )
             _wait(rig, dt_s, SETTLE_S)
             tendon = rig.tendons.state().displacement_m.copy()
