@@ -116,7 +116,7 @@ def subject_config(name: str, config: ContactBenchConfig) -> SubjectConfig:
             kind="head", seed=config.head_seed, hair_thickness_m=config.wig_thickness_m
         )
     if name == "arm":
-        return SubjectConfig(kind="arm", seed=config.arm_seed, gown=True)
+        return SubjectConfig(kind="arm", seed=config.arm_seed, cover="gown")
     raise ValueError(f"unknown bench subject {name!r}; valid: {', '.join(SUBJECTS)}")
 
 

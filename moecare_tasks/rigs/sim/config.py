@@ -10,6 +10,7 @@ from moecare_tasks.sim.camera import (
 )
 from moecare_tasks.sim.moe_model import MoeParams
 from moecare_tasks.sim.sleeve import SleeveConfig
+from moecare_tasks.sim.variation import VariationConfig
 from moecare_tasks.sim.wrist_sensor import WristSensorConfig
 
 
@@ -70,6 +71,8 @@ class SimRigConfig:
             between solves the shape and true wrench hold. Trades fidelity for speed.
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
+        variation: how the simulated MOE differs from the template perception fits (fingers,
+            markers, tendon zero, camera mount, colour, light, depth); off by default.
     """
 
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -91,3 +94,4 @@ class SimRigConfig:
     solve_period_s: float = 0.0
     table: bool = True
     sleeve: SleeveConfig = field(default_factory=SleeveConfig)
+    variation: VariationConfig = field(default_factory=VariationConfig)
