@@ -28,6 +28,19 @@ def load_error(path: Path, overrides: dict[str, str] | None = None) -> list[Inpu
     return all_errors(info.value)
 
 
+def interrupt_at_line(n: int):
+    """A progress callback that presses Ctrl-C (raises KeyboardInterrupt) at its n-th line;
+    the runner prints a line as each probe begins."""
+    lines: list[str] = []
+
+    def show(line: str) -> None:
+        lines.append(line)
+        if len(lines) == n:
+            raise KeyboardInterrupt
+
+    return show
+
+
 @pytest.fixture
 def mock_session(tmp_path):
     """Factory: a prepared Session of a tree on the mock rig (progress silenced)."""

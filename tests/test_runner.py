@@ -16,7 +16,7 @@ from py_trees.common import Status
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.runner import Session, run_task
-from tests.conftest import MOCK_CONFIG, REPO
+from tests.conftest import MOCK_CONFIG, REPO, interrupt_at_line
 
 
 def tick_until(session: Session, condition, max_ticks: int = 20000) -> None:
@@ -159,14 +159,7 @@ def test_preemption_terminates_the_press_and_stops_motion(mock_session):
 
 
 def test_interrupted_run_keeps_a_valid_partial_metrics(mock_session):
-    calls = []
-
-    def interrupt_on_second_probe(line: str) -> None:
-        calls.append(line)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-
-    session = mock_session("haircare", "n_probes=10", progress=interrupt_on_second_probe)
+    session = mock_session("haircare", "n_probes=10", progress=interrupt_at_line(2))
     outcome = session.run()
     assert outcome.status == "interrupted" and outcome.exit_code == 1
     metrics = json.loads((outcome.folder / "metrics.json").read_text())

@@ -3,6 +3,7 @@
 import numpy as np
 
 from moecare_tasks.trajectory import FILE_NAME, current_phase, fingertip_ids
+from tests.conftest import interrupt_at_line
 
 ARRAYS = {
     "t_s": (),
@@ -52,14 +53,7 @@ def test_the_phases_follow_the_probe_cycle(mock_session):
 
 
 def test_an_interrupted_run_keeps_its_trajectory_and_the_safe_retract(mock_session):
-    calls = []
-
-    def interrupt_on_second_probe(line: str) -> None:
-        calls.append(line)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-
-    session = mock_session("haircare", "n_probes=10", progress=interrupt_on_second_probe)
+    session = mock_session("haircare", "n_probes=10", progress=interrupt_at_line(2))
     outcome = session.run()
     assert outcome.status == "interrupted"
     arrays = load(outcome.folder)
