@@ -125,6 +125,10 @@ class MockPerception:
         normals = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-12)
         return self.center + self.radius * normals, normals
 
+    def arm_axis(self) -> None:
+        """The stand-in's subject is a sphere, not an arm."""
+        return None
+
     def select_probe(
         self,
         current_tcp_base_m: np.ndarray,

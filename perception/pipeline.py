@@ -152,6 +152,9 @@ class MoeCarePipeline:
     def project_to_surface(self, points_base_m):
         return self.surface.project_to_surface(points_base_m)
 
+    def arm_axis(self):
+        return self.surface.arm_axis()
+
     def select_probe(self, current_tcp_base_m, allowed, region=None):
         return self.surface.select_probe(current_tcp_base_m, allowed, region)
 
