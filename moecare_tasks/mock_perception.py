@@ -98,6 +98,10 @@ class MockPerception:
         self.points = np.vstack([self.points, np.asarray(points_base_m).reshape(-1, 3)])
         return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
 
+    def add_contacts(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """As update_surface: the stand-in keeps every contact."""
+        return self.update_surface(points_base_m, approach_base)
+
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """The stand-in keeps no free space: it records the path and reports its summary."""
         self.free_paths.append((np.asarray(start_base_m), np.asarray(end_base_m)))

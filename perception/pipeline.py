@@ -140,6 +140,9 @@ class MoeCarePipeline:
     def update_surface(self, points_base_m, approach_base):
         return self.surface.update_surface(points_base_m, approach_base)
 
+    def add_contacts(self, points_base_m, approach_base):
+        return self.surface.add_contacts(points_base_m, approach_base)
+
     def update_free_space(self, start_base_m, end_base_m):
         return self.surface.update_free_space(start_base_m, end_base_m)
 

@@ -142,6 +142,11 @@ class PerceptionService(Protocol):
         """Condition the surface model on one probe's contact points (base frame)."""
         ...
 
+    def add_contacts(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """Condition the surface model on contacts along a care motion's path (base frame),
+        without re-registering the prior or refitting the model: cheap, for many updates."""
+        ...
+
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """Condition the surface model on a press whose fingertips went from `start_base_m` to
         `end_base_m` (base frame, m) without touching anything."""

@@ -310,6 +310,30 @@ class SurfaceService:
         }
         return summary
 
+    def add_contacts(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """Condition the model on contacts found along a care motion's path (many, close
+        together): the GP (or the sphere's mesh) takes them like a probe's, but the prior is
+        not registered again and no hyperparameters are refitted, and they count as no probe.
+
+        Args:
+            points_base_m: (N, 3) contact points in the base frame.
+            approach_base: (3,) direction the fingers pressed in, into the surface.
+        """
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        approach = np.asarray(approach_base, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(points)) or np.linalg.norm(approach) < 1e-9:
+            raise ValueError("contact points must be finite and the approach a nonzero 3-vector")
+        approach = approach / np.linalg.norm(approach)
+        points = points + self.config.contact_offset_m * approach
+        if len(points):
+            self._contacts = np.concatenate([self._contacts, points])
+            if self.config.method == "sphere":
+                self._sphere_mesh = deformed_sphere_mesh(self._contacts, self.config.sphere)[:2]
+            else:
+                self._condition(points, approach)
+            self._candidates = None
+        return SurfaceSummary(len(self._contacts), self._max_variance())
+
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """Condition the model on a press that went from `start_base_m` to `end_base_m` (the
         fingertips, base frame) without touching: observations along the path say the surface

@@ -477,7 +477,7 @@ class CareMotion(Skill):
         points = np.vstack(self.pending)
         self.pending = []
         perception = self.context.perception
-        self.update_future = self.context.submit(perception.update_surface, points, -normal)
+        self.update_future = self.context.submit(perception.add_contacts, points, -normal)
         self.context.recorder.event("care_contacts", n_points=len(points))
 
     def finish(self, status: Status, reason: str) -> Status:
@@ -561,7 +561,7 @@ class Stroke(CareMotion):
             float, 3e-4, "m", 1e-5, 0.005, doc="re-target when the depth moves this far"
         ),
         "update_every_m": Param(
-            float, 0.03, "m", 0.005, 1.0, doc="condition the surface after this much stroke"
+            float, 0.05, "m", 0.005, 1.0, doc="condition the surface after this much stroke"
         ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,

@@ -197,3 +197,18 @@ def test_lanes_the_arm_cannot_take_are_dropped_with_the_reason(tmp_path):
     for stroke in metrics["strokes"]:
         assert np.asarray(stroke["contact_path_m"])[:, 0].max() < 0.5 + 0.01
         assert stroke["length_m"] > 0.03
+
+
+def test_the_haircare_bench_checks_its_input_and_prints_its_rows(capsys):
+    from moecare_tasks.benches.haircare import HaircareBenchConfig, format_table
+    from moecare_tasks.cli import main
+
+    with pytest.raises(ValueError, match="unknown variants"):
+        HaircareBenchConfig(variants=("mapped", "painted"))
+    assert main(["bench", "haircare", "--variants", "mapped,painted"]) == 2
+    assert "unknown variants ['painted']" in capsys.readouterr().err
+    row = {"head_seed": 101, "variant": "mapped", "n_strokes": 2, "stroke_contact_fraction": 0.97}
+    table = format_table([row, {"head_seed": 101, "variant": "prior"}])
+    header, first, second = table.splitlines()
+    assert "contact %" in header and "97%" in first and "mapped" in first
+    assert second.split()[:3] == ["101", "prior", "-"]
