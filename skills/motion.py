@@ -184,17 +184,26 @@ def lifted_to(T_base_tcp: np.ndarray, height_m: float) -> Leg | None:
 
 
 def transit_legs(
-    here: np.ndarray, standoff: np.ndarray, home: np.ndarray, via_home: bool
+    here: np.ndarray,
+    standoff: np.ndarray,
+    home: np.ndarray,
+    via_home: bool,
+    approach_m: float = 0.0,
 ) -> list[Leg]:
     """The way to a stand-off pose at the home height (taken to be clear of the subject):
     straight up from `here`, a joint move (through `home` when `via_home`) to above the
-    stand-off, straight down to it."""
+    stand-off, straight down to it; with `approach_m`, down to that far back along the
+    approach from the stand-off, then straight along the approach to it (so that beside a
+    subject the fingers come at it head-on, not down along its side)."""
     height = float(home[2, 3])
     lift = lifted_to(here, height)
-    above = transit_pose(standoff, height)
+    back = translated_along_tool_z(standoff, -approach_m) if approach_m > 0 else standoff
+    above = transit_pose(back, height)
     legs = [Leg(home, joint=True)] if via_home else []
     legs.append(Leg(above, joint=True))
-    if above[2, 3] > standoff[2, 3]:
+    if above[2, 3] > back[2, 3]:
+        legs.append(Leg(back))
+    if approach_m > 0:
         legs.append(Leg(standoff))
     if lift is not None:
         legs.insert(0, lift)
@@ -258,6 +267,9 @@ class Probe(MotionSkill):
         "via_home": Param(
             bool, True, doc="transit through the home pose (else straight across when the arm can)"
         ),
+        "approach_m": Param(
+            float, 0.0, "m", 0.0, 0.3, doc="without via_home: the last leg, along the approach"
+        ),
         "near_clearance_m": Param(
             float, 0.04, "m", 0.0, 0.3, doc="slow down where the fingers come this close"
         ),
@@ -295,7 +307,8 @@ class Probe(MotionSkill):
             home = np.asarray(self.context.home_T_base_tcp, float)
             legs = transit_legs(here, standoff, home, via_home=True)
             if not self.params["via_home"]:
-                direct = transit_legs(here, standoff, home, via_home=False)
+                approach_m = self.params["approach_m"]
+                direct = transit_legs(here, standoff, home, False, approach_m)
                 if can_take(self.context.rig.arm, direct):
                     legs = direct
         context, n_std = self.context, self.params["clearance_std"]

@@ -50,8 +50,10 @@ root:
                               standoff_m: $standoff_m
                               travel_speed_mps: $travel_speed_mps
                               via_home: false
+                              approach_m: 0.1
                               near_clearance_m: 0.02
                               free_press_speed_mps: 0.02
+                              press_clearance_std: 1.0
       - skill: reconstruct_surface
         name: reconstruct_map
         with: {min_contacts: $min_contacts}

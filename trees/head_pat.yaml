@@ -40,6 +40,7 @@ root:
                         standoff_m: $standoff_m
                         travel_speed_mps: $travel_speed_mps
                         via_home: false
+                        approach_m: 0.1
                         near_clearance_m: 0.02
                         free_press_speed_mps: 0.02
       - skill: plan_pats

@@ -342,7 +342,7 @@ def run_injection(fault: str, rig: str, seed: int, out_dir: Path) -> Injection:
     from moecare_tasks.runner import Session
 
     rng = np.random.default_rng(seed)
-    settings = ["n_probes=2", "min_contacts=1", "run.progress=false"]
+    settings = ["n_probes=2", "min_contacts=1", "max_strokes=1", "run.progress=false"]
     if rig == "mock":
         config = MOCK_CONFIG
         center = rng.normal([0.5, 0.0, 0.2], [0.02, 0.02, 0.01])

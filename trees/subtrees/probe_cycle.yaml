@@ -14,9 +14,11 @@ parameters:
   standoff_m: 0.03          # m, fingertip clearance above the target
   travel_speed_mps: 0.05    # m/s
   via_home: true            # travel through the home pose (false: straight across where the arm can)
+  approach_m: 0.0           # m, without via_home: the last leg comes this far along the approach
   near_clearance_m: 0.04    # m, the approach slows where the fingers may come this close to the estimate
   near_speed_mps: 0.01      # m/s, ...to this speed
   free_press_speed_mps: 0.005   # m/s, the press where the estimate leaves the fingers clear
+  press_clearance_std: 2.0  # standard deviations of the estimate the press allows for there
   contact_deflection_m: 0.003   # m, finger deflection that counts as contact
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
   region: task              # where to probe: the task region or a part of it (`moecare skills`)
@@ -44,6 +46,7 @@ root:
                           standoff_m: $standoff_m
                           speed_mps: $travel_speed_mps
                           via_home: $via_home
+                          approach_m: $approach_m
                           near_clearance_m: $near_clearance_m
                           near_speed_mps: $near_speed_mps
                 - skill: reset_tracking
@@ -70,6 +73,7 @@ root:
                           press_force_n: $press_force_n
                           contact_deflection_m: $contact_deflection_m
                           free_speed_mps: $free_press_speed_mps
+                          clearance_std: $press_clearance_std
                 - skill: update_surface
           cleanup:
             ensure:
