@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from moecare_tasks.config_source import load_config_node
+from moecare_tasks.moe.moe_model import MoeParams
 from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits, pose_from
 from moecare_tasks.rigs.mock import MockRigConfig
 from moecare_tasks.rigs.real import RealRigConfig
@@ -127,13 +128,17 @@ class AppConfig:
     Attributes:
         rig: backend, rate, limits, home pose, mount.
         subject: the person in front of the simulated rig (head, arm, or a mesh file).
-        sim: the simulator (camera, wrist sensor, fingers, servos).
+        moe: the MOE as drawn (finger geometry, stiffness, markers): the simulator builds it
+            (varied by `sim.variation`) and perception fits it (or the calibration that
+            `perception.template` names), on every rig.
+        sim: the simulator (camera, wrist sensor, servos, variation).
         perception: which perception service runs and its settings.
         run: how runs execute and where they are written.
     """
 
     rig: RigConfig = field(default_factory=RigConfig)
     subject: SubjectConfig = field(default_factory=SubjectConfig)
+    moe: MoeParams = field(default_factory=MoeParams)
     sim: SimRigConfig = field(default_factory=SimRigConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     run: RunConfig = field(default_factory=RunConfig)

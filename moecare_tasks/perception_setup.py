@@ -9,7 +9,7 @@ import numpy as np
 
 from moecare_tasks.canonical_head import canonical_head_subject_frame, head_hair_weight
 from moecare_tasks.config import AppConfig
-from moecare_tasks.sim.moe_model import MoeModel
+from moecare_tasks.moe.moe_model import MoeModel
 from moecare_tasks.template_calibration import (
     MarkerFrames,
     calibrated_surface,
@@ -140,7 +140,7 @@ def template_model(
     """The finger model perception fits, the camera's pose on the MOE and the marker offsets:
     the nominal template, or the calibration `perception.template` names (InputError when
     it is missing, malformed or made for another template)."""
-    nominal = config.sim.moe
+    nominal = config.moe
     if config.perception.template is None:
         return MoeModel(nominal), camera_on_moe(config), None
     calibration = load_template_calibration(config.perception.template, nominal)

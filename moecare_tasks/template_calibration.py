@@ -34,9 +34,9 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
+from moecare_tasks.moe.markers import MarkerPoints
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams, SolveState
 from moecare_tasks.run_folder import write_atomic
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams, SolveState
-from moecare_tasks.sim.variation import MarkerPoints
 from perception import poses
 
 TEMPLATE_FORMAT = "moecare-template-calibration/1"
@@ -501,7 +501,7 @@ def calibrate_template(
         config = load_config(config_path, {**overrides, "sim.solve_period_s": "0.2"})
     if config.rig.backend == "mock":
         raise InputError("calibrate template needs a rig with fingers and a camera: sim or real")
-    nominal = config.sim.moe
+    nominal = config.moe
     template = MoeModel(nominal)
     T_moe_cam = camera_on_moe(config)
     T_cam_moe = poses.invert(T_moe_cam)

@@ -24,7 +24,12 @@ def make_rig(config: AppConfig) -> Rig:
         from moecare_tasks.rigs.sim import SimRig
 
         return SimRig(
-            config.sim, rig.limits, rig.home_T_base_tcp, rig.mount.T_tcp_moe, config.subject
+            config.sim,
+            rig.limits,
+            rig.home_T_base_tcp,
+            rig.mount.T_tcp_moe,
+            config.subject,
+            config.moe,
         )
     from moecare_tasks.rigs.real import RealRig
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel
 from moecare_tasks.sim.shapes import Sphere
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import ContactEstimator, ContactModelConfig

@@ -12,13 +12,14 @@ ROOT = Path(__file__).resolve().parent.parent
 OURS = ("moecare_tasks", "perception", "skills")
 
 LOW = (
+    "moecare_tasks.moe",
     "moecare_tasks.rigs",
     "moecare_tasks.sim",
     "moecare_tasks.errors",
     "moecare_tasks.canonical_head",
 )
-"""What rigs/ and sim/ may import of ours: each other, the shared error type and the canonical
-head (and the pose helpers, see `is_pose_helpers`)."""
+"""What rigs/ and sim/ may import of ours: each other, the finger model, the shared error type
+and the canonical head (and the pose helpers, see `is_pose_helpers`)."""
 
 
 def is_pose_helpers(module: str, names: list[str]) -> bool:
@@ -83,7 +84,9 @@ def test_skills_see_rigs_only_through_their_interfaces():
     assert violations("skills", allowed) == []
 
 
-@pytest.mark.parametrize("package", ["moecare_tasks/rigs", "moecare_tasks/sim"])
+@pytest.mark.parametrize(
+    "package", ["moecare_tasks/rigs", "moecare_tasks/sim", "moecare_tasks/moe"]
+)
 def test_rigs_and_the_simulator_never_import_the_application(package):
     def allowed(module: str, names: list[str]) -> bool:
         return under(module, LOW) or is_pose_helpers(module, names)
@@ -97,6 +100,17 @@ def test_the_simulator_never_imports_perception():
 
     assert violations("moecare_tasks/sim", allowed) == []
     assert violations("moecare_tasks/rigs", allowed) == []
+    assert violations("moecare_tasks/moe", allowed) == []
+
+
+def test_the_finger_model_stands_on_its_own():
+    """The finger model (what perception needs of the MOE on every rig) imports nothing of
+    ours but itself and the pose helpers: not the simulator, not the rigs."""
+
+    def allowed(module: str, names: list[str]) -> bool:
+        return under(module, ("moecare_tasks.moe",)) or is_pose_helpers(module, names)
+
+    assert violations("moecare_tasks/moe", allowed) == []
 
 
 def test_config_takes_only_config_types_from_rigs_and_the_simulator():
@@ -113,10 +127,13 @@ def test_config_takes_only_config_types_from_rigs_and_the_simulator():
 
 
 def test_the_canonical_head_and_the_perception_wiring_stay_off_the_simulator():
-    """The real rig's perception needs the canonical head and the task priors, not the
-    simulator (the finger model, MoeModel, is still the simulator's)."""
+    """The real rig's perception needs the canonical head, the task priors and the finger
+    model (`moecare_tasks.moe`), not the simulator."""
     head = imports_of(ROOT / "moecare_tasks/canonical_head.py")
     assert head == []
-    wiring = imports_of(ROOT / "moecare_tasks/perception_setup.py")
-    from_sim = {module for module, _, _ in wiring if under(module, ("moecare_tasks.sim",))}
-    assert from_sim == {"moecare_tasks.sim.moe_model"}
+    for wiring in ("perception_setup.py", "template_calibration.py"):
+        found = imports_of(ROOT / "moecare_tasks" / wiring)
+        from_sim = [
+            (module, line) for module, _, line in found if under(module, ("moecare_tasks.sim",))
+        ]
+        assert from_sim == [], wiring

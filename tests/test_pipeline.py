@@ -10,9 +10,9 @@ import pytest
 
 from moecare_tasks.config import load_config
 from moecare_tasks.evaluation import evaluate
+from moecare_tasks.moe.moe_model import MoeModel
 from moecare_tasks.perception_setup import FreeShapes, make_moecare_perception
 from moecare_tasks.runner import Session
-from moecare_tasks.sim.moe_model import MoeModel
 from moecare_tasks.sim.subjects import SubjectConfig, build_subject
 from perception.service import Reconstruction
 from perception.tip_contact import TipContactEstimator

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import (
     CameraConfig,
     SceneMesh,
@@ -13,7 +14,6 @@ from moecare_tasks.sim.camera import (
     render,
     strands_around_fingers,
 )
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import SubjectConfig, SubjectPose, build_subject
 
 CAMERA = CameraConfig().resized(424, 240)

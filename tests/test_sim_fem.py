@@ -8,8 +8,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
 
-from moecare_tasks.sim import shapes
-from moecare_tasks.sim.fem import (
+from moecare_tasks.moe.fem import (
     Cable,
     LaggedFriction,
     NeoHookean,
@@ -19,14 +18,15 @@ from moecare_tasks.sim.fem import (
     lame_parameters,
     onset_penalty,
 )
-from moecare_tasks.sim.finger_mesh import build_finger_mesh
-from moecare_tasks.sim.moe_model import (
+from moecare_tasks.moe.finger_mesh import build_finger_mesh
+from moecare_tasks.moe.moe_model import (
     ContactSpec,
     FingerParams,
     MoeModel,
     MoeParams,
     servo_ticks_to_displacement,
 )
+from moecare_tasks.sim import shapes
 
 SMALL = FingerParams(
     coarse_cells_across=2, coarse_cells_along=6, fine_cells_across=4, fine_cells_along=12

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import CameraConfig, StaticScene, finger_mesh, render
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import SubjectConfig, build_subject
 from tests.test_sim_camera import scalp_pose
 

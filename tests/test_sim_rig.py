@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from moecare_tasks.moe.moe_model import FingerParams, MoeParams
 from moecare_tasks.rigs.interfaces import Arm, Camera, MotionRefused, SafetyLimits, Tendons
 from moecare_tasks.rigs.sim import SimRig, SimRigConfig
 from moecare_tasks.sim.camera import CameraConfig
-from moecare_tasks.sim.moe_model import FingerParams, MoeParams
 from moecare_tasks.sim.subjects import GroundTruth, Subject, SubjectConfig, SubjectPose
 from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 
@@ -29,10 +29,11 @@ def pose(position_m, rpy_rad=(math.pi, 0.0, 0.0)) -> np.ndarray:
 
 
 def make_rig(limits: SafetyLimits | None = None, **changes) -> SimRig:
-    fields = {"moe": MOE, "camera": CameraConfig().resized(106, 60)}
+    fields = {"camera": CameraConfig().resized(106, 60)}
     fields.update(changes)
     bald = SubjectConfig(hair_thickness_m=0.0)
-    return SimRig(SimRigConfig(**fields), limits or SafetyLimits(), pose(HOME), subject=bald)
+    config = SimRigConfig(**fields)
+    return SimRig(config, limits or SafetyLimits(), pose(HOME), subject=bald, moe=MOE)
 
 
 def run_until_still(rig: SimRig, dt_s: float, max_steps: int = 2000) -> list[np.ndarray]:
@@ -298,8 +299,8 @@ def test_friction_on_the_subject_holds_the_fingertips_while_the_arm_slides_on(tm
         hair_thickness_m=0.0,
         friction_coefficient=0.8,
     )
-    config = SimRigConfig(moe=MOE, camera=CameraConfig().resized(106, 60))
-    rig = SimRig(config, SafetyLimits(), pose(HOME), subject=subject)
+    config = SimRigConfig(camera=CameraConfig().resized(106, 60))
+    rig = SimRig(config, SafetyLimits(), pose(HOME), subject=subject, moe=MOE)
     top = np.array([0.5, 0.0, 0.2 + MOE.finger.length_m])
     rig.arm.move_linear(pose(top + up(0.001)), 0.1, 0.5)
     run_until_still(rig, 0.1)

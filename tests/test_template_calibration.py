@@ -11,8 +11,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
+from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
 from moecare_tasks.sim.camera import CameraConfig
-from moecare_tasks.sim.moe_model import FingerParams, MoeModel, MoeParams
 from moecare_tasks.sim.variation import VariationConfig, draw_variation
 from moecare_tasks.template_calibration import (
     MarkerFrames,

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from moecare_tasks.config import load_config
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.variation import FACTORS, Variation, VariationConfig, draw_variation
 
 
@@ -91,7 +91,7 @@ def test_the_simulated_rig_builds_the_varied_moe_and_reports_the_nominal_mount()
     rig = make_rig(config)
     nominal = load_config(overrides={"subject.hair_thickness_m": "0"})
     assert rig.variation.length_scale != 1.0
-    assert rig._model.params.finger.length_m != nominal.sim.moe.finger.length_m
+    assert rig._model.params.finger.length_m != nominal.moe.finger.length_m
     T_nominal = config.rig.mount.T_tcp_moe @ config.sim.camera.T_moe_cam()
     assert np.allclose(rig.camera.T_tcp_cam, T_nominal)
     assert not np.allclose(rig._T_tcp_cam_true, T_nominal)

@@ -39,9 +39,9 @@ from moecare_tasks.benches.pressing import (
     press_pose,
     solve_against,
 )
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import CameraConfig, SceneMesh
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import (
     Subject,
     SubjectConfig,

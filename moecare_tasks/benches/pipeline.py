@@ -36,9 +36,9 @@ from moecare_tasks.benches.pressing import (
     press_pose,
     solve_against,
 )
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.perception_setup import finger_template
 from moecare_tasks.sim.camera import CameraConfig, render
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import build_subject
 from perception import poses
 from perception.contact_model import ContactEstimator, ContactModelConfig

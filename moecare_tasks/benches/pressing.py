@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim.camera import CameraConfig, SceneMesh, finger_mesh, render
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim.subjects import Subject
 from perception import poses
 from perception.keypoints import KeypointConfig, detect_markers

@@ -24,9 +24,9 @@ import open3d as o3d
 from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_I_MM
 from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
 from moecare_tasks.benches.varied import bench_moe
+from moecare_tasks.moe.moe_model import ContactSpec, FingerParams, MoeParams
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import CameraConfig, HairStrands, SceneMesh
-from moecare_tasks.sim.moe_model import ContactSpec, FingerParams, MoeParams
 from moecare_tasks.sim.shapes import Plane
 from moecare_tasks.sim.variation import VariationConfig
 from perception.arap import ArapShapeEstimator

@@ -14,9 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from moecare_tasks.moe.markers import MarkerPoints
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.variation import MarkerPoints, Variation, VariationConfig, draw_variation
+from moecare_tasks.sim.variation import Variation, VariationConfig, draw_variation
 from moecare_tasks.template_calibration import (
     MarkerFrames,
     TemplateCalibration,

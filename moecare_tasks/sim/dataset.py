@@ -57,10 +57,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from moecare_tasks.moe.finger_mesh import vertex_normals
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.executors import InlineExecutor, ProgressMeter, make_executor
-from moecare_tasks.sim.finger_mesh import vertex_normals
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
 
 OBJECT_KINDS = ("sphere", "ellipsoid", "capsule", "box", "head", "arm")
 REJECTION_REASONS = ("no_convergence", "hits_wrist", "no_contact", "penetration", "object_error")

@@ -32,13 +32,13 @@ from moecare_tasks.canonical_head import (
     head_hair_weight,
 )
 from moecare_tasks.errors import InputError
+from moecare_tasks.moe.fem import SdfFunction
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fingers
-from moecare_tasks.sim.fem import SdfFunction
 from perception import poses
 
 if TYPE_CHECKING:
-    from moecare_tasks.sim.moe_model import MoeParams
+    from moecare_tasks.moe.moe_model import MoeParams
 
 SKIN_RGB = (0.86, 0.66, 0.54)
 

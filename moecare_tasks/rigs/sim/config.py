@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 from moecare_tasks.sim.camera import (
     CameraConfig,
 )
-from moecare_tasks.sim.moe_model import MoeParams
 from moecare_tasks.sim.sleeve import SleeveConfig
 from moecare_tasks.sim.variation import VariationConfig
 from moecare_tasks.sim.wrist_sensor import WristSensorConfig
@@ -59,7 +58,6 @@ class SimRigConfig:
     Attributes:
         camera: the wrist D405 model.
         wrist_sensor: the F/T sensor error model ('addon' by default; 'ur_builtin' is coarse).
-        moe: the MOE fingers and their solver.
         seed: seeds sensor noise and camera noise (the subject has its own seed).
         flange_to_tcp_m: TCP position in the flange frame (MOE and camera mount), m.
         seed_joints_rad: joint angles that choose the IK branch of the home pose, rad.
@@ -77,7 +75,6 @@ class SimRigConfig:
 
     camera: CameraConfig = field(default_factory=CameraConfig)
     wrist_sensor: WristSensorConfig = field(default_factory=WristSensorConfig)
-    moe: MoeParams = field(default_factory=MoeParams)
     seed: int = 0
     flange_to_tcp_m: tuple[float, float, float] = (0.0, 0.0, 0.06)
     seed_joints_rad: tuple[float, float, float, float, float, float] = (

@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
 from moecare_tasks.rigs.clock import SimClock
 from moecare_tasks.rigs.interfaces import (
     RigFault,
@@ -21,7 +22,6 @@ from moecare_tasks.sim.camera import (
     HairStrands,
     SceneMesh,
 )
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
 from moecare_tasks.sim.subjects import (
     SubjectConfig,
@@ -59,6 +59,8 @@ class SimRig:
         home_T_base_tcp: the TCP pose the arm starts at.
         T_tcp_moe: MOE base in the TCP frame (the mount); identity when None.
         subject: who sits in front of the robot; the default head when None.
+        moe: the MOE as drawn (`AppConfig.moe`), which `config.variation` varies; the default
+            MOE when None.
 
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
@@ -79,8 +81,10 @@ class SimRig:
         home_T_base_tcp: np.ndarray,
         T_tcp_moe: np.ndarray | None = None,
         subject: SubjectConfig | None = None,
+        moe: MoeParams | None = None,
     ):
         self.config, self.limits = config, limits
+        moe = MoeParams() if moe is None else moe
         self.subject_config = SubjectConfig() if subject is None else subject
         self.clock = SimClock()
         self.T_tcp_moe = np.eye(4) if T_tcp_moe is None else np.asarray(T_tcp_moe, float)
@@ -96,12 +100,10 @@ class SimRig:
         subject = build_subject(self.subject_config)
         self._subject = subject
         self.ground_truth = subject.ground_truth
-        nominal = MoeModel(config.moe)
+        nominal = MoeModel(moe)
         variation = draw_variation(config.variation, len(nominal.marker_vertex_ids)) or Variation()
         self.variation = variation
-        self._model = (
-            MoeModel(variation.moe_params(config.moe)) if config.variation.enabled else nominal
-        )
+        self._model = MoeModel(variation.moe_params(moe)) if config.variation.enabled else nominal
         self._tendon_zero_m = variation.tendon_zero_m
         self._tip_ids = _fingertip_ids(self._model.rest_surface_m)
         self._reach_m = _reach_radius(self._model)
@@ -110,7 +112,7 @@ class SimRig:
         sensor.zero()  # the controller tares the sensor at start-up; drift builds up after
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
         self.arm = SafeArm(self._raw_arm, limits)
-        self.tendons = SimTendons(self.clock, config.servos, config.moe.finger.spool_radius_m)
+        self.tendons = SimTendons(self.clock, config.servos, moe.finger.spool_radius_m)
         # The camera reports the mount as configured; it sees from where it really sits.
         T_tcp_cam = self.T_tcp_moe @ config.camera.T_moe_cam()
         self._T_tcp_cam_true = self.T_tcp_moe @ variation.T_moe_cam(config.camera)
@@ -234,7 +236,7 @@ class SimRig:
             self._hair_episode += 1
             hair = self.subject_config
             rng = np.random.default_rng([hair.seed, 2, self._hair_episode])
-            self._caught_strands = caught_hair_locks(rng, hair, self.config.moe)
+            self._caught_strands = caught_hair_locks(rng, hair, self._model.params)
 
     def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
         T_moe_base = poses.invert(T_base_moe)

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from moecare_tasks.sim.fem import (
+from moecare_tasks.moe.fem import (
     Cable,
     Gravity,
     LaggedFriction,
@@ -50,7 +50,7 @@ from moecare_tasks.sim.fem import (
     lumped_masses,
     solve_equilibrium,
 )
-from moecare_tasks.sim.finger_mesh import FingerMesh, build_finger_mesh, locate_points
+from moecare_tasks.moe.finger_mesh import FingerMesh, build_finger_mesh, locate_points
 from perception import poses
 
 XC330_TICKS_PER_REV = 4096
