@@ -238,9 +238,8 @@ class Cable:
         np.add.at(self.W, (np.repeat(np.arange(len(tet_ids)), 4), local.ravel()), bary.ravel())
         self.k = stiffness_n_m
         self.free_length_m = free_length_m
-        dofs = (3 * self.nodes[:, None] + np.arange(3)).ravel()
-        self._rows = np.repeat(dofs, len(dofs))
-        self._cols = np.tile(dofs, len(dofs))
+        self._dofs = (3 * self.nodes[:, None] + np.arange(3)).ravel()  # sorted
+        self._indices = np.tile(self._dofs, len(self._dofs))
         self._W3 = np.kron(self.W, np.eye(3))
 
     def with_free_length(self, free_length_m: float) -> Cable:
@@ -288,7 +287,10 @@ class Cable:
         Hp[idx + 1, :, idx, :] -= A
         Hp = Hp.reshape(3 * m, 3 * m) + self.k * np.outer(dL.ravel(), dL.ravel())
         Hc = self._W3.T @ Hp @ self._W3
-        H = sp.csr_matrix((Hc.ravel(), (self._rows, self._cols)), shape=(n_dof, n_dof))
+        # A dense block on the cable's degrees of freedom, laid out directly as CSR rows.
+        row_sizes = np.zeros(n_dof + 1, dtype=np.int64)
+        row_sizes[self._dofs + 1] = len(self._dofs)
+        H = sp.csr_matrix((Hc.ravel(), self._indices, np.cumsum(row_sizes)), shape=(n_dof, n_dof))
         return 0.5 * self.k * stretch**2, grad, H
 
 
@@ -697,11 +699,11 @@ def solve_equilibrium(
             grad += g
             if h is not None:
                 H = h if H is None else H + h
-        H_free = sp.csc_matrix(H)[free_dofs][:, free_dofs] if hessian else None
-        return energy, grad.ravel()[free_dofs], H_free
+        return energy, grad.ravel()[free_dofs], H
 
-    def factorize(H_free):
+    def factorize(H):
         try:
+            H_free = sp.csc_matrix(H)[free_dofs][:, free_dofs]
             return spla.splu(H_free, permc_spec="MMD_AT_PLUS_A")
         except RuntimeError:
             return None
@@ -734,7 +736,7 @@ def solve_equilibrium(
     residual, energy, lu, chord_from = np.inf, np.inf, None, None
     for it in range(params.max_iterations + 1):
         chord = chord_from is not None
-        energy, g_free, H_free = assemble(project=False, hessian=not chord)
+        energy, g_free, H = assemble(project=False, hessian=not chord)
         residual = float(np.abs(g_free).max()) if len(g_free) else 0.0
         if residual < params.tolerance_n:
             return NewtonResult(x, True, it, residual, energy)
@@ -749,9 +751,9 @@ def solve_equilibrium(
         kind = "chord"
         if alpha is None or alpha < 1.0:
             if chord:  # the old factorisation no longer contracts: a full Newton step
-                energy, g_free, H_free = assemble(project=False)
+                energy, g_free, H = assemble(project=False)
             kind = "newton"
-            lu = factorize(H_free)
+            lu = factorize(H)
             found = descent(lu, g_free)
             alpha = line_search(energy, found) if found else None
             if alpha is None:
