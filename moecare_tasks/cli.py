@@ -71,7 +71,8 @@ def _run(args: argparse.Namespace) -> int:
         f"{metrics['tree']}: {outcome.status} — {metrics['n_probes']} probes "
         f"({metrics['n_probes_failed']} failed), max force {metrics['max_force_n']:.2f} N, "
         f"{metrics['wall_time_s']:.1f} s wall, {metrics['sim_time_s']:.1f} s rig time "
-        f"(real-time factor {metrics['real_time_factor']:.2f})"
+        f"(real-time factor {metrics['real_time_factor']:.2f}; "
+        f"{metrics['cpu_real_time_factor']:.2f} over {metrics['cpu_time_s']:.1f} CPU s)"
     )
     if metrics.get("message"):
         label = "cause" if outcome.status != "success" else "note"
@@ -583,7 +584,7 @@ def build_parser() -> argparse.ArgumentParser:
     dataset.add_argument("--workers", type=_positive_int, default=1)
     dataset.add_argument("--seed", type=int, default=0)
     dataset.add_argument(
-        "--shard-size", type=_positive_int, default=500, help="samples per shard, the unit of work"
+        "--shard-size", type=_positive_int, default=100, help="samples per shard, the unit of work"
     )
     _add_backend_arguments(dataset, "shards")
     dataset.set_defaults(func=_sim_dataset)

@@ -6,6 +6,8 @@ the end of every probe, so a run that fails or is interrupted keeps all it measu
 Layout:
     metrics.json    summary figures (tree, status, n_probes, n_probes_failed, max_force_n,
                     wall_time_s, sim_time_s, real_time_factor (rig time over wall time),
+                    cpu_time_s and cpu_real_time_factor (the same over this process's CPU
+                    time: the factor a dedicated core gives, steady on a loaded machine),
                     per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
@@ -145,6 +147,7 @@ class RunFolder:
         self.progress = progress
         self.n_probes_planned = n_probes_planned
         self.started_wall_s = time.monotonic()
+        self.started_cpu_s = time.process_time()
         self.metrics: dict[str, Any] = {
             "tree": tree_name,
             "status": "running",
@@ -239,6 +242,10 @@ class RunFolder:
         # Rig time over wall time: 1.0 or more keeps up with a real rig.
         self.metrics["real_time_factor"] = (
             round(self.metrics["sim_time_s"] / wall, 3) if wall else 0.0
+        )
+        cpu = self.metrics["cpu_time_s"] = round(time.process_time() - self.started_cpu_s, 3)
+        self.metrics["cpu_real_time_factor"] = (
+            round(self.metrics["sim_time_s"] / cpu, 3) if cpu else 0.0
         )
         self.metrics["probes"] = self.probes
         write_atomic(self.path / "metrics.json", json.dumps(_jsonable(self.metrics), indent=2))

@@ -47,6 +47,10 @@ def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
     assert metrics["real_time_factor"] == pytest.approx(
         metrics["sim_time_s"] / metrics["wall_time_s"], rel=0.01
     )
+    assert metrics["cpu_time_s"] > 0
+    assert metrics["cpu_real_time_factor"] == pytest.approx(
+        metrics["sim_time_s"] / metrics["cpu_time_s"], rel=0.01
+    )
     assert all(p["ok"] and p["n_contacts"] >= 1 for p in metrics["probes"])
     for name in ("log.jsonl", "tree.yaml", "tree.dot", "contacts.ply", "surface.ply"):
         assert (outcome.folder / name).stat().st_size > 0, name

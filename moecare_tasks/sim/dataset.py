@@ -524,7 +524,7 @@ def generate_dataset(
     out_dir: Path,
     workers: int = 1,
     seed: int = 0,
-    shard_size: int = 500,
+    shard_size: int = 100,
     progress: Callable[[str], None] | None = None,
     params: DatasetParams | None = None,
     backend: str = "local",
