@@ -458,12 +458,13 @@ def render(
     prim = near["primitive_ids"][mine].astype(np.int64)
     # Flat colour per face (the meshes are fine; marker discs are painted per pixel below).
     rgb = colors[faces].mean(axis=1)[prim]
+    hit_pixels = np.flatnonzero(mine)
     for k, mesh in enumerate(meshes):
         if mesh.marker_centres_rest_m is None or mesh.rest_vertices_m is None:
             continue
         near_marker = _marker_faces(mesh, config.marker_radius_m, face_sizes, k)
         on = np.flatnonzero(near_marker[prim])
-        uv = near["primitive_uvs"][mine][on]
+        uv = near["primitive_uvs"].reshape(-1, 2)[hit_pixels[on]]
         u, v = uv[:, 0:1], uv[:, 1:2]
         local = faces[prim[on]] - sizes[k]
         rest_v = mesh.rest_vertices_m
