@@ -140,11 +140,20 @@ class MoeCarePipeline:
     def update_surface(self, points_base_m, approach_base):
         return self.surface.update_surface(points_base_m, approach_base)
 
+    def add_contacts(self, points_base_m, approach_base):
+        return self.surface.add_contacts(points_base_m, approach_base)
+
     def update_free_space(self, start_base_m, end_base_m):
         return self.surface.update_free_space(start_base_m, end_base_m)
 
     def surface_clearance(self, points_base_m, n_std=2.0):
         return self.surface.surface_clearance(points_base_m, n_std)
+
+    def task_surface(self):
+        return self.surface.task_surface()
+
+    def project_to_surface(self, points_base_m):
+        return self.surface.project_to_surface(points_base_m)
 
     def arm_axis(self):
         return self.surface.arm_axis()

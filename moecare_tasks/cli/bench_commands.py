@@ -1,4 +1,4 @@
-"""`bench shape|pipeline|contact|faults|surface` (the paper's evaluations, in simulation)
+"""`bench shape|pipeline|contact|faults|haircare|surface` (the paper's evaluations, in simulation)
 and `results` (the results page from their JSON)."""
 
 from __future__ import annotations
@@ -69,6 +69,20 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     faults_bench.add_argument("--seed", type=int, default=0)
     faults_bench.add_argument("--json", help="write the table's rows to this JSON file")
     faults_bench.set_defaults(func=_bench_faults)
+
+    haircare_bench = benches.add_parser(
+        "haircare", help="comb strokes on seeded heads: on the map, the prior alone, the hair"
+    )
+    haircare_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    haircare_bench.add_argument("--heads", type=int, default=2, help="seeded heads (default 2)")
+    haircare_bench.add_argument("--seed", type=int, default=101, help="first head's seed")
+    haircare_bench.add_argument("--probes", type=int, default=6, help="probes of the map rows")
+    haircare_bench.add_argument("--strokes", type=int, default=2, help="strokes per run")
+    haircare_bench.add_argument(
+        "--variants", default="mapped,prior,hair", help="rows per head (default all three)"
+    )
+    haircare_bench.add_argument("--out", help="folder for the runs (default runs/bench-haircare-*)")
+    haircare_bench.set_defaults(func=_bench_haircare)
 
     surface_bench = benches.add_parser(
         "surface", help="Table III: surface reconstruction, three methods, active vs fixed"
@@ -174,6 +188,32 @@ def _bench_faults(args: argparse.Namespace) -> int:
     write_rows(args, table, "Fault campaign")
     print(faults.format_table(table))
     return report_goals(faults.goals(table))
+
+
+def _bench_haircare(args: argparse.Namespace) -> int:
+    import time
+
+    from moecare_tasks.benches import haircare
+    from moecare_tasks.cli.common import EXIT_BAD_INPUT
+    from moecare_tasks.runner import print_progress
+
+    try:
+        config = haircare.HaircareBenchConfig(
+            heads=args.heads,
+            first_seed=args.seed,
+            n_probes=args.probes,
+            max_strokes=args.strokes,
+            variants=tuple(args.variants.split(",")),
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"bench-haircare-{stamp}"
+    rows = haircare.run_haircare_bench(config, out, print_progress)
+    write_rows(args, rows, "Haircare: comb strokes on the map, on the prior alone and on the hair")
+    print(haircare.format_table(rows))
+    return 0
 
 
 def _bench_surface(args: argparse.Namespace) -> int:
