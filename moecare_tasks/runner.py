@@ -96,10 +96,12 @@ def check_references(config: AppConfig) -> None:
     """
     subject = config.subject
     if subject.kind == "mesh":
-        from moecare_tasks.sim.subjects import load_subject_mesh
+        from moecare_tasks.sim.subjects import load_subject_mesh, mesh_arm_axis
 
         try:
-            load_subject_mesh(subject.mesh)
+            mesh = load_subject_mesh(subject.mesh)
+            if subject.resolved_cover == "gown":
+                mesh_arm_axis(mesh, subject.mesh)
         except InputError as exc:
             raise InputError(f"subject.mesh: {exc.message}", exc.mark, exc.hint) from None
     perception = config.perception

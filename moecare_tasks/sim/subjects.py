@@ -522,31 +522,39 @@ def _build_mesh_arm(config: SubjectConfig, surface: trimesh.Trimesh) -> Subject:
     return _finish_gowned(config, surface, sdf, axis, box, params, rng)
 
 
+MIN_ARM_SEGMENT_M = 0.12
+"""A mesh arm's upper arm and forearm are each at least this long, m."""
+
+
 def mesh_arm_axis(surface: trimesh.Trimesh, name: str = "the mesh") -> np.ndarray:
     """An arm mesh's axis in the arm frame, (wrist end, elbow, shoulder end) (3, 3) m: the
     upper arm is the part within 45 degrees of -x, the forearm the rest beyond 6 cm of the
     elbow, its direction their mean direction in the x-y plane; each ends where the mesh does.
 
     Raises:
-        InputError: the mesh has no upper arm or no forearm where the arm frame puts them.
+        InputError: the mesh has no upper arm or no forearm (each at least
+            MIN_ARM_SEGMENT_M long) where the arm frame puts them.
     """
     v = np.asarray(surface.vertices, float)
     r = np.linalg.norm(v, axis=1)
     unit = v / np.maximum(r, 1e-9)[:, None]
     upper = unit[:, 0] < -np.cos(np.pi / 4)
     fore = ~upper & (r > 0.06)
-    if upper.sum() < 10 or fore.sum() < 10:
+    long_enough = upper.sum() >= 10 and fore.sum() >= 10
+    if long_enough:
+        direction = unit[fore].mean(axis=0)
+        direction[2] = 0.0
+        direction /= np.linalg.norm(direction)
+        forearm_m, upper_m = float((v[fore] @ direction).max()), float(-v[upper, 0].min())
+        long_enough = min(forearm_m, upper_m) >= MIN_ARM_SEGMENT_M
+    if not long_enough:
         raise InputError(
             f"subject mesh {name} does not look like an arm in the arm frame",
             hint="under a gown a mesh must be an arm with the elbow at the origin, the "
-            "shoulder along -x and the forearm in the x-y plane, in metres",
+            "shoulder along -x and the forearm in the x-y plane, in metres, the upper arm "
+            f"and the forearm each at least {MIN_ARM_SEGMENT_M} m long",
         )
-    direction = unit[fore].mean(axis=0)
-    direction[2] = 0.0
-    direction /= np.linalg.norm(direction)
-    wrist = float((v[fore] @ direction).max()) * direction
-    shoulder = np.array([float(v[upper, 0].min()), 0.0, 0.0])
-    return np.stack([wrist, np.zeros(3), shoulder])
+    return np.stack([forearm_m * direction, np.zeros(3), np.array([-upper_m, 0.0, 0.0])])
 
 
 def _finish_gowned(

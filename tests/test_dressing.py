@@ -1,0 +1,286 @@
+"""Dressing: the simulated sleeve, a mesh arm under a gown, the sleeve's path and following it."""
+
+from __future__ import annotations
+
+import numpy as np
+import py_trees
+import pytest
+import trimesh
+from py_trees.common import Status
+
+from moecare_tasks.errors import InputError
+from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits
+from moecare_tasks.rigs.mock import MockRig, MockRigConfig
+from moecare_tasks.sim import shapes
+from moecare_tasks.sim.sleeve import ArmAxis, Sleeve, SleeveConfig
+from moecare_tasks.sim.subjects import SubjectConfig, build_subject
+from perception.priors import ElbowArmPrior, PlacedPrior
+from perception.sleeve_path import SleevePath, plan_sleeve_path
+from skills import keys
+from skills.base import SkillContext
+from skills.dressing import FollowPath
+
+RADIUS_M = 0.05
+
+
+def straight_arm() -> tuple[shapes.TaperedCapsule, ArmAxis]:
+    """A straight arm of radius 5 cm along +x from the origin (its distal end) to x = 0.5 m."""
+    pose = np.eye(4)
+    pose[:3, :3] = [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]  # capsule z along +x
+    sdf = shapes.TaperedCapsule(pose=pose, radius_0_m=RADIUS_M, radius_1_m=RADIUS_M, length_m=0.5)
+    return sdf, ArmAxis(np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]))
+
+
+def sleeve_on(sdf, axis, **config) -> Sleeve:
+    return Sleeve(SleeveConfig(**config), sdf, 0.0, axis, np.eye(4))
+
+
+def pull(sleeve: Sleeve, heights_m, xs_m) -> list:
+    """Step the sleeve with the held edge at (x, 0, height) in turn; the states."""
+    states = []
+    for x, z in zip(xs_m, heights_m, strict=True):
+        sleeve.step(True, np.array([x, 0.0, z]), 0.02)
+        states.append(sleeve.state)
+    return states
+
+
+def test_the_opening_enters_only_past_the_hand_and_its_tension_grows_with_stretch():
+    sdf, axis = straight_arm()
+    circumference = 2 * np.pi * RADIUS_M
+    # Held above the middle of the arm from the start: the arm is not in the opening.
+    beside = sleeve_on(sdf, axis, rest_circumference_m=circumference)
+    assert all(s.tension_n == 0 and not s.on_arm for s in pull(beside, [0.1] * 3, [0.25] * 3))
+    tensions = []
+    for height in (0.01, 0.02, 0.04, 0.06):
+        sleeve = sleeve_on(sdf, axis, rest_circumference_m=circumference, max_strain=2.0)
+        xs = np.linspace(-0.1, 0.25, 30)
+        states = pull(sleeve, [RADIUS_M + height] * 30, xs)
+        assert states[-1].on_arm and sleeve.n_catches == 0
+        tensions.append(states[-1].tension_n)
+        # The held point's extra loop: 2 sqrt(d^2 - r^2) less the arc it skips.
+        d = RADIUS_M + height
+        loop = 2 * np.sqrt(d**2 - RADIUS_M**2) + RADIUS_M * (
+            2 * np.pi - 2 * np.arccos(RADIUS_M / d)
+        )
+        assert states[-1].loop_m == pytest.approx(loop, rel=0.02)
+    assert np.all(np.diff(tensions) > 0) and tensions[0] > 0
+    # The tension pulls the held point towards the arm (down), and drags back along it.
+    force = sleeve.state.force_base_n
+    assert force[2] < 0 and force[0] < 0
+    # A wide opening hangs slack.
+    slack = sleeve_on(sdf, axis, rest_circumference_m=1.0)
+    assert pull(slack, [0.08] * 30, np.linspace(-0.1, 0.25, 30))[-1].tension_n == 0.0
+
+
+def test_driving_the_edge_into_the_arm_catches_and_pulling_on_snags_until_drawn_back():
+    sdf, axis = straight_arm()
+    sleeve = sleeve_on(sdf, axis)
+    xs = np.linspace(-0.1, 0.2, 31)
+    heights = np.where(xs < 0.1, RADIUS_M + 0.015, RADIUS_M + 0.001)  # dips onto the skin
+    states = pull(sleeve, heights, xs)
+    assert sleeve.n_catches == 1
+    caught = [s for s in states if s.caught]
+    assert caught and all(s.progress_m == pytest.approx(caught[0].progress_m) for s in caught)
+    assert np.linalg.norm(caught[-1].force_base_n) > np.linalg.norm(caught[0].force_base_n)
+    assert sleeve.dressed_fraction < 0.25
+    # Drawn back clear of the skin, the opening is freed and slides on.
+    back = pull(sleeve, [RADIUS_M + 0.015] * 2, [0.05, 0.06])
+    assert not back[-1].caught and sleeve.n_catches == 1
+
+
+def test_an_opening_too_narrow_for_the_hand_catches():
+    sdf, axis = straight_arm()
+    sleeve = sleeve_on(sdf, axis, rest_circumference_m=0.2, max_strain=0.3)
+    pull(sleeve, [RADIUS_M + 0.02] * 20, np.linspace(-0.1, 0.1, 20))
+    assert sleeve.n_catches == 1
+
+
+def bent_arm(elbow_rad: float) -> PlacedPrior:
+    arm = ElbowArmPrior(0.31, 0.25, (0.05, 0.038, 0.027), elbow_rad)
+    T = np.eye(4)
+    T[:3, 3] = [0.5, 0.0, 0.165]
+    return PlacedPrior(arm, T)
+
+
+def test_the_path_follows_a_bent_elbow_at_the_clearance():
+    arm = bent_arm(0.9)
+    axis = arm.prior.axis_m[::-1] + arm.translation_m
+    path = plan_sleeve_path(axis, arm.prior.radii_m[::-1], arm.sdf, 0.015, spacing_m=0.01)
+    held = path.held_points()
+    on_arm = (path.arc_m >= 0) & (path.arc_m <= path.arm_length_m)
+    # Held at the clearance above the arm wherever the arm is (the elbow's inside included),
+    # never closer, and above the axis.
+    clearance = arm.sdf(held[on_arm])
+    assert clearance.min() >= 0.015 - 1e-3 and np.median(clearance) == pytest.approx(
+        0.015, abs=1e-3
+    )
+    assert np.all(held[:, 2] > path.stations_m[:, 2])
+    # The forearm stations turn with the elbow: beyond the hand they run on the forearm's line.
+    forearm = np.array([np.cos(0.9), np.sin(0.9), 0.0])
+    start = path.stations_m[0] - arm.translation_m
+    assert np.cross(start / np.linalg.norm(start), forearm) == pytest.approx(np.zeros(3), abs=1e-6)
+    assert path.fraction(int(np.argmax(path.arc_m))) == 1.0
+
+
+def test_the_registered_arm_prior_bends_the_path(tmp_path):
+    from perception.gp_surface import GpConfig
+    from perception.priors import surface_samples
+    from perception.surface_service import SurfaceService, SurfaceServiceConfig
+
+    truth = bent_arm(0.95)
+    nominal = bent_arm(0.5)
+    service = SurfaceService(
+        SurfaceServiceConfig(gp=GpConfig()),
+        nominal.prior,
+        nominal.T_base_prior,
+        lambda p: np.ones(len(p), bool),
+    )
+    points, normals = surface_samples(truth, 0.01, max_points=4000, seed=1)
+    top = points[normals[:, 2] > 0.5]
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        probe = top[rng.choice(len(top), 1)]
+        near = top[np.linalg.norm(top - probe, axis=1) < 0.02]
+        service.update_surface(near, np.array([0.0, 0.0, -1.0]))
+    axis, radii = service.arm_axis()
+    wrist_truth = truth.prior.axis_m[-1] + truth.translation_m
+    wrist_nominal = nominal.prior.axis_m[-1] + nominal.translation_m
+    assert np.linalg.norm(axis[0] - wrist_truth) < 0.3 * np.linalg.norm(wrist_nominal - wrist_truth)
+    path = plan_sleeve_path(axis, radii, lambda p: service.surface_clearance(p, 1.0), 0.015)
+    on_arm = (path.arc_m >= 0) & (path.arc_m <= path.arm_length_m)
+    assert truth.sdf(path.held_points()[on_arm]).min() > 0.005
+
+
+class Recorder:
+    def __init__(self):
+        self.events: list[tuple[str, dict]] = []
+        self.results: dict = {}
+
+    def event(self, kind, **fields):
+        self.events.append((kind, fields))
+
+    def set_result(self, key, value):
+        self.results[key] = value
+
+
+def straight_path(z_m: float = 0.35) -> SleevePath:
+    """A path in free space above the mock rig's sphere, from x = 0.34 to 0.60 m."""
+    arc = np.linspace(-0.06, 0.2, 14)
+    n = len(arc)
+    stations = np.column_stack([0.4 + arc, np.zeros(n), np.full(n, z_m - 0.05)])
+    return SleevePath(
+        stations, np.tile([1.0, 0, 0], (n, 1)), np.tile([0, 0, 1.0], (n, 1)), np.full(n, 0.05),
+        arc, 0.2,
+    )  # fmt: skip
+
+
+def follow_on_mock(spike_n: float, spike_s: tuple[float, float], **params):
+    """Tick follow_path on the mock rig with a force spike between two rig times; the skill,
+    its statuses, the TCP's x per tick and the recorder."""
+    py_trees.blackboard.Blackboard.clear()
+    home = np.eye(4)
+    home[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    home[:3, 3] = [0.5, 0.0, 0.45]
+    mount = MountConfig(finger_length_m=0.08)
+    config = MockRigConfig(
+        force_spike_n=spike_n, force_spike_start_s=spike_s[0], force_spike_end_s=spike_s[1]
+    )
+    rig = MockRig(config, mount, SafetyLimits(), home)
+    recorder = Recorder()
+    context = SkillContext(rig, None, recorder, None, mount.T_tcp_moe, 0.08, home)
+    writer = py_trees.blackboard.Client(name="test")
+    writer.register_key(keys.SLEEVE_PATH, access=py_trees.common.Access.WRITE)
+    writer.set(keys.SLEEVE_PATH, straight_path())
+    skill = FollowPath("follow_path", context, **params)
+    statuses, xs = [], []
+    for _ in range(3000):
+        skill.tick_once()
+        statuses.append(skill.status)
+        xs.append(rig.arm.state().T_base_tcp[0, 3])
+        if skill.status != Status.RUNNING:
+            break
+        rig.step(0.02)
+    return skill, statuses, np.array(xs), recorder
+
+
+def test_a_tension_spike_stops_backs_off_and_the_path_goes_on():
+    # The travel to the start takes about 8 s of rig time; the spike comes on the path.
+    skill, statuses, xs, recorder = follow_on_mock(2.5, (11.0, 11.5))
+    assert statuses[-1] == Status.SUCCESS
+    assert skill.backoffs == 1
+    backoff = [fields for kind, fields in recorder.events if kind == "sleeve_backoff"]
+    assert len(backoff) == 1 and backoff[0]["snag"]  # pulled back along the path: a snag
+    assert backoff[0]["offset_m"] == pytest.approx(0.004)
+    # The arm went back along the path after the spike, then on to the end.
+    on_path = xs[np.argmax(xs > 0.36) :]
+    assert np.min(np.diff(on_path)) < -1e-4
+    assert xs[-1] == pytest.approx(0.6, abs=1e-3)
+    assert recorder.results["dressed_fraction"] == 1.0
+    assert recorder.results["dress_backoffs"] == 1
+
+
+def test_a_tension_that_stays_high_stops_at_the_limit():
+    skill, statuses, _, recorder = follow_on_mock(2.5, (11.0, 1e9), max_backoffs=2)
+    assert statuses[-1] == Status.FAILURE
+    assert "stopped at the limit" in skill.feedback_message
+    assert skill.backoffs == 3 and recorder.results["dressed_fraction"] < 1.0
+
+
+def test_a_tension_above_the_limit_fails_at_once():
+    skill, statuses, _, _ = follow_on_mock(5.0, (11.0, 1e9))
+    assert statuses[-1] == Status.FAILURE and skill.backoffs == 0
+    assert "above" in skill.feedback_message
+
+
+def arm_mesh(tmp_path, scale: float = 1.0, holes: bool = False):
+    """The seeded parametric arm's skin as a PLY in the arm frame (optionally mm or open)."""
+    subject = build_subject(SubjectConfig(kind="arm", seed=3))
+    mesh = subject.ground_truth.surface.copy()
+    if holes:
+        mesh.update_faces(np.arange(len(mesh.faces)) % 50 != 0)
+    mesh.apply_scale(scale)
+    path = tmp_path / "arm.ply"
+    mesh.export(path)
+    return path, subject
+
+
+def test_a_mesh_arm_under_a_gown_builds_like_the_parametric_arm(tmp_path):
+    path, parametric = arm_mesh(tmp_path)
+    subject = build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="gown", seed=3))
+    assert subject.layer_thickness_m == pytest.approx(SubjectConfig().gown_thickness_m)
+    assert len(subject.visuals) == 2  # skin and gown
+    assert subject.strands is None
+    # Its axis (wrist end, elbow, shoulder end) from the mesh: the ends reach the caps.
+    np.testing.assert_allclose(subject.axis_m[1], 0.0)
+    for end, cap_radius in ((0, "wrist_radius_m"), (2, "shoulder_radius_m")):
+        gap = np.linalg.norm(subject.axis_m[end] - parametric.axis_m[end])
+        assert gap <= parametric.ground_truth.params[cap_radius] + 0.01
+    # The sleeve goes on it: held above the axis, it enters past the hand and stretches.
+    axis = ArmAxis(subject.axis_m)
+    sleeve = Sleeve(SleeveConfig(), subject.sdf, subject.layer_thickness_m, axis, np.eye(4))
+    for s in np.linspace(-0.05, axis.length_m, 60):
+        centre, _ = axis.at(s)
+        sleeve.step(True, centre + np.array([0.0, 0.0, 0.1]), 0.1)
+    assert sleeve.dressed_fraction == pytest.approx(1.0) and sleeve.max_tension_n > 0
+    # Bare, the same mesh has no gown.
+    bare = build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="none"))
+    assert bare.layer_thickness_m == 0.0 and len(bare.visuals) == 1
+
+
+def test_bad_arm_meshes_and_covers_are_rejected_clearly(tmp_path):
+    path, _ = arm_mesh(tmp_path, holes=True)
+    with pytest.raises(InputError, match=r"arm\.ply is not closed"):
+        build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="gown"))
+    path, _ = arm_mesh(tmp_path, scale=1000.0)
+    with pytest.raises(InputError, match=r"arm\.ply is .* across; it must be in metres") as info:
+        build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="gown"))
+    assert "an arm about 0.6 m long" in info.value.hint
+    sphere = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(radius=0.1).export(sphere)
+    with pytest.raises(InputError, match=r"ball\.ply does not look like an arm") as info:
+        build_subject(SubjectConfig(kind="mesh", mesh=str(sphere), cover="gown"))
+    assert "shoulder along -x" in info.value.hint
+    with pytest.raises(ValueError, match="valid covers are hair or none for a head"):
+        SubjectConfig(kind="head", cover="gown")
+    assert SubjectConfig(kind="arm").resolved_cover == "gown"
+    assert SubjectConfig(kind="head").resolved_cover == "hair"
