@@ -14,6 +14,7 @@
     moecare bench shape [--json FILE] [--frames N]
     moecare bench contact [--json FILE]
     moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
+    moecare bench dressing [--json FILE] [--seeds S,S,...] [--probes N]
     moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]
@@ -365,6 +366,22 @@ def _bench_contact(args: argparse.Namespace) -> int:
     return _report_goals(contact.goals(rows))
 
 
+def _bench_dressing(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import dressing
+
+    config = dressing.DressingBenchConfig()
+    if args.seeds:
+        config = dataclasses.replace(config, seeds=args.seeds)
+    if args.probes:
+        config = dataclasses.replace(config, n_probes=args.probes)
+    rows = dressing.run_dressing_bench(config, lambda line: print(line, file=sys.stderr))
+    _write_rows(args.json, rows)
+    print(dressing.format_table(rows))
+    return _report_goals(dressing.goals(rows))
+
+
 def _bench_faults(args: argparse.Namespace) -> int:
     from moecare_tasks.benches import faults
 
@@ -633,6 +650,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
     contact_bench.set_defaults(func=_bench_contact)
+
+    dressing_bench = benches.add_parser(
+        "dressing", help="the sleeve's path on the mapped arm, on the prior alone, on the gown"
+    )
+    dressing_bench.add_argument("--json", help="write the rows to this JSON file")
+    dressing_bench.add_argument(
+        "--seeds",
+        type=lambda text: tuple(int(v) for v in text.split(",")),
+        help="arm seeds, e.g. 101,102,103",
+    )
+    dressing_bench.add_argument("--probes", type=int, help="probes of the mapped arm (default 10)")
+    dressing_bench.set_defaults(func=_bench_dressing)
 
     faults_bench = benches.add_parser(
         "faults", help="the fault campaign: faults injected into runs, the safety promise checked"

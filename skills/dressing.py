@@ -32,7 +32,7 @@ class GraspSleeve(Skill):
     PHASE = "fingers"
     PARAMS = {
         "close_m": Param(
-            float, 0.003, "m", 0.0005, 0.008, doc="tendon displacement bending each finger in"
+            float, 0.001, "m", 0.0005, 0.008, doc="tendon displacement bending each finger in"
         ),
         "tolerance_m": Param(float, 2e-4, "m", 1e-5, 0.005, doc="settled when within this"),
     }
@@ -69,7 +69,7 @@ class PlanSleevePath(BackgroundSkill):
             float, 1.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
         "beyond_hand_m": Param(float, 0.06, "m", 0.0, 0.3, doc="start this far beyond the wrist"),
-        "past_shoulder_m": Param(float, 0.0, "m", 0.0, 0.1, doc="end this far past the shoulder"),
+        "past_shoulder_m": Param(float, 0.03, "m", 0.0, 0.1, doc="end this far past the shoulder"),
         "spacing_m": Param(float, 0.02, "m", 0.005, 0.1, doc="waypoint spacing along the arm"),
     }
     WRITES = {keys.SLEEVE_PATH: "the planned path of the sleeve's held edge"}
@@ -158,7 +158,8 @@ class FollowPath(Skill):
         self.poses = self._poses()
         start = self.poses[0]
         home_z = float(np.asarray(self.context.home_T_base_tcp, float)[2, 3])
-        self.travel = [(transit_pose(start, home_z), True), (start, False)]
+        # Straight lines: the fingers keep pointing down, only turning about their axis.
+        self.travel = [(transit_pose(start, home_z), False), (start, False)]
         self._next_travel()
 
     def _poses(self) -> np.ndarray:

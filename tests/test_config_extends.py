@@ -30,8 +30,10 @@ def test_the_dressing_config_is_the_default_with_its_differences():
     written_out = load_config(
         DEFAULT_CONFIG,
         {
+            "rig.home_position_m": "[0.45, 0.0, 0.38]",
             "subject.kind": "arm",
             "subject.cover": "gown",
+            "subject.pose.rpy_rad": "[0.0, 0.0, 1.5707963]",
             "perception.task": "dressing",
             "perception.contact": "tip",
         },

@@ -11,6 +11,9 @@ parameters:
   force_limit_n: 3.0        # N, gentle on the arm under the gown (probing and dressing)
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
+  travel_speed_mps: 0.1     # m/s between probes (the rig's limit)
+  near_speed_mps: 0.03      # m/s, the approach near the surface estimate
+  press_speed_mps: 0.01     # m/s
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
   clearance_m: 0.015        # m, the sleeve's held edge above the mapped arm
   dress_speed_mps: 0.03     # m/s along the arm
@@ -47,6 +50,9 @@ root:
                               force_limit_n: $force_limit_n
                               press_force_n: $press_force_n
                               standoff_m: $standoff_m
+                              travel_speed_mps: $travel_speed_mps
+                              near_speed_mps: $near_speed_mps
+                              press_speed_mps: $press_speed_mps
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

@@ -59,7 +59,7 @@ class SleeveConfig:
     snag_stiffness_n_per_m: float = 300.0
     friction_coefficient: float = 0.3
     release_m: float = 0.01
-    grasp_displacement_m: float = 0.002
+    grasp_displacement_m: float = 0.0007
     n_rays: int = 24
 
     def __post_init__(self) -> None:

@@ -13,6 +13,7 @@ parameters:
   max_depth_m: 0.06         # m, press travel limit (stand-off + the surface estimate's error)
   standoff_m: 0.03          # m, fingertip clearance above the target
   travel_speed_mps: 0.05    # m/s
+  near_speed_mps: 0.01      # m/s, the approach where the fingers come near the surface estimate
   contact_deflection_m: 0.003   # m, finger deflection that counts as contact
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
   region: task              # where to probe: the task region or a part of it (`moecare skills`)
@@ -36,7 +37,10 @@ root:
                         name: approach_force_guard
                         with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
                       - skill: probe
-                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps}
+                        with:
+                          standoff_m: $standoff_m
+                          speed_mps: $travel_speed_mps
+                          near_speed_mps: $near_speed_mps
                 - skill: reset_tracking
                 - parallel:
                     name: guarded_press
