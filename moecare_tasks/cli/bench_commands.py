@@ -57,6 +57,18 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
     contact_bench.set_defaults(func=_bench_contact)
 
+    dressing_bench = benches.add_parser(
+        "dressing", help="the sleeve's path on the mapped arm, on the prior alone, on the gown"
+    )
+    dressing_bench.add_argument("--json", help="write the rows to this JSON file")
+    dressing_bench.add_argument(
+        "--seeds",
+        type=lambda text: tuple(int(v) for v in text.split(",")),
+        help="arm seeds, e.g. 101,102,103",
+    )
+    dressing_bench.add_argument("--probes", type=int, help="probes of the mapped arm (default 10)")
+    dressing_bench.set_defaults(func=_bench_dressing)
+
     faults_bench = benches.add_parser(
         "faults", help="the fault campaign: faults injected into runs, the safety promise checked"
     )
@@ -276,3 +288,19 @@ def _results(args: argparse.Namespace) -> int:
     source = Path(args.source) if args.source else results.RESULTS_DIR
     out = Path(args.out) if args.out else results.RESULTS_PAGE
     return results.write_or_check(source, out, args.check)
+
+
+def _bench_dressing(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import dressing
+
+    config = dressing.DressingBenchConfig()
+    if args.seeds:
+        config = dataclasses.replace(config, seeds=args.seeds)
+    if args.probes:
+        config = dataclasses.replace(config, n_probes=args.probes)
+    rows = dressing.run_dressing_bench(config, lambda line: print(line, file=sys.stderr))
+    write_rows(args, rows, "Dressing: the sleeve pulled along the arm")
+    print(dressing.format_table(rows))
+    return report_goals(dressing.goals(rows))
