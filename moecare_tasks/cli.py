@@ -316,16 +316,23 @@ def _bench_shape(args: argparse.Namespace) -> int:
     import dataclasses
 
     from moecare_tasks.benches import shape
+    from moecare_tasks.sim.variation import VariationConfig
 
     config = shape.ShapeBenchConfig()
     if args.frames:
         config = dataclasses.replace(config, frames=args.frames)
+    plan = [(row, VariationConfig(), False) for row in (*shape.DEFAULT_ROWS, shape.HAIR_ROW)]
+    if args.variation is not None:
+        plan = shape.variation_rows(args.variation, args.factor)
+    elif args.factor:
+        raise InputError("--factor needs --variation SEED")
     rows: list[dict] = []
-    for condition, markers, hair in (*shape.DEFAULT_ROWS, shape.HAIR_ROW):
-        rows.append(shape.run_row(condition, markers, hair, config))
+    for (condition, markers, hair), variation, calibrated in plan:
+        rows.append(shape.run_row(condition, markers, hair, config, None, variation, calibrated))
+        varied = "" if variation.seed is None else f", varied {variation.factor or 'all'}"
         print(
-            f"  {condition}, {markers} markers/finger{', hair' if hair else ''}: "
-            f"{rows[-1]['avg_cd_mm']:.2f} mm avg",
+            f"  {condition}, {markers} markers/finger{', hair' if hair else ''}{varied}"
+            f"{', calibrated' if calibrated else ''}: {rows[-1]['avg_cd_mm']:.2f} mm avg",
             file=sys.stderr,
             flush=True,
         )
@@ -367,7 +374,10 @@ def _row_counts(text: str) -> tuple[int, int, int]:
 
 
 def _bench_contact(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from moecare_tasks.benches import contact
+    from moecare_tasks.benches.varied import variation_plan
 
     config = contact.ContactBenchConfig(
         conditions=args.conditions,
@@ -375,8 +385,16 @@ def _bench_contact(args: argparse.Namespace) -> int:
         arm_seed=args.arm_seed,
         checkpoint=args.checkpoint or "",
     )
-    rows = contact.run_contact_bench(config)
-    _write_rows(args.json, rows)
+    plan = [(config.variation, False)]
+    if args.variation is not None:
+        plan = variation_plan(args.variation, args.factor)
+    elif args.factor:
+        raise InputError("--factor needs --variation SEED")
+    rows: list[dict] = []
+    for variation, calibrated in plan:
+        varied = dataclasses.replace(config, variation=variation, calibrated=calibrated)
+        rows.extend(contact.run_contact_bench(varied))
+        _write_rows(args.json, rows)
     print(contact.format_table(rows))
     return _report_goals(contact.goals(rows))
 
@@ -503,6 +521,21 @@ def _record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_variation_arguments(command: argparse.ArgumentParser) -> None:
+    from moecare_tasks.sim.variation import FACTORS
+
+    command.add_argument(
+        "--variation",
+        type=int,
+        metavar="SEED",
+        help="simulate a MOE that differs from its template (this seed): rows uncalibrated, "
+        "calibrated, and per factor alone",
+    )
+    command.add_argument(
+        "--factor", choices=FACTORS, help="with --variation: vary only this factor"
+    )
+
+
 def _add_backend_arguments(command: argparse.ArgumentParser, what: str) -> None:
     command.add_argument(
         "--backend",
@@ -623,6 +656,7 @@ def build_parser() -> argparse.ArgumentParser:
     shape = benches.add_parser("shape", help="Table I: finger shape estimation (ARAP) vs open3d")
     shape.add_argument("--json", help="write the table's rows to this JSON file")
     shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
+    _add_variation_arguments(shape)
     shape.set_defaults(func=_bench_shape)
     pipeline_bench = benches.add_parser(
         "pipeline", help="the per-frame perception chain on one core, reference vs fast path"
@@ -648,6 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--head-seed", type=int, default=7001, help="seed of the head (bald and wig rows)"
     )
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
+    _add_variation_arguments(contact_bench)
     contact_bench.set_defaults(func=_bench_contact)
 
     faults_bench = benches.add_parser(

@@ -251,13 +251,13 @@ def fit_markers_and_mount(
     seen marker (camera) mapped to the MOE frame = marker vertex + turned offset. The offsets
     have a zero-mean prior of `offset_prior_m` against seen markers' `noise_m` (a shift of
     all markers together is otherwise told from a shift of the camera only by how the
-    markers turn as the fingers bend)."""
+    markers turn as the fingers bend); a marker never seen keeps its template place."""
     M = len(frames.ids)
     surfaces = [np.asarray(x, float) for x in free_surfaces]
     Y = np.array([view.markers_cam_m for view in views])
     seen = ~np.isnan(Y).any(axis=2)
-    if seen.sum() < 6 or np.any(seen.sum(axis=0) == 0):
-        raise ValueError("every marker must be seen in at least one view to calibrate")
+    if seen.sum() < 6:
+        raise ValueError("too few markers seen to calibrate (need 6 sightings at least)")
     T = np.array(T_moe_cam0, dtype=float)
     c = np.zeros((M, 2))
     view_ids, marker_ids = np.nonzero(seen)
@@ -405,8 +405,16 @@ POSTURES_M = (
 TILTS_RAD = ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0))
 """Wrist tilts from the home pose about the TCP's x and y axes, rad (gravity sags the fingers
 differently in each, which tells the stiffness)."""
-IDENTIFY_GATE_M = 0.004
-"""A detection is a template marker's when within this of where the nominal template puts it."""
+
+
+def tilt_rotation(rx: float, ry: float) -> np.ndarray:
+    """The wrist's turn for a tilt of TILTS_RAD (about x, then the turned y)."""
+    return Rotation.from_euler("xy", [rx, ry]).as_matrix()
+
+
+IDENTIFY_GATE_M = 0.006
+"""A detection is a template marker's when within this of where the nominal template puts it,
+m (the markers are about 10 mm apart; a varied MOE's tip markers sit up to 4 mm off)."""
 SETTLE_S = 0.6
 """Wait after the servos reach a posture before a frame is taken, s."""
 
@@ -443,7 +451,7 @@ def record_template_views(
     views = []
     for rx, ry in TILTS_RAD:
         T = home_T_base_tcp.copy()
-        T[:3, :3] = T[:3, :3] @ Rotation.from_euler("xy", [rx, ry]).as_matrix()
+        T[:3, :3] = T[:3, :3] @ tilt_rotation(rx, ry)
         rig.arm.move_linear(T, speed_mps, 0.5)
         _wait(rig, dt_s, 30.0, lambda: not rig.arm.state().moving)
         for posture in POSTURES_M:
@@ -531,11 +539,14 @@ def calibrate_template(
     finally:
         rig.close()
     unseen = np.isnan(np.array([v.markers_cam_m[:, 0] for v in views])).all(axis=0)
-    if unseen.any():
+    if unseen.sum() > len(unseen) // 2:
         raise InputError(
             f"calibrate template: markers {np.flatnonzero(unseen).tolist()} were never seen; "
             "check the camera's view of the fingers and perception.keypoints"
         )
+    if unseen.any() and progress:
+        ids = np.flatnonzero(unseen).tolist()
+        progress(f"markers {ids} never seen: kept where the template puts them")
     calibration = fit_template(views, nominal, T_moe_cam, progress=progress)
     calibration.save(out)
     return calibration

@@ -39,15 +39,17 @@ from moecare_tasks.benches.pressing import (
     press_pose,
     solve_against,
 )
+from moecare_tasks.benches.varied import BenchMoe, bench_moe, goal_rows, varied_label
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import CameraConfig, SceneMesh
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
+from moecare_tasks.sim.moe_model import MoeParams
 from moecare_tasks.sim.subjects import (
     Subject,
     SubjectConfig,
     build_subject,
     caught_hair_locks,
 )
+from moecare_tasks.sim.variation import VariationConfig
 from perception import poses
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, ContactModelConfig
@@ -79,6 +81,10 @@ class ContactBenchConfig:
         smoothness: ARAP smoothness (as the shape stage).
         arap_iterations: ARAP iterations per frame.
         seed: conditions and camera noise.
+        camera: the wrist camera model.
+        variation: how the simulated MOE differs from the template perception fits (off by
+            default).
+        calibrated: perception fits a template calibrated on the (varied) MOE's free fingers.
     """
 
     conditions: tuple[int, int, int] = (30, 30, 15)
@@ -97,6 +103,8 @@ class ContactBenchConfig:
     arap_iterations: int = 8
     seed: int = 0
     camera: CameraConfig = field(default_factory=CameraConfig)
+    variation: VariationConfig = field(default_factory=VariationConfig)
+    calibrated: bool = False
 
     def __post_init__(self) -> None:
         if len(self.conditions) != len(SUBJECTS) or min(self.conditions) < 0:
@@ -122,9 +130,10 @@ def subject_config(name: str, config: ContactBenchConfig) -> SubjectConfig:
 
 @dataclass
 class _Chain:
-    """The perception chain of the bench: tracker, ARAP, estimators."""
+    """The perception chain of the bench: the MOE (as simulated and as perceived), ARAP and
+    the estimators."""
 
-    model: MoeModel
+    moe: BenchMoe
     estimator: ArapShapeEstimator
     ours: ContactEstimator
     baseline: KnnContactBaseline
@@ -143,7 +152,8 @@ def _condition(
 ) -> dict | None:
     """Press one condition through the chain; its predictions and truth, or None when the
     press never labelled a contact."""
-    model, cam = chain.model, chain.camera
+    moe = chain.moe
+    model, cam = moe.truth, chain.camera
     gt = subject.ground_truth
     region = np.flatnonzero(gt.region_mask)
     vertex = int(rng.choice(region))
@@ -153,8 +163,9 @@ def _condition(
     tilt_axis = np.cross(normal, rng.normal(size=3))
     tilt_axis /= np.linalg.norm(tilt_axis)
     axis = Rotation.from_rotvec(rng.uniform(0.0, config.tilt_rad) * tilt_axis).apply(-normal)
-    u = rng.uniform(-config.max_tendon_m, config.max_tendon_m, 4)
-    free = model.solve(u)
+    u = rng.uniform(-config.max_tendon_m, config.max_tendon_m, 4)  # as the servos read it
+    free = model.solve(moe.tendon_true(u))
+    perceived_free = moe.template_free(u)
     tip = free.surface_m[int(rng.choice(np.flatnonzero(free.surface_m[:, 2] > 0.06)))]
     T0 = press_pose(axis, rng.uniform(0.0, 2.0 * np.pi), np.zeros(3))
     T0[:3, 3] = target + 0.03 * normal - T0[:3, :3] @ tip
@@ -165,16 +176,19 @@ def _condition(
     travels = touch + np.concatenate(
         [[-config.start_clearance_m], deepest * np.arange(1, n_steps + 1) / n_steps]
     )
-    view = MarkerCamera(cam, free.marker_m)
-    chain.estimator.reset(free.surface_m)
+    view = MarkerCamera(
+        cam, perceived_free[moe.template.marker_vertex_ids], moe.T_moe_cam, moe.T_moe_cam_true
+    )
+    marker_rest = moe.markers.at(model.rest_surface_m)
+    chain.estimator.reset(perceived_free)
     warm, last, fitted, visible, caught = None, None, None, [], None
     for j, s in enumerate(travels):
         T_base_moe = moved_along(T0, direction, s)
-        truth = solve_against(model, u, subject, T_base_moe, warm)
+        truth = solve_against(model, moe.tendon_true(u), subject, T_base_moe, warm)
         if last is not None and np.linalg.norm(truth.net_force_n) > config.force_limit_n:
             break  # the force guard would stop the press here
         warm, last = truth.state, (truth, T_base_moe)
-        fingers_moe = fingers_mesh(model, truth.surface_m)
+        fingers_moe = fingers_mesh(model, truth.surface_m, marker_rest)
         fingers = fingers_moe.transformed(T_base_moe)
         meshes = [fingers, *scene]
         if strands is not None:
@@ -190,7 +204,7 @@ def _condition(
         visible.append(markers.visible.mean())
         fitted = chain.estimator.fit(
             markers.positions_moe_m,
-            rest_vertices_m=free.surface_m,
+            rest_vertices_m=perceived_free,
             iterations=3 * config.arap_iterations if j == 0 else config.arap_iterations,
         )
     truth, T_base_moe = last
@@ -198,16 +212,16 @@ def _condition(
         return None
     approach_moe = T_base_moe[:3, :3].T @ direction
     start = time.process_time()
-    probabilities, force = chain.ours.estimate(fitted, free.surface_m, approach_moe)
+    probabilities, force = chain.ours.estimate(fitted, perceived_free, approach_moe)
     seconds = time.process_time() - start
     ours = chain.ours.contact_points(fitted, probabilities)
-    features = chain.baseline.features(fitted, free.surface_m)
+    features = chain.baseline.features(fitted, perceived_free)
     segment = int(chain.baseline.predict(features)[0])
     segment_mask = chain.baseline.vertex_classes == segment
     base_point = segment_point(fitted, segment_mask, approach_moe)
-    extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe)
+    extreme = chain.extreme.mask(fitted, perceived_free, approach_moe)
     if not extreme.any():  # no finger deflected past the estimator's threshold: both extremes
-        extreme = chain.extreme.mask(fitted, free.surface_m, approach_moe, min_deflection_m=0.0)
+        extreme = chain.extreme.mask(fitted, perceived_free, approach_moe, min_deflection_m=0.0)
 
     def to_base(points: np.ndarray) -> np.ndarray:
         return poses.apply(T_base_moe, points)
@@ -267,6 +281,9 @@ def run_row(name: str, n_conditions: int, chain: _Chain, config: ContactBenchCon
         row = {
             "subject": name,
             "method": method,
+            "variation": config.variation.seed,
+            "factor": config.variation.factor,
+            "calibrated": config.calibrated,
             "conditions": len(results),
             "presses_without_contact": skipped,
             "points": len(pooled),
@@ -291,10 +308,12 @@ def run_row(name: str, n_conditions: int, chain: _Chain, config: ContactBenchCon
 
 def run_contact_bench(config: ContactBenchConfig = ContactBenchConfig()) -> list[dict]:
     """All rows: for each subject with conditions, one per method (METHODS order)."""
-    model = MoeModel(MoeParams())
-    anchors = np.flatnonzero(model.rest_surface_m[:, 2] < 1e-6)
+    moe = bench_moe(MoeParams(), config.camera, config.variation, config.calibrated, config.seed)
+    model = moe.template
+    rest = moe.template_rest()
+    anchors = np.flatnonzero(rest[:, 2] < 1e-6)
     estimator = ArapShapeEstimator(
-        model.rest_surface_m,
+        rest,
         model.surface_faces,
         model.marker_vertex_ids,
         anchor_vertex_ids=anchors,
@@ -317,7 +336,7 @@ def run_contact_bench(config: ContactBenchConfig = ContactBenchConfig()) -> list
         raise ValueError(f"no KNN baseline at {baseline_path}; `moecare train contact` writes one")
     knn = KnnContactBaseline.load(baseline_path)
     extreme = TipContactEstimator(model.finger_of_vertex)
-    chain = _Chain(model, estimator, ours, knn, extreme, config.camera)
+    chain = _Chain(moe, estimator, ours, knn, extreme, moe.camera)
     rows = []
     for name, n in zip(SUBJECTS, config.conditions, strict=True):
         if n:
@@ -328,7 +347,8 @@ def run_contact_bench(config: ContactBenchConfig = ContactBenchConfig()) -> list
 def format_table(rows: list[dict]) -> str:
     """The rows as a text table beside the paper's figures."""
     head = (
-        f"{'subject':8s}{'method':>10s}{'n':>4s}{'avg CD':>9s}{'max CD':>9s}{'paper':>13s}"
+        f"{'subject':8s}{'method':>10s}{'varied':>13s}{'cal':>4s}{'n':>4s}{'avg CD':>9s}"
+        f"{'max CD':>9s}{'paper':>13s}"
         f"{'P':>6s}{'R':>6s}{'IoU':>6s}{'F err':>7s}{'F p95':>7s}{'ms':>7s}{'seen':>6s}"
     )
     lines = [head, "-" * len(head)]
@@ -344,7 +364,8 @@ def format_table(rows: list[dict]) -> str:
             else f"{'':7s}{'':7s}{'':7s}"
         )
         lines.append(
-            f"{r['subject']:8s}{r['method']:>10s}{r['conditions']:4d}{r['avg_cd_mm']:9.2f}"
+            f"{r['subject']:8s}{r['method']:>10s}{varied_label(r):>13s}"
+            f"{'yes' if r.get('calibrated') else 'no':>4s}{r['conditions']:4d}{r['avg_cd_mm']:9.2f}"
             f"{r['max_cd_mm']:9.2f}{paper:>13s}{r['precision']:6.2f}{r['recall']:6.2f}"
             f"{r['iou']:6.2f}{force}{r['markers_visible_fraction']:6.2f}"
         )
@@ -352,7 +373,8 @@ def format_table(rows: list[dict]) -> str:
         "CD: unidirectional Chamfer distance, mm, from the predicted contact points (base frame, "
         "pooled over the conditions) to the bald ground-truth surface (paper: Table II). "
         "P/R/IoU: per-vertex against the simulator's labels. F err: net force error, N. "
-        "ms: CPU per shape."
+        "ms: CPU per shape. varied: the variation seed/factor of the simulated MOE ('all': "
+        "every factor); cal: perception fits a template calibrated on it."
     )
     return "\n".join(lines)
 
@@ -360,7 +382,8 @@ def format_table(rows: list[dict]) -> str:
 def goals(rows: list[dict]) -> dict[str, bool]:
     """The contact goals (`goals.GOALS['contact.*']`), each met or not: ours' average CD
     against the paper's on every row, below our baseline's on every row, and the network's
-    time per shape."""
+    time per shape; on a varied MOE, on its calibrated rows with every factor."""
+    rows = goal_rows(rows)
     ours = {r["subject"]: r for r in rows if r["method"] == "ours"}
     base = {r["subject"]: r for r in rows if r["method"] == "baseline"}
     share, ms = GOALS["contact.avg_cd_vs_paper"], GOALS["contact.ms_per_shape"]

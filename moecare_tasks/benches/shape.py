@@ -23,7 +23,7 @@ import open3d as o3d
 
 from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_I_MM
 from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
-from moecare_tasks.benches.varied import bench_moe
+from moecare_tasks.benches.varied import bench_moe, goal_rows, variation_plan, varied_label
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import CameraConfig, HairStrands, SceneMesh
 from moecare_tasks.sim.moe_model import ContactSpec, FingerParams, MoeParams
@@ -34,6 +34,7 @@ from perception.metrics import distances_to, sample_mesh
 
 DEFAULT_ROWS = (("side", 7, False), ("side", 4, False), ("back", 7, False), ("back", 4, False))
 HAIR_ROW = ("back", 4, True)
+ALL_ROWS = (*DEFAULT_ROWS, HAIR_ROW)
 HAIR_RGB = (0.22, 0.14, 0.09)
 
 
@@ -255,6 +256,22 @@ def run_row(
     }
 
 
+FACTOR_ROWS = (("side", 4, False), ("back", 4, False))
+"""The rows each variation factor is measured on alone (the goal's four markers per finger)."""
+
+
+def variation_rows(
+    seed: int, factor: str | None = None
+) -> list[tuple[tuple[str, int, bool], VariationConfig, bool]]:
+    """The bench's rows on a MOE varied with `seed` (`varied.variation_plan`): every row for
+    each set, except that a factor alone without `factor` is measured on FACTOR_ROWS."""
+    rows = []
+    for variation, calibrated in variation_plan(seed, factor):
+        alone = factor is None and variation.factor is not None
+        rows += [(row, variation, calibrated) for row in (FACTOR_ROWS if alone else ALL_ROWS)]
+    return rows
+
+
 def run_shape_bench(
     rows: tuple[tuple[str, int, bool], ...] = (*DEFAULT_ROWS, HAIR_ROW),
     config: ShapeBenchConfig = ShapeBenchConfig(),
@@ -267,7 +284,8 @@ def run_shape_bench(
 def format_table(rows: list[dict]) -> str:
     """The rows as a text table beside the paper's figures."""
     head = (
-        f"{'contact':8s}{'markers':>8s}{'hair':>6s}{'avg CD':>9s}{'max CD':>9s}"
+        f"{'contact':8s}{'markers':>8s}{'hair':>6s}{'varied':>13s}{'cal':>4s}"
+        f"{'avg CD':>9s}{'max CD':>9s}"
         f"{'paper':>13s}{'o3d avg':>9s}{'o3d max':>9s}{'free avg':>9s}"
         f"{'ms ours':>9s}{'ms o3d':>9s}{'seen':>6s}"
     )
@@ -276,6 +294,7 @@ def format_table(rows: list[dict]) -> str:
         paper = f"{r['paper_avg_cd_mm']:.2f}/{r['paper_max_cd_mm']:.2f}"
         lines.append(
             f"{r['condition']:8s}{r['markers_per_finger']:8d}{'yes' if r['hair'] else 'no':>6s}"
+            f"{varied_label(r):>13s}{'yes' if r.get('calibrated') else 'no':>4s}"
             f"{r['avg_cd_mm']:9.2f}{r['max_cd_mm']:9.2f}{paper:>13s}"
             f"{r['avg_cd_mm_open3d']:9.2f}{r['max_cd_mm_open3d']:9.2f}"
             f"{r['avg_cd_mm_free_shape']:9.2f}{r['ms_per_frame']:9.2f}"
@@ -283,16 +302,19 @@ def format_table(rows: list[dict]) -> str:
         )
     lines.append(
         "CD: unidirectional Chamfer distance, mm, from the ground truth hidden from the wrist "
-        "camera to the estimate (paper: Table I); 'free': the contact-free shape as estimate."
+        "camera to the estimate (paper: Table I); 'free': the contact-free shape as estimate. "
+        "varied: the variation seed/factor of the simulated MOE ('all': every factor); cal: "
+        "perception fits a template calibrated on it."
     )
     return "\n".join(lines)
 
 
 def goals(rows: list[dict]) -> dict[str, bool]:
     """The shape goals (`goals.GOALS['shape.*']`), each met or not on every row: the average
-    CD with four markers per finger (hair rows included), the time per frame, the speed-up
+    CD with four markers per finger (hair rows included; on a varied MOE, its calibrated rows
+    with every factor), the time per frame, the speed-up
     over open3d, and accuracy at least open3d's."""
-    four = [r for r in rows if r["markers_per_finger"] == 4]
+    four = [r for r in goal_rows(rows) if r["markers_per_finger"] == 4]
     cd, ms, speedup = (
         GOALS[f"shape.{k}"] for k in ("avg_cd_4_markers", "ms_per_frame", "speedup_vs_open3d")
     )

@@ -2,10 +2,10 @@
 renders, and the template perception fits (nominal, or calibrated on the varied MOE's free
 fingers through the wrist camera).
 
-The calibration views are the free fingers at `POSTURES` (tendon states, m) under each of
-`GRAVITIES` (m/s^2, MOE frame: the wrist straight down and tilted by one radian about x and
-y), rendered with camera noise, detected and identified against the nominal template's
-markers, and fitted by `template_calibration.fit_template`.
+The calibration views are those `moecare calibrate template` takes on a rig (the free fingers
+at each of its tendon postures under each of its wrist tilts), rendered with camera noise,
+detected, identified against the nominal template's markers and fitted by
+`template_calibration.fit_template`.
 """
 
 from __future__ import annotations
@@ -16,32 +16,32 @@ import numpy as np
 
 from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
 from moecare_tasks.sim.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.variation import MarkerPoints, Variation, VariationConfig, draw_variation
+from moecare_tasks.sim.variation import (
+    FACTORS,
+    MarkerPoints,
+    Variation,
+    VariationConfig,
+    draw_variation,
+)
 from moecare_tasks.template_calibration import (
+    IDENTIFY_GATE_M,
+    POSTURES_M,
+    TILTS_RAD,
     MarkerFrames,
     TemplateCalibration,
     TemplateView,
     calibrated_surface,
     fit_template,
     identify_markers,
+    tilt_rotation,
 )
 from perception import poses
 from perception.keypoints import KeypointConfig, detect_markers
 
-POSTURES = (
-    (0.0, 0.0, 0.0, 0.0),
-    (0.002, 0.0, -0.002, 0.0),
-    (0.0, 0.002, 0.0, -0.002),
-    (-0.002, 0.001, 0.002, 0.001),
+GRAVITIES = tuple(
+    tuple(tilt_rotation(rx, ry).T @ np.array([0.0, 0.0, 9.81])) for rx, ry in TILTS_RAD
 )
-_TILT = 1.0
-GRAVITIES = (
-    (0.0, 0.0, 9.81),
-    (0.0, 9.81 * np.sin(_TILT), 9.81 * np.cos(_TILT)),
-    (9.81 * np.sin(_TILT), 0.0, 9.81 * np.cos(_TILT)),
-)
-IDENTIFY_GATE_M = 0.004
-"""A detection is a template marker's when within this of where the nominal template puts it."""
+"""Gravity in the MOE frame at each tilt of the calibration (hanging straight down at none)."""
 
 
 @dataclass
@@ -93,6 +93,16 @@ class BenchMoe:
         return self.template_surface(free.surface_m)
 
 
+def variation_plan(seed: int, factor: str | None) -> list[tuple[VariationConfig, bool]]:
+    """A bench's (variation, calibrated) sets for a variation seed: all factors uncalibrated
+    and calibrated, then each factor alone uncalibrated; with `factor`, that factor alone
+    uncalibrated and calibrated."""
+    if factor is not None:
+        return [(VariationConfig(seed=seed, factor=factor), cal) for cal in (False, True)]
+    plan = [(VariationConfig(seed=seed), cal) for cal in (False, True)]
+    return plan + [(VariationConfig(seed=seed, factor=name), False) for name in FACTORS]
+
+
 def bench_moe(
     params: MoeParams,
     camera: CameraConfig,
@@ -104,8 +114,8 @@ def bench_moe(
     None) and, when `calibrated`, perceived through a template calibrated on it."""
     n_markers = 2 * params.finger.n_markers
     drawn = draw_variation(variation, n_markers) or Variation()
-    truth = MoeModel(drawn.moe_params(params)) if variation.enabled else MoeModel(params)
     nominal = MoeModel(params)
+    truth = MoeModel(drawn.moe_params(params)) if variation.enabled else nominal
     moe = BenchMoe(
         truth,
         drawn.marker_points(truth),
@@ -134,7 +144,7 @@ def calibration_views(moe: BenchMoe, rng: np.random.Generator) -> list[TemplateV
     views = []
     for gravity in GRAVITIES:
         g = np.asarray(gravity)
-        for posture in POSTURES:
+        for posture in POSTURES_M:
             u = np.asarray(posture)
             surface = moe.truth.solve(moe.tendon_true(u), gravity_m_s2=g).surface_m
             mesh = finger_mesh(
@@ -153,3 +163,22 @@ def calibration_views(moe: BenchMoe, rng: np.random.Generator) -> list[TemplateV
             )
             views.append(TemplateView(u, g, seen))
     return views
+
+
+def goal_rows(rows: list[dict]) -> list[dict]:
+    """The rows a bench's goals are judged on: on a varied MOE (any row with a variation
+    seed), its calibrated rows with every factor together; else all of them."""
+    if all(r.get("variation") is None for r in rows):
+        return rows
+    return [
+        r
+        for r in rows
+        if r.get("variation") is not None and r.get("calibrated") and r.get("factor") is None
+    ]
+
+
+def varied_label(row: dict) -> str:
+    """A row's variation as a table shows it: '—', or seed/factor ('all': every factor)."""
+    if row.get("variation") is None:
+        return "—"
+    return f"{row['variation']}/{row.get('factor') or 'all'}"
