@@ -5,21 +5,21 @@ The head form has the haircare prior's shape (the canonical fsaverage head) and 
 config's `subject.pose`; in the simulator that is `subject.head.randomize=false`, which this
 command sets. The haircare tree probes it with the surface model's offset at 0, and the
 offset is the median over probes of the contacts' signed distance to the known surface
-(`perception/offset_calibration.py`). Give the result to later runs on people with that hair
-as `--set perception.surface.contact_offset_m=VALUE`.
+(`perception/offset_calibration.py`). The run folder's `contact_offset.json` (and `--save
+FILE`) is a calibration file recording the contact estimator, hair and finger template it was
+made for; later runs on people with that hair name it as `perception.contact_offset: FILE`.
 """
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from moecare_tasks.contact_offset_file import save_contact_offset
 from moecare_tasks.errors import InputError
 from moecare_tasks.perception_setup import task_prior
-from moecare_tasks.run_folder import write_atomic
 from perception.offset_calibration import ContactOffsetFit, fit_contact_offset
 from perception.priors import PlacedPrior
 
@@ -29,7 +29,7 @@ RESULT_FILE = "contact_offset.json"
 def calibration_assignments(assignments: list[str], backend: str) -> list[str]:
     """The run's overrides: the user's, then the surface model's offset at 0 and, on the
     simulated rig, the canonical head form (later assignments win)."""
-    forced = ["perception.surface.contact_offset_m=0.0"]
+    forced = ["perception.surface.contact_offset_m=0.0", "perception.contact_offset=null"]
     if backend == "sim":
         forced.append("subject.head.randomize=false")
     return [*assignments, *forced]
@@ -41,9 +41,11 @@ def calibrate_contact_offset(
     assignments: list[str],
     out_dir: str | Path | None,
     progress: Callable[[str], None] | None = None,
+    save: str | Path | None = None,
 ) -> tuple[ContactOffsetFit, Path]:
     """Probe the head form with `tree` and fit the contact offset; returns it and the run
-    folder (which keeps the run's files and `contact_offset.json`).
+    folder (which keeps the run's files and the calibration file `contact_offset.json`, also
+    written to `save` when given).
 
     Raises:
         InputError: the tree or config is invalid, or the task is not haircare.
@@ -73,5 +75,6 @@ def calibrate_contact_offset(
     known = PlacedPrior(task_prior("haircare"), config.subject.pose.matrix())
     fit = fit_contact_offset(data["points_m"], data["probe_index"], known.sdf)
     result = {**fit.as_dict(), "run_status": outcome.status, "tree": tree}
-    write_atomic(outcome.folder / RESULT_FILE, json.dumps(result, indent=2))
+    for path in (outcome.folder / RESULT_FILE, *([save] if save else [])):
+        save_contact_offset(path, fit.offset_m, config, result)
     return fit, outcome.folder

@@ -119,14 +119,15 @@ def _calibrate_contact_offset(args: argparse.Namespace) -> int:
 
     assignments = [f"n_probes={args.probes}", *(args.set or [])]
     fit, folder = calibrate_contact_offset(
-        args.tree, args.config, assignments, args.out, print_progress
+        args.tree, args.config, assignments, args.out, print_progress, args.save
     )
     per_probe = ", ".join(f"{1e3 * v:.2f}" for v in fit.per_probe_m)
     print(
         f"contact offset {1e3 * fit.offset_m:.2f} mm (spread {1e3 * fit.spread_m:.2f} mm over "
         f"{len(fit.per_probe_m)} probes, {fit.n_contacts} contacts); per probe: {per_probe} mm"
     )
-    print(f"  use it: --set perception.surface.contact_offset_m={fit.offset_m:.5f}")
+    saved = args.save or folder / "contact_offset.json"
+    print(f"  use it: --set perception.contact_offset={saved} (or name it in the config)")
     print(f"  run folder: {folder}")
     return 0
 
@@ -751,6 +752,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     offset.add_argument("--probes", type=int, default=8, help="probes on the form")
     offset.add_argument("--out", help="run folder (default runs/<tree>-<time>)")
+    offset.add_argument(
+        "--save", help="also write the calibration file here (e.g. calibrations/NAME.json)"
+    )
     offset.set_defaults(func=_calibrate_contact_offset)
     template = calibrate.add_parser(
         "template",

@@ -85,6 +85,9 @@ class PerceptionConfig:
         template: a finger-template calibration (`moecare calibrate template`) to fit instead
             of the nominal template: its marker positions, finger length, stiffness and
             camera-to-MOE transform; None: the nominal template.
+        contact_offset: a contact-offset calibration (`moecare calibrate contact-offset
+            --save FILE`) whose offset replaces `surface.contact_offset_m`; refused when made
+            for another contact estimator, hair or template. None: `surface.contact_offset_m`.
     """
 
     backend: Literal["mock", "moecare"] = "moecare"
@@ -96,6 +99,7 @@ class PerceptionConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     surface: SurfaceServiceConfig = field(default_factory=SurfaceServiceConfig)
     template: Path | None = None
+    contact_offset: Path | None = None
 
 
 @dataclass(frozen=True)

@@ -3,12 +3,14 @@ shapes from the finger model, the camera mount, the task prior and region."""
 
 from __future__ import annotations
 
+import dataclasses
 from functools import lru_cache
 
 import numpy as np
 
 from moecare_tasks.canonical_head import canonical_head_subject_frame, head_hair_weight
 from moecare_tasks.config import AppConfig
+from moecare_tasks.contact_offset_file import load_contact_offset
 from moecare_tasks.sim.moe_model import MoeModel
 from moecare_tasks.template_calibration import (
     MarkerFrames,
@@ -95,15 +97,26 @@ def camera_on_moe(config: AppConfig) -> np.ndarray:
     return config.sim.camera.T_moe_cam()
 
 
+def surface_settings(config: AppConfig) -> SurfaceServiceConfig:
+    """The surface model's settings, with the contact offset of the calibration file
+    `perception.contact_offset` names, if any (InputError when it does not fit the config)."""
+    settings = config.perception.surface
+    if config.perception.contact_offset is None:
+        return settings
+    offset = load_contact_offset(config.perception.contact_offset, config)
+    return dataclasses.replace(settings, contact_offset_m=offset)
+
+
 def make_surface_service(
     config: AppConfig, surface: SurfaceServiceConfig | None = None
 ) -> SurfaceService:
     """The task's surface model: its prior placed at the subject's nominal pose, its region
-    following the registered prior; `surface` replaces the configured settings."""
+    following the registered prior; `surface` replaces the configured settings (default:
+    `surface_settings`)."""
     task = config.perception.task
     region = TaskRegion(task)
     service = SurfaceService(
-        surface or config.perception.surface,
+        surface or surface_settings(config),
         task_prior(task),
         config.subject.pose.matrix(),
         region,

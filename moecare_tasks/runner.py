@@ -119,6 +119,14 @@ def check_references(config: AppConfig) -> None:
             load_checkpoint(path)
         except ValueError as exc:
             raise InputError(f"{key}: {exc}") from None
+    if perception.backend == "moecare" and perception.contact_offset is not None:
+        from moecare_tasks.contact_offset_file import load_contact_offset
+
+        load_contact_offset(perception.contact_offset, config)
+    if perception.backend == "moecare" and perception.template is not None:
+        from moecare_tasks.template_calibration import load_template_calibration
+
+        load_template_calibration(perception.template, config.sim.moe)
     real = config.rig.real
     replay = config.rig.backend == "real" and real.camera_backend == "replay"
     if replay and not Path(real.replay_folder).is_dir():

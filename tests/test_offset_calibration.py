@@ -60,13 +60,15 @@ def test_no_contacts_or_mismatched_indices_are_refused():
 def test_the_run_calibrates_with_the_offset_at_zero_on_the_canonical_form():
     user = ["perception.surface.contact_offset_m=0.004", "subject.hair_thickness_m=0.005"]
     forced = calibration_assignments(user, "sim")
-    assert forced[-2:] == [
+    assert forced[-3:] == [
         "perception.surface.contact_offset_m=0.0",
+        "perception.contact_offset=null",
         "subject.head.randomize=false",
     ]
-    assert calibration_assignments(user, "real")[-1] == "perception.surface.contact_offset_m=0.0"
+    assert calibration_assignments(user, "real")[-1] == "perception.contact_offset=null"
     config = load_config(None, dict(a.split("=", 1) for a in forced))
     assert config.perception.surface.contact_offset_m == 0.0
+    assert config.perception.contact_offset is None
     assert config.subject.head.randomize is False
     assert config.subject.hair_thickness_m == 0.005
 
@@ -74,9 +76,15 @@ def test_the_run_calibrates_with_the_offset_at_zero_on_the_canonical_form():
 def test_the_command_writes_the_offset_of_its_run(tmp_path, capsys):
     out = tmp_path / "calibration"
     code = main(["calibrate", "contact-offset", "--config", str(MOCK_CONFIG), "--probes", "2",
-                 "--out", str(out)])  # fmt: skip
+                 "--out", str(out), "--save", str(tmp_path / "hair.json")])  # fmt: skip
     assert code == 0
-    result = json.loads((out / RESULT_FILE).read_text())
+    calibration = json.loads((out / RESULT_FILE).read_text())
+    assert calibration == json.loads((tmp_path / "hair.json").read_text())
+    assert (
+        calibration["made_for"]["hair_thickness_m"]
+        == load_config(MOCK_CONFIG).subject.hair_thickness_m
+    )
+    result = {**calibration["fit"], "contact_offset_m": calibration["contact_offset_m"]}
     data = np.load(out / "probe_contacts.npz")
     known = PlacedPrior(task_prior("haircare"), load_config(MOCK_CONFIG).subject.pose.matrix())
     distance = known.sdf(data["points_m"])
@@ -85,7 +93,7 @@ def test_the_command_writes_the_offset_of_its_run(tmp_path, capsys):
     ]
     assert result["n_probes"] == 2 and result["n_contacts"] == len(distance)
     assert result["contact_offset_m"] == pytest.approx(np.median(per_probe))
-    assert f"contact_offset_m={result['contact_offset_m']:.5f}" in capsys.readouterr().out
+    assert f"perception.contact_offset={tmp_path / 'hair.json'}" in capsys.readouterr().out
 
 
 def test_the_dressing_task_is_refused(tmp_path):

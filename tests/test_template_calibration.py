@@ -110,3 +110,40 @@ def test_markers_are_identified_by_the_nearest_expected_marker_within_the_gate()
     seen = identify_markers(detections, expected, gate_m=0.004)
     assert np.allclose(seen[0], detections[1]) and np.allclose(seen[1], detections[0])
     assert np.isnan(seen[2]).all()  # the far detection is nobody's
+
+
+def test_perception_template_loads_the_calibration_and_refuses_another_templates(tmp_path):
+    from moecare_tasks.config import load_config
+    from moecare_tasks.perception_setup import finger_template, template_model
+
+    config = load_config()
+    nominal = config.sim.moe
+    n = 2 * nominal.finger.n_markers
+    offsets = np.zeros((n, 3))
+    offsets[0] = [4e-4, 0.0, -3e-4]
+    T = config.sim.camera.T_moe_cam()
+    T[:3, 3] += [1e-3, 0.0, 0.0]
+    path = tmp_path / "template.json"
+    TemplateCalibration(1.02, 0.8, offsets, T, template_fingerprint(nominal)).save(path)
+    model, T_moe_cam, loaded = template_model(
+        load_config(overrides={"perception.template": str(path)})
+    )
+    assert model.params.finger.length_m == pytest.approx(1.02 * nominal.finger.length_m)
+    assert model.params.finger.youngs_modulus_pa == pytest.approx(0.8 * 85e3)
+    assert np.allclose(T_moe_cam, T)
+    template = finger_template(model, T_moe_cam, loaded)
+    marker = model.marker_vertex_ids[0]
+    moved = template.rest_vertices_m[marker] - model.rest_surface_m[marker]
+    assert np.linalg.norm(moved) == pytest.approx(5e-4, abs=5e-5)  # onto the calibrated marker
+    assert np.allclose(template.rest_vertices_m[model.marker_vertex_ids[1]],
+                       model.rest_surface_m[model.marker_vertex_ids[1]])  # fmt: skip
+    other = dataclasses.replace(nominal.finger, n_markers=4)
+    TemplateCalibration(
+        1.0,
+        1.0,
+        np.zeros((8, 3)),
+        T,
+        template_fingerprint(dataclasses.replace(nominal, finger=other)),
+    ).save(tmp_path / "four.json")
+    with pytest.raises(InputError, match="made for another finger template"):
+        template_model(load_config(overrides={"perception.template": str(tmp_path / "four.json")}))

@@ -34,7 +34,7 @@ import numpy as np
 from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_III_MM
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.evaluation import error_picture, evaluate
-from moecare_tasks.perception_setup import make_surface_service
+from moecare_tasks.perception_setup import make_surface_service, surface_settings
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.subjects import build_subject
 
@@ -208,7 +208,7 @@ def replay(
 ) -> dict[int, object]:
     """Condition a fresh surface model of `method` on the contacts, probe by probe; returns
     its reconstruction after each probe count in `checkpoints` that the run reached."""
-    surface = dataclasses.replace(config.perception.surface, method=method)
+    surface = dataclasses.replace(surface_settings(config), method=method)
     service = make_surface_service(config, surface)
     reconstructions = {}
     pairs = zip(contacts.points_m, contacts.approach, strict=True)
