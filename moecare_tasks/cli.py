@@ -429,7 +429,12 @@ def _bench_surface(args: argparse.Namespace) -> int:
         fixed_probes=args.fixed_probes,
         workers=args.workers,
         settings=tuple(args.set or ()),
+        variation=args.variation,
+        factor=args.factor,
+        calibrated=args.calibrated,
     )
+    if args.factor and args.variation is None:
+        raise InputError("--factor needs --variation SEED")
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path("runs") / f"bench-surface-{stamp}"
     print(f"bench folder: {out} (rerun with --out {out} to resume)", file=sys.stderr)
@@ -718,6 +723,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--perf", action="store_true", help="time the GP update and scoring vs an exact refit"
     )
     surface_bench.add_argument("--threads", type=int, default=2, help="torch threads (--perf)")
+    _add_variation_arguments(surface_bench)
+    surface_bench.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="calibrate the template on the (varied) rig first, and the wig's offset with it",
+    )
     surface_bench.set_defaults(func=_bench_surface)
 
     train = sub.add_parser("train", help="train the learned models").add_subparsers(

@@ -3,6 +3,7 @@ resuming; and (slow) one real probing run whose replay reproduces the run's own 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -117,3 +118,19 @@ def test_a_real_probing_run_replays_to_the_runs_own_model(tmp_path):
     assert ok >= 3 and mine[0]["n_probes"] == ok
     assert mine[0]["avg_cd_mm"] == pytest.approx(metrics["chamfer_mean_mm"], abs=0.05)
     assert (tmp_path / "rows.json").is_file() and (tmp_path / "error_vs_probes.png").is_file()
+
+
+def test_runs_carry_the_variation_template_and_each_subjects_offset():
+    base = surface.SurfaceBenchConfig(variation=4, factor="mount")
+    wig = surface.run_spec("wig", "active", base)
+    assert "sim.variation.seed=4" in wig.assignments
+    assert "sim.variation.factor=mount" in wig.assignments
+    assert f"perception.contact_offset={base.wig_offset}" in wig.assignments
+    assert "perception.contact_offset=null" in surface.run_spec("bald", "active", base).assignments
+    assert "perception.contact_offset=null" in surface.run_spec("arm", "fixed", base).assignments
+    with pytest.raises(ValueError, match="calibration first"):
+        surface.run_spec("wig", "active", dataclasses.replace(base, calibrated=True))
+    calibrated = dataclasses.replace(base, calibrated=True, template="t.json")
+    assert (
+        "perception.template=t.json" in surface.run_spec("bald", "active", calibrated).assignments
+    )

@@ -61,6 +61,16 @@ class SurfaceBenchConfig:
         wig_thickness_m: the wig's hair layer, m.
         workers: probing runs in parallel (one process each, one torch thread each).
         settings: extra `--set` assignments for every run (tree parameters or config keys).
+        wig_offset: the wig row's contact-offset calibration file (the bald head and the arm
+            run with none).
+        variation: every run on a MOE varied with this seed (`sim.variation`); None: the
+            template itself.
+        factor: with `variation`, vary this factor alone.
+        calibrated: perception fits a template calibrated on the (varied) rig first
+            (`moecare calibrate template`, kept in the bench folder), and the wig's contact
+            offset is calibrated again with it on the head form (a file made with another
+            template is refused).
+        template: the template calibration the calibrated runs use (set by the bench).
     """
 
     subjects: tuple[str, ...] = SUBJECTS
@@ -73,6 +83,11 @@ class SurfaceBenchConfig:
     wig_thickness_m: float = 0.005
     workers: int = 1
     settings: tuple[str, ...] = ()
+    wig_offset: str = "calibrations/contact_offset_hair_5mm.json"
+    variation: int | None = None
+    factor: str | None = None
+    calibrated: bool = False
+    template: str = ""
 
     def __post_init__(self) -> None:
         for name, values, valid in (
@@ -114,12 +129,62 @@ def run_spec(subject: str, strategy: str, config: SurfaceBenchConfig) -> RunSpec
     )
     if subject == "arm":
         tree, path = "dressing", REPO_ROOT / "configs" / "sim_dressing.yaml"
-        own = (f"subject.seed={config.arm_seed}",)
+        own = (f"subject.seed={config.arm_seed}", "perception.contact_offset=null")
     else:
         tree, path = "haircare", REPO_ROOT / "configs" / "sim.yaml"
         hair = config.wig_thickness_m if subject == "wig" else 0.0
-        own = (f"subject.seed={config.head_seed}", f"subject.hair_thickness_m={hair}")
-    return RunSpec(subject, strategy, tree, str(path), (*common, *own, *config.settings))
+        offset = config.wig_offset if subject == "wig" else "null"
+        own = (
+            f"subject.seed={config.head_seed}",
+            f"subject.hair_thickness_m={hair}",
+            f"perception.contact_offset={offset}",
+        )
+    varied = variation_settings(config)
+    return RunSpec(subject, strategy, tree, str(path), (*common, *own, *varied, *config.settings))
+
+
+def variation_settings(config: SurfaceBenchConfig) -> tuple[str, ...]:
+    """The `--set` assignments of the bench's variation and template calibration."""
+    out: tuple[str, ...] = ()
+    if config.variation is not None:
+        out += (f"sim.variation.seed={config.variation}",)
+        if config.factor:
+            out += (f"sim.variation.factor={config.factor}",)
+    if config.calibrated:
+        if not config.template:
+            raise ValueError("a calibrated surface bench needs its template calibration first")
+        out += (f"perception.template={config.template}",)
+    return out
+
+
+def calibrate_first(config: SurfaceBenchConfig, out_dir: Path) -> SurfaceBenchConfig:
+    """For a calibrated bench: the template calibration of the (varied) rig and, with the
+    wig among the subjects, the wig's contact offset calibrated with it on the head form;
+    each kept in `out_dir` once made. Returns the config that names them."""
+    from moecare_tasks.calibration import calibrate_contact_offset
+    from moecare_tasks.template_calibration import calibrate_template
+
+    if not config.calibrated:
+        return config
+    sim = str(REPO_ROOT / "configs" / "sim.yaml")
+    uncalibrated = dataclasses.replace(config, calibrated=False)
+    template = out_dir / "template.json"
+    if not template.is_file():
+        calibrate_template(sim, list(variation_settings(uncalibrated)), template, _show)
+    config = dataclasses.replace(config, template=str(template))
+    offset = out_dir / "contact_offset_wig.json"
+    if "wig" in config.subjects and not offset.is_file():
+        settings = [
+            "n_probes=8",
+            f"subject.hair_thickness_m={config.wig_thickness_m}",
+            *variation_settings(config),
+        ]
+        calibrate_contact_offset("haircare", sim, settings, out_dir / "offset-wig", _show, offset)
+    return dataclasses.replace(config, wig_offset=str(offset))
+
+
+def _show(line: str) -> None:
+    print(f"  calibration: {line}", file=sys.stderr, flush=True)
 
 
 def _finished(folder: Path, spec: RunSpec) -> bool:
@@ -271,7 +336,8 @@ def evaluate_run(
             if pictures and count == n:
                 picture = folder / f"error_{method}.png"
                 error_picture(ground_truth, reconstruction, picture)
-    return rows
+    varied = {"variation": config.variation, "factor": config.factor}
+    return [{**row, **varied, "calibrated": config.calibrated} for row in rows]
 
 
 def _config_overrides(spec: RunSpec) -> dict[str, str]:
@@ -403,6 +469,7 @@ def run_surface_bench(config: SurfaceBenchConfig, out_dir: Path) -> list[dict]:
     from moecare_tasks.run_folder import write_atomic
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    config = calibrate_first(config, out_dir)
     specs = [run_spec(s, k, config) for s in config.subjects for k in config.strategies]
     folders = probe_all(specs, out_dir, config.workers)
     rows: list[dict] = []
