@@ -14,6 +14,7 @@
     moecare bench shape [--json FILE] [--frames N] [--variation SEED [--factor NAME]]
     moecare bench contact [--json FILE] [--variation SEED [--factor NAME]]
     moecare bench faults [--runs N] [--sim-runs M] [--seed S] [--json FILE]
+    moecare bench dressing [--json FILE] [--seeds S,S,...] [--probes N]
     moecare bench haircare [--heads N] [--probes P] [--strokes S] [--json FILE]
     moecare bench pipeline [--json FILE] [--presses N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
