@@ -544,7 +544,7 @@ class Stroke(CareMotion):
             float, 0.5, "m/s^2", 0.01, 1.5, doc="TCP acceleration (each re-target starts at rest)"
         ),
         "gain_m_per_ns": Param(
-            float, 0.01, "m/(N s)", 0.0, 0.2, doc="depth rate per newton of force error"
+            float, 0.03, "m/(N s)", 0.0, 0.2, doc="depth rate per newton of force error"
         ),
         "max_depth_rate_mps": Param(
             float, 0.005, "m/s", 0.0005, 0.05, doc="fastest change of the pressing depth"

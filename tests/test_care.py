@@ -14,7 +14,7 @@ from skills.care import Lane
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
 RADIUS = 0.09
 STIFFNESS = 200.0
-QUICK = {"n_probes": 1, "min_contacts": 1, "max_strokes": 1}
+QUICK = {"n_probes": 1, "min_contacts": 1, "max_strokes": 1, "stroke_force_n": 0.5}
 
 
 def sphere_cap(n: int = 3000, min_z: float = 0.3) -> tuple[np.ndarray, np.ndarray]:

@@ -12,7 +12,8 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
-  stroke_force_n: 0.5       # N, the contact force the strokes hold
+  stroke_force_n: 0.2       # N, the contact force the strokes hold (the simulated fingers give
+                            # about 0.2 N at a 3 mm deflection through the hair)
   stroke_speed_mps: 0.02    # m/s, along a lane
   lane_spacing_m: 0.02      # m, about a finger's width
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
