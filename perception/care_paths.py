@@ -7,7 +7,6 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 
 @dataclass(frozen=True)
@@ -126,6 +125,8 @@ def covered_fraction(
     nonempty = [np.asarray(p, float).reshape(-1, 3) for p in paths_m if len(p)]
     if not nonempty:
         return 0.0
+    from scipy.spatial import cKDTree  # here: the skills import this module, light commands too
+
     distance = cKDTree(np.vstack(nonempty)).query(surface)[0]
     return float(weights[distance <= radius_m].sum() / weights.sum())
 

@@ -50,9 +50,10 @@ def test_the_export_is_btcpp_v4_with_subtrees_remapping_and_a_full_model(tmp_pat
         "main_tree_to_execute": "haircare",
     }
     trees = {tree.attrib["ID"]: tree for tree in root.findall("BehaviorTree")}
-    assert set(trees) == {"haircare", "probe_cycle"}
-    (call,) = trees["haircare"].iter("SubTree")
-    assert call.attrib["ID"] == "probe_cycle" and call.attrib["force_limit_n"] == "{force_limit_n}"
+    assert set(trees) == {"haircare", "probe_cycle", "stroke_cycle"}
+    calls = {call.attrib["ID"]: call for call in trees["haircare"].iter("SubTree")}
+    assert set(calls) == {"probe_cycle", "stroke_cycle"}
+    assert calls["probe_cycle"].attrib["force_limit_n"] == "{force_limit_n}"
     press = next(trees["probe_cycle"].iter("press"))
     assert press.attrib["speed_mps"] == "{press_speed_mps}"
     model = root.find("TreeNodesModel")
@@ -69,7 +70,7 @@ def test_the_export_is_btcpp_v4_with_subtrees_remapping_and_a_full_model(tmp_pat
         "RunningIsSuccess",
     }
     parameters = model.find("SubTree[@ID='haircare']")
-    assert parameters.find("input_port[@name='n_probes']").attrib["default"] == "30"
+    assert parameters.find("input_port[@name='n_probes']").attrib["default"] == "10"
 
 
 def write(tmp_path: Path, text: str, name: str = "tree.xml") -> Path:

@@ -49,7 +49,7 @@ def test_probe_without_select_probe_names_the_key_and_its_writer(tmp_path):
     (error,) = load_error(path)
     assert error.mark.file == str(path) and error.mark.line == line_of(path, "skill: probe")
     assert "skill 'probe' ('approach') needs /probe/target" in error.message
-    assert "written by select_probe" in error.hint
+    assert "written by next_lane, select_probe" in error.hint  # every writer, named
 
 
 def test_a_writer_on_one_branch_of_a_selector_is_not_enough(tmp_path):

@@ -171,7 +171,8 @@ def test_numbers_in_exponent_form_are_numbers_in_trees_configs_and_overrides(tmp
 
 def test_a_tree_file_reads_exponent_numbers(tmp_path):
     text = (REPO / "trees" / "haircare.yaml").read_text().replace("1.0e-6", "1e-7")
-    text = text.replace("subtrees/probe_cycle.yaml", str(REPO / "trees/subtrees/probe_cycle.yaml"))
+    for name in ("probe_cycle", "stroke_cycle"):
+        text = text.replace(f"subtrees/{name}.yaml", str(REPO / f"trees/subtrees/{name}.yaml"))
     assert load_tree(write(tmp_path, "h.yaml", text)).parameters["variance_target"] == 1e-7
 
 
@@ -185,7 +186,7 @@ def test_a_run_without_enough_contacts_fails_and_says_why(tmp_path, capsys):
     assert main(args + [a for s in spike for a in ("--set", s)]) == 1
     stdout = capsys.readouterr().out
     assert "haircare: failure" in stdout
-    assert "cause: reconstruct_surface: too few contacts" in stdout
+    assert "cause: reconstruct_map: too few contacts" in stdout  # the node that failed
     assert "0 probe(s) with contact, 3 needed" in stdout
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "failure" and "3 needed" in metrics["message"]

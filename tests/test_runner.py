@@ -320,7 +320,9 @@ def test_a_force_on_the_way_in_stops_the_approach(mock_session):
 
 
 def test_the_way_in_slows_where_the_fingers_come_near_the_surface_estimate(mock_session):
-    session = mock_session("haircare", "n_probes=1", "max_strokes=1", "min_contacts=1")
+    session = mock_session(
+        "haircare", "n_probes=1", "max_strokes=1", "min_contacts=1", "standoff_m=0.015"
+    )  # the stand-off inside the slow zone, so the way in crosses into it
     probe, arm = session.node("probe"), session.rig.raw_arm
     perception = session.context.perception
     near_m, near_speed = probe.params["near_clearance_m"], probe.params["near_speed_mps"]

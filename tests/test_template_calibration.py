@@ -117,7 +117,7 @@ def test_perception_template_loads_the_calibration_and_refuses_another_templates
     from moecare_tasks.perception_setup import finger_template, template_model
 
     config = load_config()
-    nominal = config.sim.moe
+    nominal = config.moe
     n = 2 * nominal.finger.n_markers
     offsets = np.zeros((n, 3))
     offsets[0] = [4e-4, 0.0, -3e-4]

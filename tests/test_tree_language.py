@@ -361,6 +361,9 @@ def test_real_tree_loads_with_resolved_parameters_and_subtree():
         "max_depth_m": 0.04,
         "press_force_n": 1.5,
         "contact_deflection_m": 0.003,
+        "free_speed_mps": 0.005,  # the defaults of what the tree does not set
+        "near_clearance_m": 0.01,
+        "clearance_std": 2.0,
     }
     assert by_skill["press"].origin == "subtree probe_cycle"
     assert by_skill["move_home"].origin == ""

@@ -596,7 +596,9 @@ def test_a_run_on_the_real_rig_keeps_what_it_measured_after_a_protective_stop(
     assert outcome.status == "fault" and "Unlock" in outcome.metrics["message"]
     assert outcome.metrics["sim_time_s"] < 60  # the run clock counts from when the rig opened
     log = (outcome.folder / "log.jsonl").read_text()
-    assert '"reading"' in log and "protective stop" in log
+    assert "protective stop" in log
+    with np.load(outcome.folder / "trajectory.npz") as trajectory:  # a row per control step
+        assert len(trajectory["t_s"]) == session.ticks + 1 and session.ticks > 0
     assert "retract refused: the arm is faulted: protective stop" in log
     assert (outcome.folder / "metrics.json").is_file()
     assert "zeroFtSensor" in names(ctl) and names(ctl).count("moveL") >= 2
