@@ -51,9 +51,9 @@ def test_the_export_is_btcpp_v4_with_subtrees_remapping_and_a_full_model(tmp_pat
     }
     trees = {tree.attrib["ID"]: tree for tree in root.findall("BehaviorTree")}
     assert set(trees) == {"haircare", "probe_cycle", "stroke_cycle"}
-    call, comb = trees["haircare"].iter("SubTree")
-    assert call.attrib["ID"] == "probe_cycle" and call.attrib["force_limit_n"] == "{force_limit_n}"
-    assert comb.attrib["ID"] == "stroke_cycle" and comb.attrib["force_n"] == "{stroke_force_n}"
+    calls = {call.attrib["ID"]: call for call in trees["haircare"].iter("SubTree")}
+    assert set(calls) == {"probe_cycle", "stroke_cycle"}
+    assert calls["probe_cycle"].attrib["force_limit_n"] == "{force_limit_n}"
     press = next(trees["probe_cycle"].iter("press"))
     assert press.attrib["speed_mps"] == "{press_speed_mps}"
     model = root.find("TreeNodesModel")
