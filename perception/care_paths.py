@@ -94,6 +94,19 @@ def lane_paths(
     return lanes
 
 
+def smoothed_normals(points_m: np.ndarray, normals: np.ndarray, window_m: float) -> np.ndarray:
+    """A path's normals averaged over `window_m` of arc around each point (renormalised), so
+    that a tool following them turns smoothly over a bumpy estimate."""
+    points = np.asarray(points_m, float).reshape(-1, 3)
+    normals = np.asarray(normals, float).reshape(-1, 3)
+    if len(points) < 2 or window_m <= 0:
+        return normals.copy()
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    near = np.abs(arc[:, None] - arc[None]) <= 0.5 * window_m
+    mean = near.astype(float) @ normals
+    return mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+
+
 def spread_points(points_m: np.ndarray, n: int, start_m: np.ndarray | None = None) -> np.ndarray:
     """Indices of `n` of the points spread over them by farthest-point sampling, the first
     nearest `start_m` (the first point when None)."""

@@ -18,7 +18,13 @@ import numpy as np
 from py_trees.common import Status
 
 from moecare_tasks.rigs.interfaces import MotionRefused
-from perception.care_paths import covered_fraction, densified, lane_paths, spread_points
+from perception.care_paths import (
+    covered_fraction,
+    densified,
+    lane_paths,
+    smoothed_normals,
+    spread_points,
+)
 from perception.service import ProbeTarget
 from skills import keys
 from skills.base import Param, Skill, register
@@ -30,6 +36,8 @@ IN_BAND = 0.5
 """A contact force within this fraction of the target counts as held."""
 PATH_STEP_M = 0.002
 """Spacing of the recorded contact paths, m."""
+NORMAL_WINDOW_M = 0.03
+"""A lane's normals are averaged over this much of it, so the fingers turn smoothly, m."""
 
 
 @dataclass
@@ -260,6 +268,7 @@ class PlanStrokes(PlanSkill):
             dropped: list[dict[str, Any]] = []
             for number, path in enumerate(paths, 1):
                 points, lane_normals = context.perception.project_to_surface(path.points_m)
+                lane_normals = smoothed_normals(points, lane_normals, NORMAL_WINDOW_M)
                 lane = Lane(number, points, lane_normals)
                 reason = self._fit(lane)
                 if isinstance(reason, Lane):
@@ -376,6 +385,8 @@ class NextLane(Skill):
             return Status.FAILURE
         lane = plan.lanes.pop(0)
         points, normals = self.context.perception.project_to_surface(lane.points_m)
+        if len(points) > 1:
+            normals = smoothed_normals(points, normals, NORMAL_WINDOW_M)
         lane = Lane(lane.index, points, normals)
         plan.current = lane
         self.write(keys.CARE_LANE, lane)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from moecare_tasks.testing import TreeSession
-from perception.care_paths import covered_fraction, lane_paths, spread_points
+from perception.care_paths import covered_fraction, lane_paths, smoothed_normals, spread_points
 from skills.care import Lane
 
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
@@ -40,6 +40,20 @@ def test_lanes_run_front_to_back_side_by_side_and_cover_the_region():
     paths = [lane.points_m for lane in lanes]
     assert covered_fraction(points, paths, 0.02) > 0.9
     assert covered_fraction(points, paths[:1], 0.02) < 0.4
+
+
+def test_smoothed_normals_turn_smoothly_over_a_bumpy_path():
+    x = np.linspace(0.0, 0.1, 21)
+    rng = np.random.default_rng(0)
+    noisy = np.column_stack([rng.normal(0, 0.3, 21), rng.normal(0, 0.3, 21), np.ones(21)])
+    smooth = smoothed_normals(np.column_stack([x, 0 * x, 0 * x]), noisy, 0.03)
+    assert np.allclose(np.linalg.norm(smooth, axis=1), 1.0)
+
+    def turn(n: np.ndarray) -> float:
+        n = n / np.linalg.norm(n, axis=1, keepdims=True)
+        return float(np.arccos(np.clip((n[1:] * n[:-1]).sum(1), -1.0, 1.0)).max())
+
+    assert turn(smooth) < 0.5 * turn(noisy)
 
 
 def test_spread_points_start_near_and_spread():
