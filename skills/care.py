@@ -472,7 +472,10 @@ class CareMotion(Skill):
         )
 
     def collect_contacts(self, in_contact: bool) -> None:
-        """Keep each new contact estimate made while in contact, for the surface model."""
+        """Keep each new contact estimate made while in contact, for the surface model
+        (with `condition_surface`)."""
+        if not self.params["condition_surface"]:
+            return
         points = self.read(keys.CONTACT_POINTS)
         if points is self.last_points:
             return
@@ -526,6 +529,7 @@ CONTACT_DEFLECTION = Param(
 )
 STANDOFF = Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off to lift to at the end")
 MAX_AGE = Param(float, 0.5, "s", 0.01, 5.0, doc="an older deformation estimate is not used")
+CONDITION = Param(bool, True, doc="condition the surface model on the contacts seen")
 
 
 @register
@@ -576,6 +580,7 @@ class Stroke(CareMotion):
         ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
+        "condition_surface": CONDITION,
     }
 
     def initialise(self) -> None:
@@ -755,6 +760,7 @@ class Pat(CareMotion):
         ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
+        "condition_surface": CONDITION,
     }
 
     def initialise(self) -> None:

@@ -113,7 +113,7 @@ def forces_while(session: TreeSession, node: str) -> list[float]:
 
 
 def test_the_stroke_holds_the_force_over_a_surface_that_rises_and_falls(tmp_path):
-    session = quick_session(tmp_path)
+    session = quick_session(tmp_path, comb_updates_map=True)
     # 3 mm above and below the estimate, every 12 cm along the lanes (base x).
     scripted_surface(session, lambda tip: RADIUS + 0.003 * np.sin(2 * np.pi * tip[0] / 0.12))
     assert session.run() == "success"

@@ -17,6 +17,8 @@ parameters:
   stroke_speed_mps: 0.02    # m/s, along a lane
   lane_spacing_m: 0.02      # m, about a finger's width
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
+  comb_updates_map: false   # the strokes' contacts condition the map (off: on the simulated
+                            # head they were mostly not true contacts and worsened it)
 subtrees:
   probe_cycle: subtrees/probe_cycle.yaml
   stroke_cycle: subtrees/stroke_cycle.yaml
@@ -81,6 +83,7 @@ root:
                             speed_mps: $stroke_speed_mps
                             standoff_m: $standoff_m
                             travel_speed_mps: $travel_speed_mps
+                            condition_surface: $comb_updates_map
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

@@ -11,6 +11,7 @@ parameters:
   standoff_m: 0.03          # m, fingertip clearance above a lane's start
   travel_speed_mps: 0.1     # m/s
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
+  condition_surface: true   # the stroke's contacts condition the surface model
 root:
   sequence:
     name: stroke_cycle
@@ -52,7 +53,11 @@ root:
                                 - skill: estimate_shape
                                 - skill: estimate_contact
                       - skill: stroke
-                        with: {force_n: $force_n, speed_mps: $speed_mps, standoff_m: $standoff_m}
+                        with:
+                          force_n: $force_n
+                          speed_mps: $speed_mps
+                          standoff_m: $standoff_m
+                          condition_surface: $condition_surface
           cleanup:
             skill: retract
             name: lift
