@@ -3,7 +3,8 @@
 It sees no images: the finger shape is the free shape (no deflection, so presses end on
 force), the contact is the fingertip, and the "surface model" is a least-squares sphere through
 the contacts. Candidates lie on a sphere known in advance (the mock rig's subject); the
-"variance" of a candidate grows with its distance from the nearest contact. Nothing here
+"variance" of a candidate grows with its distance from the nearest contact. For the dressing
+tree it offers a straight stand-in arm through the sphere. Nothing here
 pretends to be the MOE-Care pipeline; it exercises the trees end to end.
 """
 
@@ -113,9 +114,12 @@ class MockPerception:
         distance = np.linalg.norm(points - self.center, axis=1) - self.radius
         return distance - n_std * self.distance_std_m
 
-    def arm_axis(self) -> None:
-        """The stand-in's subject is a sphere, not an arm."""
-        return None
+    def arm_axis(self) -> tuple[np.ndarray, np.ndarray]:
+        """A stand-in arm for dry runs of the dressing tree: an axis through the sphere's
+        centre along base y (wrist at +y, shoulder at -y), the sphere's radius throughout;
+        the path planned on it runs over the sphere at the clearance."""
+        axis = self.center + np.array([[0.0, 0.25, 0.0], [0.0, 0.0, 0.0], [0.0, -0.3, 0.0]])
+        return axis, np.full(3, self.radius)
 
     def select_probe(
         self,

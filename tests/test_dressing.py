@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import py_trees
 import pytest
@@ -284,3 +286,19 @@ def test_bad_arm_meshes_and_covers_are_rejected_clearly(tmp_path):
         SubjectConfig(kind="head", cover="gown")
     assert SubjectConfig(kind="arm").resolved_cover == "gown"
     assert SubjectConfig(kind="head").resolved_cover == "hair"
+
+
+def test_the_dressing_tree_dresses_on_the_mock_rig_and_its_trajectory_shows_the_pull(
+    mock_session,
+):
+    outcome = mock_session("dressing", "n_probes=3").run()
+    assert outcome.status == "success"
+    metrics = json.loads((outcome.folder / "metrics.json").read_text())
+    assert metrics["dressed_fraction"] == 1.0 and metrics["n_catches"] == 0
+    assert metrics["dress_backoffs"] == 0 and metrics["dress_time_s"] > 0
+    trajectory = np.load(outcome.folder / "trajectory.npz")
+    phases = list(trajectory["phase"])
+    assert "dress" in phases
+    # The pull comes after the probes' presses, and the arm goes home after it.
+    assert phases.index("dress") > len(phases) - 1 - phases[::-1].index("press")
+    assert phases[-1] in ("travel", "idle")

@@ -32,13 +32,13 @@ from moecare_tasks.canonical_head import (
     head_hair_weight,
 )
 from moecare_tasks.errors import InputError
+from moecare_tasks.moe.fem import SdfFunction
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fingers
-from moecare_tasks.sim.fem import SdfFunction
 from perception import poses
 
 if TYPE_CHECKING:
-    from moecare_tasks.sim.moe_model import MoeParams
+    from moecare_tasks.moe.moe_model import MoeParams
 
 SKIN_RGB = (0.86, 0.66, 0.54)
 
@@ -200,6 +200,16 @@ class ContactRecord:
     force_n: np.ndarray
 
 
+@dataclass(frozen=True)
+class ToolTruth:
+    """The fingers as simulated at the latest control step: both fingertips (base frame, m)
+    and the true contact force on the tool (base frame, N; zero out of contact)."""
+
+    stamp_s: float
+    fingertips_base_m: np.ndarray
+    force_n: np.ndarray
+
+
 class GroundTruth:
     """What only evaluation may read: the bald surface, the task region and the true contacts.
 
@@ -210,6 +220,7 @@ class GroundTruth:
         region_mask: (V,) bool, vertices of `surface` in the task region (scalp, covered arm).
         params: the drawn shape parameters (scales, radii, angles), for reports.
         contacts: true contacts, one record per control step in contact.
+        tool: the fingers at the latest control step (None before the first).
     """
 
     def __init__(
@@ -226,6 +237,7 @@ class GroundTruth:
         self.region_mask = region_mask
         self.params = params
         self.contacts: list[ContactRecord] = []
+        self.tool: ToolTruth | None = None
 
     def surface_base(self) -> trimesh.Trimesh:
         """The bald surface in the base frame."""
