@@ -302,3 +302,18 @@ def test_the_dressing_tree_dresses_on_the_mock_rig_and_its_trajectory_shows_the_
     # The pull comes after the probes' presses, and the arm goes home after it.
     assert phases.index("dress") > len(phases) - 1 - phases[::-1].index("press")
     assert phases[-1] in ("travel", "idle")
+
+
+def test_run_check_refuses_a_bad_arm_mesh_with_exit_2(tmp_path, capsys):
+    from moecare_tasks.cli import main
+
+    ball = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(radius=0.1).export(ball)
+    millimetres = tmp_path / "arm_mm.ply"
+    trimesh.creation.capsule(height=500.0, radius=40.0).export(millimetres)
+    for path, says in ((ball, "does not look like an arm"), (millimetres, "must be in metres")):
+        sets = ["subject.kind=mesh", f"subject.mesh={path}", "subject.cover=gown"]
+        argv = ["run", "dressing", "--check", *[a for s in sets for a in ("--set", s)]]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"subject.mesh: subject mesh {path}" in err and says in err

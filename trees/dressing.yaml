@@ -5,7 +5,7 @@
 tree: dressing
 config: ../configs/sim_dressing.yaml   # the simulated arm under a gown, unless --config is given
 parameters:
-  n_probes: 10              # probe budget
+  n_probes: 8               # probe budget (at most 10: the session, map and dress, in 3 minutes)
   max_failed_probes: 5      # a failed probe is skipped; the budget counts it
   variance_target: 1.0e-6   # m^2, stop early below this posterior variance
   force_limit_n: 3.0        # N, gentle on the arm under the gown (probing and dressing)
@@ -16,7 +16,7 @@ parameters:
   press_speed_mps: 0.01     # m/s
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
   clearance_m: 0.015        # m, the sleeve's held edge above the mapped arm
-  dress_speed_mps: 0.03     # m/s along the arm
+  dress_speed_mps: 0.04     # m/s along the arm
   backoff_force_n: 2.2      # N, the sleeve's tension at which it backs off and re-plans
 subtrees:
   probe_cycle: subtrees/probe_cycle.yaml
