@@ -56,6 +56,7 @@ class MockPerception:
         self.points = np.zeros((0, 3))
         self.free_paths: list[tuple[np.ndarray, np.ndarray]] = []
         self.candidates = self._upper_hemisphere(200)
+        self.n_surface = max(200, int(2 * np.pi * radius_m**2 / 0.005**2))
 
     def _upper_hemisphere(self, n: int) -> np.ndarray:
         """Unit directions spread over the upper hemisphere (Fibonacci lattice)."""
@@ -98,6 +99,10 @@ class MockPerception:
         self.points = np.vstack([self.points, np.asarray(points_base_m).reshape(-1, 3)])
         return SurfaceSummary(len(self.points), float(self._variance(self.candidates).max()))
 
+    def add_contacts(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """As update_surface: the stand-in keeps every contact."""
+        return self.update_surface(points_base_m, approach_base)
+
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """The stand-in keeps no free space: it records the path and reports its summary."""
         self.free_paths.append((np.asarray(start_base_m), np.asarray(end_base_m)))
@@ -113,6 +118,17 @@ class MockPerception:
         points = np.asarray(points_base_m, float).reshape(-1, 3)
         distance = np.linalg.norm(points - self.center, axis=1) - self.radius
         return distance - n_std * self.distance_std_m
+
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """The candidates' hemisphere, densely sampled (about 5 mm apart on the mock head)."""
+        directions = self._upper_hemisphere(self.n_surface)
+        return self.center + self.radius * directions, directions
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Radially onto the known sphere."""
+        offset = np.asarray(points_base_m, float).reshape(-1, 3) - self.center
+        normals = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-12)
+        return self.center + self.radius * normals, normals
 
     def arm_axis(self) -> tuple[np.ndarray, np.ndarray]:
         """A stand-in arm for dry runs of the dressing tree: an axis through the sphere's

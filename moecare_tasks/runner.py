@@ -24,7 +24,7 @@ from py_trees.common import Status
 
 from moecare_tasks.config import AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors
-from moecare_tasks.evaluation import error_picture, evaluate, sleeve_figures
+from moecare_tasks.evaluation import error_picture, evaluate, evaluate_strokes, sleeve_figures
 from moecare_tasks.observers import RunObserver
 from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
@@ -123,6 +123,14 @@ def check_references(config: AppConfig) -> None:
             load_checkpoint(path)
         except ValueError as exc:
             raise InputError(f"{key}: {exc}") from None
+    if perception.backend == "moecare" and perception.contact_offset is not None:
+        from moecare_tasks.contact_offset_file import load_contact_offset
+
+        load_contact_offset(perception.contact_offset, config)
+    if perception.backend == "moecare" and perception.template is not None:
+        from moecare_tasks.template_calibration import load_template_calibration
+
+        load_template_calibration(perception.template, config.sim.moe)
     real = config.rig.real
     replay = config.rig.backend == "real" and real.camera_backend == "replay"
     if replay and not Path(real.replay_folder).is_dir():
@@ -401,6 +409,11 @@ class Session:
         try:
             for key, value in evaluate(ground_truth, folder.reconstruction, contacts).items():
                 folder.set_result(key, value)
+            strokes = folder.metrics.get("strokes", [])
+            if strokes:
+                truth = evaluate_strokes(ground_truth, strokes, strokes[0]["force_n"])
+                for key, value in truth.items():
+                    folder.set_result(key, value)
             if folder.reconstruction is not None:
                 error_picture(
                     ground_truth, folder.reconstruction, folder.path / "surface_error.png"

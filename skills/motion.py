@@ -183,6 +183,33 @@ def lifted_to(T_base_tcp: np.ndarray, height_m: float) -> Leg | None:
     return Leg(transit_pose(T_base_tcp, height_m))
 
 
+def transit_legs(
+    here: np.ndarray, standoff: np.ndarray, home: np.ndarray, via_home: bool
+) -> list[Leg]:
+    """The way to a stand-off pose at the home height (taken to be clear of the subject):
+    straight up from `here`, a joint move (through `home` when `via_home`) to above the
+    stand-off, straight down to it."""
+    height = float(home[2, 3])
+    lift = lifted_to(here, height)
+    above = transit_pose(standoff, height)
+    legs = [Leg(home, joint=True)] if via_home else []
+    legs.append(Leg(above, joint=True))
+    if above[2, 3] > standoff[2, 3]:
+        legs.append(Leg(standoff))
+    if lift is not None:
+        legs.insert(0, lift)
+    return legs
+
+
+def can_take(arm: Any, legs: list[Leg], then: list[tuple[np.ndarray, bool]] = ()) -> bool:
+    """Whether the arm accepts the legs from where it is, and then the `then` moves
+    ((pose, joint) pairs)."""
+    moves = [*((leg.pose, leg.joint) for leg in legs), *then]
+    if not moves:
+        return True
+    return bool(arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
+
+
 @register
 class MoveHome(MotionSkill):
     """Move the TCP to the configured home pose: first straight up to the home height (so the
@@ -228,6 +255,9 @@ class Probe(MotionSkill):
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
         "transit": Param(bool, True, doc="travel at the home height (else one straight line)"),
+        "via_home": Param(
+            bool, True, doc="transit through the home pose (else straight across when the arm can)"
+        ),
         "near_clearance_m": Param(
             float, 0.04, "m", 0.0, 0.3, doc="slow down where the fingers come this close"
         ),
@@ -263,13 +293,11 @@ class Probe(MotionSkill):
             legs = [Leg(standoff)]
         else:
             home = np.asarray(self.context.home_T_base_tcp, float)
-            lift = lifted_to(here, float(home[2, 3]))
-            above = transit_pose(standoff, float(home[2, 3]))
-            legs = [Leg(home, joint=True), Leg(above, joint=True)]
-            if above[2, 3] > standoff[2, 3]:
-                legs.append(Leg(standoff))
-            if lift is not None:
-                legs.insert(0, lift)
+            legs = transit_legs(here, standoff, home, via_home=True)
+            if not self.params["via_home"]:
+                direct = transit_legs(here, standoff, home, via_home=False)
+                if can_take(self.context.rig.arm, direct):
+                    legs = direct
         context, n_std = self.context, self.params["clearance_std"]
         return slowed_near_surface(
             here,
@@ -330,7 +358,9 @@ class Retract(MotionSkill):
 @register
 class Press(MotionSkill):
     """Advance along the approach (tool +z) until contact shows in the finger shape, the
-    press force is reached (success), or the depth limit passes without contact (failure)."""
+    press force is reached (success), or the depth limit passes without contact (failure).
+    With `free_speed_mps` above `speed_mps` it goes faster where the surface estimate leaves
+    the fingers clear, and at `speed_mps` from where contact may come."""
 
     NAME = "press"
     PHASE = "press"
@@ -343,6 +373,15 @@ class Press(MotionSkill):
         "press_force_n": Param(float, 1.5, "N", 0.1, 10.0, doc="force at which the press is done"),
         "contact_deflection_m": Param(
             float, 0.003, "m", 0.0002, 0.02, doc="finger deflection that counts as contact"
+        ),
+        "free_speed_mps": Param(
+            float, 0.005, "m/s", 0.0005, 0.05, doc="speed while clear of the estimate"
+        ),
+        "near_clearance_m": Param(
+            float, 0.01, "m", 0.0, 0.1, doc="below this clearance the press goes at speed_mps"
+        ),
+        "clearance_std": Param(
+            float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
     }
     READS = {
@@ -359,6 +398,25 @@ class Press(MotionSkill):
         arm.zero_wrench()
         self.start_T_base_tcp = arm.state().T_base_tcp.copy()
         return translated_along_tool_z(self.start_T_base_tcp, self.params["max_depth_m"])
+
+    def motion_legs(self) -> list[Leg]:
+        """One straight line; where the fingers are farther from the surface estimate than
+        `near_clearance_m` (less `clearance_std` of its standard deviations) it goes at
+        `free_speed_mps`, nearer at `speed_mps` (the speed at which contact may come)."""
+        goal = self.motion_goal()
+        params, context = self.params, self.context
+        if params["free_speed_mps"] <= params["speed_mps"]:
+            return [Leg(goal)]
+        n_std = params["clearance_std"]
+        return slowed_near_surface(
+            self.start_T_base_tcp,
+            [Leg(goal, speed_mps=params["free_speed_mps"])],
+            lambda points: context.perception.surface_clearance(points, n_std),
+            lambda T: finger_axis_points(T, context.T_tcp_moe, context.finger_length_m),
+            params["near_clearance_m"],
+            params["speed_mps"],
+            spacing_m=0.002,
+        )
 
     def check(self, state: ArmState) -> Status | None:
         shape = self.read(keys.SHAPE)

@@ -21,7 +21,7 @@ def load(folder):
 
 
 def test_every_control_step_has_a_row_with_the_documented_arrays(mock_session):
-    session = mock_session("haircare", "n_probes=3")
+    session = mock_session("haircare", "n_probes=3", "max_strokes=1")
     outcome = session.run()
     assert outcome.status == "success"
     arrays = load(outcome.folder)
@@ -36,13 +36,18 @@ def test_every_control_step_has_a_row_with_the_documented_arrays(mock_session):
 
 
 def test_the_phases_follow_the_probe_cycle(mock_session):
-    outcome = mock_session("haircare", "n_probes=3").run()
+    outcome = mock_session("haircare", "n_probes=3", "max_strokes=1").run()
     arrays = load(outcome.folder)
     phase = arrays["phase"]
     changes = phase[np.flatnonzero(np.r_[True, phase[1:] != phase[:-1]])]
     order = [p for p in changes if p in ("travel", "approach", "press", "retract")]
     assert order[:4] == ["travel", "approach", "press", "retract"]
     assert order.count("press") == 3
+    # then one comb stroke: travel to the lane, descend to contact, stroke, lift
+    after = list(changes[np.flatnonzero(changes == "press")[-1] + 1 :])
+    care = [p for p in after if p in ("travel", "approach", "stroke", "retract")]
+    assert care[1:6] == ["travel", "approach", "stroke", "retract", "travel"], care
+    assert (phase == "stroke").sum() > 100
     pressing = phase == "press"
     # the fingers were fitted while pressing; the mock's perception estimates no force: NaN
     assert np.isfinite(arrays["fingertips_base_m"][pressing]).all()

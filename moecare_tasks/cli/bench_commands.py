@@ -1,5 +1,5 @@
-"""`bench shape|pipeline|contact|dressing|faults|surface` (the paper's evaluations, in simulation)
-and `results` (the results page from their JSON)."""
+"""`bench shape|pipeline|contact|dressing|faults|haircare|surface` (the paper's evaluations,
+in simulation) and `results` (the results page from their JSON)."""
 
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     shape = benches.add_parser("shape", help="Table I: finger shape estimation (ARAP) vs open3d")
     shape.add_argument("--json", help="write the table's rows to this JSON file")
     shape.add_argument("--frames", type=int, help="pressing frames per row (default: the bench's)")
+    add_variation_arguments(shape)
     shape.set_defaults(func=_bench_shape)
     pipeline_bench = benches.add_parser(
         "pipeline", help="the per-frame perception chain on one core, reference vs fast path"
@@ -55,6 +56,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--head-seed", type=int, default=7001, help="seed of the head (bald and wig rows)"
     )
     contact_bench.add_argument("--arm-seed", type=int, default=7002, help="seed of the arm")
+    add_variation_arguments(contact_bench)
     contact_bench.set_defaults(func=_bench_contact)
 
     dressing_bench = benches.add_parser(
@@ -82,6 +84,20 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     faults_bench.add_argument("--json", help="write the table's rows to this JSON file")
     faults_bench.set_defaults(func=_bench_faults)
 
+    haircare_bench = benches.add_parser(
+        "haircare", help="comb strokes on seeded heads: on the map, the prior alone, the hair"
+    )
+    haircare_bench.add_argument("--json", help="write the table's rows to this JSON file")
+    haircare_bench.add_argument("--heads", type=int, default=2, help="seeded heads (default 2)")
+    haircare_bench.add_argument("--seed", type=int, default=101, help="first head's seed")
+    haircare_bench.add_argument("--probes", type=int, default=6, help="probes of the map rows")
+    haircare_bench.add_argument("--strokes", type=int, default=2, help="strokes per run")
+    haircare_bench.add_argument(
+        "--variants", default="mapped,prior,hair", help="rows per head (default all three)"
+    )
+    haircare_bench.add_argument("--out", help="folder for the runs (default runs/bench-haircare-*)")
+    haircare_bench.set_defaults(func=_bench_haircare)
+
     surface_bench = benches.add_parser(
         "surface", help="Table III: surface reconstruction, three methods, active vs fixed"
     )
@@ -101,6 +117,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "--perf", action="store_true", help="time the GP update and scoring vs an exact refit"
     )
     surface_bench.add_argument("--threads", type=int, default=2, help="torch threads (--perf)")
+    add_variation_arguments(surface_bench)
+    surface_bench.add_argument(
+        "--calibrated",
+        action="store_true",
+        help="calibrate the template on the (varied) rig first, and the wig's offset with it",
+    )
     surface_bench.set_defaults(func=_bench_surface)
 
 
@@ -121,16 +143,21 @@ def _bench_shape(args: argparse.Namespace) -> int:
     import dataclasses
 
     from moecare_tasks.benches import shape
+    from moecare_tasks.sim.variation import VariationConfig
 
     config = shape.ShapeBenchConfig()
     if args.frames:
         config = dataclasses.replace(config, frames=args.frames)
+    plan = [(row, VariationConfig(), False) for row in (*shape.DEFAULT_ROWS, shape.HAIR_ROW)]
+    if check_variation(args) is not None:
+        plan = shape.variation_rows(args.variation, args.factor)
     rows: list[dict] = []
-    for condition, markers, hair in (*shape.DEFAULT_ROWS, shape.HAIR_ROW):
-        rows.append(shape.run_row(condition, markers, hair, config))
+    for (condition, markers, hair), variation, calibrated in plan:
+        rows.append(shape.run_row(condition, markers, hair, config, None, variation, calibrated))
+        varied = "" if variation.seed is None else f", varied {variation.factor or 'all'}"
         print(
-            f"  {condition}, {markers} markers/finger{', hair' if hair else ''}: "
-            f"{rows[-1]['avg_cd_mm']:.2f} mm avg",
+            f"  {condition}, {markers} markers/finger{', hair' if hair else ''}{varied}"
+            f"{', calibrated' if calibrated else ''}: {rows[-1]['avg_cd_mm']:.2f} mm avg",
             file=sys.stderr,
             flush=True,
         )
@@ -159,7 +186,10 @@ def _bench_pipeline(args: argparse.Namespace) -> int:
 
 
 def _bench_contact(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from moecare_tasks.benches import contact
+    from moecare_tasks.benches.varied import variation_plan
 
     config = contact.ContactBenchConfig(
         conditions=args.conditions,
@@ -167,8 +197,14 @@ def _bench_contact(args: argparse.Namespace) -> int:
         arm_seed=args.arm_seed,
         checkpoint=args.checkpoint or "",
     )
-    rows = contact.run_contact_bench(config)
-    write_rows(args, rows, "Contact estimation (the paper's Table II)")
+    plan = [(config.variation, False)]
+    if check_variation(args) is not None:
+        plan = variation_plan(args.variation, args.factor)
+    rows: list[dict] = []
+    for variation, calibrated in plan:
+        varied = dataclasses.replace(config, variation=variation, calibrated=calibrated)
+        rows.extend(contact.run_contact_bench(varied))
+        write_rows(args, rows, "Contact estimation (the paper's Table II)")
     print(contact.format_table(rows))
     return report_goals(contact.goals(rows))
 
@@ -204,6 +240,32 @@ def _bench_faults(args: argparse.Namespace) -> int:
     return report_goals(faults.goals(table))
 
 
+def _bench_haircare(args: argparse.Namespace) -> int:
+    import time
+
+    from moecare_tasks.benches import haircare
+    from moecare_tasks.cli.common import EXIT_BAD_INPUT
+    from moecare_tasks.runner import print_progress
+
+    try:
+        config = haircare.HaircareBenchConfig(
+            heads=args.heads,
+            first_seed=args.seed,
+            n_probes=args.probes,
+            max_strokes=args.strokes,
+            variants=tuple(args.variants.split(",")),
+        )
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"bench-haircare-{stamp}"
+    rows = haircare.run_haircare_bench(config, out, print_progress)
+    write_rows(args, rows, "Haircare: comb strokes on the map, on the prior alone and on the hair")
+    print(haircare.format_table(rows))
+    return 0
+
+
 def _bench_surface(args: argparse.Namespace) -> int:
     from datetime import datetime
 
@@ -218,6 +280,9 @@ def _bench_surface(args: argparse.Namespace) -> int:
         fixed_probes=args.fixed_probes,
         workers=args.workers,
         settings=tuple(args.set or ()),
+        variation=check_variation(args),
+        factor=args.factor,
+        calibrated=args.calibrated,
     )
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path("runs") / f"bench-surface-{stamp}"
@@ -264,3 +329,47 @@ def _results(args: argparse.Namespace) -> int:
     source = Path(args.source) if args.source else results.RESULTS_DIR
     out = Path(args.out) if args.out else results.RESULTS_PAGE
     return results.write_or_check(source, out, args.check)
+
+
+def _bench_dressing(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import dressing
+
+    config = dressing.DressingBenchConfig()
+    if args.seeds:
+        config = dataclasses.replace(config, seeds=args.seeds)
+    if args.probes:
+        config = dataclasses.replace(config, n_probes=args.probes)
+    rows = dressing.run_dressing_bench(config, lambda line: print(line, file=sys.stderr))
+    write_rows(args, rows, "Dressing: the sleeve pulled along the arm")
+    print(dressing.format_table(rows))
+    return report_goals(dressing.goals(rows))
+
+
+def add_variation_arguments(command: argparse.ArgumentParser) -> None:
+    command.add_argument(
+        "--variation",
+        type=int,
+        metavar="SEED",
+        help="simulate a MOE that differs from its template (this seed): rows uncalibrated, "
+        "calibrated, and per factor alone",
+    )
+    command.add_argument("--factor", metavar="NAME", help="with --variation: vary only this factor")
+
+
+def check_variation(args: argparse.Namespace) -> int | None:
+    """The --variation seed (None without it), once --factor is checked against it and
+    against the factors the simulator varies."""
+    if args.factor is None:
+        return args.variation
+    if args.variation is None:
+        raise InputError("--factor needs --variation SEED")
+    from moecare_tasks.sim.variation import FACTORS
+
+    if args.factor not in FACTORS:
+        raise InputError(
+            f"--factor {args.factor!r} is not a variation factor",
+            hint=f"one of {', '.join(FACTORS)}",
+        )
+    return args.variation

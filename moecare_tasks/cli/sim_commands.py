@@ -22,7 +22,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     dataset.add_argument("--workers", type=positive_int, default=1)
     dataset.add_argument("--seed", type=int, default=0)
     dataset.add_argument(
-        "--shard-size", type=positive_int, default=500, help="samples per shard, the unit of work"
+        "--shard-size", type=positive_int, default=100, help="samples per shard, the unit of work"
     )
     add_backend_arguments(dataset, "shards")
     dataset.set_defaults(func=_sim_dataset)

@@ -23,7 +23,7 @@ after taring out the MOE's own weight.
 
 Over 600 lines for a reason: the parameters, the one-finger solve and the two-finger model with
 its free-shape caches are one model whose parts share its state and its invariants (one mesh
-translated, uniform gravity); the finite-element terms themselves are in sim.fem.
+translated, uniform gravity); the finite-element terms themselves are in moe.fem.
 """
 
 from __future__ import annotations
