@@ -108,14 +108,15 @@ def test_energy_gradients_and_hessian_match_finite_differences(model: MoeModel):
     for term in (finger.elastic, cable, contact):
         _, g, H = term.energy_grad_hess(x, False)
         np.testing.assert_allclose(g.ravel()[idx], _fd_gradient(term, x, idx), rtol=1e-4, atol=1e-9)
-    # The exact elastic Hessian is the derivative of its gradient.
-    _, _, H = finger.elastic.energy_grad_hess(x, False)
-    for k in idx[:4]:
-        d = np.zeros(x.size)
-        d[k] = 1e-8
-        gp = finger.elastic.energy_grad_hess(x + d.reshape(x.shape), False)[1].ravel()
-        gm = finger.elastic.energy_grad_hess(x - d.reshape(x.shape), False)[1].ravel()
-        np.testing.assert_allclose(H[:, [k]].toarray().ravel(), (gp - gm) / 2e-8, atol=1e-3)
+    # The exact elastic and cable Hessians are the derivatives of their gradients.
+    for term in (finger.elastic, cable):
+        _, _, H = term.energy_grad_hess(x, False)
+        for k in [*idx[:4], 3 * cable.nodes[len(cable.nodes) // 2] + 2]:
+            d = np.zeros(x.size)
+            d[k] = 1e-8
+            gp = term.energy_grad_hess(x + d.reshape(x.shape), False)[1].ravel()
+            gm = term.energy_grad_hess(x - d.reshape(x.shape), False)[1].ravel()
+            np.testing.assert_allclose(H[:, [k]].toarray().ravel(), (gp - gm) / 2e-8, atol=1e-3)
     # The projected Hessian is positive semi-definite.
     _, _, Hp = finger.elastic.energy_grad_hess(x, True)
     assert np.linalg.eigvalsh(Hp.toarray()).min() > -1e-8
