@@ -142,6 +142,11 @@ class PerceptionService(Protocol):
         """Condition the surface model on one probe's contact points (base frame)."""
         ...
 
+    def add_contacts(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """Condition the surface model on contacts along a care motion's path (base frame),
+        without re-registering the prior or refitting the model: cheap, for many updates."""
+        ...
+
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """Condition the surface model on a press whose fingertips went from `start_base_m` to
         `end_base_m` (base frame, m) without touching anything."""
@@ -151,6 +156,21 @@ class PerceptionService(Protocol):
         """(N,) cautious distance (m) from base points to the hidden surface: the estimate's
         signed distance less `n_std` standard deviations of it; below 0, a point may be in
         or on the subject."""
+        ...
+
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """Points (K, 3) on the current surface estimate inside the task region, spread
+        evenly (a few mm apart), and their unit outward normals (K, 3), base frame."""
+        ...
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Base points (N, 3) moved onto the current surface estimate, and the unit outward
+        normals there (N, 3)."""
+        ...
+
+    def arm_axis(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The arm as the task prior is registered now: axis points (wrist, elbow, shoulder)
+        (3, 3) and radii (3,), base frame, m; None when the task is not on an arm."""
         ...
 
     def select_probe(

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import (
     CameraConfig,
     SceneMesh,
@@ -13,7 +14,6 @@ from moecare_tasks.sim.camera import (
     render,
     strands_around_fingers,
 )
-from moecare_tasks.sim.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.subjects import SubjectConfig, SubjectPose, build_subject
 
 CAMERA = CameraConfig().resized(424, 240)
@@ -96,7 +96,7 @@ def test_gown_hides_fingertip_markers(model):
     result = model.solve(np.zeros(4))
     config = SubjectConfig(kind="arm", seed=1, gown_gap_m=0.015, gown_fold_amplitude_m=0.002)
     gowned = build_subject(config)
-    bare = build_subject(SubjectConfig(kind="arm", seed=1, gown=False))
+    bare = build_subject(SubjectConfig(kind="arm", seed=1, cover="none"))
     top = np.array([[-0.08, 0.0, 0.1]])
     d, _ = bare.sdf(top)
     top[0, 2] -= d[0]  # on the skin above the upper arm

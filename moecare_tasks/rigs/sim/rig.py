@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
 from moecare_tasks.rigs.clock import SimClock
 from moecare_tasks.rigs.interfaces import (
     RigFault,
@@ -21,9 +22,15 @@ from moecare_tasks.sim.camera import (
     HairStrands,
     SceneMesh,
 )
-from moecare_tasks.sim.moe_model import ContactSpec, MoeModel, SolveResult
-from moecare_tasks.sim.subjects import SubjectConfig, build_subject, caught_hair_locks
+from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
+from moecare_tasks.sim.subjects import (
+    SubjectConfig,
+    ToolTruth,
+    build_subject,
+    caught_hair_locks,
+)
 from moecare_tasks.sim.ur5e import UR5e
+from moecare_tasks.sim.variation import Variation, draw_variation
 from moecare_tasks.sim.wrist_sensor import WristSensor
 from perception import poses
 
@@ -52,10 +59,16 @@ class SimRig:
         home_T_base_tcp: the TCP pose the arm starts at.
         T_tcp_moe: MOE base in the TCP frame (the mount); identity when None.
         subject: who sits in front of the robot; the default head when None.
+        moe: the MOE as drawn (`AppConfig.moe`), which `config.variation` varies; the default
+            MOE when None.
 
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
         ground_truth: the subject's bald surface, task region and true contacts (evaluation only).
+        sleeve: the gown sleeve handed to the fingers on an arm subject, its state the truth
+            (evaluation only); None on other subjects or with `sleeve.enabled` false.
+        variation: how the simulated MOE differs from its template (`config.variation`; all
+            identity when off).
         safety_events: messages of force-ceiling trips.
         last_solve: convergence figures of the latest finger solve (iterations, residual_n,
             converged, max_penetration_m).
@@ -68,8 +81,10 @@ class SimRig:
         home_T_base_tcp: np.ndarray,
         T_tcp_moe: np.ndarray | None = None,
         subject: SubjectConfig | None = None,
+        moe: MoeParams | None = None,
     ):
         self.config, self.limits = config, limits
+        moe = MoeParams() if moe is None else moe
         self.subject_config = SubjectConfig() if subject is None else subject
         self.clock = SimClock()
         self.T_tcp_moe = np.eye(4) if T_tcp_moe is None else np.asarray(T_tcp_moe, float)
@@ -85,17 +100,24 @@ class SimRig:
         subject = build_subject(self.subject_config)
         self._subject = subject
         self.ground_truth = subject.ground_truth
-        self._model = MoeModel(config.moe)
+        nominal = MoeModel(moe)
+        variation = draw_variation(config.variation, len(nominal.marker_vertex_ids)) or Variation()
+        self.variation = variation
+        self._model = MoeModel(variation.moe_params(moe)) if config.variation.enabled else nominal
+        self._tendon_zero_m = variation.tendon_zero_m
+        self._tip_ids = _fingertip_ids(self._model.rest_surface_m)
         self._reach_m = _reach_radius(self._model)
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
         sensor.zero()  # the controller tares the sensor at start-up; drift builds up after
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
         self.arm = SafeArm(self._raw_arm, limits)
-        self.tendons = SimTendons(self.clock, config.servos, config.moe.finger.spool_radius_m)
+        self.tendons = SimTendons(self.clock, config.servos, moe.finger.spool_radius_m)
+        # The camera reports the mount as configured; it sees from where it really sits.
         T_tcp_cam = self.T_tcp_moe @ config.camera.T_moe_cam()
+        self._T_tcp_cam_true = self.T_tcp_moe @ variation.T_moe_cam(config.camera)
         self.camera = SimCamera(
-            config.camera,
+            variation.camera(config.camera),
             T_tcp_cam,
             _scene_meshes(subject, config.table),
             None
@@ -103,7 +125,7 @@ class SimRig:
             else subject.strands.transformed(subject.T_base_subject),
             self._model.surface_faces,
             self._model.rest_surface_m,
-            self._model.rest_surface_m[self._model.marker_vertex_ids],
+            variation.marker_points(self._model).at(self._model.rest_surface_m),
             seed=config.seed,
         )
         self.safety_events: list[str] = []
@@ -118,6 +140,17 @@ class SimRig:
         self._caught_strands: HairStrands | None = None
         self._frame_index = 0
         self._next_frame_s = 0.0
+        self.sleeve: Sleeve | None = None
+        if config.sleeve.enabled and subject.axis_m is not None:
+            self.sleeve = Sleeve(
+                config.sleeve,
+                subject.sdf,
+                subject.layer_thickness_m,
+                ArmAxis(subject.axis_m),
+                subject.T_base_subject,
+            )
+        tip = np.array([0.0, 0.0, float(self._model.rest_surface_m[:, 2].max()), 1.0])
+        self._p_tcp_tip = (self.T_tcp_moe @ tip)[:3]
         self._update(0.0)
 
     def step(self, dt_s: float) -> None:
@@ -149,12 +182,19 @@ class SimRig:
         R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
         force_tcp = R_tcp_moe @ result.net_force_n
         torque_tcp = R_tcp_moe @ result.net_torque_nm + np.cross(p_tcp_moe, force_tcp)
+        if self.sleeve is not None:
+            sleeve_tcp = self._pull_sleeve(T_base_tcp, result, dt_s)
+            force_tcp = force_tcp + sleeve_tcp
+            torque_tcp = torque_tcp + np.cross(self._p_tcp_tip, sleeve_tcp)
         self._raw_arm.sense(force_tcp, torque_tcp, dt_s)
         self.tendons.sense(result.tendon_tension_n)
+        force_base = T_base_tcp[:3, :3] @ force_tcp
+        tips_base = poses.apply(T_base_moe, result.surface_m[self._tip_ids])
+        self.ground_truth.tool = ToolTruth(now, tips_base, force_base)
         if np.any(result.contact_label):
             points = result.surface_m[result.contact_label]
             points_base = poses.apply(T_base_moe, points)
-            self.ground_truth.record(self.clock.now(), points_base, T_base_tcp[:3, :3] @ force_tcp)
+            self.ground_truth.record(now, points_base, force_base)
         self._catch_hair(result)
         if now >= self._next_frame_s - 1e-9:
             self.camera.capture(
@@ -162,7 +202,7 @@ class SimRig:
                     self._frame_index,
                     now,
                     T_base_moe,
-                    T_base_tcp @ self.camera.T_tcp_cam,
+                    T_base_tcp @ self._T_tcp_cam_true,
                     result.surface_m,
                     self._caught_strands,
                 )
@@ -170,6 +210,16 @@ class SimRig:
             self._frame_index += 1
             period = 1.0 / self.config.camera.fps
             self._next_frame_s = max(self._next_frame_s + period, now + 0.5 * period)
+
+    def _pull_sleeve(self, T_base_tcp: np.ndarray, result: SolveResult, dt_s: float) -> np.ndarray:
+        """Step the sleeve with its edge at the fingertips, held while the fingers are closed
+        on it; its force on the tool in the TCP frame, N."""
+        u = self.tendons.position
+        held = 0.5 * (u[0] - u[2]) >= self.config.sleeve.grasp_displacement_m
+        tip_base = T_base_tcp[:3, :3] @ self._p_tcp_tip + T_base_tcp[:3, 3]
+        force_base = self.sleeve.step(bool(held), tip_base, dt_s)
+        self.sleeve.observe_finger_clearance(float(np.min(result.surface_distance_m)))
+        return T_base_tcp[:3, :3].T @ force_base
 
     def _catch_hair(self, result: SolveResult) -> None:
         """Catch new locks of hair around the fingers when they enter the hair; drop them when
@@ -186,7 +236,7 @@ class SimRig:
             self._hair_episode += 1
             hair = self.subject_config
             rng = np.random.default_rng([hair.seed, 2, self._hair_episode])
-            self._caught_strands = caught_hair_locks(rng, hair, self.config.moe)
+            self._caught_strands = caught_hair_locks(rng, hair, self._model.params)
 
     def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
         T_moe_base = poses.invert(T_base_moe)
@@ -216,7 +266,7 @@ class SimRig:
                     else dataclasses.replace(free, surface_distance_m=distance)
                 )
         result = self._model.solve(
-            self.tendons.position,
+            self.tendons.position + self._tendon_zero_m,
             contact=contact,
             warm=self._warm,
             gravity_m_s2=gravity_moe,
@@ -272,7 +322,7 @@ class SimRig:
                 T[:3, :3] = rotations([fraction]).as_matrix()[0]
                 T[:3, 3] = start[:3, 3] + fraction * (T_base_moe[:3, 3] - start[:3, 3])
                 result = self._model.solve(
-                    self.tendons.position,
+                    self.tendons.position + self._tendon_zero_m,
                     contact=self._contact_at(T),
                     warm=warm,
                     gravity_m_s2=gravity_moe,
@@ -319,6 +369,13 @@ class _VertexGroups:
         if near.any():
             bound[near] = sdf(points_m[near])[0]
         return bound
+
+
+def _fingertip_ids(rest_surface_m: np.ndarray) -> np.ndarray:
+    """The vertex at each finger's tip (highest at rest; finger 0's vertices first), (2,)."""
+    half = len(rest_surface_m) // 2
+    tips = np.argmax(rest_surface_m[:half, 2]), half + np.argmax(rest_surface_m[half:, 2])
+    return np.array(tips)
 
 
 def _reach_radius(model: MoeModel) -> float:

@@ -23,7 +23,7 @@ after taring out the MOE's own weight.
 
 Over 600 lines for a reason: the parameters, the one-finger solve and the two-finger model with
 its free-shape caches are one model whose parts share its state and its invariants (one mesh
-translated, uniform gravity); the finite-element terms themselves are in sim.fem.
+translated, uniform gravity); the finite-element terms themselves are in moe.fem.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from moecare_tasks.sim.fem import (
+from moecare_tasks.moe.fem import (
     Cable,
     Gravity,
     LaggedFriction,
@@ -50,7 +50,7 @@ from moecare_tasks.sim.fem import (
     lumped_masses,
     solve_equilibrium,
 )
-from moecare_tasks.sim.finger_mesh import FingerMesh, build_finger_mesh, locate_points
+from moecare_tasks.moe.finger_mesh import FingerMesh, build_finger_mesh, locate_points
 from perception import poses
 
 XC330_TICKS_PER_REV = 4096
