@@ -303,7 +303,7 @@ def _world_rays(config: CameraConfig, R_world_cam: np.ndarray) -> tuple[np.ndarr
         dirs_cam, unit_cam = _pixel_rays(config)
         dirs, unit = dirs_cam @ R.T, unit_cam @ R.T
         dirs.flags.writeable = unit.flags.writeable = False
-        if len(_WORLD_RAYS) >= 8:
+        if len(_WORLD_RAYS) >= 4:  # a few MB each at 848x480
             _WORLD_RAYS.clear()
         cached = _WORLD_RAYS[key] = (dirs, unit)
     return cached
