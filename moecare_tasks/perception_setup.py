@@ -10,10 +10,11 @@ import numpy as np
 
 from moecare_tasks.canonical_head import canonical_head_subject_frame, head_hair_weight
 from moecare_tasks.config import AppConfig
-from moecare_tasks.contact_offset_file import load_contact_offset
+from moecare_tasks.contact_offset_file import load_contact_offset, resolve
 from moecare_tasks.sim.moe_model import MoeModel
 from moecare_tasks.template_calibration import (
     MarkerFrames,
+    TemplateCalibration,
     calibrated_surface,
     load_template_calibration,
 )
@@ -31,8 +32,9 @@ BASE_ANCHOR_M = 1e-6
 class FreeShapes:
     """Contact-free finger surfaces per tendon state and gravity (MOE frame), from the finger
     model; cached on a grid of `resolution_m` of tendon and `gravity_step_m_s2` of gravity
-    (0.2 m/s^2 is about 1.2 degrees of wrist tilt). With `marker_offsets_m` (a template
-    calibration's), each marker vertex sits on its calibrated marker."""
+    (0.2 m/s^2 is about 1.2 degrees of wrist tilt). With a template calibration's
+    `marker_offsets_m`, each marker vertex sits on its calibrated marker; with its
+    `tendon_zero_m`, the tendons are the servos' reading plus it."""
 
     def __init__(
         self,
@@ -40,8 +42,10 @@ class FreeShapes:
         resolution_m: float = 1e-5,
         gravity_step_m_s2: float = 0.2,
         marker_offsets_m: np.ndarray | None = None,
+        tendon_zero_m: np.ndarray | None = None,
     ):
         self.model = model
+        self.tendon_zero_m = np.zeros(4) if tendon_zero_m is None else np.asarray(tendon_zero_m)
         self.resolution_m = resolution_m
         self.gravity_step = gravity_step_m_s2
         self.marker_offsets_m = marker_offsets_m
@@ -49,7 +53,7 @@ class FreeShapes:
         self._solve = lru_cache(maxsize=256)(self._free)
 
     def _free(self, tendon_key: tuple[int, ...], gravity_key: tuple[int, ...]) -> np.ndarray:
-        displacement = np.asarray(tendon_key, float) * self.resolution_m
+        displacement = np.asarray(tendon_key, float) * self.resolution_m + self.tendon_zero_m
         gravity = np.asarray(gravity_key, float) * self.gravity_step
         surface = self.model.solve(displacement, gravity_m_s2=gravity).surface_m
         if self._frames is None:
@@ -149,22 +153,24 @@ def finger_template(
 
 def template_model(
     config: AppConfig,
-) -> tuple[MoeModel, np.ndarray, np.ndarray | None]:
-    """The finger model perception fits, the camera's pose on the MOE and the marker offsets:
-    the nominal template, or the calibration `perception.template` names (InputError when
-    it is missing, malformed or made for another template)."""
+) -> tuple[MoeModel, np.ndarray, TemplateCalibration | None]:
+    """The finger model perception fits, the camera's pose on the MOE and the calibration:
+    the nominal template (calibration None), or the calibration `perception.template` names
+    (InputError when it is missing, malformed or made for another template)."""
     nominal = config.sim.moe
     if config.perception.template is None:
         return MoeModel(nominal), camera_on_moe(config), None
-    calibration = load_template_calibration(config.perception.template, nominal)
+    calibration = load_template_calibration(resolve(config.perception.template), nominal)
     model = MoeModel(calibration.moe_params(nominal))
-    return model, calibration.T_moe_cam, calibration.marker_offsets_m
+    return model, calibration.T_moe_cam, calibration
 
 
 def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
     """The perception pipeline for the configured task and rig."""
     settings = config.perception
-    model, T_moe_cam, offsets = template_model(config)
+    model, T_moe_cam, calibration = template_model(config)
+    offsets = None if calibration is None else calibration.marker_offsets_m
+    zero = None if calibration is None else calibration.tendon_zero_m
     template = finger_template(model, T_moe_cam, offsets)
     surface = make_surface_service(config)
     if settings.contact == "dgcnn":
@@ -173,7 +179,7 @@ def make_moecare_perception(config: AppConfig) -> MoeCarePipeline:
         contact = TipContactEstimator(model.finger_of_vertex)
     return MoeCarePipeline(
         template,
-        FreeShapes(model, marker_offsets_m=offsets),
+        FreeShapes(model, marker_offsets_m=offsets, tendon_zero_m=zero),
         contact,
         surface,
         settings.keypoints,

@@ -12,9 +12,13 @@ camera-to-MOE transform. The fit finds
 - each marker's offset (two directions on the surface per marker),
 - the camera-to-MOE transform (T_moe_cam),
 - a finger length scale and a stiffness (Young's modulus) scale,
+- each servo's tendon zero (what the tendons really are when the servos read zero; the
+  hand-set zero of bring-up is off by some tenths of a millimetre, which bends the fingers
+  otherwise than the model and would pull the other parameters),
 
 that bring the model's markers onto the seen ones: offsets and transform by Gauss-Newton on
-the markers for given free shapes, length and stiffness by Gauss-Newton on that fit's residual
+the markers for given free shapes, length, stiffness and tendon zeros by Gauss-Newton on that
+fit's residual
 (finite differences, each a set of free solves warm-started from the last). The result is a
 JSON file (`TEMPLATE_FORMAT`) that `perception.template: FILE` loads; it records the nominal
 template it was made for, and a file made for another template is refused.
@@ -92,6 +96,8 @@ class TemplateCalibration:
         made_for: `template_fingerprint` of the nominal template.
         residual_mm: RMS distance of the seen markers from the calibrated model's, mm.
         n_views: views fitted.
+        tendon_zero_m: (4,) the tendons' true displacement when the servos read zero, m (the
+            free shapes are the model's at the read displacement plus this).
     """
 
     length_scale: float
@@ -101,6 +107,7 @@ class TemplateCalibration:
     made_for: dict
     residual_mm: float = float("nan")
     n_views: int = 0
+    tendon_zero_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
 
     def moe_params(self, nominal: MoeParams) -> MoeParams:
         """The finger model with the calibrated length and stiffness."""
@@ -121,6 +128,7 @@ class TemplateCalibration:
             "youngs_scale": self.youngs_scale,
             "marker_offsets_m": np.round(self.marker_offsets_m, 7).tolist(),
             "T_moe_cam": np.round(self.T_moe_cam, 9).tolist(),
+            "tendon_zero_m": np.round(self.tendon_zero_m, 7).tolist(),
             "residual_mm": self.residual_mm,
             "n_views": self.n_views,
         }
@@ -168,17 +176,20 @@ def load_template_calibration(path: str | Path, nominal: MoeParams) -> TemplateC
         offsets = np.asarray(data["marker_offsets_m"], dtype=float)
         T = np.asarray(data["T_moe_cam"], dtype=float)
         length, youngs = float(data["length_scale"]), float(data["youngs_scale"])
+        zero = np.asarray(data.get("tendon_zero_m", [0.0] * 4), dtype=float)
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: malformed template calibration ({exc!r})") from None
     if offsets.shape != (n_markers, 3) or not np.all(np.isfinite(offsets)):
         raise InputError(f"{path}: marker_offsets_m must be {n_markers} finite [x, y, z] rows")
     if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
         raise InputError(f"{path}: T_moe_cam must be a 4x4 rigid transform")
+    if zero.shape != (4,) or not np.all(np.abs(zero) < 0.005):
+        raise InputError(f"{path}: tendon_zero_m must be 4 displacements under 5 mm")
     if not (0.5 < length < 1.5 and 0.2 < youngs < 5.0):
         raise InputError(f"{path}: length_scale {length} or youngs_scale {youngs} out of range")
     return TemplateCalibration(
         length, youngs, offsets, T, made_for, float(data.get("residual_mm", "nan")),
-        int(data.get("n_views", 0)),
+        int(data.get("n_views", 0)), zero,
     )  # fmt: skip
 
 
@@ -300,26 +311,42 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 class _FreeSurfaces:
-    """Free shapes of the views for a (length, stiffness) scale pair, each solve warm-started
-    from the last pair's."""
+    """Free shapes of the views for calibration parameters [length scale, stiffness scale,
+    4 tendon zeros (m)], each solve warm-started from the last parameters'."""
 
     def __init__(self, nominal: MoeParams, views: Sequence[TemplateView]):
         self.nominal, self.views = nominal, views
         self._warm: list[SolveState | None] = [None] * len(views)
+        self._models: dict[tuple[float, float], MoeModel] = {}
 
-    def __call__(self, length_scale: float, youngs_scale: float) -> tuple[MoeModel, list]:
-        params = TemplateCalibration(length_scale, youngs_scale, np.zeros((0, 3)), np.eye(4), {})
-        model = MoeModel(params.moe_params(self.nominal))
+    def __call__(self, p: np.ndarray) -> tuple[MoeModel, list]:
+        key = (float(p[0]), float(p[1]))
+        if key not in self._models:
+            params = TemplateCalibration(key[0], key[1], np.zeros((0, 3)), np.eye(4), {})
+            self._models = {key: MoeModel(params.moe_params(self.nominal)), **self._models}
+            while len(self._models) > 3:
+                self._models.pop(next(reversed(self._models)))
+        model = self._models[key]
         surfaces = []
         for k, view in enumerate(self.views):
-            result = model.solve(
-                view.tendon_m, warm=self._warm[k], gravity_m_s2=view.gravity_moe_m_s2
-            )
+            u = view.tendon_m + p[2:6]
+            g = view.gravity_moe_m_s2
+            result = model.solve(u, warm=self._warm[k], gravity_m_s2=g)
             if not result.converged:
-                result = model.solve(view.tendon_m, gravity_m_s2=view.gravity_moe_m_s2)
+                result = model.solve(u, gravity_m_s2=g)
             self._warm[k] = result.state
             surfaces.append(result.surface_m)
         return model, surfaces
+
+
+PARAMETER_STEPS = np.array([0.01, 0.05, 1e-4, 1e-4, 1e-4, 1e-4])
+"""Finite-difference steps of [length scale, stiffness scale, tendon zeros (m)]."""
+PARAMETER_MOVES = np.array([0.06, 0.4, 1e-3, 1e-3, 1e-3, 1e-3])
+"""The largest change of each parameter in one Gauss-Newton step."""
+PARAMETER_BOUNDS = (
+    np.array([0.8, 0.3, -2e-3, -2e-3, -2e-3, -2e-3]),
+    np.array([1.2, 3.0, 2e-3, 2e-3, 2e-3, 2e-3]),
+)
 
 
 def fit_template(
@@ -327,56 +354,51 @@ def fit_template(
     nominal: MoeParams,
     T_moe_cam_nominal: np.ndarray,
     fit_size: bool = True,
-    iterations: int = 3,
+    iterations: int = 6,
     progress: Callable[[str], None] | None = None,
 ) -> TemplateCalibration:
-    """Fit marker offsets, T_moe_cam and (with `fit_size`) the length and stiffness scales to
-    the views (see the module docstring)."""
+    """Fit marker offsets, T_moe_cam and (with `fit_size`) the length and stiffness scales
+    and the servos' tendon zeros to the views (see the module docstring)."""
     if len(views) < 3:
         raise ValueError(f"need at least 3 views of the free fingers, got {len(views)}")
     free = _FreeSurfaces(nominal, views)
-    model, surfaces = free(1.0, 1.0)
-    frames = MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
-    fit = fit_markers_and_mount(frames, surfaces, views, T_moe_cam_nominal)
-    scales = np.ones(2)
-    steps = np.array([0.01, 0.05])
+
+    def inner(p: np.ndarray, T0: np.ndarray) -> tuple[MarkerFrames, _Fit]:
+        model, surfaces = free(p)
+        frames = MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
+        return frames, fit_markers_and_mount(frames, surfaces, views, T0)
+
+    p = np.array([1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+    frames, fit = inner(p, T_moe_cam_nominal)
     for it in range(iterations if fit_size else 0):
         columns = []
-        for j in range(2):
-            probe = scales.copy()
-            probe[j] += steps[j]
-            m, s = free(*probe)
-            f2 = fit_markers_and_mount(
-                MarkerFrames(m.rest_surface_m, m.surface_faces, m.marker_vertex_ids),
-                s,
-                views,
-                fit.T_moe_cam,
-            )
-            columns.append((f2.residual - fit.residual) / steps[j])
+        for j, step in enumerate(PARAMETER_STEPS):
+            probe = p.copy()
+            probe[j] += step
+            columns.append((inner(probe, fit.T_moe_cam)[1].residual - fit.residual) / step)
         J = np.column_stack(columns)
         delta = np.linalg.lstsq(J, -fit.residual, rcond=None)[0]
-        delta = np.clip(delta, [-0.06, -0.4], [0.06, 0.4])
-        scales = np.clip(scales + delta, [0.8, 0.3], [1.2, 3.0])
-        model, surfaces = free(*scales)
-        frames = MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
-        fit = fit_markers_and_mount(frames, surfaces, views, fit.T_moe_cam)
+        delta = np.clip(delta, -PARAMETER_MOVES, PARAMETER_MOVES)
+        p = np.clip(p + delta, *PARAMETER_BOUNDS)
+        frames, fit = inner(p, fit.T_moe_cam)
         if progress:
             rms = 1e3 * np.sqrt(np.mean(fit.residual**2) * 3)
+            zeros = ", ".join(f"{1e3 * z:+.2f}" for z in p[2:])
             progress(
-                f"template fit {it + 1}: length x{scales[0]:.4f}, "
-                f"stiffness x{scales[1]:.3f}, {rms:.3f} mm"
+                f"template fit {it + 1}: length x{p[0]:.4f}, stiffness x{p[1]:.3f}, "
+                f"tendon zeros {zeros} mm; {rms:.3f} mm RMS"
             )
-        if np.all(np.abs(delta) < [2e-4, 2e-3]):
+        if np.all(np.abs(delta) < 0.02 * PARAMETER_STEPS):
             break
-    offsets = frames.offsets(fit.coefficients)
     return TemplateCalibration(
-        float(scales[0]),
-        float(scales[1]),
-        offsets,
+        float(p[0]),
+        float(p[1]),
+        frames.offsets(fit.coefficients),
         fit.T_moe_cam,
         template_fingerprint(nominal),
         float(1e3 * np.sqrt(np.mean(fit.residual**2) * 3)),
         len(views),
+        p[2:6].copy(),
     )
 
 

@@ -125,9 +125,11 @@ def test_perception_template_loads_the_calibration_and_refuses_another_templates
     T[:3, 3] += [1e-3, 0.0, 0.0]
     path = tmp_path / "template.json"
     TemplateCalibration(1.02, 0.8, offsets, T, template_fingerprint(nominal)).save(path)
-    model, T_moe_cam, loaded = template_model(
+    model, T_moe_cam, calibration = template_model(
         load_config(overrides={"perception.template": str(path)})
     )
+    loaded = calibration.marker_offsets_m
+    assert np.array_equal(calibration.tendon_zero_m, np.zeros(4))
     assert model.params.finger.length_m == pytest.approx(1.02 * nominal.finger.length_m)
     assert model.params.finger.youngs_modulus_pa == pytest.approx(0.8 * 85e3)
     assert np.allclose(T_moe_cam, T)
@@ -147,3 +149,41 @@ def test_perception_template_loads_the_calibration_and_refuses_another_templates
     ).save(tmp_path / "four.json")
     with pytest.raises(InputError, match="made for another finger template"):
         template_model(load_config(overrides={"perception.template": str(tmp_path / "four.json")}))
+
+
+@pytest.mark.slow
+def test_the_whole_fit_recovers_the_tendon_zeros_and_improves_size_markers_and_mount():
+    """Every factor the calibration fits varied together (minutes: free solves per step). The
+    markers' bending tells the tendon zeros well; the finger length trades against the
+    markers' places along the finger within the noise, so those are checked for improving."""
+    from moecare_tasks.template_calibration import fit_template
+
+    params = MoeParams(finger=dataclasses.replace(FingerParams(), n_markers=4))
+    camera = CameraConfig()
+    drawn = draw_variation(VariationConfig(seed=8), 8)
+    drawn = dataclasses.replace(drawn, width_scale=1.0)  # not fitted: seen as a mount shift
+    true = MoeModel(drawn.moe_params(params))
+    points = drawn.marker_points(true)
+    T_true = drawn.T_moe_cam(camera)
+    rng = np.random.default_rng(1)
+    views = []
+    for g in GRAVITIES:
+        for u in POSTURES:
+            surface = true.solve(u + drawn.tendon_zero_m, gravity_m_s2=g).surface_m
+            seen = poses.apply(poses.invert(T_true), points.at(surface))
+            views.append(TemplateView(u, g, seen + rng.normal(0.0, 5e-5, seen.shape)))
+    cal = fit_template(views, params, camera.T_moe_cam())
+    assert np.abs(cal.tendon_zero_m - drawn.tendon_zero_m).max() < 1e-4
+    assert abs(cal.length_scale - drawn.length_scale) < abs(1.0 - drawn.length_scale)
+    model = MoeModel(cal.moe_params(params))
+    frames = MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
+    estimated = frames.points(cal.marker_offsets_m).at(model.rest_surface_m)
+    truth = points.at(true.rest_surface_m)
+    nominal = MoeModel(params).rest_surface_m[model.marker_vertex_ids]
+    assert (
+        np.linalg.norm(estimated - truth, axis=1).mean()
+        < np.linalg.norm(nominal - truth, axis=1).mean()
+    )
+    after = poses.invert(cal.T_moe_cam) @ T_true
+    before = poses.invert(camera.T_moe_cam()) @ T_true
+    assert np.linalg.norm(after[:3, 3]) < np.linalg.norm(before[:3, 3])

@@ -10,6 +10,7 @@ detected, identified against the nominal template's markers and fitted by
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,7 +90,11 @@ class BenchMoe:
         return calibrated_surface(frames, surface_m, self.offsets_m)
 
     def template_free(self, tendon_m: np.ndarray, gravity_m_s2=None) -> np.ndarray:
-        free = self.template.solve(np.asarray(tendon_m, float), gravity_m_s2=gravity_m_s2)
+        """The free shape perception takes for a servo reading (the calibration's tendon
+        zeros added)."""
+        zero = np.zeros(4) if self.calibration is None else self.calibration.tendon_zero_m
+        u = np.asarray(tendon_m, float) + zero
+        free = self.template.solve(u, gravity_m_s2=gravity_m_s2)
         return self.template_surface(free.surface_m)
 
 
@@ -127,13 +132,23 @@ def bench_moe(
         camera.T_moe_cam(),
     )
     if calibrated:
-        views = calibration_views(moe, np.random.default_rng([seed, 18]))
-        calibration = fit_template(views, params, camera.T_moe_cam())
+        calibration = _calibration(params, camera, variation, seed)
         moe.template = MoeModel(calibration.moe_params(params))
         moe.offsets_m = calibration.marker_offsets_m
         moe.T_moe_cam = calibration.T_moe_cam
         moe.calibration = calibration
     return moe
+
+
+@functools.lru_cache(maxsize=4)
+def _calibration(
+    params: MoeParams, camera: CameraConfig, variation: VariationConfig, seed: int
+) -> TemplateCalibration:
+    """The template calibrated on the MOE varied by `variation` (kept for the bench's other
+    rows on the same MOE)."""
+    moe = bench_moe(params, camera, variation, calibrated=False)
+    views = calibration_views(moe, np.random.default_rng([seed, 18]))
+    return fit_template(views, params, camera.T_moe_cam())
 
 
 def calibration_views(moe: BenchMoe, rng: np.random.Generator) -> list[TemplateView]:
