@@ -30,6 +30,10 @@ subject:
 perception:
   backend: moecare          # moecare (the pipeline) | mock (geometric stand-in)
   task: haircare
+  # The 5 mm hair's contact offset for the shipped network and the nominal template, measured
+  # on the head form (`moecare calibrate contact-offset --save FILE`); another hair, contact
+  # estimator or template refuses it: calibrate that one, or set this to null.
+  contact_offset: calibrations/contact_offset_hair_5mm.json
 run:
   out_root: runs
   max_duration_s: 3600      # s of rig time

@@ -10,3 +10,4 @@ perception:
   # The tip rule's contacts, not the network's: too few of the network's contact points
   # per probe to place the bending arm prior.
   contact: tip
+  contact_offset: null      # no hair: the arm under the gown is reconstructed as touched

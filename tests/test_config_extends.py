@@ -34,6 +34,7 @@ def test_the_dressing_config_is_the_default_with_its_differences():
             "subject.gown": "true",
             "perception.task": "dressing",
             "perception.contact": "tip",
+            "perception.contact_offset": "null",
         },
     )
     assert dressing == written_out
