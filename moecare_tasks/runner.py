@@ -24,11 +24,13 @@ from py_trees.common import Status
 
 from moecare_tasks.config import AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors
-from moecare_tasks.evaluation import error_picture, evaluate
+from moecare_tasks.evaluation import error_picture, evaluate, evaluate_strokes, sleeve_figures
 from moecare_tasks.observers import RunObserver
 from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
 from moecare_tasks.run_folder import RunFolder, check_run_folder, clear_run_folder
+from moecare_tasks.trajectory import FILE_NAME as TRAJECTORY_FILE
+from moecare_tasks.trajectory import TrajectoryRecorder
 from moecare_tasks.tree_files import resolve_tree
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
 from moecare_tasks.tree_nodes import Ensure
@@ -96,10 +98,12 @@ def check_references(config: AppConfig) -> None:
     """
     subject = config.subject
     if subject.kind == "mesh":
-        from moecare_tasks.sim.subjects import load_subject_mesh
+        from moecare_tasks.sim.subjects import load_subject_mesh, mesh_arm_axis
 
         try:
-            load_subject_mesh(subject.mesh)
+            mesh = load_subject_mesh(subject.mesh)
+            if subject.resolved_cover == "gown":
+                mesh_arm_axis(mesh, subject.mesh)
         except InputError as exc:
             raise InputError(f"subject.mesh: {exc.message}", exc.mark, exc.hint) from None
     perception = config.perception
@@ -126,7 +130,7 @@ def check_references(config: AppConfig) -> None:
     if perception.backend == "moecare" and perception.template is not None:
         from moecare_tasks.template_calibration import load_template_calibration
 
-        load_template_calibration(perception.template, config.sim.moe)
+        load_template_calibration(perception.template, config.moe)
     real = config.rig.real
     replay = config.rig.backend == "real" and real.camera_backend == "replay"
     if replay and not Path(real.replay_folder).is_dir():
@@ -302,14 +306,16 @@ class Session:
         self.tree.add_post_tick_handler(self.status_log)
         self.tree.setup(timeout=15.0)
         self.watcher = py_trees.blackboard.Client(name="runner")
-        for key in (keys.PROBE_STANDOFF, keys.CONTACT_FORCE, *PROBE_OUTCOME_KEYS):
+        for key in (keys.PROBE_STANDOFF, keys.CONTACT_FORCE, keys.SHAPE, *PROBE_OUTCOME_KEYS):
             self.watcher.register_key(key, access=py_trees.common.Access.READ)
         self.interrupts_in_cleanup = 0
         self.dt_s = 1.0 / config.rig.tick_hz
         self.readings_every = max(1, round(config.rig.tick_hz / 10))
         self.ticks = 0
         self.safety_logged = 0
-        self.observers: list[RunObserver] = [ReportSheet(), *observers]
+        self.retracting_safely = False
+        self.trajectory = TrajectoryRecorder(folder.path / TRAJECTORY_FILE)
+        self.observers: list[RunObserver] = [ReportSheet(), self.trajectory, *observers]
         for observer in self.observers:
             observer.started(self)
 
@@ -398,9 +404,16 @@ class Session:
         ground_truth = self.rig.ground_truth
         folder = self.folder
         contacts = np.vstack(folder.contacts) if folder.contacts else np.zeros((0, 3))
+        for key, value in sleeve_figures(getattr(self.rig, "sleeve", None)).items():
+            folder.set_result(key, value)
         try:
             for key, value in evaluate(ground_truth, folder.reconstruction, contacts).items():
                 folder.set_result(key, value)
+            strokes = folder.metrics.get("strokes", [])
+            if strokes:
+                truth = evaluate_strokes(ground_truth, strokes, strokes[0]["force_n"])
+                for key, value in truth.items():
+                    folder.set_result(key, value)
             if folder.reconstruction is not None:
                 error_picture(
                     ground_truth, folder.reconstruction, folder.path / "surface_error.png"
@@ -425,6 +438,7 @@ class Session:
         if status not in ("success", "failure"):
             self.preempt()
             standoff = self.watched(keys.PROBE_STANDOFF)
+            self.retracting_safely = True
             try:
                 outcome = safe_retract(
                     rig, standoff, self.dt_s, self.step, lambda: self.interrupts_in_cleanup > 0

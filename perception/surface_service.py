@@ -170,6 +170,15 @@ class SurfaceService:
         points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
         return region_mask(region, self._placed.to_prior(points), self._canonical)
 
+    def arm_axis(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The arm prior as registered: its axis (wrist, elbow, shoulder) (3, 3) and radii
+        (3,) in the base frame, m; None when the task prior is not an arm."""
+        if not isinstance(self._canonical, ElbowArmPrior):
+            return None
+        placed = self._placed
+        axis = placed.scale * self._canonical.axis_m @ placed.rotation.T + placed.translation_m
+        return axis[::-1].copy(), placed.scale * self._canonical.radii_m[::-1].copy()
+
     @property
     def T_base_prior(self) -> np.ndarray:
         """The current (registered) placement of the task prior."""
@@ -226,6 +235,25 @@ class SurfaceService:
             spread = cKDTree(self._contacts).query(on_sphere)[0]
         return distance - radius - n_std * spread
 
+    def task_surface(self) -> tuple[np.ndarray, np.ndarray]:
+        """Points on the current estimate inside the task region, `candidate_spacing_m` apart
+        (the probe candidates), and their outward normals, base frame."""
+        points, normals, _, in_region = self._candidate_set()
+        return points[in_region].copy(), normals[in_region].copy()
+
+    def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Base points moved onto the current estimate (Newton steps on the posterior mean;
+        radially onto the sphere of the 'sphere' method) and the outward normals there."""
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        if self.config.method == "sphere":
+            centre, radius = np.asarray(self._sphere.center_m), self._sphere.radius_m
+            offset = points - centre
+            normals = offset / np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-12)
+            return centre + radius * normals, normals
+        return project_to_surface(
+            points, self.posterior_sdf_and_gradient, self.config.selection.newton_iterations
+        )
+
     def _require_gp(self) -> None:
         if self.config.method == "sphere":
             raise ValueError("the 'sphere' method has no posterior field; use a 'gp_*' method")
@@ -281,6 +309,30 @@ class SurfaceService:
             "candidates_ms": 1e3 * (time.perf_counter() - t3),
         }
         return summary
+
+    def add_contacts(self, points_base_m: np.ndarray, approach_base: np.ndarray) -> SurfaceSummary:
+        """Condition the model on contacts found along a care motion's path (many, close
+        together): the GP (or the sphere's mesh) takes them like a probe's, but the prior is
+        not registered again and no hyperparameters are refitted, and they count as no probe.
+
+        Args:
+            points_base_m: (N, 3) contact points in the base frame.
+            approach_base: (3,) direction the fingers pressed in, into the surface.
+        """
+        points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
+        approach = np.asarray(approach_base, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(points)) or np.linalg.norm(approach) < 1e-9:
+            raise ValueError("contact points must be finite and the approach a nonzero 3-vector")
+        approach = approach / np.linalg.norm(approach)
+        points = points + self.config.contact_offset_m * approach
+        if len(points):
+            self._contacts = np.concatenate([self._contacts, points])
+            if self.config.method == "sphere":
+                self._sphere_mesh = deformed_sphere_mesh(self._contacts, self.config.sphere)[:2]
+            else:
+                self._condition(points, approach)
+            self._candidates = None
+        return SurfaceSummary(len(self._contacts), self._max_variance())
 
     def update_free_space(self, start_base_m: np.ndarray, end_base_m: np.ndarray) -> SurfaceSummary:
         """Condition the model on a press that went from `start_base_m` to `end_base_m` (the

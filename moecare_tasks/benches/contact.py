@@ -40,9 +40,9 @@ from moecare_tasks.benches.pressing import (
     solve_against,
 )
 from moecare_tasks.benches.varied import BenchMoe, bench_moe, goal_rows, varied_label
+from moecare_tasks.moe.moe_model import MoeParams
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import CameraConfig, SceneMesh
-from moecare_tasks.sim.moe_model import MoeParams
 from moecare_tasks.sim.subjects import (
     Subject,
     SubjectConfig,
@@ -124,7 +124,7 @@ def subject_config(name: str, config: ContactBenchConfig) -> SubjectConfig:
             kind="head", seed=config.head_seed, hair_thickness_m=config.wig_thickness_m
         )
     if name == "arm":
-        return SubjectConfig(kind="arm", seed=config.arm_seed, gown=True)
+        return SubjectConfig(kind="arm", seed=config.arm_seed, cover="gown")
     raise ValueError(f"unknown bench subject {name!r}; valid: {', '.join(SUBJECTS)}")
 
 
