@@ -130,7 +130,7 @@ def check_references(config: AppConfig) -> None:
     if perception.backend == "moecare" and perception.template is not None:
         from moecare_tasks.template_calibration import load_template_calibration
 
-        load_template_calibration(perception.template, config.sim.moe)
+        load_template_calibration(perception.template, config.moe)
     real = config.rig.real
     replay = config.rig.backend == "real" and real.camera_backend == "replay"
     if replay and not Path(real.replay_folder).is_dir():
