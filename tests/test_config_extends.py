@@ -36,6 +36,7 @@ def test_the_dressing_config_is_the_default_with_its_differences():
             "subject.pose.rpy_rad": "[0.0, 0.0, 1.5707963]",
             "perception.task": "dressing",
             "perception.contact": "tip",
+            "perception.contact_offset": "null",
         },
     )
     assert dressing == written_out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import py_trees
 import pytest
@@ -284,3 +286,34 @@ def test_bad_arm_meshes_and_covers_are_rejected_clearly(tmp_path):
         SubjectConfig(kind="head", cover="gown")
     assert SubjectConfig(kind="arm").resolved_cover == "gown"
     assert SubjectConfig(kind="head").resolved_cover == "hair"
+
+
+def test_the_dressing_tree_dresses_on_the_mock_rig_and_its_trajectory_shows_the_pull(
+    mock_session,
+):
+    outcome = mock_session("dressing", "n_probes=3").run()
+    assert outcome.status == "success"
+    metrics = json.loads((outcome.folder / "metrics.json").read_text())
+    assert metrics["dressed_fraction"] == 1.0 and metrics["n_catches"] == 0
+    assert metrics["dress_backoffs"] == 0 and metrics["dress_time_s"] > 0
+    trajectory = np.load(outcome.folder / "trajectory.npz")
+    phases = list(trajectory["phase"])
+    assert "dress" in phases
+    # The pull comes after the probes' presses, and the arm goes home after it.
+    assert phases.index("dress") > len(phases) - 1 - phases[::-1].index("press")
+    assert phases[-1] in ("travel", "idle")
+
+
+def test_run_check_refuses_a_bad_arm_mesh_with_exit_2(tmp_path, capsys):
+    from moecare_tasks.cli import main
+
+    ball = tmp_path / "ball.ply"
+    trimesh.creation.icosphere(radius=0.1).export(ball)
+    millimetres = tmp_path / "arm_mm.ply"
+    trimesh.creation.capsule(height=500.0, radius=40.0).export(millimetres)
+    for path, says in ((ball, "does not look like an arm"), (millimetres, "must be in metres")):
+        sets = ["subject.kind=mesh", f"subject.mesh={path}", "subject.cover=gown"]
+        argv = ["run", "dressing", "--check", *[a for s in sets for a in ("--set", s)]]
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"subject.mesh: subject mesh {path}" in err and says in err

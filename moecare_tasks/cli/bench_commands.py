@@ -1,5 +1,5 @@
-"""`bench shape|pipeline|contact|faults|haircare|surface` (the paper's evaluations, in simulation)
-and `results` (the results page from their JSON)."""
+"""`bench shape|pipeline|contact|dressing|faults|haircare|surface` (the paper's evaluations,
+in simulation) and `results` (the results page from their JSON)."""
 
 from __future__ import annotations
 
@@ -66,7 +66,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     dressing_bench.add_argument(
         "--seeds",
         type=lambda text: tuple(int(v) for v in text.split(",")),
-        help="arm seeds, e.g. 101,102,103",
+        help="arm seeds, e.g. 101,102,103 (default the bench's)",
     )
     dressing_bench.add_argument("--probes", type=int, help="probes of the mapped arm (default 10)")
     dressing_bench.set_defaults(func=_bench_dressing)
@@ -207,6 +207,22 @@ def _bench_contact(args: argparse.Namespace) -> int:
         write_rows(args, rows, "Contact estimation (the paper's Table II)")
     print(contact.format_table(rows))
     return report_goals(contact.goals(rows))
+
+
+def _bench_dressing(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from moecare_tasks.benches import dressing
+
+    config = dressing.DressingBenchConfig()
+    if args.seeds:
+        config = dataclasses.replace(config, seeds=args.seeds)
+    if args.probes:
+        config = dataclasses.replace(config, n_probes=args.probes)
+    rows = dressing.run_dressing_bench(config, lambda line: print(line, file=sys.stderr))
+    write_rows(args, rows, "Dressing: the sleeve's path on the mapped arm, the prior, the gown")
+    print(dressing.format_table(rows))
+    return report_goals(dressing.goals(rows))
 
 
 def _bench_faults(args: argparse.Namespace) -> int:
