@@ -9,11 +9,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from moecare_tasks.moe.fem import NewtonParams
 from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.moe.newton import NewtonParams
 from moecare_tasks.sim import dataset
 from moecare_tasks.sim.bench import bench
-from moecare_tasks.sim.dataset import DatasetParams, PressSampler, generate_dataset, shard_path
+from moecare_tasks.sim.dataset import DatasetParams, generate_dataset, shard_path
+from moecare_tasks.sim.press_sampler import PressSampler
 
 SMALL = DatasetParams(
     model=MoeParams(

@@ -8,16 +8,13 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
 
-from moecare_tasks.moe.fem import (
-    Cable,
+from moecare_tasks.moe.contact_terms import (
     LaggedFriction,
-    NeoHookean,
     SdfContact,
     SurfaceContact,
-    embedding_matrix,
-    lame_parameters,
     onset_penalty,
 )
+from moecare_tasks.moe.fem import Cable, NeoHookean, embedding_matrix, lame_parameters
 from moecare_tasks.moe.finger_mesh import build_finger_mesh
 from moecare_tasks.moe.moe_model import (
     ContactSpec,

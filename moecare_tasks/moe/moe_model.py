@@ -23,7 +23,8 @@ after taring out the MOE's own weight.
 
 Over 600 lines for a reason: the parameters, the one-finger solve and the two-finger model with
 its free-shape caches are one model whose parts share its state and its invariants (one mesh
-translated, uniform gravity); the finite-element terms themselves are in moe.fem.
+translated, uniform gravity); the finite-element terms and the solver are in moe.fem,
+moe.contact_terms and moe.newton.
 """
 
 from __future__ import annotations
@@ -35,22 +36,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from moecare_tasks.moe.contact_terms import LaggedFriction, SdfContact, SurfaceContact
 from moecare_tasks.moe.fem import (
     Cable,
     Gravity,
-    LaggedFriction,
     NeoHookean,
-    NewtonParams,
     NodeBlock,
-    SdfContact,
     SdfFunction,
-    SurfaceContact,
     embedding_matrix,
     lame_parameters,
     lumped_masses,
-    solve_equilibrium,
 )
 from moecare_tasks.moe.finger_mesh import FingerMesh, build_finger_mesh, locate_points
+from moecare_tasks.moe.newton import NewtonParams, solve_equilibrium
 from perception import poses
 
 XC330_TICKS_PER_REV = 4096

@@ -8,7 +8,8 @@ from collections import Counter
 import numpy as np
 
 from moecare_tasks.moe.moe_model import MoeModel
-from moecare_tasks.sim.dataset import DatasetParams, PressSampler
+from moecare_tasks.sim.dataset import DatasetParams
+from moecare_tasks.sim.press_sampler import PressSampler
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:
