@@ -1,6 +1,6 @@
 """py_trees skills for MOE-Care trees, one module per family; importing this registers them."""
 
-from skills import care, dressing, force, io, motion, perception
+from skills import care, care_plans, dressing, force, io, motion, perception
 from skills.base import REGISTRY, Param, Skill, SkillContext, get_skill
 
 __all__ = [
@@ -9,6 +9,7 @@ __all__ = [
     "Skill",
     "SkillContext",
     "care",
+    "care_plans",
     "dressing",
     "force",
     "get_skill",

@@ -24,9 +24,9 @@ SURFACE = "/surface/summary"
 RECONSTRUCTION = "/surface/reconstruction"
 """perception.service.Reconstruction of the hidden surface."""
 CARE_PLAN = "/care/plan"
-"""skills.care.CarePlan: the care motions still to do (stroke lanes or pat points), those
+"""skills.care_plans.CarePlan: the care motions still to do (stroke lanes or pat points), those
 dropped and why, and the records of those done."""
 CARE_LANE = "/care/lane"
-"""skills.care.Lane: the current stroke lane (or pat point), on the latest surface estimate."""
+"""skills.care_plans.Lane: the current stroke lane (or pat point), on the latest estimate."""
 SLEEVE_PATH = "/dress/sleeve_path"
 """perception.sleeve_path.SleevePath: where the sleeve's held edge goes along the arm."""

@@ -9,7 +9,7 @@ import pytest
 
 from moecare_tasks.testing import TreeSession
 from perception.care_paths import covered_fraction, lane_paths, smoothed_normals, spread_points
-from skills.care import Lane
+from skills.care_plans import Lane
 
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
 RADIUS = 0.09
