@@ -19,7 +19,7 @@ from moecare_tasks.report import (
     surface_std_m,
 )
 from moecare_tasks.runner import Session
-from moecare_tasks.sim.subjects import GroundTruth
+from moecare_tasks.sim.subject_types import GroundTruth
 
 
 def synthetic(error: bool) -> ReportData:

@@ -14,7 +14,8 @@ from moecare_tasks.sim.camera import (
     render,
     strands_around_fingers,
 )
-from moecare_tasks.sim.subjects import SubjectConfig, SubjectPose, build_subject
+from moecare_tasks.sim.subject_types import SubjectConfig, SubjectPose
+from moecare_tasks.sim.subjects import build_subject
 
 CAMERA = CameraConfig().resized(424, 240)
 

@@ -11,7 +11,7 @@ from moecare_tasks.moe.moe_model import FingerParams, MoeParams
 from moecare_tasks.rigs.interfaces import Arm, Camera, MotionRefused, SafetyLimits, Tendons
 from moecare_tasks.rigs.sim import SimRig, SimRigConfig
 from moecare_tasks.sim.camera import CameraConfig
-from moecare_tasks.sim.subjects import GroundTruth, Subject, SubjectConfig, SubjectPose
+from moecare_tasks.sim.subject_types import GroundTruth, Subject, SubjectConfig, SubjectPose
 from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
 
 # A coarser finger and a tiny camera keep every step cheap.

@@ -5,16 +5,13 @@ import pytest
 import trimesh
 
 from moecare_tasks.errors import InputError
-from moecare_tasks.sim.subjects import (
+from moecare_tasks.sim.subject_types import (
     ArmShapeConfig,
     HeadShapeConfig,
     SubjectConfig,
     SubjectPose,
-    build_subject,
-    canonical_head,
-    random_arm,
-    random_head,
 )
+from moecare_tasks.sim.subjects import build_subject, canonical_head, random_arm, random_head
 
 
 def test_canonical_head_is_the_closed_fsaverage_scalp_in_metres():

@@ -32,7 +32,8 @@ from scipy.spatial import cKDTree
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.perception_setup import make_surface_service
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
-from moecare_tasks.sim.subjects import Subject, build_subject
+from moecare_tasks.sim.subject_types import Subject
+from moecare_tasks.sim.subjects import build_subject
 from perception import poses
 from perception.sleeve_path import plan_sleeve_path
 from perception.surface_service import SurfaceService

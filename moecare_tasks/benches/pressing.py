@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim.camera import CameraConfig, SceneMesh, finger_mesh, render
-from moecare_tasks.sim.subjects import Subject
+from moecare_tasks.sim.subject_types import Subject
 from perception import poses
 from perception.keypoints import KeypointConfig, detect_markers
 from perception.marker_tracking import MarkerTracker, TrackingConfig

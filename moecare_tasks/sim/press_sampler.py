@@ -54,16 +54,18 @@ def _draw_object(kind: str, object_seed: int, p: DatasetParams):
         sdf = shapes.Box(half_extents_m=tuple(params[:3]))
     elif kind == "head":
         from moecare_tasks.sim import subjects
+        from moecare_tasks.sim.subject_types import HeadShapeConfig
 
-        vertices, faces, _, head = subjects.random_head(subjects.HeadShapeConfig(), rng)
+        vertices, faces, _, head = subjects.random_head(HeadShapeConfig(), rng)
         params[:3] = head["scale"]
         sdf = shapes.MeshSdf(vertices, faces)
         if rng.uniform() < p.layered_fraction:
             layer = rng.uniform(*p.hair_thickness_m)
     elif kind == "arm":
         from moecare_tasks.sim import subjects
+        from moecare_tasks.sim.subject_types import ArmShapeConfig
 
-        arm = subjects.random_arm(subjects.ArmShapeConfig(), rng)
+        arm = subjects.random_arm(ArmShapeConfig(), rng)
         shoulder, elbow, wrist = subjects.arm_axis_points(arm)
         params[:6] = [
             arm[k]

@@ -23,12 +23,8 @@ from moecare_tasks.sim.camera import (
     SceneMesh,
 )
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
-from moecare_tasks.sim.subjects import (
-    SubjectConfig,
-    ToolTruth,
-    build_subject,
-    caught_hair_locks,
-)
+from moecare_tasks.sim.subject_types import SubjectConfig, ToolTruth
+from moecare_tasks.sim.subjects import build_subject, caught_hair_locks
 from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.variation import Variation, draw_variation
 from moecare_tasks.sim.wrist_sensor import WristSensor
