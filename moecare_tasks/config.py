@@ -22,7 +22,7 @@ from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits, pose_from
 from moecare_tasks.rigs.mock import MockRigConfig
 from moecare_tasks.rigs.real import RealRigConfig
 from moecare_tasks.rigs.sim.config import SimRigConfig
-from moecare_tasks.sim.subject_types import SubjectConfig
+from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.typed_yaml import apply_overrides, build
 from perception.contact_model import ContactModelConfig
 from perception.keypoints import KeypointConfig

@@ -21,7 +21,7 @@ def make_rig(config: AppConfig) -> Rig:
     if rig.backend == "mock":
         return MockRig(rig.mock, rig.mount, rig.limits, rig.home_T_base_tcp)
     if rig.backend == "sim":
-        from moecare_tasks.rigs.sim import SimRig
+        from moecare_tasks.rigs.sim.rig import SimRig
 
         return SimRig(
             config.sim,

@@ -14,8 +14,8 @@ from moecare_tasks.errors import InputError
 from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits
 from moecare_tasks.rigs.mock import MockRig, MockRigConfig
 from moecare_tasks.sim import shapes
-from moecare_tasks.sim.sleeve import ArmAxis, Sleeve, SleeveConfig
-from moecare_tasks.sim.subject_types import SubjectConfig
+from moecare_tasks.sim.settings import SleeveConfig, SubjectConfig
+from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
 from moecare_tasks.sim.subjects import build_subject
 from perception.priors import ElbowArmPrior, PlacedPrior
 from perception.sleeve_path import SleevePath, plan_sleeve_path

@@ -4,6 +4,9 @@ lazy imports inside functions included."""
 from __future__ import annotations
 
 import ast
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -137,3 +140,26 @@ def test_the_canonical_head_and_the_perception_wiring_stay_off_the_simulator():
             (module, line) for module, _, line in found if under(module, ("moecare_tasks.sim",))
         ]
         assert from_sim == [], wiring
+
+
+def test_the_real_rigs_code_loads_no_simulator_code():
+    """Loading a config, the real rig, the wiring and the perception set-up imports the
+    simulator's settings types only (`sim.settings`, `rigs.sim.config`), none of its code."""
+    probe = (
+        "import sys, json\n"
+        "import moecare_tasks.config, moecare_tasks.rigs.real, moecare_tasks.wiring\n"
+        "import moecare_tasks.perception_setup\n"
+        "print(json.dumps(sorted(sys.modules)))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, check=True
+    )
+    loaded = json.loads(done.stdout.strip().splitlines()[-1])
+    simulator = {m for m in loaded if under(m, ("moecare_tasks.sim", "moecare_tasks.rigs.sim"))}
+    allowed = {
+        "moecare_tasks.sim",
+        "moecare_tasks.sim.settings",
+        "moecare_tasks.rigs.sim",
+        "moecare_tasks.rigs.sim.config",
+    }
+    assert simulator <= allowed, sorted(simulator - allowed)

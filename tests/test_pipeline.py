@@ -13,7 +13,7 @@ from moecare_tasks.evaluation import evaluate
 from moecare_tasks.moe.moe_model import MoeModel
 from moecare_tasks.perception_setup import FreeShapes, make_moecare_perception
 from moecare_tasks.runner import Session
-from moecare_tasks.sim.subject_types import SubjectConfig
+from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.subjects import build_subject
 from perception.service import Reconstruction
 from perception.tip_contact import TipContactEstimator

@@ -17,8 +17,9 @@ from moecare_tasks.rigs.interfaces import RgbdFrame, RigFault, SafetyLimits
 from moecare_tasks.rigs.realsense_camera import RealsenseCamera, RealsenseConfig
 from moecare_tasks.rigs.recording import DEFAULT_DEPTH_SCALE_M, Recorder, record
 from moecare_tasks.rigs.replay_camera import ReplayCamera
-from moecare_tasks.rigs.sim import SimRig, SimRigConfig
-from moecare_tasks.sim.camera import CameraConfig
+from moecare_tasks.rigs.sim.config import SimRigConfig
+from moecare_tasks.rigs.sim.rig import SimRig
+from moecare_tasks.sim.settings import CameraConfig
 from perception.keypoints import detect_markers
 
 HOME = np.array([[1.0, 0, 0, 0.45], [0, -1.0, 0, 0.0], [0, 0, -1.0, 0.45], [0, 0, 0, 1]])

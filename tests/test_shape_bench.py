@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from moecare_tasks.benches.shape import ShapeBenchConfig, format_table, goals, run_row
-from moecare_tasks.sim.camera import CameraConfig
+from moecare_tasks.sim.settings import CameraConfig
 
 
 def test_a_short_back_press_is_estimated_better_than_the_free_shape() -> None:

@@ -6,7 +6,6 @@ from scipy import ndimage
 
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import (
-    CameraConfig,
     SceneMesh,
     depth_noise_std_m,
     finger_mesh,
@@ -14,7 +13,7 @@ from moecare_tasks.sim.camera import (
     render,
     strands_around_fingers,
 )
-from moecare_tasks.sim.subject_types import SubjectConfig, SubjectPose
+from moecare_tasks.sim.settings import CameraConfig, SubjectConfig, SubjectPose
 from moecare_tasks.sim.subjects import build_subject
 
 CAMERA = CameraConfig().resized(424, 240)

@@ -8,7 +8,7 @@ import numpy as np
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.rigs.sim.rig import FREE_CELL_M, _VertexGroups
 from moecare_tasks.sim import shapes
-from moecare_tasks.sim.subject_types import SubjectConfig
+from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.subjects import build_subject
 from tests.test_sim_camera import scalp_pose
 

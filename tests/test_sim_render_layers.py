@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.camera import CameraConfig, StaticScene, finger_mesh, render
-from moecare_tasks.sim.subject_types import SubjectConfig
+from moecare_tasks.sim.camera import StaticScene, finger_mesh, render
+from moecare_tasks.sim.settings import CameraConfig, SubjectConfig
 from moecare_tasks.sim.subjects import build_subject
 from tests.test_sim_camera import scalp_pose
 

@@ -9,10 +9,11 @@ import pytest
 
 from moecare_tasks.moe.moe_model import FingerParams, MoeParams
 from moecare_tasks.rigs.interfaces import Arm, Camera, MotionRefused, SafetyLimits, Tendons
-from moecare_tasks.rigs.sim import SimRig, SimRigConfig
-from moecare_tasks.sim.camera import CameraConfig
-from moecare_tasks.sim.subject_types import GroundTruth, Subject, SubjectConfig, SubjectPose
-from moecare_tasks.sim.wrist_sensor import WristSensor, WristSensorConfig
+from moecare_tasks.rigs.sim.config import SimRigConfig
+from moecare_tasks.rigs.sim.rig import SimRig
+from moecare_tasks.sim.settings import CameraConfig, SubjectConfig, SubjectPose, WristSensorConfig
+from moecare_tasks.sim.subject_types import GroundTruth, Subject
+from moecare_tasks.sim.wrist_sensor import WristSensor
 
 # A coarser finger and a tiny camera keep every step cheap.
 MOE = MoeParams(

@@ -5,12 +5,7 @@ import pytest
 import trimesh
 
 from moecare_tasks.errors import InputError
-from moecare_tasks.sim.subject_types import (
-    ArmShapeConfig,
-    HeadShapeConfig,
-    SubjectConfig,
-    SubjectPose,
-)
+from moecare_tasks.sim.settings import ArmShapeConfig, HeadShapeConfig, SubjectConfig, SubjectPose
 from moecare_tasks.sim.subjects import build_subject, canonical_head, random_arm, random_head
 
 

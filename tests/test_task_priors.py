@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from moecare_tasks.perception_setup import task_prior
-from moecare_tasks.sim.subject_types import ArmShapeConfig
+from moecare_tasks.sim.settings import ArmShapeConfig
 from perception import task_priors
 from perception.priors import ElbowArmPrior
 

@@ -12,8 +12,8 @@ from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
-from moecare_tasks.sim.camera import CameraConfig
-from moecare_tasks.sim.variation import VariationConfig, draw_variation
+from moecare_tasks.sim.settings import CameraConfig, VariationConfig
+from moecare_tasks.sim.variation import draw_variation
 from moecare_tasks.template_calibration import (
     MarkerFrames,
     TemplateCalibration,

@@ -560,8 +560,9 @@ def test_emergency_and_safeguard_stop_messages():
 def sim_recording(tmp_path_factory) -> Path:
     """A few small frames recorded from the simulated rig's camera."""
     from moecare_tasks.rigs.clock import SimClock
-    from moecare_tasks.rigs.sim import SimRig, SimRigConfig
-    from moecare_tasks.sim.camera import CameraConfig
+    from moecare_tasks.rigs.sim.config import SimRigConfig
+    from moecare_tasks.rigs.sim.rig import SimRig
+    from moecare_tasks.sim.settings import CameraConfig
 
     rig = SimRig(SimRigConfig(camera=CameraConfig().resized(64, 36)), SafetyLimits(), HOME)
     folder = tmp_path_factory.mktemp("rec") / "session"

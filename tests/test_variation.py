@@ -11,8 +11,9 @@ import pytest
 
 from moecare_tasks.config import load_config
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
-from moecare_tasks.sim.variation import FACTORS, Variation, VariationConfig, draw_variation
+from moecare_tasks.sim.camera import finger_mesh, render
+from moecare_tasks.sim.settings import FACTORS, CameraConfig, VariationConfig
+from moecare_tasks.sim.variation import Variation, draw_variation
 
 
 def test_variation_is_off_by_default_and_seeded():

@@ -42,10 +42,10 @@ from moecare_tasks.benches.pressing import (
 from moecare_tasks.benches.varied import BenchMoe, bench_moe, goal_rows, varied_label
 from moecare_tasks.moe.moe_model import MoeParams
 from moecare_tasks.progress import progress_bar
-from moecare_tasks.sim.camera import CameraConfig, SceneMesh
-from moecare_tasks.sim.subject_types import Subject, SubjectConfig
+from moecare_tasks.sim.camera import SceneMesh
+from moecare_tasks.sim.settings import CameraConfig, SubjectConfig, VariationConfig
+from moecare_tasks.sim.subject_types import Subject
 from moecare_tasks.sim.subjects import build_subject, caught_hair_locks
-from moecare_tasks.sim.variation import VariationConfig
 from perception import poses
 from perception.arap import ArapShapeEstimator
 from perception.contact_model import DEFAULT_CHECKPOINT, ContactEstimator, ContactModelConfig

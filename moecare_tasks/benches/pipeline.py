@@ -38,7 +38,8 @@ from moecare_tasks.benches.pressing import (
 )
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.perception_setup import finger_template
-from moecare_tasks.sim.camera import CameraConfig, render
+from moecare_tasks.sim.camera import render
+from moecare_tasks.sim.settings import CameraConfig
 from moecare_tasks.sim.subjects import build_subject
 from perception import poses
 from perception.contact_model import ContactEstimator, ContactModelConfig

@@ -15,7 +15,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
-from moecare_tasks.sim.camera import CameraConfig, SceneMesh, finger_mesh, render
+from moecare_tasks.sim.camera import SceneMesh, finger_mesh, render
+from moecare_tasks.sim.settings import CameraConfig
 from moecare_tasks.sim.subject_types import Subject
 from perception import poses
 from perception.keypoints import KeypointConfig, detect_markers

@@ -26,9 +26,9 @@ from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
 from moecare_tasks.benches.varied import bench_moe, goal_rows, variation_plan, varied_label
 from moecare_tasks.moe.moe_model import ContactSpec, FingerParams, MoeParams
 from moecare_tasks.progress import progress_bar
-from moecare_tasks.sim.camera import CameraConfig, HairStrands, SceneMesh
+from moecare_tasks.sim.camera import HairStrands, SceneMesh
+from moecare_tasks.sim.settings import CameraConfig, VariationConfig
 from moecare_tasks.sim.shapes import Plane
-from moecare_tasks.sim.variation import VariationConfig
 from perception.arap import ArapShapeEstimator
 from perception.metrics import distances_to, sample_mesh
 

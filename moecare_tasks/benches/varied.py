@@ -17,13 +17,9 @@ import numpy as np
 
 from moecare_tasks.moe.markers import MarkerPoints
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.camera import CameraConfig, finger_mesh, render
-from moecare_tasks.sim.variation import (
-    FACTORS,
-    Variation,
-    VariationConfig,
-    draw_variation,
-)
+from moecare_tasks.sim.camera import finger_mesh, render
+from moecare_tasks.sim.settings import FACTORS, CameraConfig, VariationConfig
+from moecare_tasks.sim.variation import Variation, draw_variation
 from moecare_tasks.template_calibration import (
     IDENTIFY_GATE_M,
     POSTURES_M,

@@ -143,7 +143,7 @@ def _bench_shape(args: argparse.Namespace) -> int:
     import dataclasses
 
     from moecare_tasks.benches import shape
-    from moecare_tasks.sim.variation import VariationConfig
+    from moecare_tasks.sim.settings import VariationConfig
 
     config = shape.ShapeBenchConfig()
     if args.frames:
@@ -365,7 +365,7 @@ def check_variation(args: argparse.Namespace) -> int | None:
         return args.variation
     if args.variation is None:
         raise InputError("--factor needs --variation SEED")
-    from moecare_tasks.sim.variation import FACTORS
+    from moecare_tasks.sim.settings import FACTORS
 
     if args.factor not in FACTORS:
         raise InputError(

@@ -16,85 +16,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 import open3d as o3d
 
+from moecare_tasks.sim.settings import CameraConfig
 from perception import poses
-
-
-@dataclass(frozen=True)
-class CameraConfig:
-    """Wrist camera model (D405 defaults at 848x480).
-
-    Attributes:
-        width_px, height_px: image size, px. Changing them alone does not rescale the
-            intrinsics: set fx/fy/cx/cy for the new size too (or use `resized()`). A frame costs
-            about 0.3 s of CPU at 848x480 and a quarter of that at 424x240.
-        fx_px, fy_px, cx_px, cy_px: pinhole intrinsics, px.
-        min_range_m, max_range_m: depth outside this range reads 0, m (D405 min ~7 cm).
-        baseline_m: stereo baseline, m (D405: 18 mm).
-        subpixel_rms_px: disparity noise, px RMS (gives the depth noise with z^2).
-        color_noise_std: colour noise, 8-bit levels (standard deviation).
-        position_moe_m: optical centre in the MOE frame, m (default: behind the finger base
-            plane and beside the fingers on the marker side, so every marker is >= 7 cm away).
-        look_at_moe_m: point on the optical axis in the MOE frame, m (mid-finger).
-        marker_radius_m: radius of the red marker discs, m.
-        ambient: ambient share of the shading, 0..1 (rest is a light at the camera).
-        fps: frame rate; frames are stamped at multiples of 1/fps, Hz.
-        marker_rgb: the markers' colour, RGB in [0, 1].
-        light_gain: the light's strength (1: nominal); scales the shaded colour.
-        depth_holes_per_m2: a depth pixel at depth z reads 0 with probability min(1, this z^2)
-            (0: no holes beyond the range limits), 1/m^2.
-    """
-
-    width_px: int = 848
-    height_px: int = 480
-    fx_px: float = 430.0
-    fy_px: float = 430.0
-    cx_px: float = 424.0
-    cy_px: float = 240.0
-    min_range_m: float = 0.07
-    max_range_m: float = 0.5
-    baseline_m: float = 0.018
-    subpixel_rms_px: float = 0.08
-    color_noise_std: float = 2.0
-    position_moe_m: tuple[float, float, float] = (0.0, -0.065, -0.045)
-    look_at_moe_m: tuple[float, float, float] = (0.0, 0.0, 0.055)
-    marker_radius_m: float = 0.0025
-    ambient: float = 0.35
-    fps: float = 30.0
-    marker_rgb: tuple[float, float, float] = (0.85, 0.08, 0.06)
-    light_gain: float = 1.0
-    depth_holes_per_m2: float = 0.0
-
-    def K(self) -> np.ndarray:
-        """3x3 pinhole intrinsics, px."""
-        return np.array(
-            [[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]]
-        )
-
-    def resized(self, width_px: int, height_px: int) -> CameraConfig:
-        """The same camera at another resolution (intrinsics scaled with it)."""
-        sx, sy = width_px / self.width_px, height_px / self.height_px
-        return replace(
-            self,
-            width_px=width_px,
-            height_px=height_px,
-            fx_px=self.fx_px * sx,
-            fy_px=self.fy_px * sy,
-            cx_px=(self.cx_px + 0.5) * sx - 0.5,
-            cy_px=(self.cy_px + 0.5) * sy - 0.5,
-        )
-
-    def T_moe_cam(self) -> np.ndarray:
-        """Camera pose in the MOE frame: z towards `look_at_moe_m`, x along the MOE's +x."""
-        eye = np.asarray(self.position_moe_m, float)
-        z = np.asarray(self.look_at_moe_m, float) - eye
-        z /= np.linalg.norm(z)
-        x = np.array([1.0, 0.0, 0.0]) - z[0] * z
-        if np.linalg.norm(x) < 1e-6:
-            raise ValueError("camera look-at direction must not be parallel to the MOE x axis")
-        x /= np.linalg.norm(x)
-        T = np.eye(4)
-        T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, eye
-        return T
 
 
 @dataclass(frozen=True)

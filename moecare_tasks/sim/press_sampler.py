@@ -54,7 +54,7 @@ def _draw_object(kind: str, object_seed: int, p: DatasetParams):
         sdf = shapes.Box(half_extents_m=tuple(params[:3]))
     elif kind == "head":
         from moecare_tasks.sim import subjects
-        from moecare_tasks.sim.subject_types import HeadShapeConfig
+        from moecare_tasks.sim.settings import HeadShapeConfig
 
         vertices, faces, _, head = subjects.random_head(HeadShapeConfig(), rng)
         params[:3] = head["scale"]
@@ -63,7 +63,7 @@ def _draw_object(kind: str, object_seed: int, p: DatasetParams):
             layer = rng.uniform(*p.hair_thickness_m)
     elif kind == "arm":
         from moecare_tasks.sim import subjects
-        from moecare_tasks.sim.subject_types import ArmShapeConfig
+        from moecare_tasks.sim.settings import ArmShapeConfig
 
         arm = subjects.random_arm(ArmShapeConfig(), rng)
         shoulder, elbow, wrist = subjects.arm_axis_points(arm)

@@ -31,48 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull
 
-
-@dataclass(frozen=True)
-class SleeveConfig:
-    """The gown sleeve's opening on an arm subject (see the module docstring).
-
-    Attributes:
-        enabled: a sleeve is handed to the fingers on arm subjects (kind 'arm', or a mesh
-            worn under a gown).
-        rest_circumference_m: length of the unstretched opening, m.
-        stiffness_n: tension per unit strain, N.
-        max_strain: stretch beyond which the opening cannot pass and catches.
-        edge_clearance_m: the held edge closer than this to the arm's outer surface catches, m.
-        snag_stiffness_n_per_m: pull on a caught opening per metre pulled past the catch, N/m.
-        friction_coefficient: Coulomb friction of the fabric sliding on the arm.
-        release_m: a caught opening is freed once the held edge is this far back, m.
-        grasp_displacement_m: the edge is held while each finger's x-pair is bent at least
-            this far towards the other finger, m.
-        n_rays: rays that sample the arm's cross-section.
-    """
-
-    enabled: bool = True
-    rest_circumference_m: float = 0.34
-    stiffness_n: float = 6.0
-    max_strain: float = 0.35
-    edge_clearance_m: float = 0.004
-    snag_stiffness_n_per_m: float = 300.0
-    friction_coefficient: float = 0.3
-    release_m: float = 0.01
-    grasp_displacement_m: float = 0.0007
-    n_rays: int = 24
-
-    def __post_init__(self) -> None:
-        positive = ("rest_circumference_m", "stiffness_n", "max_strain", "snag_stiffness_n_per_m")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"sleeve.{name} must be > 0, got {getattr(self, name)}")
-        if self.edge_clearance_m < 0 or self.friction_coefficient < 0 or self.release_m < 0:
-            raise ValueError(
-                "sleeve.edge_clearance_m, friction_coefficient and release_m must be >= 0"
-            )
-        if self.n_rays < 8:
-            raise ValueError(f"sleeve.n_rays must be >= 8, got {self.n_rays}")
+from moecare_tasks.sim.settings import SleeveConfig
 
 
 @dataclass(frozen=True)

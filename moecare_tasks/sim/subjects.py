@@ -37,14 +37,8 @@ from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fing
 
 if TYPE_CHECKING:
     from moecare_tasks.moe.moe_model import MoeParams
-from moecare_tasks.sim.subject_types import (
-    ArmShapeConfig,
-    GroundTruth,
-    HeadShapeConfig,
-    Subject,
-    SubjectConfig,
-    SubjectPose,
-)
+from moecare_tasks.sim.settings import ArmShapeConfig, HeadShapeConfig, SubjectConfig, SubjectPose
+from moecare_tasks.sim.subject_types import GroundTruth, Subject
 
 
 def canonical_head() -> trimesh.Trimesh:

@@ -15,71 +15,13 @@ from __future__ import annotations
 
 import colorsys
 from dataclasses import dataclass, field, replace
-from typing import Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.moe.markers import MarkerPoints
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
-from moecare_tasks.sim.camera import CameraConfig
-
-FACTORS = ("size", "stiffness", "markers", "tendon_zero", "mount", "hue", "brightness", "depth")
-"""The variation factors, in the order of their random streams."""
-
-Factor = Literal[
-    "size", "stiffness", "markers", "tendon_zero", "mount", "hue", "brightness", "depth"
-]
-
-
-@dataclass(frozen=True)
-class VariationConfig:
-    """How the simulated MOE differs from its template (`sim.variation` in the config).
-
-    Attributes:
-        seed: the variation's seed; None (the default): no variation, the MOE is the template.
-        factor: vary only this factor (see FACTORS); None: all of them.
-        length_frac, width_frac: finger length and width, +- this fraction.
-        youngs_modulus_frac: the silicone's Young's modulus, +- this fraction.
-        marker_m: each marker's centre along and across the finger face from the template's
-            marker vertex, +- m per direction (then on the surface).
-        tendon_zero_m: each servo's zero, +- m of tendon displacement.
-        mount_m, mount_rad: the camera-to-MOE mount, +- m and +- rad per axis.
-        hue_deg: the markers' hue, +- deg.
-        brightness_frac: the light on the scene, +- this fraction.
-        depth_noise_gain: the depth noise (stereo, growing with depth squared) is multiplied by
-            a gain in [1, this].
-        depth_holes_per_m2: a depth pixel at depth z reads 0 with probability k z^2, k drawn in
-            [0, this], 1/m^2 (5 gives up to 5 % at 10 cm).
-    """
-
-    seed: int | None = None
-    factor: Factor | None = None
-    length_frac: float = 0.03
-    width_frac: float = 0.03
-    youngs_modulus_frac: float = 0.30
-    marker_m: float = 0.0007
-    tendon_zero_m: float = 0.0005
-    mount_m: float = 0.001
-    mount_rad: float = float(np.deg2rad(0.5))
-    hue_deg: float = 8.0
-    brightness_frac: float = 0.30
-    depth_noise_gain: float = 2.0
-    depth_holes_per_m2: float = 5.0
-
-    def __post_init__(self) -> None:
-        fracs = (self.length_frac, self.width_frac, self.youngs_modulus_frac, self.brightness_frac)
-        if min(fracs) < 0 or max(fracs) >= 1:
-            raise ValueError("length/width/youngs_modulus/brightness fractions must be in [0, 1)")
-        lengths = (self.marker_m, self.tendon_zero_m, self.mount_m, self.mount_rad, self.hue_deg)
-        if min(lengths) < 0 or self.depth_holes_per_m2 < 0:
-            raise ValueError("variation magnitudes must be >= 0")
-        if self.depth_noise_gain < 1:
-            raise ValueError("depth_noise_gain must be >= 1")
-
-    @property
-    def enabled(self) -> bool:
-        return self.seed is not None
+from moecare_tasks.sim.settings import FACTORS, CameraConfig, VariationConfig
 
 
 @dataclass(frozen=True)

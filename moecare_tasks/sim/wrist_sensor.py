@@ -8,73 +8,9 @@ right after zeroing is unbiased and then drifts away again.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
-
 import numpy as np
 
-
-@dataclass(frozen=True)
-class WristSensorConfig:
-    """Wrist F/T sensor error model.
-
-    Attributes:
-        preset: 'ur_builtin' (UR e-series built-in sensor: published precision about 3.5 N,
-            accuracy about 4 N), 'addon' (an add-on 6-axis sensor resolving about 0.1 N), or
-            'custom' (use the fields below as given). A preset overrides the fields below.
-        force_noise_std_n: white force noise per axis, N (standard deviation).
-        torque_noise_std_nm: white torque noise per axis, N m.
-        force_bias_std_n: per-axis standard deviation of the bias drawn at start-up, N.
-        torque_bias_std_nm: same for torque, N m.
-        force_drift_n_per_sqrt_s: random-walk drift of force per axis, N / sqrt(s).
-        torque_drift_nm_per_sqrt_s: random-walk drift of torque per axis, N m / sqrt(s).
-        force_resolution_n: quantisation step of force readings, N (0 = none).
-        torque_resolution_nm: quantisation step of torque readings, N m (0 = none).
-    """
-
-    preset: Literal["ur_builtin", "addon", "custom"] = "addon"
-    force_noise_std_n: float = 0.03
-    torque_noise_std_nm: float = 0.002
-    force_bias_std_n: float = 1.0
-    torque_bias_std_nm: float = 0.05
-    force_drift_n_per_sqrt_s: float = 0.005
-    torque_drift_nm_per_sqrt_s: float = 0.0003
-    force_resolution_n: float = 0.1
-    torque_resolution_nm: float = 0.005
-
-    def resolved(self) -> WristSensorConfig:
-        """This config with the preset's figures filled in."""
-        if self.preset == "custom":
-            return self
-        figures = _PRESETS[self.preset]
-        return WristSensorConfig(preset="custom", **figures)
-
-
-_PRESETS: dict[str, dict[str, float]] = {
-    # UR e-series built-in F/T sensor: precision ~3.5 N (taken as ~3 sigma of the noise),
-    # accuracy ~4 N (bias of that order, plus slow drift).
-    "ur_builtin": {
-        "force_noise_std_n": 1.2,
-        "torque_noise_std_nm": 0.04,
-        "force_bias_std_n": 4.0,
-        "torque_bias_std_nm": 0.3,
-        "force_drift_n_per_sqrt_s": 0.1,
-        "torque_drift_nm_per_sqrt_s": 0.005,
-        "force_resolution_n": 0.1,
-        "torque_resolution_nm": 0.01,
-    },
-    # An add-on wrist sensor (ATI/Robotiq class): ~0.1 N resolution, small drift.
-    "addon": {
-        "force_noise_std_n": 0.03,
-        "torque_noise_std_nm": 0.002,
-        "force_bias_std_n": 1.0,
-        "torque_bias_std_nm": 0.05,
-        "force_drift_n_per_sqrt_s": 0.005,
-        "torque_drift_nm_per_sqrt_s": 0.0003,
-        "force_resolution_n": 0.1,
-        "torque_resolution_nm": 0.005,
-    },
-}
+from moecare_tasks.sim.settings import WristSensorConfig
 
 
 class WristSensor:

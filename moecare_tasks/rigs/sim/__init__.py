@@ -15,21 +15,7 @@ above the scalp. The TCP sits `flange_to_tcp_m` off the flange; MOE sits at `T_t
 Ground truth (the bald surface, the task region, the true contacts) lives in
 `SimRig.ground_truth` only; `arm`, `tendons` and `camera` hold sensor-side state only.
 
-Modules: `config` (the settings), `arm`, `tendons`, `camera`, and `rig` (the whole).
+Modules: `config` (the settings), `arm`, `tendons`, `camera`, and `rig` (the whole,
+`SimRig`). This package face imports none of them, so that a config loads without the
+simulator.
 """
-
-from moecare_tasks.rigs.sim.arm import SimArm
-from moecare_tasks.rigs.sim.camera import SimCamera
-from moecare_tasks.rigs.sim.config import MotionConfig, ServoConfig, SimRigConfig
-from moecare_tasks.rigs.sim.rig import SimRig
-from moecare_tasks.rigs.sim.tendons import SimTendons
-
-__all__ = [
-    "MotionConfig",
-    "ServoConfig",
-    "SimArm",
-    "SimCamera",
-    "SimRig",
-    "SimRigConfig",
-    "SimTendons",
-]

@@ -10,14 +10,8 @@ import numpy as np
 from moecare_tasks.rigs.interfaces import (
     RgbdFrame,
 )
-from moecare_tasks.sim.camera import (
-    CameraConfig,
-    HairStrands,
-    SceneMesh,
-    StaticScene,
-    finger_mesh,
-    render,
-)
+from moecare_tasks.sim.camera import HairStrands, SceneMesh, StaticScene, finger_mesh, render
+from moecare_tasks.sim.settings import CameraConfig
 
 
 @dataclass

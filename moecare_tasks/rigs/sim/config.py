@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from moecare_tasks.sim.camera import (
+from moecare_tasks.sim.settings import (
     CameraConfig,
+    SleeveConfig,
+    VariationConfig,
+    WristSensorConfig,
 )
-from moecare_tasks.sim.sleeve import SleeveConfig
-from moecare_tasks.sim.variation import VariationConfig
-from moecare_tasks.sim.wrist_sensor import WristSensorConfig
 
 
 @dataclass(frozen=True)

@@ -18,12 +18,10 @@ from moecare_tasks.rigs.sim.arm import SimArm
 from moecare_tasks.rigs.sim.camera import FrameState, SimCamera
 from moecare_tasks.rigs.sim.config import SimRigConfig
 from moecare_tasks.rigs.sim.tendons import SimTendons
-from moecare_tasks.sim.camera import (
-    HairStrands,
-    SceneMesh,
-)
+from moecare_tasks.sim.camera import HairStrands, SceneMesh
+from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
-from moecare_tasks.sim.subject_types import SubjectConfig, ToolTruth
+from moecare_tasks.sim.subject_types import ToolTruth
 from moecare_tasks.sim.subjects import build_subject, caught_hair_locks
 from moecare_tasks.sim.ur5e import UR5e
 from moecare_tasks.sim.variation import Variation, draw_variation
