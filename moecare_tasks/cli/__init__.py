@@ -17,7 +17,6 @@
     moecare bench dressing [--json FILE] [--seeds S,S,...] [--probes N]
     moecare bench haircare [--heads N] [--probes P] [--strokes S] [--json FILE]
     moecare bench pipeline [--json FILE] [--presses N]
-    moecare bench dressing [--json FILE] [--seeds S,S,...] [--probes N]
     moecare train contact --data DIR [--data DIR ...] --out FILE [--backend local|ray] [--address A]
     moecare calibrate template [--config FILE] [--set k=v ...] [--out FILE]
     moecare record --out DIR [--config FILE] [--set k=v ...] [--frames N]

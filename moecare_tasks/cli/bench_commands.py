@@ -331,22 +331,6 @@ def _results(args: argparse.Namespace) -> int:
     return results.write_or_check(source, out, args.check)
 
 
-def _bench_dressing(args: argparse.Namespace) -> int:
-    import dataclasses
-
-    from moecare_tasks.benches import dressing
-
-    config = dressing.DressingBenchConfig()
-    if args.seeds:
-        config = dataclasses.replace(config, seeds=args.seeds)
-    if args.probes:
-        config = dataclasses.replace(config, n_probes=args.probes)
-    rows = dressing.run_dressing_bench(config, lambda line: print(line, file=sys.stderr))
-    write_rows(args, rows, "Dressing: the sleeve pulled along the arm")
-    print(dressing.format_table(rows))
-    return report_goals(dressing.goals(rows))
-
-
 def add_variation_arguments(command: argparse.ArgumentParser) -> None:
     command.add_argument(
         "--variation",
