@@ -20,7 +20,7 @@ from perception.service import ProbeTarget
 from skills import keys
 from skills.base import Param, Skill, register
 from skills.motion import transit_legs
-from skills.perception import BackgroundSkill
+from skills.perception import NEW_PROBE_CLEARS, NEW_PROBE_WRITES, BackgroundSkill, start_probe
 from skills.poses import approach_pose
 
 """Spacing of the recorded contact paths, m."""
@@ -293,17 +293,9 @@ class NextLane(Skill):
     WRITES = {
         keys.CARE_LANE: "the lane now",
         keys.PROBE_TARGET: "the lane's start and its normal",
-        keys.PROBE_STANDOFF: "cleared (the probe skill sets it on arrival)",
-        keys.PROBE_OK: "reset to false",
-        keys.PROBE_FAILURE: "reset to ''",
-        keys.SHAPE: "cleared",
-        keys.CONTACT_POINTS: "cleared",
-        keys.CONTACT_FORCE: "cleared",
-        keys.FREE_PATH: "cleared",
+        **NEW_PROBE_WRITES,
     }
-    CLEARS = frozenset(
-        {keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE, keys.FREE_PATH}
-    )
+    CLEARS = NEW_PROBE_CLEARS
 
     def update(self) -> Status:
         plan: CarePlan | None = self.read(keys.CARE_PLAN)
@@ -325,11 +317,7 @@ class NextLane(Skill):
         lane = Lane(lane.index, points, normals)
         plan.current = lane
         self.write(keys.CARE_LANE, lane)
-        self.write(keys.PROBE_TARGET, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0))
-        self.write(keys.PROBE_OK, False)
-        self.write(keys.PROBE_FAILURE, "")
-        for key in sorted(self.CLEARS):
-            self.write(key, None)
+        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0))
         self.feedback_message = f"{plan.kind} {lane.index}: {1e3 * lane.length_m:.0f} mm"
         return Status.SUCCESS
 

@@ -15,6 +15,7 @@ from py_trees.common import Status
 
 from perception import poses
 from perception.regions import REGION_NAMES, ProbeRegion, SphereRegion
+from perception.service import ProbeTarget
 from skills import keys
 from skills.base import Param, Skill, register
 from skills.io import unclosed_probe_outcome
@@ -221,6 +222,32 @@ class UpdateFreeSpace(BackgroundSkill):
         return Status.SUCCESS
 
 
+NEW_PROBE_CLEARS = frozenset(
+    {keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE, keys.FREE_PATH}
+)
+"""What a new probe target makes stale: cleared when one is set."""
+NEW_PROBE_WRITES = {
+    keys.PROBE_STANDOFF: "cleared (the probe skill sets it on arrival)",
+    keys.PROBE_OK: "reset to false",
+    keys.PROBE_FAILURE: "reset to ''",
+    keys.SHAPE: "cleared",
+    keys.CONTACT_POINTS: "cleared",
+    keys.CONTACT_FORCE: "cleared",
+    keys.FREE_PATH: "cleared",
+}
+"""The keys a skill that sets a new probe target writes besides it (see `start_probe`)."""
+
+
+def start_probe(skill: Skill, target: ProbeTarget) -> None:
+    """Set `target` as the probe target and reset what the previous probe left (the skill
+    declares `NEW_PROBE_WRITES` and `NEW_PROBE_CLEARS`)."""
+    skill.write(keys.PROBE_TARGET, target)
+    skill.write(keys.PROBE_OK, False)
+    skill.write(keys.PROBE_FAILURE, "")
+    for key in sorted(NEW_PROBE_CLEARS):
+        skill.write(key, None)
+
+
 @register
 class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
@@ -257,17 +284,9 @@ class SelectProbe(BackgroundSkill):
     }
     WRITES = {
         keys.PROBE_TARGET: "the chosen target (the previous one is excluded if it failed)",
-        keys.PROBE_STANDOFF: "cleared (the probe skill sets it on arrival)",
-        keys.PROBE_OK: "reset to false",
-        keys.PROBE_FAILURE: "reset to ''",
-        keys.SHAPE: "cleared",
-        keys.CONTACT_POINTS: "cleared",
-        keys.CONTACT_FORCE: "cleared",
-        keys.FREE_PATH: "cleared",
+        **NEW_PROBE_WRITES,
     }
-    CLEARS = frozenset(
-        {keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE, keys.FREE_PATH}
-    )
+    CLEARS = NEW_PROBE_CLEARS
 
     EXCLUSION_M = 0.01
     """Candidates this close to a target that failed before are not offered again, m."""
@@ -331,11 +350,7 @@ class SelectProbe(BackgroundSkill):
             where = "" if self.params["region"] == "task" else f" in region {self.params['region']}"
             self.feedback_message = f"no reachable probe candidate left{where}"
             return Status.FAILURE
-        self.write(keys.PROBE_TARGET, target)
-        self.write(keys.PROBE_OK, False)
-        self.write(keys.PROBE_FAILURE, "")
-        for key in sorted(self.CLEARS):
-            self.write(key, None)
+        start_probe(self, target)
         index = self.context.recorder.begin_probe(target)
         self.feedback_message = f"probe {index}: score {target.score:.3g}"
         return Status.SUCCESS
