@@ -24,24 +24,13 @@ from perception.care_paths import (
 from skills import keys
 from skills.base import Param, Skill, register
 from skills.care_plans import CarePlan, Lane, lane_pose
+from skills.force import contact_force
 from skills.motion import ACCEL
 from skills.poses import finger_axis_points
 
 IN_BAND = 0.5
 """A contact force within this fraction of the target counts as held."""
 PATH_STEP_M = 0.002
-
-
-def contact_force(skill: Skill, max_age_s: float) -> tuple[float, str]:
-    """(force, source): the larger of the wrist sensor's and the fresh deformation estimate, N."""
-    rig = skill.context.rig
-    force_n, source = rig.arm.wrench().force_magnitude_n, "wrist sensor"
-    estimate = skill.read(keys.CONTACT_FORCE)
-    if estimate is not None and rig.clock.now() - estimate[1] <= max_age_s:
-        deformation_n = float(np.linalg.norm(estimate[0]))
-        if deformation_n > force_n:
-            force_n, source = deformation_n, "finger deformation"
-    return force_n, source
 
 
 def care_metrics(plan: CarePlan) -> dict[str, Any]:
@@ -123,6 +112,8 @@ class CareMotion(Skill):
         elif self.read(keys.PROBE_FAILURE):
             self.outcome = Status.FAILURE
             self.feedback_message = f"not started: {self.read(keys.PROBE_FAILURE)}"
+        else:
+            self.context.rig.arm.zero_wrench()  # out of contact still: tare the wrist sensor
 
     def phase(self) -> str:
         return {"descend": "approach", "lift": "retract"}.get(self.stage, self.PHASE)
@@ -198,6 +189,7 @@ FORCE_N = Param(float, 0.5, "N", 0.05, 3.0, doc="contact force to hold")
 CONTACT_DEFLECTION = Param(
     float, 0.003, "m", 0.0002, 0.02, doc="finger deflection that counts as contact"
 )
+MAX_DEPTH = Param(float, 0.02, "m", 0.001, 0.05, doc="deepest press below the estimate's surface")
 STANDOFF = Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off to lift to at the end")
 MAX_AGE = Param(float, 0.5, "s", 0.01, 5.0, doc="an older deformation estimate is not used")
 CONDITION = Param(bool, True, doc="condition the surface model on the contacts seen")
@@ -235,9 +227,7 @@ class Stroke(CareMotion):
         "max_depth_rate_mps": Param(
             float, 0.005, "m/s", 0.0005, 0.05, doc="fastest change of the pressing depth"
         ),
-        "max_depth_m": Param(
-            float, 0.02, "m", 0.001, 0.05, doc="deepest press below the estimate's surface"
-        ),
+        "max_depth_m": MAX_DEPTH,
         "lost_fraction": Param(
             float, 0.25, "", 0.0, 1.0, doc="a force below this fraction of the target is no contact"
         ),
@@ -258,7 +248,6 @@ class Stroke(CareMotion):
         super().initialise()
         if self.outcome is not None:
             return
-        self.context.rig.arm.zero_wrench()
         lane = self.lane
         self.s = self.target_s = self.flushed_s = 0.0
         self.depth = self.target_depth = -self.params["standoff_m"]
@@ -426,9 +415,7 @@ class Pat(CareMotion):
         "lift_speed_mps": Param(float, 0.02, "m/s", 0.002, 0.1, doc="lift speed"),
         "accel_mps2": ACCEL,
         "hold_s": Param(float, 0.5, "s", 0.0, 10.0, doc="how long to rest at the force"),
-        "max_depth_m": Param(
-            float, 0.02, "m", 0.001, 0.05, doc="deepest press below the estimate's surface"
-        ),
+        "max_depth_m": MAX_DEPTH,
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
         "condition_surface": CONDITION,
@@ -438,7 +425,6 @@ class Pat(CareMotion):
         super().initialise()
         if self.outcome is not None:
             return
-        self.context.rig.arm.zero_wrench()
         self.forces: list[float] = []
         self.max_force_n = 0.0
         self.keep_standoff(0.0)

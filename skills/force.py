@@ -9,6 +9,19 @@ from skills import keys
 from skills.base import Param, Skill, register
 
 
+def contact_force(skill: Skill, max_age_s: float) -> tuple[float, str]:
+    """(force, source): the larger of the wrist sensor's and the fresh deformation estimate, N
+    (the skill declares keys.CONTACT_FORCE in READS)."""
+    rig = skill.context.rig
+    force_n, source = rig.arm.wrench().force_magnitude_n, "wrist sensor"
+    estimate = skill.read(keys.CONTACT_FORCE)
+    if estimate is not None and rig.clock.now() - estimate[1] <= max_age_s:
+        deformation_n = float(np.linalg.norm(estimate[0]))
+        if deformation_n > force_n:
+            force_n, source = deformation_n, "finger deformation"
+    return force_n, source
+
+
 @register
 class CheckForce(Skill):
     """Guard: RUNNING while the contact force is within the limit and the readings are fresh
@@ -52,13 +65,7 @@ class CheckForce(Skill):
                 self.checked_stamp_s = frame.stamp_s
                 if not frame.depth_is_finite():
                     return self._trip("camera frame with non-finite depth (NaN or inf)")
-        force_n = wrench.force_magnitude_n
-        source = "wrist sensor"
-        estimate = self.read(keys.CONTACT_FORCE)
-        if estimate is not None and now - estimate[1] <= max_age:
-            deformation_n = float(np.linalg.norm(estimate[0]))
-            if deformation_n > force_n:
-                force_n, source = deformation_n, "finger deformation"
+        force_n, source = contact_force(self, max_age)
         self.context.recorder.event("force", force_n=force_n, source=source)
         if force_n > self.params["force_limit_n"]:
             return self._trip(
