@@ -11,6 +11,10 @@ import trimesh
 
 from moecare_tasks.moe.fem import SdfFunction
 
+MAX_SPLIT_PAIRS = 48
+"""The fingers' contact gives the solver its Hessian as low-rank columns up to this many
+touching vertex-triangle pairs (each a column the banded solve adds by the Woodbury identity)."""
+
 
 def onset_penalty(s: np.ndarray, k: float, onset: float):
     """C2 penalty of a compression s (m): zero for s <= 0, k s^3 / (6 onset) for
@@ -293,7 +297,9 @@ class SurfaceContact:
             total += float(np.dot(self.half_area[ids], e))
         return total
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+    def _parts(self, x: np.ndarray, hessian: bool):
+        """(energy, gradient, J, w): the Hessian is J^T diag(w) J with J (Q, 3N) the pairs'
+        distance Jacobian on the nodes and w >= 0 (J and w None without pairs or Hessian)."""
         nv = self._nv
         g_surf = np.zeros((2 * nv, 3))  # gradient on the stacked surface vertices
         energy, rows, weights_all = 0.0, [], []
@@ -310,7 +316,7 @@ class SurfaceContact:
                 weights_all.append(area * dde)
         grad = (self._stacked.T @ g_surf.ravel()).reshape(-1, 3)
         if not rows:
-            return energy, grad, None
+            return energy, grad, None, None
         # Jacobian of each pair's d on the stacked surface coordinates, then on the nodes.
         vertex = np.concatenate([r[0] for r in rows])
         corner = np.concatenate([r[1] for r in rows])
@@ -323,5 +329,21 @@ class SurfaceContact:
         col_ids = (3 * cols[:, :, None] + np.arange(3)).ravel()
         row_ids = np.repeat(np.arange(q), 12)
         J = sp.csr_matrix((data, (row_ids, col_ids)), shape=(q, 6 * nv)) @ self._stacked
-        H = J.T @ sp.diags(np.concatenate(weights_all)) @ J
-        return energy, grad, H
+        return energy, grad, J, np.concatenate(weights_all)
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        energy, grad, J, w = self._parts(x, hessian)
+        if J is None:
+            return energy, grad, None
+        return energy, grad, J.T @ sp.diags(w) @ J
+
+    def energy_grad_hess_split(self, x: np.ndarray, project: bool = True):
+        """As energy_grad_hess, with the Hessian as (None, columns C (3N, Q)): H = C C^T, one
+        column per touching pair (a few where the fingers meet), which couples the two
+        fingers; as a sparse matrix (C None) where there are more than MAX_SPLIT_PAIRS."""
+        energy, grad, J, w = self._parts(x, True)
+        if J is None:
+            return energy, grad, None, None
+        if J.shape[0] > MAX_SPLIT_PAIRS:
+            return energy, grad, J.T @ sp.diags(w) @ J, None
+        return energy, grad, None, (sp.diags(np.sqrt(w)) @ J).T.toarray()

@@ -46,15 +46,22 @@ def embedding_matrix(tet_ids: np.ndarray, bary: np.ndarray, tets: np.ndarray, n_
     return sp.kron(W, sp.identity(3), format="csr")
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (E, 3) arrays (np.cross without its axis handling)."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
 def _cofactor(F: np.ndarray) -> np.ndarray:
     """Cofactor matrices (E, 3, 3) of F (E, 3, 3): det(F) F^-T, rows r1 x r2, r2 x r0, r0 x r1."""
     r0, r1, r2 = F[:, 0], F[:, 1], F[:, 2]
-    return np.stack([np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)], axis=1)
+    return np.stack([_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)], axis=1)
 
 
 def _det(F: np.ndarray) -> np.ndarray:
     """Determinants (E,) of F (E, 3, 3)."""
-    return np.einsum("ei,ei->e", F[:, 0], np.cross(F[:, 1], F[:, 2]))
+    return np.einsum("ei,ei->e", F[:, 0], _cross(F[:, 1], F[:, 2]))
 
 
 class NeoHookean:
@@ -98,7 +105,7 @@ class NeoHookean:
 
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
         """F (E, 3, 3) of node positions x (N, 3)."""
-        return np.einsum("eki,ekj->eij", x[self.tets], self.g)
+        return x[self.tets].transpose(0, 2, 1) @ self.g
 
     def energy(self, x: np.ndarray) -> float:
         F = self.deformation_gradient(x)
@@ -121,7 +128,7 @@ class NeoHookean:
         G = _cofactor(F) / J[:, None, None]  # F^-T
         P = mu * (F - G) + (lam * lnJ)[:, None, None] * G
         V = self.volume_m3
-        f = V[:, None, None] * np.einsum("eij,ekj->eki", P, self.g)
+        f = V[:, None, None] * (self.g @ P.transpose(0, 2, 1))
         grad = np.bincount(self._dofs.ravel(), weights=f.ravel(), minlength=self._n_dof)
         if not hessian:
             return float(np.dot(V, psi)), grad.reshape(-1, 3), None
@@ -130,15 +137,20 @@ class NeoHookean:
             He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
         else:
             # Node-pair blocks K_kl = V [mu (g_k.g_l) I + c h_l h_k^T + lam h_k h_l^T], h = G g.
+            # The volume is folded into the per-element coefficients.
+            h = self.g @ G.transpose(0, 2, 1)  # (E, 4, 3): h[e, k, a] = (G g_k)_a
             E = len(F)
-            h = (self.g @ G.transpose(0, 2, 1)).reshape(E, 12)  # h[e, 3k + a] = (G g_k)_a
-            outer = h[:, :, None] * h[:, None, :]
-            swapped = outer.reshape(E, 4, 3, 4, 3).transpose(0, 1, 4, 3, 2).reshape(E, 12, 12)
-            K = lam * outer + (mu - lam * lnJ)[:, None, None] * swapped
-            blocks = K.reshape(E, 4, 3, 4, 3)
+            h_lam = (V * lam)[:, None, None] * h
+            h_c = (V * (mu - lam * lnJ))[:, None, None] * h
+            # blocks[e, k, p, l, q] = lam' h_kp h_lq + c' h_lp h_kq: the second is the first's
+            # outer product with k and l swapped.
+            blocks = np.empty((E, 4, 3, 4, 3))
+            swapped = np.einsum("ekp,elq->ekplq", h_c, h).transpose(0, 3, 2, 1, 4)
+            np.add(np.einsum("ekp,elq->ekplq", h_lam, h), swapped, out=blocks)
+            mu_gg = (V * mu)[:, None, None] * self._gg
             for a in range(3):
-                blocks[:, :, a, :, a] += mu * self._gg
-            He = V[:, None, None] * K.reshape(-1, 12, 12)
+                blocks[:, :, a, :, a] += mu_gg
+            He = blocks.reshape(E, 12, 12)
         data = np.bincount(self._slot, weights=He.ravel(), minlength=self._nnz)
         H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
         return float(np.dot(V, psi)), grad.reshape(-1, 3), H
@@ -254,15 +266,17 @@ class Cable:
         stretch = self.length(x) - self.free_length_m
         return 0.5 * self.k * stretch**2 if stretch > 0 else 0.0
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
-        n_dof = x.size
+    def _parts(self, x: np.ndarray, hessian: bool):
+        """(energy, gradient, the Hessian less its rank-one part on the cable's dofs (dense),
+        that part's column on them: sqrt(k) dL/dx); the last two None when slack or not
+        asked for."""
         p = self.W @ x[self.nodes]
         seg = np.diff(p, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
         stretch = seg_len.sum() - self.free_length_m
         grad = np.zeros_like(x)
         if stretch <= 0:
-            return 0.0, grad, None
+            return 0.0, grad, None, None
         tension = self.k * stretch
         u = seg / seg_len[:, None]
         dL = np.zeros_like(p)
@@ -270,7 +284,7 @@ class Cable:
         dL[1:] += u
         grad[self.nodes] = tension * (self.W.T @ dL)
         if not hessian:
-            return 0.5 * self.k * stretch**2, grad, None
+            return 0.5 * self.k * stretch**2, grad, None, None
         m = len(p)
         A = tension * (np.eye(3) - np.einsum("si,sj->sij", u, u)) / seg_len[:, None, None]
         Hp = np.zeros((m, 3, m, 3))
@@ -279,13 +293,33 @@ class Cable:
         Hp[idx + 1, :, idx + 1, :] += A
         Hp[idx, :, idx + 1, :] -= A
         Hp[idx + 1, :, idx, :] -= A
-        Hp = Hp.reshape(3 * m, 3 * m) + self.k * np.outer(dL.ravel(), dL.ravel())
-        Hc = self._W3.T @ Hp @ self._W3
-        # A dense block on the cable's degrees of freedom, laid out directly as CSR rows.
+        Hc = self._W3.T @ Hp.reshape(3 * m, 3 * m) @ self._W3
+        column = np.sqrt(self.k) * (self._W3.T @ dL.ravel())
+        return 0.5 * self.k * stretch**2, grad, Hc, column
+
+    def _csr(self, block: np.ndarray, n_dof: int) -> sp.csr_matrix:
+        """A dense block on the cable's degrees of freedom, laid out directly as CSR rows."""
         row_sizes = np.zeros(n_dof + 1, dtype=np.int64)
         row_sizes[self._dofs + 1] = len(self._dofs)
-        H = sp.csr_matrix((Hc.ravel(), self._indices, np.cumsum(row_sizes)), shape=(n_dof, n_dof))
-        return 0.5 * self.k * stretch**2, grad, H
+        return sp.csr_matrix(
+            (block.ravel(), self._indices, np.cumsum(row_sizes)), shape=(n_dof, n_dof)
+        )
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        energy, grad, Hc, column = self._parts(x, hessian)
+        if Hc is None:
+            return energy, grad, None
+        return energy, grad, self._csr(Hc + np.outer(column, column), x.size)
+
+    def energy_grad_hess_split(self, x: np.ndarray, project: bool = True):
+        """As energy_grad_hess, with the Hessian as (sparse part, column (3N, 1)): the
+        rank-one part k dL dL^T, which couples the whole cable, kept apart for the solver."""
+        energy, grad, Hc, column = self._parts(x, True)
+        if Hc is None:
+            return energy, grad, None, None
+        full = np.zeros((x.size, 1))
+        full[self._dofs, 0] = column
+        return energy, grad, self._csr(Hc, x.size), full
 
 
 class NodeBlock:
@@ -299,8 +333,7 @@ class NodeBlock:
     def energy(self, x: np.ndarray) -> float:
         return self.term.energy(x[self.start : self.stop])
 
-    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
-        e, g, H = self.term.energy_grad_hess(x[self.start : self.stop], project, hessian)
+    def _place(self, x: np.ndarray, g: np.ndarray, H: sp.spmatrix | None):
         grad = np.zeros_like(x)
         grad[self.start : self.stop] = g
         if H is not None:
@@ -308,4 +341,21 @@ class NodeBlock:
             H = sp.csr_matrix(
                 (H.data, (H.row + offset, H.col + offset)), shape=(self._n_dof, self._n_dof)
             )
-        return e, grad, H
+        return grad, H
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        e, g, H = self.term.energy_grad_hess(x[self.start : self.stop], project, hessian)
+        return (e, *self._place(x, g, H))
+
+    def energy_grad_hess_split(self, x: np.ndarray, project: bool = True):
+        """The term's split Hessian (see Cable) where it has one, placed in the system."""
+        split = getattr(self.term, "energy_grad_hess_split", None)
+        if split is None:
+            return (*self.energy_grad_hess(x, project), None)
+        e, g, H, columns = split(x[self.start : self.stop], project)
+        grad, H = self._place(x, g, H)
+        if columns is not None:
+            placed = np.zeros((self._n_dof, columns.shape[1]))
+            placed[3 * self.start : 3 * self.stop] = columns
+            columns = placed
+        return e, grad, H, columns

@@ -136,7 +136,7 @@ class MoeParams:
     label_tolerance_m: float = 0.0005
     newton: NewtonParams = field(default_factory=NewtonParams)
     free_cache_size: int = 256
-    free_grid_step_m: float = 0.0005
+    free_grid_step_m: float = 0.001
 
 
 @dataclass(frozen=True)
@@ -224,6 +224,12 @@ class SolveResult:
     min_det_f: float
     finger_gap_m: float
     state: SolveState
+
+
+def _grid_parent(index: tuple[int, int]) -> tuple[int, int]:
+    """The free-shape grid's neighbour one step towards (0, 0) along the larger index."""
+    i, j = index
+    return (i - int(np.sign(i)), j) if abs(i) >= abs(j) else (i, j - int(np.sign(j)))
 
 
 def servo_angle_to_displacement(angle_rad: np.ndarray, params: FingerParams) -> np.ndarray:
@@ -380,17 +386,28 @@ class MoeModel:
         return self.fingers[k].rest - self.fingers[0].rest
 
     def _grid_shape(self, index: tuple[int, int], gravity, g_key) -> np.ndarray:
-        """Finger 0's free nodes at the grid tendon pair ``index * free_grid_step_m``."""
+        """Finger 0's free nodes at the grid tendon pair ``index * free_grid_step_m``, solved
+        from its parent's (one step towards zero), extrapolated along the chain where the
+        parent's own step went the same way."""
         grid = self._free_grid.setdefault(g_key, {})
         chain = []
         while index not in grid and index != (0, 0):
             chain.append(index)
-            i, j = index
-            index = (i - int(np.sign(i)), j) if abs(i) >= abs(j) else (i, j - int(np.sign(j)))
+            index = _grid_parent(index)
         x = grid[index] if index in grid else self.fingers[0].rest
         for index in reversed(chain):
+            parent = _grid_parent(index)
+            grand = _grid_parent(parent) if parent != (0, 0) else None
+            x0 = x
+            if (
+                grand in grid
+                and np.subtract(index, parent).tolist() == np.subtract(parent, grand).tolist()
+            ):
+                x0 = 2.0 * grid[parent] - grid[grand]
+                if self.fingers[0].elastic.min_det_f(x0) <= 0:
+                    x0 = x
             pair = np.asarray(index, dtype=float) * self.params.free_grid_step_m
-            out = self.fingers[0].solve(pair, gravity, [], x)
+            out = self.fingers[0].solve(pair, gravity, [], x0)
             x = out.nodes if out.converged else x
             grid[index] = x
         return x

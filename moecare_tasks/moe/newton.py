@@ -1,5 +1,9 @@
 """The equilibrium solver of the `fem` energy terms: a projected Newton method with a
-backtracking line search (scipy sparse LU)."""
+backtracking line search. Linear solves: a banded Cholesky factorisation with the terms' low-rank
+Hessian parts added by the Woodbury identity (the finger's nodes are numbered layer by layer,
+so its elastic and contact Hessian is banded and only the cables' rank-one terms reach across),
+falling back to scipy's sparse LU (the reference solver) where the band is wide or the banded
+part is not positive definite."""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -30,6 +35,9 @@ class NewtonParams:
         armijo: sufficient-decrease constant of the line search.
         chord_contraction: after a full step the LU factorisation is reused while each step
             shrinks the residual below this fraction of the one before (0 disables reuse).
+        linear_solver: 'banded' (banded Cholesky and Woodbury, sparse LU where that does not
+            apply) or 'splu' (always scipy's sparse LU: the reference path).
+        max_band: widest half-bandwidth (free degrees of freedom) the banded path takes.
     """
 
     tolerance_n: float = 1e-4
@@ -39,6 +47,14 @@ class NewtonParams:
     max_backtracks: int = 20
     armijo: float = 1e-4
     chord_contraction: float = 0.25
+    linear_solver: str = "banded"
+    max_band: int = 240
+
+    def __post_init__(self) -> None:
+        if self.linear_solver not in ("banded", "splu"):
+            raise ValueError(
+                f"linear_solver must be 'banded' or 'splu', not {self.linear_solver!r}"
+            )
 
 
 @dataclass
@@ -52,6 +68,55 @@ class NewtonResult:
     energy_j: float
 
 
+class _BandedWoodbury:
+    """Solves with A + C C^T from A's banded Cholesky factor (upper form) and C (n, r)."""
+
+    def __init__(self, factor: np.ndarray, columns: np.ndarray | None):
+        self.factor, self.columns = factor, columns
+        if columns is not None:
+            self.z = self._banded_solve(columns)
+            self.capacitance = sla.cho_factor(np.eye(columns.shape[1]) + columns.T @ self.z)
+
+    def _banded_solve(self, b: np.ndarray) -> np.ndarray:
+        return sla.cho_solve_banded((self.factor, False), b, check_finite=False)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        y = self._banded_solve(b)
+        if self.columns is None:
+            return y
+        return y - self.z @ sla.cho_solve(self.capacitance, self.columns.T @ y)
+
+
+def _banded_upper(parts: list, free_index: np.ndarray, n_free: int, max_band: int):
+    """Upper banded storage (b + 1, n_free) of the sum of the sparse matrices ``parts`` on the
+    free degrees of freedom (free_index: each dof's free position, -1 where fixed), None where
+    the half-bandwidth b exceeds max_band."""
+    rows, cols, vals = [], [], []
+    for H in parts:
+        coo = H.tocoo()
+        r, c = free_index[coo.row], free_index[coo.col]
+        keep = (r >= 0) & (c >= r) & (coo.data != 0)  # dense blocks hold structural zeros
+        rows.append(r[keep])
+        cols.append(c[keep])
+        vals.append(coo.data[keep])
+    r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    band = int((c - r).max()) if len(r) else 0
+    if band > max_band:
+        return None
+    flat = np.bincount((band + r - c) * n_free + c, weights=v, minlength=(band + 1) * n_free)
+    return flat.reshape(band + 1, n_free)
+
+
+def _low_rank_matrix(columns: np.ndarray) -> sp.csr_matrix:
+    """C C^T as a sparse matrix on C's non-zero rows."""
+    rows = np.flatnonzero(np.any(columns != 0, axis=1))
+    block = columns[rows] @ columns[rows].T
+    n = len(columns)
+    return sp.csr_matrix(
+        (block.ravel(), (np.repeat(rows, len(rows)), np.tile(rows, len(rows)))), shape=(n, n)
+    )
+
+
 def solve_equilibrium(
     x0: np.ndarray,
     terms: Sequence[EnergyTerm],
@@ -61,28 +126,55 @@ def solve_equilibrium(
 ) -> NewtonResult:
     """Minimise the total energy over the free nodes from x0 (fixed nodes stay where x0 has
     them). Newton with the exact Hessian (the projected, convex one where that gives no
-    descent), sparse LU, a backtracking Armijo line search and a step length cap. After a
+    descent), a backtracking Armijo line search and a step length cap. After a
     full Newton step the factorisation is reused (chord steps, no Hessian assembly) for as
     long as each step shrinks the residual by ``params.chord_contraction``. ``trace``, if
     given, receives (residual N, step fraction, kind 'newton' | 'projected' | 'chord') per
-    iteration."""
+    iteration. The linear solver is ``params.linear_solver``; terms with an
+    ``energy_grad_hess_split(x, project)`` (energy, gradient, sparse Hessian part, dense
+    columns C (3N, r) or None: Hessian = sparse part + C C^T) give their Hessian that way to the
+    banded path."""
     x = np.array(x0, dtype=float)
     free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
+    free_index = np.full(x.size, -1, dtype=np.int64)
+    free_index[free_dofs] = np.arange(len(free_dofs))
+    banded = params.linear_solver == "banded"
 
     def total_energy(y):
         return sum(t.energy(y) for t in terms)
 
     def assemble(project, hessian=True):
-        energy, grad, H = 0.0, np.zeros_like(x), None
+        """(energy, free gradient, (the terms' sparse Hessians, low-rank columns or None))."""
+        energy, grad, parts, columns = 0.0, np.zeros_like(x), [], []
         for t in terms:
-            e, g, h = t.energy_grad_hess(x, project, hessian)
+            split = getattr(t, "energy_grad_hess_split", None) if banded and hessian else None
+            if split is not None:
+                e, g, h, c = split(x, project)
+                if c is not None:
+                    columns.append(c)
+            else:
+                e, g, h = t.energy_grad_hess(x, project, hessian)
             energy += e
             grad += g
             if h is not None:
-                H = h if H is None else H + h
-        return energy, grad.ravel()[free_dofs], H
+                parts.append(h)
+        low_rank = np.concatenate(columns, axis=1) if columns else None
+        return energy, grad.ravel()[free_dofs], (parts, low_rank)
 
-    def factorize(H):
+    def factorize(hessian):
+        parts, low_rank = hessian
+        if banded and parts:
+            ab = _banded_upper(parts, free_index, len(free_dofs), params.max_band)
+            if ab is not None:
+                try:
+                    factor = sla.cholesky_banded(ab, check_finite=False)
+                    cols = None if low_rank is None else low_rank[free_dofs]
+                    return _BandedWoodbury(factor, cols)
+                except np.linalg.LinAlgError:
+                    pass  # not positive definite: the reference LU below
+        H = sum(parts[1:], parts[0]) if parts else sp.csr_matrix((x.size, x.size))
+        if low_rank is not None:
+            H = H + _low_rank_matrix(low_rank)
         try:
             H_free = sp.csc_matrix(H)[free_dofs][:, free_dofs]
             return spla.splu(H_free, permc_spec="MMD_AT_PLUS_A")

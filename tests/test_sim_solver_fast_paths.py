@@ -1,0 +1,144 @@
+"""The finger solver's fast paths against their reference paths: the cables' split Hessian,
+the banded Cholesky and Woodbury solve against scipy's sparse LU, and whole dataset presses
+solved both ways; the free-shape grid's predictor against cold solves."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from moecare_tasks.moe.fem import NodeBlock
+from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.moe.newton import NewtonParams, _banded_upper, _BandedWoodbury
+from moecare_tasks.sim.dataset import DatasetParams
+from moecare_tasks.sim.press_sampler import PressSampler
+
+GRAVITY = np.array([0.0, 0.0, 9.81])
+COARSE = FingerParams(coarse_cells_across=2, coarse_cells_along=8)
+
+
+@pytest.fixture(scope="module")
+def model() -> MoeModel:
+    return MoeModel()
+
+
+def _bent(model: MoeModel) -> tuple[list, np.ndarray]:
+    """Finger 0's terms at a bending tendon state and its equilibrium there."""
+    finger = model.fingers[0]
+    pair = np.array([0.003, -0.002])
+    nodes = finger.solve(pair, GRAVITY, [], finger.rest.copy()).nodes
+    return finger.terms(pair, GRAVITY, []), nodes
+
+
+def _dense(H) -> np.ndarray:
+    return H.toarray() if sp.issparse(H) else np.asarray(H)
+
+
+def test_cable_split_hessian_is_the_hessian(model: MoeModel):
+    terms, x = _bent(model)
+    taut = [t for t in terms[1:5] if t.tension_n(x) > 0]
+    assert taut
+    n = len(x)
+    for cable in taut:
+        e, g, H = cable.energy_grad_hess(x, False)
+        e2, g2, H_sparse, columns = cable.energy_grad_hess_split(x, False)
+        assert e2 == e and np.array_equal(g2, g) and columns.shape == (x.size, 1)
+        np.testing.assert_allclose(
+            _dense(H_sparse) + columns @ columns.T, _dense(H), rtol=1e-12, atol=1e-9
+        )
+        block = NodeBlock(cable, n, n, 2 * n)
+        x2 = np.concatenate([x, x])
+        _, _, H_block = block.energy_grad_hess(x2, False)
+        _, _, Hs_block, c_block = block.energy_grad_hess_split(x2, False)
+        np.testing.assert_allclose(
+            _dense(Hs_block) + c_block @ c_block.T, _dense(H_block), rtol=1e-12, atol=1e-9
+        )
+
+
+def test_finger_contact_split_hessian_is_the_hessian(model: MoeModel):
+    """The fingers' mutual contact as low-rank columns: C C^T is its Hessian."""
+    u = np.array([0.004, 0.0, -0.004, 0.0])  # bent into each other
+    result = model.solve(u, gravity_m_s2=GRAVITY)
+    x = np.concatenate(result.state.nodes_m)
+    x[: len(x) // 2, 0] += 0.0001  # pressed 0.1 mm further together
+    _, g, H = model._mutual.energy_grad_hess(x, False)
+    _, g2, H_sparse, columns = model._mutual.energy_grad_hess_split(x, False)
+    assert H is not None and H_sparse is None and 0 < columns.shape[1] <= 48
+    np.testing.assert_array_equal(g2, g)
+    np.testing.assert_allclose(columns @ columns.T, _dense(H), rtol=1e-10, atol=1e-6)
+
+
+def test_banded_woodbury_solve_matches_sparse_lu(model: MoeModel):
+    terms, x = _bent(model)
+    finger = model.fingers[0]
+    free_dofs = np.ravel(3 * np.flatnonzero(finger.free)[:, None] + np.arange(3))
+    free_index = np.full(x.size, -1)
+    free_index[free_dofs] = np.arange(len(free_dofs))
+    parts, columns, full = [], [], None
+    for t in terms:
+        split = getattr(t, "energy_grad_hess_split", None)
+        _, _, H = t.energy_grad_hess(x, False)
+        if H is not None:
+            full = H if full is None else full + H
+        if split is not None:
+            _, _, H, c = split(x, False)
+            if c is not None:
+                columns.append(c)
+        if H is not None:
+            parts.append(H)
+    ab = _banded_upper(parts, free_index, len(free_dofs), max_band=240)
+    assert ab is not None and len(ab) - 1 < 240  # the finger's band, not the cables' reach
+    import scipy.linalg as sla
+
+    fast = _BandedWoodbury(sla.cholesky_banded(ab), np.concatenate(columns, axis=1)[free_dofs])
+    reference = spla.splu(sp.csc_matrix(full)[free_dofs][:, free_dofs])
+    b = np.random.default_rng(0).normal(size=len(free_dofs))
+    expected = reference.solve(b)
+    np.testing.assert_allclose(fast.solve(b), expected, rtol=1e-8, atol=1e-10 * abs(expected).max())
+
+
+def test_dataset_presses_agree_with_the_reference_solver():
+    """A few presses (free shapes, contact steps, and the two fingers solved together where
+    they touch) give the same samples with the banded solver as with sparse LU."""
+    out = {}
+    for solver in ("banded", "splu"):
+        newton = NewtonParams(linear_solver=solver)
+        params = DatasetParams(
+            model=MoeParams(finger=COARSE, newton=newton),
+            object_weights=(1.0, 1.0, 1.0, 1.0, 0.0, 0.0),  # primitives: quick to build
+        )
+        sampler = PressSampler(MoeModel(params.model), params)
+        rng = np.random.default_rng(5)
+        out[solver] = [sampler.press(rng) for _ in range(4)]
+    n = 0
+    for fast, ref in zip(out["banded"], out["splu"], strict=True):
+        assert len(fast.samples) == len(ref.samples)
+        for (a, _), (b, _) in zip(fast.samples, ref.samples, strict=True):
+            np.testing.assert_allclose(a.surface_m, b.surface_m, atol=1e-9)
+            np.testing.assert_allclose(a.net_force_n, b.net_force_n, atol=1e-8)
+            np.testing.assert_array_equal(a.contact_label, b.contact_label)
+            n += 1
+    assert n >= 5
+
+
+def test_unknown_linear_solver_is_refused():
+    with pytest.raises(ValueError, match="linear_solver"):
+        NewtonParams(linear_solver="cg")
+
+
+def test_grid_free_shapes_match_cold_solves_within_the_tolerance():
+    """The grid's extrapolated starts and its step change where a free solve begins, not
+    where it ends: free shapes agree with solves from the rest shape and with the finer grid."""
+    fine_grid = MoeModel(MoeParams(finger=COARSE, free_grid_step_m=0.0005))
+    grid = MoeModel(MoeParams(finger=COARSE))
+    finger = grid.fingers[0]
+    for u in ([0.004, -0.003, 0.0, 0.0], [-0.0045, 0.002, 0.001, 0.0]):
+        u = np.array(u)
+        a = grid.solve(u, gravity_m_s2=GRAVITY)
+        b = fine_grid.solve(u, gravity_m_s2=GRAVITY)
+        cold = finger.solve(u[:2], GRAVITY, [], finger.rest.copy())
+        assert a.converged and b.converged and cold.converged
+        np.testing.assert_allclose(a.surface_m, b.surface_m, atol=2e-5)
+        np.testing.assert_allclose(a.state.nodes_m[0], cold.nodes, atol=2e-5)
