@@ -12,7 +12,7 @@ import scipy.sparse.linalg as spla
 from moecare_tasks.moe.fem import NodeBlock
 from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
 from moecare_tasks.moe.newton import NewtonParams, _banded_upper, _BandedWoodbury
-from moecare_tasks.sim.dataset import DatasetParams
+from moecare_tasks.sim.dataset import GRID_STEP_M, DatasetParams
 from moecare_tasks.sim.press_sampler import PressSampler
 
 GRAVITY = np.array([0.0, 0.0, 9.81])
@@ -129,10 +129,11 @@ def test_unknown_linear_solver_is_refused():
 
 
 def test_grid_free_shapes_match_cold_solves_within_the_tolerance():
-    """The grid's extrapolated starts and its step change where a free solve begins, not
-    where it ends: free shapes agree with solves from the rest shape and with the finer grid."""
+    """The grid's extrapolated starts and the dataset's coarser step change where a free solve
+    begins, not where it ends: free shapes agree with solves from the rest shape and with the
+    rig's finer grid."""
     fine_grid = MoeModel(MoeParams(finger=COARSE, free_grid_step_m=0.0005))
-    grid = MoeModel(MoeParams(finger=COARSE))
+    grid = MoeModel(MoeParams(finger=COARSE, free_grid_step_m=GRID_STEP_M))
     finger = grid.fingers[0]
     for u in ([0.004, -0.003, 0.0, 0.0], [-0.0045, 0.002, 0.001, 0.0]):
         u = np.array(u)

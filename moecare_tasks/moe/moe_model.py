@@ -136,7 +136,7 @@ class MoeParams:
     label_tolerance_m: float = 0.0005
     newton: NewtonParams = field(default_factory=NewtonParams)
     free_cache_size: int = 256
-    free_grid_step_m: float = 0.001
+    free_grid_step_m: float = 0.0005
 
 
 @dataclass(frozen=True)

@@ -56,13 +56,18 @@ from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.executors import InlineExecutor, ProgressMeter, make_executor
 from moecare_tasks.sim.press_sampler import OBJECT_KINDS, REJECTION_REASONS, Press, PressSampler
 
+GRID_STEP_M = 0.001
+"""The dataset's free-shape grid step (MoeParams.free_grid_step_m), m: random tendon states
+fill most of the grid in every worker, and a coarser grid costs a quarter of the grid solves
+for a free solve that starts a little further off (it ends within the solver's tolerance)."""
+
 
 @dataclass(frozen=True)
 class DatasetParams:
     """How presses are drawn.
 
     Attributes:
-        model: the MOE model.
+        model: the MOE model (its free-shape grid at GRID_STEP_M).
         max_tendon_m: tendon displacements are uniform in [-max, max] per servo, m.
         press_step_m: depth increment between the samples of a press, m.
         press_depth_m: range of the deepest depth of a press, m.
@@ -84,7 +89,7 @@ class DatasetParams:
         max_penetration_m: reject samples deeper inside the rigid object than this, m.
     """
 
-    model: MoeParams = field(default_factory=MoeParams)
+    model: MoeParams = field(default_factory=lambda: MoeParams(free_grid_step_m=GRID_STEP_M))
     max_tendon_m: float = 0.005
     press_step_m: float = 0.0015
     press_depth_m: tuple[float, float] = (0.002, 0.014)
