@@ -334,6 +334,7 @@ class NodeBlock:
         return self.term.energy(x[self.start : self.stop])
 
     def _place(self, x: np.ndarray, g: np.ndarray, H: sp.spmatrix | None):
+        """The term's gradient and Hessian placed in the whole system."""
         grad = np.zeros_like(x)
         grad[self.start : self.stop] = g
         if H is not None:

@@ -1,9 +1,9 @@
 """The equilibrium solver of the `fem` energy terms: a projected Newton method with a
 backtracking line search. Linear solves: a banded Cholesky factorisation with the terms' low-rank
 Hessian parts added by the Woodbury identity (the finger's nodes are numbered layer by layer,
-so its elastic and contact Hessian is banded and only the cables' rank-one terms reach across),
-falling back to scipy's sparse LU (the reference solver) where the band is wide or the banded
-part is not positive definite."""
+so its elastic and contact Hessian is banded; the cables' rank-one terms and the two fingers'
+few touching pairs reach across), falling back to scipy's sparse LU (the reference solver)
+where the band is wide or the banded part is not positive definite."""
 
 from __future__ import annotations
 
