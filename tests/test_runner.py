@@ -34,7 +34,7 @@ def pressing(session: Session) -> bool:
     return press.status == Status.RUNNING and session.rig.raw_arm.travelled_m > 0.005
 
 
-@pytest.mark.parametrize("tree", ["haircare", "dressing"])
+@pytest.mark.parametrize("tree", ["haircare", "dressing", "map_scalp"])
 def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
     combing = ["max_strokes=2"] if tree == "haircare" else []
     session = mock_session(tree, "n_probes=4", *combing)

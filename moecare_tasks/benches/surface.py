@@ -131,7 +131,7 @@ def run_spec(subject: str, strategy: str, config: SurfaceBenchConfig) -> RunSpec
         tree, path = "dressing", REPO_ROOT / "configs" / "sim_dressing.yaml"
         own = (f"subject.seed={config.arm_seed}", "perception.contact_offset=null")
     else:
-        tree, path = "haircare", REPO_ROOT / "configs" / "sim.yaml"
+        tree, path = "map_scalp", REPO_ROOT / "configs" / "sim.yaml"
         hair = config.wig_thickness_m if subject == "wig" else 0.0
         offset = config.wig_offset if subject == "wig" else "null"
         own = (
@@ -179,7 +179,7 @@ def calibrate_first(config: SurfaceBenchConfig, out_dir: Path) -> SurfaceBenchCo
             f"subject.hair_thickness_m={config.wig_thickness_m}",
             *variation_settings(config),
         ]
-        calibrate_contact_offset("haircare", sim, settings, out_dir / "offset-wig", _show, offset)
+        calibrate_contact_offset("map_scalp", sim, settings, out_dir / "offset-wig", _show, offset)
     return dataclasses.replace(config, wig_offset=str(offset))
 
 

@@ -14,7 +14,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         "contact-offset",
         help="how far contacts lie outside the surface (hair), on the canonical head form",
     )
-    offset.add_argument("tree", nargs="?", default="haircare", help="probing tree (haircare)")
+    offset.add_argument(
+        "tree", nargs="?", default="map_scalp", help="probing tree (map_scalp: the head, no care)"
+    )
     offset.add_argument("--config", help="config file (default: the tree's, or configs/sim.yaml)")
     offset.add_argument(
         "--set",

@@ -1,0 +1,55 @@
+# Map the scalp through the hair and stop: haircare's probing (at most n_probes probes, fewer
+# if the surface model is certain enough first), the reconstruction and the saved results,
+# with no care motion. The surface bench and `moecare calibrate contact-offset` run it, so that
+# what they measure is the map alone.
+tree: map_scalp
+parameters:
+  n_probes: 10              # probe budget
+  max_failed_probes: 5      # a failed probe is skipped; the budget counts it
+  variance_target: 1.0e-6   # m^2, stop early below this posterior variance
+  force_limit_n: 3.0        # N, the paper kept forces on the head under 3 N
+  press_force_n: 1.5        # N
+  standoff_m: 0.03          # m
+  travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
+  min_contacts: 3           # probes with contact the reconstruction needs, else it fails
+subtrees:
+  probe_cycle: subtrees/probe_cycle.yaml
+root:
+  sequence:
+    name: map_scalp
+    children:
+      - skill: move_home
+      - skill: set_fingers
+        with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
+      - repeat:
+          name: probing
+          times: $n_probes
+          child:
+            sequence:
+              name: next_probe
+              children:
+                - skill: probe_budget
+                  with: {max_failed: $max_failed_probes}
+                - selector:
+                    name: probe_unless_converged
+                    children:
+                      - skill: surface_converged
+                        with: {variance_target: $variance_target}
+                      - succeed:
+                          name: tolerate_failed_probe
+                          child:
+                            subtree: probe_cycle
+                            with:
+                              force_limit_n: $force_limit_n
+                              press_force_n: $press_force_n
+                              standoff_m: $standoff_m
+                              travel_speed_mps: $travel_speed_mps
+                              via_home: false
+                              approach_m: 0.1
+                              near_clearance_m: 0.02
+                              free_press_speed_mps: 0.02
+                              press_clearance_std: 1.0
+      - skill: reconstruct_surface
+        with: {min_contacts: $min_contacts}
+      - skill: save_results
+      - skill: move_home
