@@ -7,7 +7,8 @@ frame (from the arm's pose) and the red markers the camera found (camera frame).
 a view is the finger model's free shape for that tendon state and gravity, with each marker at
 a point of the finger surface offset from its template vertex (a triangle and barycentric
 weights, so it follows the skin as the finger bends and stretches), seen through the
-camera-to-MOE transform. The fit finds
+camera-to-MOE transform; the depth points of the fingers' skin lie on the model's surface. The
+fit finds
 
 - each marker's offset (two directions on the surface per marker),
 - the camera-to-MOE transform (T_moe_cam),
@@ -16,10 +17,10 @@ camera-to-MOE transform. The fit finds
   hand-set zero of bring-up is off by some tenths of a millimetre, which bends the fingers
   otherwise than the model and would pull the other parameters),
 
-that bring the model's markers onto the seen ones: offsets and transform by Gauss-Newton on
-the markers for given free shapes, length, stiffness and tendon zeros by Gauss-Newton on that
-fit's residual
-(finite differences, each a set of free solves warm-started from the last). The result is a
+that bring the model's markers onto the seen ones and its surface onto the seen skin: offsets
+and transform by Gauss-Newton on the markers and the skin for given free shapes; length,
+stiffness and tendon zeros by Gauss-Newton on that fit's residual (finite differences, each a
+set of free solves warm-started from the last). The result is a
 JSON file (`TEMPLATE_FORMAT`) that `perception.template: FILE` loads; it records the nominal
 template it was made for, and a file made for another template is refused.
 """
@@ -35,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
@@ -48,6 +50,11 @@ NOISE_M = 1e-4
 """Noise of a seen marker centre (depth noise, disc fitting), m."""
 OFFSET_PRIOR_M = 7e-4
 """Spread of a marker's placement by hand about its template vertex, m (the prior)."""
+SKIN_NOISE_M = 3e-4
+"""Misfit of a finger depth point to the model's surface: the depth noise at the fingers and
+the surface's facets between vertices, m."""
+ROBUST_M = 1.5e-3
+"""A depth point's misfit saturates about here (a pixel of something else), m."""
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
 
 
@@ -59,11 +66,13 @@ class TemplateView:
         tendon_m: (4,) tendon displacements the servos read, m.
         gravity_moe_m_s2: (3,) gravity in the MOE frame, m/s^2.
         markers_cam_m: (M, 3) each template marker's seen centre, camera frame, m (NaN: unseen).
+        surface_cam_m: (N, 3) depth points of the fingers' skin, camera frame, m (may be empty).
     """
 
     tendon_m: np.ndarray
     gravity_moe_m_s2: np.ndarray
     markers_cam_m: np.ndarray
+    surface_cam_m: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def template_fingerprint(params: MoeParams) -> dict:
@@ -246,7 +255,41 @@ def calibrated_surface(
 class _Fit:
     T_moe_cam: np.ndarray
     coefficients: np.ndarray  # (M, 2) tangent offsets
-    residual: np.ndarray  # stacked residuals, m
+    residual: np.ndarray  # stacked residuals in units of the markers' noise, m
+    marker_residual: np.ndarray  # the seen markers' model misfits, m
+
+
+class _SkinPlanes:
+    """Point-to-plane distances of the views' finger depth points to the model's free
+    surfaces (each point against the plane of the facet whose centre is nearest), robust: a
+    misfit far beyond the depth noise (a pixel of something else) saturates near `ROBUST_M`."""
+
+    def __init__(self, views: Sequence[TemplateView], surfaces: Sequence[np.ndarray], faces):
+        self.clouds = [np.asarray(v.surface_cam_m, float).reshape(-1, 3) for v in views]
+        self.planes = []
+        for surface in surfaces:
+            corners = np.asarray(surface, float)[faces]  # (F, 3, 3)
+            normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            centres = corners.mean(axis=1)
+            self.planes.append((cKDTree(centres), centres, normals))
+
+    def rows(self, T_moe_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (N,) and their Jacobian (N, 6) in the turn and shift of T_moe_cam, m."""
+        residuals, jacobians = [], []
+        for cloud, (tree, centres, normals) in zip(self.clouds, self.planes, strict=True):
+            if len(cloud) == 0:
+                continue
+            y = poses.apply(T_moe_cam, cloud)
+            nearest = tree.query(y)[1]
+            n = normals[nearest]
+            d = np.einsum("ij,ij->i", n, y - centres[nearest])
+            gain = 1.0 / np.cosh(d / ROBUST_M) ** 2
+            residuals.append(ROBUST_M * np.tanh(d / ROBUST_M))
+            jacobians.append(gain[:, None] * np.hstack([np.cross(y, n), n]))
+        if not residuals:
+            return np.zeros(0), np.zeros((0, 6))
+        return np.concatenate(residuals), np.vstack(jacobians)
 
 
 def fit_markers_and_mount(
@@ -257,23 +300,28 @@ def fit_markers_and_mount(
     iterations: int = 8,
     noise_m: float = NOISE_M,
     offset_prior_m: float = OFFSET_PRIOR_M,
+    skin_noise_m: float = SKIN_NOISE_M,
 ) -> _Fit:
     """Marker offsets (on the surface) and T_moe_cam for given free shapes, by Gauss-Newton:
-    seen marker (camera) mapped to the MOE frame = marker vertex + turned offset. The offsets
-    have a zero-mean prior of `offset_prior_m` against seen markers' `noise_m` (a shift of
-    all markers together is otherwise told from a shift of the camera only by how the
-    markers turn as the fingers bend); a marker never seen keeps its template place."""
+    seen marker (camera) mapped to the MOE frame = marker vertex + turned offset, and each
+    view's finger depth points on the free surface. The offsets have a zero-mean prior of
+    `offset_prior_m` against seen markers' `noise_m` (a shift of all markers together is
+    otherwise told from a shift of the camera only by how the markers turn as the fingers
+    bend); the skin's depth points (noise `skin_noise_m`) place the camera on the fingers by
+    their shape, apart from the markers. A marker never seen keeps its template place."""
     M = len(frames.ids)
     surfaces = [np.asarray(x, float) for x in free_surfaces]
     Y = np.array([view.markers_cam_m for view in views])
     seen = ~np.isnan(Y).any(axis=2)
     if seen.sum() < 6:
         raise ValueError("too few markers seen to calibrate (need 6 sightings at least)")
+    skin = _SkinPlanes(views, surfaces, frames.faces)
     T = np.array(T_moe_cam0, dtype=float)
     c = np.zeros((M, 2))
     view_ids, marker_ids = np.nonzero(seen)
     n = len(view_ids)
     prior = noise_m / offset_prior_m
+    skin_weight = noise_m / skin_noise_m
 
     def model_of(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         points = frames.points(frames.offsets(c))
@@ -285,9 +333,11 @@ def fit_markers_and_mount(
     for _ in range(iterations):
         y = poses.apply(T, Y[view_ids, marker_ids])
         model, B = model_of(c)
-        r = np.concatenate([(y - model).ravel(), prior * c.ravel()])
-        J = np.zeros((3 * n + 2 * M, 6 + 2 * M))
-        J[3 * n :, 6:] = prior * np.eye(2 * M)
+        skin_r, skin_J = skin.rows(T)
+        r = np.concatenate([(y - model).ravel(), prior * c.ravel(), skin_weight * skin_r])
+        J = np.zeros((3 * n + 2 * M + len(skin_r), 6 + 2 * M))
+        J[3 * n : 3 * n + 2 * M, 6:] = prior * np.eye(2 * M)
+        J[3 * n + 2 * M :, :6] = skin_weight * skin_J
         for k in range(n):
             rows = slice(3 * k, 3 * k + 3)
             J[rows, 0:3] = -_skew(y[k])
@@ -303,7 +353,8 @@ def fit_markers_and_mount(
         if np.abs(step).max() < 1e-9:
             break
     model, _ = model_of(c)
-    return _Fit(T, c, (poses.apply(T, Y[view_ids, marker_ids]) - model).ravel())
+    markers = (poses.apply(T, Y[view_ids, marker_ids]) - model).ravel()
+    return _Fit(T, c, np.concatenate([markers, skin_weight * skin.rows(T)[0]]), markers)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -382,7 +433,7 @@ def fit_template(
         p = np.clip(p + delta, *PARAMETER_BOUNDS)
         frames, fit = inner(p, fit.T_moe_cam)
         if progress:
-            rms = 1e3 * np.sqrt(np.mean(fit.residual**2) * 3)
+            rms = 1e3 * np.sqrt(np.mean(fit.marker_residual**2) * 3)
             zeros = ", ".join(f"{1e3 * z:+.2f}" for z in p[2:])
             progress(
                 f"template fit {it + 1}: length x{p[0]:.4f}, stiffness x{p[1]:.3f}, "
@@ -396,7 +447,7 @@ def fit_template(
         frames.offsets(fit.coefficients),
         fit.T_moe_cam,
         template_fingerprint(nominal),
-        float(1e3 * np.sqrt(np.mean(fit.residual**2) * 3)),
+        float(1e3 * np.sqrt(np.mean(fit.marker_residual**2) * 3)),
         len(views),
         p[2:6].copy(),
     )
@@ -439,6 +490,11 @@ IDENTIFY_GATE_M = 0.006
 m (the markers are about 10 mm apart; a varied MOE's tip markers sit up to 4 mm off)."""
 SETTLE_S = 0.6
 """Wait after the servos reach a posture before a frame is taken, s."""
+FINGER_GATE_M = 0.004
+"""A depth point is the fingers' when within this of the nominal template's free skin, m
+(a varied MOE's tip sits up to about 3 mm off)."""
+CLOUD_POINTS = 200
+"""Depth points of the skin kept per view."""
 
 
 def _wait(rig, dt_s: float, seconds: float, until: Callable[[], bool] = lambda: False) -> None:
@@ -448,11 +504,33 @@ def _wait(rig, dt_s: float, seconds: float, until: Callable[[], bool] = lambda: 
         rig.step(dt_s)
 
 
+def finger_cloud(
+    depth_m: np.ndarray,
+    K: np.ndarray,
+    expected_surface_cam_m: np.ndarray,
+    gate_m: float = FINGER_GATE_M,
+    max_points: int = CLOUD_POINTS,
+) -> np.ndarray:
+    """(N, 3) depth points of a frame within `gate_m` of where the nominal template puts the
+    free fingers' skin (camera frame), at most `max_points` of them spread evenly over the
+    image, m."""
+    from perception.keypoints import back_project  # cv2 and open3d: only when calibrating
+
+    pixels = np.argwhere(depth_m > 0)
+    points = back_project(pixels, depth_m[pixels[:, 0], pixels[:, 1]], K)
+    near = cKDTree(expected_surface_cam_m).query(points, distance_upper_bound=gate_m)[0]
+    points = points[np.isfinite(near)]
+    if len(points) > max_points:
+        points = points[np.linspace(0, len(points) - 1, max_points).astype(int)]
+    return points
+
+
 def record_template_views(
     rig,
     home_T_base_tcp: np.ndarray,
     T_tcp_moe: np.ndarray,
-    expected_cam: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    template: MoeModel,
+    T_moe_cam: np.ndarray,
     detect: Callable[[object], np.ndarray],
     dt_s: float,
     speed_mps: float = 0.05,
@@ -465,11 +543,12 @@ def record_template_views(
         rig: the rig, with the fingers clear of everything around the home pose.
         home_T_base_tcp: the pose the tilts turn about.
         T_tcp_moe: the MOE mount.
-        expected_cam: `(tendon_m, gravity_moe) -> (M, 3)` where the nominal template puts the
-            markers in the camera frame (to tell which detection is which marker).
+        template, T_moe_cam: the nominal finger model and camera mount, to tell which
+            detection is which marker and which depth points are the fingers'.
         detect: `frame -> (N, 3)` marker centres found in a frame, camera frame.
         dt_s: the rig's control period, s.
     """
+    T_cam_moe = poses.invert(T_moe_cam)
     views = []
     for rx, ry in TILTS_RAD:
         T = home_T_base_tcp.copy()
@@ -490,18 +569,34 @@ def record_template_views(
             T_base_moe = rig.arm.state().T_base_tcp @ T_tcp_moe
             gravity = T_base_moe[:3, :3].T @ GRAVITY_BASE_M_S2
             frame = rig.camera.latest()
-            seen = identify_markers(detect(frame), expected_cam(tendon, gravity), IDENTIFY_GATE_M)
-            views.append(TemplateView(tendon, gravity, seen))
+            views.append(template_view(frame, detect, template, T_cam_moe, tendon, gravity))
             if progress:
-                found = int((~np.isnan(seen[:, 0])).sum())
+                found = int((~np.isnan(views[-1].markers_cam_m[:, 0])).sum())
                 progress(
                     f"view {len(views)}/{len(TILTS_RAD) * len(POSTURES_M)}: tilt "
-                    f"({rx:.1f}, {ry:.1f}) rad, {found}/{len(seen)} markers"
+                    f"({rx:.1f}, {ry:.1f}) rad, {found}/{template.marker_vertex_ids.size} "
+                    f"markers, {len(views[-1].surface_cam_m)} skin points"
                 )
     rig.tendons.set_goal(np.zeros(4))
     rig.arm.move_linear(home_T_base_tcp, speed_mps, 0.5)
     _wait(rig, dt_s, 30.0, lambda: not rig.arm.state().moving)
     return views
+
+
+def template_view(
+    frame,
+    detect: Callable[[object], np.ndarray],
+    template: MoeModel,
+    T_cam_moe: np.ndarray,
+    tendon_m: np.ndarray,
+    gravity_moe_m_s2: np.ndarray,
+) -> TemplateView:
+    """A frame of the free fingers (`color`, `depth_m`, `K`) as a view: its markers identified
+    against where the nominal `template` seen from `T_cam_moe` puts them, and its skin."""
+    free = poses.apply(T_cam_moe, template.solve(tendon_m, gravity_m_s2=gravity_moe_m_s2).surface_m)
+    seen = identify_markers(detect(frame), free[template.marker_vertex_ids], IDENTIFY_GATE_M)
+    skin = finger_cloud(frame.depth_m, frame.K, free)
+    return TemplateView(tendon_m, gravity_moe_m_s2, seen, skin)
 
 
 def calibrate_template(
@@ -532,13 +627,7 @@ def calibrate_template(
     if config.rig.backend == "mock":
         raise InputError("calibrate template needs a rig with fingers and a camera: sim or real")
     nominal = config.moe
-    template = MoeModel(nominal)
     T_moe_cam = camera_on_moe(config)
-    T_cam_moe = poses.invert(T_moe_cam)
-
-    def expected_cam(tendon_m: np.ndarray, gravity: np.ndarray) -> np.ndarray:
-        free = template.solve(tendon_m, gravity_m_s2=gravity).surface_m
-        return poses.apply(T_cam_moe, free[template.marker_vertex_ids])
 
     def detect(frame) -> np.ndarray:
         return detect_markers(frame.color, frame.depth_m, frame.K, config.perception.keypoints)
@@ -549,7 +638,8 @@ def calibrate_template(
             rig,
             config.rig.home_T_base_tcp,
             config.rig.mount.T_tcp_moe,
-            expected_cam,
+            MoeModel(nominal),
+            T_moe_cam,
             detect,
             1.0 / config.rig.tick_hz,
             progress=progress,

@@ -7,17 +7,21 @@ import dataclasses
 import json
 
 import numpy as np
+import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.sim.camera import finger_mesh, render
 from moecare_tasks.sim.settings import CameraConfig, VariationConfig
 from moecare_tasks.sim.variation import draw_variation
 from moecare_tasks.template_calibration import (
+    CLOUD_POINTS,
     MarkerFrames,
     TemplateCalibration,
     TemplateView,
+    finger_cloud,
     fit_markers_and_mount,
     identify_markers,
     load_template_calibration,
@@ -76,6 +80,40 @@ def test_calibration_recovers_marker_offsets_and_the_camera_mount(recovered):
     start = poses.invert(camera.T_moe_cam()) @ T_true
     assert np.linalg.norm(start[:3, 3]) > 0.5e-3  # it started a millimetre off
     assert np.sqrt(np.mean(fit.residual**2)) < 1e-4
+
+
+def _mount_error(T_fit: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """The fitted camera mount's error: shift (m) and turn (deg)."""
+    delta = poses.invert(T_fit) @ T_true
+    return np.linalg.norm(delta[:3, 3]), np.rad2deg(Rotation.from_matrix(delta[:3, :3]).magnitude())
+
+
+def test_the_skins_depth_points_place_the_camera_on_the_fingers(recovered):
+    """The views again, with the fingers' depth points as the camera renders them:
+    every kept point lies on the true skin, and with them the mount comes out closer than
+    from the markers alone."""
+    model, frames, markers_only, points, T_true, camera = recovered
+    camera = camera.resized(424, 240)
+    views, surfaces = _views(model, points, T_true, np.random.default_rng(0))
+    with_skin = []
+    for view, surface in zip(views, surfaces, strict=True):
+        markers = points.at(model.rest_surface_m)
+        mesh = finger_mesh(surface, model.surface_faces, model.rest_surface_m, markers)
+        _, depth = render(camera, T_true, [mesh], np.random.default_rng(1))
+        nominal = poses.apply(poses.invert(camera.T_moe_cam()), surface)
+        skin = finger_cloud(depth, camera.K(), nominal)
+        assert 50 < len(skin) <= CLOUD_POINTS
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(surface.astype(np.float32), model.surface_faces.astype(np.uint32))
+        off_skin = scene.compute_distance(poses.apply(T_true, skin).astype(np.float32)).numpy()
+        assert np.percentile(off_skin, 95) < 1e-3  # the depth noise at about 0.1 m
+        with_skin.append(dataclasses.replace(view, surface_cam_m=skin))
+    fit = fit_markers_and_mount(frames, surfaces, with_skin, camera.T_moe_cam())
+    shift, turn = _mount_error(fit.T_moe_cam, T_true)
+    shift_markers, _ = _mount_error(markers_only.T_moe_cam, T_true)
+    assert shift < min(0.05e-3, shift_markers) and turn < 0.05
+    estimated = frames.points(frames.offsets(fit.coefficients)).at(model.rest_surface_m)
+    assert np.linalg.norm(estimated - points.at(model.rest_surface_m), axis=1).max() < 0.2e-3
 
 
 def test_a_calibration_file_round_trips_and_mismatches_are_refused(recovered, tmp_path):
@@ -152,38 +190,28 @@ def test_perception_template_loads_the_calibration_and_refuses_another_templates
 
 
 @pytest.mark.slow
-def test_the_whole_fit_recovers_the_tendon_zeros_and_improves_size_markers_and_mount():
-    """Every factor the calibration fits varied together (minutes: free solves per step). The
-    markers' bending tells the tendon zeros well; the finger length trades against the
-    markers' places along the finger within the noise, so those are checked for improving."""
+def test_the_whole_fit_on_rendered_views_recovers_every_factor_it_fits():
+    """Every factor varied together (minutes: free solves per step), the views rendered and
+    detected as the shape bench's calibration takes them, the skin's depth points with them:
+    the tendon zeros, the length, the markers the views see and the mount come back."""
+    from moecare_tasks.benches.varied import bench_moe, calibration_views
     from moecare_tasks.template_calibration import fit_template
 
     params = MoeParams(finger=dataclasses.replace(FingerParams(), n_markers=4))
     camera = CameraConfig()
-    drawn = draw_variation(VariationConfig(seed=8), 8)
-    drawn = dataclasses.replace(drawn, width_scale=1.0)  # not fitted: seen as a mount shift
-    true = MoeModel(drawn.moe_params(params))
-    points = drawn.marker_points(true)
-    T_true = drawn.T_moe_cam(camera)
-    rng = np.random.default_rng(1)
-    views = []
-    for g in GRAVITIES:
-        for u in POSTURES:
-            surface = true.solve(u + drawn.tendon_zero_m, gravity_m_s2=g).surface_m
-            seen = poses.apply(poses.invert(T_true), points.at(surface))
-            views.append(TemplateView(u, g, seen + rng.normal(0.0, 5e-5, seen.shape)))
+    moe = bench_moe(params, camera, VariationConfig(seed=8), calibrated=False)
+    views = calibration_views(moe, np.random.default_rng(1))
     cal = fit_template(views, params, camera.T_moe_cam())
+    drawn = moe.variation
     assert np.abs(cal.tendon_zero_m - drawn.tendon_zero_m).max() < 1e-4
-    assert abs(cal.length_scale - drawn.length_scale) < abs(1.0 - drawn.length_scale)
+    assert abs(cal.length_scale - drawn.length_scale) < 0.005
+    shift, turn = _mount_error(cal.T_moe_cam, moe.T_moe_cam_true)
+    assert shift < 0.3e-3 and turn < 0.2
     model = MoeModel(cal.moe_params(params))
     frames = MarkerFrames(model.rest_surface_m, model.surface_faces, model.marker_vertex_ids)
     estimated = frames.points(cal.marker_offsets_m).at(model.rest_surface_m)
-    truth = points.at(true.rest_surface_m)
-    nominal = MoeModel(params).rest_surface_m[model.marker_vertex_ids]
-    assert (
-        np.linalg.norm(estimated - truth, axis=1).mean()
-        < np.linalg.norm(nominal - truth, axis=1).mean()
-    )
-    after = poses.invert(cal.T_moe_cam) @ T_true
-    before = poses.invert(camera.T_moe_cam()) @ T_true
-    assert np.linalg.norm(after[:3, 3]) < np.linalg.norm(before[:3, 3])
+    truth = moe.markers.at(moe.truth.rest_surface_m)
+    sightings = (~np.isnan(np.array([v.markers_cam_m[:, 0] for v in views]))).sum(axis=0)
+    well_seen = sightings >= len(views) // 2
+    assert well_seen.sum() >= 6
+    assert np.linalg.norm(estimated - truth, axis=1)[well_seen].max() < 0.2e-3

@@ -4,7 +4,8 @@ fingers through the wrist camera).
 
 The calibration views are those `moecare calibrate template` takes on a rig (the free fingers
 at each of its tendon postures under each of its wrist tilts), rendered with camera noise,
-detected, identified against the nominal template's markers and fitted by
+detected, identified against the nominal template's markers, with the skin's depth points
+near the nominal template, and fitted by
 `template_calibration.fit_template`.
 """
 
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -21,7 +23,6 @@ from moecare_tasks.sim.camera import finger_mesh, render
 from moecare_tasks.sim.settings import FACTORS, CameraConfig, VariationConfig
 from moecare_tasks.sim.variation import Variation, draw_variation
 from moecare_tasks.template_calibration import (
-    IDENTIFY_GATE_M,
     POSTURES_M,
     TILTS_RAD,
     MarkerFrames,
@@ -29,7 +30,7 @@ from moecare_tasks.template_calibration import (
     TemplateView,
     calibrated_surface,
     fit_template,
-    identify_markers,
+    template_view,
     tilt_rotation,
 )
 from perception import poses
@@ -149,9 +150,14 @@ def _calibration(
 
 def calibration_views(moe: BenchMoe, rng: np.random.Generator) -> list[TemplateView]:
     """The free varied fingers at each posture and gravity, through the camera: the markers
-    detected and identified against the nominal template's (see the module docstring)."""
+    detected and identified against the nominal template's, and the skin's depth points (see
+    the module docstring)."""
     K = moe.camera.K()
     T_cam_moe_nominal = poses.invert(moe.T_moe_cam)
+
+    def detect(frame: SimpleNamespace) -> np.ndarray:
+        return detect_markers(frame.color, frame.depth_m, K, KeypointConfig())
+
     views = []
     for gravity in GRAVITIES:
         g = np.asarray(gravity)
@@ -165,14 +171,8 @@ def calibration_views(moe: BenchMoe, rng: np.random.Generator) -> list[TemplateV
                 moe.markers.at(moe.truth.rest_surface_m),
             )
             color, depth = render(moe.camera, moe.T_moe_cam_true, [mesh], rng)
-            detections = detect_markers(color, depth, K, KeypointConfig())
-            expected = moe.template.solve(u, gravity_m_s2=g).surface_m[
-                moe.template.marker_vertex_ids
-            ]
-            seen = identify_markers(
-                detections, poses.apply(T_cam_moe_nominal, expected), IDENTIFY_GATE_M
-            )
-            views.append(TemplateView(u, g, seen))
+            frame = SimpleNamespace(color=color, depth_m=depth, K=K)
+            views.append(template_view(frame, detect, moe.template, T_cam_moe_nominal, u, g))
     return views
 
 
