@@ -59,12 +59,15 @@ class RegistrationResult:
         cost: robust cost at the optimum (dimensionless).
         rms_residual_m: RMS signed distance of the inlier contacts (|r| < 3 scales).
         inlier_fraction: share of contacts within 3 residual scales of the surface.
+        covariance: (7, 7) of the placement (rotation vector, translation m, log scale), by
+            the Laplace approximation (`pose_jacobian` maps it to a signed distance's).
     """
 
     T_base_prior: np.ndarray
     cost: float
     rms_residual_m: float
     inlier_fraction: float
+    covariance: np.ndarray
 
 
 def _thinned(points: np.ndarray, max_points: int) -> np.ndarray:
@@ -133,6 +136,56 @@ def _hinged(raw: np.ndarray, n_contacts: int, margin_m: float) -> np.ndarray:
     return residual
 
 
+def pose_jacobian(
+    points: np.ndarray,
+    distance: np.ndarray,
+    normal: np.ndarray,
+    rotation: np.ndarray,
+    t: np.ndarray,
+    log_s: float,
+) -> np.ndarray:
+    """(N, 7) derivatives of a placed prior's signed distance at base points (`distance`,
+    `normal` there) by the placement's rotation vector (applied on the left), translation
+    and log scale."""
+    lever = points - t
+    # r = s d(y), y = R^T (x - t) / s, n = R grad d(y): dr/dt = -n; for R <- exp([w]) R,
+    # dr/dw = n x (x - t); dr/d(log s) = r - s grad d . y.
+    J = np.empty((len(points), 7))
+    J[:, :3] = np.cross(normal, lever)
+    J[:, 3:6] = -normal
+    s = np.exp(log_s)
+    x_prior = lever @ rotation / s
+    J[:, 6] = distance - s * np.einsum("ij,ij->i", normal @ rotation, x_prior)
+    return J
+
+
+def _covariance(
+    prior: SdfPrior,
+    points: np.ndarray,
+    rotation: np.ndarray,
+    t: np.ndarray,
+    log_s: float,
+    config: RegistrationConfig,
+    n_contacts: int,
+) -> np.ndarray:
+    """(7, 7) the placement's covariance by the Laplace approximation: the inverse of the
+    robust cost's Gauss-Newton Hessian at the optimum (the contacts' Cauchy terms and the
+    pose prior; the outside points only bound it, so they are left out). The contacts of one
+    probe are not independent, so it is optimistic."""
+    contacts = points[:n_contacts]
+    raw, normal = _cost_parts(prior, contacts, rotation, t, log_s)
+    J = pose_jacobian(contacts, raw, normal, rotation, t, log_s)
+    c = config.residual_scale_m
+    w = 1.0 / (1.0 + (raw / c) ** 2) / c**2
+    sigmas = np.array(
+        [config.rotation_sigma_rad] * 3
+        + [config.translation_sigma_m] * 3
+        + [config.log_scale_sigma]
+    )
+    H = 2.0 * (J * w[:, None]).T @ J + np.diag(1.0 / sigmas**2)
+    return np.linalg.inv(H)
+
+
 def _refine(
     prior: SdfPrior,
     points: np.ndarray,
@@ -161,15 +214,7 @@ def _refine(
     residual = _hinged(raw, n_contacts, margin_m)
     cost = _robust_cost(residual, _pose_prior(rotation, t, log_s, nominal, config), c, n_contacts)
     for _ in range(config.iterations):
-        lever = points - t
-        # r = s d(y), y = R^T (x - t) / s, n = R grad d(y): dr/dt = -n; for R <- exp([w]) R,
-        # dr/dw = n x (x - t); dr/d(log s) = r - s grad d . y.
-        J = np.empty((len(points), 7))
-        J[:, :3] = np.cross(normal, lever)
-        J[:, 3:6] = -normal
-        s = np.exp(log_s)
-        x_prior = lever @ rotation / s
-        J[:, 6] = raw - s * np.einsum("ij,ij->i", normal @ rotation, x_prior)
+        J = pose_jacobian(points, raw, normal, rotation, t, log_s)
         J[n_contacts:][residual[n_contacts:] == 0.0] = 0.0  # clear outside points
         w = 1.0 / (1.0 + (residual / c) ** 2) / c**2
         w[n_contacts:] = 1.0 / c**2
@@ -251,17 +296,43 @@ def register_prior(
         if best is None or result[3] < best[3]:
             best = result
     rotation, t, log_s, cost = best
+    covariance = _covariance(prior, points, rotation, t, log_s, config, n_contacts)
     T = similarity_matrix(rotation, t, np.exp(log_s))
     residual = PlacedPrior(prior, T).sdf(np.asarray(points_m, dtype=np.float64))
     inlier = np.abs(residual) < 3 * config.residual_scale_m
     rms = float(np.sqrt(np.mean(residual[inlier] ** 2))) if inlier.any() else float("nan")
-    return RegistrationResult(T, cost, rms, float(inlier.mean()))
+    return RegistrationResult(T, cost, rms, float(inlier.mean()), covariance)
 
 
 def _elbow_grid(arm: ElbowArmPrior, spacing_rad: float) -> np.ndarray:
     """Flexions over the arm prior's bounds, at most `spacing_rad` apart, both ends included."""
     lo, hi = arm.elbow_bounds_rad
     return np.linspace(lo, hi, max(2, int(np.ceil((hi - lo) / spacing_rad)) + 1))
+
+
+def _elbow_cost(
+    arm: ElbowArmPrior,
+    points_m: np.ndarray,
+    T_base_prior: np.ndarray,
+    nominal_elbow_rad: float,
+    config: RegistrationConfig,
+    outside_m: np.ndarray | None,
+):
+    """`cost(elbow_rad)`: the registration's Cauchy cost of the contacts' signed distances
+    (and the outside points' hinge) on the arm prior placed at `T_base_prior` and bent to
+    `elbow_rad`, plus the weak Gaussian prior about `nominal_elbow_rad`."""
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    points, n_contacts = _stacked(points, outside_m, config.max_points)
+    placed = PlacedPrior(arm, T_base_prior)
+    local = placed.to_prior(points)
+
+    def cost(elbow_rad: float) -> float:
+        raw = placed.scale * arm.with_elbow(elbow_rad).sdf(local)
+        residual = _hinged(raw, n_contacts, config.outside_margin_m)
+        offset = (elbow_rad - nominal_elbow_rad) / config.elbow_sigma_rad
+        return _robust_cost(residual, np.array([offset]), config.residual_scale_m, n_contacts)
+
+    return cost
 
 
 def fit_elbow(
@@ -279,22 +350,34 @@ def fit_elbow(
     bounded Brent's method around the best grid point. Contacts on the upper arm alone leave
     the flexion at the nominal.
     """
-    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-    points, n_contacts = _stacked(points, outside_m, config.max_points)
-    placed = PlacedPrior(arm, T_base_prior)
-    local = placed.to_prior(points)
-
-    def cost(elbow_rad: float) -> float:
-        raw = placed.scale * arm.with_elbow(elbow_rad).sdf(local)
-        residual = _hinged(raw, n_contacts, config.outside_margin_m)
-        offset = (elbow_rad - nominal_elbow_rad) / config.elbow_sigma_rad
-        return _robust_cost(residual, np.array([offset]), config.residual_scale_m, n_contacts)
-
+    cost = _elbow_cost(arm, points_m, T_base_prior, nominal_elbow_rad, config, outside_m)
     grid = _elbow_grid(arm, config.elbow_grid_rad)
     best = int(np.argmin([cost(a) for a in grid]))
     bracket = (grid[max(best - 1, 0)], grid[min(best + 1, len(grid) - 1)])
     refined = minimize_scalar(cost, bounds=bracket, method="bounded", options={"xatol": 1e-3})
     return float(refined.x) if refined.fun <= cost(grid[best]) else float(grid[best])
+
+
+def elbow_std_rad(
+    arm: ElbowArmPrior,
+    points_m: np.ndarray,
+    T_base_prior: np.ndarray,
+    nominal_elbow_rad: float,
+    config: RegistrationConfig = RegistrationConfig(),
+    outside_m: np.ndarray | None = None,
+    step_rad: float = 0.05,
+) -> float:
+    """The spread of the arm prior's flexion about `arm.elbow_rad` (rad), by the Laplace
+    approximation: one over the square root of the cost's curvature there (the cost is a
+    negative log-likelihood: Cauchy contacts, Gaussian prior). Contacts that do not see the
+    forearm leave the prior's `elbow_sigma_rad`; the contacts of one probe are not
+    independent, so it is optimistic once they do."""
+    cost = _elbow_cost(arm, points_m, T_base_prior, nominal_elbow_rad, config, outside_m)
+    lo, hi = arm.elbow_bounds_rad
+    centre = float(np.clip(arm.elbow_rad, lo + step_rad, hi - step_rad))
+    curvature = (cost(centre + step_rad) - 2 * cost(centre) + cost(centre - step_rad)) / step_rad**2
+    floor = 1.0 / config.elbow_sigma_rad**2
+    return float(1.0 / np.sqrt(max(curvature, floor)))
 
 
 def register_arm(

@@ -31,6 +31,8 @@ from perception.regions import ProbeRegion, region_mask
 from perception.registration import (
     RegistrationConfig,
     RegistrationResult,
+    elbow_std_rad,
+    pose_jacobian,
     register_arm,
     register_prior,
 )
@@ -128,6 +130,8 @@ class SurfaceService:
         self._placed = PlacedPrior(prior, self._nominal)
         self._seed_points = self._surface_seeds(prior, self._placed.scale)
         self._nominal_elbow_rad = getattr(prior, "elbow_rad", 0.0)
+        self.elbow_std_rad = config.registration.elbow_sigma_rad
+        """An arm prior's flexion spread as registered (rad; the Laplace approximation)."""
         start_centre, start_radius = fit_sphere(self._placed_seeds())
         self._sphere = SpherePrior(tuple(start_centre), start_radius)
         self._gp = GpImplicitSurface(config.gp)
@@ -218,14 +222,17 @@ class SurfaceService:
     def surface_clearance(self, points_base_m: np.ndarray, n_std: float = 2.0) -> np.ndarray:
         """(N,) signed distance (m) to the surface estimate less `n_std` standard deviations.
 
-        The GP methods use their posterior; the sphere method, which has none, its sphere and
-        as the spread the distance from the point's projection on it to the nearest contact
-        (1 m before any contact).
+        The GP methods use their posterior, its variance raised where the GP has seen nothing
+        by the registered prior's own (`_prior_variance`); the sphere method, which has none,
+        its sphere and as the spread the distance from the point's projection on it to the
+        nearest contact (1 m before any contact).
         """
         points = np.asarray(points_base_m, dtype=np.float64).reshape(-1, 3)
         if self.config.method != "sphere":
             mean = self.posterior_sdf(points)
-            return mean - n_std * np.sqrt(np.maximum(self.posterior_variance(points), 0.0))
+            variance = np.maximum(self.posterior_variance(points), 0.0)
+            variance = variance + self._prior_variance(points, variance)
+            return mean - n_std * np.sqrt(variance)
         centre, radius = np.asarray(self._sphere.center_m), self._sphere.radius_m
         offset = points - centre
         distance = np.linalg.norm(offset, axis=1)
@@ -409,6 +416,14 @@ class SurfaceService:
                 )
                 if self._canonical.elbow_rad != before:  # the candidates' seeds move with it
                     self._seed_points = self._surface_seeds(self._canonical, self._placed.scale)
+                self.elbow_std_rad = elbow_std_rad(
+                    self._canonical,
+                    self._contacts,
+                    result.T_base_prior,
+                    self._nominal_elbow_rad,
+                    cfg.registration,
+                    self._outside,
+                )
             self.last_registration = result
             self._placed = PlacedPrior(self._canonical, result.T_base_prior)
         elif len(self._contacts) >= SPHERE_MIN_CONTACTS:
@@ -440,9 +455,37 @@ class SurfaceService:
                 seeds, self.posterior_sdf_and_gradient, self.config.selection.newton_iterations
             )
             variance = self.posterior_variance(points)
+            variance = variance + self._prior_variance(points, variance)
         in_region = np.asarray(self.region(points), dtype=bool)
         self._candidates = (points, normals, variance, in_region)
         return self._candidates
+
+    def _prior_variance(self, points: np.ndarray, gp_variance: np.ndarray) -> np.ndarray:
+        """(N,) the variance the registered prior's own uncertainty adds to the signed
+        distance at base points, m^2, where the GP has seen nothing (its variance at the
+        prior's, falling to 0 where it has): its placement's (the registration's Laplace
+        covariance) and, for an arm, its flexion's ((d sdf / d elbow * elbow_std)^2). The GP's
+        variance is the same everywhere it has no data, so without this the probes would
+        creep along the arm from where they start instead of going where the registered arm
+        is least certain (the hand's end of the forearm), and the sleeve's path would come as
+        close to the arm there as where it was touched. 0 before the prior is registered
+        (a probe sent where the nominal bend puts the forearm often touches nothing)."""
+        result = self.last_registration
+        if self.config.method != "gp_prior" or result is None:
+            return np.zeros(len(points))
+        placed = self._placed
+        distance, normal = placed.sdf_and_gradient(points)
+        J = pose_jacobian(
+            points, distance, normal, placed.rotation, placed.translation_m, np.log(placed.scale)
+        )
+        variance = np.einsum("ij,jk,ik->i", J, result.covariance, J)
+        arm = self._canonical
+        if isinstance(arm, ElbowArmPrior):
+            step = 0.05 if arm.elbow_rad + 0.05 <= arm.elbow_bounds_rad[1] else -0.05
+            bent = PlacedPrior(arm.with_elbow(arm.elbow_rad + step), placed.T_base_prior)
+            variance += ((bent.sdf(points) - distance) / step * self.elbow_std_rad) ** 2
+        unseen = np.clip(gp_variance / max(self._gp.signal_std_m**2, 1e-12), 0.0, 1.0)
+        return variance * unseen
 
     def _max_variance(self) -> float:
         _, _, variance, in_region = self._candidate_set()

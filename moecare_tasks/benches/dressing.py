@@ -6,8 +6,10 @@ and the simulated sleeve (sim/sleeve.py) is pulled along each, open loop (no bac
 
 - `mapped`: the task prior registered to `n_probes` probes chosen by the surface model's own
   probe selection (largest posterior variance). The probes are geometric, to keep the bench to
-  minutes: each probe's contacts are the true arm's skin within `patch_m` of the target's
-  nearest skin point, moved out by the compressed gown and given `contact_noise_m` of noise;
+  minutes: each probe presses from `standoff_m` out along the target's normal, at most
+  `press_depth_m` past the target; where it meets the arm's outer surface, its contacts are the
+  true skin within `patch_m` of that place, moved out by the compressed gown and given
+  `contact_noise_m` of noise; a press that meets nothing is an empty press (free space);
   the whole perception chain on the simulated rig is what `moecare run dressing` measures;
 - `prior`: the arm prior alone at the subject's nominal pose (no probes);
 - `visible`: the prior registered to the gown's visible surface (its upward-facing part, as
@@ -56,7 +58,9 @@ class DressingBenchConfig:
         clearance_m: the held edge's planned clearance, m.
         clearance_std: standard deviations of the estimate the path allows for.
         past_shoulder_m: the path ends this far past the estimated shoulder, m.
-        patch_m: a probe's contacts lie within this of its skin point, m.
+        standoff_m: a probe starts this far out along the target's normal, m.
+        press_depth_m: and presses on at most this far past the target, m.
+        patch_m: a probe's contacts lie within this of where it touched the skin, m.
         contact_noise_m: noise of contacts and of the visible surface's points, m.
         visible_points: points of the gown's visible surface given to its model.
         step_m: the sleeve is stepped every this much of the path, m.
@@ -68,6 +72,8 @@ class DressingBenchConfig:
     clearance_m: float = 0.015
     clearance_std: float = 1.0
     past_shoulder_m: float = 0.03
+    standoff_m: float = 0.03
+    press_depth_m: float = 0.04
     patch_m: float = 0.01
     contact_noise_m: float = 0.001
     visible_points: int = 400
@@ -83,6 +89,25 @@ def _app_config(seed: int) -> AppConfig:
     return load_config(DRESSING_CONFIG, {"subject.seed": str(seed)})
 
 
+def _press(subject: Subject, start_base_m: np.ndarray, direction: np.ndarray, reach_m: float):
+    """Where a press from `start_base_m` along `direction` (unit, base frame) meets the arm's
+    outer surface (skin plus the compressed gown) within `reach_m`, by sphere tracing; None
+    if it touches nothing."""
+    T_subject_base = poses.invert(subject.T_base_subject)
+    start = poses.apply(T_subject_base, start_base_m[None])[0]
+    step = T_subject_base[:3, :3] @ direction
+    travelled = 0.0
+    while float(subject.sdf((start + travelled * step)[None])[0][0]) < subject.layer_thickness_m:
+        travelled -= 1e-3  # started inside: the fingers met the arm on their way out to it
+    while travelled <= reach_m:
+        gap = float(subject.sdf((start + travelled * step)[None])[0][0])
+        gap -= subject.layer_thickness_m
+        if gap < 2e-4:
+            return start_base_m + travelled * direction
+        travelled += max(gap, 1e-3)
+    return None
+
+
 def map_by_probes(
     service: SurfaceService, subject: Subject, config: DressingBenchConfig, seed: int
 ) -> None:
@@ -96,11 +121,18 @@ def map_by_probes(
         target = service.select_probe(here, lambda point, normal: True)
         if target is None:
             break
-        _, nearest = tree.query(target.point_base_m)
-        patch = tree.query_ball_point(vertices[nearest], config.patch_m)
-        points = vertices[patch] + subject.layer_thickness_m * normals[patch]
-        points = points + rng.normal(0.0, config.contact_noise_m, points.shape)
-        service.update_surface(points, -target.normal_base)
+        start = target.point_base_m + config.standoff_m * target.normal_base
+        reach = config.standoff_m + config.press_depth_m
+        hit = _press(subject, start, -target.normal_base, reach)
+        if hit is None:
+            service.update_free_space(start, start - reach * target.normal_base)
+        else:
+            patch = tree.query_ball_point(hit, config.patch_m)
+            if not patch:
+                patch = [tree.query(hit)[1]]
+            points = vertices[patch] + subject.layer_thickness_m * normals[patch]
+            points = points + rng.normal(0.0, config.contact_noise_m, points.shape)
+            service.update_surface(points, -target.normal_base)
         here = target.point_base_m
 
 
