@@ -5,6 +5,12 @@ The path is planned on the arm the probes found under the gown (the registered, 
 prior and the surface estimate); `follow_path` pulls the sleeve along it with the wrist
 sensor's force as the sleeve's tension: slowing where it rises, backing off and re-planning
 the clearance where it passes a threshold, and stopping at its limit.
+
+A held sleeve weighs on the fingers: `grasp_sleeve` tares the wrist sensor before closing
+and weighs what the fingers then hold (nothing: it fails); `follow_path` checks the weight is
+still there at the path's start, tares it away and, while pulling, takes a force that lifts
+the fingers by about that weight (the weight gone) as the sleeve lost: it slipped out of the
+fingers. It stops and fails with that reason rather than dressing with nothing in hand.
 """
 
 from __future__ import annotations
@@ -35,11 +41,16 @@ class GraspSleeve(Skill):
             float, 0.001, "m", 0.0005, 0.008, doc="tendon displacement bending each finger in"
         ),
         "tolerance_m": Param(float, 2e-4, "m", 1e-5, 0.005, doc="settled when within this"),
+        "min_weight_n": Param(
+            float, 0.15, "N", 0.0, 5.0, doc="a held sleeve weighs at least this (0: unchecked)"
+        ),
     }
+    WRITES = {keys.SLEEVE_WEIGHT_N: "the held sleeve's weight on the wrist sensor, N"}
 
     def initialise(self) -> None:
         close = self.params["close_m"]
         self.goal = np.array([close, 0.0, -close, 0.0])
+        self.context.rig.arm.zero_wrench()  # open and at rest: nothing is held yet
         self.context.rig.tendons.set_goal(self.goal)
 
     def update(self) -> Status:
@@ -49,10 +60,20 @@ class GraspSleeve(Skill):
                 f"servo {i}: {e}" for i, e in sorted(state.errors.items())
             )
             return Status.FAILURE
-        if np.max(np.abs(state.displacement_m - self.goal)) <= self.params["tolerance_m"]:
-            self.context.recorder.event("sleeve_grasped", close_m=self.params["close_m"])
-            return Status.SUCCESS
-        return Status.RUNNING
+        if np.max(np.abs(state.displacement_m - self.goal)) > self.params["tolerance_m"]:
+            return Status.RUNNING
+        weight = -float(self.context.rig.arm.wrench().force_n[2])
+        self.context.recorder.event(
+            "sleeve_grasped", close_m=self.params["close_m"], weight_n=weight
+        )
+        if weight < self.params["min_weight_n"]:
+            self.feedback_message = (
+                f"no sleeve between the fingers: they hold {weight:.2f} N, "
+                f"below min_weight_n {self.params['min_weight_n']} N"
+            )
+            return Status.FAILURE
+        self.write(keys.SLEEVE_WEIGHT_N, weight)
+        return Status.SUCCESS
 
 
 @register
@@ -135,8 +156,15 @@ class FollowPath(Skill):
             float, -0.008, "m", -0.05, 0.0, doc="re-planning brings the edge at most this closer"
         ),
         "max_backoffs": Param(int, 4, "", 0, 50, doc="back-offs before giving up"),
+        "lost_fraction": Param(
+            float, 0.6, "", 0.1, 1.0, doc="a lift of this share of the weight: the sleeve lost"
+        ),
+        "lost_s": Param(float, 0.2, "s", 0.0, 2.0, doc="for this long"),
     }
-    READS = {keys.SLEEVE_PATH: "the planned path of the sleeve's held edge"}
+    READS = {
+        keys.SLEEVE_PATH: "the planned path of the sleeve's held edge",
+        keys.SLEEVE_WEIGHT_N: "the held sleeve's weight (unset: its loss is not watched)",
+    }
     NEEDS = frozenset({keys.SLEEVE_PATH})
 
     def __init__(self, name: str, context: Any, **params: Any):
@@ -151,6 +179,9 @@ class FollowPath(Skill):
         self.index, self.offset_m, self.backoffs, self.snags = 0, 0.0, 0, 0
         self.speed_now = 0.0
         self.max_force_n, self.reached = 0.0, 0
+        self.weight_n: float | None = self.read(keys.SLEEVE_WEIGHT_N)
+        self.lifted_since_s: float | None = None
+        self.lost = False
         if self.path is None:
             self.feedback_message = f"no sleeve path on the blackboard ({keys.SLEEVE_PATH})"
             return
@@ -192,9 +223,35 @@ class FollowPath(Skill):
 
     def _next_travel(self) -> bool:
         pose, joint = self.travel.pop(0)
-        if not self.travel:
-            self.context.rig.arm.zero_wrench()  # the sleeve hangs slack beyond the hand
         return self._move(pose, self.params["travel_speed_mps"], joint)
+
+    def _at_start(self) -> str | None:
+        """At the path's start, beyond the hand where the sleeve hangs slack: the reason it
+        is lost if the wrist no longer feels its weight (since the grasp's tare), else tare
+        the weight away and None."""
+        arm = self.context.rig.arm
+        if self.weight_n is not None:
+            weight = -float(arm.wrench().force_n[2])
+            if weight < (1.0 - self.params["lost_fraction"]) * self.weight_n:
+                self.lost = True
+                return (
+                    f"the sleeve is not in the fingers at the path's start: they hold "
+                    f"{weight:.2f} N of its {self.weight_n:.2f} N"
+                )
+        arm.zero_wrench()
+        return None
+
+    def _lost(self, force_base_n: np.ndarray, now_s: float) -> bool:
+        """The sleeve's weight has gone (the tared force lifts the fingers by about it) for
+        `lost_s`."""
+        if self.weight_n is None:
+            return False
+        if force_base_n[2] < self.params["lost_fraction"] * self.weight_n:
+            self.lifted_since_s = None
+            return False
+        if self.lifted_since_s is None:
+            self.lifted_since_s = now_s
+        return now_s - self.lifted_since_s >= self.params["lost_s"]
 
     def update(self) -> Status:
         if self.path is None or self.goal is None:
@@ -211,7 +268,18 @@ class FollowPath(Skill):
             if self.travel:
                 return Status.RUNNING if self._next_travel() else Status.FAILURE
             self.moving = False
-        force = rig.arm.wrench().force_n
+            lost = self._at_start()
+            if lost:
+                return self._end(Status.FAILURE, lost)
+        wrench = rig.arm.wrench()
+        force = wrench.force_n
+        if self.index > 0 and self._lost(force, wrench.stamp_s):
+            self.lost = True
+            return self._end(
+                Status.FAILURE,
+                f"the sleeve slipped out of the fingers at {self.path.fraction(self.reached):.0%} "
+                f"of the arm: its {self.weight_n:.2f} N weight is gone",
+            )
         magnitude = float(np.linalg.norm(force))
         if self.index > 0:
             self.max_force_n = max(self.max_force_n, magnitude)
@@ -295,6 +363,7 @@ class FollowPath(Skill):
         recorder.set_result("sleeve_max_tension_n", self.max_force_n)
         recorder.set_result("n_catches", self.snags)
         recorder.set_result("dress_backoffs", self.backoffs)
+        recorder.set_result("sleeve_lost", self.lost)
         recorder.set_result("dress_time_s", self.context.rig.clock.now() - self.started_s)
         recorder.event(
             "dressed", fraction=fraction, max_force_n=self.max_force_n, backoffs=self.backoffs

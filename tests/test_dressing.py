@@ -177,23 +177,43 @@ def straight_path(z_m: float = 0.35) -> SleevePath:
     )  # fmt: skip
 
 
-def follow_on_mock(spike_n: float, spike_s: tuple[float, float], **params):
-    """Tick follow_path on the mock rig with a force spike between two rig times; the skill,
-    its statuses, the TCP's x per tick and the recorder."""
+def mock_context(**config):
+    """The mock rig (MockRigConfig `config`) at a home pose and a skill context on it."""
     py_trees.blackboard.Blackboard.clear()
     home = np.eye(4)
     home[:3, :3] = np.diag([1.0, -1.0, -1.0])
     home[:3, 3] = [0.5, 0.0, 0.45]
     mount = MountConfig(finger_length_m=0.08)
-    config = MockRigConfig(
-        force_spike_n=spike_n, force_spike_start_s=spike_s[0], force_spike_end_s=spike_s[1]
-    )
-    rig = MockRig(config, mount, SafetyLimits(), home)
+    rig = MockRig(MockRigConfig(**config), mount, SafetyLimits(), home)
     recorder = Recorder()
-    context = SkillContext(rig, None, recorder, None, mount.T_tcp_moe, 0.08, home)
+    return rig, recorder, SkillContext(rig, None, recorder, None, mount.T_tcp_moe, 0.08, home)
+
+
+def follow_on_mock(
+    spike_n: float,
+    spike_s: tuple[float, float],
+    weight_n: float | None = None,
+    lost_s: float = -1.0,
+    **params,
+):
+    """Tick follow_path on the mock rig with a force spike between two rig times (and, with
+    `weight_n`, the fingers closed on a sleeve of that weight that is lost at `lost_s`); the
+    skill, its statuses, the TCP's x per tick and the recorder."""
+    rig, recorder, context = mock_context(
+        force_spike_n=spike_n,
+        force_spike_start_s=spike_s[0],
+        force_spike_end_s=spike_s[1],
+        sleeve_weight_n=weight_n or 0.0,
+        sleeve_lost_s=lost_s,
+    )
     writer = py_trees.blackboard.Client(name="test")
     writer.register_key(keys.SLEEVE_PATH, access=py_trees.common.Access.WRITE)
     writer.set(keys.SLEEVE_PATH, straight_path())
+    if weight_n is not None:
+        closed = np.array([0.001, 0.0, -0.001, 0.0])
+        rig.tendons.goal, rig.tendons.position = closed.copy(), closed.copy()
+        writer.register_key(keys.SLEEVE_WEIGHT_N, access=py_trees.common.Access.WRITE)
+        writer.set(keys.SLEEVE_WEIGHT_N, weight_n)
     skill = FollowPath("follow_path", context, **params)
     statuses, xs = [], []
     for _ in range(3000):
@@ -233,6 +253,65 @@ def test_a_tension_above_the_limit_fails_at_once():
     skill, statuses, _, _ = follow_on_mock(5.0, (11.0, 1e9))
     assert statuses[-1] == Status.FAILURE and skill.backoffs == 0
     assert "above" in skill.feedback_message
+
+
+def test_a_held_sleeve_is_followed_to_the_shoulder_and_one_that_slips_out_fails_with_why():
+    # Held throughout: its weight is tared away at the start and the pull goes on.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5)
+    assert statuses[-1] == Status.SUCCESS and recorder.results["sleeve_lost"] is False
+    # Lost on the path (11 s: past the start): the wrist feels the weight go.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, lost_s=11.0)
+    assert statuses[-1] == Status.FAILURE
+    assert "slipped out of the fingers" in skill.feedback_message
+    assert recorder.results["sleeve_lost"] is True
+    assert recorder.results["dressed_fraction"] < 1.0 and not skill.moving
+    # Lost on the way to the path: it does not start.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, lost_s=1.0)
+    assert statuses[-1] == Status.FAILURE
+    assert "not in the fingers at the path's start" in skill.feedback_message
+    assert recorder.results["dressed_fraction"] == 0.0
+
+
+def grasp_on_mock(weight_n: float):
+    from skills.dressing import GraspSleeve
+
+    rig, _, context = mock_context(sleeve_weight_n=weight_n)
+    skill = GraspSleeve("grasp_sleeve", context)
+    reader = py_trees.blackboard.Client(name="test")
+    reader.register_key(keys.SLEEVE_WEIGHT_N, access=py_trees.common.Access.READ)
+    for _ in range(200):
+        skill.tick_once()
+        if skill.status != Status.RUNNING:
+            break
+        rig.step(0.02)
+    return skill, reader
+
+
+def test_grasp_sleeve_weighs_the_sleeve_and_fails_when_the_fingers_hold_nothing():
+    skill, reader = grasp_on_mock(0.5)
+    assert skill.status == Status.SUCCESS
+    assert reader.get(keys.SLEEVE_WEIGHT_N) == pytest.approx(0.5)
+    skill, _ = grasp_on_mock(0.0)
+    assert skill.status == Status.FAILURE
+    assert "no sleeve between the fingers" in skill.feedback_message
+
+
+def test_the_simulated_sleeve_weighs_on_the_fingers_slips_out_when_torn_and_can_be_absent():
+    sdf, axis = straight_arm()
+    sleeve = sleeve_on(sdf, axis, weight_n=0.5)
+    force = sleeve.step(True, np.array([-0.1, 0.0, 0.1]), 0.02)  # beyond the hand, slack
+    np.testing.assert_allclose(force, [0.0, 0.0, -0.5])
+    # Driven into the arm and pulled on, the snag tears the edge out of the fingers.
+    sleeve = sleeve_on(sdf, axis, hold_force_n=3.0)
+    xs = np.linspace(-0.1, 0.3, 41)
+    states = pull(sleeve, np.where(xs < 0.1, RADIUS_M + 0.015, RADIUS_M + 0.001), xs)
+    assert states[-1].slipped and not states[-1].held and states[-1].tension_n == 0.0
+    assert sleeve.max_force_n <= 3.0 and sleeve.dressed_fraction < 0.25
+    # Closed on nothing: no weight, no pull, no progress.
+    none = sleeve_on(sdf, axis, handed_over=False)
+    states = pull(none, [RADIUS_M + 0.015] * 20, np.linspace(-0.1, 0.3, 20))
+    assert all(s.slipped and s.tension_n == 0 for s in states)
+    assert none.dressed_fraction == 0.0
 
 
 def arm_mesh(tmp_path, scale: float = 1.0, holes: bool = False):

@@ -24,6 +24,8 @@ from moecare_tasks.rigs.interfaces import (
 )
 from moecare_tasks.rigs.safety import SafeArm
 
+SLEEVE_GRASP_M = 0.0007
+"""The mock's fingers hold a sleeve while each x-pair is bent in at least this far, m."""
 REACH_M = 0.85
 """Largest distance from the base origin the mock arm reaches (about a UR5e's), m."""
 
@@ -36,6 +38,10 @@ class MockRigConfig:
         subject_center_m, subject_radius_m: the sphere the fingertips touch (base frame), m.
         contact_stiffness_n_per_m: wrench per metre of fingertip penetration, N/m.
         force_spike_n: extra force added between force_spike_start_s and force_spike_end_s.
+        sleeve_weight_n: weight on the fingertip (downwards) while the fingers are closed on a
+            sleeve (each x-pair bent in by SLEEVE_GRASP_M), N; 0: no sleeve is handed over.
+        sleeve_lost_s: the sleeve slips out of the fingers at this rig time, s (negative:
+            never).
         wrench_stale_after_s, camera_stale_after_s: the sensor stops updating after this rig
             time, s (negative: never).
         tendon_time_constant_s: first-order servo response, s.
@@ -47,6 +53,8 @@ class MockRigConfig:
     force_spike_n: float = 0.0
     force_spike_start_s: float = -1.0
     force_spike_end_s: float = -1.0
+    sleeve_weight_n: float = 0.5
+    sleeve_lost_s: float = -1.0
     wrench_stale_after_s: float = -1.0
     camera_stale_after_s: float = -1.0
     tendon_time_constant_s: float = 0.05
@@ -71,6 +79,7 @@ class MockArm:
         self.travelled_m = 0.0
         self.bias_n = np.zeros(3)
         self.commands: list[tuple[str, float]] = []
+        self.tendons: MockTendons | None = None
 
     def state(self) -> ArmState:
         return ArmState(self.T.copy(), self.motion is not None, self.clock.now())
@@ -133,6 +142,10 @@ class MockArm:
         now = self.clock.now()
         if cfg.force_spike_start_s <= now < cfg.force_spike_end_s:
             force = force - cfg.force_spike_n * self.T[:3, 2]
+        if self.tendons is not None and (cfg.sleeve_lost_s < 0 or now < cfg.sleeve_lost_s):
+            u = self.tendons.position
+            if 0.5 * (u[0] - u[2]) >= SLEEVE_GRASP_M:
+                force = force - np.array([0.0, 0.0, cfg.sleeve_weight_n])
         return force
 
     def wrench(self) -> Wrench:
@@ -201,6 +214,7 @@ class MockRig:
         self.raw_arm = MockArm(self.clock, config, mount, home_T_base_tcp)
         self.arm = SafeArm(self.raw_arm, limits)
         self.tendons = MockTendons(self.clock, config.tendon_time_constant_s)
+        self.raw_arm.tendons = self.tendons
         self.camera = MockCamera(self.clock, config.camera_stale_after_s)
         self.limits = limits
         self.safety_events: list[str] = []

@@ -226,6 +226,11 @@ class SleeveConfig:
         grasp_displacement_m: the edge is held while each finger's x-pair is bent at least
             this far towards the other finger, m.
         n_rays: rays that sample the arm's cross-section.
+        weight_n: weight of the garment hanging from the held edge (on the wrist sensor while
+            it is held), N.
+        hold_force_n: the opening's pull on the edge above which it slips out of the fingers
+            (until they open again), N.
+        handed_over: False: no sleeve is put between the fingers (they close on nothing).
     """
 
     enabled: bool = True
@@ -238,15 +243,25 @@ class SleeveConfig:
     release_m: float = 0.01
     grasp_displacement_m: float = 0.0007
     n_rays: int = 24
+    weight_n: float = 0.5
+    hold_force_n: float = 4.0
+    handed_over: bool = True
 
     def __post_init__(self) -> None:
-        positive = ("rest_circumference_m", "stiffness_n", "max_strain", "snag_stiffness_n_per_m")
+        positive = (
+            "rest_circumference_m",
+            "stiffness_n",
+            "max_strain",
+            "snag_stiffness_n_per_m",
+            "hold_force_n",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"sleeve.{name} must be > 0, got {getattr(self, name)}")
-        if self.edge_clearance_m < 0 or self.friction_coefficient < 0 or self.release_m < 0:
+        nonnegative = ("edge_clearance_m", "friction_coefficient", "release_m", "weight_n")
+        if any(getattr(self, name) < 0 for name in nonnegative):
             raise ValueError(
-                "sleeve.edge_clearance_m, friction_coefficient and release_m must be >= 0"
+                "sleeve.edge_clearance_m, friction_coefficient, release_m and weight_n must be >= 0"
             )
         if self.n_rays < 8:
             raise ValueError(f"sleeve.n_rays must be >= 8, got {self.n_rays}")

@@ -17,11 +17,16 @@ stretch (the hand or arm does not fit through the opening where it is held). A c
 stops sliding; pulling on past the place it caught adds a stiff snag force; it is freed when
 the held edge is drawn back by `release_m` and is clear again.
 
-What it does not model: cloth dynamics, folds, the sleeve's length behind the opening, its
-weight, its appearance (the camera does not see it), contact of the fabric with the fingers
-other than at the held point, or how the edge got between the fingers (the sleeve is handed
-over: it is held while the fingers are closed on it). Letting go ends the pull: the progress
-made is kept, the opening's state is not.
+While held, the garment hanging from the edge weighs `weight_n` on the fingers (the wrist
+sensor feels it; it is not a force on the arm). The edge is held while the fingers are
+closed on it; it slips out of them when the opening pulls on it harder than `hold_force_n`,
+and stays out until they open again; with `handed_over` false there is nothing between them.
+
+What it does not model: cloth dynamics, folds, the sleeve's length behind the opening (its
+weight is one constant force at the held edge, wherever the opening is), its appearance (the
+camera does not see it), contact of the fabric with the fingers other than at the held
+point, or how the edge got between the fingers (it is handed over as they close). Letting
+go ends the pull: the progress made is kept, the opening's state is not.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ class SleeveState:
 
     Attributes:
         held: the fingers hold the edge.
+        slipped: the edge slipped out of the closed fingers (or was never between them).
         on_arm: the arm has entered the opening.
         progress_m: where the opening is along the arm's axis from its distal end, m.
         loop_m: the length the opening needs around the arm and the held point, m.
@@ -50,6 +56,7 @@ class SleeveState:
     """
 
     held: bool
+    slipped: bool
     on_arm: bool
     progress_m: float
     loop_m: float
@@ -141,6 +148,7 @@ class Sleeve:
         self._last_s_m: float | None = None
         self._entry_m = -self._radius_near(0.0)
         self._entered = False
+        self._slipped = not config.handed_over
 
     @property
     def dressed_fraction(self) -> float:
@@ -180,9 +188,15 @@ class Sleeve:
         point = R.T @ (np.asarray(held_point_base_m, float) - t)
         clearance = float(self.sdf(point[None])[0][0]) - self.layer_m
         s = self.axis.project(point)
+        if held and self._slipped:  # closed on nothing
+            self.state = SleeveState(False, True, False, s, 0.0, 0.0, False, clearance, np.zeros(3))
+            return np.zeros(3)
         if not held:
             self._caught_at_m, self._last_s_m, self._entered = None, None, False
-            self.state = SleeveState(False, False, s, 0.0, 0.0, False, clearance, np.zeros(3))
+            self._slipped = not self.config.handed_over
+            self.state = SleeveState(
+                False, False, False, s, 0.0, 0.0, False, clearance, np.zeros(3)
+            )
             return np.zeros(3)
         self.held_steps += 1
         cfg = self.config
@@ -219,17 +233,21 @@ class Sleeve:
                 if abs(speed) > 1e-4:
                     drag = cfg.friction_coefficient * tension * wrap
                     force_subject -= np.sign(speed) * drag * tangent
+        force_base = self.T_base_subject[:3, :3] @ force_subject
+        if float(np.linalg.norm(force_base)) > cfg.hold_force_n:  # torn out of the fingers
+            self._slipped, self._caught_at_m, self._entered = True, None, False
+            self.state = SleeveState(False, True, False, s, 0.0, 0.0, False, clearance, np.zeros(3))
+            return np.zeros(3)
         self._last_s_m = s
         if on_arm:
             self.max_progress_m = max(self.max_progress_m, place)
-        force_base = self.T_base_subject[:3, :3] @ force_subject
         self.max_tension_n = max(self.max_tension_n, tension)
         self.max_force_n = max(self.max_force_n, float(np.linalg.norm(force_base)))
         self.state = SleeveState(
-            True, section is not None, place, loop, tension, self._caught_at_m is not None,
-            clearance, force_base,
+            True, False, section is not None, place, loop, tension,
+            self._caught_at_m is not None, clearance, force_base,
         )  # fmt: skip
-        return force_base
+        return force_base + np.array([0.0, 0.0, -cfg.weight_n])
 
     def observe_finger_clearance(self, clearance_m: float) -> None:
         """The fingers' least distance to the skin this step (from the rig's finger solve)."""
