@@ -68,8 +68,9 @@ def sleeve_figures(sleeve) -> dict[str, float]:
     """The sleeve's truth over a run (the simulated rig's `sleeve`), {} if it was never held:
     `dressed_fraction_true` (share of the arm, wrist to shoulder, the opening passed),
     `sleeve_max_tension_true_n`, `sleeve_max_force_true_n` (its largest force on the arm),
-    `n_catches_true` and `path_clearance_min_mm` (the fingers' least distance to the skin
-    while the arm was in the opening)."""
+    `n_catches_true`, `n_misses_true` (the hand passed beside the opening) and
+    `path_clearance_min_mm` (the fingers' least distance to the skin while the arm was in
+    the opening)."""
     if sleeve is None or sleeve.held_steps == 0:
         return {}
     figures = {
@@ -77,6 +78,7 @@ def sleeve_figures(sleeve) -> dict[str, float]:
         "sleeve_max_tension_true_n": sleeve.max_tension_n,
         "sleeve_max_force_true_n": sleeve.max_force_n,
         "n_catches_true": float(sleeve.n_catches),
+        "n_misses_true": float(sleeve.n_misses),
     }
     if np.isfinite(sleeve.min_finger_clearance_m):
         figures["path_clearance_min_mm"] = 1e3 * sleeve.min_finger_clearance_m

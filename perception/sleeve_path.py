@@ -81,7 +81,8 @@ def plan_sleeve_path(
         distance: the surface estimate's cautious signed distance.
         clearance_m: the opening's clearance from the arm, m.
         beyond_hand_m: the path starts this far beyond the wrist, m.
-        past_shoulder_m: and ends this far past the shoulder, m.
+        past_shoulder_m: and ends this far past the shoulder's end (its radius past the
+            axis's end), m.
         spacing_m: station spacing along the axis, m.
         up_hint: the side of the arm the edge is held on (made normal to the axis).
     """
@@ -94,7 +95,8 @@ def plan_sleeve_path(
     lengths = np.linalg.norm(np.diff(axis, axis=0), axis=1)
     starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
     arm_length = float(lengths.sum())
-    arc = np.arange(-beyond_hand_m, arm_length + past_shoulder_m + 1e-9, spacing_m)
+    # The axis ends at the centres of the arm's end caps: the path runs past the shoulder's.
+    arc = np.arange(-beyond_hand_m, arm_length + radii[-1] + past_shoulder_m + 1e-9, spacing_m)
     stations = _polyline_point(axis, starts, arc)
     blend = 1.5 * spacing_m
     chords = _polyline_point(axis, starts, arc + blend) - _polyline_point(axis, starts, arc - blend)

@@ -91,6 +91,20 @@ def test_driving_the_edge_into_the_arm_catches_and_pulling_on_snags_until_drawn_
     assert not back[-1].caught and sleeve.n_catches == 1
 
 
+def test_a_hand_beside_the_hanging_opening_misses_it():
+    sdf, axis = straight_arm()
+    xs = np.linspace(-0.1, 0.25, 30)
+    for side_m, enters in ((0.03, True), (0.06, False)):
+        sleeve = sleeve_on(sdf, axis, entry_tolerance_m=0.04)
+        for x in xs:
+            sleeve.step(True, np.array([x, side_m, RADIUS_M + 0.02]), 0.02)
+        assert sleeve.state.on_arm == enters and sleeve.n_misses == int(not enters)
+    # Held below the hand, the opening hangs beneath it: a miss too.
+    sleeve = sleeve_on(sdf, axis)
+    pull(sleeve, [-(RADIUS_M + 0.02)] * 30, xs)
+    assert sleeve.n_misses == 1 and sleeve.dressed_fraction == 0.0
+
+
 def test_an_opening_too_narrow_for_the_hand_catches():
     sdf, axis = straight_arm()
     sleeve = sleeve_on(sdf, axis, rest_circumference_m=0.2, max_strain=0.3)

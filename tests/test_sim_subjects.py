@@ -6,7 +6,13 @@ import trimesh
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.sim.settings import ArmShapeConfig, HeadShapeConfig, SubjectConfig, SubjectPose
-from moecare_tasks.sim.subjects import build_subject, canonical_head, random_arm, random_head
+from moecare_tasks.sim.subjects import (
+    DRAPE_BLEND_M,
+    build_subject,
+    canonical_head,
+    random_arm,
+    random_head,
+)
 
 
 def test_canonical_head_is_the_closed_fsaverage_scalp_in_metres():
@@ -127,16 +133,26 @@ def test_arm_under_gown_is_seeded_within_ranges_and_covered():
         assert lo <= value <= hi
     assert truth.surface.is_watertight
     assert subject.layer_thickness_m == pytest.approx(config.gown_thickness_m)
-    # The skin mesh lies on the SDF's zero level; the gown floats loosely outside it.
+    # The skin mesh lies on the SDF's zero level; the gown floats loosely outside it (closer
+    # by at most a quarter of the blend where it eases onto what it spans), runs on past the
+    # wrist, and spans the inside of the elbow's bend farther out than the gap.
     d_skin, _ = subject.sdf(truth.surface.vertices[::20])
     assert np.max(np.abs(d_skin)) < 1.5e-3
     gown = subject.visuals[1]
-    d_gown, _ = subject.sdf(gown.vertices_m[np.unique(gown.faces)])
-    low = config.gown_gap_m - config.gown_fold_amplitude_m - 2e-3
-    assert (
-        d_gown.min() > low
-        and d_gown.max() < config.gown_gap_m + config.gown_fold_amplitude_m + 2e-3
-    )
+    on_gown = gown.vertices_m[np.unique(gown.faces)]
+    d_gown, _ = subject.sdf(on_gown)
+    low = config.gown_gap_m - config.gown_fold_amplitude_m - DRAPE_BLEND_M / 4 - 2e-3
+    assert d_gown.min() > low
+    assert abs(np.median(d_gown) - config.gown_gap_m) < config.gown_fold_amplitude_m
+    wrist, elbow = subject.axis_m[0], subject.axis_m[1]
+    forearm = (wrist - elbow) / np.linalg.norm(wrist - elbow)
+    along = (on_gown - elbow) @ forearm
+    assert along.max() > np.linalg.norm(wrist - elbow) - config.gown_sleeve_end_m - 0.01
+    half = truth.params["elbow_flexion_rad"] / 2
+    inner = np.array([-np.sin(half), np.cos(half)])  # the bisector into the bend
+    into_bend = on_gown[np.linalg.norm(on_gown[:, :2] - 0.06 * inner, axis=1) < 0.02]
+    assert truth.params["elbow_flexion_rad"] > 0.5 and len(into_bend)  # seed 7 bends
+    assert subject.sdf(into_bend)[0].max() > config.gown_gap_m + config.gown_fold_amplitude_m
     assert truth.region_mask.mean() > 0.5  # most of the arm is under the sleeve
     d_elbow, _ = subject.sdf(np.zeros((1, 3)))
     assert d_elbow[0] < -0.03

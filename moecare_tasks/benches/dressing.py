@@ -16,21 +16,27 @@ and the simulated sleeve (sim/sleeve.py) is pulled along each, open loop (no bac
   a depth camera above sees it, with `contact_noise_m` of noise), what a planner that sees
   the garment, not the body, has.
 
-Rows: {arm, method, dressed_fraction, max_tension_n, catches, max_force_n,
-clearance_min_mm}; `clearance_min_mm` is the held edge's (the fingertips') least distance to
-the skin while the arm is in the opening.
+The arms: seeded parametric arms and sculpted arm meshes the project does not ship
+(benches/arm_meshes), worn under the gown as a user's mesh is (rows `mesh-SEED`).
+
+Rows: {arm, method, dressed_fraction, max_tension_n, catches, misses, max_force_n,
+clearance_min_mm}; `misses` counts the hand passing beside the opening; `clearance_min_mm` is
+the held edge's (the fingertips') least distance to the skin while the arm is in the opening.
 """
 
 from __future__ import annotations
 
 import functools
 import itertools
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from moecare_tasks.benches.arm_meshes import write_sculpted_arm
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.perception_setup import make_surface_service
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
@@ -53,7 +59,9 @@ class DressingBenchConfig:
     """Settings of the dressing bench.
 
     Attributes:
-        seeds: the arms (subject seeds).
+        seeds: the parametric arms (subject seeds).
+        mesh_arms: the sculpted arm meshes (benches/arm_meshes), each (seed, elbow flexion
+            rad), worn under the gown as a user's mesh is.
         n_probes: probes of the mapped arm.
         clearance_m: the held edge's planned clearance, m.
         clearance_std: standard deviations of the estimate the path allows for.
@@ -68,6 +76,7 @@ class DressingBenchConfig:
     """
 
     seeds: tuple[int, ...] = (101, 102, 103)
+    mesh_arms: tuple[tuple[int, float], ...] = ((201, 0.87), (202, 0.3))
     n_probes: int = 10
     clearance_m: float = 0.015
     clearance_std: float = 1.0
@@ -81,12 +90,17 @@ class DressingBenchConfig:
     speed_mps: float = 0.03
 
     def __post_init__(self) -> None:
-        if not self.seeds or self.n_probes < 3:
-            raise ValueError("the dressing bench needs seeds and n_probes >= 3")
+        if not (self.seeds or self.mesh_arms) or self.n_probes < 3:
+            raise ValueError("the dressing bench needs arms and n_probes >= 3")
 
 
-def _app_config(seed: int) -> AppConfig:
-    return load_config(DRESSING_CONFIG, {"subject.seed": str(seed)})
+def _app_config(seed: int, mesh: Path | None = None) -> AppConfig:
+    """The dressing config with the seeded arm, or the arm mesh `mesh` under the gown."""
+    overrides = {"subject.seed": str(seed)}
+    if mesh is not None:
+        overrides.update({"subject.kind": "mesh", "subject.mesh": str(mesh)})
+        overrides["subject.cover"] = "gown"
+    return load_config(DRESSING_CONFIG, overrides)
 
 
 def _press(subject: Subject, start_base_m: np.ndarray, direction: np.ndarray, reach_m: float):
@@ -177,14 +191,16 @@ def pull_along(subject: Subject, app: AppConfig, held_points: np.ndarray, config
         "dressed_fraction": sleeve.dressed_fraction,
         "max_tension_n": sleeve.max_tension_n,
         "catches": sleeve.n_catches,
+        "misses": sleeve.n_misses,
         "max_force_n": sleeve.max_force_n,
         "clearance_min_mm": 1e3 * clearance if np.isfinite(clearance) else None,
     }
 
 
-def bench_arm(seed: int, config: DressingBenchConfig) -> list[dict]:
-    """The three methods' rows on one arm."""
-    app = _app_config(seed)
+def bench_arm(seed: int, config: DressingBenchConfig, mesh: Path | None = None) -> list[dict]:
+    """The three methods' rows on one arm: the seeded parametric arm, or the arm mesh `mesh`
+    (its gown's folds seeded)."""
+    app = _app_config(seed, mesh)
     subject = build_subject(app.subject)
     rows = []
     for method in METHODS:
@@ -202,7 +218,7 @@ def bench_arm(seed: int, config: DressingBenchConfig) -> list[dict]:
         elbow = getattr(service.canonical_prior, "elbow_rad", float("nan"))
         rows.append(
             {
-                "arm": seed,
+                "arm": seed if mesh is None else f"mesh-{seed}",
                 "method": method,
                 **figures,
                 "elbow_true_rad": subject.ground_truth.params["elbow_flexion_rad"],
@@ -214,21 +230,25 @@ def bench_arm(seed: int, config: DressingBenchConfig) -> list[dict]:
 
 def run_dressing_bench(config: DressingBenchConfig, show=None) -> list[dict]:
     """Every arm's rows; `show(line)` is told of each."""
-    rows = []
-    for seed in config.seeds:
-        for row in bench_arm(seed, config):
-            rows.append(row)
-            if show:
-                show(format_row(row))
+    arms = [(seed, None) for seed in config.seeds]
+    with tempfile.TemporaryDirectory() as folder:
+        for seed, elbow_rad in config.mesh_arms:
+            arms.append((seed, write_sculpted_arm(Path(folder), seed, elbow_rad)[0]))
+        rows = []
+        for seed, mesh in arms:
+            for row in bench_arm(seed, config, mesh):
+                rows.append(row)
+                if show:
+                    show(format_row(row))
     return rows
 
 
 def format_row(row: dict) -> str:
     clearance = row["clearance_min_mm"]
     return (
-        f"arm {row['arm']:>4}  {row['method']:<8} dressed {row['dressed_fraction']:5.2f}  "
+        f"arm {row['arm']!s:>8}  {row['method']:<8} dressed {row['dressed_fraction']:5.2f}  "
         f"tension {row['max_tension_n']:4.2f} N  force {row['max_force_n']:5.2f} N  "
-        f"catches {row['catches']}  clearance "
+        f"catches {row['catches']}  misses {row['misses']}  clearance "
         + ("  -  " if clearance is None else f"{clearance:5.1f} mm")
     )
 

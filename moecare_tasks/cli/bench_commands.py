@@ -68,6 +68,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         type=lambda text: tuple(int(v) for v in text.split(",")),
         help="arm seeds, e.g. 101,102,103 (default the bench's)",
     )
+    dressing_bench.add_argument(
+        "--mesh-arms",
+        type=lambda text: tuple(
+            (int(seed), float(elbow))
+            for seed, elbow in (item.split(":") for item in text.split(",") if item)
+        ),
+        help="sculpted arm meshes as SEED:ELBOW_RAD, e.g. 201:0.87 ('' for none)",
+    )
     dressing_bench.add_argument("--probes", type=int, help="probes of the mapped arm (default 10)")
     dressing_bench.set_defaults(func=_bench_dressing)
 
@@ -217,6 +225,8 @@ def _bench_dressing(args: argparse.Namespace) -> int:
     config = dressing.DressingBenchConfig()
     if args.seeds:
         config = dataclasses.replace(config, seeds=args.seeds)
+    if args.mesh_arms is not None:
+        config = dataclasses.replace(config, mesh_arms=args.mesh_arms)
     if args.probes:
         config = dataclasses.replace(config, n_probes=args.probes)
     rows = dressing.run_dressing_bench(config, lambda line: print(line, file=sys.stderr))

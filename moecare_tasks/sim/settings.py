@@ -231,6 +231,8 @@ class SleeveConfig:
         hold_force_n: the opening's pull on the edge above which it slips out of the fingers
             (until they open again), N.
         handed_over: False: no sleeve is put between the fingers (they close on nothing).
+        entry_tolerance_m: the hand enters the opening hanging from the held edge when its
+            centre is at most this far to the side of the held point, m.
     """
 
     enabled: bool = True
@@ -246,6 +248,7 @@ class SleeveConfig:
     weight_n: float = 0.5
     hold_force_n: float = 4.0
     handed_over: bool = True
+    entry_tolerance_m: float = 0.04
 
     def __post_init__(self) -> None:
         positive = (
@@ -258,7 +261,13 @@ class SleeveConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"sleeve.{name} must be > 0, got {getattr(self, name)}")
-        nonnegative = ("edge_clearance_m", "friction_coefficient", "release_m", "weight_n")
+        nonnegative = (
+            "edge_clearance_m",
+            "friction_coefficient",
+            "release_m",
+            "weight_n",
+            "entry_tolerance_m",
+        )
         if any(getattr(self, name) < 0 for name in nonnegative):
             raise ValueError(
                 "sleeve.edge_clearance_m, friction_coefficient, release_m and weight_n must be >= 0"
@@ -363,7 +372,8 @@ class SubjectConfig:
         gown_thickness_m: compressed fabric layer the fingers press through, m.
         gown_gap_m: mean looseness of the gown over the skin, m.
         gown_fold_amplitude_m: amplitude of the gown's folds, m.
-        gown_sleeve_end_m: the sleeve stops this far from the wrist along the forearm, m.
+        gown_sleeve_end_m: the gown stops this far short of the wrist along the forearm;
+            negative: it runs on this far past the wrist, drooping over the hand, m.
         gown_rgb: gown colour, RGB in [0, 1].
         head: random head shape ranges.
         arm: random arm shape ranges.
@@ -385,9 +395,9 @@ class SubjectConfig:
     hair_rgb: tuple[float, float, float] = (0.22, 0.14, 0.09)
     skin_rgb: tuple[float, float, float] = SKIN_RGB
     gown_thickness_m: float = 0.0015
-    gown_gap_m: float = 0.008
-    gown_fold_amplitude_m: float = 0.005
-    gown_sleeve_end_m: float = 0.10
+    gown_gap_m: float = 0.02
+    gown_fold_amplitude_m: float = 0.01
+    gown_sleeve_end_m: float = -0.08
     gown_rgb: tuple[float, float, float] = (0.55, 0.70, 0.82)
     head: HeadShapeConfig = field(default_factory=HeadShapeConfig)
     arm: ArmShapeConfig = field(default_factory=ArmShapeConfig)

@@ -1,8 +1,12 @@
 """The opening of a gown sleeve, its edge held between MOE's fingers, pulled along an arm.
 
-The opening is an elastic closed curve of rest circumference `rest_circumference_m`. The arm
-enters it when the held edge passes the arm's distal end from beyond (a sleeve held anywhere
-else hangs beside the arm, pulling on nothing). Once the arm is in, the opening lies in the
+The opening is an elastic closed curve of rest circumference `rest_circumference_m`. Held at
+one point of its edge, it hangs below that point, collapsed under its weight but for a
+little width the fabric keeps. The arm enters it when the held edge passes the arm's distal
+end from beyond with the hand under the opening: its centre below the held point and at
+most `entry_tolerance_m` to the side of it (in the plane across the arm); a hand farther to
+the side passes beside the opening and misses it (counted), and a sleeve held anywhere else
+hangs beside the arm, pulling on nothing. Once the arm is in, the opening lies in the
 plane normal to the arm's axis at the held edge's place along the axis and wraps the arm's
 outer surface (skin plus the compressed gown) and the held point together: its length is
 the perimeter of their convex hull in that plane. Longer than its rest circumference it
@@ -127,6 +131,7 @@ class Sleeve:
         max_tension_n: the largest tension while held, N.
         max_force_n: the largest force of the sleeve on the arm while held, N.
         n_catches: how many times it caught.
+        n_misses: how many times the hand passed beside the opening.
         held_steps: steps with the edge held.
         min_finger_clearance_m: the fingers' least distance to the arm's skin while the edge
             was held and the arm in the opening (the rig reports it), m; inf if never.
@@ -148,6 +153,7 @@ class Sleeve:
         self._last_s_m: float | None = None
         self._entry_m = -self._radius_near(0.0)
         self._entered = False
+        self.n_misses = 0
         self._slipped = not config.handed_over
 
     @property
@@ -205,7 +211,9 @@ class Sleeve:
         place = s if self._caught_at_m is None else self._caught_at_m
         if not self._entered:  # the arm enters the opening past its distal end only
             last = self._last_s_m
-            self._entered = last is not None and last < self._entry_m <= s
+            passing = last is not None and last < self._entry_m <= s
+            self._entered = passing and self._hand_under(point)
+            self.n_misses += int(passing and not self._entered)
         elif place < self._entry_m:
             self._entered = False
         on_arm = self._entered
@@ -248,6 +256,22 @@ class Sleeve:
             self._caught_at_m is not None, clearance, force_base,
         )  # fmt: skip
         return force_base + np.array([0.0, 0.0, -cfg.weight_n])
+
+    def _hand_under(self, point: np.ndarray, into_m: float = 0.03) -> bool:
+        """The hand (the arm's section `into_m` from its distal end) is under the opening
+        hanging from the held `point` (subject frame): its centre below the point and within
+        `entry_tolerance_m` of it across (see the module docstring)."""
+        section = self.section(into_m)
+        if section is None:
+            return False
+        centre, basis, _ = section
+        offset = basis @ (centre - point)
+        down = basis @ (self.T_base_subject[:3, :3].T @ np.array([0.0, 0.0, -1.0]))
+        if np.linalg.norm(down) < 1e-6:  # the arm points straight down: the opening is open
+            return bool(np.linalg.norm(offset) <= self.config.entry_tolerance_m)
+        down /= np.linalg.norm(down)
+        across = abs(offset[0] * down[1] - offset[1] * down[0])
+        return bool(offset @ down > 0 and across <= self.config.entry_tolerance_m)
 
     def observe_finger_clearance(self, clearance_m: float) -> None:
         """The fingers' least distance to the skin this step (from the rig's finger solve)."""

@@ -347,7 +347,7 @@ def _finish_gowned(
     visuals = [SceneMesh(np.asarray(surface.vertices), np.asarray(surface.faces), skin.copy())]
     layer = 0.0
     if config.resolved_cover == "gown":
-        visuals.append(_gown(config, sdf, box, elbow, wrist, forearm_m, rng))
+        visuals.append(_gown(config, sdf, box, elbow, wrist, forearm_m, rng, axis_m[2]))
         layer = config.gown_thickness_m
     T_base_subject = config.pose.matrix()
     ground_truth = GroundTruth("arm", T_base_subject, surface, covered, params)
@@ -382,10 +382,30 @@ def _gown(
     wrist: np.ndarray,
     forearm_m: float,
     rng: np.random.Generator,
+    shoulder: np.ndarray,
 ) -> SceneMesh:
-    """A loose sleeve: the arm's offset surface with smooth folds, open at the sleeve end."""
+    """A loose gown over the arm, as a camera sees it: the arm's offset surface with smooth
+    folds; the fabric spans the inside of the elbow's bend (a sheet does not follow the skin
+    into a concave corner) and, with a negative `gown_sleeve_end_m`, runs on past the wrist,
+    drooping, over the hand; open at its end."""
     k = rng.uniform(20.0, 60.0, (4, 3)) * rng.choice([-1, 1], (4, 3))
     phase = rng.uniform(0, 2 * np.pi, 4)
+    elbow_radius = float(max(-sdf(elbow[None])[0][0], 0.01))
+    wrist_radius = float(max(-sdf(wrist[None])[0][0], 0.01))
+    forearm = (wrist - elbow) / forearm_m
+    upper = (shoulder - elbow) / np.linalg.norm(shoulder - elbow)
+    span = min(0.4 * forearm_m, 0.4 * float(np.linalg.norm(shoulder - elbow)))
+    bridge = _segment_capsule(
+        elbow + span * upper, elbow + span * forearm, elbow_radius, elbow_radius
+    )
+    covers = [bridge]
+    lo, hi = box
+    overhang = -config.gown_sleeve_end_m
+    if overhang > 0:  # it droops beyond the wrist by half as much as it runs on
+        end = wrist + overhang * forearm - 0.5 * overhang * np.array([0.0, 0.0, 1.0])
+        covers.append(_segment_capsule(wrist, end, wrist_radius, 0.7 * wrist_radius))
+        margin = wrist_radius + config.gown_gap_m + config.gown_fold_amplitude_m
+        lo, hi = np.minimum(lo, end - margin), np.maximum(hi, end + margin)
 
     def offset(points: np.ndarray) -> np.ndarray:
         folds = np.sin(points @ k.T + phase).mean(axis=1)
@@ -393,14 +413,22 @@ def _gown(
 
     def gown_sdf(points: np.ndarray):
         distance, normal = sdf(points)
+        for cover in covers:  # smooth union: the fabric eases from the arm onto the covers
+            other = cover(points)[0]
+            h = np.clip(0.5 + 0.5 * (other - distance) / DRAPE_BLEND_M, 0.0, 1.0)
+            distance = other + (distance - other) * h - DRAPE_BLEND_M * h * (1.0 - h)
         return distance - offset(points), normal
 
-    mesh = _mesh_of_sdf(gown_sdf, *box, 0.005)
+    mesh = _mesh_of_sdf(gown_sdf, lo, hi, 0.005)
     centres = mesh.triangles_center
     keep = _forearm_coordinate(centres, elbow, wrist) < forearm_m - config.gown_sleeve_end_m
     faces = np.asarray(mesh.faces)[keep]
     colors = np.broadcast_to(np.asarray(config.gown_rgb), mesh.vertices.shape).copy()
     return SceneMesh(np.asarray(mesh.vertices), faces, colors)
+
+
+DRAPE_BLEND_M = 0.02
+"""How far the gown eases from the arm onto its covers (the smooth union's width), m."""
 
 
 def _mesh_of_sdf(
