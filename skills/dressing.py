@@ -136,7 +136,10 @@ class FollowPath(Skill):
     its tension: above `slow_force_n` at `slow_speed_mps`; above `backoff_force_n` stop, back
     off `backoff_m` along the path and re-plan its clearance (closer to the arm when the
     force pulls towards it, the opening stretched; farther when it pulls back along the path,
-    the opening snagged), at most `max_backoffs` times; above `force_limit_n` stop and fail.
+    the opening snagged), at most `max_backoffs` times, unless the sleeve is already past
+    `done_fraction` of the arm (at the shoulder, which may be wider than the opening: it stops
+    there and succeeds); above `force_limit_n` stop and fail. A sleeve whose weight the wrist
+    no longer feels is lost: stop and fail with that reason.
     It first travels (at the home height, then straight down) to the path's start."""
 
     NAME = "follow_path"
@@ -156,6 +159,9 @@ class FollowPath(Skill):
             float, -0.008, "m", -0.05, 0.0, doc="re-planning brings the edge at most this closer"
         ),
         "max_backoffs": Param(int, 4, "", 0, 50, doc="back-offs before giving up"),
+        "done_fraction": Param(
+            float, 0.95, "", 0.5, 1.0, doc="past this share of the arm a tension ends the pull"
+        ),
         "lost_fraction": Param(
             float, 0.6, "", 0.1, 1.0, doc="a lift of this share of the weight: the sleeve lost"
         ),
@@ -288,6 +294,13 @@ class FollowPath(Skill):
                 Status.FAILURE, f"sleeve tension {magnitude:.2f} N above {p['force_limit_n']} N"
             )
         if not self.backing and magnitude > p["backoff_force_n"]:
+            done = self.path.fraction(self.reached)
+            if done >= p["done_fraction"]:  # the shoulder, wider than the opening: stop here
+                return self._end(
+                    Status.SUCCESS,
+                    f"the sleeve is at the shoulder ({done:.0%} of the arm), its tension "
+                    f"{magnitude:.2f} N",
+                )
             return self._back_off(force)
         if state.moving:
             wanted = p["slow_speed_mps"] if magnitude > p["slow_force_n"] else p["speed_mps"]

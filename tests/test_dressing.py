@@ -263,6 +263,14 @@ def test_a_tension_that_stays_high_stops_at_the_limit():
     assert skill.backoffs == 3 and recorder.results["dressed_fraction"] < 1.0
 
 
+def test_a_tension_at_the_shoulder_ends_the_pull_there():
+    # The last waypoints: the sleeve is past done_fraction when the tension rises.
+    skill, statuses, _, recorder = follow_on_mock(2.5, (16.9, 1e9))
+    assert statuses[-1] == Status.SUCCESS and skill.backoffs == 0
+    assert "at the shoulder" in skill.feedback_message
+    assert recorder.results["dressed_fraction"] >= 0.95
+
+
 def test_a_tension_above_the_limit_fails_at_once():
     skill, statuses, _, _ = follow_on_mock(5.0, (11.0, 1e9))
     assert statuses[-1] == Status.FAILURE and skill.backoffs == 0
