@@ -168,6 +168,36 @@ def test_the_registered_arm_prior_bends_the_path(tmp_path):
     assert truth.sdf(path.held_points()[on_arm]).min() > 0.005
 
 
+def test_probes_go_where_the_registered_arm_is_least_certain_the_hands_end_of_the_forearm():
+    from perception.gp_surface import GpConfig
+    from perception.priors import surface_samples
+    from perception.registration import elbow_std_rad
+    from perception.surface_service import SurfaceService, SurfaceServiceConfig
+
+    truth, nominal = bent_arm(0.8), bent_arm(0.5)
+    service = SurfaceService(
+        SurfaceServiceConfig(gp=GpConfig()),
+        nominal.prior,
+        nominal.T_base_prior,
+        lambda p: np.ones(len(p), bool),
+    )
+    points, normals = surface_samples(truth, 0.01, max_points=4000, seed=1)
+    top = points[normals[:, 2] > 0.5]
+    local = top - truth.translation_m
+    upper = top[local[:, 0] < -0.08]  # the upper arm only: the bend is not seen
+    for x in (-0.1, -0.17, -0.24):
+        near = upper[np.abs(upper[:, 0] - truth.translation_m[0] - x) < 0.01]
+        service.update_surface(near, np.array([0.0, 0.0, -1.0]))
+    assert service.elbow_std_rad == pytest.approx(0.5)
+    target = service.select_probe(np.array([0.3, -0.2, 0.4]), lambda point, normal: True)
+    forearm = np.array([np.cos(0.5), np.sin(0.5), 0.0])
+    assert (target.point_base_m - nominal.translation_m) @ forearm > 0.12
+    # Contacts on the forearm pin the bend down.
+    fore = top[local @ np.array([np.cos(0.8), np.sin(0.8), 0.0]) > 0.15]
+    spread = elbow_std_rad(truth.prior, np.concatenate([upper, fore]), truth.T_base_prior, 0.5)
+    assert spread < 0.05
+
+
 class Recorder:
     def __init__(self):
         self.events: list[tuple[str, dict]] = []
@@ -369,6 +399,21 @@ def test_a_mesh_arm_under_a_gown_builds_like_the_parametric_arm(tmp_path):
     # Bare, the same mesh has no gown.
     bare = build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="none"))
     assert bare.layer_thickness_m == 0.0 and len(bare.visuals) == 1
+
+
+def test_a_sculpted_arm_mesh_the_project_does_not_ship_is_worn_under_a_gown(tmp_path):
+    from moecare_tasks.benches.arm_meshes import write_sculpted_arm
+
+    path, _ = write_sculpted_arm(tmp_path, 201, 0.87)
+    subject = build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="gown", seed=1))
+    assert subject.ground_truth.surface.is_watertight
+    assert subject.ground_truth.params["elbow_flexion_rad"] == pytest.approx(0.87, abs=0.05)
+    # Its sections are ellipses, not the prior's circles: wider across than deep at the wrist.
+    wrist = subject.axis_m[0] * (1 - 0.1 / np.linalg.norm(subject.axis_m[0]))
+    across = np.cross([0.0, 0.0, 1.0], subject.axis_m[0] / np.linalg.norm(subject.axis_m[0]))
+    width = -subject.sdf(wrist[None] + np.linspace(0, 0.06, 61)[:, None] * across)[0]
+    height = -subject.sdf(wrist[None] + np.linspace(0, 0.06, 61)[:, None] * [0, 0, 1.0])[0]
+    assert (width > 0).sum() > (height > 0).sum() + 3
 
 
 def test_bad_arm_meshes_and_covers_are_rejected_clearly(tmp_path):
