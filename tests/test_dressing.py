@@ -139,13 +139,13 @@ def test_the_path_follows_a_bent_elbow_at_the_clearance():
     assert path.fraction(int(np.argmax(path.arc_m))) == 1.0
 
 
-def test_the_registered_arm_prior_bends_the_path(tmp_path):
+def arm_service(nominal: PlacedPrior, truth: PlacedPrior):
+    """A surface service on the `nominal` arm prior and the upward-facing skin of `truth`
+    (about 1 cm apart) to probe."""
     from perception.gp_surface import GpConfig
     from perception.priors import surface_samples
     from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
-    truth = bent_arm(0.95)
-    nominal = bent_arm(0.5)
     service = SurfaceService(
         SurfaceServiceConfig(gp=GpConfig()),
         nominal.prior,
@@ -153,7 +153,12 @@ def test_the_registered_arm_prior_bends_the_path(tmp_path):
         lambda p: np.ones(len(p), bool),
     )
     points, normals = surface_samples(truth, 0.01, max_points=4000, seed=1)
-    top = points[normals[:, 2] > 0.5]
+    return service, points[normals[:, 2] > 0.5]
+
+
+def test_the_registered_arm_prior_bends_the_path(tmp_path):
+    truth, nominal = bent_arm(0.95), bent_arm(0.5)
+    service, top = arm_service(nominal, truth)
     rng = np.random.default_rng(0)
     for _ in range(4):
         probe = top[rng.choice(len(top), 1)]
@@ -169,20 +174,10 @@ def test_the_registered_arm_prior_bends_the_path(tmp_path):
 
 
 def test_probes_go_where_the_registered_arm_is_least_certain_the_hands_end_of_the_forearm():
-    from perception.gp_surface import GpConfig
-    from perception.priors import surface_samples
     from perception.registration import elbow_std_rad
-    from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
     truth, nominal = bent_arm(0.8), bent_arm(0.5)
-    service = SurfaceService(
-        SurfaceServiceConfig(gp=GpConfig()),
-        nominal.prior,
-        nominal.T_base_prior,
-        lambda p: np.ones(len(p), bool),
-    )
-    points, normals = surface_samples(truth, 0.01, max_points=4000, seed=1)
-    top = points[normals[:, 2] > 0.5]
+    service, top = arm_service(nominal, truth)
     local = top - truth.translation_m
     upper = top[local[:, 0] < -0.08]  # the upper arm only: the bend is not seen
     for x in (-0.1, -0.17, -0.24):
