@@ -72,6 +72,8 @@ def plan_sleeve_path(
     spacing_m: float = 0.02,
     up_hint: tuple[float, float, float] = (0.0, 0.0, 1.0),
     iterations: int = 6,
+    hand_clearance_m: float = 0.01,
+    hand_region_m: float = 0.06,
 ) -> SleevePath:
     """The held edge's path (see the module docstring).
 
@@ -85,6 +87,9 @@ def plan_sleeve_path(
             axis's end), m.
         spacing_m: station spacing along the axis, m.
         up_hint: the side of the arm the edge is held on (made normal to the axis).
+        hand_clearance_m: extra clearance over the hand, where an opening catches most: in
+            full from the start to `hand_region_m` past the wrist, falling to none over as
+            much again, m.
     """
     axis = np.asarray(axis_m, float)
     radii = np.asarray(radii_m, float)
@@ -109,10 +114,11 @@ def plan_sleeve_path(
     on_arm = np.clip(arc, 0.0, arm_length)
     ray_stations = _polyline_point(axis, starts, on_arm)
     ray_up = up.copy()
-    reach = prior_radius + clearance_m
+    wanted = clearance_m + hand_clearance_m * np.clip(2.0 - arc / hand_region_m, 0.0, 1.0)
+    reach = prior_radius + wanted
     for _ in range(iterations):
-        gap = distance(ray_stations + reach[:, None] * ray_up) - clearance_m
-        reach = np.clip(reach - gap, 0.5 * prior_radius, 2.0 * prior_radius + 3 * clearance_m)
+        gap = distance(ray_stations + reach[:, None] * ray_up) - wanted
+        reach = np.clip(reach - gap, 0.5 * prior_radius, 2.0 * prior_radius + 3 * wanted)
     # Never closer than a neighbour needs: the opening cannot dip between two stations.
     padded = np.pad(reach, 1, mode="edge")
     reach = np.maximum.reduce([padded[:-2], padded[1:-1], padded[2:]])

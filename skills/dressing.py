@@ -92,6 +92,9 @@ class PlanSleevePath(BackgroundSkill):
         "beyond_hand_m": Param(float, 0.06, "m", 0.0, 0.3, doc="start this far beyond the wrist"),
         "past_shoulder_m": Param(float, 0.03, "m", 0.0, 0.1, doc="end this far past the shoulder"),
         "spacing_m": Param(float, 0.02, "m", 0.005, 0.1, doc="waypoint spacing along the arm"),
+        "hand_clearance_m": Param(
+            float, 0.01, "m", 0.0, 0.05, doc="extra clearance over the hand and the wrist"
+        ),
     }
     WRITES = {keys.SLEEVE_PATH: "the planned path of the sleeve's held edge"}
 
@@ -113,6 +116,7 @@ class PlanSleevePath(BackgroundSkill):
                 p["beyond_hand_m"],
                 p["past_shoulder_m"],
                 p["spacing_m"],
+                hand_clearance_m=p["hand_clearance_m"],
             )
 
         return work

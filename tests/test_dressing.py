@@ -132,6 +132,9 @@ def test_the_path_follows_a_bent_elbow_at_the_clearance():
         0.015, abs=1e-3
     )
     assert np.all(held[:, 2] > path.stations_m[:, 2])
+    # Over the hand, where an opening catches most, 1 cm farther.
+    hand = (path.arc_m >= 0) & (path.arc_m <= 0.06)
+    np.testing.assert_allclose(arm.sdf(held[hand]), 0.025, atol=1e-3)
     # The forearm stations turn with the elbow: beyond the hand they run on the forearm's line.
     forearm = np.array([np.cos(0.9), np.sin(0.9), 0.0])
     start = path.stations_m[0] - arm.translation_m
