@@ -143,7 +143,8 @@ class FollowPath(Skill):
     the opening snagged), at most `max_backoffs` times, unless the sleeve is already past
     `done_fraction` of the arm (at the shoulder, which may be wider than the opening: it stops
     there and succeeds); above `force_limit_n` stop and fail. A sleeve whose weight the wrist
-    no longer feels is lost: stop and fail with that reason.
+    no longer feels is lost, and one that does not drag back over the first `drag_check_m`
+    past the wrist is not on the arm: stop and fail with that reason.
     It first travels (at the home height, then straight down) to the path's start."""
 
     NAME = "follow_path"
@@ -170,6 +171,12 @@ class FollowPath(Skill):
             float, 0.6, "", 0.1, 1.0, doc="a lift of this share of the weight: the sleeve lost"
         ),
         "lost_s": Param(float, 0.2, "s", 0.0, 2.0, doc="for this long"),
+        "min_drag_n": Param(
+            float, 0.05, "N", 0.0, 1.0, doc="a sleeve on the arm drags back at least this"
+        ),
+        "drag_check_m": Param(
+            float, 0.1, "m", 0.02, 0.5, doc="judged over this much of the arm past the wrist"
+        ),
     }
     READS = {
         keys.SLEEVE_PATH: "the planned path of the sleeve's held edge",
@@ -192,6 +199,7 @@ class FollowPath(Skill):
         self.weight_n: float | None = self.read(keys.SLEEVE_WEIGHT_N)
         self.lifted_since_s: float | None = None
         self.lost = False
+        self.drag_samples: list[float] | None = []
         if self.path is None:
             self.feedback_message = f"no sleeve path on the blackboard ({keys.SLEEVE_PATH})"
             return
@@ -251,6 +259,29 @@ class FollowPath(Skill):
         arm.zero_wrench()
         return None
 
+    def _not_on_arm(self, force_base_n: np.ndarray, moving: bool) -> str | None:
+        """Over the first `drag_check_m` of the arm past the wrist a sleeve on it drags back
+        along the path (the fabric sliding over the arm); the reason it is not on the arm
+        when the mean pull back there is under `min_drag_n`, judged once, else None."""
+        if self.weight_n is None or self.drag_samples is None or self.backing:
+            return None
+        i = max(self.index - 1, 0)
+        arc = float(self.path.arc_m[i])
+        if moving and 0.0 <= arc < self.params["drag_check_m"]:
+            self.drag_samples.append(-float(force_base_n @ self.path.tangents[i]))
+            return None
+        if arc < self.params["drag_check_m"] or not self.drag_samples:
+            return None
+        drag, self.drag_samples = float(np.mean(self.drag_samples)), None
+        if drag >= self.params["min_drag_n"]:
+            return None
+        self.lost = True
+        return (
+            f"the sleeve is not on the arm: it drags back {drag:.2f} N over the first "
+            f"{self.params['drag_check_m']:.2f} m past the wrist, under min_drag_n "
+            f"{self.params['min_drag_n']} N (the hand missed the opening)"
+        )
+
     def _lost(self, force_base_n: np.ndarray, now_s: float) -> bool:
         """The sleeve's weight has gone (the tared force lifts the fingers by about it) for
         `lost_s`."""
@@ -290,6 +321,9 @@ class FollowPath(Skill):
                 f"the sleeve slipped out of the fingers at {self.path.fraction(self.reached):.0%} "
                 f"of the arm: its {self.weight_n:.2f} N weight is gone",
             )
+        missed = self._not_on_arm(force, state.moving)
+        if missed:
+            return self._end(Status.FAILURE, missed)
         magnitude = float(np.linalg.norm(force))
         if self.index > 0:
             self.max_force_n = max(self.max_force_n, magnitude)

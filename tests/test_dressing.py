@@ -236,6 +236,7 @@ def follow_on_mock(
     spike_s: tuple[float, float],
     weight_n: float | None = None,
     lost_s: float = -1.0,
+    on_arm: bool = True,
     **params,
 ):
     """Tick follow_path on the mock rig with a force spike between two rig times (and, with
@@ -247,6 +248,7 @@ def follow_on_mock(
         force_spike_end_s=spike_s[1],
         sleeve_weight_n=weight_n or 0.0,
         sleeve_lost_s=lost_s,
+        sleeve_on_arm=on_arm,
     )
     writer = py_trees.blackboard.Client(name="test")
     writer.register_key(keys.SLEEVE_PATH, access=py_trees.common.Access.WRITE)
@@ -315,6 +317,12 @@ def test_a_held_sleeve_is_followed_to_the_shoulder_and_one_that_slips_out_fails_
     assert "slipped out of the fingers" in skill.feedback_message
     assert recorder.results["sleeve_lost"] is True
     assert recorder.results["dressed_fraction"] < 1.0 and not skill.moving
+    # Held, but the hand missed the opening: nothing drags back past the wrist.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, on_arm=False)
+    assert statuses[-1] == Status.FAILURE
+    assert "not on the arm" in skill.feedback_message and "missed" in skill.feedback_message
+    assert recorder.results["sleeve_lost"] is True
+    assert recorder.results["dressed_fraction"] <= 0.6  # judged 0.1 m past the wrist
     # Lost on the way to the path: it does not start.
     skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, lost_s=1.0)
     assert statuses[-1] == Status.FAILURE
@@ -357,6 +365,11 @@ def test_the_simulated_sleeve_weighs_on_the_fingers_slips_out_when_torn_and_can_
     states = pull(sleeve, np.where(xs < 0.1, RADIUS_M + 0.015, RADIUS_M + 0.001), xs)
     assert states[-1].slipped and not states[-1].held and states[-1].tension_n == 0.0
     assert sleeve.max_force_n <= 3.0 and sleeve.dressed_fraction < 0.25
+    # On the arm, even slack, the fabric drags back along it as it slides.
+    slack = sleeve_on(sdf, axis, rest_circumference_m=1.0, weight_n=0.5)
+    pull(slack, [RADIUS_M + 0.02] * 20, np.linspace(-0.1, 0.2, 20))
+    assert slack.state.on_arm and slack.state.tension_n == 0.0
+    assert slack.state.force_base_n[0] == pytest.approx(-0.3 * 0.5)
     # Closed on nothing: no weight, no pull, no progress.
     none = sleeve_on(sdf, axis, handed_over=False)
     states = pull(none, [RADIUS_M + 0.015] * 20, np.linspace(-0.1, 0.3, 20))

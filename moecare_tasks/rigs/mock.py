@@ -42,6 +42,10 @@ class MockRigConfig:
             sleeve (each x-pair bent in by SLEEVE_GRASP_M), N; 0: no sleeve is handed over.
         sleeve_lost_s: the sleeve slips out of the fingers at this rig time, s (negative:
             never).
+        sleeve_drag_n: while the arm moves holding the sleeve, it drags back against the
+            motion by this (the fabric sliding over the arm), N.
+        sleeve_on_arm: False: the hand missed the opening, so the held sleeve drags on
+            nothing.
         wrench_stale_after_s, camera_stale_after_s: the sensor stops updating after this rig
             time, s (negative: never).
         tendon_time_constant_s: first-order servo response, s.
@@ -55,6 +59,8 @@ class MockRigConfig:
     force_spike_end_s: float = -1.0
     sleeve_weight_n: float = 0.5
     sleeve_lost_s: float = -1.0
+    sleeve_drag_n: float = 0.15
+    sleeve_on_arm: bool = True
     wrench_stale_after_s: float = -1.0
     camera_stale_after_s: float = -1.0
     tendon_time_constant_s: float = 0.05
@@ -144,8 +150,12 @@ class MockArm:
             force = force - cfg.force_spike_n * self.T[:3, 2]
         if self.tendons is not None and (cfg.sleeve_lost_s < 0 or now < cfg.sleeve_lost_s):
             u = self.tendons.position
-            if 0.5 * (u[0] - u[2]) >= SLEEVE_GRASP_M:
+            if 0.5 * (u[0] - u[2]) >= SLEEVE_GRASP_M and cfg.sleeve_weight_n > 0:
                 force = force - np.array([0.0, 0.0, cfg.sleeve_weight_n])
+                if self.motion is not None and cfg.sleeve_on_arm:
+                    start, goal = self.motion[0], self.motion[1]
+                    along = (goal - start) / max(float(np.linalg.norm(goal - start)), 1e-9)
+                    force = force - cfg.sleeve_drag_n * along
         return force
 
     def wrench(self) -> Wrench:

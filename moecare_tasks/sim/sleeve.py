@@ -22,7 +22,10 @@ stops sliding; pulling on past the place it caught adds a stiff snag force; it i
 the held edge is drawn back by `release_m` and is clear again.
 
 While held, the garment hanging from the edge weighs `weight_n` on the fingers (the wrist
-sensor feels it; it is not a force on the arm). The edge is held while the fingers are
+sensor feels it; it is not a force on the arm); once the arm is in the opening, the fabric
+sliding over it drags back along the axis with `friction_coefficient` times that weight too,
+slack or not, so a sleeve on the arm always pulls back a little and one that missed the hand
+does not. The edge is held while the fingers are
 closed on it; it slips out of them when the opening pulls on it harder than `hold_force_n`,
 and stays out until they open again; with `handed_over` false there is nothing between them.
 
@@ -239,7 +242,7 @@ class Sleeve:
             elif self._last_s_m is not None and dt_s > 0:
                 speed = (s - self._last_s_m) / dt_s
                 if abs(speed) > 1e-4:
-                    drag = cfg.friction_coefficient * tension * wrap
+                    drag = cfg.friction_coefficient * (tension * wrap + cfg.weight_n)
                     force_subject -= np.sign(speed) * drag * tangent
         force_base = self.T_base_subject[:3, :3] @ force_subject
         if float(np.linalg.norm(force_base)) > cfg.hold_force_n:  # torn out of the fingers
