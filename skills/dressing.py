@@ -172,7 +172,7 @@ class FollowPath(Skill):
         ),
         "lost_s": Param(float, 0.2, "s", 0.0, 2.0, doc="for this long"),
         "min_drag_n": Param(
-            float, 0.05, "N", 0.0, 1.0, doc="a sleeve on the arm drags back at least this"
+            float, 0.08, "N", 0.0, 1.0, doc="a sleeve on the arm drags back at least this"
         ),
         "drag_check_m": Param(
             float, 0.1, "m", 0.02, 0.5, doc="judged over this much of the arm past the wrist"
