@@ -62,7 +62,7 @@ class DressingBenchConfig:
         seeds: the parametric arms (subject seeds).
         mesh_arms: the sculpted arm meshes (benches/arm_meshes), each (seed, elbow flexion
             rad), worn under the gown as a user's mesh is.
-        n_probes: probes of the mapped arm (the issue's budget; trees/dressing.yaml spends 7).
+        n_probes: probes of the mapped arm (the issue's budget, as trees/dressing.yaml).
         clearance_m: the held edge's planned clearance, m.
         clearance_std: standard deviations of the estimate the path allows for.
         past_shoulder_m: the path ends this far past the estimated shoulder, m.
