@@ -72,6 +72,8 @@ def plan_sleeve_path(
     spacing_m: float = 0.02,
     up_hint: tuple[float, float, float] = (0.0, 0.0, 1.0),
     iterations: int = 6,
+    hand_clearance_m: float = 0.01,
+    hand_region_m: float = 0.06,
 ) -> SleevePath:
     """The held edge's path (see the module docstring).
 
@@ -81,9 +83,13 @@ def plan_sleeve_path(
         distance: the surface estimate's cautious signed distance.
         clearance_m: the opening's clearance from the arm, m.
         beyond_hand_m: the path starts this far beyond the wrist, m.
-        past_shoulder_m: and ends this far past the shoulder, m.
+        past_shoulder_m: and ends this far past the shoulder's end (its radius past the
+            axis's end), m.
         spacing_m: station spacing along the axis, m.
         up_hint: the side of the arm the edge is held on (made normal to the axis).
+        hand_clearance_m: extra clearance over the hand, where an opening catches most: in
+            full from the start to `hand_region_m` past the wrist, falling to none over as
+            much again, m.
     """
     axis = np.asarray(axis_m, float)
     radii = np.asarray(radii_m, float)
@@ -94,7 +100,8 @@ def plan_sleeve_path(
     lengths = np.linalg.norm(np.diff(axis, axis=0), axis=1)
     starts = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
     arm_length = float(lengths.sum())
-    arc = np.arange(-beyond_hand_m, arm_length + past_shoulder_m + 1e-9, spacing_m)
+    # The axis ends at the centres of the arm's end caps: the path runs past the shoulder's.
+    arc = np.arange(-beyond_hand_m, arm_length + radii[-1] + past_shoulder_m + 1e-9, spacing_m)
     stations = _polyline_point(axis, starts, arc)
     blend = 1.5 * spacing_m
     chords = _polyline_point(axis, starts, arc + blend) - _polyline_point(axis, starts, arc - blend)
@@ -107,10 +114,11 @@ def plan_sleeve_path(
     on_arm = np.clip(arc, 0.0, arm_length)
     ray_stations = _polyline_point(axis, starts, on_arm)
     ray_up = up.copy()
-    reach = prior_radius + clearance_m
+    wanted = clearance_m + hand_clearance_m * np.clip(2.0 - arc / hand_region_m, 0.0, 1.0)
+    reach = prior_radius + wanted
     for _ in range(iterations):
-        gap = distance(ray_stations + reach[:, None] * ray_up) - clearance_m
-        reach = np.clip(reach - gap, 0.5 * prior_radius, 2.0 * prior_radius + 3 * clearance_m)
+        gap = distance(ray_stations + reach[:, None] * ray_up) - wanted
+        reach = np.clip(reach - gap, 0.5 * prior_radius, 2.0 * prior_radius + 3 * wanted)
     # Never closer than a neighbour needs: the opening cannot dip between two stations.
     padded = np.pad(reach, 1, mode="edge")
     reach = np.maximum.reduce([padded[:-2], padded[1:-1], padded[2:]])

@@ -5,6 +5,12 @@ The path is planned on the arm the probes found under the gown (the registered, 
 prior and the surface estimate); `follow_path` pulls the sleeve along it with the wrist
 sensor's force as the sleeve's tension: slowing where it rises, backing off and re-planning
 the clearance where it passes a threshold, and stopping at its limit.
+
+A held sleeve weighs on the fingers: `grasp_sleeve` tares the wrist sensor before closing
+and weighs what the fingers then hold (nothing: it fails); `follow_path` checks the weight is
+still there at the path's start, tares it away and, while pulling, takes a force that lifts
+the fingers by about that weight (the weight gone) as the sleeve lost: it slipped out of the
+fingers. It stops and fails with that reason rather than dressing with nothing in hand.
 """
 
 from __future__ import annotations
@@ -35,11 +41,16 @@ class GraspSleeve(Skill):
             float, 0.001, "m", 0.0005, 0.008, doc="tendon displacement bending each finger in"
         ),
         "tolerance_m": Param(float, 2e-4, "m", 1e-5, 0.005, doc="settled when within this"),
+        "min_weight_n": Param(
+            float, 0.15, "N", 0.0, 5.0, doc="a held sleeve weighs at least this (0: unchecked)"
+        ),
     }
+    WRITES = {keys.SLEEVE_WEIGHT_N: "the held sleeve's weight on the wrist sensor, N"}
 
     def initialise(self) -> None:
         close = self.params["close_m"]
         self.goal = np.array([close, 0.0, -close, 0.0])
+        self.context.rig.arm.zero_wrench()  # open and at rest: nothing is held yet
         self.context.rig.tendons.set_goal(self.goal)
 
     def update(self) -> Status:
@@ -49,10 +60,20 @@ class GraspSleeve(Skill):
                 f"servo {i}: {e}" for i, e in sorted(state.errors.items())
             )
             return Status.FAILURE
-        if np.max(np.abs(state.displacement_m - self.goal)) <= self.params["tolerance_m"]:
-            self.context.recorder.event("sleeve_grasped", close_m=self.params["close_m"])
-            return Status.SUCCESS
-        return Status.RUNNING
+        if np.max(np.abs(state.displacement_m - self.goal)) > self.params["tolerance_m"]:
+            return Status.RUNNING
+        weight = -float(self.context.rig.arm.wrench().force_n[2])
+        self.context.recorder.event(
+            "sleeve_grasped", close_m=self.params["close_m"], weight_n=weight
+        )
+        if weight < self.params["min_weight_n"]:
+            self.feedback_message = (
+                f"no sleeve between the fingers: they hold {weight:.2f} N, "
+                f"below min_weight_n {self.params['min_weight_n']} N"
+            )
+            return Status.FAILURE
+        self.write(keys.SLEEVE_WEIGHT_N, weight)
+        return Status.SUCCESS
 
 
 @register
@@ -71,6 +92,9 @@ class PlanSleevePath(BackgroundSkill):
         "beyond_hand_m": Param(float, 0.06, "m", 0.0, 0.3, doc="start this far beyond the wrist"),
         "past_shoulder_m": Param(float, 0.03, "m", 0.0, 0.1, doc="end this far past the shoulder"),
         "spacing_m": Param(float, 0.02, "m", 0.005, 0.1, doc="waypoint spacing along the arm"),
+        "hand_clearance_m": Param(
+            float, 0.01, "m", 0.0, 0.05, doc="extra clearance over the hand and the wrist"
+        ),
     }
     WRITES = {keys.SLEEVE_PATH: "the planned path of the sleeve's held edge"}
 
@@ -92,6 +116,7 @@ class PlanSleevePath(BackgroundSkill):
                 p["beyond_hand_m"],
                 p["past_shoulder_m"],
                 p["spacing_m"],
+                hand_clearance_m=p["hand_clearance_m"],
             )
 
         return work
@@ -115,7 +140,11 @@ class FollowPath(Skill):
     its tension: above `slow_force_n` at `slow_speed_mps`; above `backoff_force_n` stop, back
     off `backoff_m` along the path and re-plan its clearance (closer to the arm when the
     force pulls towards it, the opening stretched; farther when it pulls back along the path,
-    the opening snagged), at most `max_backoffs` times; above `force_limit_n` stop and fail.
+    the opening snagged), at most `max_backoffs` times, unless the sleeve is already past
+    `done_fraction` of the arm (at the shoulder, which may be wider than the opening: it stops
+    there and succeeds); above `force_limit_n` stop and fail. A sleeve whose weight the wrist
+    no longer feels is lost, and one that does not drag back over the first `drag_check_m`
+    past the wrist is not on the arm: stop and fail with that reason.
     It first travels (at the home height, then straight down) to the path's start."""
 
     NAME = "follow_path"
@@ -135,8 +164,24 @@ class FollowPath(Skill):
             float, -0.008, "m", -0.05, 0.0, doc="re-planning brings the edge at most this closer"
         ),
         "max_backoffs": Param(int, 4, "", 0, 50, doc="back-offs before giving up"),
+        "done_fraction": Param(
+            float, 0.95, "", 0.5, 1.0, doc="past this share of the arm a tension ends the pull"
+        ),
+        "lost_fraction": Param(
+            float, 0.6, "", 0.1, 1.0, doc="a lift of this share of the weight: the sleeve lost"
+        ),
+        "lost_s": Param(float, 0.2, "s", 0.0, 2.0, doc="for this long"),
+        "min_drag_n": Param(
+            float, 0.08, "N", 0.0, 1.0, doc="a sleeve on the arm drags back at least this"
+        ),
+        "drag_check_m": Param(
+            float, 0.1, "m", 0.02, 0.5, doc="judged over this much of the arm past the wrist"
+        ),
     }
-    READS = {keys.SLEEVE_PATH: "the planned path of the sleeve's held edge"}
+    READS = {
+        keys.SLEEVE_PATH: "the planned path of the sleeve's held edge",
+        keys.SLEEVE_WEIGHT_N: "the held sleeve's weight (unset: its loss is not watched)",
+    }
     NEEDS = frozenset({keys.SLEEVE_PATH})
 
     def __init__(self, name: str, context: Any, **params: Any):
@@ -151,6 +196,10 @@ class FollowPath(Skill):
         self.index, self.offset_m, self.backoffs, self.snags = 0, 0.0, 0, 0
         self.speed_now = 0.0
         self.max_force_n, self.reached = 0.0, 0
+        self.weight_n: float | None = self.read(keys.SLEEVE_WEIGHT_N)
+        self.lifted_since_s: float | None = None
+        self.lost = False
+        self.drag_samples: list[float] | None = []
         if self.path is None:
             self.feedback_message = f"no sleeve path on the blackboard ({keys.SLEEVE_PATH})"
             return
@@ -192,9 +241,58 @@ class FollowPath(Skill):
 
     def _next_travel(self) -> bool:
         pose, joint = self.travel.pop(0)
-        if not self.travel:
-            self.context.rig.arm.zero_wrench()  # the sleeve hangs slack beyond the hand
         return self._move(pose, self.params["travel_speed_mps"], joint)
+
+    def _at_start(self) -> str | None:
+        """At the path's start, beyond the hand where the sleeve hangs slack: the reason it
+        is lost if the wrist no longer feels its weight (since the grasp's tare), else tare
+        the weight away and None."""
+        arm = self.context.rig.arm
+        if self.weight_n is not None:
+            weight = -float(arm.wrench().force_n[2])
+            if weight < (1.0 - self.params["lost_fraction"]) * self.weight_n:
+                self.lost = True
+                return (
+                    f"the sleeve is not in the fingers at the path's start: they hold "
+                    f"{weight:.2f} N of its {self.weight_n:.2f} N"
+                )
+        arm.zero_wrench()
+        return None
+
+    def _not_on_arm(self, force_base_n: np.ndarray, moving: bool) -> str | None:
+        """Over the first `drag_check_m` of the arm past the wrist a sleeve on it drags back
+        along the path (the fabric sliding over the arm); the reason it is not on the arm
+        when the mean pull back there is under `min_drag_n`, judged once, else None."""
+        if self.weight_n is None or self.drag_samples is None or self.backing:
+            return None
+        i = max(self.index - 1, 0)
+        arc = float(self.path.arc_m[i])
+        if moving and 0.0 <= arc < self.params["drag_check_m"]:
+            self.drag_samples.append(-float(force_base_n @ self.path.tangents[i]))
+            return None
+        if arc < self.params["drag_check_m"] or not self.drag_samples:
+            return None
+        drag, self.drag_samples = float(np.mean(self.drag_samples)), None
+        if drag >= self.params["min_drag_n"]:
+            return None
+        self.lost = True
+        return (
+            f"the sleeve is not on the arm: it drags back {drag:.2f} N over the first "
+            f"{self.params['drag_check_m']:.2f} m past the wrist, under min_drag_n "
+            f"{self.params['min_drag_n']} N (the hand missed the opening)"
+        )
+
+    def _lost(self, force_base_n: np.ndarray, now_s: float) -> bool:
+        """The sleeve's weight has gone (the tared force lifts the fingers by about it) for
+        `lost_s`."""
+        if self.weight_n is None:
+            return False
+        if force_base_n[2] < self.params["lost_fraction"] * self.weight_n:
+            self.lifted_since_s = None
+            return False
+        if self.lifted_since_s is None:
+            self.lifted_since_s = now_s
+        return now_s - self.lifted_since_s >= self.params["lost_s"]
 
     def update(self) -> Status:
         if self.path is None or self.goal is None:
@@ -211,7 +309,21 @@ class FollowPath(Skill):
             if self.travel:
                 return Status.RUNNING if self._next_travel() else Status.FAILURE
             self.moving = False
-        force = rig.arm.wrench().force_n
+            lost = self._at_start()
+            if lost:
+                return self._end(Status.FAILURE, lost)
+        wrench = rig.arm.wrench()
+        force = wrench.force_n
+        if self.index > 0 and self._lost(force, wrench.stamp_s):
+            self.lost = True
+            return self._end(
+                Status.FAILURE,
+                f"the sleeve slipped out of the fingers at {self.path.fraction(self.reached):.0%} "
+                f"of the arm: its {self.weight_n:.2f} N weight is gone",
+            )
+        missed = self._not_on_arm(force, state.moving)
+        if missed:
+            return self._end(Status.FAILURE, missed)
         magnitude = float(np.linalg.norm(force))
         if self.index > 0:
             self.max_force_n = max(self.max_force_n, magnitude)
@@ -220,6 +332,13 @@ class FollowPath(Skill):
                 Status.FAILURE, f"sleeve tension {magnitude:.2f} N above {p['force_limit_n']} N"
             )
         if not self.backing and magnitude > p["backoff_force_n"]:
+            done = self.path.fraction(self.reached)
+            if done >= p["done_fraction"]:  # the shoulder, wider than the opening: stop here
+                return self._end(
+                    Status.SUCCESS,
+                    f"the sleeve is at the shoulder ({done:.0%} of the arm), its tension "
+                    f"{magnitude:.2f} N",
+                )
             return self._back_off(force)
         if state.moving:
             wanted = p["slow_speed_mps"] if magnitude > p["slow_force_n"] else p["speed_mps"]
@@ -295,6 +414,7 @@ class FollowPath(Skill):
         recorder.set_result("sleeve_max_tension_n", self.max_force_n)
         recorder.set_result("n_catches", self.snags)
         recorder.set_result("dress_backoffs", self.backoffs)
+        recorder.set_result("sleeve_lost", self.lost)
         recorder.set_result("dress_time_s", self.context.rig.clock.now() - self.started_s)
         recorder.event(
             "dressed", fraction=fraction, max_force_n=self.max_force_n, backoffs=self.backoffs

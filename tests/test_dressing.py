@@ -91,6 +91,20 @@ def test_driving_the_edge_into_the_arm_catches_and_pulling_on_snags_until_drawn_
     assert not back[-1].caught and sleeve.n_catches == 1
 
 
+def test_a_hand_beside_the_hanging_opening_misses_it():
+    sdf, axis = straight_arm()
+    xs = np.linspace(-0.1, 0.25, 30)
+    for side_m, enters in ((0.03, True), (0.06, False)):
+        sleeve = sleeve_on(sdf, axis, entry_tolerance_m=0.04)
+        for x in xs:
+            sleeve.step(True, np.array([x, side_m, RADIUS_M + 0.02]), 0.02)
+        assert sleeve.state.on_arm == enters and sleeve.n_misses == int(not enters)
+    # Held below the hand, the opening hangs beneath it: a miss too.
+    sleeve = sleeve_on(sdf, axis)
+    pull(sleeve, [-(RADIUS_M + 0.02)] * 30, xs)
+    assert sleeve.n_misses == 1 and sleeve.dressed_fraction == 0.0
+
+
 def test_an_opening_too_narrow_for_the_hand_catches():
     sdf, axis = straight_arm()
     sleeve = sleeve_on(sdf, axis, rest_circumference_m=0.2, max_strain=0.3)
@@ -118,6 +132,9 @@ def test_the_path_follows_a_bent_elbow_at_the_clearance():
         0.015, abs=1e-3
     )
     assert np.all(held[:, 2] > path.stations_m[:, 2])
+    # Over the hand, where an opening catches most, 1 cm farther.
+    hand = (path.arc_m >= 0) & (path.arc_m <= 0.06)
+    np.testing.assert_allclose(arm.sdf(held[hand]), 0.025, atol=1e-3)
     # The forearm stations turn with the elbow: beyond the hand they run on the forearm's line.
     forearm = np.array([np.cos(0.9), np.sin(0.9), 0.0])
     start = path.stations_m[0] - arm.translation_m
@@ -125,13 +142,13 @@ def test_the_path_follows_a_bent_elbow_at_the_clearance():
     assert path.fraction(int(np.argmax(path.arc_m))) == 1.0
 
 
-def test_the_registered_arm_prior_bends_the_path(tmp_path):
+def arm_service(nominal: PlacedPrior, truth: PlacedPrior):
+    """A surface service on the `nominal` arm prior and the upward-facing skin of `truth`
+    (about 1 cm apart) to probe."""
     from perception.gp_surface import GpConfig
     from perception.priors import surface_samples
     from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
-    truth = bent_arm(0.95)
-    nominal = bent_arm(0.5)
     service = SurfaceService(
         SurfaceServiceConfig(gp=GpConfig()),
         nominal.prior,
@@ -139,7 +156,12 @@ def test_the_registered_arm_prior_bends_the_path(tmp_path):
         lambda p: np.ones(len(p), bool),
     )
     points, normals = surface_samples(truth, 0.01, max_points=4000, seed=1)
-    top = points[normals[:, 2] > 0.5]
+    return service, points[normals[:, 2] > 0.5]
+
+
+def test_the_registered_arm_prior_bends_the_path(tmp_path):
+    truth, nominal = bent_arm(0.95), bent_arm(0.5)
+    service, top = arm_service(nominal, truth)
     rng = np.random.default_rng(0)
     for _ in range(4):
         probe = top[rng.choice(len(top), 1)]
@@ -152,6 +174,26 @@ def test_the_registered_arm_prior_bends_the_path(tmp_path):
     path = plan_sleeve_path(axis, radii, lambda p: service.surface_clearance(p, 1.0), 0.015)
     on_arm = (path.arc_m >= 0) & (path.arc_m <= path.arm_length_m)
     assert truth.sdf(path.held_points()[on_arm]).min() > 0.005
+
+
+def test_probes_go_where_the_registered_arm_is_least_certain_the_hands_end_of_the_forearm():
+    from perception.registration import elbow_std_rad
+
+    truth, nominal = bent_arm(0.8), bent_arm(0.5)
+    service, top = arm_service(nominal, truth)
+    local = top - truth.translation_m
+    upper = top[local[:, 0] < -0.08]  # the upper arm only: the bend is not seen
+    for x in (-0.1, -0.17, -0.24):
+        near = upper[np.abs(upper[:, 0] - truth.translation_m[0] - x) < 0.01]
+        service.update_surface(near, np.array([0.0, 0.0, -1.0]))
+    assert service.elbow_std_rad == pytest.approx(0.5)
+    target = service.select_probe(np.array([0.3, -0.2, 0.4]), lambda point, normal: True)
+    forearm = np.array([np.cos(0.5), np.sin(0.5), 0.0])
+    assert (target.point_base_m - nominal.translation_m) @ forearm > 0.12
+    # Contacts on the forearm pin the bend down.
+    fore = top[local @ np.array([np.cos(0.8), np.sin(0.8), 0.0]) > 0.15]
+    spread = elbow_std_rad(truth.prior, np.concatenate([upper, fore]), truth.T_base_prior, 0.5)
+    assert spread < 0.05
 
 
 class Recorder:
@@ -177,23 +219,45 @@ def straight_path(z_m: float = 0.35) -> SleevePath:
     )  # fmt: skip
 
 
-def follow_on_mock(spike_n: float, spike_s: tuple[float, float], **params):
-    """Tick follow_path on the mock rig with a force spike between two rig times; the skill,
-    its statuses, the TCP's x per tick and the recorder."""
+def mock_context(**config):
+    """The mock rig (MockRigConfig `config`) at a home pose and a skill context on it."""
     py_trees.blackboard.Blackboard.clear()
     home = np.eye(4)
     home[:3, :3] = np.diag([1.0, -1.0, -1.0])
     home[:3, 3] = [0.5, 0.0, 0.45]
     mount = MountConfig(finger_length_m=0.08)
-    config = MockRigConfig(
-        force_spike_n=spike_n, force_spike_start_s=spike_s[0], force_spike_end_s=spike_s[1]
-    )
-    rig = MockRig(config, mount, SafetyLimits(), home)
+    rig = MockRig(MockRigConfig(**config), mount, SafetyLimits(), home)
     recorder = Recorder()
-    context = SkillContext(rig, None, recorder, None, mount.T_tcp_moe, 0.08, home)
+    return rig, recorder, SkillContext(rig, None, recorder, None, mount.T_tcp_moe, 0.08, home)
+
+
+def follow_on_mock(
+    spike_n: float,
+    spike_s: tuple[float, float],
+    weight_n: float | None = None,
+    lost_s: float = -1.0,
+    on_arm: bool = True,
+    **params,
+):
+    """Tick follow_path on the mock rig with a force spike between two rig times (and, with
+    `weight_n`, the fingers closed on a sleeve of that weight that is lost at `lost_s`); the
+    skill, its statuses, the TCP's x per tick and the recorder."""
+    rig, recorder, context = mock_context(
+        force_spike_n=spike_n,
+        force_spike_start_s=spike_s[0],
+        force_spike_end_s=spike_s[1],
+        sleeve_weight_n=weight_n or 0.0,
+        sleeve_lost_s=lost_s,
+        sleeve_on_arm=on_arm,
+    )
     writer = py_trees.blackboard.Client(name="test")
     writer.register_key(keys.SLEEVE_PATH, access=py_trees.common.Access.WRITE)
     writer.set(keys.SLEEVE_PATH, straight_path())
+    if weight_n is not None:
+        closed = np.array([0.001, 0.0, -0.001, 0.0])
+        rig.tendons.goal, rig.tendons.position = closed.copy(), closed.copy()
+        writer.register_key(keys.SLEEVE_WEIGHT_N, access=py_trees.common.Access.WRITE)
+        writer.set(keys.SLEEVE_WEIGHT_N, weight_n)
     skill = FollowPath("follow_path", context, **params)
     statuses, xs = [], []
     for _ in range(3000):
@@ -229,10 +293,88 @@ def test_a_tension_that_stays_high_stops_at_the_limit():
     assert skill.backoffs == 3 and recorder.results["dressed_fraction"] < 1.0
 
 
+def test_a_tension_at_the_shoulder_ends_the_pull_there():
+    # The last waypoints: the sleeve is past done_fraction when the tension rises.
+    skill, statuses, _, recorder = follow_on_mock(2.5, (16.9, 1e9))
+    assert statuses[-1] == Status.SUCCESS and skill.backoffs == 0
+    assert "at the shoulder" in skill.feedback_message
+    assert recorder.results["dressed_fraction"] >= 0.95
+
+
 def test_a_tension_above_the_limit_fails_at_once():
     skill, statuses, _, _ = follow_on_mock(5.0, (11.0, 1e9))
     assert statuses[-1] == Status.FAILURE and skill.backoffs == 0
     assert "above" in skill.feedback_message
+
+
+def test_a_held_sleeve_is_followed_to_the_shoulder_and_one_that_slips_out_fails_with_why():
+    # Held throughout: its weight is tared away at the start and the pull goes on.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5)
+    assert statuses[-1] == Status.SUCCESS and recorder.results["sleeve_lost"] is False
+    # Lost on the path (11 s: past the start): the wrist feels the weight go.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, lost_s=11.0)
+    assert statuses[-1] == Status.FAILURE
+    assert "slipped out of the fingers" in skill.feedback_message
+    assert recorder.results["sleeve_lost"] is True
+    assert recorder.results["dressed_fraction"] < 1.0 and not skill.moving
+    # Held, but the hand missed the opening: nothing drags back past the wrist.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, on_arm=False)
+    assert statuses[-1] == Status.FAILURE
+    assert "not on the arm" in skill.feedback_message and "missed" in skill.feedback_message
+    assert recorder.results["sleeve_lost"] is True
+    assert recorder.results["dressed_fraction"] <= 0.6  # judged 0.1 m past the wrist
+    # Lost on the way to the path: it does not start.
+    skill, statuses, _, recorder = follow_on_mock(0.0, (-1.0, -1.0), weight_n=0.5, lost_s=1.0)
+    assert statuses[-1] == Status.FAILURE
+    assert "not in the fingers at the path's start" in skill.feedback_message
+    assert recorder.results["dressed_fraction"] == 0.0
+
+
+def grasp_on_mock(weight_n: float):
+    from skills.dressing import GraspSleeve
+
+    rig, _, context = mock_context(sleeve_weight_n=weight_n)
+    skill = GraspSleeve("grasp_sleeve", context)
+    reader = py_trees.blackboard.Client(name="test")
+    reader.register_key(keys.SLEEVE_WEIGHT_N, access=py_trees.common.Access.READ)
+    for _ in range(200):
+        skill.tick_once()
+        if skill.status != Status.RUNNING:
+            break
+        rig.step(0.02)
+    return skill, reader
+
+
+def test_grasp_sleeve_weighs_the_sleeve_and_fails_when_the_fingers_hold_nothing():
+    skill, reader = grasp_on_mock(0.5)
+    assert skill.status == Status.SUCCESS
+    assert reader.get(keys.SLEEVE_WEIGHT_N) == pytest.approx(0.5)
+    skill, _ = grasp_on_mock(0.0)
+    assert skill.status == Status.FAILURE
+    assert "no sleeve between the fingers" in skill.feedback_message
+
+
+def test_the_simulated_sleeve_weighs_on_the_fingers_slips_out_when_torn_and_can_be_absent():
+    sdf, axis = straight_arm()
+    sleeve = sleeve_on(sdf, axis, weight_n=0.5)
+    force = sleeve.step(True, np.array([-0.1, 0.0, 0.1]), 0.02)  # beyond the hand, slack
+    np.testing.assert_allclose(force, [0.0, 0.0, -0.5])
+    # Driven into the arm and pulled on, the snag tears the edge out of the fingers.
+    sleeve = sleeve_on(sdf, axis, hold_force_n=3.0)
+    xs = np.linspace(-0.1, 0.3, 41)
+    states = pull(sleeve, np.where(xs < 0.1, RADIUS_M + 0.015, RADIUS_M + 0.001), xs)
+    assert states[-1].slipped and not states[-1].held and states[-1].tension_n == 0.0
+    assert sleeve.max_force_n <= 3.0 and sleeve.dressed_fraction < 0.25
+    # On the arm, even slack, the fabric drags back along it as it slides.
+    slack = sleeve_on(sdf, axis, rest_circumference_m=1.0, weight_n=0.5)
+    pull(slack, [RADIUS_M + 0.02] * 20, np.linspace(-0.1, 0.2, 20))
+    assert slack.state.on_arm and slack.state.tension_n == 0.0
+    assert slack.state.force_base_n[0] == pytest.approx(-0.3 * 0.5)
+    # Closed on nothing: no weight, no pull, no progress.
+    none = sleeve_on(sdf, axis, handed_over=False)
+    states = pull(none, [RADIUS_M + 0.015] * 20, np.linspace(-0.1, 0.3, 20))
+    assert all(s.slipped and s.tension_n == 0 for s in states)
+    assert none.dressed_fraction == 0.0
 
 
 def arm_mesh(tmp_path, scale: float = 1.0, holes: bool = False):
@@ -268,6 +410,21 @@ def test_a_mesh_arm_under_a_gown_builds_like_the_parametric_arm(tmp_path):
     # Bare, the same mesh has no gown.
     bare = build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="none"))
     assert bare.layer_thickness_m == 0.0 and len(bare.visuals) == 1
+
+
+def test_a_sculpted_arm_mesh_the_project_does_not_ship_is_worn_under_a_gown(tmp_path):
+    from moecare_tasks.benches.arm_meshes import write_sculpted_arm
+
+    path, _ = write_sculpted_arm(tmp_path, 201, 0.87)
+    subject = build_subject(SubjectConfig(kind="mesh", mesh=str(path), cover="gown", seed=1))
+    assert subject.ground_truth.surface.is_watertight
+    assert subject.ground_truth.params["elbow_flexion_rad"] == pytest.approx(0.87, abs=0.05)
+    # Its sections are ellipses, not the prior's circles: wider across than deep at the wrist.
+    wrist = subject.axis_m[0] * (1 - 0.1 / np.linalg.norm(subject.axis_m[0]))
+    across = np.cross([0.0, 0.0, 1.0], subject.axis_m[0] / np.linalg.norm(subject.axis_m[0]))
+    width = -subject.sdf(wrist[None] + np.linspace(0, 0.06, 61)[:, None] * across)[0]
+    height = -subject.sdf(wrist[None] + np.linspace(0, 0.06, 61)[:, None] * [0, 0, 1.0])[0]
+    assert (width > 0).sum() > (height > 0).sum() + 3
 
 
 def test_bad_arm_meshes_and_covers_are_rejected_clearly(tmp_path):

@@ -6,29 +6,37 @@ and the simulated sleeve (sim/sleeve.py) is pulled along each, open loop (no bac
 
 - `mapped`: the task prior registered to `n_probes` probes chosen by the surface model's own
   probe selection (largest posterior variance). The probes are geometric, to keep the bench to
-  minutes: each probe's contacts are the true arm's skin within `patch_m` of the target's
-  nearest skin point, moved out by the compressed gown and given `contact_noise_m` of noise;
+  minutes: each probe presses from `standoff_m` out along the target's normal, at most
+  `press_depth_m` past the target; where it meets the arm's outer surface, its contacts are the
+  true skin within `patch_m` of that place, moved out by the compressed gown and given
+  `contact_noise_m` of noise; a press that meets nothing is an empty press (free space);
   the whole perception chain on the simulated rig is what `moecare run dressing` measures;
 - `prior`: the arm prior alone at the subject's nominal pose (no probes);
 - `visible`: the prior registered to the gown's visible surface (its upward-facing part, as
   a depth camera above sees it, with `contact_noise_m` of noise), what a planner that sees
   the garment, not the body, has.
 
-Rows: {arm, method, dressed_fraction, max_tension_n, catches, max_force_n,
-clearance_min_mm}; `clearance_min_mm` is the held edge's (the fingertips') least distance to
-the skin while the arm is in the opening.
+The arms: seeded parametric arms and sculpted arm meshes the project does not ship
+(benches/arm_meshes), worn under the gown as a user's mesh is (rows `mesh-SEED`).
+
+Rows: {arm, method, dressed_fraction, max_tension_n, catches, misses, max_force_n,
+clearance_min_mm}; `misses` counts the hand passing beside the opening; `clearance_min_mm` is
+the held edge's (the fingertips') least distance to the skin while the arm is in the opening.
 """
 
 from __future__ import annotations
 
 import functools
 import itertools
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from moecare_tasks.benches.arm_meshes import write_sculpted_arm
 from moecare_tasks.config import REPO_ROOT, AppConfig, load_config
 from moecare_tasks.perception_setup import make_surface_service
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
@@ -51,12 +59,16 @@ class DressingBenchConfig:
     """Settings of the dressing bench.
 
     Attributes:
-        seeds: the arms (subject seeds).
-        n_probes: probes of the mapped arm.
+        seeds: the parametric arms (subject seeds).
+        mesh_arms: the sculpted arm meshes (benches/arm_meshes), each (seed, elbow flexion
+            rad), worn under the gown as a user's mesh is.
+        n_probes: probes of the mapped arm (the issue's budget, as trees/dressing.yaml).
         clearance_m: the held edge's planned clearance, m.
         clearance_std: standard deviations of the estimate the path allows for.
         past_shoulder_m: the path ends this far past the estimated shoulder, m.
-        patch_m: a probe's contacts lie within this of its skin point, m.
+        standoff_m: a probe starts this far out along the target's normal, m.
+        press_depth_m: and presses on at most this far past the target, m.
+        patch_m: a probe's contacts lie within this of where it touched the skin, m.
         contact_noise_m: noise of contacts and of the visible surface's points, m.
         visible_points: points of the gown's visible surface given to its model.
         step_m: the sleeve is stepped every this much of the path, m.
@@ -64,10 +76,13 @@ class DressingBenchConfig:
     """
 
     seeds: tuple[int, ...] = (101, 102, 103)
+    mesh_arms: tuple[tuple[int, float], ...] = ((201, 0.87), (202, 0.3))
     n_probes: int = 10
     clearance_m: float = 0.015
     clearance_std: float = 1.0
     past_shoulder_m: float = 0.03
+    standoff_m: float = 0.03
+    press_depth_m: float = 0.04
     patch_m: float = 0.01
     contact_noise_m: float = 0.001
     visible_points: int = 400
@@ -75,12 +90,36 @@ class DressingBenchConfig:
     speed_mps: float = 0.03
 
     def __post_init__(self) -> None:
-        if not self.seeds or self.n_probes < 3:
-            raise ValueError("the dressing bench needs seeds and n_probes >= 3")
+        if not (self.seeds or self.mesh_arms) or self.n_probes < 3:
+            raise ValueError("the dressing bench needs arms and n_probes >= 3")
 
 
-def _app_config(seed: int) -> AppConfig:
-    return load_config(DRESSING_CONFIG, {"subject.seed": str(seed)})
+def _app_config(seed: int, mesh: Path | None = None) -> AppConfig:
+    """The dressing config with the seeded arm, or the arm mesh `mesh` under the gown."""
+    overrides = {"subject.seed": str(seed)}
+    if mesh is not None:
+        overrides.update({"subject.kind": "mesh", "subject.mesh": str(mesh)})
+        overrides["subject.cover"] = "gown"
+    return load_config(DRESSING_CONFIG, overrides)
+
+
+def _press(subject: Subject, start_base_m: np.ndarray, direction: np.ndarray, reach_m: float):
+    """Where a press from `start_base_m` along `direction` (unit, base frame) meets the arm's
+    outer surface (skin plus the compressed gown) within `reach_m`, by sphere tracing; None
+    if it touches nothing."""
+    T_subject_base = poses.invert(subject.T_base_subject)
+    start = poses.apply(T_subject_base, start_base_m[None])[0]
+    step = T_subject_base[:3, :3] @ direction
+    travelled = 0.0
+    while float(subject.sdf((start + travelled * step)[None])[0][0]) < subject.layer_thickness_m:
+        travelled -= 1e-3  # started inside: the fingers met the arm on their way out to it
+    while travelled <= reach_m:
+        gap = float(subject.sdf((start + travelled * step)[None])[0][0])
+        gap -= subject.layer_thickness_m
+        if gap < 2e-4:
+            return start_base_m + travelled * direction
+        travelled += max(gap, 1e-3)
+    return None
 
 
 def map_by_probes(
@@ -96,11 +135,18 @@ def map_by_probes(
         target = service.select_probe(here, lambda point, normal: True)
         if target is None:
             break
-        _, nearest = tree.query(target.point_base_m)
-        patch = tree.query_ball_point(vertices[nearest], config.patch_m)
-        points = vertices[patch] + subject.layer_thickness_m * normals[patch]
-        points = points + rng.normal(0.0, config.contact_noise_m, points.shape)
-        service.update_surface(points, -target.normal_base)
+        start = target.point_base_m + config.standoff_m * target.normal_base
+        reach = config.standoff_m + config.press_depth_m
+        hit = _press(subject, start, -target.normal_base, reach)
+        if hit is None:
+            service.update_free_space(start, start - reach * target.normal_base)
+        else:
+            patch = tree.query_ball_point(hit, config.patch_m)
+            if not patch:
+                patch = [tree.query(hit)[1]]
+            points = vertices[patch] + subject.layer_thickness_m * normals[patch]
+            points = points + rng.normal(0.0, config.contact_noise_m, points.shape)
+            service.update_surface(points, -target.normal_base)
         here = target.point_base_m
 
 
@@ -145,14 +191,16 @@ def pull_along(subject: Subject, app: AppConfig, held_points: np.ndarray, config
         "dressed_fraction": sleeve.dressed_fraction,
         "max_tension_n": sleeve.max_tension_n,
         "catches": sleeve.n_catches,
+        "misses": sleeve.n_misses,
         "max_force_n": sleeve.max_force_n,
         "clearance_min_mm": 1e3 * clearance if np.isfinite(clearance) else None,
     }
 
 
-def bench_arm(seed: int, config: DressingBenchConfig) -> list[dict]:
-    """The three methods' rows on one arm."""
-    app = _app_config(seed)
+def bench_arm(seed: int, config: DressingBenchConfig, mesh: Path | None = None) -> list[dict]:
+    """The three methods' rows on one arm: the seeded parametric arm, or the arm mesh `mesh`
+    (its gown's folds seeded)."""
+    app = _app_config(seed, mesh)
     subject = build_subject(app.subject)
     rows = []
     for method in METHODS:
@@ -170,7 +218,7 @@ def bench_arm(seed: int, config: DressingBenchConfig) -> list[dict]:
         elbow = getattr(service.canonical_prior, "elbow_rad", float("nan"))
         rows.append(
             {
-                "arm": seed,
+                "arm": seed if mesh is None else f"mesh-{seed}",
                 "method": method,
                 **figures,
                 "elbow_true_rad": subject.ground_truth.params["elbow_flexion_rad"],
@@ -182,21 +230,25 @@ def bench_arm(seed: int, config: DressingBenchConfig) -> list[dict]:
 
 def run_dressing_bench(config: DressingBenchConfig, show=None) -> list[dict]:
     """Every arm's rows; `show(line)` is told of each."""
-    rows = []
-    for seed in config.seeds:
-        for row in bench_arm(seed, config):
-            rows.append(row)
-            if show:
-                show(format_row(row))
+    arms = [(seed, None) for seed in config.seeds]
+    with tempfile.TemporaryDirectory() as folder:
+        for seed, elbow_rad in config.mesh_arms:
+            arms.append((seed, write_sculpted_arm(Path(folder), seed, elbow_rad)[0]))
+        rows = []
+        for seed, mesh in arms:
+            for row in bench_arm(seed, config, mesh):
+                rows.append(row)
+                if show:
+                    show(format_row(row))
     return rows
 
 
 def format_row(row: dict) -> str:
     clearance = row["clearance_min_mm"]
     return (
-        f"arm {row['arm']:>4}  {row['method']:<8} dressed {row['dressed_fraction']:5.2f}  "
+        f"arm {row['arm']!s:>8}  {row['method']:<8} dressed {row['dressed_fraction']:5.2f}  "
         f"tension {row['max_tension_n']:4.2f} N  force {row['max_force_n']:5.2f} N  "
-        f"catches {row['catches']}  clearance "
+        f"catches {row['catches']}  misses {row['misses']}  clearance "
         + ("  -  " if clearance is None else f"{clearance:5.1f} mm")
     )
 

@@ -1,8 +1,12 @@
 """The opening of a gown sleeve, its edge held between MOE's fingers, pulled along an arm.
 
-The opening is an elastic closed curve of rest circumference `rest_circumference_m`. The arm
-enters it when the held edge passes the arm's distal end from beyond (a sleeve held anywhere
-else hangs beside the arm, pulling on nothing). Once the arm is in, the opening lies in the
+The opening is an elastic closed curve of rest circumference `rest_circumference_m`. Held at
+one point of its edge, it hangs below that point, collapsed under its weight but for a
+little width the fabric keeps. The arm enters it when the held edge passes the arm's distal
+end from beyond with the hand under the opening: its centre below the held point and at
+most `entry_tolerance_m` to the side of it (in the plane across the arm); a hand farther to
+the side passes beside the opening and misses it (counted), and a sleeve held anywhere else
+hangs beside the arm, pulling on nothing. Once the arm is in, the opening lies in the
 plane normal to the arm's axis at the held edge's place along the axis and wraps the arm's
 outer surface (skin plus the compressed gown) and the held point together: its length is
 the perimeter of their convex hull in that plane. Longer than its rest circumference it
@@ -17,11 +21,19 @@ stretch (the hand or arm does not fit through the opening where it is held). A c
 stops sliding; pulling on past the place it caught adds a stiff snag force; it is freed when
 the held edge is drawn back by `release_m` and is clear again.
 
-What it does not model: cloth dynamics, folds, the sleeve's length behind the opening, its
-weight, its appearance (the camera does not see it), contact of the fabric with the fingers
-other than at the held point, or how the edge got between the fingers (the sleeve is handed
-over: it is held while the fingers are closed on it). Letting go ends the pull: the progress
-made is kept, the opening's state is not.
+While held, the garment hanging from the edge weighs `weight_n` on the fingers (the wrist
+sensor feels it; it is not a force on the arm); once the arm is in the opening, the fabric
+sliding over it drags back along the axis with `friction_coefficient` times that weight too,
+slack or not, so a sleeve on the arm always pulls back a little and one that missed the hand
+does not. The edge is held while the fingers are
+closed on it; it slips out of them when the opening pulls on it harder than `hold_force_n`,
+and stays out until they open again; with `handed_over` false there is nothing between them.
+
+What it does not model: cloth dynamics, folds, the sleeve's length behind the opening (its
+weight is one constant force at the held edge, wherever the opening is), its appearance (the
+camera does not see it), contact of the fabric with the fingers other than at the held
+point, or how the edge got between the fingers (it is handed over as they close). Letting
+go ends the pull: the progress made is kept, the opening's state is not.
 """
 
 from __future__ import annotations
@@ -40,6 +52,7 @@ class SleeveState:
 
     Attributes:
         held: the fingers hold the edge.
+        slipped: the edge slipped out of the closed fingers (or was never between them).
         on_arm: the arm has entered the opening.
         progress_m: where the opening is along the arm's axis from its distal end, m.
         loop_m: the length the opening needs around the arm and the held point, m.
@@ -50,6 +63,7 @@ class SleeveState:
     """
 
     held: bool
+    slipped: bool
     on_arm: bool
     progress_m: float
     loop_m: float
@@ -120,6 +134,7 @@ class Sleeve:
         max_tension_n: the largest tension while held, N.
         max_force_n: the largest force of the sleeve on the arm while held, N.
         n_catches: how many times it caught.
+        n_misses: how many times the hand passed beside the opening.
         held_steps: steps with the edge held.
         min_finger_clearance_m: the fingers' least distance to the arm's skin while the edge
             was held and the arm in the opening (the rig reports it), m; inf if never.
@@ -141,6 +156,8 @@ class Sleeve:
         self._last_s_m: float | None = None
         self._entry_m = -self._radius_near(0.0)
         self._entered = False
+        self.n_misses = 0
+        self._slipped = not config.handed_over
 
     @property
     def dressed_fraction(self) -> float:
@@ -180,9 +197,15 @@ class Sleeve:
         point = R.T @ (np.asarray(held_point_base_m, float) - t)
         clearance = float(self.sdf(point[None])[0][0]) - self.layer_m
         s = self.axis.project(point)
+        if held and self._slipped:  # closed on nothing
+            self.state = SleeveState(False, True, False, s, 0.0, 0.0, False, clearance, np.zeros(3))
+            return np.zeros(3)
         if not held:
             self._caught_at_m, self._last_s_m, self._entered = None, None, False
-            self.state = SleeveState(False, False, s, 0.0, 0.0, False, clearance, np.zeros(3))
+            self._slipped = not self.config.handed_over
+            self.state = SleeveState(
+                False, False, False, s, 0.0, 0.0, False, clearance, np.zeros(3)
+            )
             return np.zeros(3)
         self.held_steps += 1
         cfg = self.config
@@ -191,7 +214,9 @@ class Sleeve:
         place = s if self._caught_at_m is None else self._caught_at_m
         if not self._entered:  # the arm enters the opening past its distal end only
             last = self._last_s_m
-            self._entered = last is not None and last < self._entry_m <= s
+            passing = last is not None and last < self._entry_m <= s
+            self._entered = passing and self._hand_under(point)
+            self.n_misses += int(passing and not self._entered)
         elif place < self._entry_m:
             self._entered = False
         on_arm = self._entered
@@ -217,19 +242,39 @@ class Sleeve:
             elif self._last_s_m is not None and dt_s > 0:
                 speed = (s - self._last_s_m) / dt_s
                 if abs(speed) > 1e-4:
-                    drag = cfg.friction_coefficient * tension * wrap
+                    drag = cfg.friction_coefficient * (tension * wrap + cfg.weight_n)
                     force_subject -= np.sign(speed) * drag * tangent
+        force_base = self.T_base_subject[:3, :3] @ force_subject
+        if float(np.linalg.norm(force_base)) > cfg.hold_force_n:  # torn out of the fingers
+            self._slipped, self._caught_at_m, self._entered = True, None, False
+            self.state = SleeveState(False, True, False, s, 0.0, 0.0, False, clearance, np.zeros(3))
+            return np.zeros(3)
         self._last_s_m = s
         if on_arm:
             self.max_progress_m = max(self.max_progress_m, place)
-        force_base = self.T_base_subject[:3, :3] @ force_subject
         self.max_tension_n = max(self.max_tension_n, tension)
         self.max_force_n = max(self.max_force_n, float(np.linalg.norm(force_base)))
         self.state = SleeveState(
-            True, section is not None, place, loop, tension, self._caught_at_m is not None,
-            clearance, force_base,
+            True, False, section is not None, place, loop, tension,
+            self._caught_at_m is not None, clearance, force_base,
         )  # fmt: skip
-        return force_base
+        return force_base + np.array([0.0, 0.0, -cfg.weight_n])
+
+    def _hand_under(self, point: np.ndarray, into_m: float = 0.03) -> bool:
+        """The hand (the arm's section `into_m` from its distal end) is under the opening
+        hanging from the held `point` (subject frame): its centre below the point and within
+        `entry_tolerance_m` of it across (see the module docstring)."""
+        section = self.section(into_m)
+        if section is None:
+            return False
+        centre, basis, _ = section
+        offset = basis @ (centre - point)
+        down = basis @ (self.T_base_subject[:3, :3].T @ np.array([0.0, 0.0, -1.0]))
+        if np.linalg.norm(down) < 1e-6:  # the arm points straight down: the opening is open
+            return bool(np.linalg.norm(offset) <= self.config.entry_tolerance_m)
+        down /= np.linalg.norm(down)
+        across = abs(offset[0] * down[1] - offset[1] * down[0])
+        return bool(offset @ down > 0 and across <= self.config.entry_tolerance_m)
 
     def observe_finger_clearance(self, clearance_m: float) -> None:
         """The fingers' least distance to the skin this step (from the rig's finger solve)."""
