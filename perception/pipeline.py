@@ -88,6 +88,7 @@ class MoeCarePipeline:
         self.tracker = MarkerTracker(poses.apply(self.T_cam_moe, rest_markers), tracking)
         self.last_fit: np.ndarray | None = None
         self.last_free: np.ndarray = template.rest_vertices_m
+        self._zero: tuple[np.ndarray, np.ndarray | None] | None = None
 
     def find_markers(self, color: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> Markers:
         return self.identify(self.detect(color, depth_m, K))
@@ -135,7 +136,23 @@ class MoeCarePipeline:
         return FingerShape(fitted, self.template.faces, deflection_m(fitted, free))
 
     def estimate_contact(self, shape: FingerShape) -> ContactEstimate:
-        return self.contact(shape.vertices_moe_m, self.last_free)
+        """The contact estimator's answer for the fitted shape, its force less the estimator's
+        own zero: what it gives for the free shape deflected by nothing (`force_zero`)."""
+        estimate = self.contact(shape.vertices_moe_m, self.last_free)
+        zero = self.force_zero(self.last_free)
+        if estimate.force_moe_n is None or zero is None:
+            return estimate
+        return ContactEstimate(estimate.points_moe_m, estimate.force_moe_n - zero)
+
+    def force_zero(self, free_vertices_moe_m: np.ndarray) -> np.ndarray | None:
+        """The force the contact estimator gives for an undeflected free shape (MOE frame, N;
+        None without a force estimate): tared from each estimate as the wrist sensor is tared
+        out of contact. A learnt estimator need not give zero there (the shipped network
+        gives about 0.2 N, as much as a gentle stroke's force); kept for the last free shape."""
+        if self._zero is None or self._zero[0] is not free_vertices_moe_m:
+            zero = self.contact(free_vertices_moe_m, free_vertices_moe_m).force_moe_n
+            self._zero = (free_vertices_moe_m, None if zero is None else np.asarray(zero, float))
+        return self._zero[1]
 
     def update_surface(self, points_base_m, approach_base):
         return self.surface.update_surface(points_base_m, approach_base)

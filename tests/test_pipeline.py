@@ -15,7 +15,7 @@ from moecare_tasks.perception_setup import FreeShapes, make_moecare_perception
 from moecare_tasks.runner import Session
 from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.subjects import build_subject
-from perception.service import Reconstruction
+from perception.service import FingerShape, Reconstruction
 from perception.tip_contact import TipContactEstimator
 from skills.poses import gravity_in
 
@@ -73,6 +73,25 @@ def test_the_trained_contact_network_plugs_into_the_pipeline():
     estimate = pipeline.contact(rest, rest)
     assert estimate.points_moe_m.ndim == 2 and estimate.points_moe_m.shape[1] == 3
     assert estimate.force_moe_n is not None and estimate.force_moe_n.shape == (3,)
+
+
+def test_the_deformation_force_is_tared_at_the_free_shape():
+    """The network's force for an undeflected shape is its zero, taken off every estimate."""
+    config = load_config(None, {"perception.contact": "dgcnn"})
+    pipeline = make_moecare_perception(config)
+    free = pipeline.free_shape(np.zeros(4), np.array([0.0, 0.0, 9.81]))
+    raw = pipeline.contact(free, free).force_moe_n
+    pipeline.reset_tracking(np.zeros(4), np.array([0.0, 0.0, 9.81]))
+    shape = FingerShape(free, pipeline.template.faces, 0.0)
+    tared = pipeline.estimate_contact(shape).force_moe_n
+    np.testing.assert_allclose(tared, 0.0, atol=1e-9)
+    bent = free.copy()
+    bent[pipeline.template.rest_vertices_m[:, 2] > 0.06] += [0.0, 0.004, 0.0]
+    deflected = pipeline.contact(bent, free).force_moe_n
+    np.testing.assert_allclose(
+        pipeline.estimate_contact(FingerShape(bent, pipeline.template.faces, 0.004)).force_moe_n,
+        deflected - raw,
+    )
 
 
 def test_task_region_is_the_scalp_and_follows_the_prior():
