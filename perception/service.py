@@ -71,11 +71,14 @@ class ProbeTarget:
         point_base_m: (3,) target on the surface.
         normal_base: (3,) unit outward normal; the press approaches along its negative.
         score: the selection score (posterior variance or information gain, less travel cost).
+        reference_x: a direction the MOE x axis (the line through both fingers) should follow
+            at the stand-off (projected across the approach); None: the probe skill's default.
     """
 
     point_base_m: np.ndarray
     normal_base: np.ndarray
     score: float
+    reference_x: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

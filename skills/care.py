@@ -201,40 +201,45 @@ class Stroke(CareMotion):
     along the normal (at `descend_speed_mps` from `slow_from_m` above the estimate) until
     the fingers touch (deflection or force), then slide along the lane
     while a closed loop, every tick, moves the pressing depth (below the estimate) to hold the
-    contact force at `force_n`; lift to the stand-off at the end. Contact lost (the force
-    below `lost_fraction` of the target) holds the progress along the lane and presses deeper
-    to re-acquire it; none within `max_depth_m` ends the stroke with the reason. The contacts
-    seen while in contact condition the surface model every `update_every_m` of the stroke.
-    The arm moves in short straight lines re-targeted as the depth or the progress needs."""
+    contact force (low-passed over `force_filter_s`) at `force_n`; lift to the stand-off at
+    the end. Contact lost (the force below `lost_fraction` of the target) holds the progress
+    along the lane and presses deeper to re-acquire it; none within `max_depth_m` ends the
+    stroke with the reason. The contacts seen while in contact condition the surface model
+    every `update_every_m` of the stroke.
+
+    The slide is one continuous motion: every tick the target `lookahead_m` ahead on the
+    lane, at the present depth, is streamed to the arm (`servo_linear`), which carries its
+    speed into it; the TCP's speed is set so the fingertips move at `speed_mps` (on a convex
+    head the TCP, farther out, moves faster than the tips), within the rig's speed limit."""
 
     NAME = "stroke"
     PHASE = "stroke"
     PARAMS = {
         "force_n": FORCE_N,
-        "speed_mps": Param(float, 0.02, "m/s", 0.002, 0.05, doc="sliding speed along the lane"),
+        "speed_mps": Param(float, 0.02, "m/s", 0.002, 0.05, doc="fingertip speed along the lane"),
         "descend_speed_mps": Param(
             float, 0.005, "m/s", 0.0005, 0.02, doc="speed along the normal to the first contact"
         ),
         "slow_from_m": Param(
             float, 0.01, "m", 0.0, 0.2, doc="descend slowly from this far above the estimate"
         ),
-        "accel_mps2": Param(
-            float, 0.5, "m/s^2", 0.01, 1.5, doc="TCP acceleration (each re-target starts at rest)"
-        ),
+        "accel_mps2": Param(float, 0.5, "m/s^2", 0.01, 1.5, doc="TCP acceleration"),
         "gain_m_per_ns": Param(
             float, 0.03, "m/(N s)", 0.0, 0.2, doc="depth rate per newton of force error"
         ),
         "max_depth_rate_mps": Param(
             float, 0.005, "m/s", 0.0005, 0.05, doc="fastest change of the pressing depth"
         ),
+        "force_filter_s": Param(
+            float, 0.1, "s", 0.0, 1.0, doc="time constant of the low-pass on the held force"
+        ),
         "max_depth_m": MAX_DEPTH,
         "lost_fraction": Param(
-            float, 0.25, "", 0.0, 1.0, doc="a force below this fraction of the target is no contact"
+            float, 0.5, "", 0.0, 1.0, doc="a force below this fraction of the target is no contact"
         ),
         "contact_deflection_m": CONTACT_DEFLECTION,
-        "lookahead_m": Param(float, 0.006, "m", 0.001, 0.05, doc="length of one straight move"),
-        "depth_tolerance_m": Param(
-            float, 3e-4, "m", 1e-5, 0.005, doc="re-target when the depth moves this far"
+        "lookahead_m": Param(
+            float, 0.006, "m", 0.001, 0.05, doc="how far ahead along the lane the arm is aimed"
         ),
         "update_every_m": Param(
             float, 0.05, "m", 0.005, 1.0, doc="condition the surface after this much stroke"
@@ -249,8 +254,10 @@ class Stroke(CareMotion):
         if self.outcome is not None:
             return
         lane = self.lane
-        self.s = self.target_s = self.flushed_s = 0.0
-        self.depth = self.target_depth = -self.params["standoff_m"]
+        self.s = self.flushed_s = 0.0
+        self.depth = -self.params["standoff_m"]
+        self.force_n: float | None = None  # low-passed
+        self.max_force_n = 0.0
         self.lost_since: float | None = None
         self.last_t = self.context.rig.clock.now()
         self.samples: list[tuple[float, float, float, bool]] = []  # t, s, force, in contact
@@ -268,6 +275,16 @@ class Stroke(CareMotion):
         pressed = lane_pose(self.context, self.lane, 0.0, self.params["max_depth_m"])
         return self.go(pressed, self.params["descend_speed_mps"])
 
+    def filtered_force(self, raw_n: float, dt: float) -> float:
+        """The force low-passed over `force_filter_s` (the first reading as it is), N."""
+        self.max_force_n = max(self.max_force_n, raw_n)
+        tau = self.params["force_filter_s"]
+        if self.force_n is None or tau <= 0:
+            self.force_n = raw_n
+        else:
+            self.force_n += dt / (tau + dt) * (raw_n - self.force_n)
+        return self.force_n
+
     def update(self) -> Status:
         if self.outcome is not None:
             return self.outcome
@@ -279,7 +296,7 @@ class Stroke(CareMotion):
             return self.finish(Status.FAILURE, f"arm fault: {state.fault}")
         now = context.rig.clock.now()
         dt, self.last_t = now - self.last_t, now
-        force_n, _ = contact_force(self, params["max_age_s"])
+        force_n = self.filtered_force(contact_force(self, params["max_age_s"])[0], dt)
         shape = self.read(keys.SHAPE)
         deflected = shape is not None and shape.deflection_m >= params["contact_deflection_m"]
         target = params["force_n"]
@@ -288,8 +305,6 @@ class Stroke(CareMotion):
                 self.stage = "slide"
                 point, normal = self.lane.at(0.0)
                 self.depth = float(-(fingertip(context, state.T_base_tcp) - point) @ normal)
-                self.target_depth = self.depth
-                self.moving = state.moving
             elif not state.moving and not self.slow_started:
                 refused = self.descend_slowly()
                 return self.finish(Status.FAILURE, refused) if refused else Status.RUNNING
@@ -335,21 +350,32 @@ class Stroke(CareMotion):
                     f"lost contact {1e3 * self.s:.0f} mm along the lane and found none within "
                     f"{1e3 * params['max_depth_m']:.0f} mm below the estimate",
                 )
+        # Out of contact the progress holds and the fingers press deeper where they are.
         ahead = min(lane.length_m, self.s + params["lookahead_m"]) if in_contact else self.s
-        retarget = (
-            not state.moving
-            or abs(self.depth - self.target_depth) > params["depth_tolerance_m"]
-            or (in_contact and self.target_s - self.s < 0.5 * params["lookahead_m"])
-            or (not in_contact and self.target_s > self.s + 1e-3)
-        )
-        if retarget:
-            self.target_s, self.target_depth = ahead, self.depth
-            speed = params["speed_mps"] if in_contact else params["max_depth_rate_mps"]
-            refused = self.go(lane_pose(context, lane, ahead, self.depth), speed)
-            if refused:
-                return self.finish(Status.FAILURE, f"{refused} ({1e3 * self.s:.0f} mm along)")
-            self.keep_standoff(self.s)
+        goal = lane_pose(context, lane, ahead, self.depth)
+        speed = params["speed_mps"] if in_contact else params["max_depth_rate_mps"]
+        refused = self.stream(state.T_base_tcp, goal, speed)
+        if refused:
+            return self.finish(Status.FAILURE, f"{refused} ({1e3 * self.s:.0f} mm along)")
+        self.keep_standoff(self.s)
         return Status.RUNNING
+
+    def stream(self, T_now: np.ndarray, T_goal: np.ndarray, tip_speed_mps: float) -> str | None:
+        """Re-target the motion under way at `T_goal`, the TCP at the speed that moves the
+        fingertips at `tip_speed_mps` (within the rig's limit); the refusal's message if the
+        arm refuses it."""
+        context = self.context
+        tip_m = np.linalg.norm(fingertip(context, T_goal) - fingertip(context, T_now))
+        tcp_m = np.linalg.norm(T_goal[:3, 3] - T_now[:3, 3])
+        ratio = tcp_m / tip_m if tip_m > 1e-6 else 1.0
+        speed = min(tip_speed_mps * max(ratio, 1.0), context.rig.limits.speed_mps)
+        try:
+            context.rig.arm.servo_linear(T_goal, speed, self.params["accel_mps2"])
+        except MotionRefused as exc:
+            self.moving = False
+            return f"motion refused: {exc}"
+        self.moving = True
+        return None
 
     def record_step(self, now: float, force_n: float, ds: float, tip: np.ndarray) -> None:
         self.samples.append((now, self.s, force_n, True))
@@ -395,7 +421,7 @@ class Stroke(CareMotion):
             "n_steps": len(samples),
             "n_contact_steps": len(forces),
             "n_in_band_steps": int(in_band.sum()),
-            "max_force_n": float(max((f for _, _, f, _ in samples), default=0.0)),
+            "max_force_n": float(getattr(self, "max_force_n", 0.0)),
             "slide_s": [times[0], times[-1]] if times else [],
             "contact_path_m": densified(np.array(getattr(self, "path", [])), PATH_STEP_M),
         }

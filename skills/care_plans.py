@@ -62,6 +62,15 @@ class Lane:
         normal = (1 - f) * self.normals[i] + f * self.normals[i + 1]
         return point, normal / np.linalg.norm(normal)
 
+    def across(self, s_m: float, window_m: float = 0.01) -> np.ndarray | None:
+        """The unit direction across the lane at `s_m` (normal x tangent, the tangent over
+        `window_m` either side); None for a single point."""
+        if len(self.points_m) == 1:
+            return None
+        behind, ahead = self.at(s_m - window_m)[0], self.at(s_m + window_m)[0]
+        across = np.cross(self.at(s_m)[1], ahead - behind)
+        return across / np.linalg.norm(across)
+
     def progress(self, point_m: np.ndarray, near_s_m: float, window_m: float = 0.03) -> float:
         """Arc length of the point of the lane nearest `point_m`, searched within `window_m`
         ahead of and a third of it behind `near_s_m` (so the search cannot jump lanes of a
@@ -107,9 +116,12 @@ class CarePlan:
 
 def lane_pose(context: Any, lane: Lane, s_m: float, depth_m: float) -> np.ndarray:
     """The TCP pose with the fingertips `depth_m` below the lane's point at `s_m` (negative:
-    above it), fingers along the inward normal."""
+    above it), fingers along the inward normal, side by side across the lane (so a stroke
+    combs a band as wide as both fingers)."""
     point, normal = lane.at(s_m)
-    return approach_pose(point, normal, -depth_m, context.T_tcp_moe, context.finger_length_m)
+    return approach_pose(
+        point, normal, -depth_m, context.T_tcp_moe, context.finger_length_m, lane.across(s_m)
+    )
 
 
 class PlanSkill(BackgroundSkill):
@@ -162,7 +174,7 @@ class PlanSkill(BackgroundSkill):
 @register
 class PlanStrokes(PlanSkill):
     """Plan comb strokes over the task region of the current surface estimate: lanes from the
-    front towards the crown and the nape, `spacing_m` apart (about a finger's width), each a
+    front towards the crown and the nape, `spacing_m` apart (the band both fingers comb), each a
     path of points on the estimate with their normals, ordered side by side from the side
     nearest the arm. A lane is cut to its longest stretch from the first point the arm can
     reach (by the probe skill's transit) that it can then follow in straight lines (pressed
@@ -170,7 +182,9 @@ class PlanStrokes(PlanSkill):
 
     NAME = "plan_strokes"
     PARAMS = {
-        "spacing_m": Param(float, 0.02, "m", 0.005, 0.1, doc="lane spacing (a finger's width)"),
+        "spacing_m": Param(
+            float, 0.04, "m", 0.005, 0.1, doc="lane spacing (the band both fingers comb)"
+        ),
         "step_m": Param(float, 0.005, "m", 0.001, 0.02, doc="spacing of a lane's points"),
         "direction": Param(
             list,
@@ -317,7 +331,7 @@ class NextLane(Skill):
         lane = Lane(lane.index, points, normals)
         plan.current = lane
         self.write(keys.CARE_LANE, lane)
-        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0))
+        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across(0.0)))
         self.feedback_message = f"{plan.kind} {lane.index}: {1e3 * lane.length_m:.0f} mm"
         return Status.SUCCESS
 

@@ -299,6 +299,7 @@ class Probe(MotionSkill):
             self.params["standoff_m"],
             self.context.T_tcp_moe,
             self.context.finger_length_m,
+            target.reference_x,
         )
         here = self.context.rig.arm.state().T_base_tcp
         if not self.params["transit"]:

@@ -241,6 +241,32 @@ def test_stop_decelerates_at_the_rig_limit_and_holds():
     assert held[0, 3] > 0.3 + 1e-3  # stopped before the target
 
 
+def test_a_streamed_path_is_followed_without_stopping_and_within_the_limits():
+    """servo_linear re-targets every tick a little ahead: the TCP cruises on at the speed
+    (move_linear's re-targets each start from rest), and the rig's limits still refuse."""
+    speed, dt = 0.02, 0.02
+
+    def follow(command: str) -> np.ndarray:
+        rig = make_rig()
+        start = np.array(HOME)
+        positions = [start]
+        for k in range(60):
+            ahead = start + np.array([-0.006 - speed * dt * k, 0.0, 0.0])
+            getattr(rig.arm, command)(pose(ahead), speed, 0.5)
+            rig.step(dt)
+            positions.append(rig.arm.state().T_base_tcp[:3, 3].copy())
+        return np.linalg.norm(np.diff(positions, axis=0), axis=1) / dt
+
+    streamed, restarted = follow("servo_linear"), follow("move_linear")
+    assert streamed[5:].min() > 0.95 * speed and streamed.max() <= speed + 1e-9
+    assert restarted[5:].mean() < 0.7 * speed
+    rig = make_rig()
+    with pytest.raises(MotionRefused, match="speed"):
+        rig.arm.servo_linear(pose((0.4, 0.0, 0.4)), rig.limits.speed_mps * 2, 0.2)
+    with pytest.raises(MotionRefused, match="workspace"):
+        rig.arm.servo_linear(pose((0.45, 0.0, -0.1)), 0.02, 0.2)
+
+
 @pytest.mark.parametrize(("preset", "noise_n"), [("ur_builtin", 1.2), ("addon", 0.03)])
 def test_wrist_sensor_presets_and_zeroing(preset, noise_n):
     sensor = WristSensor(WristSensorConfig(preset=preset), seed=3)

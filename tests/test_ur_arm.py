@@ -419,6 +419,17 @@ def test_move_is_an_asynchronous_movel_polled_until_it_ends():
     np.testing.assert_allclose(state.T_base_tcp, goal, atol=1e-9)
 
 
+def test_a_streamed_target_is_a_new_asynchronous_movel():
+    ctl = FakeController()
+    arm = fake_connect(ctl)
+    goal = HOME.copy()
+    goal[:3, 3] += [0.0, 0.01, 0.0]
+    arm.servo_linear(goal, 0.02, 0.5)
+    command = ctl.commands[-1]
+    assert command[0] == "moveL" and command[2:] == (0.02, 0.5, True)
+    np.testing.assert_allclose(ur_to_pose(command[1]), goal, atol=1e-12)
+
+
 def test_joint_move_is_an_asynchronous_movej_ik_at_joint_speeds_under_the_tcp_limit():
     ctl = FakeController()
     arm = fake_connect(ctl)

@@ -12,10 +12,10 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
-  stroke_force_n: 0.2       # N, the contact force the strokes hold (the simulated fingers give
-                            # about 0.2 N at a 3 mm deflection through the hair)
-  stroke_speed_mps: 0.02    # m/s, along a lane
-  lane_spacing_m: 0.02      # m, about a finger's width
+  stroke_force_n: 0.3       # N, the contact force the strokes hold (the simulated fingers give
+                            # about 0.3 N with their tips on the scalp under 5 mm of hair)
+  stroke_speed_mps: 0.02    # m/s, the fingertips along a lane
+  lane_spacing_m: 0.04      # m, the band both fingers comb side by side (18 mm wide, 30 mm apart)
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
   comb_updates_map: false   # the strokes' contacts condition the map (off: on the simulated
                             # head they were mostly not true contacts and worsened it)

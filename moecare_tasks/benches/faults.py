@@ -139,6 +139,9 @@ class FaultyArm:
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         self._move("move_joint", T_base_tcp, speed_mps, accel_mps2)
 
+    def servo_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        self._move("servo_linear", T_base_tcp, speed_mps, accel_mps2)
+
     def stop(self) -> None:
         self.injector.commands.log("stop", self.inner.state().T_base_tcp)
         self.inner.stop()

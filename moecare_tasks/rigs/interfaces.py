@@ -131,6 +131,17 @@ class Arm(Protocol):
         """
         ...
 
+    def servo_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """Re-target the straight-line motion under way (or start one) without stopping
+        first: the TCP carries its present speed into the line to the new target, for a path
+        streamed a little ahead of the TCP every tick (a care stroke); without a new target
+        the TCP stops at the last one. Checked and refused as `move_linear`.
+
+        Raises:
+            MotionRefused: as `move_linear`.
+        """
+        ...
+
     def stop(self) -> None:
         """Stop any motion now (decelerating at the rig's maximum)."""
         ...

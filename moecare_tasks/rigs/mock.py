@@ -98,6 +98,11 @@ class MockArm:
         if length < 1e-9:
             self.advance(0.0)
 
+    def servo_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """The mock moves at constant speed: a re-target is a new straight line."""
+        self.move_linear(T_base_tcp, speed_mps, accel_mps2)
+        self.commands[-1] = ("servo_linear", self.commands[-1][1])
+
     def stop(self) -> None:
         self.commands.append(("stop", self.clock.now()))
         self.motion = None

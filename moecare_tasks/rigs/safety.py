@@ -64,6 +64,10 @@ class SafeArm:
         self._check(T_base_tcp, speed_mps, accel_mps2)
         self.inner.move_joint(T_base_tcp, speed_mps, accel_mps2)
 
+    def servo_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        self._check(T_base_tcp, speed_mps, accel_mps2)
+        self.inner.servo_linear(T_base_tcp, speed_mps, accel_mps2)
+
     def stop(self) -> None:
         self.inner.stop()
 

@@ -396,6 +396,12 @@ class UrArm:
         """Start an asynchronous moveL; `state().moving` tells when it has ended."""
         self._send("moveL", T_base_tcp, speed_mps, accel_mps2)
 
+    def servo_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """A new asynchronous moveL to the new target: the controller starts it from rest, so
+        a streamed path is followed, only more slowly than on the simulated arm (streaming
+        through servoL is not implemented)."""
+        self._send("moveL", T_base_tcp, speed_mps, accel_mps2)
+
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         """Start an asynchronous moveJ_IK. Joint speed and acceleration are the TCP limits over
         `TCP_LEVER_M`, so no point of the tool moves faster than the TCP limit."""

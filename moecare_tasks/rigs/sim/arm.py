@@ -100,6 +100,14 @@ class SimArm:
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         self._start(T_base_tcp, speed_mps, accel_mps2, joint=True)
 
+    def servo_linear(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
+        """A straight line to the new target that starts at the present line's speed (its
+        part along the new direction, at most `speed_mps`), not from rest."""
+        before = self._motion
+        self._start(T_base_tcp, speed_mps, accel_mps2, joint=False)
+        if type(before) is _LineMotion and not before.stopping:
+            self._motion.carry(before)
+
     def _start(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float, joint: bool):
         if speed_mps <= 0 or accel_mps2 <= 0:
             raise MotionRefused("speed_mps and accel_mps2 must be positive")
@@ -186,6 +194,14 @@ class _LineMotion:
         self.v_max, self.a_max = speed_mps, accel_mps2
         self.s_m, self.v_mps = 0.0, 0.0
         self.stopping = False
+
+    def carry(self, before: _LineMotion) -> None:
+        """Start at the speed of the line `before` along this one's direction (at most this
+        one's speed limit)."""
+        old, new = before.p1 - before.p0, self.p1 - self.p0
+        lengths = np.linalg.norm(old) * np.linalg.norm(new)
+        along = 1.0 if lengths < 1e-12 else max(float(old @ new) / lengths, 0.0)
+        self.v_mps = min(before.v_mps * along, self.v_max)
 
     def stop(self, accel_mps2: float) -> None:
         self.stopping = True
