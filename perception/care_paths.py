@@ -107,6 +107,22 @@ def smoothed_normals(points_m: np.ndarray, normals: np.ndarray, window_m: float)
     return mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
 
 
+def advancing(points_m: np.ndarray, normals: np.ndarray, min_step_m: float) -> np.ndarray:
+    """Indices of a path's points that advance over the surface: each kept point is at least
+    `min_step_m` from the last kept one across that one's normal, so no stretch of the path
+    runs into or out of the surface (points of a steep side projected onto the estimate can
+    stack along the normal, where a stroke would press in instead of moving on)."""
+    points = np.asarray(points_m, float).reshape(-1, 3)
+    normals = np.asarray(normals, float).reshape(-1, 3)
+    kept = [0] if len(points) else []
+    for i in range(1, len(points)):
+        step = points[i] - points[kept[-1]]
+        n = normals[kept[-1]]
+        if np.linalg.norm(step - (step @ n) * n) >= min_step_m:
+            kept.append(i)
+    return np.array(kept, int)
+
+
 def spread_points(points_m: np.ndarray, n: int, start_m: np.ndarray | None = None) -> np.ndarray:
     """Indices of `n` of the points spread over them by farthest-point sampling, the first
     nearest `start_m` (the first point when None)."""

@@ -204,8 +204,9 @@ class Stroke(CareMotion):
     contact force (low-passed over `force_filter_s`) at `force_n`; lift to the stand-off at
     the end. Contact lost (the force below `lost_fraction` of the target) holds the progress
     along the lane and presses deeper to re-acquire it; none within `max_depth_m` ends the
-    stroke with the reason. The contacts seen while in contact condition the surface model
-    every `update_every_m` of the stroke.
+    stroke with the reason, and so does `stall_s` in contact without progress along the
+    lane. The contacts seen while in contact condition the surface model every
+    `update_every_m` of the stroke.
 
     The slide is one continuous motion: every tick the target `lookahead_m` ahead on the
     lane, at the present depth, is streamed to the arm (`servo_linear`), which carries its
@@ -244,6 +245,9 @@ class Stroke(CareMotion):
         "update_every_m": Param(
             float, 0.05, "m", 0.005, 1.0, doc="condition the surface after this much stroke"
         ),
+        "stall_s": Param(
+            float, 3.0, "s", 0.1, 60.0, doc="in contact this long without progress ends it"
+        ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
         "condition_surface": CONDITION,
@@ -254,7 +258,7 @@ class Stroke(CareMotion):
         if self.outcome is not None:
             return
         lane = self.lane
-        self.s = self.flushed_s = 0.0
+        self.s = self.flushed_s = self.progress_s = self.progress_t = 0.0
         self.depth = -self.params["standoff_m"]
         self.force_n: float | None = None  # low-passed
         self.max_force_n = 0.0
@@ -302,7 +306,7 @@ class Stroke(CareMotion):
         target = params["force_n"]
         if self.stage == "descend":
             if force_n >= params["lost_fraction"] * target or deflected:
-                self.stage = "slide"
+                self.stage, self.progress_t = "slide", now
                 point, normal = self.lane.at(0.0)
                 self.depth = float(-(fingertip(context, state.T_base_tcp) - point) @ normal)
             elif not state.moving and not self.slow_started:
@@ -340,6 +344,14 @@ class Stroke(CareMotion):
                                    -params["standoff_m"], params["max_depth_m"]))  # fmt: skip
         if self.s >= lane.length_m - 1e-3:
             return self.lift()
+        if self.s - self.progress_s >= 1e-3 or not in_contact:
+            self.progress_s, self.progress_t = self.s, now
+        elif now - self.progress_t > params["stall_s"]:
+            return self.finish(
+                Status.FAILURE,
+                f"no progress along the lane for {params['stall_s']:.0f} s in contact, "
+                f"{1e3 * self.s:.0f} mm along",
+            )
         if in_contact:
             self.lost_since = None
         else:

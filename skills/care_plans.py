@@ -12,6 +12,7 @@ import numpy as np
 from py_trees.common import Status
 
 from perception.care_paths import (
+    advancing,
     lane_paths,
     smoothed_normals,
     spread_points,
@@ -62,7 +63,7 @@ class Lane:
         normal = (1 - f) * self.normals[i] + f * self.normals[i + 1]
         return point, normal / np.linalg.norm(normal)
 
-    def across(self, s_m: float, window_m: float = 0.01) -> np.ndarray | None:
+    def across(self, s_m: float, window_m: float = 0.5 * NORMAL_WINDOW_M) -> np.ndarray | None:
         """The unit direction across the lane at `s_m` (normal x tangent, the tangent over
         `window_m` either side); None for a single point."""
         if len(self.points_m) == 1:
@@ -112,6 +113,14 @@ class CarePlan:
     records: list[dict[str, Any]] = field(default_factory=list)
     current: Lane | None = None
     n_planned: int = 0
+
+
+def surface_lane(index: int, points_m: np.ndarray, normals: np.ndarray, min_step_m: float) -> Lane:
+    """A lane from points projected onto the estimate: those that advance over it by
+    `min_step_m` (`advancing`), their normals smoothed over `NORMAL_WINDOW_M`."""
+    keep = advancing(points_m, normals, min_step_m)
+    points = points_m[keep]
+    return Lane(index, points, smoothed_normals(points, normals[keep], NORMAL_WINDOW_M))
 
 
 def lane_pose(context: Any, lane: Lane, s_m: float, depth_m: float) -> np.ndarray:
@@ -217,8 +226,7 @@ class PlanStrokes(PlanSkill):
             dropped: list[dict[str, Any]] = []
             for number, path in enumerate(paths, 1):
                 points, lane_normals = context.perception.project_to_surface(path.points_m)
-                lane_normals = smoothed_normals(points, lane_normals, NORMAL_WINDOW_M)
-                lane = Lane(number, points, lane_normals)
+                lane = surface_lane(number, points, lane_normals, 0.5 * params["step_m"])
                 reason = self._fit(lane)
                 if isinstance(reason, Lane):
                     lanes.append(reason)
@@ -327,8 +335,9 @@ class NextLane(Skill):
         lane = plan.lanes.pop(0)
         points, normals = self.context.perception.project_to_surface(lane.points_m)
         if len(points) > 1:
-            normals = smoothed_normals(points, normals, NORMAL_WINDOW_M)
-        lane = Lane(lane.index, points, normals)
+            lane = surface_lane(lane.index, points, normals, 0.5 * np.diff(lane.arc_m).mean())
+        else:
+            lane = Lane(lane.index, points, normals)
         plan.current = lane
         self.write(keys.CARE_LANE, lane)
         start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across(0.0)))

@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from moecare_tasks.testing import TreeSession
-from perception.care_paths import covered_fraction, lane_paths, smoothed_normals, spread_points
+from perception.care_paths import (
+    advancing,
+    covered_fraction,
+    lane_paths,
+    smoothed_normals,
+    spread_points,
+)
 from skills.care_plans import Lane
 
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
@@ -54,6 +60,14 @@ def test_smoothed_normals_turn_smoothly_over_a_bumpy_path():
         return float(np.arccos(np.clip((n[1:] * n[:-1]).sum(1), -1.0, 1.0)).max())
 
     assert turn(smooth) < 0.5 * turn(noisy)
+
+
+def test_a_lane_keeps_only_points_that_advance_over_the_surface():
+    x = np.array([0.0, 0.005, 0.005, 0.0052, 0.01, 0.015])
+    z = np.array([0.0, 0.0, 0.004, 0.008, 0.0, 0.0])  # points 2, 3 stack along the normal
+    points = np.column_stack([x, 0 * x, z])
+    kept = advancing(points, np.tile([0.0, 0.0, 1.0], (6, 1)), 0.0025)
+    assert kept.tolist() == [0, 1, 4, 5]
 
 
 def test_spread_points_start_near_and_spread():
