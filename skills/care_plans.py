@@ -63,13 +63,14 @@ class Lane:
         normal = (1 - f) * self.normals[i] + f * self.normals[i + 1]
         return point, normal / np.linalg.norm(normal)
 
-    def across(self, s_m: float, window_m: float = 0.5 * NORMAL_WINDOW_M) -> np.ndarray | None:
-        """The unit direction across the lane at `s_m` (normal x tangent, the tangent over
-        `window_m` either side); None for a single point."""
+    @property
+    def across(self) -> np.ndarray | None:
+        """The unit direction across the lane, one for all of it (its mean normal x its
+        start-to-end direction), so the fingers set side by side across it turn only as its
+        normals do; None for a single point."""
         if len(self.points_m) == 1:
             return None
-        behind, ahead = self.at(s_m - window_m)[0], self.at(s_m + window_m)[0]
-        across = np.cross(self.at(s_m)[1], ahead - behind)
+        across = np.cross(self.normals.mean(axis=0), self.points_m[-1] - self.points_m[0])
         return across / np.linalg.norm(across)
 
     def progress(self, point_m: np.ndarray, near_s_m: float, window_m: float = 0.03) -> float:
@@ -129,7 +130,7 @@ def lane_pose(context: Any, lane: Lane, s_m: float, depth_m: float) -> np.ndarra
     combs a band as wide as both fingers)."""
     point, normal = lane.at(s_m)
     return approach_pose(
-        point, normal, -depth_m, context.T_tcp_moe, context.finger_length_m, lane.across(s_m)
+        point, normal, -depth_m, context.T_tcp_moe, context.finger_length_m, lane.across
     )
 
 
@@ -340,7 +341,7 @@ class NextLane(Skill):
             lane = Lane(lane.index, points, normals)
         plan.current = lane
         self.write(keys.CARE_LANE, lane)
-        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across(0.0)))
+        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across))
         self.feedback_message = f"{plan.kind} {lane.index}: {1e3 * lane.length_m:.0f} mm"
         return Status.SUCCESS
 
