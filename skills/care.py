@@ -259,6 +259,7 @@ class Stroke(CareMotion):
             return
         lane = self.lane
         self.s = self.flushed_s = self.progress_s = self.progress_t = 0.0
+        self.aimed: tuple[float, np.ndarray] = (0.0, np.full(3, np.inf))  # s, its fingertip
         self.depth = -self.params["standoff_m"]
         self.force_n: float | None = None  # low-passed
         self.max_force_n = 0.0
@@ -330,6 +331,11 @@ class Stroke(CareMotion):
         tip = fingertip(context, state.T_base_tcp)
         s_before = self.s
         self.s = max(self.s, lane.progress(tip, self.s))
+        # Where the lane turns back near itself the nearest point can lag: the fingertips
+        # near the streamed target's have come that far.
+        ahead_s, ahead_tip = self.aimed
+        if np.linalg.norm(tip - ahead_tip) < 0.5 * params["lookahead_m"]:
+            self.s = max(self.s, ahead_s - 0.5 * params["lookahead_m"])
         if in_contact:
             self.record_step(now, force_n, self.s - s_before, tip)
         else:
@@ -365,6 +371,7 @@ class Stroke(CareMotion):
         # Out of contact the progress holds and the fingers press deeper where they are.
         ahead = min(lane.length_m, self.s + params["lookahead_m"]) if in_contact else self.s
         goal = lane_pose(context, lane, ahead, self.depth)
+        self.aimed = (ahead, fingertip(context, goal))
         speed = params["speed_mps"] if in_contact else params["max_depth_rate_mps"]
         refused = self.stream(state.T_base_tcp, goal, speed)
         if refused:
