@@ -17,8 +17,8 @@ parameters:
   stroke_speed_mps: 0.02    # m/s, the fingertips along a lane
   lane_spacing_m: 0.04      # m, the band both fingers comb side by side (18 mm wide, 30 mm apart)
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
-  comb_updates_map: false   # the strokes' contacts condition the map (off: on the simulated
-                            # head they were mostly not true contacts and worsened it)
+  comb_updates_map: false   # the strokes' contacts condition the map (off: not yet shown to
+                            # improve it on the simulated head)
 subtrees:
   probe_cycle: subtrees/probe_cycle.yaml
   stroke_cycle: subtrees/stroke_cycle.yaml
