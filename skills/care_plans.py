@@ -12,6 +12,7 @@ import numpy as np
 from py_trees.common import Status
 
 from perception.care_paths import (
+    advancing,
     lane_paths,
     smoothed_normals,
     spread_points,
@@ -62,6 +63,16 @@ class Lane:
         normal = (1 - f) * self.normals[i] + f * self.normals[i + 1]
         return point, normal / np.linalg.norm(normal)
 
+    @property
+    def across(self) -> np.ndarray | None:
+        """The unit direction across the lane, one for all of it (its mean normal x its
+        start-to-end direction), so the fingers set side by side across it turn only as its
+        normals do; None for a single point."""
+        if len(self.points_m) == 1:
+            return None
+        across = np.cross(self.normals.mean(axis=0), self.points_m[-1] - self.points_m[0])
+        return across / np.linalg.norm(across)
+
     def progress(self, point_m: np.ndarray, near_s_m: float, window_m: float = 0.03) -> float:
         """Arc length of the point of the lane nearest `point_m`, searched within `window_m`
         ahead of and a third of it behind `near_s_m` (so the search cannot jump lanes of a
@@ -105,11 +116,22 @@ class CarePlan:
     n_planned: int = 0
 
 
+def surface_lane(index: int, points_m: np.ndarray, normals: np.ndarray, min_step_m: float) -> Lane:
+    """A lane from points projected onto the estimate: those that advance over it by
+    `min_step_m` (`advancing`), their normals smoothed over `NORMAL_WINDOW_M`."""
+    keep = advancing(points_m, normals, min_step_m)
+    points = points_m[keep]
+    return Lane(index, points, smoothed_normals(points, normals[keep], NORMAL_WINDOW_M))
+
+
 def lane_pose(context: Any, lane: Lane, s_m: float, depth_m: float) -> np.ndarray:
     """The TCP pose with the fingertips `depth_m` below the lane's point at `s_m` (negative:
-    above it), fingers along the inward normal."""
+    above it), fingers along the inward normal, side by side across the lane (so a stroke
+    combs a band as wide as both fingers)."""
     point, normal = lane.at(s_m)
-    return approach_pose(point, normal, -depth_m, context.T_tcp_moe, context.finger_length_m)
+    return approach_pose(
+        point, normal, -depth_m, context.T_tcp_moe, context.finger_length_m, lane.across
+    )
 
 
 class PlanSkill(BackgroundSkill):
@@ -162,7 +184,7 @@ class PlanSkill(BackgroundSkill):
 @register
 class PlanStrokes(PlanSkill):
     """Plan comb strokes over the task region of the current surface estimate: lanes from the
-    front towards the crown and the nape, `spacing_m` apart (about a finger's width), each a
+    front towards the crown and the nape, `spacing_m` apart (the band both fingers comb), each a
     path of points on the estimate with their normals, ordered side by side from the side
     nearest the arm. A lane is cut to its longest stretch from the first point the arm can
     reach (by the probe skill's transit) that it can then follow in straight lines (pressed
@@ -170,7 +192,9 @@ class PlanStrokes(PlanSkill):
 
     NAME = "plan_strokes"
     PARAMS = {
-        "spacing_m": Param(float, 0.02, "m", 0.005, 0.1, doc="lane spacing (a finger's width)"),
+        "spacing_m": Param(
+            float, 0.04, "m", 0.005, 0.1, doc="lane spacing (the band both fingers comb)"
+        ),
         "step_m": Param(float, 0.005, "m", 0.001, 0.02, doc="spacing of a lane's points"),
         "direction": Param(
             list,
@@ -203,8 +227,7 @@ class PlanStrokes(PlanSkill):
             dropped: list[dict[str, Any]] = []
             for number, path in enumerate(paths, 1):
                 points, lane_normals = context.perception.project_to_surface(path.points_m)
-                lane_normals = smoothed_normals(points, lane_normals, NORMAL_WINDOW_M)
-                lane = Lane(number, points, lane_normals)
+                lane = surface_lane(number, points, lane_normals, 0.5 * params["step_m"])
                 reason = self._fit(lane)
                 if isinstance(reason, Lane):
                     lanes.append(reason)
@@ -313,11 +336,12 @@ class NextLane(Skill):
         lane = plan.lanes.pop(0)
         points, normals = self.context.perception.project_to_surface(lane.points_m)
         if len(points) > 1:
-            normals = smoothed_normals(points, normals, NORMAL_WINDOW_M)
-        lane = Lane(lane.index, points, normals)
+            lane = surface_lane(lane.index, points, normals, 0.5 * np.diff(lane.arc_m).mean())
+        else:
+            lane = Lane(lane.index, points, normals)
         plan.current = lane
         self.write(keys.CARE_LANE, lane)
-        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0))
+        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across))
         self.feedback_message = f"{plan.kind} {lane.index}: {1e3 * lane.length_m:.0f} mm"
         return Status.SUCCESS
 
