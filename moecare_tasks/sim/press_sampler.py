@@ -67,17 +67,7 @@ def _draw_object(kind: str, object_seed: int, p: DatasetParams):
 
         arm = subjects.random_arm(ArmShapeConfig(), rng)
         shoulder, elbow, wrist = subjects.arm_axis_points(arm)
-        params[:6] = [
-            arm[k]
-            for k in (
-                "upper_length_m",
-                "shoulder_radius_m",
-                "elbow_radius_m",
-                "forearm_length_m",
-                "wrist_radius_m",
-                "elbow_flexion_rad",
-            )
-        ]
+        params[:6] = [arm[k] for k in subjects.ARM_FIELDS]
         sdf = shapes.Union(
             [
                 _tapered(shoulder, elbow, params[1], params[2]),

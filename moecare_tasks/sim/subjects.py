@@ -237,10 +237,11 @@ def _hair_strands(
 
 def random_arm(config: ArmShapeConfig, rng: np.random.Generator) -> dict[str, float]:
     """Arm dimensions drawn from the configured adult ranges (m, rad)."""
-    return {name: float(rng.uniform(*getattr(config, name))) for name in _ARM_FIELDS}
+    return {name: float(rng.uniform(*getattr(config, name))) for name in ARM_FIELDS}
 
 
-_ARM_FIELDS = (
+ARM_FIELDS = (
+    # The parametric arm's dimensions, in the order the dataset's shape parameters keep them.
     "upper_length_m",
     "shoulder_radius_m",
     "elbow_radius_m",
