@@ -231,6 +231,6 @@ def test_the_whole_fit_on_rendered_views_recovers_every_factor_it_fits():
     assert (sightings == len(views)).sum() >= 4
     assert all(errors[k] < limits[k] for k in limits), errors
     # A marker seen in fewer views, placed far by hand, is drawn only part of the way by the
-    # 0.7 mm prior (the tip's, moved 1.5 mm, comes within 0.7 mm), but always closer.
+    # 0.7 mm prior, but always closer.
     seen = sightings >= len(views) // 2
     assert np.all(marker_error[seen] < np.linalg.norm(nominal - truth, axis=1)[seen])

@@ -12,8 +12,8 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
-  stroke_force_n: 0.3       # N, the contact force the strokes hold (the simulated fingers give
-                            # about 0.3 N with their tips on the scalp under 5 mm of hair)
+  stroke_force_n: 0.3       # N, the contact force the strokes hold (gentle: the fingertips
+                            # through the hair onto the scalp, far under the 3 N limit)
   stroke_speed_mps: 0.02    # m/s, the fingertips along a lane
   lane_spacing_m: 0.04      # m, the band both fingers comb side by side (18 mm wide, 30 mm apart)
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
