@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -210,6 +211,40 @@ def transit_legs(
     return legs
 
 
+def hop_legs(here: np.ndarray, standoff: np.ndarray, approach_m: float) -> list[list[Leg]]:
+    """Ways straight across to a stand-off without rising to the home height, shortest
+    first: straight to `approach_m` back along the approach from the stand-off and along the
+    approach to it; then the same after backing off `approach_m` up the tool axis from
+    `here` (the way the fingers left the last probe)."""
+    if approach_m <= 0:
+        return [[Leg(standoff)]]
+    last = [Leg(translated_along_tool_z(standoff, -approach_m)), Leg(standoff)]
+    return [last, [Leg(translated_along_tool_z(here, -approach_m)), *last]]
+
+
+def path_length_m(T_start: np.ndarray, legs: list[Leg]) -> float:
+    """The legs' length as straight lines between their ends (a joint move's TCP path is no
+    shorter), m."""
+    ends = [T_start, *(leg.pose for leg in legs)]
+    return sum(position_error_m(a, b) for a, b in pairwise(ends))
+
+
+def least_clearance_m(
+    T_start: np.ndarray,
+    legs: list[Leg],
+    clearance: Callable[[np.ndarray], np.ndarray],
+    fingers: Callable[[np.ndarray], np.ndarray],
+    spacing_m: float = 0.01,
+) -> float:
+    """The fingers' least clearance (by `clearance(points) -> (N,) m`) along straight legs."""
+    least, previous = np.inf, T_start
+    for leg in legs:
+        poses = poses_along(previous, leg.pose, spacing_m)
+        least = min(least, float(clearance(np.concatenate([fingers(T) for T in poses])).min()))
+        previous = leg.pose
+    return least
+
+
 def can_take(arm: Any, legs: list[Leg], then: list[tuple[np.ndarray, bool]] = ()) -> bool:
     """Whether the arm accepts the legs from where it is, and then the `then` moves
     ((pose, joint) pairs)."""
@@ -249,6 +284,12 @@ class Probe(MotionSkill):
     the subject cuts through it, and no turn crosses a wrist singularity (a joint move
     straight from one side to the other can swing the arm out of the workspace).
 
+    Without `via_home`, it hops straight across instead (to `approach_m` back along the
+    approach, after backing off as far from where it is if it must) when that way is shorter
+    and keeps the fingers `hop_clearance_m` clear of the estimate, less `clearance_std` of its
+    standard deviations, all along: between probes on the same side of the subject there is
+    no need to rise to the home height.
+
     Wherever a straight leg brings the fingers within `near_clearance_m` of the surface
     estimate, less `clearance_std` of its standard deviations, it slows to `near_speed_mps`:
     the estimate may be wrong (a gown hides the arm), and the force guard beside the approach
@@ -274,6 +315,9 @@ class Probe(MotionSkill):
             float, 0.04, "m", 0.0, 0.3, doc="slow down where the fingers come this close"
         ),
         "near_speed_mps": Param(float, 0.01, "m/s", 0.001, 0.05, doc="speed near the surface"),
+        "hop_clearance_m": Param(
+            float, 0.03, "m", 0.0, 0.3, doc="without via_home: hop across if this clear (0: never)"
+        ),
         "clearance_std": Param(
             float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
@@ -302,25 +346,55 @@ class Probe(MotionSkill):
             target.reference_x,
         )
         here = self.context.rig.arm.state().T_base_tcp
-        if not self.params["transit"]:
+        context, params = self.context, self.params
+        n_std = params["clearance_std"]
+
+        def clearance(points: np.ndarray) -> np.ndarray:
+            return context.perception.surface_clearance(points, n_std)
+
+        def fingers(T: np.ndarray) -> np.ndarray:
+            return finger_axis_points(T, context.T_tcp_moe, context.finger_length_m)
+
+        if not params["transit"]:
             legs = [Leg(standoff)]
         else:
-            home = np.asarray(self.context.home_T_base_tcp, float)
+            home = np.asarray(context.home_T_base_tcp, float)
             legs = transit_legs(here, standoff, home, via_home=True)
-            if not self.params["via_home"]:
-                approach_m = self.params["approach_m"]
+            if not params["via_home"]:
+                approach_m = params["approach_m"]
                 direct = transit_legs(here, standoff, home, False, approach_m)
-                if can_take(self.context.rig.arm, direct):
+                if can_take(context.rig.arm, direct):
                     legs = direct
-        context, n_std = self.context, self.params["clearance_std"]
+                hops = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
+                legs = next(
+                    (
+                        hop
+                        for hop in hops
+                        if path_length_m(here, hop) < path_length_m(here, legs)
+                        and self._across_clearance_m(here, hop, clearance, fingers)
+                        >= params["hop_clearance_m"]
+                        and can_take(context.rig.arm, hop)
+                    ),
+                    legs,
+                )
         return slowed_near_surface(
-            here,
-            legs,
-            lambda points: context.perception.surface_clearance(points, n_std),
-            lambda T: finger_axis_points(T, context.T_tcp_moe, context.finger_length_m),
-            self.params["near_clearance_m"],
-            self.params["near_speed_mps"],
+            here, legs, clearance, fingers, params["near_clearance_m"], params["near_speed_mps"]
         )
+
+    @staticmethod
+    def _across_clearance_m(
+        here: np.ndarray,
+        hop: list[Leg],
+        clearance: Callable[[np.ndarray], np.ndarray],
+        fingers: Callable[[np.ndarray], np.ndarray],
+    ) -> float:
+        """The least clearance on a hop's way across: its legs along a tool axis (a back-off
+        from the last stand-off, the approach to the next) come as close as a retract and
+        an approach do."""
+        if len(hop) < 2:
+            return least_clearance_m(here, hop, clearance, fingers)
+        start = hop[-3].pose if len(hop) > 2 else here
+        return least_clearance_m(start, hop[-2:-1], clearance, fingers)
 
     def phase(self) -> str:
         """`approach` on the last leg (down to the stand-off), `travel` before it."""

@@ -50,10 +50,12 @@ def test_the_export_is_btcpp_v4_with_subtrees_remapping_and_a_full_model(tmp_pat
         "main_tree_to_execute": "haircare",
     }
     trees = {tree.attrib["ID"]: tree for tree in root.findall("BehaviorTree")}
-    assert set(trees) == {"haircare", "probe_cycle", "stroke_cycle"}
+    assert set(trees) == {"haircare", "mapping", "probe_cycle", "stroke_cycle"}
     calls = {call.attrib["ID"]: call for call in trees["haircare"].iter("SubTree")}
-    assert set(calls) == {"probe_cycle", "stroke_cycle"}
-    assert calls["probe_cycle"].attrib["force_limit_n"] == "{force_limit_n}"
+    assert set(calls) == {"mapping", "stroke_cycle"}
+    assert calls["mapping"].attrib["force_limit_n"] == "{force_limit_n}"
+    nested = {call.attrib["ID"]: call for call in trees["mapping"].iter("SubTree")}
+    assert nested["probe_cycle"].attrib["press_speed_mps"] == "{press_speed_mps}"
     press = next(trees["probe_cycle"].iter("press"))
     assert press.attrib["speed_mps"] == "{press_speed_mps}"
     model = root.find("TreeNodesModel")
@@ -154,7 +156,7 @@ def test_the_cli_exports_validates_shows_and_runs_xml(tmp_path, capsys):
     assert main(["tree", "export", "haircare", "--format", "btcpp", "--out", str(out)]) == 0
     assert main(["tree", "validate", str(out)]) == 0
     assert main(["tree", "show", str(out)]) == 0
-    assert "subtree probe_cycle" in capsys.readouterr().out
+    assert "subtree mapping/probe_cycle" in capsys.readouterr().out
     run = tmp_path / "run"
     args = ["run", str(out), "--config", str(MOCK_CONFIG), "--set", "n_probes=1", "--out", str(run)]
     args += ["--set", "min_contacts=1", "--set", "max_strokes=1"]

@@ -49,7 +49,7 @@ def test_skills_catalogue_lists_every_skill_with_units(capsys):
 def test_tree_show_text_and_dot(capsys):
     assert main(["tree", "show", "haircare"]) == 0
     text = capsys.readouterr().out
-    assert "check_force" in text and "subtree probe_cycle" in text
+    assert "check_force" in text and "subtree mapping/probe_cycle" in text
     assert main(["tree", "show", "dressing", "--format", "dot"]) == 0
     assert capsys.readouterr().out.lstrip().startswith("digraph")
 

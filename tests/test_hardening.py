@@ -171,7 +171,7 @@ def test_numbers_in_exponent_form_are_numbers_in_trees_configs_and_overrides(tmp
 
 def test_a_tree_file_reads_exponent_numbers(tmp_path):
     text = (REPO / "trees" / "haircare.yaml").read_text().replace("1.0e-6", "1e-7")
-    for name in ("probe_cycle", "stroke_cycle"):
+    for name in ("mapping", "stroke_cycle"):
         text = text.replace(f"subtrees/{name}.yaml", str(REPO / f"trees/subtrees/{name}.yaml"))
     assert load_tree(write(tmp_path, "h.yaml", text)).parameters["variance_target"] == 1e-7
 

@@ -1,11 +1,13 @@
-"""Splitting a motion skill's legs where the fingers come near the surface estimate."""
+"""A motion skill's legs: split where the fingers come near the surface estimate, and the
+probe's hop straight across where the way is clear."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from skills.motion import Leg, slowed_near_surface
+from moecare_tasks.testing import TreeSession
+from skills.motion import Leg, hop_legs, least_clearance_m, path_length_m, slowed_near_surface
 from skills.poses import interpolated_poses
 
 
@@ -70,3 +72,37 @@ def test_interpolated_poses_keep_both_ends_and_turn_evenly():
     half = np.degrees(np.arctan2(poses[1][1, 0], poses[1][0, 0]))
     assert half == pytest.approx(45.0)
     np.testing.assert_allclose(poses[1][:3, 3], [0.05, 0.1, 0.15])
+
+
+def test_a_hop_comes_in_along_the_approach_and_backs_off_only_in_its_second_way():
+    here, standoff = at(0.3, -0.1), at(0.2, 0.1)  # both pointing down (tool z = base z)
+    direct, backed_off = hop_legs(here, standoff, 0.05)
+    np.testing.assert_allclose([leg.pose[2, 3] for leg in direct], [0.15, 0.2])
+    np.testing.assert_allclose([leg.pose[2, 3] for leg in backed_off], [0.25, 0.15, 0.2])
+    assert path_length_m(here, direct) < path_length_m(here, backed_off)
+    assert hop_legs(here, standoff, 0.0) == [[Leg(standoff)]]
+
+
+def test_the_least_clearance_sees_a_straight_line_through_the_subject():
+    def ball(points: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(points, axis=1) - 0.1
+
+    over = [Leg(at(0.2, 0.3))]
+    through = [Leg(at(0.0, 0.3))]
+    assert least_clearance_m(at(0.2, -0.3), over, ball, tcp_only) == pytest.approx(0.1, abs=1e-3)
+    assert least_clearance_m(at(0.0, -0.3), through, ball, tcp_only) < -0.09
+
+
+def test_probes_hop_where_the_way_is_clear_and_never_through_the_subject(tmp_path):
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 2, "min_contacts": 1})
+    assert session.run() == "success"
+    run = np.load(tmp_path / "run" / "trajectory.npz")
+    centre, radius = np.array([0.5, 0.0, 0.2]), 0.09  # configs/mock.yaml's subject
+    moving = np.isin(run["phase"], ["travel", "approach"])
+    tips = run["T_base_tcp"][moving][:, :3, 3] + 0.08 * run["T_base_tcp"][moving][:, :3, 2]
+    assert (np.linalg.norm(tips - centre, axis=1) - radius).min() > 0.02
+    # The first probe, on top, comes straight from home down its approach: no transit.
+    first = np.flatnonzero(run["phase"] == "press")[0]
+    path = np.diff(run["T_base_tcp"][:first, :3, 3], axis=0)
+    straight = run["T_base_tcp"][first, :3, 3] - run["T_base_tcp"][0, :3, 3]
+    assert np.linalg.norm(path, axis=1).sum() < np.linalg.norm(straight) + 0.11

@@ -19,7 +19,7 @@ parameters:
   dress_speed_mps: 0.04     # m/s along the arm
   backoff_force_n: 2.2      # N, the sleeve's tension at which it backs off and re-plans
 subtrees:
-  probe_cycle: subtrees/probe_cycle.yaml
+  mapping: subtrees/mapping.yaml
   dress: subtrees/dress.yaml
 root:
   sequence:
@@ -28,31 +28,22 @@ root:
       - skill: move_home
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
-      - repeat:
-          name: probing
-          times: $n_probes
-          child:
-            sequence:
-              name: next_probe
-              children:
-                - skill: probe_budget
-                  with: {max_failed: $max_failed_probes}
-                - selector:
-                    name: probe_unless_converged
-                    children:
-                      - skill: surface_converged
-                        with: {variance_target: $variance_target}
-                      - succeed:
-                          name: tolerate_failed_probe
-                          child:
-                            subtree: probe_cycle
-                            with:
-                              force_limit_n: $force_limit_n
-                              press_force_n: $press_force_n
-                              standoff_m: $standoff_m
-                              travel_speed_mps: $travel_speed_mps
-                              near_speed_mps: $near_speed_mps
-                              press_speed_mps: $press_speed_mps
+      - subtree: mapping
+        with:
+          n_probes: $n_probes
+          max_failed_probes: $max_failed_probes
+          variance_target: $variance_target
+          force_limit_n: $force_limit_n
+          press_force_n: $press_force_n
+          standoff_m: $standoff_m
+          travel_speed_mps: $travel_speed_mps
+          via_home: true
+          approach_m: 0.0
+          near_clearance_m: 0.04
+          near_speed_mps: $near_speed_mps
+          press_speed_mps: $press_speed_mps
+          free_press_speed_mps: 0.005
+          press_clearance_std: 2.0
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

@@ -20,7 +20,7 @@ parameters:
   comb_updates_map: false   # the strokes' contacts condition the map (off: not yet shown to
                             # improve it on the simulated head)
 subtrees:
-  probe_cycle: subtrees/probe_cycle.yaml
+  mapping: subtrees/mapping.yaml
   stroke_cycle: subtrees/stroke_cycle.yaml
 root:
   sequence:
@@ -29,34 +29,15 @@ root:
       - skill: move_home
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
-      - repeat:
-          name: probing
-          times: $n_probes
-          child:
-            sequence:
-              name: next_probe
-              children:
-                - skill: probe_budget
-                  with: {max_failed: $max_failed_probes}
-                - selector:
-                    name: probe_unless_converged
-                    children:
-                      - skill: surface_converged
-                        with: {variance_target: $variance_target}
-                      - succeed:
-                          name: tolerate_failed_probe
-                          child:
-                            subtree: probe_cycle
-                            with:
-                              force_limit_n: $force_limit_n
-                              press_force_n: $press_force_n
-                              standoff_m: $standoff_m
-                              travel_speed_mps: $travel_speed_mps
-                              via_home: false
-                              approach_m: 0.1
-                              near_clearance_m: 0.02
-                              free_press_speed_mps: 0.02
-                              press_clearance_std: 1.0
+      - subtree: mapping
+        with:
+          n_probes: $n_probes
+          max_failed_probes: $max_failed_probes
+          variance_target: $variance_target
+          force_limit_n: $force_limit_n
+          press_force_n: $press_force_n
+          standoff_m: $standoff_m
+          travel_speed_mps: $travel_speed_mps
       - skill: reconstruct_surface
         name: reconstruct_map
         with: {min_contacts: $min_contacts}

@@ -12,7 +12,7 @@ parameters:
   pat_force_n: 0.5          # N
   hold_s: 0.5               # s, rest at the force
 subtrees:
-  probe_cycle: subtrees/probe_cycle.yaml
+  mapping: subtrees/mapping.yaml
   pat_cycle: subtrees/pat_cycle.yaml
 root:
   sequence:
@@ -21,28 +21,15 @@ root:
       - skill: move_home
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
-      - repeat:
-          name: probing
-          times: $n_probes
-          child:
-            sequence:
-              name: next_probe
-              children:
-                - skill: probe_budget
-                  with: {max_failed: $max_failed_probes}
-                - succeed:
-                    name: tolerate_failed_probe
-                    child:
-                      subtree: probe_cycle
-                      with:
-                        force_limit_n: $force_limit_n
-                        press_force_n: $press_force_n
-                        standoff_m: $standoff_m
-                        travel_speed_mps: $travel_speed_mps
-                        via_home: false
-                        approach_m: 0.1
-                        near_clearance_m: 0.02
-                        free_press_speed_mps: 0.02
+      - subtree: mapping
+        with:
+          n_probes: $n_probes
+          max_failed_probes: $max_failed_probes
+          variance_target: 0.0
+          force_limit_n: $force_limit_n
+          press_force_n: $press_force_n
+          standoff_m: $standoff_m
+          travel_speed_mps: $travel_speed_mps
       - skill: plan_pats
         with: {n_pats: $n_pats, standoff_m: $standoff_m}
       - succeed:

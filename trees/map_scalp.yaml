@@ -13,7 +13,7 @@ parameters:
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
 subtrees:
-  probe_cycle: subtrees/probe_cycle.yaml
+  mapping: subtrees/mapping.yaml
 root:
   sequence:
     name: map_scalp
@@ -21,34 +21,15 @@ root:
       - skill: move_home
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
-      - repeat:
-          name: probing
-          times: $n_probes
-          child:
-            sequence:
-              name: next_probe
-              children:
-                - skill: probe_budget
-                  with: {max_failed: $max_failed_probes}
-                - selector:
-                    name: probe_unless_converged
-                    children:
-                      - skill: surface_converged
-                        with: {variance_target: $variance_target}
-                      - succeed:
-                          name: tolerate_failed_probe
-                          child:
-                            subtree: probe_cycle
-                            with:
-                              force_limit_n: $force_limit_n
-                              press_force_n: $press_force_n
-                              standoff_m: $standoff_m
-                              travel_speed_mps: $travel_speed_mps
-                              via_home: false
-                              approach_m: 0.1
-                              near_clearance_m: 0.02
-                              free_press_speed_mps: 0.02
-                              press_clearance_std: 1.0
+      - subtree: mapping
+        with:
+          n_probes: $n_probes
+          max_failed_probes: $max_failed_probes
+          variance_target: $variance_target
+          force_limit_n: $force_limit_n
+          press_force_n: $press_force_n
+          standoff_m: $standoff_m
+          travel_speed_mps: $travel_speed_mps
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

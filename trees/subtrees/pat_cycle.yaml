@@ -8,6 +8,7 @@ parameters:
   hold_s: 0.5               # s, rest at the force
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s
+  travel_accel_mps2: 0.5    # m/s^2, the travel to the point and the lift (the rig's limit)
   max_sensor_age_s: 0.5     # s
 root:
   sequence:
@@ -29,7 +30,8 @@ root:
                         with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
                       - skill: probe
                         name: to_point
-                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps, via_home: false,
+                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps,
+                               accel_mps2: $travel_accel_mps2, via_home: false,
                                near_clearance_m: 0.02}
                 - skill: reset_tracking
                 - parallel:
@@ -54,4 +56,4 @@ root:
           cleanup:
             skill: retract
             name: lift
-            with: {speed_mps: $travel_speed_mps}
+            with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}

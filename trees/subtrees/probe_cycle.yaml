@@ -13,6 +13,7 @@ parameters:
   max_depth_m: 0.06         # m, press travel limit (stand-off + the surface estimate's error)
   standoff_m: 0.03          # m, fingertip clearance above the target
   travel_speed_mps: 0.05    # m/s
+  travel_accel_mps2: 0.25   # m/s^2, free-space travel and the retract (each leg starts and ends at rest)
   via_home: true            # travel through the home pose (false: straight across where the arm can)
   approach_m: 0.0           # m, without via_home: the last leg comes this far along the approach
   near_clearance_m: 0.04    # m, the approach slows where the fingers may come this close to the estimate
@@ -45,6 +46,7 @@ root:
                         with:
                           standoff_m: $standoff_m
                           speed_mps: $travel_speed_mps
+                          accel_mps2: $travel_accel_mps2
                           via_home: $via_home
                           approach_m: $approach_m
                           near_clearance_m: $near_clearance_m
@@ -80,7 +82,7 @@ root:
               name: close_probe
               child:
                 skill: retract
-                with: {speed_mps: $travel_speed_mps}
+                with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
               cleanup:
                 ensure:
                   name: record_probe

@@ -10,6 +10,7 @@ parameters:
   speed_mps: 0.02           # m/s, along the lane
   standoff_m: 0.03          # m, fingertip clearance above a lane's start
   travel_speed_mps: 0.1     # m/s
+  travel_accel_mps2: 0.5    # m/s^2, the travel to the lane and the lift (the rig's limit)
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
   condition_surface: true   # the stroke's contacts condition the surface model
 root:
@@ -32,7 +33,8 @@ root:
                         with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
                       - skill: probe
                         name: to_lane
-                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps, via_home: false,
+                        with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps,
+                               accel_mps2: $travel_accel_mps2, via_home: false,
                                near_clearance_m: 0.02}
                 - skill: reset_tracking
                 - parallel:
@@ -61,4 +63,4 @@ root:
           cleanup:
             skill: retract
             name: lift
-            with: {speed_mps: $travel_speed_mps}
+            with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
