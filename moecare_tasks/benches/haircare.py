@@ -42,17 +42,22 @@ FIGURES = (
     "scalp_coverage_fraction",
     "scalp_coverage_true_fraction",
 )
+COMB_PARAMETERS = (
+    "force_limit_n",
+    "standoff_m",
+    "travel_speed_mps",
+    "stroke_force_n",
+    "stroke_speed_mps",
+    "lane_spacing_m",
+    "max_strokes",
+    "comb_updates_map",
+)
+"""The haircare tree's parameters the comb-only rows take over, so that every row combs alike."""
 COMB_ONLY = """\
 # The haircare bench's comb without a map: the strokes planned on the surface model as it is.
 tree: comb_only
 parameters:
-  force_limit_n: 3.0
-  standoff_m: 0.03
-  travel_speed_mps: 0.1
-  stroke_force_n: 0.5
-  stroke_speed_mps: 0.02
-  lane_spacing_m: 0.02
-  max_strokes: 30
+{parameters}
 subtrees:
   stroke_cycle: {stroke_cycle}
 root:
@@ -80,6 +85,7 @@ root:
                             speed_mps: $stroke_speed_mps
                             standoff_m: $standoff_m
                             travel_speed_mps: $travel_speed_mps
+                            condition_surface: $comb_updates_map
       - skill: save_results
 """
 
@@ -141,6 +147,14 @@ class HairSurfaceView:
         return closest, np.asarray(self._hair.face_normals)[faces]
 
 
+def haircare_parameters() -> str:
+    """The comb's parameters as the haircare tree sets them, as YAML lines."""
+    from moecare_tasks.tree_loader import load_tree
+
+    defaults = load_tree(REPO_ROOT / "trees" / "haircare.yaml").parameters
+    return "\n".join(f"  {name}: {defaults[name]!r}" for name in COMB_PARAMETERS)
+
+
 def run_haircare_bench(
     config: HaircareBenchConfig, out: Path, progress: Callable[[str], None] | None = None
 ) -> list[dict[str, Any]]:
@@ -150,7 +164,10 @@ def run_haircare_bench(
     out.mkdir(parents=True, exist_ok=True)
     comb_only = out / "comb_only.yaml"
     stroke_cycle = REPO_ROOT / "trees" / "subtrees" / "stroke_cycle.yaml"
-    comb_only.write_text(COMB_ONLY.format(stroke_cycle=stroke_cycle), encoding="utf-8")
+    comb_only.write_text(
+        COMB_ONLY.format(stroke_cycle=stroke_cycle, parameters=haircare_parameters()),
+        encoding="utf-8",
+    )
     rows = []
     for seed in range(config.first_seed, config.first_seed + config.heads):
         for variant in config.variants:

@@ -32,7 +32,7 @@ root:
                         name: to_point
                         with: {standoff_m: $standoff_m, speed_mps: $travel_speed_mps,
                                accel_mps2: $travel_accel_mps2, via_home: false,
-                               near_clearance_m: 0.02}
+                               approach_m: 0.1, near_clearance_m: 0.02}
                 - skill: reset_tracking
                 - parallel:
                     name: guarded_pat
