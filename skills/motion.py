@@ -190,18 +190,20 @@ def transit_legs(
     home: np.ndarray,
     via_home: bool,
     approach_m: float = 0.0,
+    straight_across: bool = False,
 ) -> list[Leg]:
     """The way to a stand-off pose at the home height (taken to be clear of the subject):
-    straight up from `here`, a joint move (through `home` when `via_home`) to above the
-    stand-off, straight down to it; with `approach_m`, down to that far back along the
-    approach from the stand-off, then straight along the approach to it (so that beside a
-    subject the fingers come at it head-on, not down along its side)."""
+    straight up from `here`, a joint move (through `home` when `via_home`; a straight line
+    with `straight_across`) to above the stand-off, straight down to it; with `approach_m`,
+    down to that far back along the approach from the stand-off, then straight along the
+    approach to it (so that beside a subject the fingers come at it head-on, not down along
+    its side)."""
     height = float(home[2, 3])
     lift = lifted_to(here, height)
     back = translated_along_tool_z(standoff, -approach_m) if approach_m > 0 else standoff
     above = transit_pose(back, height)
     legs = [Leg(home, joint=True)] if via_home else []
-    legs.append(Leg(above, joint=True))
+    legs.append(Leg(above, joint=not straight_across or via_home))
     if above[2, 3] > back[2, 3]:
         legs.append(Leg(back))
     if approach_m > 0:
@@ -243,6 +245,37 @@ def least_clearance_m(
         least = min(least, float(clearance(np.concatenate([fingers(T) for T in poses])).min()))
         previous = leg.pose
     return least
+
+
+def across_clearance_m(
+    here: np.ndarray,
+    legs: list[Leg],
+    clearance: Callable[[np.ndarray], np.ndarray],
+    fingers: Callable[[np.ndarray], np.ndarray],
+) -> float:
+    """The fingers' least clearance on a way's legs across, m (inf if it has none).
+
+    Legs that keep the orientation and run along the tool axis or straight up or down are
+    left out: they are a back-off, an approach, a lift or a descent, which every way to a
+    stand-off takes and whose nearness the slow zone and the force guard answer for.
+    """
+    ends = [here, *(leg.pose for leg in legs)]
+    across = [
+        (a, leg) for a, leg in zip(ends, legs, strict=False) if not _rise_or_back_off(a, leg.pose)
+    ]
+    return min(
+        (least_clearance_m(a, [leg], clearance, fingers) for a, leg in across), default=np.inf
+    )
+
+
+def _rise_or_back_off(start: np.ndarray, goal: np.ndarray) -> bool:
+    """Whether a straight line keeps the orientation and runs along the tool z or base z axis."""
+    step = goal[:3, 3] - start[:3, 3]
+    length = float(np.linalg.norm(step))
+    if not np.allclose(start[:3, :3], goal[:3, :3], atol=1e-6):
+        return False
+    along = (abs(step @ axis) >= length * (1 - 1e-6) for axis in (start[:3, 2], np.eye(3)[2]))
+    return length < 1e-9 or any(along)
 
 
 def can_take(arm: Any, legs: list[Leg], then: list[tuple[np.ndarray, bool]] = ()) -> bool:
@@ -365,36 +398,22 @@ class Probe(MotionSkill):
                 direct = transit_legs(here, standoff, home, False, approach_m)
                 if can_take(context.rig.arm, direct):
                     legs = direct
-                hops = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
+                ways = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
+                ways.append(transit_legs(here, standoff, home, False, approach_m, True))
                 legs = next(
                     (
-                        hop
-                        for hop in hops
-                        if path_length_m(here, hop) < path_length_m(here, legs)
-                        and self._across_clearance_m(here, hop, clearance, fingers)
+                        way
+                        for way in ways
+                        if path_length_m(here, way) <= path_length_m(here, legs)
+                        and across_clearance_m(here, way, clearance, fingers)
                         >= params["hop_clearance_m"]
-                        and can_take(context.rig.arm, hop)
+                        and can_take(context.rig.arm, way)
                     ),
                     legs,
                 )
         return slowed_near_surface(
             here, legs, clearance, fingers, params["near_clearance_m"], params["near_speed_mps"]
         )
-
-    @staticmethod
-    def _across_clearance_m(
-        here: np.ndarray,
-        hop: list[Leg],
-        clearance: Callable[[np.ndarray], np.ndarray],
-        fingers: Callable[[np.ndarray], np.ndarray],
-    ) -> float:
-        """The least clearance on a hop's way across: its legs along a tool axis (a back-off
-        from the last stand-off, the approach to the next) come as close as a retract and
-        an approach do."""
-        if len(hop) < 2:
-            return least_clearance_m(here, hop, clearance, fingers)
-        start = hop[-3].pose if len(hop) > 2 else here
-        return least_clearance_m(start, hop[-2:-1], clearance, fingers)
 
     def phase(self) -> str:
         """`approach` on the last leg (down to the stand-off), `travel` before it."""

@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from moecare_tasks.testing import TreeSession
-from skills.motion import Leg, hop_legs, least_clearance_m, path_length_m, slowed_near_surface
+from skills.motion import (
+    Leg,
+    across_clearance_m,
+    hop_legs,
+    least_clearance_m,
+    path_length_m,
+    slowed_near_surface,
+)
 from skills.poses import interpolated_poses
 
 
@@ -94,7 +101,9 @@ def test_the_least_clearance_sees_a_straight_line_through_the_subject():
 
 
 def test_probes_hop_where_the_way_is_clear_and_never_through_the_subject(tmp_path):
-    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 2, "min_contacts": 1})
+    session = TreeSession(
+        "map_scalp", tmp_path / "run", overrides={"n_probes": 2, "min_contacts": 1}
+    )
     assert session.run() == "success"
     run = np.load(tmp_path / "run" / "trajectory.npz")
     centre, radius = np.array([0.5, 0.0, 0.2]), 0.09  # configs/mock.yaml's subject
@@ -106,3 +115,15 @@ def test_probes_hop_where_the_way_is_clear_and_never_through_the_subject(tmp_pat
     path = np.diff(run["T_base_tcp"][:first, :3, 3], axis=0)
     straight = run["T_base_tcp"][first, :3, 3] - run["T_base_tcp"][0, :3, 3]
     assert np.linalg.norm(path, axis=1).sum() < np.linalg.norm(straight) + 0.11
+
+
+def test_the_clearance_across_leaves_out_rises_back_offs_and_approaches():
+    def floor(points: np.ndarray) -> np.ndarray:
+        return points[:, 2] - 0.1
+
+    down = at(0.11)  # the TCP alone stands for the fingers, 1 cm above the floor
+    rise = [Leg(at(0.4)), Leg(at(0.4, 0.3)), Leg(at(0.11, 0.3))]
+    assert across_clearance_m(down, rise, floor, tcp_only) == pytest.approx(0.3)
+    skim = [Leg(at(0.11, 0.3))]
+    assert across_clearance_m(down, skim, floor, tcp_only) == pytest.approx(0.01)
+    assert across_clearance_m(down, [Leg(at(0.3))], floor, tcp_only) == np.inf
