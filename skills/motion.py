@@ -278,19 +278,22 @@ def _rise_or_back_off(start: np.ndarray, goal: np.ndarray) -> bool:
     return length < 1e-9 or any(along)
 
 
-def can_take(arm: Any, legs: list[Leg], then: list[tuple[np.ndarray, bool]] = ()) -> bool:
-    """Whether the arm accepts the legs from where it is, and then the `then` moves
-    ((pose, joint) pairs)."""
-    moves = [*((leg.pose, leg.joint) for leg in legs), *then]
-    if not moves:
+def can_take(rig: Any, legs: list[Leg]) -> bool:
+    """Whether every leg ends inside the rig's workspace box (a straight line between two
+    points in a box stays in it) and the arm accepts the legs from where it is."""
+    if not legs:
         return True
-    return bool(arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
+    if not all(rig.limits.in_workspace(leg.pose[:3, 3]) for leg in legs):
+        return False
+    moves = [(leg.pose, leg.joint) for leg in legs]
+    return bool(rig.arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
 
 
 @register
 class MoveHome(MotionSkill):
     """Move the TCP to the configured home pose: first straight up to the home height (so the
-    fingers leave the subject the way they came), then a joint-space move across to home."""
+    fingers leave the subject the way they came) where the arm can, then a joint-space move
+    across to home."""
 
     NAME = "move_home"
     PHASE = "travel"
@@ -304,7 +307,12 @@ class MoveHome(MotionSkill):
         home = np.asarray(self.context.home_T_base_tcp, float)
         here = self.context.rig.arm.state().T_base_tcp
         lift = lifted_to(here, home[2, 3]) if self.params["lift_first"] else None
-        return [leg for leg in (lift, Leg(home, joint=True)) if leg is not None]
+        legs = [leg for leg in (lift, Leg(home, joint=True)) if leg is not None]
+        # Where the arm cannot rise straight up (a stopped motion may leave it beside a
+        # singularity), the joint move alone brings it home.
+        if lift is not None and not can_take(self.context.rig, legs):
+            return legs[1:]
+        return legs
 
 
 @register
@@ -396,7 +404,7 @@ class Probe(MotionSkill):
             if not params["via_home"]:
                 approach_m = params["approach_m"]
                 direct = transit_legs(here, standoff, home, False, approach_m)
-                if can_take(context.rig.arm, direct):
+                if can_take(context.rig, direct):
                     legs = direct
                 ways = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
                 ways.append(transit_legs(here, standoff, home, False, approach_m, True))
@@ -407,7 +415,7 @@ class Probe(MotionSkill):
                         if path_length_m(here, way) <= path_length_m(here, legs)
                         and across_clearance_m(here, way, clearance, fingers)
                         >= params["hop_clearance_m"]
-                        and can_take(context.rig.arm, way)
+                        and can_take(context.rig, way)
                     ),
                     legs,
                 )

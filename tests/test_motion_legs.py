@@ -10,6 +10,7 @@ from moecare_tasks.testing import TreeSession
 from skills.motion import (
     Leg,
     across_clearance_m,
+    can_take,
     hop_legs,
     least_clearance_m,
     path_length_m,
@@ -127,3 +128,15 @@ def test_the_clearance_across_leaves_out_rises_back_offs_and_approaches():
     skim = [Leg(at(0.11, 0.3))]
     assert across_clearance_m(down, skim, floor, tcp_only) == pytest.approx(0.01)
     assert across_clearance_m(down, [Leg(at(0.3))], floor, tcp_only) == np.inf
+
+
+def test_a_way_with_a_leg_outside_the_workspace_is_not_taken():
+    from types import SimpleNamespace
+
+    from moecare_tasks.rigs.interfaces import SafetyLimits
+
+    arm = SimpleNamespace(can_reach=lambda pose, joint=False, via=(): True)
+    limits = SafetyLimits(workspace_min_m=(-0.5, -0.5, 0.0), workspace_max_m=(0.5, 0.5, 0.5))
+    rig = SimpleNamespace(arm=arm, limits=limits)
+    assert can_take(rig, [Leg(at(0.3)), Leg(at(0.2, 0.4))])
+    assert not can_take(rig, [Leg(at(0.3, 0.6)), Leg(at(0.2, 0.4))])
