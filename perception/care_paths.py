@@ -35,6 +35,7 @@ def lane_paths(
     spacing_m: float,
     step_m: float,
     band_m: float = 0.006,
+    max_gap_m: float = 0.05,
 ) -> list[LanePath]:
     """Lanes over a sampled surface region, running along `direction` (its horizontal part:
     front to back of a head), `spacing_m` apart across it, each a path of points `step_m`
@@ -42,9 +43,9 @@ def lane_paths(
 
     Each lane is the region's samples within `band_m` of a vertical plane along the direction,
     averaged per `step_m` of arc around the region's middle (in that plane), so the points lie
-    slightly inside a convex surface: project them onto the surface before use. A lane that
-    the region's samples leave a gap of more than 3 steps in is cut at the gap, and its
-    longest piece is kept.
+    slightly inside a convex surface: project them onto the surface before use. Gaps in the
+    samples up to `max_gap_m` of arc are bridged (the samples of an estimate have holes); a
+    lane with a wider gap is cut there, and its longest piece is kept.
 
     Args:
         points_m, normals: (N, 3) samples of the region and their outward normals.
@@ -72,6 +73,7 @@ def lane_paths(
     angle = np.where(angle < -np.pi / 2, angle + 2 * np.pi, angle)
     radius = float(np.median(np.hypot(along, height))) or 1.0
     bin_rad = step_m / radius
+    gap_bins = max(3, int(np.ceil(max_gap_m / step_m)))
     lanes: list[LanePath] = []
     lo, hi = across.min(), across.max()
     n_lanes = max(1, int(np.floor((hi - lo) / spacing_m)) + 1)
@@ -87,10 +89,19 @@ def lane_paths(
         mean = np.stack([np.bincount(inverse, points[band][:, k]) / count for k in range(3)], 1)
         normal = np.stack([np.bincount(inverse, normals[band][:, k]) for k in range(3)], 1)
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        pieces = np.split(np.arange(len(keys)), np.flatnonzero(np.diff(keys) > 3) + 1)
-        longest = max(pieces, key=len)
-        if len(longest) >= 2:
-            lanes.append(LanePath(mean[longest], normal[longest], float(offset)))
+        pieces = np.split(np.arange(len(keys)), np.flatnonzero(np.diff(keys) > gap_bins) + 1)
+        longest = max(pieces, key=lambda piece: keys[piece[-1]] - keys[piece[0]])
+        if len(longest) < 2:
+            continue
+        # Bins the samples left empty inside the piece are filled in between their
+        # neighbours (the caller projects the lane onto the surface).
+        known, every = keys[longest], np.arange(keys[longest[0]], keys[longest[-1]] + 1)
+        filled = [
+            np.column_stack([np.interp(every, known, values[longest][:, k]) for k in range(3)])
+            for values in (mean, normal)
+        ]
+        filled[1] /= np.maximum(np.linalg.norm(filled[1], axis=1, keepdims=True), 1e-12)
+        lanes.append(LanePath(filled[0], filled[1], float(offset)))
     return lanes
 
 

@@ -48,6 +48,20 @@ def test_lanes_run_front_to_back_side_by_side_and_cover_the_region():
     assert covered_fraction(points, paths[:1], 0.02) < 0.4
 
 
+def test_a_hole_in_the_samples_is_bridged_and_a_wide_gap_cuts_the_lane():
+    points, normals = sphere_cap()
+    top = CENTRE + RADIUS * np.array([0.0, 0.0, 1.0])
+    for hole_m, bridged in ((0.03, True), (0.09, False)):
+        keep = np.linalg.norm(points - top, axis=1) > hole_m / 2
+        lanes = lane_paths(points[keep], normals[keep], np.array([-1.0, 0.0, 0.0]), 0.02, 0.005)
+        middle = min(lanes, key=lambda lane: abs(lane.offset_m))
+        xs = middle.points_m[:, 0] - CENTRE[0]
+        steps = np.linalg.norm(np.diff(middle.points_m, axis=0), axis=1)
+        assert steps.max() < 0.02
+        # Bridged: one lane over the top from the front to the back; cut: one side of it.
+        assert (xs.max() > 0.05 and xs.min() < -0.05) == bridged
+
+
 def test_smoothed_normals_turn_smoothly_over_a_bumpy_path():
     x = np.linspace(0.0, 0.1, 21)
     rng = np.random.default_rng(0)
