@@ -12,6 +12,7 @@ parameters:
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s between probes (the rig's limit)
+  travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
   near_speed_mps: 0.03      # m/s, the approach near the surface estimate
   press_speed_mps: 0.01     # m/s
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
@@ -26,6 +27,7 @@ root:
     name: dressing
     children:
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
       - subtree: mapping
@@ -37,7 +39,8 @@ root:
           press_force_n: $press_force_n
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
-          via_home: true
+          travel_accel_mps2: $travel_accel_mps2
+          via_home: false           # straight across where the way is clear (down onto the arm)
           approach_m: 0.0
           near_clearance_m: 0.04
           near_speed_mps: $near_speed_mps
@@ -48,9 +51,12 @@ root:
         with: {min_contacts: $min_contacts}
       - skill: save_results
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
       - subtree: dress
         with:
           force_limit_n: $force_limit_n
           clearance_m: $clearance_m
           speed_mps: $dress_speed_mps
           backoff_force_n: $backoff_force_n
+          travel_speed_mps: $travel_speed_mps
+          travel_accel_mps2: $travel_accel_mps2

@@ -11,6 +11,7 @@ parameters:
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
+  travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
   stroke_force_n: 0.3       # N, the contact force the strokes hold (gentle: the fingertips
                             # through the hair onto the scalp, far under the 3 N limit)
@@ -27,6 +28,7 @@ root:
     name: haircare
     children:
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
       - subtree: mapping
@@ -38,6 +40,7 @@ root:
           press_force_n: $press_force_n
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
+          travel_accel_mps2: $travel_accel_mps2
       - skill: reconstruct_surface
         name: reconstruct_map
         with: {min_contacts: $min_contacts}
@@ -64,8 +67,10 @@ root:
                             speed_mps: $stroke_speed_mps
                             standoff_m: $standoff_m
                             travel_speed_mps: $travel_speed_mps
+                            travel_accel_mps2: $travel_accel_mps2
                             condition_surface: $comb_updates_map
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}

@@ -8,6 +8,7 @@ parameters:
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s
+  travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
   n_pats: 6                 # pats planned over the hair region
   pat_force_n: 0.5          # N
   hold_s: 0.5               # s, rest at the force
@@ -19,6 +20,7 @@ root:
     name: head_pat
     children:
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
       - subtree: mapping
@@ -30,6 +32,7 @@ root:
           press_force_n: $press_force_n
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
+          travel_accel_mps2: $travel_accel_mps2
       - skill: plan_pats
         with: {n_pats: $n_pats, standoff_m: $standoff_m}
       - succeed:
@@ -53,5 +56,7 @@ root:
                             hold_s: $hold_s
                             standoff_m: $standoff_m
                             travel_speed_mps: $travel_speed_mps
+                            travel_accel_mps2: $travel_accel_mps2
       - skill: save_results
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}

@@ -11,6 +11,7 @@ parameters:
   press_force_n: 1.5        # N
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
+  travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
 subtrees:
   mapping: subtrees/mapping.yaml
@@ -19,6 +20,7 @@ root:
     name: map_scalp
     children:
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
       - skill: set_fingers
         with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
       - subtree: mapping
@@ -30,7 +32,9 @@ root:
           press_force_n: $press_force_n
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
+          travel_accel_mps2: $travel_accel_mps2
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results
       - skill: move_home
+        with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}

@@ -8,6 +8,8 @@ parameters:
   speed_mps: 0.03           # m/s along the arm
   backoff_force_n: 2.2      # N, the sleeve's tension at which it backs off and re-plans
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
+  travel_speed_mps: 0.1     # m/s, the way home after letting go
+  travel_accel_mps2: 0.5    # m/s^2
 root:
   sequence:
     name: dress
@@ -35,3 +37,4 @@ root:
                   name: release_sleeve
                   with: {displacement_m: [0.0, 0.0, 0.0, 0.0]}
                 - skill: move_home
+                  with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}
