@@ -8,7 +8,7 @@ parameters:
   speed_mps: 0.03           # m/s along the arm
   backoff_force_n: 2.2      # N, the sleeve's tension at which it backs off and re-plans
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
-  travel_speed_mps: 0.1     # m/s, the way home after letting go
+  travel_speed_mps: 0.1     # m/s, to the path's start (beyond the hand) and home after letting go
   travel_accel_mps2: 0.5    # m/s^2
 root:
   sequence:
@@ -28,7 +28,8 @@ root:
                   name: dressing_force_guard
                   with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
                 - skill: follow_path
-                  with: {speed_mps: $speed_mps, backoff_force_n: $backoff_force_n}
+                  with: {speed_mps: $speed_mps, backoff_force_n: $backoff_force_n,
+                         travel_speed_mps: $travel_speed_mps}
           cleanup:
             sequence:
               name: let_go
