@@ -3,6 +3,8 @@ can appear) gives the frame the whole scene gives."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,6 +12,8 @@ from moecare_tasks.moe.moe_model import MoeModel, MoeParams
 from moecare_tasks.sim.camera import StaticScene, finger_mesh, render
 from moecare_tasks.sim.settings import CameraConfig, SubjectConfig
 from moecare_tasks.sim.subjects import build_subject
+from perception import poses
+from perception.keypoints import marker_regions
 from tests.test_sim_camera import scalp_pose
 
 CAMERA = CameraConfig().resized(424, 240)
@@ -23,6 +27,39 @@ def scene():
     markers = model.rest_surface_m[model.marker_vertex_ids]
     moe = finger_mesh(result.surface_m, model.surface_faces, model.rest_surface_m, markers)
     return hairy, moe.transformed(scalp_pose(hairy)), scalp_pose(hairy) @ CAMERA.T_moe_cam()
+
+
+def test_the_coarse_background_leaves_the_frame_exact_where_perception_looks(scene):
+    hairy, fingers, T_s_cam = scene
+    near = hairy.strands.near(fingers)
+    static = StaticScene([*hairy.visuals, hairy.strands.subset(~near).mesh()])
+    moving = [fingers, hairy.strands.subset(near).draped_over(fingers).mesh()]
+    markers = fingers.vertices_m[
+        np.argmin(
+            ((fingers.rest_vertices_m[:, None] - fingers.marker_centres_rest_m[None]) ** 2).sum(-1),
+            axis=0,
+        )
+    ]
+    exact = replace(CAMERA, coarse_step_px=1)
+    whole = render(exact, T_s_cam, moving, np.random.default_rng(4), static=static)
+    fast = render(
+        CAMERA, T_s_cam, moving, np.random.default_rng(4), static=static, sharp_points_m=markers
+    )
+    # Where perception looks (its marker rectangles, around markers it expects up to 4 mm
+    # from where they are): the same pixels.
+    K = CAMERA.K()
+    off = np.random.default_rng(0).normal(size=markers.shape)
+    off *= 0.004 / np.linalg.norm(off, axis=1, keepdims=True)
+    expected = poses.apply(poses.invert(T_s_cam), markers + off)
+    regions = marker_regions(expected, K, whole[1].shape, 0.012)
+    assert regions
+    for v0, v1, u0, u1 in regions:
+        for a, b in zip(whole, fast, strict=True):
+            assert np.array_equal(a[v0:v1, u0:u1], b[v0:v1, u0:u1])
+    # Elsewhere the background is the scene on a coarser grid: close, not the same.
+    levels = np.abs(whole[0].astype(int) - fast[0].astype(int)).max(axis=2)
+    assert 0.9 < np.mean(levels <= 10) < 1.0
+    assert np.mean((whole[1] > 0) == (fast[1] > 0)) > 0.95
 
 
 def test_layered_render_is_the_whole_scene_render(scene):

@@ -15,6 +15,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
+from scipy.special import ndtri
 
 from moecare_tasks.sim.settings import CameraConfig
 from perception import poses
@@ -280,36 +281,85 @@ class StaticScene:
         self._layer_key: tuple | None = None
         self._layer: tuple[np.ndarray, np.ndarray] | None = None
 
-    def layer(self, config: CameraConfig, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def layer(
+        self,
+        config: CameraConfig,
+        T_world_cam: np.ndarray,
+        sharp: tuple[int, int, int, int] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Depth (HxW, float32, m; inf: no hit) and noiseless colour (HxWx3 float32, 0..255)
-        of the static scene seen from `T_world_cam`; the last pose's is kept."""
-        key = (config, np.asarray(T_world_cam, float).tobytes())
+        of the static scene seen from `T_world_cam`; the last pose's is kept. Exact inside
+        `sharp` (v0, v1, u0, u1; None: the whole image); outside it cast on every
+        `config.coarse_step_px`-th pixel of every such row, each cast filling its block."""
+        H, W, step = config.height_px, config.width_px, config.coarse_step_px
+        if sharp is None or step == 1:
+            sharp = (0, H, 0, W)
+        key = (config, np.asarray(T_world_cam, float).tobytes(), sharp)
         if self._layer is None or key != self._layer_key:
-            hit = _cast(self.scene, _rays(config, T_world_cam))
-            depth = hit["t_hit"]
-            valid = np.isfinite(depth)
-            # Shaded everywhere (cheaper than gathering the hits), the misses then cleared.
-            rgb = self.face_rgb[np.where(valid, hit["primitive_ids"], 0)]
-            unit = _world_rays(config, T_world_cam[:3, :3])[1]
-            shaded = _shade(config, hit["primitive_normals"], unit, rgb)
-            background = (BACKGROUND_RGB * 255.0).astype(np.float32)
-            color = np.where(valid[..., None], shaded, background)
+            v0, v1, u0, u1 = sharp
+            if sharp == (0, H, 0, W):
+                depth, color = self._cast_shaded(config, T_world_cam, np.s_[:, :])
+            else:
+                rows = np.minimum(np.arange(0, H, step) + step // 2, H - 1)
+                cols = np.minimum(np.arange(0, W, step) + step // 2, W - 1)
+                coarse = self._cast_shaded(config, T_world_cam, np.ix_(rows, cols))
+                depth, color = (
+                    np.repeat(np.repeat(a, step, axis=0), step, axis=1)[:H, :W].copy()
+                    for a in coarse
+                )
+                if v1 > v0 and u1 > u0:
+                    box = np.s_[v0:v1, u0:u1]
+                    depth[box], color[box] = self._cast_shaded(config, T_world_cam, box)
             depth.flags.writeable = color.flags.writeable = False
             self._layer_key, self._layer = key, (depth, color)
         return self._layer
 
+    def _cast_shaded(
+        self, config: CameraConfig, T_world_cam: np.ndarray, pixels: tuple
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Depth and colour (as `layer`) of the pixels that `pixels` indexes in an HxW image
+        (a box of slices or an `np.ix_` grid); each pixel's values are those of the whole
+        image's cast."""
+        hit = _cast(self.scene, _rays(config, T_world_cam, pixels))
+        depth = hit["t_hit"]
+        valid = np.isfinite(depth)
+        # Shaded everywhere (cheaper than gathering the hits), the misses then cleared.
+        rgb = self.face_rgb[np.where(valid, hit["primitive_ids"], 0)]
+        unit = _world_rays(config, T_world_cam[:3, :3])[1][pixels]
+        shaded = _shade(config, hit["primitive_normals"], unit, rgb)
+        background = (BACKGROUND_RGB * 255.0).astype(np.float32)
+        return depth, np.where(valid[..., None], shaded, background)
 
-def _rays(
-    config: CameraConfig, T_world_cam: np.ndarray, box: tuple[int, int, int, int] | None = None
-) -> np.ndarray:
+
+def _rays(config: CameraConfig, T_world_cam: np.ndarray, pixels: tuple) -> np.ndarray:
     """(h, w, 6) rays (origin, direction with z = 1 in the camera, so the hit parameter is the
-    depth) of the pixels in `box` (v0, v1, u0, u1), or of the whole image."""
-    v0, v1, u0, u1 = (0, config.height_px, 0, config.width_px) if box is None else box
-    dirs = _world_rays(config, T_world_cam[:3, :3])[0][v0:v1, u0:u1]
+    depth) of the pixels that `pixels` indexes in an HxW image (slices or an `np.ix_` grid)."""
+    dirs = _world_rays(config, T_world_cam[:3, :3])[0][pixels]
     rays = np.empty((*dirs.shape[:2], 6), dtype=np.float32)
     rays[..., :3] = T_world_cam[:3, 3]
     rays[..., 3:] = dirs
     return rays
+
+
+NOISE_LEVELS = 1 << 16
+"""Noise is drawn as 16-bit uniforms mapped through the normal's quantiles."""
+
+
+@functools.lru_cache(maxsize=1)
+def _normal_quantiles() -> np.ndarray:
+    """(NOISE_LEVELS,) standard normal quantiles at the centres of as many equally likely
+    bins, float32."""
+    table = ndtri((np.arange(NOISE_LEVELS) + 0.5) / NOISE_LEVELS).astype(np.float32)
+    table.flags.writeable = False
+    return table
+
+
+def _standard_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Independent standard normal samples (float32): the normal to within 1 / NOISE_LEVELS
+    of probability (tails cut at 4.3 standard deviations), several times cheaper than
+    `Generator.standard_normal`."""
+    levels = rng.integers(0, NOISE_LEVELS, size=shape, dtype=np.uint16)
+    return np.take(_normal_quantiles(), levels)
 
 
 def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
@@ -329,6 +379,28 @@ def _shade(
     dot = normals[..., 0] * unit[..., 0] + normals[..., 1] * unit[..., 1]
     cos = np.abs(dot + normals[..., 2] * unit[..., 2])[..., None]
     return rgb * (config.ambient + (1.0 - config.ambient) * cos) * (config.light_gain * 255.0)
+
+
+def _sharp_box(
+    config: CameraConfig, T_world_cam: np.ndarray, points_m: np.ndarray
+) -> tuple[int, int, int, int]:
+    """Rows and columns (v0, v1, u0, u1) holding every point within `config.sharp_margin_m`
+    of these points (world frame; empty for none, the whole image when one is that near the
+    camera plane). Bounded as `perception.keypoints.marker_regions` bounds its rectangles."""
+    H, W, margin = config.height_px, config.width_px, config.sharp_margin_m
+    x, y, z = poses.apply(poses.invert(T_world_cam), np.reshape(points_m, (-1, 3))).T
+    if len(z) == 0:
+        return 0, 0, 0, 0
+    if z.min() <= margin + 1e-6:
+        return 0, H, 0, W
+    # Within `margin` of a point at depth z, X/Z stays within margin (1 + |x/z|) / (z - margin)
+    # of x/z (the same for y).
+    reach = margin / (z - margin)
+    u, v = config.fx_px * x / z + config.cx_px, config.fy_px * y / z + config.cy_px
+    du, dv = config.fx_px * reach * (1 + np.abs(x / z)), config.fy_px * reach * (1 + np.abs(y / z))
+    v0, v1 = np.clip([np.floor((v - dv).min()) - 1, np.ceil((v + dv).max()) + 2], 0, H)
+    u0, u1 = np.clip([np.floor((u - du).min()) - 1, np.ceil((u + du).max()) + 2], 0, W)
+    return int(v0), int(v1), int(u0), int(u1)
 
 
 def _image_box(config: CameraConfig, T_world_cam: np.ndarray, vertices_m: np.ndarray):
@@ -351,6 +423,7 @@ def render(
     meshes: list[SceneMesh],
     rng: np.random.Generator | None = None,
     static: StaticScene | None = None,
+    sharp_points_m: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render colour (HxWx3 uint8) and depth (HxW float32, m, 0 = invalid).
 
@@ -362,6 +435,10 @@ def render(
         static: the scene's static part, built once; `meshes` are then cast and shaded only
             on the pixels they can cover and laid over its layer where nearer. The frame is
             the one the whole scene would give.
+        sharp_points_m: with `static`, the points (the markers, world frame) around which the
+            frame must be exact: the static layer is then exact only within
+            `config.sharp_margin_m` of them, and cast on a `config.coarse_step_px` grid
+            elsewhere (None: exact everywhere).
     """
     H, W = config.height_px, config.width_px
     sizes = np.cumsum([0] + [len(m.vertices_m) for m in meshes])
@@ -378,10 +455,11 @@ def render(
         color[:] = BACKGROUND_RGB * 255.0
     else:
         box = _image_box(config, T_world_cam, vertices)
-        static_depth, static_color = static.layer(config, T_world_cam)
+        sharp = None if sharp_points_m is None else _sharp_box(config, T_world_cam, sharp_points_m)
+        static_depth, static_color = static.layer(config, T_world_cam, sharp)
         depth, color = static_depth.copy(), static_color.copy()
     v0, v1, u0, u1 = box
-    near = _cast(scene, _rays(config, T_world_cam, box))
+    near = _cast(scene, _rays(config, T_world_cam, np.s_[v0:v1, u0:u1]))
     mine = near["t_hit"] < depth[v0:v1, u0:u1]  # pixels where `meshes` are nearest
 
     prim = near["primitive_ids"][mine].astype(np.int64)
@@ -410,9 +488,9 @@ def render(
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
     if rng is not None:
-        noise = rng.standard_normal(depth.shape, dtype=np.float32)
+        noise = _standard_normal(rng, depth.shape)
         depth = depth + noise * depth_noise_std_m(config, np.where(valid, depth, 0.0))
-        noise = rng.standard_normal(color.shape, dtype=np.float32)
+        noise = _standard_normal(rng, color.shape)
         noise *= config.color_noise_std
         color += noise
         if config.depth_holes_per_m2 > 0:

@@ -91,6 +91,13 @@ class CameraConfig:
         light_gain: the light's strength (1: nominal); scales the shaded colour.
         depth_holes_per_m2: a depth pixel at depth z reads 0 with probability min(1, this z^2)
             (0: no holes beyond the range limits), 1/m^2.
+        sharp_margin_m: the simulated rig's frames are exact (the whole scene's render)
+            wherever a point within this distance of a marker can appear: where perception
+            looks for the markers (`KeypointConfig.roi_margin_m` around where it expects them,
+            which lie within millimetres of them while it tracks them), m.
+        coarse_step_px: elsewhere the static scene (subject, table, strands the fingers do not
+            move) is cast on every n-th pixel of every n-th row, each cast filling its n x n
+            block; noise stays per pixel (1: every pixel, the whole image exact).
     """
 
     width_px: int = 848
@@ -112,6 +119,15 @@ class CameraConfig:
     marker_rgb: tuple[float, float, float] = (0.85, 0.08, 0.06)
     light_gain: float = 1.0
     depth_holes_per_m2: float = 0.0
+    sharp_margin_m: float = 0.016
+    coarse_step_px: int = 4
+
+    def __post_init__(self) -> None:
+        if self.coarse_step_px < 1 or self.sharp_margin_m < 0:
+            raise ValueError(
+                f"camera coarse_step_px must be >= 1 (got {self.coarse_step_px}) and "
+                f"sharp_margin_m >= 0 (got {self.sharp_margin_m})"
+            )
 
     def K(self) -> np.ndarray:
         """3x3 pinhole intrinsics, px."""

@@ -7,11 +7,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from moecare_tasks.moe.markers import MarkerPoints
 from moecare_tasks.rigs.interfaces import (
     RgbdFrame,
 )
 from moecare_tasks.sim.camera import HairStrands, SceneMesh, StaticScene, finger_mesh, render
 from moecare_tasks.sim.settings import CameraConfig
+from perception import poses
 
 
 @dataclass
@@ -53,6 +55,7 @@ class SimCamera:
         self._cached_index = -1
         self._static: StaticScene | None = None
         self._static_near = np.zeros(0, dtype=bool)
+        self._markers = MarkerPoints.nearest(finger_rest_m, finger_faces, marker_rest_m)
         self.K = config.K()
 
     def capture(self, frame: FrameState) -> None:
@@ -75,7 +78,8 @@ class SimCamera:
     def _render(self, frame: FrameState) -> tuple[np.ndarray, np.ndarray]:
         """The frame: the fingers, the strands they may push and the locks caught around them
         move; the rest of the scene (subject, table, the other strands) is cast as a static
-        scene, rebuilt only when the set of strands near the fingers changes."""
+        scene, rebuilt only when the set of strands near the fingers changes. The frame is
+        exact where perception looks, around the markers (`CameraConfig.sharp_margin_m`)."""
         finger_moe = finger_mesh(
             frame.finger_surface_m, self.finger_faces, self.finger_rest_m, self.marker_rest_m
         )
@@ -95,7 +99,10 @@ class SimCamera:
             caught = frame.caught_strands.draped_over(finger_moe)
             meshes.append(caught.transformed(frame.T_base_moe).mesh())
         rng = np.random.default_rng([self.seed, frame.index])
-        return render(self.config, frame.T_base_cam, meshes, rng, static=self._static)
+        markers = poses.apply(frame.T_base_moe, self._markers.at(frame.finger_surface_m))
+        return render(
+            self.config, frame.T_base_cam, meshes, rng, static=self._static, sharp_points_m=markers
+        )
 
 
 class _RenderedOnRead(RgbdFrame):
