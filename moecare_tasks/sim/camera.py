@@ -15,7 +15,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
-from scipy.special import ndtri
 
 from moecare_tasks.sim.settings import CameraConfig
 from perception import poses
@@ -341,27 +340,6 @@ def _rays(config: CameraConfig, T_world_cam: np.ndarray, pixels: tuple) -> np.nd
     return rays
 
 
-NOISE_LEVELS = 1 << 16
-"""Noise is drawn as 16-bit uniforms mapped through the normal's quantiles."""
-
-
-@functools.lru_cache(maxsize=1)
-def _normal_quantiles() -> np.ndarray:
-    """(NOISE_LEVELS,) standard normal quantiles at the centres of as many equally likely
-    bins, float32."""
-    table = ndtri((np.arange(NOISE_LEVELS) + 0.5) / NOISE_LEVELS).astype(np.float32)
-    table.flags.writeable = False
-    return table
-
-
-def _standard_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Independent standard normal samples (float32): the normal to within 1 / NOISE_LEVELS
-    of probability (tails cut at 4.3 standard deviations), several times cheaper than
-    `Generator.standard_normal`."""
-    levels = rng.integers(0, NOISE_LEVELS, size=shape, dtype=np.uint16)
-    return np.take(_normal_quantiles(), levels)
-
-
 def _cast(scene, rays: np.ndarray) -> dict[str, np.ndarray]:
     """Ray-cast (..., 6) rays; t_hit (inf: no hit), primitive ids, uvs and normals."""
     hit = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
@@ -488,9 +466,9 @@ def render(
 
     in_range = valid & (depth >= config.min_range_m) & (depth <= config.max_range_m)
     if rng is not None:
-        noise = _standard_normal(rng, depth.shape)
+        noise = rng.standard_normal(depth.shape, dtype=np.float32)
         depth = depth + noise * depth_noise_std_m(config, np.where(valid, depth, 0.0))
-        noise = _standard_normal(rng, color.shape)
+        noise = rng.standard_normal(color.shape, dtype=np.float32)
         noise *= config.color_noise_std
         color += noise
         if config.depth_holes_per_m2 > 0:

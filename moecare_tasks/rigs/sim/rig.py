@@ -41,7 +41,7 @@ moves them by microns), m/s^2."""
 TABLE_RGB = (0.55, 0.42, 0.30)
 CONTINUATION_STEPS = (2, 4, 8)
 """A solve that fails to converge is tried again in this many pose steps from the last
-converged pose, in turn."""
+converged pose, in turn (each from the furthest pose the one before reached)."""
 
 
 class SimRig:
@@ -306,12 +306,17 @@ class SimRig:
         """Solve again in smaller pose steps from the last converged pose (a step that is too
         large for Newton's method from the last shape, e.g. a finger caught on an edge);
         None if that fails too. Without it the unconverged shape's penalty forces (tens of
-        newtons in the arm bench) reached the sensors."""
+        newtons in the arm bench) reached the sensors. Each finer attempt goes on from the
+        furthest pose a coarser one reached, and a failed continuation leaves that pose and
+        its shape as the next solve's start (a converged shape on the way, nearer than the
+        last step's), so a stuck finger does not solve the same steps again at every step."""
         start = self._warm_T_base_moe
         rotations = Slerp([0.0, 1.0], Rotation.from_matrix([start[:3, :3], T_base_moe[:3, :3]]))
+        warm, T_warm, reached = self._warm, start, 0.0
         for n_steps in CONTINUATION_STEPS:
-            warm, result, T_warm = self._warm, None, start
             for fraction in np.arange(1, n_steps + 1) / n_steps:
+                if fraction <= reached + 1e-12:
+                    continue
                 T = np.eye(4)
                 T[:3, :3] = rotations([fraction]).as_matrix()[0]
                 T[:3, 3] = start[:3, 3] + fraction * (T_base_moe[:3, 3] - start[:3, 3])
@@ -324,9 +329,10 @@ class SimRig:
                 )
                 if not result.converged:
                     break
-                warm, T_warm = result.state, T
-            if result is not None and result.converged:
+                warm, T_warm, reached = result.state, T, fraction
+            if reached >= 1.0:
                 return result
+        self._warm, self._warm_T_base_moe = warm, T_warm.copy()
         return None
 
 
