@@ -237,8 +237,12 @@ _MARKER_FACES: dict[tuple, tuple] = {}
 mesh is the same in every frame. Keyed by the arrays' ids, which the entry keeps alive."""
 
 
-def _marker_faces(mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: int) -> np.ndarray:
-    """(total faces,) bool: the faces of scene mesh k that a marker disc may reach (at rest)."""
+def _marker_faces(
+    mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Over all the scene's faces (mesh k's at `face_sizes[k]` on), at rest: whether a marker
+    disc may reach the face (bool), the marker nearest the face (int), and whether more than
+    one may reach it (bool)."""
     arrays = (mesh.rest_vertices_m, mesh.faces, mesh.marker_centres_rest_m)
     key = (*map(id, arrays), radius_m)
     cached = _MARKER_FACES.get(key)
@@ -247,12 +251,24 @@ def _marker_faces(mesh: SceneMesh, radius_m: float, face_sizes: np.ndarray, k: i
         centre = rest.mean(axis=1)
         reach = radius_m + np.linalg.norm(rest - centre[:, None], axis=2).max(axis=1)
         d2 = ((centre[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
+        # A slack on the second test: a face left out of it is one no other disc can reach.
+        within = (d2 < ((reach + MARKER_SLACK_M) ** 2)[:, None]).sum(axis=1)
         if len(_MARKER_FACES) >= 8:
             _MARKER_FACES.clear()
-        cached = _MARKER_FACES[key] = (arrays, d2.min(axis=1) < reach**2)
-    near = np.zeros(face_sizes[-1], dtype=bool)
-    near[face_sizes[k] : face_sizes[k + 1]] = cached[1]
-    return near
+        faces = (d2.min(axis=1) < reach**2, d2.argmin(axis=1), within > 1)
+        cached = _MARKER_FACES[key] = (arrays, faces)
+    out = (
+        np.zeros(face_sizes[-1], bool),
+        np.zeros(face_sizes[-1], int),
+        np.zeros(face_sizes[-1], bool),
+    )
+    for whole, part in zip(out, cached[1], strict=True):
+        whole[face_sizes[k] : face_sizes[k + 1]] = part
+    return out
+
+
+MARKER_SLACK_M = 1e-6
+"""Faces this much beyond a second marker's reach still test that marker's disc, m."""
 
 
 class StaticScene:
@@ -447,7 +463,7 @@ def render(
     for k, mesh in enumerate(meshes):
         if mesh.marker_centres_rest_m is None or mesh.rest_vertices_m is None:
             continue
-        near_marker = _marker_faces(mesh, config.marker_radius_m, face_sizes, k)
+        near_marker, nearest, several = _marker_faces(mesh, config.marker_radius_m, face_sizes, k)
         on = np.flatnonzero(near_marker[prim])
         uv = near["primitive_uvs"].reshape(-1, 2)[hit_pixels[on]]
         u, v = uv[:, 0:1], uv[:, 1:2]
@@ -456,8 +472,12 @@ def render(
         rest = (
             (1.0 - u - v) * rest_v[local[:, 0]] + u * rest_v[local[:, 1]] + v * rest_v[local[:, 2]]
         )
-        d2 = ((rest[:, None, :] - mesh.marker_centres_rest_m[None]) ** 2).sum(-1)
-        rgb[on[d2.min(axis=1) < config.marker_radius_m**2]] = config.marker_rgb
+        # Each pixel against the one disc that can reach its face, all of them where several can.
+        centres = mesh.marker_centres_rest_m
+        d2 = ((rest - centres[nearest[prim[on]]]) ** 2).sum(-1)
+        many = np.flatnonzero(several[prim[on]])
+        d2[many] = ((rest[many][:, None, :] - centres[None]) ** 2).sum(-1).min(axis=1)
+        rgb[on[d2 < config.marker_radius_m**2]] = config.marker_rgb
     depth[v0:v1, u0:u1][mine] = near["t_hit"][mine]
     unit = _world_rays(config, T_world_cam[:3, :3])[1][v0:v1, u0:u1][mine]
     normals = near["primitive_normals"][mine]
