@@ -254,3 +254,31 @@ def test_the_haircare_bench_checks_its_input_and_prints_its_rows(capsys):
     header, first, second = table.splitlines()
     assert "contact %" in header and "97%" in first and "mapped" in first
     assert second.split()[:3] == ["101", "prior", "-"]
+
+
+def test_the_haircare_bench_goals_hold_the_mapped_rows_and_the_whole_session_only():
+    from moecare_tasks.benches.haircare import goals
+
+    good = {
+        "variant": "mapped",
+        "stroke_true_contact_fraction": 0.99,
+        "stroke_true_force_in_band_fraction": 0.93,
+        "stroke_true_max_force_n": 0.6,
+        "stroke_scalp_within_3mm_fraction": 0.97,
+        "scalp_coverage_true_fraction": 0.85,
+        "rig_time_s": 250.0,
+        "strokes_left": 0,
+    }
+    prior = {**good, "variant": "prior", "stroke_true_contact_fraction": 0.2}
+    assert all(goals([good, prior]).values())
+    slow = {**good, "rig_time_s": 320.0}
+    assert [k for k, ok in goals([good, slow]).items() if not ok] == [
+        "mapped, every lane combed: session <= 300 s"
+    ]
+    # A run cut short by --strokes says nothing about the session or the coverage.
+    partial = {**good, "rig_time_s": 90.0, "strokes_left": 3, "scalp_coverage_true_fraction": 0.3}
+    missed = [k for k, ok in goals([partial]).items() if not ok]
+    assert missed == [
+        "mapped, every lane combed: coverage >= 80%",
+        "mapped, every lane combed: session <= 300 s",
+    ]

@@ -194,12 +194,59 @@ def run_haircare_bench(
             row = {"head_seed": seed, "variant": variant, "status": outcome.status}
             row.update({key: metrics.get(key) for key in FIGURES})
             row["n_probes"] = metrics.get("n_probes", 0)
+            kept = (metrics.get("strokes_planned") or 0) - len(metrics.get("strokes_dropped") or [])
+            row["strokes_left"] = kept - len(metrics.get("strokes") or [])
             row["rig_time_s"] = metrics.get("sim_time_s")
             row["wall_s"] = round(time.monotonic() - started, 1)
             rows.append(row)
             if progress:
                 progress(f"head {seed} {variant}: {outcome.status}, {row['wall_s']} s wall")
     return rows
+
+
+CONTACT_GOAL = 0.95
+"""Share of the stroke length in contact (truth), issue 16."""
+IN_BAND_GOAL = 0.90
+"""Share of the in-contact steps with the true force within +-50% of the target."""
+FORCE_GOAL_N = 3.0
+"""The paper's limit on the head, N."""
+SCALP_GOAL = 0.90
+"""Share of the stroke with the fingertips within 3 mm of the true scalp."""
+COVERAGE_GOAL = 0.80
+"""Share of the hair region within a finger's width of a contact path (truth)."""
+SESSION_GOAL_S = 300.0
+"""The whole session, mapping and combing, in robot time, s."""
+
+
+def goals(rows: list[dict[str, Any]]) -> dict[str, bool]:
+    """Issue 16's goals for the strokes on the map, every head (the coverage and the
+    session's length only where the run combed every lane it kept)."""
+    mapped = [r for r in rows if r["variant"] == "mapped"]
+
+    def every(key: str, ok: Callable[[float], bool], rows: list = mapped) -> bool:
+        return bool(rows) and all(r.get(key) is not None and ok(r[key]) for r in rows)
+
+    whole = [r for r in mapped if r.get("strokes_left") == 0]
+    return {
+        f"mapped: in contact >= {CONTACT_GOAL:.0%}": every(
+            "stroke_true_contact_fraction", lambda v: v >= CONTACT_GOAL
+        ),
+        f"mapped: true force in band >= {IN_BAND_GOAL:.0%}": every(
+            "stroke_true_force_in_band_fraction", lambda v: v >= IN_BAND_GOAL
+        ),
+        f"mapped: true force <= {FORCE_GOAL_N} N": every(
+            "stroke_true_max_force_n", lambda v: v <= FORCE_GOAL_N
+        ),
+        f"mapped: fingertips within 3 mm of the scalp >= {SCALP_GOAL:.0%}": every(
+            "stroke_scalp_within_3mm_fraction", lambda v: v >= SCALP_GOAL
+        ),
+        f"mapped, every lane combed: coverage >= {COVERAGE_GOAL:.0%}": every(
+            "scalp_coverage_true_fraction", lambda v: v >= COVERAGE_GOAL, whole
+        ),
+        f"mapped, every lane combed: session <= {SESSION_GOAL_S:.0f} s": every(
+            "rig_time_s", lambda v: v <= SESSION_GOAL_S, whole
+        ),
+    }
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:

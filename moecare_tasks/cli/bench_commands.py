@@ -273,7 +273,7 @@ def _bench_haircare(args: argparse.Namespace) -> int:
     rows = haircare.run_haircare_bench(config, out, print_progress)
     write_rows(args, rows, "Haircare: comb strokes on the map, on the prior alone and on the hair")
     print(haircare.format_table(rows))
-    return 0
+    return report_goals(haircare.goals(rows))
 
 
 def _bench_surface(args: argparse.Namespace) -> int:
