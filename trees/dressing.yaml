@@ -5,7 +5,7 @@
 tree: dressing
 config: ../configs/sim_dressing.yaml   # the simulated arm under a gown, unless --config is given
 parameters:
-  n_probes: 10              # probe budget (at most 10; 7 keep the session in 3 minutes, but too few to find the hand)
+  n_probes: 10              # probe budget (at most 10; 7 are too few to find the hand)
   max_failed_probes: 5      # a failed probe is skipped; the budget counts it
   variance_target: 1.0e-6   # m^2, stop early below this posterior variance
   force_limit_n: 3.0        # N, gentle on the arm under the gown (probing and dressing)
