@@ -85,6 +85,19 @@ def sleeve_figures(sleeve) -> dict[str, float]:
     return figures
 
 
+def tangle_figures(tangles) -> dict[str, float]:
+    """The hair's tangles over a run (the simulated rig's `tangles`), {} without them:
+    `n_catches_true` (fingertips caught), `n_tangles_combed_true` (tangles that gave way) and
+    `hair_max_pull_true_n` (the largest pull of a tangle, on the fingers and on the scalp)."""
+    if tangles is None:
+        return {}
+    return {
+        "n_catches_true": float(tangles.n_catches),
+        "n_tangles_combed_true": float(tangles.n_combed),
+        "hair_max_pull_true_n": tangles.max_pull_n,
+    }
+
+
 def error_picture(ground_truth, reconstruction, path: Path, max_error_mm: float = 10.0) -> None:
     """A PNG of the ground-truth surface coloured by its distance to the reconstruction (mm),
     seen from above and from the side."""
@@ -127,8 +140,11 @@ def evaluate_strokes(
     """The comb strokes against the truth, from the true contacts of the control steps while
     each stroke slid (`slide_s` of its record).
 
-    Returns keys `stroke_true_force_in_band_fraction` (true force within ±50% of `force_n`,
-    over the steps in true contact), `stroke_true_max_force_n`, `stroke_true_contact_fraction`
+    Returns keys `stroke_true_force_in_band_fraction` (the true force's normal part within
+    ±50% of `force_n`, over the steps in true contact; the whole force where its normal part
+    is not recorded), `stroke_true_max_force_n` (the whole force: normal, friction and the
+    tangles' pull), `stroke_true_max_drag_n` (its tangential part: friction and tangles),
+    `stroke_true_contact_fraction`
     (steps of the sliding in true contact), `stroke_scalp_distance_mm` (mean over those steps
     of the fingers' nearest contact point to the bald scalp), `stroke_scalp_within_3mm_fraction`
     and `scalp_coverage_true_fraction` (task-region vertices within `finger_width_m` of a true
@@ -142,11 +158,16 @@ def evaluate_strokes(
     figures = {"stroke_true_contact_fraction": len(records) / max(n_steps, 1)}
     if not records:
         return figures
-    force = np.array([np.linalg.norm(c.force_n) for c in records])
-    figures["stroke_true_force_in_band_fraction"] = float(
-        np.mean(np.abs(force - force_n) <= 0.5 * force_n)
+    total = np.array([c.force_n for c in records])
+    normal = np.array(
+        [c.force_n if c.normal_force_n is None else c.normal_force_n for c in records]
     )
-    figures["stroke_true_max_force_n"] = float(force.max())
+    pressed = np.linalg.norm(normal, axis=1)
+    figures["stroke_true_force_in_band_fraction"] = float(
+        np.mean(np.abs(pressed - force_n) <= 0.5 * force_n)
+    )
+    figures["stroke_true_max_force_n"] = float(np.linalg.norm(total, axis=1).max())
+    figures["stroke_true_max_drag_n"] = float(np.linalg.norm(total - normal, axis=1).max())
     truth = ground_truth.surface_base()
     shape = (np.asarray(truth.vertices), np.asarray(truth.faces))
     points = np.vstack([c.points_base_m for c in records])

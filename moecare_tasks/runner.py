@@ -24,7 +24,13 @@ from py_trees.common import Status
 
 from moecare_tasks.config import AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors
-from moecare_tasks.evaluation import error_picture, evaluate, evaluate_strokes, sleeve_figures
+from moecare_tasks.evaluation import (
+    error_picture,
+    evaluate,
+    evaluate_strokes,
+    sleeve_figures,
+    tangle_figures,
+)
 from moecare_tasks.observers import RunObserver
 from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
@@ -405,6 +411,8 @@ class Session:
         folder = self.folder
         contacts = np.vstack(folder.contacts) if folder.contacts else np.zeros((0, 3))
         for key, value in sleeve_figures(getattr(self.rig, "sleeve", None)).items():
+            folder.set_result(key, value)
+        for key, value in tangle_figures(getattr(self.rig, "tangles", None)).items():
             folder.set_result(key, value)
         try:
             for key, value in evaluate(ground_truth, folder.reconstruction, contacts).items():

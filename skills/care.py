@@ -31,6 +31,21 @@ from skills.poses import finger_axis_points
 IN_BAND = 0.5
 """A contact force within this fraction of the target counts as held."""
 PATH_STEP_M = 0.002
+RELEASED = 0.5
+"""A caught stroke is free again when the drag falls below this fraction of `catch_drag_n`."""
+
+
+def pressing_and_drag(skill: Skill, normal: np.ndarray, max_age_s: float) -> tuple[float, float]:
+    """The contact force's part along the surface's outward `normal` (pressing) and across it
+    (drag: friction, caught strands), N; each the larger of the wrist sensor's and the fresh
+    deformation estimate's (the skill declares keys.CONTACT_FORCE in READS)."""
+    forces = [np.asarray(skill.context.rig.arm.wrench().force_n, float)]
+    estimate = skill.read(keys.CONTACT_FORCE)
+    if estimate is not None and skill.context.rig.clock.now() - estimate[1] <= max_age_s:
+        forces.append(np.asarray(estimate[0], float))
+    along = [float(f @ normal) for f in forces]
+    drag = [float(np.linalg.norm(f - a * normal)) for f, a in zip(forces, along, strict=True)]
+    return max(0.0, *along), max(drag)
 
 
 def care_metrics(plan: CarePlan) -> dict[str, Any]:
@@ -54,6 +69,8 @@ def care_metrics(plan: CarePlan) -> dict[str, Any]:
         figures["scalp_coverage_fraction"] = covered_fraction(
             plan.surface_m, paths, plan.finger_width_m
         )
+        figures["n_catches"] = sum(r.get("n_catches", 0) for r in records)
+        figures["stroke_max_drag_n"] = max(r.get("max_drag_n", 0.0) for r in records)
     return figures
 
 
@@ -211,7 +228,15 @@ class Stroke(CareMotion):
     The slide is one continuous motion: every tick the target `lookahead_m` ahead on the
     lane, at the present depth, is streamed to the arm (`servo_linear`), which carries its
     speed into it; the TCP's speed is set so the fingertips move at `speed_mps` (on a convex
-    head the TCP, farther out, moves faster than the tips), within the rig's speed limit."""
+    head the TCP, farther out, moves faster than the tips), within the rig's speed limit.
+
+    The loop holds the force's part along the estimate's normal (pressing); its part across
+    the normal is the drag (the hair's friction, caught strands). A drag above `catch_drag_n`
+    is a catch: the fingers lift (at `max_depth_rate_mps`) and slow to `catch_speed_fraction`
+    of the speed until the drag falls below half of it, then go on without pressing deeper
+    for `catch_pass_m`, lifted over the tangle, before the loop presses back to the force. A
+    drag at `max_drag_n` stops the arm in the same tick and ends the stroke with the reason
+    (the tree's retract lifts the fingers out)."""
 
     NAME = "stroke"
     PHASE = "stroke"
@@ -248,6 +273,18 @@ class Stroke(CareMotion):
         "stall_s": Param(
             float, 3.0, "s", 0.1, 60.0, doc="in contact this long without progress ends it"
         ),
+        "catch_drag_n": Param(
+            float, 0.3, "N", 0.05, 3.0, doc="a drag across the normal above this is a catch"
+        ),
+        "max_drag_n": Param(
+            float, 1.0, "N", 0.1, 3.0, doc="largest drag: the stroke stops and ends there"
+        ),
+        "catch_speed_fraction": Param(
+            float, 0.25, "", 0.05, 1.0, doc="fraction of speed_mps while caught"
+        ),
+        "catch_pass_m": Param(
+            float, 0.01, "m", 0.0, 0.05, doc="go on lifted this far after a catch frees"
+        ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
         "condition_surface": CONDITION,
@@ -257,12 +294,22 @@ class Stroke(CareMotion):
         super().initialise()
         if self.outcome is not None:
             return
+        if self.params["catch_drag_n"] >= self.params["max_drag_n"]:
+            self.finish(
+                Status.FAILURE,
+                f"catch_drag_n {self.params['catch_drag_n']} N must be below max_drag_n "
+                f"{self.params['max_drag_n']} N",
+            )
+            return
         lane = self.lane
         self.s = self.flushed_s = self.progress_s = self.progress_t = 0.0
         self.aimed: tuple[float, np.ndarray] = (0.0, np.full(3, np.inf))  # s, its fingertip
         self.depth = -self.params["standoff_m"]
         self.force_n: float | None = None  # low-passed
-        self.max_force_n = 0.0
+        self.max_force_n = self.max_drag_n = 0.0
+        self.caught = False
+        self.n_catches = 0
+        self.pass_until_s = -1.0  # lane length up to which the fingers go on lifted
         self.lost_since: float | None = None
         self.last_t = self.context.rig.clock.now()
         self.samples: list[tuple[float, float, float, bool]] = []  # t, s, force, in contact
@@ -301,7 +348,8 @@ class Stroke(CareMotion):
             return self.finish(Status.FAILURE, f"arm fault: {state.fault}")
         now = context.rig.clock.now()
         dt, self.last_t = now - self.last_t, now
-        force_n = self.filtered_force(contact_force(self, params["max_age_s"])[0], dt)
+        pressing_n, drag_n = pressing_and_drag(self, self.lane.at(self.s)[1], params["max_age_s"])
+        force_n = self.filtered_force(pressing_n, dt)
         shape = self.read(keys.SHAPE)
         deflected = shape is not None and shape.deflection_m >= params["contact_deflection_m"]
         target = params["force_n"]
@@ -322,11 +370,34 @@ class Stroke(CareMotion):
                 return Status.RUNNING
         if self.stage == "lift":
             return Status.RUNNING if state.moving else self.finish(Status.SUCCESS, self.summary())
+        self.max_drag_n = max(self.max_drag_n, drag_n)
+        if drag_n >= params["max_drag_n"]:
+            self.stop_motion()
+            return self.finish(
+                Status.FAILURE,
+                f"caught: drag {drag_n:.2f} N reached the limit {params['max_drag_n']} N "
+                f"{1e3 * self.s:.0f} mm along the lane",
+            )
+        self.notice_catch(drag_n)
         return self.slide(state, now, dt, force_n, deflected)
+
+    def notice_catch(self, drag_n: float) -> None:
+        """A drag above `catch_drag_n` starts a catch; one below half of it frees the fingers,
+        which then go on lifted for `catch_pass_m`."""
+        params = self.params
+        if not self.caught and drag_n >= params["catch_drag_n"]:
+            self.caught = True
+            self.n_catches += 1
+            self.context.recorder.event("stroke_catch", drag_n=drag_n, along_m=self.s)
+        elif self.caught and drag_n < RELEASED * params["catch_drag_n"]:
+            self.caught = False
+            self.pass_until_s = self.s + params["catch_pass_m"]
+            self.context.recorder.event("stroke_freed", drag_n=drag_n, along_m=self.s)
 
     def slide(self, state: Any, now: float, dt: float, force_n: float, deflected: bool) -> Status:
         context, params, lane = self.context, self.params, self.lane
         target = params["force_n"]
+        easing = self.caught or self.s < self.pass_until_s  # lifted over a tangle: go on
         in_contact = force_n >= params["lost_fraction"] * target or deflected
         tip = fingertip(context, state.T_base_tcp)
         s_before = self.s
@@ -346,18 +417,22 @@ class Stroke(CareMotion):
             self.condition_surface(lane.at(self.s)[1])
         step = params["gain_m_per_ns"] * (target - force_n) * dt
         limit = params["max_depth_rate_mps"] * dt
+        if easing:  # caught: lift; passing over the tangle: press no deeper
+            step = -limit if self.caught else min(step, 0.0)
         self.depth = float(np.clip(self.depth + np.clip(step, -limit, limit),
                                    -params["standoff_m"], params["max_depth_m"]))  # fmt: skip
         if self.s >= lane.length_m - 1e-3:
             return self.lift()
         if self.s - self.progress_s >= 1e-3 or not in_contact:
             self.progress_s, self.progress_t = self.s, now
-        elif now - self.progress_t > params["stall_s"]:
+        if now - self.progress_t > params["stall_s"]:
             return self.finish(
                 Status.FAILURE,
                 f"no progress along the lane for {params['stall_s']:.0f} s in contact, "
                 f"{1e3 * self.s:.0f} mm along",
             )
+        if easing:
+            return self.go_on(state, params["catch_speed_fraction"] * params["speed_mps"])
         if in_contact:
             self.lost_since = None
         else:
@@ -369,11 +444,19 @@ class Stroke(CareMotion):
                     f"{1e3 * params['max_depth_m']:.0f} mm below the estimate",
                 )
         # Out of contact the progress holds and the fingers press deeper where they are.
-        ahead = min(lane.length_m, self.s + params["lookahead_m"]) if in_contact else self.s
+        if in_contact:
+            return self.go_on(state, params["speed_mps"])
+        return self.go_on(state, params["max_depth_rate_mps"], ahead_m=0.0)
+
+    def go_on(self, state: Any, speed_mps: float, ahead_m: float | None = None) -> Status:
+        """Stream the target `ahead_m` (`lookahead_m` when None) ahead along the lane at the
+        present depth, the fingertips at `speed_mps`."""
+        context, params, lane = self.context, self.params, self.lane
+        ahead_m = params["lookahead_m"] if ahead_m is None else ahead_m
+        ahead = min(lane.length_m, self.s + ahead_m)
         goal = lane_pose(context, lane, ahead, self.depth)
         self.aimed = (ahead, fingertip(context, goal))
-        speed = params["speed_mps"] if in_contact else params["max_depth_rate_mps"]
-        refused = self.stream(state.T_base_tcp, goal, speed)
+        refused = self.stream(state.T_base_tcp, goal, speed_mps)
         if refused:
             return self.finish(Status.FAILURE, f"{refused} ({1e3 * self.s:.0f} mm along)")
         self.keep_standoff(self.s)
@@ -441,6 +524,8 @@ class Stroke(CareMotion):
             "n_contact_steps": len(forces),
             "n_in_band_steps": int(in_band.sum()),
             "max_force_n": float(getattr(self, "max_force_n", 0.0)),
+            "max_drag_n": float(getattr(self, "max_drag_n", 0.0)),
+            "n_catches": getattr(self, "n_catches", 0),
             "slide_s": [times[0], times[-1]] if times else [],
             "contact_path_m": densified(np.array(getattr(self, "path", [])), PATH_STEP_M),
         }

@@ -342,6 +342,48 @@ class ArmShapeConfig:
 
 
 @dataclass(frozen=True)
+class HairTangleConfig:
+    """Tangles in the hair that catch a finger combing through it (`sim/hair_strands.py`),
+    seeded per head by the subject's seed.
+
+    Attributes:
+        n_tangles: tangles on the hair region (0: none).
+        nape_decay_m: denser towards the nape: a tangle's chance falls e-fold per this much
+            height above the region's lowest point (the nape hairline), m.
+        radius_m: a fingertip within this of a tangle's centre, along the scalp, catches it, m.
+        height_frac: range of a tangle's top above the bald scalp, as fractions of the hair
+            thickness; a fingertip deeper than that in the hair catches it, lifted above it
+            slips free.
+        stiffness_n_per_m: range of the pull per metre a caught fingertip is dragged, N/m.
+        strength_n: range of the pull at which a tangle gives way (combed out for good), N.
+    """
+
+    n_tangles: int = 0
+    nape_decay_m: float = 0.04
+    radius_m: float = 0.006
+    height_frac: tuple[float, float] = (0.4, 0.8)
+    stiffness_n_per_m: tuple[float, float] = (40.0, 120.0)
+    strength_n: tuple[float, float] = (0.3, 1.5)
+
+    def __post_init__(self) -> None:
+        if self.n_tangles < 0:
+            raise ValueError(f"subject.tangles.n_tangles must be >= 0, got {self.n_tangles}")
+        if not (self.nape_decay_m > 0 and self.radius_m > 0):
+            raise ValueError("subject.tangles.nape_decay_m and radius_m must be > 0")
+        ranges = {
+            "height_frac": (self.height_frac, 0.0, 1.0),
+            "stiffness_n_per_m": (self.stiffness_n_per_m, 0.0, np.inf),
+            "strength_n": (self.strength_n, 0.0, np.inf),
+        }
+        for name, ((low, high), least, most) in ranges.items():
+            if not least < low <= high <= most:
+                raise ValueError(
+                    f"subject.tangles.{name} must be a range (low, high) with "
+                    f"{least} < low <= high <= {most}, got {(low, high)}"
+                )
+
+
+@dataclass(frozen=True)
 class SubjectConfig:
     """The subject in front of the robot.
 
@@ -367,6 +409,7 @@ class SubjectConfig:
         friction_coefficient: Coulomb friction of the fingers on the subject's outer surface
             (hair, skin or gown; 0: frictionless). Lagged: it acts from the second control
             step of a contact on (see moe_model.ContactSpec).
+        tangles: tangles in the hair that catch a combing finger (none by default).
         hair_rgb: hair colour, RGB in [0, 1].
         skin_rgb: skin colour, RGB in [0, 1].
         gown_thickness_m: compressed fabric layer the fingers press through, m.
@@ -392,6 +435,7 @@ class SubjectConfig:
     hair_tip_strands: int = 3
     hair_tip_height_m: float = 0.02
     friction_coefficient: float = 0.0
+    tangles: HairTangleConfig = field(default_factory=HairTangleConfig)
     hair_rgb: tuple[float, float, float] = (0.22, 0.14, 0.09)
     skin_rgb: tuple[float, float, float] = SKIN_RGB
     gown_thickness_m: float = 0.0015

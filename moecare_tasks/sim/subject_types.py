@@ -22,21 +22,25 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class ContactRecord:
     """The true contact at one control step: contacting fine-surface vertices (base frame, m)
-    and the true contact force on the tool (base frame, N)."""
+    and the true contact force on the tool (base frame, N), all of it (friction, the hair's
+    tangles) and its normal part (friction and tangles left out; None where not known)."""
 
     stamp_s: float
     points_base_m: np.ndarray
     force_n: np.ndarray
+    normal_force_n: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
 class ToolTruth:
     """The fingers as simulated at the latest control step: both fingertips (base frame, m)
-    and the true contact force on the tool (base frame, N; zero out of contact)."""
+    and the true contact force on the tool (base frame, N; zero out of contact), all of it and
+    its normal part (as in ContactRecord)."""
 
     stamp_s: float
     fingertips_base_m: np.ndarray
     force_n: np.ndarray
+    normal_force_n: np.ndarray | None = None
 
 
 class GroundTruth:
@@ -77,9 +81,16 @@ class GroundTruth:
         v = self.surface.vertices[self.region_mask]
         return poses.apply(self.T_base_subject, v)
 
-    def record(self, stamp_s: float, points_base_m: np.ndarray, force_n: np.ndarray) -> None:
-        """Append the true contact of one step."""
-        self.contacts.append(ContactRecord(stamp_s, points_base_m.copy(), force_n.copy()))
+    def record(
+        self,
+        stamp_s: float,
+        points_base_m: np.ndarray,
+        force_n: np.ndarray,
+        normal_force_n: np.ndarray | None = None,
+    ) -> None:
+        """Append the true contact of one step (its force and the force's normal part)."""
+        normal = None if normal_force_n is None else normal_force_n.copy()
+        self.contacts.append(ContactRecord(stamp_s, points_base_m.copy(), force_n.copy(), normal))
 
 
 @dataclass(frozen=True)

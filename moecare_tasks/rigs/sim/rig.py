@@ -19,6 +19,7 @@ from moecare_tasks.rigs.sim.camera import FrameState, SimCamera
 from moecare_tasks.rigs.sim.config import SimRigConfig
 from moecare_tasks.rigs.sim.tendons import SimTendons
 from moecare_tasks.sim.camera import HairStrands, SceneMesh
+from moecare_tasks.sim.hair_strands import HairTangles, draw_tangles
 from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
 from moecare_tasks.sim.subject_types import ToolTruth
@@ -61,6 +62,8 @@ class SimRig:
         ground_truth: the subject's bald surface, task region and true contacts (evaluation only).
         sleeve: the gown sleeve handed to the fingers on an arm subject, its state the truth
             (evaluation only); None on other subjects or with `sleeve.enabled` false.
+        tangles: the hair's tangles that catch the fingertips (`subject.tangles`), their
+            state the truth (evaluation only); None without tangles or hair.
         variation: how the simulated MOE differs from its template (`config.variation`; all
             identity when off).
         safety_events: messages of force-ceiling trips.
@@ -143,6 +146,7 @@ class SimRig:
                 ArmAxis(subject.axis_m),
                 subject.T_base_subject,
             )
+        self.tangles = _tangles(subject, self.subject_config)
         tip = np.array([0.0, 0.0, float(self._model.rest_surface_m[:, 2].max()), 1.0])
         self._p_tcp_tip = (self.T_tcp_moe @ tip)[:3]
         self._update(0.0)
@@ -180,15 +184,19 @@ class SimRig:
             sleeve_tcp = self._pull_sleeve(T_base_tcp, result, dt_s)
             force_tcp = force_tcp + sleeve_tcp
             torque_tcp = torque_tcp + np.cross(self._p_tcp_tip, sleeve_tcp)
+        tips_base = poses.apply(T_base_moe, result.surface_m[self._tip_ids])
+        if self.tangles is not None:
+            pull_tcp, pull_torque_tcp = self._pull_tangles(T_base_tcp, tips_base)
+            force_tcp, torque_tcp = force_tcp + pull_tcp, torque_tcp + pull_torque_tcp
         self._raw_arm.sense(force_tcp, torque_tcp, dt_s)
         self.tendons.sense(result.tendon_tension_n)
         force_base = T_base_tcp[:3, :3] @ force_tcp
-        tips_base = poses.apply(T_base_moe, result.surface_m[self._tip_ids])
-        self.ground_truth.tool = ToolTruth(now, tips_base, force_base)
+        normal_force_base = T_base_moe[:3, :3] @ _normal_force(result)
+        self.ground_truth.tool = ToolTruth(now, tips_base, force_base, normal_force_base)
         if np.any(result.contact_label):
             points = result.surface_m[result.contact_label]
             points_base = poses.apply(T_base_moe, points)
-            self.ground_truth.record(now, points_base, force_base)
+            self.ground_truth.record(now, points_base, force_base, normal_force_base)
         self._catch_hair(result)
         if now >= self._next_frame_s - 1e-9:
             self.camera.capture(
@@ -214,6 +222,21 @@ class SimRig:
         force_base = self.sleeve.step(bool(held), tip_base, dt_s)
         self.sleeve.observe_finger_clearance(float(np.min(result.surface_distance_m)))
         return T_base_tcp[:3, :3].T @ force_base
+
+    def _pull_tangles(
+        self, T_base_tcp: np.ndarray, tips_base: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Step the tangles with the fingertips where they are; their pull on the tool, force
+        (N) and torque about the TCP (N m), TCP frame."""
+        subject = self._subject
+        T_subject_base = poses.invert(subject.T_base_subject)
+        tips_subject = poses.apply(T_subject_base, tips_base)
+        height_m, normal = subject.sdf(tips_subject)
+        pull_subject = self.tangles.step(tips_subject, height_m, normal)
+        R_tcp_subject = T_base_tcp[:3, :3].T @ subject.T_base_subject[:3, :3]
+        pull_tcp = pull_subject @ R_tcp_subject.T
+        tips_tcp = poses.apply(poses.invert(T_base_tcp), tips_base)
+        return pull_tcp.sum(axis=0), np.cross(tips_tcp, pull_tcp).sum(axis=0)
 
     def _catch_hair(self, result: SolveResult) -> None:
         """Catch new locks of hair around the fingers when they enter the hair; drop them when
@@ -363,6 +386,23 @@ class _VertexGroups:
         if near.any():
             bound[near] = sdf(points_m[near])[0]
         return bound
+
+
+def _normal_force(result: SolveResult) -> np.ndarray:
+    """The normal part of the subject's force on the fingers (its friction left out), MOE
+    frame, N (zero out of contact)."""
+    normal = result.state.normal_force_n
+    return np.zeros(3) if normal is None else normal.sum(axis=0)
+
+
+def _tangles(subject, config: SubjectConfig) -> HairTangles | None:
+    """The hair's tangles on a head or mesh under hair (None on others or without them)."""
+    if config.resolved_cover != "hair":
+        return None
+    truth = subject.ground_truth
+    vertices = np.asarray(truth.surface.vertices)[truth.region_mask]
+    normals = np.asarray(truth.surface.vertex_normals)[truth.region_mask]
+    return draw_tangles(config.tangles, vertices, normals, subject.layer_thickness_m, config.seed)
 
 
 def _fingertip_ids(rest_surface_m: np.ndarray) -> np.ndarray:
