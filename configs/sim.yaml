@@ -27,13 +27,20 @@ subject:
   kind: head                # head | arm | mesh (with `mesh: PATH`, metres)
   seed: 1
   hair_thickness_m: 0.005   # m, 0 = bald
+  # Hair on the silicone fingers: dry hair's reported friction coefficients are a few tenths
+  # (lower along the cuticle than against it), an elastomer counterface on the high side;
+  # 0.3 is taken (README: the simulator's hair). Lagged Coulomb friction in the finger solve.
+  friction_coefficient: 0.3
+  tangles:
+    n_tangles: 12           # knots that catch a combing finger, denser towards the nape
 perception:
   backend: moecare          # moecare (the pipeline) | mock (geometric stand-in)
   task: haircare
-  # The 5 mm hair's contact offset for the shipped network and the nominal template, measured
-  # on the head form (`moecare calibrate contact-offset --save FILE`); another hair, contact
-  # estimator or template refuses it: calibrate that one, or set this to null.
-  contact_offset: calibrations/contact_offset_hair_5mm.json
+  # The 5 mm hair's contact offset (friction 0.3) for the shipped network and the nominal
+  # template, measured on the head form (`moecare calibrate contact-offset --save FILE`);
+  # another hair, friction, contact estimator or template refuses it: calibrate that one, or
+  # set this to null (calibrations/contact_offset_hair_5mm.json: the frictionless hair).
+  contact_offset: calibrations/contact_offset_hair_5mm_friction_0.3.json
 run:
   out_root: runs
   max_duration_s: 3600      # s of rig time

@@ -1,8 +1,9 @@
 """The contact-offset calibration as a file the config names (`perception.contact_offset`).
 
-A contact offset holds for the contact estimator, the hair and the finger template it was
-measured with: the network's points lie elsewhere than the tip rule's, 5 mm of hair leaves more
-under a finger than none, and a calibrated template moves the fitted fingers. So the file
+A contact offset holds for the contact estimator, the hair (its thickness and its friction on
+the fingers) and the finger template it was measured with: the network's points lie elsewhere
+than the tip rule's, 5 mm of hair leaves more under a finger than none, fingers that stick to
+the hair press it deeper, and a calibrated template moves the fitted fingers. So the file
 records what it was made for, and a config that differs in any of them is refused.
 """
 
@@ -19,6 +20,9 @@ from moecare_tasks.run_folder import write_atomic
 CONTACT_OFFSET_FORMAT = "moecare-contact-offset/1"
 HAIR_TOLERANCE_M = 1e-4
 """Hair thicknesses closer than this are the same hair, m."""
+FRICTION_TOLERANCE = 0.01
+"""Friction coefficients closer than this are the same friction (a file without one was
+measured frictionless)."""
 
 
 def resolve(path: str | Path) -> Path:
@@ -49,6 +53,7 @@ def made_for(config: AppConfig) -> dict:
     return {
         "estimator": estimator,
         "hair_thickness_m": config.subject.hair_thickness_m,
+        "friction_coefficient": config.subject.friction_coefficient,
         "template": None if template is None else _digest(resolve(template)),
     }
 
@@ -73,6 +78,11 @@ def _mismatches(recorded: dict, wanted: dict) -> list[str]:
         HAIR_TOLERANCE_M
     ):
         out.append(f"hair {hair} m (this config: {wanted['hair_thickness_m']} m)")
+    friction = recorded.get("friction_coefficient", 0.0)
+    if not isinstance(friction, int | float) or abs(friction - wanted["friction_coefficient"]) > (
+        FRICTION_TOLERANCE
+    ):
+        out.append(f"friction {friction} (this config: {wanted['friction_coefficient']})")
     if recorded.get("template") != wanted["template"]:
         out.append(
             f"finger template {recorded.get('template') or 'nominal'} "
@@ -86,7 +96,7 @@ def load_contact_offset(path: str | Path, config: AppConfig) -> float:
 
     Raises:
         InputError: the file is missing or malformed, or was made for another estimator, hair
-            or finger template.
+            friction or finger template.
     """
     key = "perception.contact_offset"
     file = resolve(path)

@@ -1,5 +1,6 @@
 """Contact-offset calibrations as files the config names: applied, and refused when made for
-another contact estimator, hair or finger template."""
+another contact estimator, hair (thickness, friction) or finger template; a file that names no
+friction was measured frictionless."""
 
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ def test_the_named_file_sets_the_surface_models_offset(tmp_path):
     [
         ({"subject.hair_thickness_m": "0.0"}, "hair 0.005 m"),
         ({"perception.contact": "tip"}, "estimator"),
+        ({"subject.friction_coefficient": "0.0"}, "friction 0.3"),
     ],
 )
 def test_a_calibration_for_another_setup_is_refused(tmp_path, overrides, message):
@@ -43,6 +45,18 @@ def test_a_calibration_for_another_setup_is_refused(tmp_path, overrides, message
     with pytest.raises(InputError, match=message) as info:
         load_contact_offset(path, other)
     assert "made for another setup" in str(info.value)
+
+
+def test_a_file_without_friction_holds_for_frictionless_hair_only(tmp_path):
+    path = tmp_path / "hair.json"
+    frictionless = _config(**{"subject.friction_coefficient": "0.0"})
+    save_contact_offset(path, 0.0025, frictionless, {})
+    data = json.loads(path.read_text())
+    del data["made_for"]["friction_coefficient"]
+    path.write_text(json.dumps(data))
+    assert load_contact_offset(path, frictionless) == pytest.approx(0.0025)
+    with pytest.raises(InputError, match="friction 0.0"):
+        load_contact_offset(path, _config(**{"subject.friction_coefficient": "0.3"}))
 
 
 def test_a_calibration_for_another_template_is_refused(tmp_path):
