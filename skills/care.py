@@ -373,6 +373,11 @@ class Stroke(CareMotion):
         self.max_drag_n = max(self.max_drag_n, drag_n)
         if drag_n >= params["max_drag_n"]:
             self.stop_motion()
+            # The retract lifts straight out along the normal, not back to the lane (which
+            # would drag the strands along).
+            lifted = state.T_base_tcp.copy()
+            lifted[:3, 3] += (params["standoff_m"] + self.depth) * self.lane.at(self.s)[1]
+            self.write(keys.PROBE_STANDOFF, lifted)
             return self.finish(
                 Status.FAILURE,
                 f"caught: drag {drag_n:.2f} N reached the limit {params['max_drag_n']} N "

@@ -1,12 +1,14 @@
 """The care motions on the mock rig: comb lanes planned on the estimate, the stroke's force
 loop over a true surface that rises and falls under the estimate, a force spike mid-stroke,
-contact lost for good, and pats."""
+contact lost for good, the hair's drag (friction, a caught tangle) beside the pressing
+force, and pats."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from moecare_tasks.sim.hair_strands import HairTangles
 from moecare_tasks.testing import TreeSession
 from perception.care_paths import (
     advancing,
@@ -199,6 +201,89 @@ def test_contact_lost_for_good_ends_the_stroke_with_the_reason_and_lifts(tmp_pat
     assert "lost contact" in stroke["reason"] and "found none within 20 mm" in stroke["reason"]
     assert 0.0 < stroke["progress_m"] < stroke["length_m"]
     assert session.runner.rig.raw_arm.fingertip_m()[2] > CENTRE[2] + RADIUS - 0.05
+
+
+HAIR_M = 0.005  # the mock's sphere taken as 5 mm of hair over a scalp
+
+
+def hair_drag(session: TreeSession, tangle=None, friction: float = 0.0, after_s: float = 9.0):
+    """Add to the mock's sphere the hair's friction (`friction` times the pressing force,
+    against the motion, along the sphere) and, `after_s` into the stroke (sliding), a tangle
+    at the fingertip: `tangle` (top above the scalp m, stiffness N/m, strength N). Returns
+    the dict that holds the tangles once made."""
+    arm = session.runner.rig.raw_arm
+    plain = arm.contact_force_n
+    held: dict = {}
+    session.on_start("stroke", lambda s: held.setdefault("at", s.runner.rig.clock.now() + after_s))
+
+    def force() -> np.ndarray:
+        tip = arm.fingertip_m()
+        offset = tip - CENTRE
+        normal = offset / np.linalg.norm(offset)
+        height = np.linalg.norm(offset) - (RADIUS - HAIR_M)
+        total = plain()
+        if friction and arm.motion is not None and total @ normal > 0:
+            along = arm.motion[1] - arm.motion[0]
+            along -= (along @ normal) * normal
+            if np.linalg.norm(along) > 1e-9:
+                total = total - friction * (total @ normal) * along / np.linalg.norm(along)
+        if tangle is not None and "at" in held and arm.clock.now() >= held["at"]:
+            if "tangles" not in held:
+                top, stiffness, strength = tangle
+                held["tangles"] = HairTangles([tip], [normal], [0.006], [top], [stiffness],
+                                              [strength])  # fmt: skip
+            total = total + held["tangles"].step(tip[None], [height], normal[None])[0]
+        return total
+
+    arm.contact_force_n = force
+    return held
+
+
+def test_the_loop_holds_the_pressing_force_and_reports_the_drag_apart(tmp_path):
+    session = quick_session(tmp_path)
+    hair_drag(session, friction=0.4)
+    assert session.run() == "success"
+    metrics = session.metrics
+    (stroke,) = metrics["strokes"]
+    assert stroke["ok"], stroke["reason"]
+    assert metrics["stroke_force_in_band_fraction"] >= 0.9
+    assert metrics["n_catches"] == 0
+    assert 0.15 < metrics["stroke_max_drag_n"] < 0.3  # 0.4 of the 0.5 N pressed
+    # Pressed to 0.5 N along the normal (2.5 mm into the sphere), not to 0.5 N in all.
+    path = np.asarray(stroke["contact_path_m"])
+    depth = RADIUS - np.linalg.norm(path - CENTRE, axis=1)
+    assert np.median(depth) == pytest.approx(0.5 / STIFFNESS, abs=2e-4)
+
+
+def test_a_caught_tangle_is_noticed_and_the_stroke_lifts_over_it_and_goes_on(tmp_path):
+    session = quick_session(tmp_path)
+    held = hair_drag(session, tangle=(0.004, 60.0, 0.8))
+    assert session.run() == "success"
+    metrics = session.metrics
+    (stroke,) = metrics["strokes"]
+    assert stroke["ok"], stroke["reason"]
+    assert metrics["n_catches"] == stroke["n_catches"] >= 1
+    assert 0.3 <= metrics["stroke_max_drag_n"] < 1.0
+    assert held["tangles"].n_catches >= 1 and held["tangles"].max_pull_n < 1.0
+    names = [e["event"] for e in session.events]
+    assert names.index("stroke_catch") < names.index("stroke_freed")
+    assert metrics["stroke_contact_fraction"] > 0.8
+
+
+def test_a_tangle_that_holds_stops_the_stroke_at_the_drag_limit_and_lifts(tmp_path):
+    session = quick_session(tmp_path)
+    held = hair_drag(session, tangle=(0.02, 60.0, 5.0))  # 20 mm tall, 5 N strong: it holds
+    session.run()
+    (stroke,) = session.metrics["strokes"]
+    assert not stroke["ok"] and "caught: drag" in stroke["reason"]
+    assert "the limit 1.0 N" in stroke["reason"]
+    # Never pulled harder than the limit (but by one tick's growth).
+    assert 0.95 < held["tangles"].max_pull_n <= 1.0 + 0.02
+    ended = next(e for e in session.events if e["event"] == "stroke_end")
+    commands = session.runner.rig.raw_arm.commands
+    assert ("stop", pytest.approx(ended["t_s"], abs=0.021)) in commands
+    tip = session.runner.rig.raw_arm.fingertip_m()
+    assert np.linalg.norm(tip - CENTRE) - RADIUS > 0.02  # lifted out
 
 
 def test_head_pat_pats_each_point_to_its_force(tmp_path):

@@ -35,7 +35,7 @@ def test_the_named_file_sets_the_surface_models_offset(tmp_path):
     [
         ({"subject.hair_thickness_m": "0.0"}, "hair 0.005 m"),
         ({"perception.contact": "tip"}, "estimator"),
-        ({"subject.friction_coefficient": "0.0"}, "friction 0.3"),
+        ({"subject.friction_coefficient": "0.0"}, r"friction 0\.3"),
     ],
 )
 def test_a_calibration_for_another_setup_is_refused(tmp_path, overrides, message):
@@ -55,7 +55,7 @@ def test_a_file_without_friction_holds_for_frictionless_hair_only(tmp_path):
     del data["made_for"]["friction_coefficient"]
     path.write_text(json.dumps(data))
     assert load_contact_offset(path, frictionless) == pytest.approx(0.0025)
-    with pytest.raises(InputError, match="friction 0.0"):
+    with pytest.raises(InputError, match=r"friction 0\.0"):
         load_contact_offset(path, _config(**{"subject.friction_coefficient": "0.3"}))
 
 
