@@ -36,16 +36,18 @@ RELEASED = 0.5
 
 
 def pressing_and_drag(skill: Skill, normal: np.ndarray, max_age_s: float) -> tuple[float, float]:
-    """The contact force's part along the surface's outward `normal` (pressing) and across it
-    (drag: friction, caught strands), N; each the larger of the wrist sensor's and the fresh
-    deformation estimate's (the skill declares keys.CONTACT_FORCE in READS)."""
-    forces = [np.asarray(skill.context.rig.arm.wrench().force_n, float)]
+    """The contact force's part along the surface's outward `normal` (pressing: the larger of
+    the wrist sensor's and the fresh deformation estimate's) and the wrist sensor's part
+    across it (drag: friction, caught strands), N (the skill declares keys.CONTACT_FORCE in
+    READS). The deformation estimate's part across the normal is its direction's error more
+    than a drag (on a frictionless stroke it reads up to twice the catch threshold)."""
+    wrist = np.asarray(skill.context.rig.arm.wrench().force_n, float)
+    along = float(wrist @ normal)
+    drag = float(np.linalg.norm(wrist - along * normal))
     estimate = skill.read(keys.CONTACT_FORCE)
     if estimate is not None and skill.context.rig.clock.now() - estimate[1] <= max_age_s:
-        forces.append(np.asarray(estimate[0], float))
-    along = [float(f @ normal) for f in forces]
-    drag = [float(np.linalg.norm(f - a * normal)) for f, a in zip(forces, along, strict=True)]
-    return max(0.0, *along), max(drag)
+        along = max(along, float(np.asarray(estimate[0], float) @ normal))
+    return max(0.0, along), drag
 
 
 def care_metrics(plan: CarePlan) -> dict[str, Any]:
@@ -230,13 +232,13 @@ class Stroke(CareMotion):
     speed into it; the TCP's speed is set so the fingertips move at `speed_mps` (on a convex
     head the TCP, farther out, moves faster than the tips), within the rig's speed limit.
 
-    The loop holds the force's part along the estimate's normal (pressing); its part across
-    the normal is the drag (the hair's friction, caught strands). A drag above `catch_drag_n`
-    is a catch: the fingers lift (at `max_depth_rate_mps`) and slow to `catch_speed_fraction`
-    of the speed until the drag falls below half of it, then go on without pressing deeper
-    for `catch_pass_m`, lifted over the tangle, before the loop presses back to the force. A
-    drag at `max_drag_n` stops the arm in the same tick and ends the stroke with the reason
-    (the tree's retract lifts the fingers out)."""
+    The loop holds the force's part along the estimate's normal (pressing); the wrist
+    sensor's part across the normal is the drag (the hair's friction, caught strands). A drag
+    above `catch_drag_n` is a catch: the fingers lift (at `max_depth_rate_mps`) and slow to
+    `catch_speed_fraction` of the speed until the drag falls below half of it, then go on
+    without pressing deeper for `catch_pass_m`, lifted over the tangle, before the loop
+    presses back to the force. A drag at `max_drag_n` stops the arm in the same tick and ends
+    the stroke with the reason (the tree's retract lifts the fingers straight out)."""
 
     NAME = "stroke"
     PHASE = "stroke"
@@ -274,7 +276,7 @@ class Stroke(CareMotion):
             float, 3.0, "s", 0.1, 60.0, doc="in contact this long without progress ends it"
         ),
         "catch_drag_n": Param(
-            float, 0.3, "N", 0.05, 3.0, doc="a drag across the normal above this is a catch"
+            float, 0.4, "N", 0.05, 3.0, doc="a drag across the normal above this is a catch"
         ),
         "max_drag_n": Param(
             float, 1.0, "N", 0.1, 3.0, doc="largest drag: the stroke stops and ends there"
