@@ -412,8 +412,11 @@ class Stroke(CareMotion):
         # Where the lane turns back near itself the nearest point can lag: the fingertips
         # near the streamed target's have come that far.
         ahead_s, ahead_tip = self.aimed
-        if np.linalg.norm(tip - ahead_tip) < 0.5 * params["lookahead_m"]:
+        near_m = np.linalg.norm(tip - ahead_tip)
+        if near_m < 0.5 * params["lookahead_m"]:
             self.s = max(self.s, ahead_s - 0.5 * params["lookahead_m"])
+        if ahead_s >= lane.length_m and near_m < 1e-3 and in_contact:
+            self.s = lane.length_m  # at the lane's end (pressed in, it can lie nearer before it)
         if in_contact:
             self.record_step(now, force_n, self.s - s_before, tip)
         else:
