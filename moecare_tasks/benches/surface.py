@@ -44,6 +44,11 @@ METHODS = ("gp_prior", "gp_sphere", "sphere")
 _SELECTION = {"active": "variance", "fixed": "fixed"}
 
 
+FRICTIONLESS_HAIR = ("subject.friction_coefficient=0.0", "subject.tangles.n_tangles=0")
+"""The heads' hair as the bench's figures have always been taken: frictionless, no tangles
+(the default config's friction 0.3 has a contact offset of its own; README: haircare)."""
+
+
 @dataclass(frozen=True)
 class SurfaceBenchConfig:
     """Settings of the surface bench.
@@ -137,6 +142,7 @@ def run_spec(subject: str, strategy: str, config: SurfaceBenchConfig) -> RunSpec
         own = (
             f"subject.seed={config.head_seed}",
             f"subject.hair_thickness_m={hair}",
+            *FRICTIONLESS_HAIR,
             f"perception.contact_offset={offset}",
         )
     varied = variation_settings(config)
@@ -177,6 +183,7 @@ def calibrate_first(config: SurfaceBenchConfig, out_dir: Path) -> SurfaceBenchCo
         settings = [
             "n_probes=8",
             f"subject.hair_thickness_m={config.wig_thickness_m}",
+            *FRICTIONLESS_HAIR,
             *variation_settings(config),
         ]
         calibrate_contact_offset("map_scalp", sim, settings, out_dir / "offset-wig", _show, offset)
