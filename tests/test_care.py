@@ -367,3 +367,15 @@ def test_the_haircare_bench_goals_hold_the_mapped_rows_and_the_whole_session_onl
         "mapped, every lane combed: coverage >= 80%",
         "mapped, every lane combed: session <= 300 s",
     ]
+
+
+def test_the_haircare_benchs_hair_surface_projects_onto_the_hair():
+    import trimesh
+
+    from moecare_tasks.benches.haircare import HairSurfaceView
+
+    view = HairSurfaceView.__new__(HairSurfaceView)  # the projection alone, on a sphere
+    view._hair, view._scene = trimesh.creation.icosphere(subdivisions=4, radius=0.1), None
+    points, normals = view.project_to_surface(np.array([[0.2, 0.0, 0.0], [0.0, 0.03, 0.0]]))
+    np.testing.assert_allclose(np.linalg.norm(points, axis=1), 0.1, atol=1e-3)
+    np.testing.assert_allclose(normals, [[1, 0, 0], [0, 1, 0]], atol=0.05)

@@ -134,6 +134,7 @@ class HairSurfaceView:
         vertices = np.asarray(self._hair.vertices)
         inside = task(np.asarray(bald.vertices))
         self._region = (vertices[inside], normals[inside])
+        self._scene: Any = None
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._service, name)
@@ -142,9 +143,20 @@ class HairSurfaceView:
         return self._region[0].copy(), self._region[1].copy()
 
     def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        points = np.asarray(points_base_m, float).reshape(-1, 3)
-        closest, _, faces = trimesh.proximity.closest_point(self._hair, points)
-        return closest, np.asarray(self._hair.face_normals)[faces]
+        # open3d's closest points: trimesh's need rtree, which is not a dependency.
+        import open3d as o3d
+
+        if self._scene is None:
+            self._scene = o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles(
+                o3d.core.Tensor(np.asarray(self._hair.vertices, np.float32)),
+                o3d.core.Tensor(np.asarray(self._hair.faces, np.uint32)),
+            )
+        points = np.asarray(points_base_m, np.float32).reshape(-1, 3)
+        closest = self._scene.compute_closest_points(o3d.core.Tensor(points), nthreads=1)
+        faces = closest["primitive_ids"].numpy().astype(np.int64)
+        normals = np.asarray(self._hair.face_normals)[faces]
+        return closest["points"].numpy().astype(np.float64), normals
 
 
 def haircare_parameters() -> str:
