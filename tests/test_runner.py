@@ -356,3 +356,23 @@ def test_a_candidate_whose_way_down_meets_the_surface_estimate_is_skipped(mock_s
     assert len(targets) == 3
     # The way down keeps the whole finger axis on this side of the wall.
     assert np.all(targets[:, 0] < wall_x)
+
+
+@pytest.mark.parametrize("tree", ["haircare", "map_scalp", "head_pat", "dressing"])
+def test_the_shipped_trees_load_within_the_real_rigs_limits_once_told_them(tree):
+    from moecare_tasks.config import REPO_ROOT, load_config
+    from moecare_tasks.errors import InputErrors
+    from moecare_tasks.runner import check_against_rig
+    from moecare_tasks.tree_loader import load_tree
+
+    path = REPO_ROOT / "trees" / f"{tree}.yaml"
+    config = load_config(REPO_ROOT / "configs" / "real.yaml")
+    with pytest.raises(InputErrors):  # the defaults are the simulated rig's limits
+        check_against_rig(load_tree(path), config)
+    limits = config.rig.limits
+    told = {
+        "travel_speed_mps": str(limits.speed_mps),
+        "travel_accel_mps2": str(limits.accel_mps2),
+        "max_sensor_age_s": str(limits.sensor_max_age_s),
+    }
+    check_against_rig(load_tree(path, told), config)

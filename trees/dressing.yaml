@@ -13,6 +13,7 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s between probes (the rig's limit)
   travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
+  max_sensor_age_s: 0.5     # s, readings older than this fail the guards
   near_speed_mps: 0.03      # m/s, the approach near the surface estimate
   press_speed_mps: 0.01     # m/s
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
@@ -40,6 +41,7 @@ root:
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
           travel_accel_mps2: $travel_accel_mps2
+          max_sensor_age_s: $max_sensor_age_s
           via_home: false           # straight across where the way is clear (down onto the arm)
           approach_m: 0.0
           near_clearance_m: 0.04
@@ -60,3 +62,4 @@ root:
           backoff_force_n: $backoff_force_n
           travel_speed_mps: $travel_speed_mps
           travel_accel_mps2: $travel_accel_mps2
+          max_sensor_age_s: $max_sensor_age_s

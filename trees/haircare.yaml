@@ -12,6 +12,7 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
+  max_sensor_age_s: 0.5     # s, readings older than this fail the guards
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
   stroke_force_n: 0.3       # N, the contact force the strokes hold (gentle: the fingertips
                             # through the hair onto the scalp, far under the 3 N limit)
@@ -41,6 +42,7 @@ root:
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
           travel_accel_mps2: $travel_accel_mps2
+          max_sensor_age_s: $max_sensor_age_s
       - skill: reconstruct_surface
         name: reconstruct_map
         with: {min_contacts: $min_contacts}
@@ -68,6 +70,7 @@ root:
                             standoff_m: $standoff_m
                             travel_speed_mps: $travel_speed_mps
                             travel_accel_mps2: $travel_accel_mps2
+                            max_sensor_age_s: $max_sensor_age_s
                             condition_surface: $comb_updates_map
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}

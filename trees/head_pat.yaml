@@ -9,6 +9,7 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s
   travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
+  max_sensor_age_s: 0.5     # s, readings older than this fail the guards
   n_pats: 6                 # pats planned over the hair region
   pat_force_n: 0.5          # N
   hold_s: 0.5               # s, rest at the force
@@ -33,6 +34,7 @@ root:
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
           travel_accel_mps2: $travel_accel_mps2
+          max_sensor_age_s: $max_sensor_age_s
       - skill: plan_pats
         with: {n_pats: $n_pats, standoff_m: $standoff_m}
       - succeed:
@@ -57,6 +59,7 @@ root:
                             standoff_m: $standoff_m
                             travel_speed_mps: $travel_speed_mps
                             travel_accel_mps2: $travel_accel_mps2
+                            max_sensor_age_s: $max_sensor_age_s
       - skill: save_results
       - skill: move_home
         with: {speed_mps: $travel_speed_mps, accel_mps2: $travel_accel_mps2}

@@ -12,6 +12,7 @@ parameters:
   standoff_m: 0.03          # m
   travel_speed_mps: 0.1     # m/s, free-space travel (slowed near the surface estimate)
   travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
+  max_sensor_age_s: 0.5     # s, readings older than this fail the guards
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
 subtrees:
   mapping: subtrees/mapping.yaml
@@ -33,6 +34,7 @@ root:
           standoff_m: $standoff_m
           travel_speed_mps: $travel_speed_mps
           travel_accel_mps2: $travel_accel_mps2
+          max_sensor_age_s: $max_sensor_age_s
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

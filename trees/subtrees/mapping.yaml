@@ -21,6 +21,7 @@ parameters:
   press_speed_mps: 0.01     # m/s, the press where contact may come (it stops at the first deflection)
   free_press_speed_mps: 0.02    # m/s, the press where the estimate leaves the fingers clear
   press_clearance_std: 1.0  # standard deviations of the estimate the press and approach allow for
+  max_sensor_age_s: 0.5     # s, readings older than this fail the guards
   region: task              # where to probe: the task region or a part of it (`moecare skills`)
 subtrees:
   probe_cycle: probe_cycle.yaml
@@ -57,3 +58,4 @@ root:
                         free_press_speed_mps: $free_press_speed_mps
                         press_clearance_std: $press_clearance_std
                         region: $region
+                        max_sensor_age_s: $max_sensor_age_s

@@ -52,7 +52,8 @@ root:
                                 - skill: estimate_shape
                                 - skill: estimate_contact
                       - skill: pat
-                        with: {force_n: $force_n, hold_s: $hold_s, standoff_m: $standoff_m}
+                        with: {force_n: $force_n, hold_s: $hold_s, standoff_m: $standoff_m,
+                               max_age_s: $max_sensor_age_s}
           cleanup:
             skill: retract
             name: lift

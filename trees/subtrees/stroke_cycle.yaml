@@ -10,7 +10,7 @@ parameters:
   speed_mps: 0.02           # m/s, along the lane
   standoff_m: 0.03          # m, fingertip clearance above a lane's start
   travel_speed_mps: 0.1     # m/s
-  travel_accel_mps2: 0.5    # m/s^2, the travel to the lane and the lift (the rig's limit)
+  travel_accel_mps2: 0.5    # m/s^2, the travel, the stroke's streamed targets, the lift
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
   condition_surface: true   # the stroke's contacts condition the surface model
 root:
@@ -60,6 +60,8 @@ root:
                           speed_mps: $speed_mps
                           standoff_m: $standoff_m
                           condition_surface: $condition_surface
+                          max_age_s: $max_sensor_age_s
+                          accel_mps2: $travel_accel_mps2
           cleanup:
             skill: retract
             name: lift
