@@ -278,15 +278,13 @@ def _rise_or_back_off(start: np.ndarray, goal: np.ndarray) -> bool:
     return length < 1e-9 or any(along)
 
 
-def can_take(rig: Any, legs: list[Leg]) -> bool:
-    """Whether every leg ends inside the rig's workspace box (a straight line between two
-    points in a box stays in it) and the arm accepts the legs from where it is."""
+def can_take(arm: Any, legs: list[Leg]) -> bool:
+    """Whether the arm accepts the legs from where it is (the rig's arm also keeps every
+    leg's end inside its workspace box)."""
     if not legs:
         return True
-    if not all(rig.limits.in_workspace(leg.pose[:3, 3]) for leg in legs):
-        return False
     moves = [(leg.pose, leg.joint) for leg in legs]
-    return bool(rig.arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
+    return bool(arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
 
 
 @register
@@ -310,7 +308,7 @@ class MoveHome(MotionSkill):
         legs = [leg for leg in (lift, Leg(home, joint=True)) if leg is not None]
         # Where the arm cannot rise straight up (a stopped motion may leave it beside a
         # singularity), the joint move alone brings it home.
-        if lift is not None and not can_take(self.context.rig, legs):
+        if lift is not None and not can_take(self.context.rig.arm, legs):
             return legs[1:]
         return legs
 
@@ -404,7 +402,7 @@ class Probe(MotionSkill):
             if not params["via_home"]:
                 approach_m = params["approach_m"]
                 direct = transit_legs(here, standoff, home, False, approach_m)
-                if can_take(context.rig, direct):
+                if can_take(context.rig.arm, direct):
                     legs = direct
                 ways = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
                 ways.append(transit_legs(here, standoff, home, False, approach_m, True))
@@ -415,7 +413,7 @@ class Probe(MotionSkill):
                         if path_length_m(here, way) <= path_length_m(here, legs)
                         and across_clearance_m(here, way, clearance, fingers)
                         >= params["hop_clearance_m"]
-                        and can_take(context.rig, way)
+                        and can_take(context.rig.arm, way)
                     ),
                     legs,
                 )

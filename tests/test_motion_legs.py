@@ -134,9 +134,11 @@ def test_a_way_with_a_leg_outside_the_workspace_is_not_taken():
     from types import SimpleNamespace
 
     from moecare_tasks.rigs.interfaces import SafetyLimits
+    from moecare_tasks.rigs.safety import SafeArm
 
-    arm = SimpleNamespace(can_reach=lambda pose, joint=False, via=(): True)
+    inner = SimpleNamespace(can_reach=lambda pose, joint=False, via=(): True)
     limits = SafetyLimits(workspace_min_m=(-0.5, -0.5, 0.0), workspace_max_m=(0.5, 0.5, 0.5))
-    rig = SimpleNamespace(arm=arm, limits=limits)
-    assert can_take(rig, [Leg(at(0.3)), Leg(at(0.2, 0.4))])
-    assert not can_take(rig, [Leg(at(0.3, 0.6)), Leg(at(0.2, 0.4))])
+    arm = SafeArm(inner, limits)  # every backend's arm is wrapped so
+    assert can_take(arm, [Leg(at(0.3)), Leg(at(0.2, 0.4))])
+    assert not can_take(arm, [Leg(at(0.3, 0.6)), Leg(at(0.2, 0.4))])
+    assert not can_take(arm, [Leg(at(0.3)), Leg(at(0.2, 0.6))])

@@ -32,9 +32,11 @@ class SafeArm:
         joint: bool = False,
         via: Sequence[tuple[np.ndarray, bool]] = (),
     ) -> bool:
-        return self.limits.in_workspace(T_base_tcp[:3, 3]) and self.inner.can_reach(
-            T_base_tcp, joint, via
-        )
+        """The inner arm's answer, and every leg's end inside the workspace box (as each move
+        is refused otherwise; a straight line between two points in the box stays in it)."""
+        ends = [pose for pose, _ in via] + [T_base_tcp]
+        inside = all(self.limits.in_workspace(np.asarray(T)[:3, 3]) for T in ends)
+        return inside and self.inner.can_reach(T_base_tcp, joint, via)
 
     def _check(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
         """Refuse a move beyond the limits (MotionRefused)."""
