@@ -15,7 +15,9 @@ its rows). The arrays, all in the base frame, loadable with `numpy.load` without
   where no estimate is fresh.
 
 On a simulated rig the truth is kept apart in its own arrays: `fingertips_true_base_m`
-(T, 2, 3) and `force_true_n` (T, 3), the true contact force on the tool.
+(T, 2, 3), `force_true_n` (T, 3), the true contact force on the tool, and
+`force_true_normal_n` (T, 3), its normal part (friction and the hair's tangles left out; the
+whole force where the simulator does not tell them apart).
 """
 
 from __future__ import annotations
@@ -121,8 +123,10 @@ class TrajectoryRecorder:
             tool = rig.ground_truth.tool
             tips = np.full((2, 3), np.nan) if tool is None else tool.fingertips_base_m
             force = np.full(3, np.nan) if tool is None else tool.force_n
+            normal = force if tool is None or tool.normal_force_n is None else tool.normal_force_n
             self._append("fingertips_true_base_m", np.asarray(tips, float).copy())
             self._append("force_true_n", np.asarray(force, float).copy())
+            self._append("force_true_normal_n", np.asarray(normal, float).copy())
 
     def _fitted_tips(self, session: Session, T_base_tcp: np.ndarray) -> np.ndarray:
         shape = session.watched(keys.SHAPE)

@@ -224,11 +224,19 @@ def hop_legs(here: np.ndarray, standoff: np.ndarray, approach_m: float) -> list[
     return [last, [Leg(translated_along_tool_z(here, -approach_m)), *last]]
 
 
-def path_length_m(T_start: np.ndarray, legs: list[Leg]) -> float:
-    """The legs' length as straight lines between their ends (a joint move's TCP path is no
-    shorter), m."""
-    ends = [T_start, *(leg.pose for leg in legs)]
-    return sum(position_error_m(a, b) for a, b in pairwise(ends))
+def duration_s(T_start: np.ndarray, legs: list[Leg], speed_mps: float, accel_mps2: float) -> float:
+    """The legs' time as straight lines between their ends, each from rest to rest at its
+    speed (`speed_mps` where the leg names none) and `accel_mps2`, s."""
+    total, previous = 0.0, T_start
+    for leg in legs:
+        length = position_error_m(previous, leg.pose)
+        speed = speed_mps if leg.speed_mps is None else leg.speed_mps
+        if length < speed**2 / accel_mps2:  # never at full speed: accelerate, then brake
+            total += 2.0 * np.sqrt(length / accel_mps2)
+        else:
+            total += length / speed + speed / accel_mps2
+        previous = leg.pose
+    return total
 
 
 def least_clearance_m(
@@ -323,11 +331,14 @@ class Probe(MotionSkill):
     the subject cuts through it, and no turn crosses a wrist singularity (a joint move
     straight from one side to the other can swing the arm out of the workspace).
 
-    Without `via_home`, it hops straight across instead (to `approach_m` back along the
-    approach, after backing off as far from where it is if it must) when that way is shorter
-    and keeps the fingers `hop_clearance_m` clear of the estimate, less `clearance_std` of its
-    standard deviations, all along: between probes on the same side of the subject there is
-    no need to rise to the home height.
+    Without `via_home`, it takes the quickest way the arm accepts (by `duration_s`, slow
+    stretches included) among: the transit without the home pose, joint or straight across at
+    the home height; a hop straight across (to `approach_m` back along the approach, after
+    backing off as far from where it is if it must); and the transits after that back-off
+    (beside the subject a straight rise would skim it, slowly). A way straight across is
+    taken only where it keeps the fingers `hop_clearance_m` clear of the estimate, less
+    `clearance_std` of its standard deviations, all along: between probes on the same side of
+    the subject there is no need to rise to the home height.
 
     Wherever a straight leg brings the fingers within `near_clearance_m` of the surface
     estimate, less `clearance_std` of its standard deviations, it slows to `near_speed_mps`:
@@ -394,31 +405,39 @@ class Probe(MotionSkill):
         def fingers(T: np.ndarray) -> np.ndarray:
             return finger_axis_points(T, context.T_tcp_moe, context.finger_length_m)
 
+        def slowed(legs: list[Leg]) -> list[Leg]:
+            return slowed_near_surface(
+                here, legs, clearance, fingers, params["near_clearance_m"], params["near_speed_mps"]
+            )
+
         if not params["transit"]:
-            legs = [Leg(standoff)]
-        else:
-            home = np.asarray(context.home_T_base_tcp, float)
-            legs = transit_legs(here, standoff, home, via_home=True)
-            if not params["via_home"]:
-                approach_m = params["approach_m"]
-                direct = transit_legs(here, standoff, home, False, approach_m)
-                if can_take(context.rig.arm, direct):
-                    legs = direct
-                ways = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
-                ways.append(transit_legs(here, standoff, home, False, approach_m, True))
-                legs = next(
-                    (
-                        way
-                        for way in ways
-                        if path_length_m(here, way) <= path_length_m(here, legs)
-                        and across_clearance_m(here, way, clearance, fingers)
-                        >= params["hop_clearance_m"]
-                        and can_take(context.rig.arm, way)
-                    ),
-                    legs,
-                )
-        return slowed_near_surface(
-            here, legs, clearance, fingers, params["near_clearance_m"], params["near_speed_mps"]
+            return slowed([Leg(standoff)])
+        home = np.asarray(context.home_T_base_tcp, float)
+        through_home = transit_legs(here, standoff, home, via_home=True)
+        if params["via_home"]:
+            return slowed(through_home)
+        approach_m = params["approach_m"]
+        # Joint moves across at the home height, taken to be clear of the subject; the
+        # straight ways are taken only where the estimate says they are.
+        ways = [transit_legs(here, standoff, home, False, approach_m)]
+        straight = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
+        straight.append(transit_legs(here, standoff, home, False, approach_m, True))
+        if approach_m > 0:  # backed off first: beside the subject a rise would skim it
+            backed = translated_along_tool_z(here, -approach_m)
+            ways.append([Leg(backed), *transit_legs(backed, standoff, home, False, approach_m)])
+            straight.append(
+                [Leg(backed), *transit_legs(backed, standoff, home, False, approach_m, True)]
+            )
+        ways += [
+            way
+            for way in straight
+            if across_clearance_m(here, way, clearance, fingers) >= params["hop_clearance_m"]
+        ]
+        taken = [slowed(way) for way in ways if can_take(context.rig.arm, way)]
+        if not taken:
+            return slowed(through_home)
+        return min(
+            taken, key=lambda way: duration_s(here, way, params["speed_mps"], params["accel_mps2"])
         )
 
     def phase(self) -> str:

@@ -11,9 +11,9 @@ from skills.motion import (
     Leg,
     across_clearance_m,
     can_take,
+    duration_s,
     hop_legs,
     least_clearance_m,
-    path_length_m,
     slowed_near_surface,
 )
 from skills.poses import interpolated_poses
@@ -87,7 +87,7 @@ def test_a_hop_comes_in_along_the_approach_and_backs_off_only_in_its_second_way(
     direct, backed_off = hop_legs(here, standoff, 0.05)
     np.testing.assert_allclose([leg.pose[2, 3] for leg in direct], [0.15, 0.2])
     np.testing.assert_allclose([leg.pose[2, 3] for leg in backed_off], [0.25, 0.15, 0.2])
-    assert path_length_m(here, direct) < path_length_m(here, backed_off)
+    assert duration_s(here, direct, 0.1, 0.5) < duration_s(here, backed_off, 0.1, 0.5)
     assert hop_legs(here, standoff, 0.0) == [[Leg(standoff)]]
 
 
@@ -142,3 +142,13 @@ def test_a_way_with_a_leg_outside_the_workspace_is_not_taken():
     assert can_take(arm, [Leg(at(0.3)), Leg(at(0.2, 0.4))])
     assert not can_take(arm, [Leg(at(0.3, 0.6)), Leg(at(0.2, 0.4))])
     assert not can_take(arm, [Leg(at(0.3)), Leg(at(0.2, 0.6))])
+
+
+def test_a_ways_duration_counts_each_legs_speed_and_its_start_and_stop():
+    fast = [Leg(at(0.3, 0.5))]  # 0.5 m at 0.1 m/s: 5 s, and 0.2 s more to speed up and stop
+    assert duration_s(at(0.3), fast, 0.1, 0.5) == pytest.approx(5.2)
+    slow = [Leg(at(0.3, 0.1), speed_mps=0.01), Leg(at(0.3, 0.5))]
+    assert duration_s(at(0.3), slow, 0.1, 0.5) == pytest.approx(0.1 / 0.01 + 0.02 + 4.0 + 0.2)
+    # Too short to reach the speed: half the way speeding up, half braking.
+    short = [Leg(at(0.3, 0.005))]
+    assert duration_s(at(0.3), short, 0.1, 0.5) == pytest.approx(2 * np.sqrt(0.005 / 0.5))

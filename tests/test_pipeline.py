@@ -126,9 +126,12 @@ def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
     n_rows = len(trajectory["t_s"])
     assert trajectory["fingertips_true_base_m"].shape == (n_rows, 2, 3)
     assert trajectory["force_true_n"].shape == (n_rows, 3)
+    assert trajectory["force_true_normal_n"].shape == (n_rows, 3)
     pressing = trajectory["phase"] == "press"
     assert pressing.any() and np.isfinite(trajectory["force_deformation_n"][pressing]).any()
     # the fitted fingertips follow the true ones (shape fit, one frame of lag)
     gap = trajectory["fingertips_base_m"][pressing] - trajectory["fingertips_true_base_m"][pressing]
     assert np.nanmedian(np.linalg.norm(gap, axis=2)) < 0.003
     assert np.linalg.norm(trajectory["force_true_n"][pressing], axis=1).max() < 3.0
+    normal = np.linalg.norm(trajectory["force_true_normal_n"][pressing], axis=1)
+    assert 0.0 < normal.max() < 3.0
