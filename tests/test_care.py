@@ -367,6 +367,8 @@ def test_the_haircare_bench_goals_hold_the_mapped_rows_and_the_whole_session_onl
         "mapped, every lane combed: coverage >= 80%",
         "mapped, every lane combed: session <= 300 s",
     ]
+    # Rows without the map judge no goal: they are the baselines.
+    assert goals([prior]) == {}
 
 
 def test_the_haircare_benchs_hair_surface_projects_onto_the_hair():

@@ -232,8 +232,11 @@ SESSION_GOAL_S = 300.0
 
 def goals(rows: list[dict[str, Any]]) -> dict[str, bool]:
     """Issue 16's goals for the strokes on the map, every head (the coverage and the
-    session's length only where the run combed every lane it kept)."""
+    session's length only where the run combed every lane it kept); none without mapped
+    rows (the goals are the map's)."""
     mapped = [r for r in rows if r["variant"] == "mapped"]
+    if not mapped:
+        return {}
 
     def every(key: str, ok: Callable[[float], bool], rows: list = mapped) -> bool:
         return bool(rows) and all(r.get(key) is not None and ok(r[key]) for r in rows)
