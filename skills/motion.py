@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from itertools import pairwise
 from typing import Any
 
 import numpy as np
@@ -334,8 +333,8 @@ class Probe(MotionSkill):
     Without `via_home`, it takes the quickest way the arm accepts (by `duration_s`, slow
     stretches included) among: the transit without the home pose, joint or straight across at
     the home height; a hop straight across (to `approach_m` back along the approach, after
-    backing off as far from where it is if it must); and the transits after that back-off
-    (beside the subject a straight rise would skim it, slowly). A way straight across is
+    backing off as far from where it is if it must); and the transits after that back-off, or
+    half of it (beside the subject a straight rise would skim it, slowly). A way straight across is
     taken only where it keeps the fingers `hop_clearance_m` clear of the estimate, less
     `clearance_std` of its standard deviations, all along: between probes on the same side of
     the subject there is no need to rise to the home height.
@@ -422,8 +421,10 @@ class Probe(MotionSkill):
         ways = [transit_legs(here, standoff, home, False, approach_m)]
         straight = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
         straight.append(transit_legs(here, standoff, home, False, approach_m, True))
-        if approach_m > 0:  # backed off first: beside the subject a rise would skim it
-            backed = translated_along_tool_z(here, -approach_m)
+        # Backed off first (beside the subject a rise would skim it), as far as the approach
+        # or half as far (near the base the arm may not reach as far back).
+        for back_m in (approach_m, 0.5 * approach_m) if approach_m > 0 else ():
+            backed = translated_along_tool_z(here, -back_m)
             ways.append([Leg(backed), *transit_legs(backed, standoff, home, False, approach_m)])
             straight.append(
                 [Leg(backed), *transit_legs(backed, standoff, home, False, approach_m, True)]

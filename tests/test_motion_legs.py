@@ -152,3 +152,43 @@ def test_a_ways_duration_counts_each_legs_speed_and_its_start_and_stop():
     # Too short to reach the speed: half the way speeding up, half braking.
     short = [Leg(at(0.3, 0.005))]
     assert duration_s(at(0.3), short, 0.1, 0.5) == pytest.approx(2 * np.sqrt(0.005 / 0.5))
+
+
+def test_beside_the_subject_below_its_widest_the_probe_backs_off_before_it_rises(tmp_path):
+    import py_trees
+
+    from perception.service import ProbeTarget
+    from skills import keys
+    from skills.motion import Probe, transit_legs
+    from skills.poses import approach_pose, finger_axis_points
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    centre, radius = np.array([0.5, 0.0, 0.2]), 0.09  # configs/mock.yaml's subject
+    low = np.array([-np.cos(0.7), 0.0, -np.sin(0.7)])  # 40 degrees below the widest, at -x
+    here = approach_pose(
+        centre + radius * low, low, 0.03, context.T_tcp_moe, context.finger_length_m
+    )
+    session.runner.rig.raw_arm.T = here.copy()
+    top = ProbeTarget(centre + np.array([0.0, 0.0, radius]), np.array([0.0, 0.0, 1.0]), 0.0)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_TARGET, top)
+    probe = Probe(
+        "probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1,
+        near_clearance_m=0.02,
+    )  # fmt: skip
+    legs = probe.motion_legs()
+    # The first leg backs off along the tool axis, away from the subject, not up past it...
+    first = legs[0].pose[:3, 3] - here[:3, 3]
+    assert first @ here[:3, 2] == pytest.approx(-np.linalg.norm(first), rel=1e-6)
+    # ...as the rise straight up from here would skim the subject, slowly.
+    rise = slowed_near_surface(
+        here,
+        transit_legs(here, legs[-1].pose, context.home_T_base_tcp, False, 0.1),
+        lambda points: context.perception.surface_clearance(points, 2.0),
+        lambda T: finger_axis_points(T, context.T_tcp_moe, context.finger_length_m),
+        0.02,
+        0.01,
+    )
+    assert any(leg.speed_mps == 0.01 for leg in rise[:2])
+    assert duration_s(here, legs, 0.1, 0.5) < duration_s(here, rise, 0.1, 0.5)
+    session.close()
