@@ -220,7 +220,9 @@ class Stroke(CareMotion):
     along the normal (at `descend_speed_mps` from `slow_from_m` above the estimate) until
     the fingers touch (deflection or force), then slide along the lane
     while a closed loop, every tick, moves the pressing depth (below the estimate) to hold the
-    contact force (low-passed over `force_filter_s`) at `force_n`; lift to the stand-off at
+    contact force (low-passed over `force_filter_s`) at `force_n`, deeper at most at
+    `max_depth_rate_mps` and back at most at `max_lift_rate_mps` (a force too high is undone
+    faster than one too low); lift to the stand-off at
     the end. Contact lost (the force below `lost_fraction` of the target) holds the progress
     along the lane and presses deeper to re-acquire it; none within `max_depth_m` ends the
     stroke with the reason, and so does `stall_s` in contact without progress along the
@@ -231,14 +233,17 @@ class Stroke(CareMotion):
     lane, at the present depth, is streamed to the arm (`servo_linear`), which carries its
     speed into it; the TCP's speed is set so the fingertips move at `speed_mps` (on a convex
     head the TCP, farther out, moves faster than the tips), within the rig's speed limit.
+    Where the force is off the target the fingers slow, down to `min_speed_fraction` of the
+    speed at an error of the whole target, so that the depth, within its rate limits, keeps up
+    with a surface that departs from the estimate.
 
     The loop holds the force's part along the estimate's normal (pressing); the wrist
     sensor's part across the normal is the drag (the hair's friction, caught strands). A drag
     above `catch_drag_n` is a catch: the fingers lift (at `max_depth_rate_mps`) and slow to
     `catch_speed_fraction` of the speed until the drag falls below half of it, then go on
-    without pressing deeper for `catch_pass_m`, lifted over the tangle, before the loop
-    presses back to the force. A drag at `max_drag_n` stops the arm in the same tick and ends
-    the stroke with the reason (the tree's retract lifts the fingers straight out)."""
+    for `catch_pass_m` pressing no deeper than where the catch began, before the loop
+    presses to the force freely again. A drag at `max_drag_n` stops the arm in the same tick
+    and ends the stroke with the reason (the tree's retract lifts the fingers straight out)."""
 
     NAME = "stroke"
     PHASE = "stroke"
@@ -253,10 +258,13 @@ class Stroke(CareMotion):
         ),
         "accel_mps2": Param(float, 0.5, "m/s^2", 0.01, 1.5, doc="TCP acceleration"),
         "gain_m_per_ns": Param(
-            float, 0.03, "m/(N s)", 0.0, 0.2, doc="depth rate per newton of force error"
+            float, 0.06, "m/(N s)", 0.0, 0.2, doc="depth rate per newton of force error"
         ),
         "max_depth_rate_mps": Param(
-            float, 0.005, "m/s", 0.0005, 0.05, doc="fastest change of the pressing depth"
+            float, 0.005, "m/s", 0.0005, 0.05, doc="fastest deepening of the pressing depth"
+        ),
+        "max_lift_rate_mps": Param(
+            float, 0.02, "m/s", 0.0005, 0.05, doc="fastest lift of the pressing depth"
         ),
         "force_filter_s": Param(
             float, 0.1, "s", 0.0, 1.0, doc="time constant of the low-pass on the held force"
@@ -285,7 +293,15 @@ class Stroke(CareMotion):
             float, 0.25, "", 0.05, 1.0, doc="fraction of speed_mps while caught"
         ),
         "catch_pass_m": Param(
-            float, 0.01, "m", 0.0, 0.05, doc="go on lifted this far after a catch frees"
+            float,
+            0.01,
+            "m",
+            0.0,
+            0.05,
+            doc="after a catch frees, press no deeper than where it began for this far",
+        ),
+        "min_speed_fraction": Param(
+            float, 0.5, "", 0.05, 1.0, doc="fraction of speed_mps at a force error of the target"
         ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
@@ -310,6 +326,7 @@ class Stroke(CareMotion):
         self.force_n: float | None = None  # low-passed
         self.max_force_n = self.max_drag_n = 0.0
         self.caught = False
+        self.caught_depth_m = self.depth  # the pressing depth where the last catch began
         self.n_catches = 0
         self.pass_until_s = -1.0  # lane length up to which the fingers go on lifted
         self.lost_since: float | None = None
@@ -394,6 +411,7 @@ class Stroke(CareMotion):
         params = self.params
         if not self.caught and drag_n >= params["catch_drag_n"]:
             self.caught = True
+            self.caught_depth_m = self.depth
             self.n_catches += 1
             self.context.recorder.event("stroke_catch", drag_n=drag_n, along_m=self.s)
         elif self.caught and drag_n < RELEASED * params["catch_drag_n"]:
@@ -425,12 +443,15 @@ class Stroke(CareMotion):
         if self.s - self.flushed_s >= params["update_every_m"]:
             self.flushed_s = self.s
             self.condition_surface(lane.at(self.s)[1])
-        step = params["gain_m_per_ns"] * (target - force_n) * dt
-        limit = params["max_depth_rate_mps"] * dt
-        if easing:  # caught: lift; passing over the tangle: press no deeper
-            step = -limit if self.caught else min(step, 0.0)
-        self.depth = float(np.clip(self.depth + np.clip(step, -limit, limit),
-                                   -params["standoff_m"], params["max_depth_m"]))  # fmt: skip
+        deeper, lift = params["max_depth_rate_mps"] * dt, params["max_lift_rate_mps"] * dt
+        depth = self.depth + np.clip(
+            params["gain_m_per_ns"] * (target - force_n) * dt, -lift, deeper
+        )
+        if self.caught:  # lift off the tangle
+            depth = self.depth - deeper
+        elif easing:  # past it: no deeper than where it caught
+            depth = min(depth, max(self.depth, self.caught_depth_m))
+        self.depth = float(np.clip(depth, -params["standoff_m"], params["max_depth_m"]))
         if self.s >= lane.length_m - 1e-3:
             return self.lift()
         if self.s - self.progress_s >= 1e-3 or not in_contact:
@@ -455,7 +476,9 @@ class Stroke(CareMotion):
                 )
         # Out of contact the progress holds and the fingers press deeper where they are.
         if in_contact:
-            return self.go_on(state, params["speed_mps"])
+            error = min(abs(force_n - target) / target, 1.0)
+            fraction = 1.0 - (1.0 - params["min_speed_fraction"]) * error
+            return self.go_on(state, fraction * params["speed_mps"])
         return self.go_on(state, params["max_depth_rate_mps"], ahead_m=0.0)
 
     def go_on(self, state: Any, speed_mps: float, ahead_m: float | None = None) -> Status:

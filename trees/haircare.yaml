@@ -14,8 +14,9 @@ parameters:
   travel_accel_mps2: 0.5    # m/s^2, free-space travel (the simulated rig's limit)
   max_sensor_age_s: 0.5     # s, readings older than this fail the guards
   min_contacts: 3           # probes with contact the reconstruction needs, else it fails
-  stroke_force_n: 0.3       # N, the contact force the strokes hold (gentle: the fingertips
-                            # through the hair onto the scalp, far under the 3 N limit)
+  stroke_force_n: 0.5       # N, the contact force the strokes hold: gentle (a sixth of the
+                            # 3 N limit), yet five steps of the wrist sensor's 0.1 N, so the
+                            # loop can hold it within +-50% through the hair's stick and slip
   stroke_speed_mps: 0.02    # m/s, the fingertips along a lane
   lane_spacing_m: 0.04      # m, the band both fingers comb side by side (18 mm wide, 30 mm apart)
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
