@@ -342,6 +342,7 @@ def test_the_haircare_bench_checks_its_input_and_prints_its_rows(capsys):
 
 
 def test_the_haircare_bench_goals_hold_the_mapped_rows_and_the_whole_session_only():
+    from moecare_tasks.benches.goals import GOALS
     from moecare_tasks.benches.haircare import goals
 
     good = {
@@ -357,16 +358,13 @@ def test_the_haircare_bench_goals_hold_the_mapped_rows_and_the_whole_session_onl
     prior = {**good, "variant": "prior", "stroke_true_contact_fraction": 0.2}
     assert all(goals([good, prior]).values())
     slow = {**good, "rig_time_s": 320.0}
-    assert [k for k, ok in goals([good, slow]).items() if not ok] == [
-        "mapped, every lane combed: session <= 300 s"
-    ]
+    session, coverage = (
+        f"{g.what}: {g.bound}" for g in (GOALS["haircare.session"], GOALS["haircare.coverage"])
+    )
+    assert [k for k, ok in goals([good, slow]).items() if not ok] == [session]
     # A run cut short by --strokes says nothing about the session or the coverage.
     partial = {**good, "rig_time_s": 90.0, "strokes_left": 3, "scalp_coverage_true_fraction": 0.3}
-    missed = [k for k, ok in goals([partial]).items() if not ok]
-    assert missed == [
-        "mapped, every lane combed: coverage >= 80%",
-        "mapped, every lane combed: session <= 300 s",
-    ]
+    assert [k for k, ok in goals([partial]).items() if not ok] == [coverage, session]
     # Rows without the map judge no goal: they are the baselines.
     assert goals([prior]) == {}
 

@@ -202,4 +202,55 @@ GOALS: dict[str, Goal] = {
         "",
         "project target: every device fault kind on the physics rig too",
     ),
+    "haircare.contact": Goal(
+        "haircare",
+        "strokes on the map: share of the sliding steps in true contact, every head",
+        ">=",
+        0.95,
+        "",
+        "issue 16: in contact over the stroke's length",
+    ),
+    "haircare.force_in_band": Goal(
+        "haircare",
+        "strokes on the map: in-contact steps with the true normal force within +-50% of the "
+        "target, every head",
+        ">=",
+        0.90,
+        "",
+        "issue 16: the force held under control",
+    ),
+    "haircare.max_force": Goal(
+        "haircare",
+        "strokes on the map: largest true contact force, every head",
+        "<=",
+        3.0,
+        "N",
+        f"{PAPER}: forces on the head kept under 3 N",
+    ),
+    "haircare.scalp_within_3mm": Goal(
+        "haircare",
+        "strokes on the map: share of the sliding steps with the fingertips within 3 mm of the "
+        "true scalp, through 5 mm of hair, every head",
+        ">=",
+        0.90,
+        "",
+        "issue 16: the fingers on the scalp, under the hair",
+    ),
+    "haircare.coverage": Goal(
+        "haircare",
+        "strokes on the map, every lane combed: share of the true hair region within a "
+        "finger's width of a contact path",
+        ">=",
+        0.80,
+        "",
+        "issue 16: the whole region combed",
+    ),
+    "haircare.session": Goal(
+        "haircare",
+        "the whole session on the map, every lane combed: mapping and combing, robot time",
+        "<=",
+        300.0,
+        "s",
+        "issue 16: five minutes of the person's time",
+    ),
 }

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from moecare_tasks.benches.goals import GOALS
 from moecare_tasks.config import REPO_ROOT
 
 VARIANTS = ("mapped", "prior", "hair")
@@ -216,52 +217,29 @@ def run_haircare_bench(
     return rows
 
 
-CONTACT_GOAL = 0.95
-"""Share of the stroke length in contact (truth), issue 16."""
-IN_BAND_GOAL = 0.90
-"""Share of the in-contact steps with the true force within +-50% of the target."""
-FORCE_GOAL_N = 3.0
-"""The paper's limit on the head, N."""
-SCALP_GOAL = 0.90
-"""Share of the stroke with the fingertips within 3 mm of the true scalp."""
-COVERAGE_GOAL = 0.80
-"""Share of the hair region within a finger's width of a contact path (truth)."""
-SESSION_GOAL_S = 300.0
-"""The whole session, mapping and combing, in robot time, s."""
-
-
 def goals(rows: list[dict[str, Any]]) -> dict[str, bool]:
-    """Issue 16's goals for the strokes on the map, every head (the coverage and the
-    session's length only where the run combed every lane it kept); none without mapped
-    rows (the goals are the map's)."""
+    """The haircare goals (`goals.GOALS['haircare.*']`) for the strokes on the map, every head
+    (the coverage and the session's length only where the run combed every lane it kept);
+    none without mapped rows (the goals are the map's)."""
     mapped = [r for r in rows if r["variant"] == "mapped"]
     if not mapped:
         return {}
-
-    def every(key: str, ok: Callable[[float], bool], rows: list = mapped) -> bool:
-        return bool(rows) and all(r.get(key) is not None and ok(r[key]) for r in rows)
-
     whole = [r for r in mapped if r.get("strokes_left") == 0]
-    return {
-        f"mapped: in contact >= {CONTACT_GOAL:.0%}": every(
-            "stroke_true_contact_fraction", lambda v: v >= CONTACT_GOAL
-        ),
-        f"mapped: true force in band >= {IN_BAND_GOAL:.0%}": every(
-            "stroke_true_force_in_band_fraction", lambda v: v >= IN_BAND_GOAL
-        ),
-        f"mapped: true force <= {FORCE_GOAL_N} N": every(
-            "stroke_true_max_force_n", lambda v: v <= FORCE_GOAL_N
-        ),
-        f"mapped: fingertips within 3 mm of the scalp >= {SCALP_GOAL:.0%}": every(
-            "stroke_scalp_within_3mm_fraction", lambda v: v >= SCALP_GOAL
-        ),
-        f"mapped, every lane combed: coverage >= {COVERAGE_GOAL:.0%}": every(
-            "scalp_coverage_true_fraction", lambda v: v >= COVERAGE_GOAL, whole
-        ),
-        f"mapped, every lane combed: session <= {SESSION_GOAL_S:.0f} s": every(
-            "rig_time_s", lambda v: v <= SESSION_GOAL_S, whole
-        ),
-    }
+    checks = (
+        ("contact", "stroke_true_contact_fraction", mapped),
+        ("force_in_band", "stroke_true_force_in_band_fraction", mapped),
+        ("max_force", "stroke_true_max_force_n", mapped),
+        ("scalp_within_3mm", "stroke_scalp_within_3mm_fraction", mapped),
+        ("coverage", "scalp_coverage_true_fraction", whole),
+        ("session", "rig_time_s", whole),
+    )
+    out = {}
+    for name, key, judged in checks:
+        goal = GOALS[f"haircare.{name}"]
+        out[f"{goal.what}: {goal.bound}"] = bool(judged) and all(
+            r.get(key) is not None and goal.met(r[key]) for r in judged
+        )
+    return out
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
