@@ -50,6 +50,14 @@ def pressing_and_drag(skill: Skill, normal: np.ndarray, max_age_s: float) -> tup
     return max(0.0, along), drag
 
 
+def speed_fraction(force_n: float, target_n: float, min_fraction: float) -> float:
+    """The share of the stroke's speed at a force `force_n` held to `target_n` (N): 1 on the
+    target, falling in proportion to the error to `min_fraction` at an error of the whole
+    target and beyond."""
+    error = min(abs(force_n - target_n) / target_n, 1.0)
+    return 1.0 - (1.0 - min_fraction) * error
+
+
 def care_metrics(plan: CarePlan) -> dict[str, Any]:
     """The session's figures from the records so far (see README: haircare care motions)."""
     records = plan.records
@@ -476,8 +484,7 @@ class Stroke(CareMotion):
                 )
         # Out of contact the progress holds and the fingers press deeper where they are.
         if in_contact:
-            error = min(abs(force_n - target) / target, 1.0)
-            fraction = 1.0 - (1.0 - params["min_speed_fraction"]) * error
+            fraction = speed_fraction(force_n, target, params["min_speed_fraction"])
             return self.go_on(state, fraction * params["speed_mps"])
         return self.go_on(state, params["max_depth_rate_mps"], ahead_m=0.0)
 

@@ -379,3 +379,13 @@ def test_the_haircare_benchs_hair_surface_projects_onto_the_hair():
     points, normals = view.project_to_surface(np.array([[0.2, 0.0, 0.0], [0.0, 0.03, 0.0]]))
     np.testing.assert_allclose(np.linalg.norm(points, axis=1), 0.1, atol=1e-3)
     np.testing.assert_allclose(normals, [[1, 0, 0], [0, 1, 0]], atol=0.05)
+
+
+def test_the_stroke_slows_with_the_force_error_down_to_its_floor():
+    from skills.care import speed_fraction
+
+    assert speed_fraction(0.5, 0.5, 0.5) == 1.0
+    assert speed_fraction(0.25, 0.5, 0.5) == pytest.approx(0.75)  # half the target off
+    assert speed_fraction(0.75, 0.5, 0.5) == pytest.approx(0.75)  # either way
+    assert speed_fraction(2.0, 0.5, 0.5) == pytest.approx(0.5)  # no slower than the floor
+    assert speed_fraction(0.0, 0.5, 0.25) == pytest.approx(0.25)
