@@ -1,8 +1,9 @@
 """Care motions on the mapped surface: comb along a lane and pat, in contact under a closed
 loop on the contact force (the plans are made by `skills.care_plans`).
 
-The force is the more cautious (larger) of the wrist sensor's and the one estimated from the
-fingers' deformation (when perception gives it and it is fresh), as the force guard takes it.
+The force guard beside them takes the more cautious (larger) of the wrist sensor's force and
+the one estimated from the fingers' deformation (when perception gives it and it is fresh);
+`pat` stops at it too, and `stroke`'s loop holds the source it is told (`pressing_and_drag`).
 `stroke` and `pat` touch the person: a tree runs them in a parallel beside `check_force`, and
 with a perception loop (capture, estimate_shape, estimate_contact) beside them for the
 deformation force and the contacts, which keep conditioning the surface model as they go.
@@ -35,18 +36,30 @@ RELEASED = 0.5
 """A caught stroke is free again when the drag falls below this fraction of `catch_drag_n`."""
 
 
-def pressing_and_drag(skill: Skill, normal: np.ndarray, max_age_s: float) -> tuple[float, float]:
-    """The contact force's part along the surface's outward `normal` (pressing: the larger of
-    the wrist sensor's and the fresh deformation estimate's) and the wrist sensor's part
-    across it (drag: friction, caught strands), N (the skill declares keys.CONTACT_FORCE in
-    READS). The deformation estimate's part across the normal is its direction's error more
-    than a drag (on a frictionless stroke it reads up to twice the catch threshold)."""
+FORCE_SOURCES = ("wrist", "deformation", "larger")
+
+
+def pressing_and_drag(
+    skill: Skill, normal: np.ndarray, max_age_s: float, source: str = "wrist"
+) -> tuple[float, float]:
+    """The contact force's part along the surface's outward `normal` (pressing) and the wrist
+    sensor's part across it (drag: friction, caught strands), N (the skill declares
+    keys.CONTACT_FORCE in READS).
+
+    The pressing force is the wrist sensor's (`source` wrist), the fresh deformation
+    estimate's (deformation; the wrist sensor's while none is fresh) or the larger of the two
+    (larger). The deformation estimate's part across the normal is its direction's error more
+    than a drag (on a frictionless stroke it reads up to twice the catch threshold), and while
+    the hair drags the fingers its part along the normal reads high as well, so a rig with an
+    accurate wrist sensor holds that one (README: haircare care motions)."""
     wrist = np.asarray(skill.context.rig.arm.wrench().force_n, float)
     along = float(wrist @ normal)
     drag = float(np.linalg.norm(wrist - along * normal))
     estimate = skill.read(keys.CONTACT_FORCE)
-    if estimate is not None and skill.context.rig.clock.now() - estimate[1] <= max_age_s:
-        along = max(along, float(np.asarray(estimate[0], float) @ normal))
+    fresh = estimate is not None and skill.context.rig.clock.now() - estimate[1] <= max_age_s
+    if fresh and source != "wrist":
+        deformed = float(np.asarray(estimate[0], float) @ normal)
+        along = deformed if source == "deformation" else max(along, deformed)
     return max(0.0, along), drag
 
 
@@ -228,7 +241,8 @@ class Stroke(CareMotion):
     along the normal (at `descend_speed_mps` from `slow_from_m` above the estimate) until
     the fingers touch (deflection or force), then slide along the lane
     while a closed loop, every tick, moves the pressing depth (below the estimate) to hold the
-    contact force (low-passed over `force_filter_s`) at `force_n`, deeper at most at
+    contact force's part along the normal (from `force_source`, low-passed over
+    `force_filter_s`) at `force_n`, deeper at most at
     `max_depth_rate_mps` and back at most at `max_lift_rate_mps` (a force too high is undone
     faster than one too low); lift to the stand-off at
     the end. Contact lost (the force below `lost_fraction` of the target) holds the progress
@@ -257,6 +271,9 @@ class Stroke(CareMotion):
     PHASE = "stroke"
     PARAMS = {
         "force_n": FORCE_N,
+        "force_source": Param(
+            str, "wrist", choices=FORCE_SOURCES, doc="the pressing force the loop holds"
+        ),
         "speed_mps": Param(float, 0.02, "m/s", 0.002, 0.05, doc="fingertip speed along the lane"),
         "descend_speed_mps": Param(
             float, 0.005, "m/s", 0.0005, 0.02, doc="speed along the normal to the first contact"
@@ -375,7 +392,10 @@ class Stroke(CareMotion):
             return self.finish(Status.FAILURE, f"arm fault: {state.fault}")
         now = context.rig.clock.now()
         dt, self.last_t = now - self.last_t, now
-        pressing_n, drag_n = pressing_and_drag(self, self.lane.at(self.s)[1], params["max_age_s"])
+        normal = self.lane.at(self.s)[1]
+        pressing_n, drag_n = pressing_and_drag(
+            self, normal, params["max_age_s"], params["force_source"]
+        )
         force_n = self.filtered_force(pressing_n, dt)
         shape = self.read(keys.SHAPE)
         deflected = shape is not None and shape.deflection_m >= params["contact_deflection_m"]

@@ -389,3 +389,27 @@ def test_the_stroke_slows_with_the_force_error_down_to_its_floor():
     assert speed_fraction(0.75, 0.5, 0.5) == pytest.approx(0.75)  # either way
     assert speed_fraction(2.0, 0.5, 0.5) == pytest.approx(0.5)  # no slower than the floor
     assert speed_fraction(0.0, 0.5, 0.25) == pytest.approx(0.25)
+
+
+def test_the_strokes_pressing_force_comes_from_the_source_it_is_told():
+    from types import SimpleNamespace
+
+    from skills.care import pressing_and_drag
+
+    wrist = SimpleNamespace(force_n=np.array([0.1, 0.0, 0.4]))  # 0.4 N pressing, 0.1 N drag
+    rig = SimpleNamespace(
+        arm=SimpleNamespace(wrench=lambda: wrist), clock=SimpleNamespace(now=lambda: 10.0)
+    )
+    estimates = {"fresh": (np.array([0.3, 0.0, 0.7]), 9.9), "stale": (np.array([0, 0, 0.9]), 1.0)}
+
+    def skill(estimate: str) -> SimpleNamespace:
+        return SimpleNamespace(
+            context=SimpleNamespace(rig=rig), read=lambda key: estimates[estimate]
+        )
+
+    up = np.array([0.0, 0.0, 1.0])
+    assert pressing_and_drag(skill("fresh"), up, 0.5, "wrist") == pytest.approx((0.4, 0.1))
+    assert pressing_and_drag(skill("fresh"), up, 0.5, "deformation") == pytest.approx((0.7, 0.1))
+    assert pressing_and_drag(skill("fresh"), up, 0.5, "larger") == pytest.approx((0.7, 0.1))
+    # A stale estimate is not used: the wrist sensor's force stands in.
+    assert pressing_and_drag(skill("stale"), up, 0.5, "deformation") == pytest.approx((0.4, 0.1))
