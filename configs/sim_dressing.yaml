@@ -16,3 +16,8 @@ perception:
   # per probe to place the bending arm prior.
   contact: tip
   contact_offset: null      # no hair: the arm under the gown is reconstructed as touched
+  surface:
+    # Down onto the arm's ridge at stations along its axis as registered, outward from the
+    # elbow (perception/arm_probes.py): the variance's choice sends probes where the bend,
+    # still unknown, puts the forearm's sides and the prior's rounded ends, and they miss.
+    selection: {strategy: arm_axis}

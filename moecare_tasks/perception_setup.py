@@ -71,7 +71,8 @@ class FreeShapes:
 class TaskRegion:
     """The task region, following the prior as it is registered to the contacts.
 
-    haircare: the scalp where hair grows (above the ears and the nape); dressing: the arm.
+    haircare: the scalp where hair grows (above the ears and the nape); dressing: the arm
+    from the shoulder to the wrist, not the arm prior's rounded ends (perception.regions).
     """
 
     def __init__(self, task: str):
@@ -81,7 +82,7 @@ class TaskRegion:
     def __call__(self, points_base_m: np.ndarray) -> np.ndarray:
         points = np.asarray(points_base_m, float).reshape(-1, 3)
         if self.task == "dressing":
-            return np.ones(len(points), bool)
+            return self.service.region_mask(points, "arm")
         local = poses.apply(poses.invert(self.service.T_base_prior), points)
         return head_hair_weight(local) > 0.5
 

@@ -22,9 +22,11 @@ class ProbeSelectionConfig:
     """Settings of the next-probe choice.
 
     Attributes:
-        strategy: 'variance' (active: the most uncertain candidate, less travel) or 'fixed'
+        strategy: 'variance' (active: the most uncertain candidate, less travel), 'fixed'
             (the baseline: a fixed grid planned on the nominal placement before any contact,
-            visited in farthest-point order so that every prefix is spread evenly).
+            visited in farthest-point order so that every prefix is spread evenly) or
+            'arm_axis' (an arm prior only: the ridge at stations along the axis as registered,
+            perception.arm_probes; then 'variance' once they are used up).
         min_normal_z: candidates whose outward normal's upward (base z) component is below
             this are not offered: the probe skill comes down to them from above, which past
             the underside of a subject (an arm's, a chin's) runs the fingers into it.
@@ -34,7 +36,7 @@ class ProbeSelectionConfig:
         max_allowed_checks: `allowed` is asked about at most this many candidates, best first.
     """
 
-    strategy: Literal["variance", "fixed"] = "variance"
+    strategy: Literal["variance", "fixed", "arm_axis"] = "variance"
     min_normal_z: float = -0.2
     travel_weight: float = 0.01
     newton_iterations: int = 1

@@ -52,6 +52,7 @@ HEAD_REGIONS: dict[str, tuple[str, Callable[[np.ndarray], np.ndarray]]] = {
 """Head regions: (description, predicate on unit directions from the head's middle)."""
 
 ARM_REGIONS: dict[str, tuple[str, str, float, float]] = {
+    "arm": ("shoulder to wrist, without the prior's rounded ends", "span", 0.0, 1.0),
     "shoulder": ("the upper arm's shoulder end", "upper", 0.0, 0.15),
     "upper_arm": ("between shoulder and elbow", "upper", 0.15, 0.85),
     "elbow": ("around the elbow", "elbow", 0.0, 0.0),
@@ -59,7 +60,10 @@ ARM_REGIONS: dict[str, tuple[str, str, float, float]] = {
     "wrist": ("the forearm's wrist end", "forearm", 0.8, 1.0),
 }
 """Arm regions: (description, axis segment, from, to as fractions of its length from the
-shoulder on the upper arm and from the elbow on the forearm)."""
+shoulder on the upper arm and from the elbow on the forearm). The 'span' is the whole arm
+less the caps past the shoulder and the wrist, which a person does not have (the shoulder
+goes on into the trunk, the wrist into the hand): a probe there touches nothing or pins the
+prior's length, not the arm's."""
 
 ELBOW_M = 0.05
 """Points projecting within this distance of the elbow along the axis form the elbow, m."""
@@ -105,6 +109,10 @@ def _arm_mask(region: str, points: np.ndarray, axis: np.ndarray) -> np.ndarray:
     t_upper, d_upper = _project(points, shoulder, elbow)
     t_fore, d_fore = _project(points, elbow, wrist)
     on_upper = d_upper <= d_fore
+    if segment == "span":
+        past_shoulder = _along(points, shoulder, elbow) < 0.0
+        past_wrist = _along(points, elbow, wrist) > 1.0
+        return np.where(on_upper, ~past_shoulder, ~past_wrist)
     if segment == "elbow":
         along_upper = (1.0 - t_upper) * np.linalg.norm(elbow - shoulder)
         along_fore = t_fore * np.linalg.norm(wrist - elbow)
@@ -113,8 +121,13 @@ def _arm_mask(region: str, points: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return mine & (t >= start) & (t <= end)
 
 
+def _along(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Where each point projects on the line a→b: 0 at a, 1 at b, unclamped."""
+    ab = b - a
+    return (points - a) @ ab / (ab @ ab)
+
+
 def _project(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(t in [0, 1] along a→b, distance to the segment) of each point."""
-    ab = b - a
-    t = np.clip((points - a) @ ab / (ab @ ab), 0.0, 1.0)
-    return t, np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+    t = np.clip(_along(points, a, b), 0.0, 1.0)
+    return t, np.linalg.norm(points - (a + t[:, None] * (b - a)), axis=1)

@@ -18,6 +18,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from perception.arm_probes import ARM_STATIONS, choose_station, station_point
 from perception.gp_surface import GpConfig, GpImplicitSurface, merge_observations
 from perception.priors import ElbowArmPrior, PlacedPrior, SdfPrior, SpherePrior, surface_samples
 from perception.probe_selection import (
@@ -142,6 +143,7 @@ class SurfaceService:
         self._sphere_mesh: tuple[np.ndarray, np.ndarray] | None = None
         self._candidates: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._fixed_plan: list[tuple[np.ndarray, np.ndarray]] | None = None
+        self._stations_used = 0
         self.last_registration: RegistrationResult | None = None
         self.timings_ms: dict[str, float] = {}
         """The last update's phases: prior (registration / sphere fit), model (the incremental
@@ -504,12 +506,40 @@ class SurfaceService:
         points, normals, variance, in_region = self._candidate_set()
         if region is not None:  # before the checks' budget, which the best candidates fill
             in_region = in_region & self.region_mask(points, region)
+        if self.config.selection.strategy == "arm_axis":
+            index = self._next_station(points, normals, in_region, allowed)
+            if index is not None:
+                return ProbeTarget(points[index].copy(), normals[index].copy(), 0.0)
         picked = choose(
             points, normals, variance, in_region, current_tcp_base_m, allowed, self.config.selection
         )
         if picked is None:
             return None
         return ProbeTarget(points[picked.index].copy(), normals[picked.index].copy(), picked.score)
+
+    def _next_station(
+        self,
+        points: np.ndarray,
+        normals: np.ndarray,
+        in_region: np.ndarray,
+        allowed: Callable[[np.ndarray, np.ndarray], bool],
+    ) -> int | None:
+        """The 'arm_axis' strategy: the candidate at the next arm station (on the axis as
+        registered now) that `allowed` takes, stations with none skipped for good; None once
+        every station is used."""
+        arm = self.arm_axis()
+        if arm is None:
+            raise ValueError("the 'arm_axis' probe strategy needs an arm prior (task dressing)")
+        while self._stations_used < len(ARM_STATIONS):
+            segment, fraction = ARM_STATIONS[self._stations_used]
+            self._stations_used += 1
+            ridge = station_point(*arm, segment, fraction)
+            index = choose_station(
+                points, normals, in_region, ridge, allowed, self.config.selection.min_normal_z
+            )
+            if index is not None:
+                return index
+        return None
 
     def _next_fixed_probe(
         self,
