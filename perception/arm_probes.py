@@ -23,16 +23,17 @@ ARM_STATIONS: tuple[tuple[str, float], ...] = (
     ("forearm", 0.5),
     ("forearm", 0.8),
     ("upper", 0.65),
-    ("forearm", 1.0),
-    ("upper", 0.95),
+    ("forearm", 0.9),
+    ("upper", 0.9),
     ("forearm", 0.35),
     ("forearm", 0.65),
     ("upper", 0.5),
     ("upper", 0.8),
 )
 """(segment, fraction from the elbow) in the order they are probed: the elbow, the forearm
-near it, the upper arm, then farther out along both (the wrist and the shoulder's end last
-but one each), then between."""
+near it, the upper arm, then farther out along both, then between. The farthest stay short of
+the segments' ends: touching the ridge pins the bend, not the lengths, and a station at the
+prior's wrist on a forearm shorter than the prior's lies past the arm."""
 
 STATION_REACH_M = 0.03
 """A station's target is the allowed candidate nearest its ridge point within this, m."""

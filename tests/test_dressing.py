@@ -17,7 +17,7 @@ from moecare_tasks.sim import shapes
 from moecare_tasks.sim.settings import SleeveConfig, SubjectConfig
 from moecare_tasks.sim.sleeve import ArmAxis, Sleeve
 from moecare_tasks.sim.subjects import build_subject
-from perception.priors import ElbowArmPrior, PlacedPrior
+from perception.priors import ElbowArmPrior, PlacedPrior, SpherePrior
 from perception.sleeve_path import SleevePath, plan_sleeve_path
 from skills import keys
 from skills.base import SkillContext
@@ -194,6 +194,43 @@ def test_probes_go_where_the_registered_arm_is_least_certain_the_hands_end_of_th
     fore = top[local @ np.array([np.cos(0.8), np.sin(0.8), 0.0]) > 0.15]
     spread = elbow_std_rad(truth.prior, np.concatenate([upper, fore]), truth.T_base_prior, 0.5)
     assert spread < 0.05
+
+
+def test_the_arm_axis_probes_touch_the_ridge_outward_from_the_elbow_and_pin_the_bend():
+    import dataclasses
+
+    from perception.arm_probes import ARM_STATIONS
+    from perception.probe_selection import ProbeSelectionConfig
+    from perception.surface_service import SurfaceService, SurfaceServiceConfig
+
+    truth, nominal = bent_arm(0.9), bent_arm(0.5)
+    _, top = arm_service(nominal, truth)
+    config = SurfaceServiceConfig(selection=ProbeSelectionConfig(strategy="arm_axis"))
+    service = SurfaceService(
+        config, nominal.prior, nominal.T_base_prior, lambda p: np.ones(len(p), bool)
+    )
+    shoulder, elbow, wrist = truth.prior.axis_m + truth.translation_m
+    along_forearm = []
+    for _ in range(len(ARM_STATIONS)):
+        target = service.select_probe(np.array([0.45, 0.0, 0.38]), lambda point, normal: True)
+        near = top[np.linalg.norm(top[:, :2] - target.point_base_m[:2], axis=1) < 0.015]
+        assert len(near), f"the probe at {target.point_base_m} is off the arm"  # it touches
+        service.update_surface(near, np.array([0.0, 0.0, -1.0]))
+        offset = target.point_base_m - elbow
+        along_forearm.append(offset @ (wrist - elbow) / np.linalg.norm(wrist - elbow) ** 2)
+    # The forearm's stations in order outward from the elbow, the last one near the wrist.
+    forearm = [a for a, (segment, _) in zip(along_forearm, ARM_STATIONS) if segment == "forearm"]
+    assert forearm[:5] == sorted(forearm[:5]) and forearm[4] == pytest.approx(0.9, abs=0.1)
+    assert service.canonical_prior.elbow_rad == pytest.approx(0.9, abs=0.1)
+    # Used up, the stations give way to the variance's choice.
+    assert service.select_probe(np.array([0.45, 0.0, 0.38]), lambda p, n: True) is not None
+    with pytest.raises(ValueError, match="'arm_axis' probe strategy needs an arm prior"):
+        SurfaceService(
+            dataclasses.replace(config, register_from_probes=99),
+            SpherePrior((0.0, 0.0, 0.0), 0.09),
+            np.eye(4),
+            lambda p: np.ones(len(p), bool),
+        ).select_probe(np.zeros(3), lambda p, n: True)
 
 
 class Recorder:

@@ -39,6 +39,10 @@ def test_arm_regions_follow_the_arm_axis():
     expected = {"upper_arm": [1, 0, 0], "elbow": [0, 1, 0], "wrist": [0, 0, 1]}
     for name, mask in expected.items():
         assert region_mask(name, surface, prior).tolist() == [bool(m) for m in mask], name
+    # The arm's span: not the prior's rounded ends past the shoulder and the wrist.
+    ends = np.array([shoulder - 0.03 * (elbow - shoulder), wrist + 0.1 * (wrist - elbow)])
+    span = region_mask("arm", np.concatenate([surface, ends]), prior)
+    assert span.tolist() == [True, True, True, False, False]
     with pytest.raises(ValueError, match="no arm axis"):
         region_mask("forearm", surface, task_prior("haircare"))
     with pytest.raises(ValueError, match="unknown region 'chin'"):
