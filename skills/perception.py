@@ -253,7 +253,7 @@ class SelectProbe(BackgroundSkill):
     """Choose the next probe target where the surface is least certain; opens a probe record.
 
     With `region` it probes only there: a named part of the subject (head: crown, forehead,
-    temples, back, nape; arm: shoulder, upper_arm, elbow, forearm, wrist; see
+    temples, back, nape; arm: arm, shoulder, upper_arm, elbow, forearm, wrist; see
     perception.regions), or a sphere in the subject frame.
 
     Candidates are skipped unless the arm can take the probe skill's way in from here (up to

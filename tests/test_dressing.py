@@ -209,7 +209,7 @@ def test_the_arm_axis_probes_touch_the_ridge_outward_from_the_elbow_and_pin_the_
     service = SurfaceService(
         config, nominal.prior, nominal.T_base_prior, lambda p: np.ones(len(p), bool)
     )
-    shoulder, elbow, wrist = truth.prior.axis_m + truth.translation_m
+    _, elbow, wrist = truth.prior.axis_m + truth.translation_m
     along_forearm = []
     for _ in range(len(ARM_STATIONS)):
         target = service.select_probe(np.array([0.45, 0.0, 0.38]), lambda point, normal: True)
@@ -219,7 +219,8 @@ def test_the_arm_axis_probes_touch_the_ridge_outward_from_the_elbow_and_pin_the_
         offset = target.point_base_m - elbow
         along_forearm.append(offset @ (wrist - elbow) / np.linalg.norm(wrist - elbow) ** 2)
     # The forearm's stations in order outward from the elbow, the last one near the wrist.
-    forearm = [a for a, (segment, _) in zip(along_forearm, ARM_STATIONS) if segment == "forearm"]
+    on_forearm = [segment == "forearm" for segment, _ in ARM_STATIONS]
+    forearm = [a for a, mine in zip(along_forearm, on_forearm, strict=True) if mine]
     assert forearm[:5] == sorted(forearm[:5]) and forearm[4] == pytest.approx(0.9, abs=0.1)
     assert service.canonical_prior.elbow_rad == pytest.approx(0.9, abs=0.1)
     # Used up, the stations give way to the variance's choice.

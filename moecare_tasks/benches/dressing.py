@@ -5,7 +5,8 @@ surface models plan the sleeve's path (perception.sleeve_path, as `plan_sleeve_p
 and the simulated sleeve (sim/sleeve.py) is pulled along each, open loop (no back-offs):
 
 - `mapped`: the task prior registered to `n_probes` probes chosen by the surface model's own
-  probe selection (largest posterior variance). The probes are geometric, to keep the bench to
+  probe selection (the config's: the arm's ridge at stations along its registered axis,
+  perception/arm_probes.py). The probes are geometric, to keep the bench to
   minutes: each probe presses from `standoff_m` out along the target's normal, at most
   `press_depth_m` past the target; where it meets the arm's outer surface, its contacts are the
   true skin within `patch_m` of that place, moved out by the compressed gown and given
