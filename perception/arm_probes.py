@@ -31,9 +31,11 @@ ARM_STATIONS: tuple[tuple[str, float], ...] = (
     ("upper", 0.8),
 )
 """(segment, fraction from the elbow) in the order they are probed: the elbow, the forearm
-near it, the upper arm, then farther out along both, then between. The farthest stay short of
-the segments' ends: touching the ridge pins the bend, not the lengths, and a station at the
-prior's wrist on a forearm shorter than the prior's lies past the arm."""
+near it, the upper arm, then farther out along both, then between. The farthest stay short
+of the segments' ends: the ridge pins the bend, not the lengths, and a station at the prior's
+wrist on a forearm shorter than the prior's lies past the arm (the sleeve's path starts far
+enough beyond the hand for the lengths' spread instead)."""
+
 
 STATION_REACH_M = 0.03
 """A station's target is the allowed candidate nearest its ridge point within this, m."""

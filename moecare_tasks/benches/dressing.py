@@ -67,6 +67,8 @@ class DressingBenchConfig:
         clearance_m: the held edge's planned clearance, m.
         clearance_std: standard deviations of the estimate the path allows for.
         past_shoulder_m: the path ends this far past the estimated shoulder, m.
+        beyond_hand_m: and starts this far beyond the estimated wrist, m (trees/subtrees/
+            dress.yaml's).
         standoff_m: a probe starts this far out along the target's normal, m.
         press_depth_m: and presses on at most this far past the target, m.
         patch_m: a probe's contacts lie within this of where it touched the skin, m.
@@ -82,6 +84,7 @@ class DressingBenchConfig:
     clearance_m: float = 0.015
     clearance_std: float = 1.0
     past_shoulder_m: float = 0.03
+    beyond_hand_m: float = 0.12
     standoff_m: float = 0.03
     press_depth_m: float = 0.04
     patch_m: float = 0.01
@@ -213,7 +216,12 @@ def bench_arm(seed: int, config: DressingBenchConfig, mesh: Path | None = None) 
         axis, radii = service.arm_axis()
         distance = functools.partial(service.surface_clearance, n_std=config.clearance_std)
         path = plan_sleeve_path(
-            axis, radii, distance, config.clearance_m, past_shoulder_m=config.past_shoulder_m
+            axis,
+            radii,
+            distance,
+            config.clearance_m,
+            beyond_hand_m=config.beyond_hand_m,
+            past_shoulder_m=config.past_shoulder_m,
         )
         figures = pull_along(subject, app, path.held_points(), config)
         elbow = getattr(service.canonical_prior, "elbow_rad", float("nan"))

@@ -5,6 +5,8 @@ tree: dress
 parameters:
   force_limit_n: 3.0        # N, the guard's limit (the rig's ceiling still applies)
   clearance_m: 0.015        # m, the sleeve's held edge above the mapped arm
+  beyond_hand_m: 0.12       # m, the path starts this far beyond the mapped wrist: the probes
+                            # pin the bend, not the forearm's length (adults' spread 6 cm)
   speed_mps: 0.03           # m/s along the arm
   backoff_force_n: 2.2      # N, the sleeve's tension at which it backs off and re-plans
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
@@ -16,7 +18,7 @@ root:
     children:
       - skill: grasp_sleeve
       - skill: plan_sleeve_path
-        with: {clearance_m: $clearance_m}
+        with: {clearance_m: $clearance_m, beyond_hand_m: $beyond_hand_m}
       - ensure:
           name: pull_sleeve
           child:
