@@ -21,3 +21,7 @@ perception:
     # elbow (perception/arm_probes.py): the variance's choice sends probes where the bend,
     # still unknown, puts the forearm's sides and the prior's rounded ends, and they miss.
     selection: {strategy: arm_axis}
+    # The arm lies about as placed (its support): the placement's rotation spread about the
+    # nominal pose, tighter than the default's; with the default a flank touch beside the
+    # forearm was taken for a forearm rolled down, not a straighter bend.
+    registration: {rotation_sigma_rad: 0.15}

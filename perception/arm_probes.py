@@ -20,20 +20,20 @@ ARM_STATIONS: tuple[tuple[str, float], ...] = (
     ("forearm", 0.0),
     ("forearm", 0.2),
     ("upper", 0.3),
+    ("forearm", 0.35),
     ("forearm", 0.5),
+    ("forearm", 0.65),
     ("forearm", 0.8),
     ("forearm", 0.9),
-    ("forearm", 0.65),
-    ("forearm", 0.35),
     ("upper", 0.6),
-    ("upper", 0.85),
+    ("upper", 0.8),
     ("upper", 0.45),
-    ("upper", 0.75),
+    ("upper", 0.7),
 )
 """(segment, fraction from the elbow) in the order they are probed: the elbow, the forearm
 near it and the upper arm (three touches the prior is registered to), then out along the
-forearm to near the wrist and back between, then out along the upper arm; each hop is short
-but two. The farthest stay short of the segments' ends: the ridge pins the bend, not the
+forearm in steps short enough for the bend the earlier ones pinned, then out along the upper
+arm. The farthest stay short of the segments' ends: the ridge pins the bend, not the
 lengths, and a station at the prior's wrist on a forearm shorter than the prior's lies past
 the arm (the sleeve's path starts far enough beyond the hand for the lengths' spread
 instead)."""

@@ -221,7 +221,7 @@ def test_the_arm_axis_probes_touch_the_ridge_outward_from_the_elbow_and_pin_the_
     # The forearm's stations in order outward from the elbow, the last one near the wrist.
     on_forearm = [segment == "forearm" for segment, _ in ARM_STATIONS]
     forearm = [a for a, mine in zip(along_forearm, on_forearm, strict=True) if mine]
-    assert forearm[:5] == sorted(forearm[:5]) and forearm[4] == pytest.approx(0.9, abs=0.1)
+    assert forearm == sorted(forearm) and forearm[-1] == pytest.approx(0.9, abs=0.1)
     assert service.canonical_prior.elbow_rad == pytest.approx(0.9, abs=0.1)
     # Used up, the stations give way to the variance's choice.
     assert service.select_probe(np.array([0.45, 0.0, 0.38]), lambda p, n: True) is not None
