@@ -37,6 +37,8 @@ def test_the_dressing_config_is_the_default_with_its_differences():
             "perception.task": "dressing",
             "perception.contact": "tip",
             "perception.contact_offset": "null",
+            "perception.surface.selection.strategy": "arm_axis",
+            "perception.surface.registration.rotation_sigma_rad": "0.15",
         },
     )
     assert dressing == written_out
