@@ -1,7 +1,7 @@
 """Probe stations along an arm: where to touch an arm under a gown, planned on its axis.
 
 The arm's largest unknown is its bend: a probe sent where the forearm would be if the bend
-were wrong touches nothing (a press that finds nothing costs about twice a press that does),
+were wrong touches nothing (and an empty press runs its whole depth at the slow press speed),
 and one on the prior's rounded ends pins the prior's length, not the arm's. So the probes go
 down onto the ridge of the arm (the top of its cross-section, under the gown) at stations
 along the axis as registered so far, growing outward from the elbow: the forearm's first
