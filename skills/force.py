@@ -9,9 +9,11 @@ from skills import keys
 from skills.base import Param, Skill, register
 
 
-def contact_force(skill: Skill, max_age_s: float) -> tuple[float, str]:
-    """(force, source): the larger of the wrist sensor's and the fresh deformation estimate, N
-    (the skill declares keys.CONTACT_FORCE in READS)."""
+def contact_force(
+    skill: Skill, max_age_s: float, deformation_scale: float = 1.0
+) -> tuple[float, str]:
+    """(force, source): the larger of the wrist sensor's and the fresh deformation estimate
+    (times `deformation_scale`), N (the skill declares keys.CONTACT_FORCE in READS)."""
     rig = skill.context.rig
     force_n, source = rig.arm.wrench().force_magnitude_n, "wrist sensor"
     estimate = skill.read(keys.CONTACT_FORCE)
@@ -30,13 +32,20 @@ class CheckForce(Skill):
     the force is fine), for use as a condition anywhere.
 
     The force is the more cautious (larger) of the wrist sensor's and the one estimated from
-    the fingers' deformation, when perception provides it.
+    the fingers' deformation, when perception provides it; the estimate trips it above
+    `deformation_limit_n` (0: the same `force_limit_n`). While the hair drags the fingers
+    along a stroke the estimate reads several times the true force (the bending of the drag
+    taken for pressing), so the stroke's guard gives it a higher limit of its own; the wrist
+    sensor's limit stays.
     """
 
     NAME = "check_force"
     PARAMS = {
         "force_limit_n": Param(float, 3.0, "N", 0.1, 20.0, doc="largest allowed contact force"),
         "max_age_s": Param(float, 0.5, "s", 0.01, 5.0, doc="readings older than this are stale"),
+        "deformation_limit_n": Param(
+            float, 0.0, "N", 0.0, 20.0, doc="limit on the deformation estimate (0: force_limit_n)"
+        ),
         "require_camera": Param(bool, True, doc="also fail on a stale camera frame"),
         "condition": Param(bool, False, doc="check once: SUCCESS if fine (else a guard)"),
     }
@@ -65,12 +74,16 @@ class CheckForce(Skill):
                 self.checked_stamp_s = frame.stamp_s
                 if not frame.depth_is_finite():
                     return self._trip("camera frame with non-finite depth (NaN or inf)")
+        limit = self.params["force_limit_n"]
         force_n, source = contact_force(self, max_age)
         self.context.recorder.event("force", force_n=force_n, source=source)
-        if force_n > self.params["force_limit_n"]:
+        if wrench.force_magnitude_n > limit:
             return self._trip(
-                f"force {force_n:.2f} N ({source}) above the limit {self.params['force_limit_n']} N"
+                f"force {wrench.force_magnitude_n:.2f} N (wrist sensor) above the limit {limit} N"
             )
+        own = self.params["deformation_limit_n"] or limit
+        if source != "wrist sensor" and force_n > own:
+            return self._trip(f"force {force_n:.2f} N ({source}) above the limit {own} N")
         self.feedback_message = f"{force_n:.2f} N"
         return Status.SUCCESS if self.params["condition"] else Status.RUNNING
 

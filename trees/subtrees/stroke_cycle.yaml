@@ -12,6 +12,9 @@ parameters:
   travel_speed_mps: 0.1     # m/s
   travel_accel_mps2: 0.5    # m/s^2, the travel, the stroke's streamed targets, the lift
   max_sensor_age_s: 0.5     # s, readings older than this fail the guard
+  deformation_limit_n: 6.0  # N, the stroke guard's limit on the deformation estimate: while
+                            # the hair drags the fingers it reads several times the true
+                            # force; the wrist sensor's limit stays force_limit_n
   condition_surface: true   # the stroke's contacts condition the surface model
 root:
   sequence:
@@ -43,7 +46,8 @@ root:
                     children:
                       - skill: check_force
                         name: stroke_force_guard
-                        with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s}
+                        with: {force_limit_n: $force_limit_n, max_age_s: $max_sensor_age_s,
+                               deformation_limit_n: $deformation_limit_n}
                       - repeat:
                           name: perceive
                           times: -1
