@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import time
+
+import pytest
 
 from moecare_tasks.benches import faults
 from moecare_tasks.cli import main
@@ -34,3 +37,17 @@ def test_bench_faults_command_writes_its_rows(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "2 injections (0 on the simulated rig)" in text and "NOT met" in text
     assert main(["bench", "faults", "--runs", "2", "--sim-runs", "3"]) == 2
+
+
+def test_the_injected_ctrl_c_raises_even_where_the_process_ignores_it():
+    import os
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # as in a background process
+    try:
+        with pytest.raises(KeyboardInterrupt), faults.ctrl_c_raises():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1.0)  # the handler runs at the next bytecode; never this long
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)

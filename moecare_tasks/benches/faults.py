@@ -22,12 +22,14 @@ Per injection it checks the promise:
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import tempfile
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -376,6 +378,24 @@ def plan(runs: int, sim_runs: int, seed: int) -> list[tuple[str, str, int]]:
     return items
 
 
+@contextlib.contextmanager
+def ctrl_c_raises() -> Iterator[None]:
+    """Within the block Ctrl-C (SIGINT) raises KeyboardInterrupt, as at a terminal, even in a
+    process started in the background, which ignores it (the injected Ctrl-C would do
+    nothing)."""
+    ignored = (
+        threading.current_thread() is threading.main_thread()
+        and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    )
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def run_campaign(
     runs: int = 198,
     sim_runs: int = 22,
@@ -384,7 +404,7 @@ def run_campaign(
 ) -> tuple[list[dict[str, Any]], list[Injection]]:
     """Run the campaign; returns the table rows (one per fault kind) and every injection."""
     results: list[Injection] = []
-    with tempfile.TemporaryDirectory(prefix="moecare-faults-") as tmp:
+    with ctrl_c_raises(), tempfile.TemporaryDirectory(prefix="moecare-faults-") as tmp:
         for index, (fault, rig, run_seed) in enumerate(plan(runs, sim_runs, seed)):
             started = time.monotonic()
             result = run_injection(fault, rig, run_seed, Path(tmp) / f"run{index:04d}")
