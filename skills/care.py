@@ -239,7 +239,8 @@ CONDITION = Param(bool, True, doc="condition the surface model on the contacts s
 class Stroke(CareMotion):
     """Comb along the current lane in contact: from the stand-off above its start, descend
     along the normal (at `descend_speed_mps` from `slow_from_m` above the estimate) until
-    the fingers touch (deflection or force), then slide along the lane
+    the force reaches `start_fraction` of the target (well inside the band: a slide begun at
+    first touch drags the fingers along while the force still builds), then slide along the lane
     while a closed loop, every tick, moves the pressing depth (below the estimate) to hold the
     contact force's part along the normal (from `force_source`, low-passed over
     `force_filter_s`) at `force_n`, deeper at most at
@@ -295,6 +296,9 @@ class Stroke(CareMotion):
             float, 0.1, "s", 0.0, 1.0, doc="time constant of the low-pass on the held force"
         ),
         "max_depth_m": MAX_DEPTH,
+        "start_fraction": Param(
+            float, 0.75, "", 0.1, 1.0, doc="the slide starts at this fraction of the target"
+        ),
         "lost_fraction": Param(
             float, 0.5, "", 0.0, 1.0, doc="a force below this fraction of the target is no contact"
         ),
@@ -401,7 +405,7 @@ class Stroke(CareMotion):
         deflected = shape is not None and shape.deflection_m >= params["contact_deflection_m"]
         target = params["force_n"]
         if self.stage == "descend":
-            if force_n >= params["lost_fraction"] * target or deflected:
+            if force_n >= params["start_fraction"] * target:
                 self.stage, self.progress_t = "slide", now
                 point, normal = self.lane.at(0.0)
                 self.depth = float(-(fingertip(context, state.T_base_tcp) - point) @ normal)
@@ -411,7 +415,8 @@ class Stroke(CareMotion):
             elif not state.moving:
                 return self.finish(
                     Status.FAILURE,
-                    f"no contact within {1e3 * params['max_depth_m']:.0f} mm below the estimate",
+                    f"the force did not reach {params['start_fraction'] * target:.2f} N within "
+                    f"{1e3 * params['max_depth_m']:.0f} mm below the estimate",
                 )
             else:
                 return Status.RUNNING
