@@ -24,9 +24,12 @@ from skills.motion import transit_legs
 from skills.perception import NEW_PROBE_CLEARS, NEW_PROBE_WRITES, BackgroundSkill, start_probe
 from skills.poses import approach_pose
 
-"""Spacing of the recorded contact paths, m."""
 NORMAL_WINDOW_M = 0.03
 """A lane's normals are averaged over this much of it, so the fingers turn smoothly, m."""
+APPROACH = Param(
+    float, 0.1, "m", 0.0, 0.3, doc="the cycle's way in: its last leg along the approach"
+)
+"""As the care cycles' probe comes in (their `approach_m`)."""
 
 
 @dataclass
@@ -142,7 +145,8 @@ class PlanSkill(BackgroundSkill):
 
     def reachable(self, poses: list[np.ndarray], standoff_m: float, lane: Lane) -> tuple[int, int]:
         """(first, end): the longest run `poses[first:end]` from the first pose the arm can
-        be brought to (the probe skill's transit to the stand-off above it, straight down)
+        be brought to (the probe skill's transit to the stand-off above it, down and in along
+        the last `approach_m` of the approach, as the care cycles come in)
         that it then takes in straight lines (binary search over the run's ends); (0, 0) if
         none."""
         context = self.context
@@ -153,7 +157,8 @@ class PlanSkill(BackgroundSkill):
 
         def ok(first: int, end: int) -> bool:
             standoff = lane_pose(context, lane, lane.arc_m[first], -standoff_m)
-            way = [(leg.pose, leg.joint) for leg in transit_legs(here, standoff, home, False)]
+            legs = transit_legs(here, standoff, home, False, self.params["approach_m"])
+            way = [(leg.pose, leg.joint) for leg in legs]
             moves = [*way, *((T, False) for T in poses[first:end])]
             return bool(arm.can_reach(moves[-1][0], joint=moves[-1][1], via=moves[:-1]))
 
@@ -204,6 +209,7 @@ class PlanStrokes(PlanSkill):
             doc="the way the strokes run, front to back (base frame; the default head faces +x)",
         ),
         "standoff_m": Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off above a lane's start"),
+        "approach_m": APPROACH,
         "max_depth_m": Param(
             float, 0.02, "m", 0.0, 0.05, doc="press below the estimate the arm must allow for"
         ),
@@ -269,6 +275,7 @@ class PlanPats(PlanSkill):
     PARAMS = {
         "n_pats": Param(int, 6, "", 1, 100, doc="pats to plan"),
         "standoff_m": Param(float, 0.03, "m", 0.005, 0.2, doc="stand-off above a pat point"),
+        "approach_m": APPROACH,
         "max_depth_m": Param(
             float, 0.02, "m", 0.0, 0.05, doc="press below the estimate the arm must allow for"
         ),
