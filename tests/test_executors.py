@@ -90,7 +90,7 @@ import sys
 from pathlib import Path
 from moecare_tasks.sim.dataset import generate_dataset
 from tests.test_sim_dataset import SMALL
-generate_dataset(8, Path(sys.argv[1]), seed=2, shard_size=2, params=SMALL, workers=2)
+generate_dataset(12, Path(sys.argv[1]), seed=2, shard_size=2, params=SMALL, workers=2)
 """
 
 
@@ -102,18 +102,19 @@ def test_a_killed_run_resumes_to_the_same_shards(tmp_path):
         start_new_session=True,
     )
     deadline = time.monotonic() + 120
-    while not shard_path(tmp_path / "killed", 0).exists() and time.monotonic() < deadline:
+    # Killed once any shard is written (under load the pool need not finish shard 0 first).
+    while not list((tmp_path / "killed").glob("shard_*.npz")) and time.monotonic() < deadline:
         assert run.poll() is None, "the run ended before it could be killed"
         time.sleep(0.05)
     os.killpg(run.pid, signal.SIGKILL)  # the driver and its pool, mid-run
     run.wait()
     assert not (tmp_path / "killed" / "manifest.json").exists()
     before = len(list((tmp_path / "killed").glob("shard_*.npz")))
-    assert 1 <= before < 4
-    report = generate_dataset(8, tmp_path / "killed", seed=2, shard_size=2, params=SMALL)
-    assert report.shards_kept == before and report.shards_written == 4 - before
+    assert 1 <= before < 6
+    report = generate_dataset(12, tmp_path / "killed", seed=2, shard_size=2, params=SMALL)
+    assert report.shards_kept == before and report.shards_written == 6 - before
     assert not list((tmp_path / "killed").glob(".*tmp"))
-    generate_dataset(8, tmp_path / "whole", seed=2, shard_size=2, params=SMALL)
+    generate_dataset(12, tmp_path / "whole", seed=2, shard_size=2, params=SMALL)
     assert _contents(tmp_path / "killed") == _contents(tmp_path / "whole")
 
 
