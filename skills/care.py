@@ -32,6 +32,7 @@ from skills.poses import finger_axis_points
 IN_BAND = 0.5
 """A contact force within this fraction of the target counts as held."""
 PATH_STEP_M = 0.002
+"""Spacing of the recorded contact paths, m."""
 RELEASED = 0.5
 """A caught stroke is free again when the drag falls below this fraction of `catch_drag_n`."""
 

@@ -9,11 +9,9 @@ from skills import keys
 from skills.base import Param, Skill, register
 
 
-def contact_force(
-    skill: Skill, max_age_s: float, deformation_scale: float = 1.0
-) -> tuple[float, str]:
-    """(force, source): the larger of the wrist sensor's and the fresh deformation estimate
-    (times `deformation_scale`), N (the skill declares keys.CONTACT_FORCE in READS)."""
+def contact_force(skill: Skill, max_age_s: float) -> tuple[float, str]:
+    """(force, source): the larger of the wrist sensor's and the fresh deformation estimate, N
+    (the skill declares keys.CONTACT_FORCE in READS)."""
     rig = skill.context.rig
     force_n, source = rig.arm.wrench().force_magnitude_n, "wrist sensor"
     estimate = skill.read(keys.CONTACT_FORCE)
