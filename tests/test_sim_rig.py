@@ -342,3 +342,22 @@ def test_friction_on_the_subject_holds_the_fingertips_while_the_arm_slides_on(tm
     travel = after.points_base_m.mean(axis=0) - before.points_base_m.mean(axis=0)
     assert abs(travel[0]) < 0.001, travel
     assert after.force_n[0] < -5e-4  # the bent fingers pull the tool back (about 1 mN)
+
+
+def test_a_joint_move_unwinds_a_wrist_near_its_limit():
+    rig = make_rig()
+    arm = rig._raw_arm
+    q = arm.q.copy()
+    q[5] -= 2 * np.pi  # the same pose with the last wrist joint a turn round, near its limit
+    arm.q = q
+    assert abs(arm.q[5]) > 1.5 * np.pi
+    target = pose((0.45, 0.05, 0.4), (math.pi, 0.0, 0.3))
+    arm.move_joint(target, 0.1, 0.5)
+    run_until_still(rig, 0.02)
+    assert abs(arm.q[5]) < 1.5 * np.pi
+    np.testing.assert_allclose(rig.arm.state().T_base_tcp, target, atol=1e-6)
+    # A line move keeps to the nearest solution: it does not turn a joint round on its own.
+    arm.move_linear(pose((0.45, 0.0, 0.38), (math.pi, 0.0, 0.3)), 0.1, 0.5)
+    before = arm.q[5]
+    run_until_still(rig, 0.02)
+    assert abs(arm.q[5] - before) < 0.2

@@ -83,3 +83,16 @@ def test_ik_is_the_nearest_branch_whose_fk_matches():
             if cost < best_cost:
                 best, best_cost = shifted, cost
         assert best is not None and np.array_equal(kin.ik(T, q_near), best)
+
+
+def test_unwound_takes_joints_near_their_limit_a_turn_back_and_keeps_the_pose():
+    robot = UR5e()
+    q = np.array([0.3, -1.0, 2.9, -6.0, 5.2, -6.2])
+    unwound = robot.unwound(q)
+    # Wrist 1 and 3 lie within a quarter turn of 2 pi, the second wrist too: all turned back;
+    # the elbow's limit is pi, so it has no turn to spare and stays.
+    np.testing.assert_allclose(unwound, [0.3, -1.0, 2.9, -6.0 + 2 * np.pi, 5.2 - 2 * np.pi,
+                                         -6.2 + 2 * np.pi])  # fmt: skip
+    np.testing.assert_allclose(robot.fk(unwound), robot.fk(q), atol=1e-12)
+    calm = np.array([0.3, -1.0, 1.0, -4.0, 2.0, 3.0])
+    np.testing.assert_array_equal(robot.unwound(calm), calm)

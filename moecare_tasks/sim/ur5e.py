@@ -17,6 +17,10 @@ UR5E_A_M = np.array([0.0, -0.425, -0.3922, 0.0, 0.0, 0.0])
 UR5E_ALPHA_RAD = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
 # Joint limits: every joint +-2 pi except the elbow, which the controller limits to +-pi.
 UR5E_JOINT_LIMITS_RAD = np.array([2 * np.pi, 2 * np.pi, np.pi, 2 * np.pi, 2 * np.pi, 2 * np.pi])
+UNWIND_MARGIN_RAD = np.pi / 2
+"""A joint move ends no nearer its joints' limits than this where a turn back allows
+(`UR5e.unwound`): the nearest solution alone winds the wrist up over a session, until a
+line along the head turns it into its limit, rad."""
 
 
 def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
@@ -136,6 +140,18 @@ class UR5e:
             if _pose_close(self.fk(shifted), T_base_tcp, tol_m):
                 return shifted
         return None
+
+    def unwound(self, q_rad: np.ndarray) -> np.ndarray:
+        """The same configuration (same pose) with every joint that has a turn to spare and
+        lies within `UNWIND_MARGIN_RAD` of its limit taken a turn back towards zero, so that
+        the motions after it can turn that joint either way, rad."""
+        q = np.asarray(q_rad, dtype=float).copy()
+        limits = self.joint_limits_rad
+        near = np.abs(q) > limits - UNWIND_MARGIN_RAD
+        back = q - 2 * np.pi * np.sign(q)
+        turn = near & (np.abs(back) <= limits)
+        q[turn] = back[turn]
+        return q
 
     def reachable(self, T_base_tcp: np.ndarray, q_near_rad: np.ndarray | None = None) -> bool:
         """Whether some joint configuration within the limits reaches the TCP pose."""

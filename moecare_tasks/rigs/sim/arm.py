@@ -76,6 +76,8 @@ class SimArm:
         """The checked motion from `q_start` to `T_goal` and the joints it ends at
         (MotionRefused if the robot would refuse it)."""
         q_goal = self.kin.ik(T_goal, q_start)
+        if q_goal is not None and joint:
+            q_goal = self.kin.unwound(q_goal)
         if q_goal is None:
             raise MotionRefused(
                 f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
