@@ -453,8 +453,10 @@ class Probe(MotionSkill):
 @register
 class Retract(MotionSkill):
     """Back off to the current probe's stand-off pose; runs after every press. Without a
-    stand-off (the approach was stopped on its way, say by its force guard) it backs off
-    `backoff_m` up the tool axis from where the arm is, the way the fingers came."""
+    stand-off (the approach was stopped on its way, say by its force guard), or where the arm
+    refuses the straight line to it (a joint limit or singularity on the way, as at the nape
+    after a stroke), it backs off up the tool axis from where the arm is, the way the fingers
+    came: as far as the stand-off is, at least `backoff_m`."""
 
     NAME = "retract"
     PHASE = "retract"
@@ -478,11 +480,20 @@ class Retract(MotionSkill):
         super().initialise()
 
     def motion_goal(self) -> np.ndarray:
+        arm = self.context.rig.arm
+        here = arm.state().T_base_tcp
+        backoff = self.params["backoff_m"]
         standoff = self.read(keys.PROBE_STANDOFF)
         if standoff is not None:
-            return np.asarray(standoff, float)
-        here = self.context.rig.arm.state().T_base_tcp
-        return translated_along_tool_z(here, -self.params["backoff_m"])
+            standoff = np.asarray(standoff, float)
+            if arm.can_reach(standoff):
+                return standoff
+            backoff = max(backoff, float(np.linalg.norm(standoff[:3, 3] - here[:3, 3])))
+            self.context.recorder.event(
+                "retract_up_tool_axis", skill=self.name, backoff_m=backoff,
+                reason="the arm refuses the straight line to the stand-off",
+            )  # fmt: skip
+        return translated_along_tool_z(here, -backoff)
 
     def update(self) -> Status:
         return Status.SUCCESS if self.nothing_to_do else super().update()

@@ -192,3 +192,30 @@ def test_beside_the_subject_below_its_widest_the_probe_backs_off_before_it_rises
     assert any(leg.speed_mps == 0.01 for leg in rise[:2])
     assert duration_s(here, legs, 0.1, 0.5) < duration_s(here, rise, 0.1, 0.5)
     session.close()
+
+
+def test_a_retract_the_arm_refuses_backs_off_up_the_tool_axis_as_far(tmp_path, monkeypatch):
+    import py_trees
+
+    from skills import keys
+    from skills.motion import Retract
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    here = context.rig.arm.state().T_base_tcp
+    standoff = here.copy()
+    standoff[:3, 3] += [0.02, 0.01, 0.03]
+    py_trees.blackboard.Blackboard.set(keys.PROBE_STANDOFF, standoff)
+    retract = Retract("lift", context, speed_mps=0.05, accel_mps2=0.5, backoff_m=0.01)
+    np.testing.assert_array_equal(retract.motion_goal(), standoff)
+    refused = [standoff[:3, 3]]
+    monkeypatch.setattr(
+        context.rig.arm,
+        "can_reach",
+        lambda T, joint=False, via=(): not any(np.allclose(T[:3, 3], p) for p in refused),
+    )
+    goal = retract.motion_goal()
+    back = goal[:3, 3] - here[:3, 3]
+    assert back @ here[:3, 2] == pytest.approx(-np.linalg.norm(standoff[:3, 3] - here[:3, 3]))
+    np.testing.assert_allclose(goal[:3, :3], here[:3, :3])
+    session.close()
