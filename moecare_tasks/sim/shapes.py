@@ -181,13 +181,46 @@ class Plane(Shape):
         return p[:, 2].copy(), n
 
 
+FEATURE_TOLERANCE = 1e-5
+"""A closest point whose barycentric weight for a corner is below this lies on the edge
+opposite that corner (two such weights: on the vertex), for MeshSdf's sign."""
+
+
+def _pseudonormals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angle-weighted vertex pseudonormals (V, 3) and each face's edge pseudonormals (F, 3, 3):
+    the sum of the two adjacent face normals across the edge opposite each corner (a boundary
+    edge has its face's own). Not unit: only their direction is used."""
+    corners = vertices[faces]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    face_n = _unit(cross)
+    vertex_n = np.zeros_like(vertices)
+    for i in range(3):
+        a = _unit(corners[:, (i + 1) % 3] - corners[:, i])
+        b = _unit(corners[:, (i + 2) % 3] - corners[:, i])
+        angle = np.arccos(np.clip(np.einsum("fk,fk->f", a, b), -1.0, 1.0))
+        np.add.at(vertex_n, faces[:, i], angle[:, None] * face_n)
+    # Edge opposite corner i joins corners i+1 and i+2; its faces are found by sorted ends.
+    ends = np.stack([faces[:, [(i + 1) % 3, (i + 2) % 3]] for i in range(3)], axis=1)
+    key = np.sort(ends, axis=2).reshape(-1, 2)
+    _, edge, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    edge = edge.ravel()
+    owner = np.repeat(np.arange(len(faces)), 3)
+    summed = np.zeros((len(count), 3))
+    np.add.at(summed, edge, face_n[owner])
+    edge_n = np.where((count[edge] == 2)[:, None], summed[edge], face_n[owner])
+    return vertex_n, edge_n.reshape(len(faces), 3, 3)
+
+
 class MeshSdf:
-    """Closed triangle mesh (metres) through open3d's RaycastingScene: signed distance by
-    ray parity, normal from the closest point (the face normal on the surface itself).
+    """Closed triangle mesh (metres) through open3d's RaycastingScene: distance to the closest
+    point, signed by the angle-weighted pseudonormal of the feature (face, edge or vertex) it
+    lies on (Baerentzen and Aanaes 2005: exact on a closed, consistently oriented mesh);
+    normal from the closest point (the face normal on the surface itself).
 
     Args:
         vertices_m: (V, 3) vertices in the mesh's own frame.
-        faces: (F, 3) triangles; the mesh must be watertight for the sign to be right.
+        faces: (F, 3) triangles, counter-clockwise seen from outside; the mesh must be
+            watertight for the sign to be right.
         pose: T_frame_mesh.
         nthreads: open3d threads per query (1 avoids TBB overhead on small machines).
     """
@@ -215,6 +248,7 @@ class MeshSdf:
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(mesh)
         self._o3d = o3d
+        self._vertex_n, self._edge_n = _pseudonormals(self.vertices_m, self.faces)
 
     def moved(self, T_new_frame: np.ndarray) -> MeshSdf:
         """The same mesh with pose ``T_new_frame @ pose`` (shares the raycasting scene)."""
@@ -223,22 +257,40 @@ class MeshSdf:
         other.pose = _check_pose(T_new_frame) @ self.pose
         return other
 
-    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def inside_by_rays(self, points_m: np.ndarray) -> np.ndarray:
+        """Whether each point (N, 3) is inside by a majority of 3 rays' parity (open3d's
+        occupancy): the reference for the pseudonormal sign."""
         R, t = self.pose[:3, :3], self.pose[:3, 3]
         local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
         q = self._o3d.core.Tensor(local)
-        closest = self._scene.compute_closest_points(q, nthreads=self.nthreads)
-        c32 = closest["points"].numpy()
-        # The sign is a majority over 3 rays: one ray's parity can miscount at an edge, which
-        # once put a finger point 94 mm inside the head form in one control step (667 N).
-        # (open3d's compute_signed_distance is this distance with this sign, bit for bit, but
-        # finds the closest points a second time.)
-        inside = self._scene.compute_occupancy(q, nthreads=self.nthreads, nsamples=3).numpy()
-        d = np.linalg.norm(local - c32, axis=1) * np.where(inside > 0.5, -1.0, 1.0)
-        d = d.astype(np.float32).astype(float)
-        c = c32.astype(float)
+        return self._scene.compute_occupancy(q, nthreads=self.nthreads, nsamples=3).numpy() > 0.5
+
+    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self.pose[:3, :3], self.pose[:3, 3]
+        local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
+        closest = self._scene.compute_closest_points(
+            self._o3d.core.Tensor(local), nthreads=self.nthreads
+        )
+        offset32 = local - closest["points"].numpy()
+        offset = offset32.astype(float)
+        face = closest["primitive_ids"].numpy().astype(np.int64)
+        uv = closest["primitive_uvs"].numpy().astype(float)
+        weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv])
+        on_corner = weights < FEATURE_TOLERANCE
+        n_small = on_corner.sum(axis=1)
         face_n = closest["primitive_normals"].numpy().astype(float)
-        v = (local - c) * np.sign(d)[:, None]
+        pseudo = face_n.copy()
+        edge = n_small == 1
+        if edge.any():
+            pseudo[edge] = self._edge_n[face[edge], np.argmax(on_corner[edge], axis=1)]
+        vertex = n_small >= 2
+        if vertex.any():
+            ids = self.faces[face[vertex], np.argmax(weights[vertex], axis=1)]
+            pseudo[vertex] = self._vertex_n[ids]
+        inside = np.einsum("nk,nk->n", offset, pseudo) < 0
+        d = np.linalg.norm(offset32, axis=1) * np.where(inside, -1.0, 1.0)
+        d = d.astype(np.float32).astype(float)
+        v = offset * np.sign(d)[:, None]
         vn = np.linalg.norm(v, axis=1)
         n = np.where((vn > 1e-7)[:, None], v / np.maximum(vn, _EPS)[:, None], face_n)
         return d, _unit(n) @ R.T
