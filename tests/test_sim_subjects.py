@@ -100,6 +100,22 @@ def test_user_mesh_loads_and_is_placed(tmp_path):
     assert subject.ground_truth.region_mask.any()  # the upward-facing half
 
 
+def test_a_user_mesh_with_flipped_faces_is_signed_as_a_closed_one(tmp_path):
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    faces = ball.faces.copy()
+    faces[::7] = faces[::7, ::-1]  # every seventh face wound the wrong way
+    path = tmp_path / "ball.ply"
+    trimesh.Trimesh(ball.vertices, faces, process=False).export(path)
+    pose = SubjectPose((0.4, 0.0, 0.1), (0.0, 0.0, 0.0))
+    subject = build_subject(SubjectConfig(kind="mesh", mesh=str(path), pose=pose))
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(500, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    radii = rng.uniform(0.05, 0.15, 500)
+    d, _ = subject.sdf(directions * radii[:, None])
+    np.testing.assert_allclose(d, radii - 0.1, atol=2e-3)
+
+
 def test_bad_user_meshes_are_rejected_clearly(tmp_path):
     with pytest.raises(InputError, match="not found"):
         build_subject(SubjectConfig(kind="mesh", mesh=str(tmp_path / "missing.stl")))

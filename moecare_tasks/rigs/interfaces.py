@@ -115,9 +115,9 @@ class Arm(Protocol):
         """Start a joint-space move (the UR's moveJ) to the joint solution of `T_base_tcp`
         nearest the present joints (the simulated arm takes any joint it would leave within a
         quarter turn of its limit a turn back, so a session's moves do not wind the wrist into
-        its limit; the real arm's moveJ_IK keeps the controller's choice); returns at once. For transit clear of the subject, where a
-        straight line may cross a singularity; no point of the TCP moves faster than
-        `speed_mps`.
+        its limit; the real arm's moveJ_IK keeps the controller's choice); returns at once.
+        For transit clear of the subject, where a straight line may cross a singularity; no
+        point of the TCP moves faster than `speed_mps`.
 
         Raises:
             MotionRefused: as `move_linear`.
