@@ -260,14 +260,16 @@ class MeshSdf:
     def inside_by_rays(self, points_m: np.ndarray) -> np.ndarray:
         """Whether each point (N, 3) is inside by a majority of 3 rays' parity (open3d's
         occupancy): the reference for the pseudonormal sign."""
-        R, t = self.pose[:3, :3], self.pose[:3, 3]
-        local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
-        q = self._o3d.core.Tensor(local)
+        q = self._o3d.core.Tensor(self._local32(points_m))
         return self._scene.compute_occupancy(q, nthreads=self.nthreads, nsamples=3).numpy() > 0.5
 
-    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _local32(self, points_m: np.ndarray) -> np.ndarray:
+        """The points (N, 3) in the mesh's own frame, float32 as the raycasting scene takes."""
         R, t = self.pose[:3, :3], self.pose[:3, 3]
-        local = ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
+        return ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
+
+    def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        local = self._local32(points_m)
         closest = self._scene.compute_closest_points(
             self._o3d.core.Tensor(local), nthreads=self.nthreads
         )
@@ -293,7 +295,7 @@ class MeshSdf:
         v = offset * np.sign(d)[:, None]
         vn = np.linalg.norm(v, axis=1)
         n = np.where((vn > 1e-7)[:, None], v / np.maximum(vn, _EPS)[:, None], face_n)
-        return d, _unit(n) @ R.T
+        return d, _unit(n) @ self.pose[:3, :3].T
 
 
 @dataclass(frozen=True)

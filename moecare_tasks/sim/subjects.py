@@ -166,7 +166,13 @@ def load_subject_mesh(path: str) -> trimesh.Trimesh:
             f"subject mesh {file} is {extent:g} units across; it must be in metres",
             hint="scale it to metres (a head is about 0.2 m across, an arm about 0.6 m long)",
         )
-    if not mesh.is_winding_consistent:  # the fingers' distance takes its sign from it
+    return _wound_outward(mesh)
+
+
+def _wound_outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The closed mesh with its faces wound consistently and facing out (in place): the
+    fingers' distance to it takes its sign from the faces' orientation."""
+    if not mesh.is_winding_consistent:
         trimesh.repair.fix_winding(mesh)
     if mesh.volume < 0:
         mesh.invert()
@@ -447,11 +453,7 @@ def _mesh_of_sdf(
     values = sdf(grid.reshape(-1, 3))[0].reshape(grid.shape[:3])
     verts, faces, _, _ = marching_cubes(values, level=0.0, spacing=(spacing_m,) * 3)
     mesh = trimesh.Trimesh(verts + lo, faces[:, ::-1], process=True)
-    if not mesh.is_winding_consistent:  # the fingers' distance takes its sign from it
-        trimesh.repair.fix_winding(mesh)
-    if mesh.volume < 0:
-        mesh.invert()
-    return mesh
+    return _wound_outward(mesh)
 
 
 def caught_hair_locks(
