@@ -28,6 +28,8 @@ from skills.poses import (
 SPEED = Param(float, 0.05, "m/s", 0.001, 0.25, doc="TCP speed")
 ACCEL = Param(float, 0.25, "m/s^2", 0.01, 1.5, doc="TCP acceleration")
 ARRIVAL_TOLERANCE_M = 5e-4
+# A level back-off is offered where the tool axis has at least this horizontal part (of 1).
+LEVEL_BACK_OFF_MIN = 0.3
 
 
 @dataclass(frozen=True)
@@ -223,6 +225,27 @@ def hop_legs(here: np.ndarray, standoff: np.ndarray, approach_m: float) -> list[
     return [last, [Leg(translated_along_tool_z(here, -approach_m)), *last]]
 
 
+def backed_off(here: np.ndarray, distance_m: float) -> list[np.ndarray]:
+    """Poses to back off to from `here`, orientation kept: `distance_m` and half as far (near
+    the base the arm may not reach as far back) up the tool axis, and as far level, against
+    the tool axis's horizontal part (up the axis goes down where the fingers point up, under
+    the back of a head, and may leave the workspace); none for a `distance_m` of 0."""
+    if distance_m <= 0:
+        return []
+    level = -here[:3, 2].copy()
+    level[2] = 0.0
+    directions = [-here[:3, 2]]
+    if np.linalg.norm(level) > LEVEL_BACK_OFF_MIN:
+        directions.append(level / np.linalg.norm(level))
+    poses = []
+    for d in (distance_m, 0.5 * distance_m):
+        for direction in directions:
+            T = here.copy()
+            T[:3, 3] += d * direction
+            poses.append(T)
+    return poses
+
+
 def duration_s(T_start: np.ndarray, legs: list[Leg], speed_mps: float, accel_mps2: float) -> float:
     """The legs' time as straight lines between their ends, each from rest to rest at its
     speed (`speed_mps` where the leg names none) and `accel_mps2`, s."""
@@ -276,12 +299,17 @@ def across_clearance_m(
 
 
 def _rise_or_back_off(start: np.ndarray, goal: np.ndarray) -> bool:
-    """Whether a straight line keeps the orientation and runs along the tool z or base z axis."""
+    """Whether a straight line keeps the orientation and runs along the tool z or base z axis,
+    or level along the tool z axis's horizontal part (a level back-off)."""
     step = goal[:3, 3] - start[:3, 3]
     length = float(np.linalg.norm(step))
     if not np.allclose(start[:3, :3], goal[:3, :3], atol=1e-6):
         return False
-    along = (abs(step @ axis) >= length * (1 - 1e-6) for axis in (start[:3, 2], np.eye(3)[2]))
+    level = start[:3, 2] * [1.0, 1.0, 0.0]
+    axes = [start[:3, 2], np.eye(3)[2]]
+    if np.linalg.norm(level) > LEVEL_BACK_OFF_MIN:
+        axes.append(level / np.linalg.norm(level))
+    along = (abs(step @ axis) >= length * (1 - 1e-6) for axis in axes)
     return length < 1e-9 or any(along)
 
 
@@ -333,11 +361,11 @@ class Probe(MotionSkill):
     Without `via_home`, it takes the quickest way the arm accepts (by `duration_s`, slow
     stretches included) among: the transit without the home pose, joint or straight across at
     the home height; a hop straight across (to `approach_m` back along the approach, after
-    backing off as far from where it is if it must); and the transits after that back-off, or
-    half of it (beside the subject a straight rise would skim it, slowly). A way straight across is
-    taken only where it keeps the fingers `hop_clearance_m` clear of the estimate, less
-    `clearance_std` of its standard deviations, all along: between probes on the same side of
-    the subject there is no need to rise to the home height.
+    backing off as far from where it is if it must); and the transits, through the home pose
+    too, after a back-off (`backed_off`: beside the subject a straight rise would skim it,
+    slowly). A way straight across is taken only where it keeps the fingers `hop_clearance_m`
+    clear of the estimate, less `clearance_std` of its standard deviations, all along: between
+    probes on the same side of the subject there is no need to rise to the home height.
 
     Wherever a straight leg brings the fingers within `near_clearance_m` of the surface
     estimate, less `clearance_std` of its standard deviations, it slows to `near_speed_mps`:
@@ -421,11 +449,11 @@ class Probe(MotionSkill):
         ways = [transit_legs(here, standoff, home, False, approach_m)]
         straight = hop_legs(here, standoff, approach_m) if params["hop_clearance_m"] else []
         straight.append(transit_legs(here, standoff, home, False, approach_m, True))
-        # Backed off first (beside the subject a rise would skim it), as far as the approach
-        # or half as far (near the base the arm may not reach as far back).
-        for back_m in (approach_m, 0.5 * approach_m) if approach_m > 0 else ():
-            backed = translated_along_tool_z(here, -back_m)
-            ways.append([Leg(backed), *transit_legs(backed, standoff, home, False, approach_m)])
+        # Backed off first (beside the subject a rise would skim it, slowly), then across at
+        # the home height, or through the home pose where the arm refuses a move across.
+        for backed in backed_off(here, approach_m):
+            for via in (False, True):
+                ways.append([Leg(backed), *transit_legs(backed, standoff, home, via, approach_m)])
             straight.append(
                 [Leg(backed), *transit_legs(backed, standoff, home, False, approach_m, True)]
             )

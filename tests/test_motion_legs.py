@@ -177,9 +177,14 @@ def test_beside_the_subject_below_its_widest_the_probe_backs_off_before_it_rises
         near_clearance_m=0.02,
     )  # fmt: skip
     legs = probe.motion_legs()
-    # The first leg backs off along the tool axis, away from the subject, not up past it...
+    # The first leg backs off against the tool axis (up it or level), away from the subject,
+    # not up past it...
     first = legs[0].pose[:3, 3] - here[:3, 3]
-    assert first @ here[:3, 2] == pytest.approx(-np.linalg.norm(first), rel=1e-6)
+    level = -here[:3, 2] * [1.0, 1.0, 0.0]
+    along = [-here[:3, 2], level / np.linalg.norm(level)]
+    assert max(first @ axis for axis in along) == pytest.approx(np.linalg.norm(first), rel=1e-6)
+    assert np.linalg.norm(legs[0].pose[:3, 3] - centre) > np.linalg.norm(here[:3, 3] - centre)
+    assert first[2] < 0.5 * np.linalg.norm(first)
     # ...as the rise straight up from here would skim the subject, slowly.
     rise = slowed_near_surface(
         here,
@@ -219,3 +224,18 @@ def test_a_retract_the_arm_refuses_backs_off_up_the_tool_axis_as_far(tmp_path, m
     assert back @ here[:3, 2] == pytest.approx(-np.linalg.norm(standoff[:3, 3] - here[:3, 3]))
     np.testing.assert_allclose(goal[:3, :3], here[:3, :3])
     session.close()
+
+
+def test_back_offs_run_up_the_tool_axis_and_level_against_it():
+    from skills.motion import backed_off
+
+    here = np.eye(4)
+    here[:3, :3] = np.array([[0.0, 0.6, 0.8], [1.0, 0.0, 0.0], [0.0, -0.8, 0.6]])  # z up, at +x
+    here[:3, 3] = [0.3, 0.0, 0.1]
+    poses = backed_off(here, 0.1)
+    steps = np.array([T[:3, 3] - here[:3, 3] for T in poses])
+    assert np.allclose(steps, [[-0.08, 0, -0.06], [-0.1, 0, 0], [-0.04, 0, -0.03], [-0.05, 0, 0]])
+    assert all(np.allclose(T[:3, :3], here[:3, :3]) for T in poses)
+    pointing_down = np.diag([1.0, -1.0, -1.0, 1.0])  # no level part: up the axis only
+    assert len(backed_off(pointing_down, 0.1)) == 2
+    assert backed_off(here, 0.0) == []
