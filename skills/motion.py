@@ -398,6 +398,9 @@ class Probe(MotionSkill):
         "clearance_std": Param(
             float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
+        "press_depth_m": Param(
+            float, 0.0, "m", 0.0, 0.2, doc="without via_home: the press a way must leave possible"
+        ),
     }
     READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
     NEEDS = frozenset({keys.PROBE_TARGET})
@@ -462,7 +465,11 @@ class Probe(MotionSkill):
             for way in straight
             if across_clearance_m(here, way, clearance, fingers) >= params["hop_clearance_m"]
         ]
-        taken = [slowed(way) for way in ways if can_take(context.rig.arm, way)]
+        # Ways reach the stand-off in different joint configurations: only those from which
+        # the press down the tool axis passes no singularity or joint limit are taken.
+        depth = params["press_depth_m"]
+        press = [Leg(translated_along_tool_z(standoff, depth))] if depth > 0 else []
+        taken = [slowed(way) for way in ways if can_take(context.rig.arm, way + press)]
         if not taken:
             return slowed(through_home)
         return min(

@@ -239,3 +239,45 @@ def test_back_offs_run_up_the_tool_axis_and_level_against_it():
     pointing_down = np.diag([1.0, -1.0, -1.0, 1.0])  # no level part: up the axis only
     assert len(backed_off(pointing_down, 0.1)) == 2
     assert backed_off(here, 0.0) == []
+
+
+def test_a_probe_takes_only_ways_from_which_the_press_is_possible(tmp_path, monkeypatch):
+    import py_trees
+
+    from perception.service import ProbeTarget
+    from skills import keys
+    from skills.motion import Probe
+    from skills.poses import translated_along_tool_z
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    home = np.asarray(context.home_T_base_tcp, float)
+    side = ProbeTarget(np.array([0.5, -0.09, 0.2]), np.array([0.0, -1.0, 0.0]), 0.0)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_TARGET, side)
+
+    def probe_legs(press_depth_m: float) -> list:
+        probe = Probe(
+            "probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1,
+            press_depth_m=press_depth_m,
+        )  # fmt: skip
+        return probe.motion_legs()
+
+    def through_home(legs) -> bool:
+        return any(np.allclose(leg.pose, home) for leg in legs)
+
+    quickest = probe_legs(0.0)
+    standoff = quickest[-1].pose
+    pressed = translated_along_tool_z(standoff, 0.06)
+
+    # The arm ends the ways in joint configurations from which the press crosses a limit,
+    # except for the ways through the home pose.
+    def can_reach(T, joint=False, via=()):
+        at_press = np.allclose(T, pressed)
+        return not at_press or any(np.allclose(pose, home) for pose, _ in via)
+
+    monkeypatch.setattr(context.rig.arm, "can_reach", can_reach)
+    assert not through_home(quickest)
+    legs = probe_legs(0.06)
+    assert through_home(legs)
+    np.testing.assert_allclose(legs[-1].pose, standoff)
+    session.close()
