@@ -10,7 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from moecare_tasks.moe.fem import NodeBlock
-from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams, _nearest_gravity
 from moecare_tasks.moe.newton import NewtonParams, _banded_upper, _BandedWoodbury
 from moecare_tasks.sim.dataset import GRID_STEP_M, DatasetParams
 from moecare_tasks.sim.press_sampler import PressSampler
@@ -143,3 +143,23 @@ def test_grid_free_shapes_match_cold_solves_within_the_tolerance():
         assert a.converged and b.converged and cold.converged
         np.testing.assert_allclose(a.surface_m, b.surface_m, atol=2e-5)
         np.testing.assert_allclose(a.state.nodes_m[0], cold.nodes, atol=2e-5)
+
+
+def test_free_shapes_under_a_turned_wrist_start_from_the_nearest_gravity():
+    """A free solve missing the cache for a new gravity starts from the cached free shape of
+    the same tendons under the nearest gravity, with a chord step: it ends where a solve from
+    scratch does."""
+    u = np.array([0.003, -0.001, 0.002, 0.0])
+    model = MoeModel(MoeParams(finger=COARSE))
+    first = model.solve(u, gravity_m_s2=GRAVITY)
+    assert first.converged and first.finger_gap_m > 0.001
+    for angle in (0.003, 0.006, 0.03):  # radians of wrist turn about x
+        g = 9.81 * np.array([0.0, np.sin(angle), np.cos(angle)])
+        assert _nearest_gravity(model._free_cache, (float(u[0]), float(u[1]), tuple(g)))
+        result = model.solve(u, gravity_m_s2=g)
+        reference = MoeModel(MoeParams(finger=COARSE)).solve(u, gravity_m_s2=g)
+        assert result.converged and 2 <= result.iterations <= 4  # a step or two per finger
+        np.testing.assert_allclose(result.surface_m, reference.surface_m, atol=2e-5)
+        np.testing.assert_allclose(result.net_force_n, 0.0)
+    sideways = (float(u[0]), float(u[1]), (0.0, 9.81, 0.0))
+    assert _nearest_gravity(model._free_cache, sideways) is None

@@ -59,6 +59,18 @@ WARM_START_MAX_PENETRATION_M = 0.00025
 solved again from the free shape, m (pressed points rest tens of microns inside; a warm start
 from a far-off shape can leave the finger straddling a thin part with points trapped)."""
 
+NEIGHBOUR_GRAVITY_M_S2 = 1.0
+"""A free solve missing the cache starts from the cached free shape of the same tendon state
+under a gravity at most this far from its own (MOE frame), m/s^2: the wrist has turned a few
+degrees since, which moves the fingers by microns to tens of microns."""
+
+FREE_FACTORS_KEPT = 8
+"""Free-solve factorisations kept, one per tendon pair (the latest pairs)."""
+
+PRESS_FACTOR_REACH_M = 0.0005
+"""A finger's press solve begins with a chord step with its last press's factorisation where
+its start is within this of where that one ended (one node's largest coordinate change), m."""
+
 JOINT_RAMP_STEP_M = 0.004
 """Two free fingers that would touch are brought together by ramping the tendons from where
 they are apart in steps of at most this much tendon displacement, m."""
@@ -226,6 +238,22 @@ class SolveResult:
     state: SolveState
 
 
+def _nearest_gravity(cache: OrderedDict, key: tuple):
+    """The value in a free-shape cache (keys: (..., gravity tuple or None)) with the same key
+    but for a gravity within NEIGHBOUR_GRAVITY_M_S2 of ``key``'s, the nearest; None if none."""
+    head, g_key = key[:-1], key[-1]
+    if g_key is None:
+        return None
+    best, best_gap = None, NEIGHBOUR_GRAVITY_M_S2
+    for other, value in cache.items():
+        if other[:-1] != head or other[-1] is None:
+            continue
+        gap = float(np.linalg.norm(np.subtract(other[-1], g_key)))
+        if gap <= best_gap:
+            best, best_gap = value, gap
+    return best
+
+
 def _grid_parent(index: tuple[int, int]) -> tuple[int, int]:
     """The free-shape grid's neighbour one step towards (0, 0) along the larger index."""
     i, j = index
@@ -250,6 +278,7 @@ class _FingerSolve:
     iterations: int
     residual_n: float
     tensions: np.ndarray
+    factor: object | None = None
 
 
 class _Finger:
@@ -293,12 +322,24 @@ class _Finger:
         return terms + list(contact_terms)
 
     def solve(
-        self, pair_m: np.ndarray, gravity: np.ndarray | None, contact_terms: list, x0: np.ndarray
+        self,
+        pair_m: np.ndarray,
+        gravity: np.ndarray | None,
+        contact_terms: list,
+        x0: np.ndarray,
+        factor: object | None = None,
+        min_iterations: int = 0,
     ) -> _FingerSolve:
+        """The finger's equilibrium from x0 (``factor``, ``min_iterations``: see
+        solve_equilibrium)."""
         terms = self.terms(pair_m, gravity, contact_terms)
-        res = solve_equilibrium(x0, terms, self.free, self.newton)
+        res = solve_equilibrium(
+            x0, terms, self.free, self.newton, factor=factor, min_iterations=min_iterations
+        )
         tensions = np.array([t.tension_n(res.x) for t in terms[1:5]])
-        return _FingerSolve(res.x, res.converged, res.iterations, res.residual_n, tensions)
+        return _FingerSolve(
+            res.x, res.converged, res.iterations, res.residual_n, tensions, res.factor
+        )
 
 
 class MoeModel:
@@ -344,6 +385,8 @@ class MoeModel:
         self._free_cache: OrderedDict = OrderedDict()
         self._free_pairs: OrderedDict = OrderedDict()
         self._free_grid: dict = {}
+        self._free_factors: OrderedDict = OrderedDict()
+        self._press_factors: list = [None, None]
         self._n_nodes = len(self.fingers[0].rest)
         zero = sp.csr_matrix((3 * nv, 3 * self._n_nodes))
         self._mutual = SurfaceContact(
@@ -370,6 +413,8 @@ class MoeModel:
         """Forget the cached free shapes (the grid of free shapes is kept: it is deterministic)."""
         self._free_cache.clear()
         self._free_pairs.clear()
+        self._free_factors.clear()
+        self._press_factors = [None, None]
 
     def finger_gap_m(self, nodes: tuple[np.ndarray, ...] | list[np.ndarray]) -> float:
         """Smallest signed distance between the two fingers' surfaces for their coarse nodes
@@ -425,21 +470,38 @@ class MoeModel:
 
     def _free(self, k: int, pair: np.ndarray, gravity, x0: np.ndarray | None) -> _FingerSolve:
         """The contact-free equilibrium of finger k, cached per tendon pair and gravity; solved
-        from x0, else from the free shape at the nearest grid tendon pair."""
+        from the cached free shape of the same tendon pair under the nearest gravity (the
+        wrist turned a little since), taking at least one step (that shape may meet the
+        tolerance here, tens of microns off at the tip) and first a chord step with the last
+        factorisation at these tendons (the Hessian hardly depends on gravity); else from x0,
+        else from the free shape at the nearest grid tendon pair."""
         g_key = None if gravity is None else tuple(gravity)
         key = (float(pair[0]), float(pair[1]), g_key)
         hit = self._free_cache.get(key)
         if hit is not None:
             self._free_cache.move_to_end(key)
             return dataclasses.replace(hit, nodes=hit.nodes + self._shift(k), iterations=0)
-        if x0 is None:
-            index = tuple(int(i) for i in np.round(pair / self.params.free_grid_step_m))
-            x0 = self._grid_shape(index, gravity, g_key) + self._shift(k)
-        out = self.fingers[k].solve(pair, gravity, [], x0)
+        near = _nearest_gravity(self._free_cache, key)
+        if near is not None:
+            # A chord step with the neighbour's factorisation, at least one (see the docstring).
+            out = self.fingers[k].solve(
+                pair, gravity, [], near.nodes + self._shift(k), self._free_factors.get(key[:2]), 1
+            )
+        else:
+            if x0 is None:
+                index = tuple(int(i) for i in np.round(pair / self.params.free_grid_step_m))
+                x0 = self._grid_shape(index, gravity, g_key) + self._shift(k)
+            out = self.fingers[k].solve(pair, gravity, [], x0)
         if out.converged:
-            self._free_cache[key] = dataclasses.replace(out, nodes=out.nodes - self._shift(k))
+            kept = dataclasses.replace(out, nodes=out.nodes - self._shift(k), factor=None)
+            self._free_cache[key] = kept
             while len(self._free_cache) > self.params.free_cache_size:
                 self._free_cache.popitem(last=False)
+            if out.factor is not None:
+                self._free_factors[key[:2]] = out.factor
+                self._free_factors.move_to_end(key[:2])
+                while len(self._free_factors) > FREE_FACTORS_KEPT:
+                    self._free_factors.popitem(last=False)
         return out
 
     def _solve_both(
@@ -500,11 +562,16 @@ class MoeModel:
                 break
             start = [o.nodes for o in outs]
         outs[0] = dataclasses.replace(outs[0], iterations=iterations)
+        if not outs[0].converged:
+            return outs, self.finger_gap_m([o.nodes for o in outs])
+        return self._cache_pair(key, outs)
+
+    def _cache_pair(self, key: tuple, outs: list[_FingerSolve]) -> tuple[list, float]:
+        """Keep a converged joint free solve and its gap under ``key``; returns both."""
         gap = self.finger_gap_m([o.nodes for o in outs])
-        if outs[0].converged:
-            self._free_pairs[key] = (outs, gap)
-            while len(self._free_pairs) > self.params.free_cache_size:
-                self._free_pairs.popitem(last=False)
+        self._free_pairs[key] = (outs, gap)
+        while len(self._free_pairs) > self.params.free_cache_size:
+            self._free_pairs.popitem(last=False)
         return outs, gap
 
     def _friction(
@@ -628,14 +695,28 @@ class MoeModel:
             if press.forces.terms[k] is None:
                 continue
             pair, x0 = press.u[2 * k : 2 * k + 2], press.x0s[k]
-            start = press.free[k].nodes if x0 is None else x0
-            out = finger.solve(pair, press.gravity, press.extras[k], start)
+            if x0 is None:
+                out = finger.solve(pair, press.gravity, press.extras[k], press.free[k].nodes)
+            else:
+                out = finger.solve(
+                    pair, press.gravity, press.extras[k], x0, self._press_factor(k, x0)
+                )
+            self._press_factors[k] = (out.nodes, out.factor)
             iterations += out.iterations
             if (not out.converged or press.forces.trapped(k, out.nodes)) and x0 is not None:
                 out = finger.solve(pair, press.gravity, press.extras[k], press.free[k].nodes)
                 iterations += out.iterations
             outs[k] = out
         return outs, iterations
+
+    def _press_factor(self, k: int, x0: np.ndarray) -> object | None:
+        """The last press factorisation of finger k where its start x0 is within
+        PRESS_FACTOR_REACH_M of the shape it was factored at (the next step of one press),
+        else None."""
+        if self._press_factors[k] is None:
+            return None
+        nodes, factor = self._press_factors[k]
+        return factor if np.abs(x0 - nodes).max() <= PRESS_FACTOR_REACH_M else None
 
     def _press_together(self, press: _Press, iterations: int) -> tuple[list[_FingerSolve], int]:
         """Both fingers pressed in one solve: from the warm starts unless they overlap, else

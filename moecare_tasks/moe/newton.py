@@ -66,6 +66,8 @@ class NewtonResult:
     iterations: int
     residual_n: float
     energy_j: float
+    factor: object | None = None
+    """The last factorisation of the Hessian (for a later solve's ``factor``), if any."""
 
 
 class _BandedWoodbury:
@@ -123,6 +125,8 @@ def solve_equilibrium(
     free_nodes: np.ndarray,
     params: NewtonParams = NewtonParams(),
     trace: list | None = None,
+    factor: object | None = None,
+    min_iterations: int = 0,
 ) -> NewtonResult:
     """Minimise the total energy over the free nodes from x0 (fixed nodes stay where x0 has
     them). Newton with the exact Hessian (the projected, convex one where that gives no
@@ -133,7 +137,13 @@ def solve_equilibrium(
     iteration. The linear solver is ``params.linear_solver``; terms with an
     ``energy_grad_hess_split(x, project)`` (energy, gradient, sparse Hessian part, dense
     columns C (3N, r) or None: Hessian = sparse part + C C^T) give their Hessian that way to the
-    banded path."""
+    banded path.
+
+    ``factor`` (a NewtonResult.factor of the same terms' structure at a nearby state, e.g. the
+    previous solve of a trajectory) makes the first iteration a chord step with it, taken
+    while it contracts as above. ``min_iterations`` steps are taken before the tolerance is
+    tested (for a start that is a neighbouring problem's equilibrium: it may meet the
+    tolerance here without being this problem's)."""
     x = np.array(x0, dtype=float)
     free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
     free_index = np.full(x.size, -1, dtype=np.int64)
@@ -190,12 +200,13 @@ def solve_equilibrium(
         tiny = 1e-12 * np.linalg.norm(step) * np.linalg.norm(g_free)
         return (step, slope) if np.all(np.isfinite(step)) and slope < -tiny else None
 
-    def line_search(energy, found):
-        """Step fraction meeting the Armijo condition (capped step length), None if none."""
+    def line_search(energy, found, tries=params.max_backtracks):
+        """Step fraction meeting the Armijo condition (capped step length) in at most
+        ``tries`` halvings, None if none."""
         step, slope = found
         biggest = np.linalg.norm(step.reshape(-1, 3), axis=1).max()
         alpha = min(1.0, params.max_step_m / biggest) if biggest > 0 else 1.0
-        for _ in range(params.max_backtracks):
+        for _ in range(tries):
             x_try = x.copy()
             x_try.ravel()[free_dofs] += alpha * step
             if total_energy(x_try) <= energy + params.armijo * alpha * slope:
@@ -206,13 +217,15 @@ def solve_equilibrium(
     def gradient_step(g_free):
         return -g_free, -float(np.dot(g_free, g_free))
 
-    residual, energy, lu, chord_from = np.inf, np.inf, None, None
+    residual, energy, lu, chord_from = np.inf, np.inf, factor, None
+    if factor is not None:
+        chord_from = np.inf
     for it in range(params.max_iterations + 1):
         chord = chord_from is not None
         energy, g_free, H = assemble(project=False, hessian=not chord)
         residual = float(np.abs(g_free).max()) if len(g_free) else 0.0
-        if residual < params.tolerance_n:
-            return NewtonResult(x, True, it, residual, energy)
+        if residual < params.tolerance_n and it >= min_iterations:
+            return NewtonResult(x, True, it, residual, energy, lu)
         if it == params.max_iterations:
             break
         found = (
@@ -220,7 +233,8 @@ def solve_equilibrium(
             if chord and residual < params.chord_contraction * chord_from
             else None
         )
-        alpha = line_search(energy, found) if found else None
+        # A chord step counts only when whole: its line search stops at the first failure.
+        alpha = line_search(energy, found, tries=1) if found else None
         kind = "chord"
         if alpha is None or alpha < 1.0:
             if chord:  # the old factorisation no longer contracts: a full Newton step
@@ -236,11 +250,11 @@ def solve_equilibrium(
                 alpha = line_search(energy, found)
         if alpha is None:
             if residual < params.stall_tolerance_n:
-                return NewtonResult(x, True, it, residual, energy)
+                return NewtonResult(x, True, it, residual, energy, lu)
             break
         if trace is not None:
             trace.append((residual, alpha, kind))
         chord_from = residual if alpha == 1.0 and kind != "projected" else None
         x = x.copy()
         x.ravel()[free_dofs] += alpha * found[0]
-    return NewtonResult(x, False, it, residual, energy)
+    return NewtonResult(x, False, it, residual, energy, lu)
