@@ -163,3 +163,35 @@ def test_free_shapes_under_a_turned_wrist_start_from_the_nearest_gravity():
         np.testing.assert_allclose(result.net_force_n, 0.0)
     sideways = (float(u[0]), float(u[1]), (0.0, 9.81, 0.0))
     assert _nearest_gravity(model._free_cache, sideways) is None
+
+
+def test_press_steps_with_the_last_factorisation_match_fresh_newton_solves():
+    """A press in small steps, each beginning with a chord step on the last step's
+    factorisation, gives the surfaces and forces of the same steps solved with fresh Newton
+    steps only, within the solver's tolerance."""
+    from moecare_tasks.moe.moe_model import ContactSpec
+    from moecare_tasks.sim import shapes
+
+    fast, reference = MoeModel(MoeParams(finger=COARSE)), MoeModel(MoeParams(finger=COARSE))
+    reference._press_factor = lambda k, x0: None
+    warm = {id(fast): None, id(reference): None}
+    chords = 0
+    for step in range(8):
+        pose = np.eye(4)
+        pose[:3, 3] = (-0.015 - 0.009 - 0.02 + 0.001 + 0.0002 * step, 0.0005 * step, 0.06)
+        contact = ContactSpec(shapes.Sphere(pose=pose, radius_m=0.02))
+        out = {}
+        for model in (fast, reference):
+            chords += model is fast and model._press_factor(0, _nodes(warm[id(model)])) is not None
+            out[model] = model.solve(np.zeros(4), contact, warm[id(model)], GRAVITY)
+            warm[id(model)] = out[model].state
+        a, b = out[fast], out[reference]
+        assert a.converged and b.converged and np.linalg.norm(b.net_force_n) > 0.01
+        np.testing.assert_allclose(a.surface_m, b.surface_m, atol=2e-5)
+        np.testing.assert_allclose(a.net_force_n, b.net_force_n, atol=2e-3)
+        np.testing.assert_array_equal(a.contact_label, b.contact_label)
+    assert chords >= 5
+
+
+def _nodes(state) -> np.ndarray:
+    return np.full((1, 3), np.inf) if state is None else state.nodes_m[0]
