@@ -105,6 +105,8 @@ class CarePlan:
         surface_m: (S, 3) samples of the task region on the estimate when planned (for the
             covered area).
         finger_width_m: the width a contact path covers on each side, m.
+        depth_m: how far below the estimate the arm was checked to be able to press along a
+            lane (or at a pat point), m.
         records: one record per stroke (or pat) run.
         current: the lane the last `next_lane` handed out, until its motion records it.
     """
@@ -114,6 +116,7 @@ class CarePlan:
     dropped: list[dict[str, Any]]
     surface_m: np.ndarray
     finger_width_m: float
+    depth_m: float = 0.0
     records: list[dict[str, Any]] = field(default_factory=list)
     current: Lane | None = None
     n_planned: int = 0
@@ -243,7 +246,9 @@ class PlanStrokes(PlanSkill):
                 lanes[0].points_m[0] - here
             ):
                 lanes.reverse()
-            plan = CarePlan("stroke", lanes, dropped, surface, params["finger_width_m"])
+            plan = CarePlan(
+                "stroke", lanes, dropped, surface, params["finger_width_m"], params["max_depth_m"]
+            )
             plan.n_planned = len(paths)
             return plan
 
@@ -300,7 +305,7 @@ class PlanPats(PlanSkill):
                 else:
                     reason = "the arm refuses the press there (out of reach or a singularity)"
                     dropped.append({"index": lane.index, "reason": reason})
-            plan = CarePlan("pat", lanes, dropped, surface, 0.0)
+            plan = CarePlan("pat", lanes, dropped, surface, 0.0, params["max_depth_m"])
             plan.n_planned = len(lanes) + len(dropped)
             return plan
 
@@ -324,6 +329,7 @@ class NextLane(Skill):
         keys.CARE_LANE: "the lane now",
         keys.PROBE_TARGET: "the lane's start and its normal",
         **NEW_PROBE_WRITES,
+        keys.PROBE_THEN: "the lane's poses, pressed as deep as the plan checked",
     }
     CLEARS = NEW_PROBE_CLEARS
 
@@ -349,6 +355,9 @@ class NextLane(Skill):
         plan.current = lane
         self.write(keys.CARE_LANE, lane)
         start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across))
+        # The way to the lane must leave the arm in a configuration that can follow it.
+        then = [lane_pose(self.context, lane, s, plan.depth_m) for s in lane.arc_m]
+        self.write(keys.PROBE_THEN, then)
         self.feedback_message = f"{plan.kind} {lane.index}: {1e3 * lane.length_m:.0f} mm"
         return Status.SUCCESS
 

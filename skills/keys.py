@@ -8,6 +8,10 @@ PROBE_OK = "/probe/ok"
 """bool: the probe produced contact points that conditioned the surface."""
 PROBE_FAILURE = "/probe/failure"
 """str: why the probe failed ('' while none)."""
+PROBE_THEN = "/probe/then_T_base_tcp"
+"""list of 4x4 TCP poses the arm goes on to in straight lines from the stand-off (the press,
+a stroke's lane), or None: the probe skill takes only ways to the stand-off that leave them
+possible."""
 FREE_PATH = "/probe/free_path_base_m"
 """(2, 3) where the fingertips started and ended a press that touched nothing (base frame, m),
 or None."""

@@ -363,9 +363,11 @@ class Probe(MotionSkill):
     the home height; a hop straight across (to `approach_m` back along the approach, after
     backing off as far from where it is if it must); and the transits, through the home pose
     too, after a back-off (`backed_off`: beside the subject a straight rise would skim it,
-    slowly). A way straight across is taken only where it keeps the fingers `hop_clearance_m`
-    clear of the estimate, less `clearance_std` of its standard deviations, all along: between
-    probes on the same side of the subject there is no need to rise to the home height.
+    slowly); and only ways from whose joint configuration at the stand-off the arm can go on
+    through the poses on `keys.PROBE_THEN` (the press, a lane). A way straight across is taken
+    only where it keeps the fingers `hop_clearance_m` clear of the estimate, less
+    `clearance_std` of its standard deviations, all along: between probes on the same side of
+    the subject there is no need to rise to the home height.
 
     Wherever a straight leg brings the fingers within `near_clearance_m` of the surface
     estimate, less `clearance_std` of its standard deviations, it slows to `near_speed_mps`:
@@ -398,11 +400,11 @@ class Probe(MotionSkill):
         "clearance_std": Param(
             float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
-        "press_depth_m": Param(
-            float, 0.0, "m", 0.0, 0.2, doc="without via_home: the press a way must leave possible"
-        ),
     }
-    READS = {keys.PROBE_TARGET: "the point to probe and its outward normal"}
+    READS = {
+        keys.PROBE_TARGET: "the point to probe and its outward normal",
+        keys.PROBE_THEN: "without via_home: the moves after the stand-off a way must allow",
+    }
     NEEDS = frozenset({keys.PROBE_TARGET})
     WRITES = {
         keys.PROBE_STANDOFF: "the stand-off TCP pose, once reached (retract returns here)",
@@ -466,10 +468,9 @@ class Probe(MotionSkill):
             if across_clearance_m(here, way, clearance, fingers) >= params["hop_clearance_m"]
         ]
         # Ways reach the stand-off in different joint configurations: only those from which
-        # the press down the tool axis passes no singularity or joint limit are taken.
-        depth = params["press_depth_m"]
-        press = [Leg(translated_along_tool_z(standoff, depth))] if depth > 0 else []
-        taken = [slowed(way) for way in ways if can_take(context.rig.arm, way + press)]
+        # the moves after it (the press, the lane) pass no singularity or joint limit.
+        then = [Leg(np.asarray(T, float)) for T in self.read(keys.PROBE_THEN) or []]
+        taken = [slowed(way) for way in ways if can_take(context.rig.arm, way + then)]
         if not taken:
             return slowed(through_home)
         return min(

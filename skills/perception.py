@@ -223,11 +223,19 @@ class UpdateFreeSpace(BackgroundSkill):
 
 
 NEW_PROBE_CLEARS = frozenset(
-    {keys.PROBE_STANDOFF, keys.SHAPE, keys.CONTACT_POINTS, keys.CONTACT_FORCE, keys.FREE_PATH}
+    {
+        keys.PROBE_STANDOFF,
+        keys.PROBE_THEN,
+        keys.SHAPE,
+        keys.CONTACT_POINTS,
+        keys.CONTACT_FORCE,
+        keys.FREE_PATH,
+    }
 )
 """What a new probe target makes stale: cleared when one is set."""
 NEW_PROBE_WRITES = {
     keys.PROBE_STANDOFF: "cleared (the probe skill sets it on arrival)",
+    keys.PROBE_THEN: "cleared (the skill that sets the target may set it next)",
     keys.PROBE_OK: "reset to false",
     keys.PROBE_FAILURE: "reset to ''",
     keys.SHAPE: "cleared",
@@ -285,6 +293,7 @@ class SelectProbe(BackgroundSkill):
     WRITES = {
         keys.PROBE_TARGET: "the chosen target (the previous one is excluded if it failed)",
         **NEW_PROBE_WRITES,
+        keys.PROBE_THEN: "the press, `press_depth_m` past the stand-off",
     }
     CLEARS = NEW_PROBE_CLEARS
 
@@ -351,6 +360,16 @@ class SelectProbe(BackgroundSkill):
             self.feedback_message = f"no reachable probe candidate left{where}"
             return Status.FAILURE
         start_probe(self, target)
+        context, params = self.context, self.params
+        standoff = approach_pose(
+            target.point_base_m,
+            target.normal_base,
+            params["standoff_m"],
+            context.T_tcp_moe,
+            context.finger_length_m,
+            target.reference_x,
+        )
+        self.write(keys.PROBE_THEN, [translated_along_tool_z(standoff, params["press_depth_m"])])
         index = self.context.recorder.begin_probe(target)
         self.feedback_message = f"probe {index}: score {target.score:.3g}"
         return Status.SUCCESS

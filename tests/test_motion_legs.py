@@ -241,7 +241,7 @@ def test_back_offs_run_up_the_tool_axis_and_level_against_it():
     assert backed_off(here, 0.0) == []
 
 
-def test_a_probe_takes_only_ways_from_which_the_press_is_possible(tmp_path, monkeypatch):
+def test_a_probe_takes_only_ways_from_which_the_moves_after_it_are_possible(tmp_path, monkeypatch):
     import py_trees
 
     from perception.service import ProbeTarget
@@ -255,17 +255,17 @@ def test_a_probe_takes_only_ways_from_which_the_press_is_possible(tmp_path, monk
     side = ProbeTarget(np.array([0.5, -0.09, 0.2]), np.array([0.0, -1.0, 0.0]), 0.0)
     py_trees.blackboard.Blackboard.set(keys.PROBE_TARGET, side)
 
-    def probe_legs(press_depth_m: float) -> list:
+    def probe_legs(then: list | None) -> list:
+        py_trees.blackboard.Blackboard.set(keys.PROBE_THEN, then)
         probe = Probe(
-            "probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1,
-            press_depth_m=press_depth_m,
-        )  # fmt: skip
+            "probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1
+        )
         return probe.motion_legs()
 
     def through_home(legs) -> bool:
         return any(np.allclose(leg.pose, home) for leg in legs)
 
-    quickest = probe_legs(0.0)
+    quickest = probe_legs(None)
     standoff = quickest[-1].pose
     pressed = translated_along_tool_z(standoff, 0.06)
 
@@ -277,7 +277,41 @@ def test_a_probe_takes_only_ways_from_which_the_press_is_possible(tmp_path, monk
 
     monkeypatch.setattr(context.rig.arm, "can_reach", can_reach)
     assert not through_home(quickest)
-    legs = probe_legs(0.06)
+    legs = probe_legs([pressed])
     assert through_home(legs)
     np.testing.assert_allclose(legs[-1].pose, standoff)
+    session.close()
+
+
+def test_next_lane_and_select_probe_hand_the_probe_the_moves_after_the_stand_off(tmp_path):
+    import py_trees
+
+    from skills import keys
+    from skills.care import fingertip
+    from skills.care_plans import CarePlan, Lane, NextLane
+    from skills.perception import SelectProbe
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    centre, radius = np.array([0.5, 0.0, 0.2]), 0.09  # configs/mock.yaml's subject
+    angles = np.linspace(-0.4, 0.4, 9)
+    normals = np.column_stack([np.sin(angles), np.zeros(9), np.cos(angles)])
+    lane = Lane(1, centre + radius * normals, normals)
+    plan = CarePlan("stroke", [lane], [], lane.points_m, 0.02, depth_m=0.015)
+    py_trees.blackboard.Blackboard.set(keys.CARE_PLAN, plan)
+    assert NextLane("next_lane", context).update() == py_trees.common.Status.SUCCESS
+    handed = py_trees.blackboard.Blackboard.get(keys.CARE_LANE)
+    then = py_trees.blackboard.Blackboard.get(keys.PROBE_THEN)
+    assert len(then) == len(handed.points_m) > 1
+    tips = np.array([fingertip(context, T) for T in then])
+    np.testing.assert_allclose(tips, handed.points_m - 0.015 * handed.normals, atol=1e-9)
+
+    select = SelectProbe("select_probe", context, standoff_m=0.03, press_depth_m=0.05)
+    select.initialise()
+    while select.update() == py_trees.common.Status.RUNNING:
+        pass
+    target = py_trees.blackboard.Blackboard.get(keys.PROBE_TARGET)
+    (pressed,) = py_trees.blackboard.Blackboard.get(keys.PROBE_THEN)
+    tip = fingertip(context, pressed)
+    np.testing.assert_allclose(tip, target.point_base_m - 0.02 * target.normal_base, atol=1e-9)
     session.close()

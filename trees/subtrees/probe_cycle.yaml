@@ -51,7 +51,6 @@ root:
                           approach_m: $approach_m
                           near_clearance_m: $near_clearance_m
                           near_speed_mps: $near_speed_mps
-                          press_depth_m: $max_depth_m
                 - skill: reset_tracking
                 - parallel:
                     name: guarded_press
