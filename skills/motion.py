@@ -313,6 +313,18 @@ def _rise_or_back_off(start: np.ndarray, goal: np.ndarray) -> bool:
     return length < 1e-9 or any(along)
 
 
+def followable(arm: Any, way: list[Leg], then: list[Leg]) -> int:
+    """How many of the `then` legs the arm accepts after the `way` (0 if it refuses the way
+    itself): the longest run from the first that it can take (binary search)."""
+    if not can_take(arm, way):
+        return 0
+    lo, hi = 0, len(then)
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        lo, hi = (mid, hi) if can_take(arm, way + then[:mid]) else (lo, mid - 1)
+    return lo
+
+
 def can_take(arm: Any, legs: list[Leg]) -> bool:
     """Whether the arm accepts the legs from where it is (the rig's arm also keeps every
     leg's end inside its workspace box)."""
@@ -364,7 +376,8 @@ class Probe(MotionSkill):
     backing off as far from where it is if it must); and the transits, through the home pose
     too, after a back-off (`backed_off`: beside the subject a straight rise would skim it,
     slowly); and only ways from whose joint configuration at the stand-off the arm can go on
-    through the poses on `keys.PROBE_THEN` (the press, a lane). A way straight across is taken
+    through the poses on `keys.PROBE_THEN` (the press, a lane), or where none can, those from
+    which it can go on through the most of them. A way straight across is taken
     only where it keeps the fingers `hop_clearance_m` clear of the estimate, less
     `clearance_std` of its standard deviations, all along: between probes on the same side of
     the subject there is no need to rise to the home height.
@@ -468,13 +481,20 @@ class Probe(MotionSkill):
             if across_clearance_m(here, way, clearance, fingers) >= params["hop_clearance_m"]
         ]
         # Ways reach the stand-off in different joint configurations: only those from which
-        # the moves after it (the press, the lane) pass no singularity or joint limit.
+        # the moves after it (the press, the lane) pass no singularity or joint limit; where
+        # none does, those from which the arm can follow the most of them.
+        arm = context.rig.arm
         then = [Leg(np.asarray(T, float)) for T in self.read(keys.PROBE_THEN) or []]
-        taken = [slowed(way) for way in ways if can_take(context.rig.arm, way + then)]
+        taken = [way for way in ways if can_take(arm, way + then)]
+        if not taken and then:
+            followed = {id(way): followable(arm, way, then) for way in [*ways, through_home]}
+            most = max(followed.values())
+            taken = [way for way in [*ways, through_home] if followed[id(way)] == most > 0]
         if not taken:
             return slowed(through_home)
         return min(
-            taken, key=lambda way: duration_s(here, way, params["speed_mps"], params["accel_mps2"])
+            (slowed(way) for way in taken),
+            key=lambda way: duration_s(here, way, params["speed_mps"], params["accel_mps2"]),
         )
 
     def phase(self) -> str:

@@ -315,3 +315,46 @@ def test_next_lane_and_select_probe_hand_the_probe_the_moves_after_the_stand_off
     tip = fingertip(context, pressed)
     np.testing.assert_allclose(tip, target.point_base_m - 0.02 * target.normal_base, atol=1e-9)
     session.close()
+
+
+def test_where_no_way_leaves_all_the_moves_after_it_possible_the_probe_takes_the_most(
+    tmp_path, monkeypatch
+):
+    import py_trees
+
+    from perception.service import ProbeTarget
+    from skills import keys
+    from skills.motion import Probe, followable
+    from skills.poses import translated_along_tool_z
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    home = np.asarray(context.home_T_base_tcp, float)
+    side = ProbeTarget(np.array([0.5, -0.09, 0.2]), np.array([0.0, -1.0, 0.0]), 0.0)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_TARGET, side)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_THEN, None)
+
+    def probe() -> Probe:
+        return Probe(
+            "probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1
+        )
+
+    quickest = probe().motion_legs()
+    standoff = quickest[-1].pose
+    then = [translated_along_tool_z(standoff, d) for d in (0.02, 0.04, 0.06)]
+
+    # Never the last pose; the second only after a way that does not pass the home pose.
+    def can_reach(T, joint=False, via=()):
+        if np.allclose(T, then[2]):
+            return False
+        return not np.allclose(T, then[1]) or not any(np.allclose(p, home) for p, _ in via)
+
+    monkeypatch.setattr(context.rig.arm, "can_reach", can_reach)
+    assert followable(context.rig.arm, [], [Leg(T) for T in then]) == 2
+    py_trees.blackboard.Blackboard.set(keys.PROBE_THEN, then)
+    # No way allows all three; the quickest of those that allow two, not the fallback
+    # through the home pose.
+    legs = probe().motion_legs()
+    assert not any(np.allclose(leg.pose, home) for leg in legs)
+    np.testing.assert_allclose([leg.pose for leg in legs], [leg.pose for leg in quickest])
+    session.close()
