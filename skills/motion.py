@@ -225,6 +225,14 @@ def hop_legs(here: np.ndarray, standoff: np.ndarray, approach_m: float) -> list[
     return [last, [Leg(translated_along_tool_z(here, -approach_m)), *last]]
 
 
+def _level_tool_axis(T_base_tcp: np.ndarray) -> np.ndarray | None:
+    """The unit horizontal part of the tool z axis, None where it is under
+    `LEVEL_BACK_OFF_MIN` (the tool points nearly straight up or down)."""
+    level = T_base_tcp[:3, 2] * [1.0, 1.0, 0.0]
+    norm = float(np.linalg.norm(level))
+    return level / norm if norm > LEVEL_BACK_OFF_MIN else None
+
+
 def backed_off(here: np.ndarray, distance_m: float) -> list[np.ndarray]:
     """Poses to back off to from `here`, orientation kept: `distance_m` and half as far (near
     the base the arm may not reach as far back) up the tool axis, and as far level, against
@@ -232,11 +240,8 @@ def backed_off(here: np.ndarray, distance_m: float) -> list[np.ndarray]:
     the back of a head, and may leave the workspace); none for a `distance_m` of 0."""
     if distance_m <= 0:
         return []
-    level = -here[:3, 2].copy()
-    level[2] = 0.0
-    directions = [-here[:3, 2]]
-    if np.linalg.norm(level) > LEVEL_BACK_OFF_MIN:
-        directions.append(level / np.linalg.norm(level))
+    level = _level_tool_axis(here)
+    directions = [-here[:3, 2]] + ([] if level is None else [-level])
     poses = []
     for d in (distance_m, 0.5 * distance_m):
         for direction in directions:
@@ -305,10 +310,8 @@ def _rise_or_back_off(start: np.ndarray, goal: np.ndarray) -> bool:
     length = float(np.linalg.norm(step))
     if not np.allclose(start[:3, :3], goal[:3, :3], atol=1e-6):
         return False
-    level = start[:3, 2] * [1.0, 1.0, 0.0]
-    axes = [start[:3, 2], np.eye(3)[2]]
-    if np.linalg.norm(level) > LEVEL_BACK_OFF_MIN:
-        axes.append(level / np.linalg.norm(level))
+    level = _level_tool_axis(start)
+    axes = [start[:3, 2], np.eye(3)[2]] + ([] if level is None else [level])
     along = (abs(step @ axis) >= length * (1 - 1e-6) for axis in axes)
     return length < 1e-9 or any(along)
 
@@ -487,9 +490,10 @@ class Probe(MotionSkill):
         then = [Leg(np.asarray(T, float)) for T in self.read(keys.PROBE_THEN) or []]
         taken = [way for way in ways if can_take(arm, way + then)]
         if not taken and then:
-            followed = {id(way): followable(arm, way, then) for way in [*ways, through_home]}
-            most = max(followed.values())
-            taken = [way for way in [*ways, through_home] if followed[id(way)] == most > 0]
+            candidates = [*ways, through_home]
+            followed = [followable(arm, way, then) for way in candidates]
+            most = max(followed)
+            taken = [way for way, n in zip(candidates, followed, strict=True) if n == most > 0]
         if not taken:
             return slowed(through_home)
         return min(

@@ -21,10 +21,12 @@ within the tolerance; default 0.5 mm). The reported wrench is the total force th
 applies to the MOE and its torque about the MOE origin (MOE frame): what a wrist sensor reads
 after taring out the MOE's own weight.
 
-Over 600 lines for a reason: the parameters, the one-finger solve and the two-finger model with
-its free-shape caches are one model whose parts share its state and its invariants (one mesh
+Over 800 lines for a reason: the parameters, the one-finger solve and the two-finger model with
+its free-shape caches (the tendon grid, the reuse of the nearest gravity's shape and of the last
+factorisations) are one model whose parts share its state and its invariants (one mesh
 translated, uniform gravity); the finite-element terms and the solver are in moe.fem,
-moe.contact_terms and moe.newton.
+moe.contact_terms and moe.newton. The parameter classes could move to a module of their own
+(their importers need not load the model).
 """
 
 from __future__ import annotations
