@@ -96,3 +96,28 @@ def test_unwound_takes_joints_near_their_limit_a_turn_back_and_keeps_the_pose():
     np.testing.assert_allclose(robot.fk(unwound), robot.fk(q), atol=1e-12)
     calm = np.array([0.3, -1.0, 1.0, -4.0, 2.0, 3.0])
     np.testing.assert_array_equal(robot.unwound(calm), calm)
+
+
+def test_weighted_ik_turns_the_wrist_where_the_nearest_solution_flips_the_shoulder():
+    # A wrist-flipped start (q5 = -270 deg) and a goal in the other wrist branch: nearest in
+    # joint space swings the base half a turn; by the TCP's travel the wrist turns instead.
+    tool = np.eye(4)
+    tool[2, 3] = 0.06
+    robot = UR5e(tool)
+    start = np.radians([163.0, -71.0, 64.0, 97.0, -270.0, 73.0])
+    goal = robot.fk(np.radians([162.0, -41.0, 12.0, -12.0, -83.0, 238.0]))
+    nearest = robot.ik(goal, start)
+    travelled = robot.ik(goal, start, weights=robot.tcp_levers_m(start, 0.1))
+    assert abs(nearest[0] - start[0]) > 2.0
+    assert abs(travelled[0] - start[0]) < 0.1
+    np.testing.assert_allclose(robot.fk(travelled), goal, atol=1e-6)
+
+
+def test_tcp_levers_are_the_distances_from_each_joint_axis_plus_the_turn():
+    robot = UR5e()
+    q = np.array([0.0, -np.pi / 2, 0.0, -np.pi / 2, 0.0, 0.0])
+    levers = robot.tcp_levers_m(q, 0.1)
+    p = robot.fk(q)[:3, 3]
+    assert levers[0] == pytest.approx(np.hypot(p[0], p[1]) + 0.1)
+    assert levers[5] == pytest.approx(0.1)  # the flange turns about the TCP's own axis
+    assert np.all(levers >= 0.1)

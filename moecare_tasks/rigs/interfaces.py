@@ -112,10 +112,12 @@ class Arm(Protocol):
         ...
 
     def move_joint(self, T_base_tcp: np.ndarray, speed_mps: float, accel_mps2: float) -> None:
-        """Start a joint-space move (the UR's moveJ) to the joint solution of `T_base_tcp`
-        nearest the present joints (the simulated arm takes any joint it would leave within a
-        quarter turn of its limit a turn back, so a session's moves do not wind the wrist into
-        its limit; the real arm's moveJ_IK keeps the controller's choice); returns at once.
+        """Start a joint-space move (the UR's moveJ) to a joint solution of `T_base_tcp`
+        near the present joints (the simulated arm takes the one its TCP travels least to, not
+        a flip of the shoulder where a turn of the wrist would do, and takes any joint it would
+        leave within a quarter turn of its limit a turn back, so a session's moves do not wind
+        the wrist into its limit; the real arm's moveJ_IK keeps the controller's choice, the
+        nearest in joint space); returns at once.
         For transit clear of the subject, where a straight line may cross a singularity; no
         point of the TCP moves faster than `speed_mps`.
 

@@ -117,11 +117,19 @@ class UR5e:
             return np.zeros((0, 6))
         return _wrap(np.array(solutions))
 
-    def ik(self, T_base_tcp: np.ndarray, q_near_rad: np.ndarray, tol_m: float = 1e-6):
+    def ik(
+        self,
+        T_base_tcp: np.ndarray,
+        q_near_rad: np.ndarray,
+        tol_m: float = 1e-6,
+        weights: np.ndarray | None = None,
+    ):
         """The IK solution within the joint limits closest to `q_near_rad`, or None.
 
         Each branch is shifted by multiples of 2 pi to the equivalent nearest `q_near_rad`
         that the limits allow; a solution is kept only if its FK matches the pose to `tol_m`.
+        Closest is by the squared joint distance, or with `weights` (6,) by the weighted sum
+        of the joints' changes (`tcp_levers_m`: the TCP's travel).
         """
         q_near = np.asarray(q_near_rad, dtype=float)
         candidates = []
@@ -134,12 +142,26 @@ class UR5e:
                     shifted[i] += 2 * np.pi
             if np.any(np.abs(shifted) > self.joint_limits_rad + 1e-12):
                 continue
-            candidates.append((float(np.sum((shifted - q_near) ** 2)), len(candidates), shifted))
+            change = shifted - q_near
+            cost = np.sum(change**2) if weights is None else np.abs(change) @ weights
+            candidates.append((float(cost), len(candidates), shifted))
         # Cheapest first (the earlier branch on ties): the first whose FK matches is the one.
         for _, _, shifted in sorted(candidates, key=lambda c: c[:2]):
             if _pose_close(self.fk(shifted), T_base_tcp, tol_m):
                 return shifted
         return None
+
+    def tcp_levers_m(self, q_rad: np.ndarray, rotation_radius_m: float) -> np.ndarray:
+        """How far the TCP moves per radian of each joint at `q_rad` (6,): its distance from
+        the joint's axis, plus `rotation_radius_m` for the turn of the tool, m/rad. Weights
+        that make `ik` choose a joint move's goal by the TCP's travel, not the joints': a
+        turn of the wrist sweeps the TCP far less than the same turn of the base."""
+        T, tcp = np.eye(4), self.fk(q_rad)[:3, 3]
+        levers = np.empty(6)
+        for i in range(6):
+            levers[i] = np.linalg.norm(np.cross(T[:3, 2], tcp - T[:3, 3])) + rotation_radius_m
+            T = T @ _dh(q_rad[i], UR5E_D_M[i], UR5E_A_M[i], UR5E_ALPHA_RAD[i])
+        return levers
 
     def unwound(self, q_rad: np.ndarray) -> np.ndarray:
         """The same configuration (same pose) with every joint that has a turn to spare and

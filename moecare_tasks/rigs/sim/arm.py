@@ -75,7 +75,12 @@ class SimArm:
     ) -> tuple[_LineMotion, np.ndarray]:
         """The checked motion from `q_start` to `T_goal` and the joints it ends at
         (MotionRefused if the robot would refuse it)."""
-        q_goal = self.kin.ik(T_goal, q_start)
+        radius = self.motion_config.rotation_radius_m
+        # A joint move ends in the configuration the TCP travels least to (the nearest in
+        # joint space can flip the shoulder where a turn of the wrist would do); a line
+        # follows the joints on from where they are.
+        levers = self.kin.tcp_levers_m(q_start, radius) if joint else None
+        q_goal = self.kin.ik(T_goal, q_start, weights=levers)
         if q_goal is not None and joint:
             q_goal = self.kin.unwound(q_goal)
         if q_goal is None:
@@ -83,7 +88,6 @@ class SimArm:
                 f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
                 "(no joint solution within the joint limits)"
             )
-        radius = self.motion_config.rotation_radius_m
         if not joint:
             motion = _LineMotion(self.kin.fk(q_start), T_goal, speed_mps, accel_mps2, radius)
             return motion, self._check_path(motion, q_start)
