@@ -267,7 +267,13 @@ class Stroke(CareMotion):
     `catch_speed_fraction` of the speed until the drag falls below half of it, then go on
     for `catch_pass_m` pressing no deeper than where the catch began, before the loop
     presses to the force freely again. A drag at `max_drag_n` stops the arm in the same tick
-    and ends the stroke with the reason (the tree's retract lifts the fingers straight out)."""
+    and ends the stroke with the reason (the tree's retract lifts the fingers straight out).
+
+    Where the arm refuses the line on part-way (a singularity or joint limit from the joint
+    configuration the way in left it in, as at the nape), the stroke ends with the reason and
+    the rest of its lane goes back at the head of the plan, when both the part combed and the
+    rest are at least `resume_min_m` long: the way to the rest's start may bring the arm to a
+    configuration that can follow it (each retry is shorter, so it ends)."""
 
     NAME = "stroke"
     PHASE = "stroke"
@@ -332,6 +338,9 @@ class Stroke(CareMotion):
         ),
         "min_speed_fraction": Param(
             float, 0.5, "", 0.05, 1.0, doc="fraction of speed_mps at a force error of the target"
+        ),
+        "resume_min_m": Param(
+            float, 0.03, "m", 0.0, 0.5, doc="comb the rest of a lane refused part-way (0: never)"
         ),
         "standoff_m": STANDOFF,
         "max_age_s": MAX_AGE,
@@ -524,6 +533,7 @@ class Stroke(CareMotion):
         self.aimed = (ahead, fingertip(context, goal))
         refused = self.stream(state.T_base_tcp, goal, speed_mps)
         if refused:
+            self.resume_later()
             return self.finish(Status.FAILURE, f"{refused} ({1e3 * self.s:.0f} mm along)")
         self.keep_standoff(self.s)
         return Status.RUNNING
@@ -544,6 +554,21 @@ class Stroke(CareMotion):
             return f"motion refused: {exc}"
         self.moving = True
         return None
+
+    def resume_later(self) -> None:
+        """Put the rest of the lane, from the progress on, at the head of the plan (when the
+        part combed and the rest are both `resume_min_m` long)."""
+        lane, done = self.lane, self.s
+        rest = lane.length_m - done
+        least = self.params["resume_min_m"]
+        if least <= 0 or done < least or rest < least:
+            return
+        point, normal = lane.at(done)
+        after = lane.arc_m > done
+        points = np.vstack([point, lane.points_m[after]])
+        normals = np.vstack([normal, lane.normals[after]])
+        self.plan.lanes.insert(0, Lane(lane.index, points, normals))
+        self.context.recorder.event("lane_resumed", index=lane.index, from_m=done, rest_m=rest)
 
     def record_step(self, now: float, force_n: float, ds: float, tip: np.ndarray) -> None:
         self.samples.append((now, self.s, force_n, True))

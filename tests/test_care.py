@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from moecare_tasks.rigs.interfaces import MotionRefused
 from moecare_tasks.sim.hair_strands import HairTangles
 from moecare_tasks.testing import TreeSession
 from perception.care_paths import (
@@ -215,6 +216,35 @@ def test_contact_lost_for_good_ends_the_stroke_with_the_reason_and_lifts(tmp_pat
     assert "lost contact" in stroke["reason"] and "found none within 20 mm" in stroke["reason"]
     assert 0.0 < stroke["progress_m"] < stroke["length_m"]
     assert session.runner.rig.raw_arm.fingertip_m()[2] > CENTRE[2] + RADIUS - 0.05
+
+
+def test_a_lane_the_arm_refuses_part_way_is_combed_on_from_where_it_stopped(tmp_path):
+    session = quick_session(tmp_path, max_strokes=2)
+    arm = session.runner.rig.raw_arm
+    servo = arm.servo_linear
+    refused: list[float] = []
+
+    def once_past_the_top(T, speed_mps, accel_mps2):
+        # From the configuration it is in, the arm refuses the line past the top, once.
+        if not refused and T[0, 3] < CENTRE[0]:
+            refused.append(T[0, 3])
+            raise MotionRefused("the straight line passes through a singularity (scripted)")
+        servo(T, speed_mps, accel_mps2)
+
+    arm.servo_linear = once_past_the_top
+    assert session.run() == "success"
+    first, rest = session.metrics["strokes"]
+    assert not first["ok"] and "singularity (scripted)" in first["reason"]
+    assert 0.03 < first["progress_m"] < first["length_m"] - 0.03
+    assert rest["index"] == first["index"]
+    assert rest["ok"], rest["reason"]
+    assert rest["length_m"] == pytest.approx(first["length_m"] - first["progress_m"], abs=0.01)
+    (resumed,) = [e for e in session.events if e["event"] == "lane_resumed"]
+    assert resumed["from_m"] == pytest.approx(first["progress_m"])
+    # The rest began where the first part stopped, not back at the lane's start.
+    start = np.asarray(rest["contact_path_m"])[0]
+    end = np.asarray(first["contact_path_m"])[-1]
+    assert np.linalg.norm(start - end) < 0.015
 
 
 HAIR_M = 0.005  # the mock's sphere taken as 5 mm of hair over a scalp
