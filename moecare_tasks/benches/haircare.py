@@ -208,7 +208,9 @@ def run_haircare_bench(
             row.update({key: metrics.get(key) for key in FIGURES})
             row["n_probes"] = metrics.get("n_probes", 0)
             kept = (metrics.get("strokes_planned") or 0) - len(metrics.get("strokes_dropped") or [])
-            row["strokes_left"] = kept - len(metrics.get("strokes") or [])
+            # A lane refused part-way is combed on in a second stroke: count lanes, not strokes.
+            combed = {stroke["index"] for stroke in metrics.get("strokes") or []}
+            row["strokes_left"] = kept - len(combed)
             row["rig_time_s"] = metrics.get("sim_time_s")
             row["wall_s"] = round(time.monotonic() - started, 1)
             rows.append(row)
