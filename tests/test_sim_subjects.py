@@ -4,12 +4,15 @@ import numpy as np
 import pytest
 import trimesh
 
+from moecare_tasks.canonical_head import head_hair_weight
 from moecare_tasks.errors import InputError
 from moecare_tasks.sim.settings import ArmShapeConfig, HeadShapeConfig, SubjectConfig, SubjectPose
 from moecare_tasks.sim.subjects import (
     DRAPE_BLEND_M,
+    _smooth_head_arrays,
     build_subject,
     canonical_head,
+    mesh_hair_weight,
     random_arm,
     random_head,
 )
@@ -97,7 +100,17 @@ def test_user_mesh_loads_and_is_placed(tmp_path):
     np.testing.assert_allclose(
         subject.ground_truth.surface_base().centroid, (0.4, 0, 0.1), atol=1e-9
     )
-    assert subject.ground_truth.region_mask.any()  # the upward-facing half
+    assert subject.ground_truth.region_mask.any()  # above the canonical hairline, mapped
+
+
+def test_a_head_mesh_of_another_size_and_origin_has_hair_where_the_canonical_head_has():
+    canonical, _ = _smooth_head_arrays()
+    where = head_hair_weight(canonical) > 0.5
+    bigger = canonical * [1.1, 1.05, 1.12] + [0.02, -0.01, -0.03]
+    assert np.mean((mesh_hair_weight(bigger) > 0.5) == where) > 0.99
+    hair = mesh_hair_weight(bigger)
+    nose, crown, nape = np.argmax(bigger[:, 0]), np.argmax(bigger[:, 2]), np.argmin(bigger[:, 0])
+    assert hair[nose] == 0.0 and hair[crown] == 1.0 and hair[nape] == 1.0
 
 
 def test_a_user_mesh_with_flipped_faces_is_signed_as_a_closed_one(tmp_path):

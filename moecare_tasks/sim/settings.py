@@ -415,7 +415,8 @@ class SubjectConfig:
         mesh: path of a closed PLY/OBJ/STL mesh in metres (kind 'mesh').
         pose: the subject frame in the robot base frame (see SubjectPose for the default).
         hair_thickness_m: hair layer the fingers compress (a wig's hair net ~5 mm; 0 = bald,
-            no strands). Applies to heads and meshes (upward-facing part).
+            no strands). Applies to heads and meshes (where the canonical head grows hair:
+            `subjects.mesh_hair_weight`).
         n_hair_strands: loose strands arching over the hair that hide markers from the camera.
         hair_strand_radius_m: strand (clump) radius, m.
         hair_strand_length_m: range of strand lengths root to end, m.

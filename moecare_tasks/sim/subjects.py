@@ -56,9 +56,16 @@ def _smooth_head_arrays() -> tuple[np.ndarray, np.ndarray]:
     return vertices @ R_SUBJECT_FSAVERAGE.T, faces
 
 
-def _upward_weight(normals: np.ndarray) -> np.ndarray:
-    """Hair weight for a user mesh: its upward-facing part, 0..1."""
-    return np.clip((normals[:, 2] + 0.1) / 0.4, 0.0, 1.0)
+def mesh_hair_weight(vertices_m: np.ndarray) -> np.ndarray:
+    """Where hair grows on a user's head mesh (head subject frame, m), 0..1 per vertex: the
+    canonical head's hairline (`head_hair_weight`) with the mesh's bounding box mapped onto
+    the canonical head's, so that a head of another size or origin has hair above its
+    forehead, ears and nape, and none on an upward-facing brow, nose or chin."""
+    canonical, _ = _smooth_head_arrays()
+    lo, hi = canonical.min(axis=0), canonical.max(axis=0)
+    mesh_lo, mesh_hi = vertices_m.min(axis=0), vertices_m.max(axis=0)
+    scale = (hi - lo) / np.maximum(mesh_hi - mesh_lo, 1e-9)
+    return head_hair_weight((vertices_m - 0.5 * (mesh_lo + mesh_hi)) * scale + 0.5 * (lo + hi))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -123,7 +130,7 @@ def _build_mesh(config: SubjectConfig) -> Subject:
     surface = load_subject_mesh(config.mesh)
     if config.resolved_cover == "gown":
         return _build_mesh_arm(config, surface)
-    hair = _upward_weight(surface.vertex_normals)
+    hair = mesh_hair_weight(np.asarray(surface.vertices))
     region = hair > 0.5
     return _finish_haired(config, surface, hair, region, config.pose.matrix(), {})
 
