@@ -494,6 +494,12 @@ class Probe(MotionSkill):
             followed = [followable(arm, way, then) for way in candidates]
             most = max(followed)
             taken = [way for way, n in zip(candidates, followed, strict=True) if n == most > 0]
+        if not taken and not any(can_take(arm, way) for way in (*ways, through_home)):
+            # Travelling part of a way the arm then refuses only wastes the time (a lane's
+            # rest at the nape, whose stand-off the arm cannot reach from the home height).
+            self.feedback_message = "the arm refuses every way to the stand-off"
+            self.fail_probe(self.feedback_message)
+            return None
         if not taken:
             return slowed(through_home)
         return min(

@@ -358,3 +358,26 @@ def test_where_no_way_leaves_all_the_moves_after_it_possible_the_probe_takes_the
     assert not any(np.allclose(leg.pose, home) for leg in legs)
     np.testing.assert_allclose([leg.pose for leg in legs], [leg.pose for leg in quickest])
     session.close()
+
+
+def test_where_the_arm_refuses_every_way_the_probe_fails_at_once(tmp_path, monkeypatch):
+    import py_trees
+
+    from perception.service import ProbeTarget
+    from skills import keys
+    from skills.motion import Probe
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    side = ProbeTarget(np.array([0.5, -0.09, 0.2]), np.array([0.0, -1.0, 0.0]), 0.0)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_TARGET, side)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_THEN, None)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_FAILURE, None)
+    monkeypatch.setattr(context.rig.arm, "can_reach", lambda T, joint=False, via=(): False)
+    probe = Probe("probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1)
+    probe.initialise()
+    assert probe.update() == py_trees.common.Status.FAILURE
+    assert "refuses every way" in py_trees.blackboard.Blackboard.get(keys.PROBE_FAILURE)
+    # No leg was started: the arm never moved towards a way it would refuse.
+    assert [name for name, _ in context.rig.raw_arm.commands if name != "stop"] == []
+    session.close()
