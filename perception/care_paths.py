@@ -36,6 +36,7 @@ def lane_paths(
     step_m: float,
     band_m: float = 0.006,
     max_gap_m: float = 0.05,
+    smooth_m: float = 0.04,
 ) -> list[LanePath]:
     """Lanes over a sampled surface region, running along `direction` (its horizontal part:
     front to back of a head), `spacing_m` apart across it, each a path of points `step_m`
@@ -45,7 +46,10 @@ def lane_paths(
     averaged per `step_m` of arc around the region's middle (in that plane), so the points lie
     slightly inside a convex surface: project them onto the surface before use. Gaps in the
     samples up to `max_gap_m` of arc are bridged (the samples of an estimate have holes); a
-    lane with a wider gap is cut there, and its longest piece is kept.
+    lane with a wider gap is cut there, and its longest piece is kept. The averages are then
+    smoothed over `smooth_m` of arc: where a plane grazes the side of a head, its band holds a
+    patch of samples, not a curve, and the bins' averages jump up and down across it (a stroke
+    would go up and down the side); smoothed, the lane runs along the patch's middle.
 
     Args:
         points_m, normals: (N, 3) samples of the region and their outward normals.
@@ -100,9 +104,25 @@ def lane_paths(
             np.column_stack([np.interp(every, known, values[longest][:, k]) for k in range(3)])
             for values in (mean, normal)
         ]
+        filled[0] = _moving_average(filled[0], round(0.5 * smooth_m / step_m))
         filled[1] /= np.maximum(np.linalg.norm(filled[1], axis=1, keepdims=True), 1e-12)
         lanes.append(LanePath(filled[0], filled[1], float(offset)))
     return lanes
+
+
+def _moving_average(values: np.ndarray, half_width: int) -> np.ndarray:
+    """Each row the mean of the rows within `half_width` of it, the path extended past its
+    ends by its point reflection through them (so the ends stay where they are)."""
+    half_width = min(half_width, len(values) - 1)
+    if half_width <= 0:
+        return values
+    before = 2 * values[0] - values[half_width:0:-1]
+    after = 2 * values[-1] - values[-2 : -half_width - 2 : -1]
+    padded = np.vstack([before, values, after])
+    kernel = np.ones(2 * half_width + 1) / (2 * half_width + 1)
+    return np.column_stack(
+        [np.convolve(padded[:, k], kernel, mode="valid") for k in range(values.shape[1])]
+    )
 
 
 def smoothed_normals(points_m: np.ndarray, normals: np.ndarray, window_m: float) -> np.ndarray:

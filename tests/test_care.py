@@ -23,7 +23,15 @@ from skills.care_plans import Lane
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
 RADIUS = 0.09
 STIFFNESS = 200.0
-QUICK = {"n_probes": 1, "min_contacts": 1, "max_strokes": 1, "stroke_force_n": 0.5}
+# Lanes 6 cm apart: the first (nearest the arm) then runs 19 cm, long enough for the loop's
+# tests; at 4 cm the outermost plane grazes the sphere's side and its lane is 11 cm long.
+QUICK = {
+    "n_probes": 1,
+    "min_contacts": 1,
+    "max_strokes": 1,
+    "stroke_force_n": 0.5,
+    "lane_spacing_m": 0.06,
+}
 
 
 def sphere_cap(n: int = 3000, min_z: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +57,34 @@ def test_lanes_run_front_to_back_side_by_side_and_cover_the_region():
     paths = [lane.points_m for lane in lanes]
     assert covered_fraction(points, paths, 0.02) > 0.9
     assert covered_fraction(points, paths[:1], 0.02) < 0.4
+
+
+def test_a_lane_whose_plane_grazes_the_side_runs_along_it_not_up_and_down():
+    # A sphere down to its equator: the outermost planes graze its sides, where each band
+    # holds a patch of samples.
+    points, normals = sphere_cap(6000, min_z=0.0)
+    direction = np.array([-1.0, 0.0, 0.0])
+
+    def reversals(path: np.ndarray) -> int:
+        """How often the path turns between climbing and descending."""
+        climbs = np.sign(np.diff(path[:, 2]))
+        climbs = climbs[climbs != 0]
+        return int(np.sum(climbs[1:] != climbs[:-1]))
+
+    for smooth_m, most in ((0.0, None), (0.04, 1)):
+        lanes = lane_paths(points, normals, direction, 0.04, 0.005, smooth_m=smooth_m)
+        side = max(lanes, key=lambda lane: abs(lane.offset_m))
+        if most is None:
+            assert reversals(side.points_m) > 2  # unsmoothed, it goes up and down the side
+        else:
+            assert reversals(side.points_m) <= most
+    # Smoothing keeps the lanes' ends where they were.
+    for plain, smooth in zip(
+        lane_paths(points, normals, direction, 0.04, 0.005, smooth_m=0.0),
+        lane_paths(points, normals, direction, 0.04, 0.005),
+        strict=True,
+    ):
+        np.testing.assert_allclose(smooth.points_m[[0, -1]], plain.points_m[[0, -1]], atol=1e-9)
 
 
 def test_a_hole_in_the_samples_is_bridged_and_a_wide_gap_cuts_the_lane():
