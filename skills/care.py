@@ -577,6 +577,9 @@ class Stroke(CareMotion):
             self.path.append(tip)
 
     def lift(self) -> Status:
+        """At the lane's end: lift to the stand-off above it. Where the arm refuses that line
+        (out of reach at the nape), the lane is still combed: the stroke succeeds and the
+        tree's retract backs off up the tool axis."""
         self.stage = "lift"
         self.condition_surface(self.lane.at(self.s)[1])
         self.keep_standoff(self.lane.length_m)
@@ -584,7 +587,9 @@ class Stroke(CareMotion):
             lane_pose(self.context, self.lane, self.lane.length_m, -self.params["standoff_m"]),
             self.params["speed_mps"],
         )
-        return self.finish(Status.FAILURE, refused) if refused else Status.RUNNING
+        if refused:
+            return self.finish(Status.SUCCESS, f"{self.summary()}; lift left to the retract")
+        return Status.RUNNING
 
     def summary(self) -> str:
         r = self.figures()

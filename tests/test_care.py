@@ -18,6 +18,7 @@ from perception.care_paths import (
     smoothed_normals,
     spread_points,
 )
+from skills.care import fingertip
 from skills.care_plans import Lane
 
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
@@ -281,6 +282,33 @@ def test_a_lane_the_arm_refuses_part_way_is_combed_on_from_where_it_stopped(tmp_
     start = np.asarray(rest["contact_path_m"])[0]
     end = np.asarray(first["contact_path_m"])[-1]
     assert np.linalg.norm(start - end) < 0.015
+
+
+def test_a_lane_combed_to_its_end_whose_lift_is_refused_succeeds_and_the_retract_lifts(tmp_path):
+    session = quick_session(tmp_path)
+    arm = session.runner.rig.raw_arm
+    move = arm.move_linear
+    refused: list[float] = []
+    sliding = {}
+    session.on_start("stroke", lambda s: sliding.setdefault("yes", True))
+
+    def refuse_the_first_lift(T, speed_mps, accel_mps2):
+        # Once the stroke has begun, the first line that takes the fingertips out to the
+        # stand-off (3 cm above the sphere) is refused.
+        tip = fingertip(session.runner.context, T)
+        clear = np.linalg.norm(tip - CENTRE) - RADIUS
+        if sliding and not refused and clear > 0.02:
+            refused.append(clear)
+            raise MotionRefused("out of reach (scripted)")
+        move(T, speed_mps, accel_mps2)
+
+    arm.move_linear = refuse_the_first_lift
+    assert session.run() == "success"
+    (stroke,) = session.metrics["strokes"]
+    assert refused
+    assert stroke["ok"] and "lift left to the retract" in stroke["reason"]
+    assert stroke["progress_m"] == pytest.approx(stroke["length_m"], abs=1e-3)
+    assert np.linalg.norm(arm.fingertip_m() - CENTRE) - RADIUS > 0.02  # lifted out
 
 
 HAIR_M = 0.005  # the mock's sphere taken as 5 mm of hair over a scalp
