@@ -207,10 +207,11 @@ def run_haircare_bench(
             row = {"head_seed": seed, "variant": variant, "status": outcome.status}
             row.update({key: metrics.get(key) for key in FIGURES})
             row["n_probes"] = metrics.get("n_probes", 0)
-            kept = (metrics.get("strokes_planned") or 0) - len(metrics.get("strokes_dropped") or [])
-            # A lane refused part-way is combed on in a second stroke: count lanes, not strokes.
-            combed = {stroke["index"] for stroke in metrics.get("strokes") or []}
-            row["strokes_left"] = kept - len(combed)
+            # Lanes neither combed nor dropped (a lane refused part-way may be combed again, or
+            # its rest dropped, under the same index: count lanes, not strokes).
+            done = {stroke["index"] for stroke in metrics.get("strokes") or []}
+            done |= {lane["index"] for lane in metrics.get("strokes_dropped") or []}
+            row["strokes_left"] = (metrics.get("strokes_planned") or 0) - len(done)
             row["rig_time_s"] = metrics.get("sim_time_s")
             row["wall_s"] = round(time.monotonic() - started, 1)
             rows.append(row)
