@@ -522,7 +522,9 @@ class Retract(MotionSkill):
     stand-off (the approach was stopped on its way, say by its force guard), or where the arm
     refuses the straight line to it (a joint limit or singularity on the way, as at the nape
     after a stroke), it backs off up the tool axis from where the arm is, the way the fingers
-    came: as far as the stand-off is, at least `backoff_m`."""
+    came: as far as the stand-off is, at least `backoff_m`; where the arm refuses that too
+    (under the back of the head the fingers point up, and up the axis goes down out of the
+    workspace), level against the tool axis, or half as far (`backed_off`)."""
 
     NAME = "retract"
     PHASE = "retract"
@@ -556,10 +558,11 @@ class Retract(MotionSkill):
                 return standoff
             backoff = max(backoff, float(np.linalg.norm(standoff[:3, 3] - here[:3, 3])))
             self.context.recorder.event(
-                "retract_up_tool_axis", skill=self.name, backoff_m=backoff,
+                "retract_backs_off", skill=self.name, backoff_m=backoff,
                 reason="the arm refuses the straight line to the stand-off",
             )  # fmt: skip
-        return translated_along_tool_z(here, -backoff)
+        ways = backed_off(here, backoff)
+        return next((T for T in ways if arm.can_reach(T)), ways[0] if ways else here)
 
     def update(self) -> Status:
         return Status.SUCCESS if self.nothing_to_do else super().update()

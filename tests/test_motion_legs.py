@@ -226,6 +226,40 @@ def test_a_retract_the_arm_refuses_backs_off_up_the_tool_axis_as_far(tmp_path, m
     session.close()
 
 
+def test_where_up_the_tool_axis_is_refused_too_the_retract_backs_off_level(tmp_path, monkeypatch):
+    import py_trees
+
+    from skills import keys
+    from skills.motion import Retract
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    # Under the back of a head: the fingers point up and forward, so up the tool axis is down.
+    here = np.eye(4)
+    tool_z = np.array([0.7, -0.55, 0.45]) / np.linalg.norm([0.7, -0.55, 0.45])
+    x = np.cross([0.0, 0.0, 1.0], tool_z)
+    x /= np.linalg.norm(x)
+    here[:3, :3] = np.column_stack([x, np.cross(tool_z, x), tool_z])
+    here[:3, 3] = [0.36, 0.08, 0.06]
+    context.rig.raw_arm.T = here.copy()  # the mock arm is where a stroke ended
+    standoff = here.copy()
+    standoff[:3, 3] -= 0.04 * tool_z
+    py_trees.blackboard.Blackboard.set(keys.PROBE_STANDOFF, standoff)
+    # The arm refuses the stand-off and anything lower than where it is (the workspace floor).
+    monkeypatch.setattr(
+        context.rig.arm,
+        "can_reach",
+        lambda T, joint=False, via=(): not np.allclose(T, standoff) and T[2, 3] >= here[2, 3],
+    )
+    goal = Retract("lift", context, speed_mps=0.05, accel_mps2=0.5, backoff_m=0.01).motion_goal()
+    back = goal[:3, 3] - here[:3, 3]
+    assert back[2] == pytest.approx(0.0)  # level
+    assert np.linalg.norm(back) == pytest.approx(0.04)  # as far as the stand-off
+    assert back @ tool_z < 0  # away from where the fingers point
+    np.testing.assert_allclose(goal[:3, :3], here[:3, :3])
+    session.close()
+
+
 def test_back_offs_run_up_the_tool_axis_and_level_against_it():
     from skills.motion import backed_off
 
