@@ -579,7 +579,7 @@ class Stroke(CareMotion):
     def lift(self) -> Status:
         """At the lane's end: lift to the stand-off above it. Where the arm refuses that line
         (out of reach at the nape), the lane is still combed: the stroke succeeds and the
-        tree's retract backs off up the tool axis."""
+        tree's retract backs off (up the tool axis, or level where that is refused)."""
         self.stage = "lift"
         self.condition_surface(self.lane.at(self.s)[1])
         self.keep_standoff(self.lane.length_m)
