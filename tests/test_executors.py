@@ -46,7 +46,8 @@ def _job(task: int, tick) -> tuple[int, int]:
 
 
 def test_pool_and_inline_run_every_job_and_pass_its_ticks():
-    tasks = [3, 1, 4, 1, 5]
+    # Thousands of ticks: a worker's queue thread is still sending some when its result is back.
+    tasks = [3000, 1, 4000, 1, 5000]
     for executor in (InlineExecutor(), PoolExecutor(2, start_method="fork")):
         ticks = []
         with executor:

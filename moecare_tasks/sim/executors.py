@@ -15,7 +15,6 @@ given an address, the executor joins that cluster and leaves it running.
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
 import multiprocessing as mp
 import os
@@ -83,8 +82,17 @@ def _pool_init(ticks) -> None:
     _POOL_TICKS["queue"] = ticks
 
 
-def _pool_call(fn: Job, task: Any) -> Any:
-    return run_job(fn, task, _POOL_TICKS["queue"].put)
+def _pool_call(fn: Job, task: Any) -> tuple[Any, int]:
+    """The job's result and how many ticks it put on the queue (the queue's feeder thread may
+    still be sending them when the result is back)."""
+    ticks, sent = _POOL_TICKS["queue"], 0
+
+    def tick(n: int) -> None:
+        nonlocal sent
+        ticks.put(n)
+        sent += 1
+
+    return run_job(fn, task, tick), sent
 
 
 class PoolExecutor:
@@ -115,23 +123,32 @@ class PoolExecutor:
         if not tasks:
             return
         ticks = self._context.Queue()
+        sent = received = 0
 
-        def drain() -> None:
-            with contextlib.suppress(queue.Empty):
-                while True:
-                    on_tick(ticks.get_nowait())
+        def take(timeout_s: float) -> bool:
+            nonlocal received
+            try:
+                on_tick(ticks.get(timeout=timeout_s))
+            except queue.Empty:
+                return False
+            received += 1
+            return True
 
         processes = min(self.workers, len(tasks))
         with self._context.Pool(processes, _pool_init, (ticks,)) as pool:
             pending = [pool.apply_async(_pool_call, (fn, task)) for task in tasks]
             while pending:
-                with contextlib.suppress(queue.Empty):
-                    on_tick(ticks.get(timeout=0.5))
+                take(0.5)
                 for job in [j for j in pending if j.ready()]:
                     pending.remove(job)
-                    drain()
-                    yield job.get()
-            drain()
+                    result, job_sent = job.get()
+                    sent += job_sent
+                    yield result
+            # Every tick reaches on_tick before the workers stop (the pool's exit kills them,
+            # and with them any ticks their queue threads have not sent yet); a worker that
+            # died with ticks unsent must not hold the run, hence the bounded wait.
+            while received < sent and take(5.0):
+                pass
 
 
 _RAY_CLUSTER_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
