@@ -125,6 +125,7 @@ CARE_READS = {
 CARE_WRITES = {
     keys.PROBE_FAILURE: "why the motion failed",
     keys.PROBE_STANDOFF: "the stand-off above where the fingers are (retract lifts there)",
+    keys.ON_SUBJECT: "set as it starts: the fingers may be on the subject until a retract",
 }
 
 
@@ -155,6 +156,9 @@ class CareMotion(Skill):
             self.feedback_message = f"not started: {self.read(keys.PROBE_FAILURE)}"
         else:
             self.context.rig.arm.zero_wrench()  # out of contact still: tare the wrist sensor
+            self.write(
+                keys.ON_SUBJECT, f"the last {self.NAME} may have left the fingers on the subject"
+            )
 
     def phase(self) -> str:
         return {"descend": "approach", "lift": "retract"}.get(self.stage, self.PHASE)

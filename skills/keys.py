@@ -12,6 +12,9 @@ PROBE_THEN = "/probe/then_T_base_tcp"
 """list of 4x4 TCP poses the arm goes on to in straight lines from the stand-off (the press,
 a stroke's lane), or None: the probe skill takes only ways to the stand-off that leave them
 possible."""
+ON_SUBJECT = "/fingers/on_subject"
+"""str: why the fingers may still be on the subject ('' once a retract or a back-off has
+left it): set as a press or a care motion starts, cleared as the retract after it arrives."""
 FREE_PATH = "/probe/free_path_base_m"
 """(2, 3) where the fingertips started and ended a press that touched nothing (base frame, m),
 or None."""

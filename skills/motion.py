@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from py_trees.common import Status
@@ -28,6 +28,10 @@ from skills.poses import (
 SPEED = Param(float, 0.05, "m/s", 0.001, 0.25, doc="TCP speed")
 ACCEL = Param(float, 0.25, "m/s^2", 0.01, 1.5, doc="TCP acceleration")
 ARRIVAL_TOLERANCE_M = 5e-4
+LEAVE = Param(
+    float, 0.03, "m", 0.005, 0.1, doc="first back off this far where the fingers may be on it"
+)
+LEAVE_SPEED = Param(float, 0.01, "m/s", 0.001, 0.05, doc="speed of that back-off")
 # A level back-off is offered where the tool axis has at least this horizontal part (of 1).
 LEVEL_BACK_OFF_MIN = 0.3
 
@@ -86,10 +90,15 @@ class MotionSkill(Skill):
 
     Subclasses give `motion_goal()` (one straight line) or `motion_legs()`; they may add
     per-tick checks in `check()` and decide what arrival at the last leg means in `arrived()`
-    (success by default).
+    (success by default). A travel (`STARTS_CLEAR`, with `leave_m` and `leave_speed_mps` among
+    its parameters) never starts on the subject: where the last press or care motion may have
+    left the fingers there (`keys.ON_SUBJECT`: its retract was refused), it first backs off
+    slowly (`ways_off`) and plans its legs from there; where the arm refuses every way off,
+    it fails without moving.
     """
 
     STOPPED = "the arm stopped before reaching its goal"
+    STARTS_CLEAR: ClassVar[bool] = False
 
     def __init__(self, name: str, context: Any, **params: Any):
         super().__init__(name, context, **params)
@@ -123,14 +132,31 @@ class MotionSkill(Skill):
         return self.read(keys.PROBE_FAILURE) or "" if keys.PROBE_FAILURE in self.WRITES else ""
 
     def initialise(self) -> None:
-        self.moving, self.goal = False, None
+        self.moving, self.goal, self.leaving = False, None, False
         if self.probe_failed():
             self.feedback_message = f"not started: {self.probe_failed()}"
             self.legs = []
             return
-        self.legs = self.motion_legs() or []
+        on_subject = self.read(keys.ON_SUBJECT) if self.STARTS_CLEAR else None
+        if on_subject:
+            self.legs, self.leaving = self.leave_subject(on_subject), True
+        else:
+            self.legs = self.motion_legs() or []
         if self.legs:
             self._start_leg()
+
+    def leave_subject(self, why: str) -> list[Leg]:
+        """The slow back-off off the subject (`why` the fingers may be on it), or [] where the
+        arm refuses every way off (failure, feedback set)."""
+        arm = self.context.rig.arm
+        here = arm.state().T_base_tcp
+        ways = ways_off(self.context, here, self.params["leave_m"])
+        way = next((T for T in ways if can_take(arm, [Leg(T)])), None)
+        if way is None:
+            self.failed(f"not started: {why}, and the arm refuses every way off it")
+            return []
+        self.context.recorder.event("leave_subject", skill=self.name, reason=why)
+        return [Leg(way, speed_mps=self.params["leave_speed_mps"])]
 
     def _start_leg(self) -> Status | None:
         """Start the next leg; on refusal, the failure status (goal cleared)."""
@@ -165,6 +191,13 @@ class MotionSkill(Skill):
         self.moving = False
         if position_error_m(state.T_base_tcp, self.goal) > ARRIVAL_TOLERANCE_M:
             return self.failed(self.STOPPED)
+        if self.leaving:  # off the subject: now the legs from here
+            self.leaving = False
+            self.write(keys.ON_SUBJECT, "")
+            self.legs = self.motion_legs() or []
+            if not self.legs:
+                self.goal = None
+                return Status.FAILURE
         if self.legs:
             return self._start_leg() or Status.RUNNING
         return self.arrived()
@@ -233,15 +266,19 @@ def _level_tool_axis(T_base_tcp: np.ndarray) -> np.ndarray | None:
     return level / norm if norm > LEVEL_BACK_OFF_MIN else None
 
 
-def backed_off(here: np.ndarray, distance_m: float) -> list[np.ndarray]:
+def backed_off(
+    here: np.ndarray, distance_m: float, away: np.ndarray | None = None
+) -> list[np.ndarray]:
     """Poses to back off to from `here`, orientation kept: `distance_m` and half as far (near
-    the base the arm may not reach as far back) up the tool axis, and as far level, against
-    the tool axis's horizontal part (up the axis goes down where the fingers point up, under
-    the back of a head, and may leave the workspace); none for a `distance_m` of 0."""
+    the base the arm may not reach as far back) up the tool axis, along the unit direction
+    `away` where given, and level, against the tool axis's horizontal part (up the axis goes
+    down where the fingers point up, under the back of a head, and may leave the workspace);
+    none for a `distance_m` of 0."""
     if distance_m <= 0:
         return []
     level = _level_tool_axis(here)
-    directions = [-here[:3, 2]] + ([] if level is None else [-level])
+    directions = [-here[:3, 2]] + ([] if away is None else [np.asarray(away, float)])
+    directions += [] if level is None else [-level]
     poses = []
     for d in (distance_m, 0.5 * distance_m):
         for direction in directions:
@@ -249,6 +286,15 @@ def backed_off(here: np.ndarray, distance_m: float) -> list[np.ndarray]:
             T[:3, 3] += d * direction
             poses.append(T)
     return poses
+
+
+def ways_off(context: Any, here: np.ndarray, distance_m: float) -> list[np.ndarray]:
+    """Poses off the subject from `here` (`backed_off`), the surface estimate's outward
+    normal at the fingertips among the directions: the way straight off the surface where
+    the tool axis no longer points into it (along a stroke's lane)."""
+    tip = finger_axis_points(here, context.T_tcp_moe, context.finger_length_m)[-1:]
+    normal = context.perception.project_to_surface(tip)[1][0]
+    return backed_off(here, distance_m, normal)
 
 
 def duration_s(T_start: np.ndarray, legs: list[Leg], speed_mps: float, accel_mps2: float) -> float:
@@ -345,11 +391,16 @@ class MoveHome(MotionSkill):
 
     NAME = "move_home"
     PHASE = "travel"
+    STARTS_CLEAR = True
     PARAMS = {
         "speed_mps": SPEED,
         "accel_mps2": ACCEL,
         "lift_first": Param(bool, True, doc="rise to the home height before moving across"),
+        "leave_m": LEAVE,
+        "leave_speed_mps": LEAVE_SPEED,
     }
+    READS = {keys.ON_SUBJECT: "why the fingers may be on the subject ('' if not)"}
+    WRITES = {keys.ON_SUBJECT: "cleared once backed off the subject"}
 
     def motion_legs(self) -> list[Leg]:
         home = np.asarray(self.context.home_T_base_tcp, float)
@@ -416,15 +467,20 @@ class Probe(MotionSkill):
         "clearance_std": Param(
             float, 2.0, "", 0.0, 5.0, doc="standard deviations of the estimate allowed for"
         ),
+        "leave_m": LEAVE,
+        "leave_speed_mps": LEAVE_SPEED,
     }
+    STARTS_CLEAR = True
     READS = {
         keys.PROBE_TARGET: "the point to probe and its outward normal",
         keys.PROBE_THEN: "without via_home: the moves after the stand-off a way must allow",
+        keys.ON_SUBJECT: "why the fingers may be on the subject ('' if not)",
     }
     NEEDS = frozenset({keys.PROBE_TARGET})
     WRITES = {
         keys.PROBE_STANDOFF: "the stand-off TCP pose, once reached (retract returns here)",
         keys.PROBE_FAILURE: "why the probe failed",
+        keys.ON_SUBJECT: "cleared once backed off the subject",
     }
 
     def failed(self, message: str) -> Status:
@@ -524,7 +580,8 @@ class Retract(MotionSkill):
     after a stroke), it backs off up the tool axis from where the arm is, the way the fingers
     came: as far as the stand-off is, at least `backoff_m`; where the arm refuses that too
     (under the back of the head the fingers point up, and up the axis goes down out of the
-    workspace), level against the tool axis, or half as far (`backed_off`)."""
+    workspace), straight off the surface estimate or level against the tool axis, or half as
+    far (`ways_off`)."""
 
     NAME = "retract"
     PHASE = "retract"
@@ -536,6 +593,7 @@ class Retract(MotionSkill):
         ),
     }
     READS = {keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe"}
+    WRITES = {keys.ON_SUBJECT: "cleared on arrival: the fingers are off the subject"}
 
     def initialise(self) -> None:
         self.nothing_to_do = (
@@ -561,11 +619,15 @@ class Retract(MotionSkill):
                 "retract_backs_off", skill=self.name, backoff_m=backoff,
                 reason="the arm refuses the straight line to the stand-off",
             )  # fmt: skip
-        ways = backed_off(here, backoff)
+        ways = ways_off(self.context, here, backoff)
         return next((T for T in ways if arm.can_reach(T)), ways[0] if ways else here)
 
     def update(self) -> Status:
         return Status.SUCCESS if self.nothing_to_do else super().update()
+
+    def arrived(self) -> Status:
+        self.write(keys.ON_SUBJECT, "")
+        return Status.SUCCESS
 
 
 @register
@@ -604,10 +666,14 @@ class Press(MotionSkill):
     WRITES = {
         keys.PROBE_FAILURE: "why the press failed",
         keys.FREE_PATH: "the fingertips' path, when the press touched nothing",
+        keys.ON_SUBJECT: "set as it starts: the fingers may be on the subject until a retract",
     }
 
     def motion_goal(self) -> np.ndarray:
         arm = self.context.rig.arm
+        self.write(
+            keys.ON_SUBJECT, f"the last {self.NAME} may have left the fingers on the subject"
+        )
         arm.zero_wrench()
         self.start_T_base_tcp = arm.state().T_base_tcp.copy()
         return translated_along_tool_z(self.start_T_base_tcp, self.params["max_depth_m"])

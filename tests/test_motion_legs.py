@@ -16,7 +16,7 @@ from skills.motion import (
     least_clearance_m,
     slowed_near_surface,
 )
-from skills.poses import interpolated_poses
+from skills.poses import finger_axis_points, interpolated_poses
 
 
 def at(z_m: float, x_m: float = 0.0) -> np.ndarray:
@@ -414,4 +414,73 @@ def test_where_the_arm_refuses_every_way_the_probe_fails_at_once(tmp_path, monke
     assert "refuses every way" in py_trees.blackboard.Blackboard.get(keys.PROBE_FAILURE)
     # No leg was started: the arm never moved towards a way it would refuse.
     assert [name for name, _ in context.rig.raw_arm.commands if name != "stop"] == []
+    session.close()
+
+
+def test_a_probe_after_a_refused_retract_backs_off_the_subject_before_it_travels(tmp_path):
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 3})
+    session.script("retract", "failure", "real")  # the first press's retract goes nowhere
+    arm = session.runner.rig.raw_arm
+    assert session.run() == "success"
+    leaves = [e for e in session.events if e["event"] == "leave_subject"]
+    assert len(leaves) == 1 and "press" in leaves[0]["reason"]  # only after the refused one
+    # Its first move was the slow back-off (`leave_speed_mps`: 3 cm in 3 s).
+    start = leaves[0]["t_s"] - 1e-6
+    moves = [(name, t) for name, t in arm.commands if t >= start and name != "stop"]
+    assert moves[0][0] == "move_linear"
+    assert moves[1][1] - moves[0][1] == pytest.approx(0.03 / 0.01, abs=0.1)
+    assert not [e for e in session.events if e["event"] == "guard_tripped"]
+    assert session.metrics["n_probes"] == 3
+    session.close()
+
+
+def test_where_the_arm_refuses_every_way_off_the_subject_the_travel_does_not_start(
+    tmp_path, monkeypatch
+):
+    import py_trees
+
+    from perception.service import ProbeTarget
+    from skills import keys
+    from skills.motion import MoveHome, Probe
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    side = ProbeTarget(np.array([0.5, -0.09, 0.2]), np.array([0.0, -1.0, 0.0]), 0.0)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_TARGET, side)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_THEN, None)
+    py_trees.blackboard.Blackboard.set(keys.PROBE_FAILURE, None)
+    py_trees.blackboard.Blackboard.set(keys.ON_SUBJECT, "the last stroke may have left them")
+    here = context.rig.arm.state().T_base_tcp
+    # Every way off is refused; the way to the stand-off (from here) is not.
+    monkeypatch.setattr(
+        context.rig.arm,
+        "can_reach",
+        lambda T, joint=False, via=(): bool(via) or np.allclose(T, here) or joint,
+    )
+    probe = Probe("probe", context, speed_mps=0.1, accel_mps2=0.5, via_home=False, approach_m=0.1)
+    probe.initialise()
+    assert probe.update() == py_trees.common.Status.FAILURE
+    failure = py_trees.blackboard.Blackboard.get(keys.PROBE_FAILURE)
+    assert "may have left them" in failure and "refuses every way off" in failure
+    home = MoveHome("home", context, speed_mps=0.1, accel_mps2=0.5)
+    home.initialise()
+    assert home.update() == py_trees.common.Status.FAILURE
+    assert [name for name, _ in context.rig.raw_arm.commands if name != "stop"] == []
+    assert py_trees.blackboard.Blackboard.get(keys.ON_SUBJECT)  # still on it, as far as known
+    session.close()
+
+
+def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_surface(tmp_path):
+    from skills.motion import ways_off
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    here = context.rig.arm.state().T_base_tcp
+    ways = ways_off(context, here, 0.02)
+    tip = finger_axis_points(here, context.T_tcp_moe, context.finger_length_m)[-1:]
+    normal = context.perception.project_to_surface(tip)[1][0]
+    steps = [T[:3, 3] - here[:3, 3] for T in ways]
+    np.testing.assert_allclose(steps[0], -0.02 * here[:3, 2], atol=1e-12)  # the way they came
+    np.testing.assert_allclose(steps[1], 0.02 * normal, atol=1e-12)  # straight off the surface
+    assert all(np.allclose(T[:3, :3], here[:3, :3]) for T in ways)
     session.close()
