@@ -46,7 +46,7 @@ from moecare_tasks.wiring import make_perception, make_rig
 from skills import keys
 from skills.base import SkillContext
 from skills.io import unclosed_probe_outcome
-from skills.poses import translated_along_tool_z
+from skills.motion import backed_off
 
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 PROBE_OUTCOME_KEYS = (keys.PROBE_OK, keys.PROBE_FAILURE, keys.CONTACT_POINTS)
@@ -230,7 +230,9 @@ def safe_retract(
     step: Callable[[], None] | None = None,
     abort: Callable[[], bool] = lambda: False,
 ) -> str:
-    """Stop the arm and back off: to the probe's stand-off if known, else 3 cm up the tool.
+    """Stop the arm and back off: to the probe's stand-off if known and reachable, else the
+    first the arm accepts of 3 cm (or half as far) up the tool axis or level against it
+    (`skills.motion.backed_off`).
 
     Args:
         step: advances the rig one control period (default `rig.step(dt_s)`).
@@ -238,7 +240,10 @@ def safe_retract(
     """
     rig.arm.stop()
     here = rig.arm.state().T_base_tcp
-    goal = standoff if standoff is not None else translated_along_tool_z(here, -0.03)
+    ways = ([] if standoff is None else [np.asarray(standoff, float)]) + backed_off(here, 0.03)
+    goal = next((T for T in ways if rig.arm.can_reach(T)), None)
+    if goal is None:
+        return "retract refused: the arm refuses the stand-off and every back-off"
     try:
         rig.arm.move_linear(goal, min(0.02, rig.limits.speed_mps), min(0.2, rig.limits.accel_mps2))
     except MotionRefused as exc:
@@ -312,7 +317,8 @@ class Session:
         self.tree.add_post_tick_handler(self.status_log)
         self.tree.setup(timeout=15.0)
         self.watcher = py_trees.blackboard.Client(name="runner")
-        for key in (keys.PROBE_STANDOFF, keys.CONTACT_FORCE, keys.SHAPE, *PROBE_OUTCOME_KEYS):
+        watched = (keys.PROBE_STANDOFF, keys.CONTACT_FORCE, keys.SHAPE, keys.ON_SUBJECT)
+        for key in (*watched, *PROBE_OUTCOME_KEYS):
             self.watcher.register_key(key, access=py_trees.common.Access.READ)
         self.interrupts_in_cleanup = 0
         self.dt_s = 1.0 / config.rig.tick_hz
@@ -443,20 +449,25 @@ class Session:
     def _finish(self, status: str, message: str) -> RunOutcome:
         rig = self.rig
         rig.arm.stop()
-        if status not in ("success", "failure"):
+        ended_by_itself = status in ("success", "failure")
+        if ended_by_itself:  # a probe it left open ends as the tree left it
+            self.folder.end_probe(*unclosed_probe_outcome(self.watched))
+        else:
             self.preempt()
+        # Cut short, or ended with the fingers maybe still on the subject (its last
+        # retract refused): back off.
+        on_subject = self.watched(keys.ON_SUBJECT)
+        if not ended_by_itself or on_subject:
             standoff = self.watched(keys.PROBE_STANDOFF)
             self.retracting_safely = True
             try:
                 outcome = safe_retract(
                     rig, standoff, self.dt_s, self.step, lambda: self.interrupts_in_cleanup > 0
                 )
-                self.folder.event("safe_retract", outcome=outcome)
+                self.folder.event("safe_retract", outcome=outcome, reason=on_subject or status)
             except (RigFault, KeyboardInterrupt) as exc:
                 rig.arm.stop()
                 self.folder.event("safe_retract", outcome=f"aborted: {exc}")
-        else:  # the tree ended by itself: a probe it left open ends as the tree left it
-            self.folder.end_probe(*unclosed_probe_outcome(self.watched))
         self.tree.shutdown()
         self.evaluate()
         if self.executor:

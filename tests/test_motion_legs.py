@@ -484,3 +484,19 @@ def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_sur
     np.testing.assert_allclose(steps[1], 0.02 * normal, atol=1e-12)  # straight off the surface
     assert all(np.allclose(T[:3, :3], here[:3, :3]) for T in ways)
     session.close()
+
+
+def test_a_tree_that_ends_with_the_fingers_maybe_on_the_subject_leaves_them_backed_off(tmp_path):
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 3})
+    session.script("retract", "failure")  # no retract arrives: the last press's mark stays
+    session.script("move_home", "success")  # goes nowhere (the arm starts at home)
+    arm = session.runner.rig.raw_arm
+    assert session.run() == "success"
+    (retract,) = [e for e in session.events if e["event"] == "safe_retract"]
+    assert retract["outcome"] == "retracted" and "press" in retract["reason"]
+    assert np.linalg.norm(arm.contact_force_n()) == 0.0  # off the subject
+    # The next two probes and the last move_home (scripted: it started the back-off only)
+    # each began with one.
+    leaves = [e["skill"] for e in session.events if e["event"] == "leave_subject"]
+    assert leaves == ["probe", "probe", "move_home"]
+    session.close()
