@@ -32,6 +32,8 @@ LEAVE = Param(
     float, 0.03, "m", 0.005, 0.1, doc="first back off this far where the fingers may be on it"
 )
 LEAVE_SPEED = Param(float, 0.01, "m/s", 0.001, 0.05, doc="speed of that back-off")
+LEAVE_READS = "why the fingers may be on the subject ('' if not)"
+LEAVE_WRITES = "cleared once backed off the subject"
 # A level back-off is offered where the tool axis has at least this horizontal part (of 1).
 LEVEL_BACK_OFF_MIN = 0.3
 
@@ -104,7 +106,11 @@ class MotionSkill(Skill):
         super().__init__(name, context, **params)
         self.goal: np.ndarray | None = None
         self.legs: list[Leg] = []
-        self.moving = False
+        self.moving = self.leaving = False
+
+    def phase(self) -> str | None:
+        """`retract` while a travel backs off the subject first, else `PHASE`."""
+        return "retract" if self.leaving else self.PHASE
 
     def motion_goal(self) -> np.ndarray | None:
         """The TCP goal pose for this activation, or None (failure, feedback set)."""
@@ -399,8 +405,8 @@ class MoveHome(MotionSkill):
         "leave_m": LEAVE,
         "leave_speed_mps": LEAVE_SPEED,
     }
-    READS = {keys.ON_SUBJECT: "why the fingers may be on the subject ('' if not)"}
-    WRITES = {keys.ON_SUBJECT: "cleared once backed off the subject"}
+    READS = {keys.ON_SUBJECT: LEAVE_READS}
+    WRITES = {keys.ON_SUBJECT: LEAVE_WRITES}
 
     def motion_legs(self) -> list[Leg]:
         home = np.asarray(self.context.home_T_base_tcp, float)
@@ -474,13 +480,13 @@ class Probe(MotionSkill):
     READS = {
         keys.PROBE_TARGET: "the point to probe and its outward normal",
         keys.PROBE_THEN: "without via_home: the moves after the stand-off a way must allow",
-        keys.ON_SUBJECT: "why the fingers may be on the subject ('' if not)",
+        keys.ON_SUBJECT: LEAVE_READS,
     }
     NEEDS = frozenset({keys.PROBE_TARGET})
     WRITES = {
         keys.PROBE_STANDOFF: "the stand-off TCP pose, once reached (retract returns here)",
         keys.PROBE_FAILURE: "why the probe failed",
-        keys.ON_SUBJECT: "cleared once backed off the subject",
+        keys.ON_SUBJECT: LEAVE_WRITES,
     }
 
     def failed(self, message: str) -> Status:
@@ -564,7 +570,10 @@ class Probe(MotionSkill):
         )
 
     def phase(self) -> str:
-        """`approach` on the last leg (down to the stand-off), `travel` before it."""
+        """`retract` while it backs off the subject, `approach` on the last leg (down to the
+        stand-off), `travel` before it."""
+        if self.leaving:
+            return super().phase()
         return "approach" if self.moving and not self.legs else "travel"
 
     def arrived(self) -> Status:

@@ -429,6 +429,10 @@ def test_a_probe_after_a_refused_retract_backs_off_the_subject_before_it_travels
     moves = [(name, t) for name, t in arm.commands if t >= start and name != "stop"]
     assert moves[0][0] == "move_linear"
     assert moves[1][1] - moves[0][1] == pytest.approx(0.03 / 0.01, abs=0.1)
+    with np.load(tmp_path / "run" / "trajectory.npz") as trajectory:
+        t, phase = trajectory["t_s"], trajectory["phase"]
+    backing_off = phase[(t > moves[0][1] + 0.05) & (t < moves[1][1] - 0.05)]
+    assert len(backing_off) > 10 and set(backing_off) == {"retract"}
     assert not [e for e in session.events if e["event"] == "guard_tripped"]
     assert session.metrics["n_probes"] == 3
     session.close()
