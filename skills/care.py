@@ -33,6 +33,8 @@ IN_BAND = 0.5
 """A contact force within this fraction of the target counts as held."""
 PATH_STEP_M = 0.002
 """Spacing of the recorded contact paths, m."""
+BACK_ALONG_M = (0.01, 0.02, 0.04, 0.08, 0.16)
+"""How far back along its lane a stroke looks for a stand-off the arm can reach, m."""
 RELEASED = 0.5
 """A caught stroke is free again when the drag falls below this fraction of `catch_drag_n`."""
 
@@ -174,9 +176,12 @@ class CareMotion(Skill):
         return None
 
     def keep_standoff(self, s_m: float) -> None:
-        self.write(
-            keys.PROBE_STANDOFF, lane_pose(self.context, self.lane, s_m, -self.params["standoff_m"])
-        )
+        """The stand-off above the lane at `s_m` is where the retract lifts to."""
+        self.set_standoff(lane_pose(self.context, self.lane, s_m, -self.params["standoff_m"]))
+
+    def set_standoff(self, T_base_tcp: np.ndarray) -> None:
+        self.standoff_T = T_base_tcp
+        self.write(keys.PROBE_STANDOFF, T_base_tcp)
 
     def collect_contacts(self, in_contact: bool) -> None:
         """Keep each new contact estimate made while in contact, for the surface model
@@ -443,7 +448,7 @@ class Stroke(CareMotion):
             # would drag the strands along).
             lifted = state.T_base_tcp.copy()
             lifted[:3, 3] += (params["standoff_m"] + self.depth) * self.lane.at(self.s)[1]
-            self.write(keys.PROBE_STANDOFF, lifted)
+            self.set_standoff(lifted)
             return self.finish(
                 Status.FAILURE,
                 f"caught: drag {drag_n:.2f} N reached the limit {params['max_drag_n']} N "
@@ -607,7 +612,28 @@ class Stroke(CareMotion):
         if self.outcome is None and self.plan is not None and self.lane is not None:
             self.condition_surface(self.lane.at(getattr(self, "s", 0.0))[1])
             self.record.update(self.figures())
+            self.stop_motion()
+            self.standoff_back_along()
         return super().finish(status, reason)
+
+    def standoff_back_along(self) -> None:
+        """Where the arm refuses the straight line from where it stopped to the stand-off kept
+        (beside the base at the nape, where a stroke ends at a singularity, the stand-off is
+        out of reach), keep the one above the nearest point `BACK_ALONG_M` back along the lane
+        that it accepts: the retract then lifts back the way the stroke came."""
+        arm, standoff = self.context.rig.arm, getattr(self, "standoff_T", None)
+        if standoff is None or arm.can_reach(standoff):
+            return
+        s = getattr(self, "s", 0.0)
+        for back in BACK_ALONG_M:
+            T = lane_pose(self.context, self.lane, s - back, -self.params["standoff_m"])
+            if arm.can_reach(T):
+                self.set_standoff(T)
+                self.context.recorder.event("standoff_back_along", index=self.lane.index,
+                                            back_m=back, along_m=s)  # fmt: skip
+                return
+            if back >= s:
+                return
 
     def figures(self) -> dict[str, Any]:
         samples = getattr(self, "samples", [])

@@ -18,7 +18,7 @@ from perception.care_paths import (
     smoothed_normals,
     spread_points,
 )
-from skills.care import fingertip
+from skills.care import BACK_ALONG_M, fingertip
 from skills.care_plans import Lane
 
 CENTRE = np.array([0.5, 0.0, 0.2])  # the mock rig's sphere (configs/mock.yaml)
@@ -282,6 +282,42 @@ def test_a_lane_the_arm_refuses_part_way_is_combed_on_from_where_it_stopped(tmp_
     start = np.asarray(rest["contact_path_m"])[0]
     end = np.asarray(first["contact_path_m"])[-1]
     assert np.linalg.norm(start - end) < 0.015
+
+
+def test_where_the_stand_off_above_a_refused_stroke_is_out_of_reach_it_lifts_back_along(tmp_path):
+    session = quick_session(tmp_path, max_strokes=2)
+    arm, rig_arm = session.runner.rig.raw_arm, session.runner.rig.arm
+    servo, can_reach = arm.servo_linear, rig_arm.can_reach
+    stopped: list[float] = []
+    strokes: list[float] = []
+    session.on_start("stroke", lambda s: strokes.append(s.runner.rig.clock.now()))
+
+    def once_past_the_top(T, speed_mps, accel_mps2):
+        if not stopped and T[0, 3] < CENTRE[0]:
+            stopped.append(arm.T[0, 3])
+            raise MotionRefused("the straight line passes through a singularity (scripted)")
+        servo(T, speed_mps, accel_mps2)
+
+    def not_beside_the_base(T, joint=False, via=()):
+        # Once the first stroke stopped, until the next begins, stand-offs (fingertips 2 cm
+        # or more clear) less than 1.5 cm back along the lane (it runs to -x) are out of reach.
+        clear = np.linalg.norm(fingertip(session.runner.context, T) - CENTRE) - RADIUS
+        if stopped and len(strokes) == 1 and clear > 0.02 and T[0, 3] < stopped[0] + 0.015:
+            return False
+        return can_reach(T, joint, via)
+
+    arm.servo_linear = once_past_the_top
+    rig_arm.can_reach = not_beside_the_base
+    assert session.run() == "success"
+    (back,) = [e for e in session.events if e["event"] == "standoff_back_along"]
+    assert back["back_m"] in BACK_ALONG_M and back["along_m"] == pytest.approx(
+        session.metrics["strokes"][0]["progress_m"]
+    )
+    first, rest = session.metrics["strokes"]
+    assert not first["ok"] and rest["ok"] and rest["index"] == first["index"]
+    assert not [e for e in session.events if e["event"] in ("leave_subject", "retract_backs_off")]
+    lifts = [e["status"] for e in session.events if e["event"] == "status" and e["node"] == "lift"]
+    assert "FAILURE" not in lifts
 
 
 def test_a_lane_combed_to_its_end_whose_lift_is_refused_succeeds_and_the_retract_lifts(tmp_path):
