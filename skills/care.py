@@ -26,7 +26,7 @@ from skills import keys
 from skills.base import Param, Skill, register
 from skills.care_plans import CarePlan, Lane, lane_pose
 from skills.force import contact_force
-from skills.motion import ACCEL
+from skills.motion import ACCEL, Leg, can_take
 from skills.poses import finger_axis_points
 
 IN_BAND = 0.5
@@ -35,6 +35,10 @@ PATH_STEP_M = 0.002
 """Spacing of the recorded contact paths, m."""
 BACK_ALONG_M = (0.01, 0.02, 0.04, 0.08, 0.16)
 """How far back along its lane a stroke looks for a stand-off the arm can reach, m."""
+BACK_STEP_M = 0.01
+RISE_M = 0.02
+"""The way back along a lane: poses this far apart, the fingertips up to the stand-off over
+the first `RISE_M`, m."""
 RELEASED = 0.5
 """A caught stroke is free again when the drag falls below this fraction of `catch_drag_n`."""
 
@@ -128,6 +132,7 @@ CARE_WRITES = {
     keys.PROBE_FAILURE: "why the motion failed",
     keys.PROBE_STANDOFF: "the stand-off above where the fingers are (retract lifts there)",
     keys.ON_SUBJECT: "set as it starts: the fingers may be on the subject until a retract",
+    keys.RETRACT_PATH: "the way back along the lane to a stand-off the arm can reach",
 }
 
 
@@ -620,20 +625,37 @@ class Stroke(CareMotion):
         """Where the arm refuses the straight line from where it stopped to the stand-off kept
         (beside the base at the nape, where a stroke ends at a singularity, the stand-off is
         out of reach), keep the one above the nearest point `BACK_ALONG_M` back along the lane
-        that it accepts: the retract then lifts back the way the stroke came."""
+        that the arm can reach back along the lane, the fingertips rising to the stand-off
+        over the first `RISE_M` and then following the lane at that height (a straight line
+        there would cut through the curved head): the retract takes that way
+        (`keys.RETRACT_PATH`)."""
         arm, standoff = self.context.rig.arm, getattr(self, "standoff_T", None)
         if standoff is None or arm.can_reach(standoff):
             return
         s = getattr(self, "s", 0.0)
         for back in BACK_ALONG_M:
-            T = lane_pose(self.context, self.lane, s - back, -self.params["standoff_m"])
-            if arm.can_reach(T):
-                self.set_standoff(T)
+            path = self.path_back(s, min(back, s))
+            if len(path) > 1 and can_take(arm, [Leg(T) for T in path]):
+                self.set_standoff(path[-1])
+                self.write(keys.RETRACT_PATH, path[:-1])
                 self.context.recorder.event("standoff_back_along", index=self.lane.index,
                                             back_m=back, along_m=s)  # fmt: skip
                 return
             if back >= s:
                 return
+
+    def path_back(self, s_m: float, back_m: float) -> list[np.ndarray]:
+        """TCP poses every `BACK_STEP_M` back along the lane from `s_m` to `s_m - back_m`,
+        the fingertips rising from the present depth to the stand-off over the first
+        `RISE_M`."""
+        n = max(1, int(np.ceil(back_m / BACK_STEP_M)))
+        standoff = -self.params["standoff_m"]
+        poses = []
+        for k in range(1, n + 1):
+            d = back_m * k / n
+            depth = self.depth + (standoff - self.depth) * min(d / RISE_M, 1.0)
+            poses.append(lane_pose(self.context, self.lane, s_m - d, depth))
+        return poses
 
     def figures(self) -> dict[str, Any]:
         samples = getattr(self, "samples", [])

@@ -583,7 +583,9 @@ class Probe(MotionSkill):
 
 @register
 class Retract(MotionSkill):
-    """Back off to the current probe's stand-off pose; runs after every press. Without a
+    """Back off to the current probe's stand-off pose; runs after every press (through the
+    poses of `keys.RETRACT_PATH` where the stroke before left a way back along its lane to a
+    stand-off the arm can reach, and the arm takes them). Without a
     stand-off (the approach was stopped on its way, say by its force guard), or where the arm
     refuses the straight line to it (a joint limit or singularity on the way, as at the nape
     after a stroke), it backs off up the tool axis from where the arm is, the way the fingers
@@ -601,10 +603,18 @@ class Retract(MotionSkill):
             float, 0.03, "m", 0.0, 0.1, doc="back-off up the tool axis without a stand-off"
         ),
     }
-    READS = {keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe"}
-    WRITES = {keys.ON_SUBJECT: "cleared on arrival: the fingers are off the subject"}
+    READS = {
+        keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe",
+        keys.RETRACT_PATH: "the poses to pass through on the way there (else a straight line)",
+    }
+    WRITES = {
+        keys.ON_SUBJECT: "cleared on arrival: the fingers are off the subject",
+        keys.RETRACT_PATH: "cleared: each path is taken once",
+    }
 
     def initialise(self) -> None:
+        self.path = [np.asarray(T, float) for T in self.read(keys.RETRACT_PATH) or []]
+        self.write(keys.RETRACT_PATH, None)
         self.nothing_to_do = (
             self.read(keys.PROBE_STANDOFF) is None and self.params["backoff_m"] <= 0
         )
@@ -613,6 +623,16 @@ class Retract(MotionSkill):
             self.goal, self.moving = None, False
             return
         super().initialise()
+
+    def motion_legs(self) -> list[Leg]:
+        """Through the path to the stand-off where one is given and the arm takes it, else
+        the one straight line of `motion_goal`."""
+        standoff = self.read(keys.PROBE_STANDOFF)
+        if self.path and standoff is not None:
+            legs = [Leg(T) for T in (*self.path, np.asarray(standoff, float))]
+            if can_take(self.context.rig.arm, legs):
+                return legs
+        return [Leg(self.motion_goal())]
 
     def motion_goal(self) -> np.ndarray:
         arm = self.context.rig.arm

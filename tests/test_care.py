@@ -300,9 +300,9 @@ def test_where_the_stand_off_above_a_refused_stroke_is_out_of_reach_it_lifts_bac
 
     def not_beside_the_base(T, joint=False, via=()):
         # Once the first stroke stopped, until the next begins, stand-offs (fingertips 2 cm
-        # or more clear) less than 1.5 cm back along the lane (it runs to -x) are out of reach.
+        # or more clear) less than 6 cm back along the lane (it runs to -x) are out of reach.
         clear = np.linalg.norm(fingertip(session.runner.context, T) - CENTRE) - RADIUS
-        if stopped and len(strokes) == 1 and clear > 0.02 and T[0, 3] < stopped[0] + 0.015:
+        if stopped and len(strokes) == 1 and clear > 0.02 and T[0, 3] < stopped[0] + 0.06:
             return False
         return can_reach(T, joint, via)
 
@@ -318,6 +318,13 @@ def test_where_the_stand_off_above_a_refused_stroke_is_out_of_reach_it_lifts_bac
     assert not [e for e in session.events if e["event"] in ("leave_subject", "retract_backs_off")]
     lifts = [e["status"] for e in session.events if e["event"] == "status" and e["node"] == "lift"]
     assert "FAILURE" not in lifts
+    # The way back followed the lane up off the sphere (a straight line to a stand-off back
+    # along it would cut into the sphere): the wrist felt no more than the stroke's force.
+    with np.load(tmp_path / "run" / "trajectory.npz") as trajectory:
+        t, phase = trajectory["t_s"], trajectory["phase"]
+        force = np.linalg.norm(trajectory["force_wrist_n"], axis=1)
+    after = (t >= back["t_s"]) & (t < back["t_s"] + 5.0) & (phase == "retract")
+    assert after.sum() > 20 and force[after].max() < 0.75
 
 
 def test_a_lane_combed_to_its_end_whose_lift_is_refused_succeeds_and_the_retract_lifts(tmp_path):
