@@ -36,9 +36,7 @@ PATH_STEP_M = 0.002
 BACK_ALONG_M = (0.01, 0.02, 0.04, 0.08, 0.16)
 """How far back along its lane a stroke looks for a stand-off the arm can reach, m."""
 BACK_STEP_M = 0.01
-RISE_M = 0.02
-"""The way back along a lane: poses this far apart, the fingertips up to the stand-off over
-the first `RISE_M`, m."""
+"""The way back along a lane: poses this far apart, m."""
 RELEASED = 0.5
 """A caught stroke is free again when the drag falls below this fraction of `catch_drag_n`."""
 
@@ -625,10 +623,10 @@ class Stroke(CareMotion):
         """Where the arm refuses the straight line from where it stopped to the stand-off kept
         (beside the base at the nape, where a stroke ends at a singularity, the stand-off is
         out of reach), keep the one above the nearest point `BACK_ALONG_M` back along the lane
-        that the arm can reach back along the lane, the fingertips rising to the stand-off
-        over the first `RISE_M` and then following the lane at that height (a straight line
-        there would cut through the curved head): the retract takes that way
-        (`keys.RETRACT_PATH`)."""
+        that the arm can reach back along the lane, the fingertips rising evenly to it (where
+        the fingers stopped, beside the base, the stand-off height is what is out of reach;
+        a straight line to it would cut through the curved head): the retract takes that
+        way (`keys.RETRACT_PATH`)."""
         arm, standoff = self.context.rig.arm, getattr(self, "standoff_T", None)
         if standoff is None or arm.can_reach(standoff):
             return
@@ -646,14 +644,13 @@ class Stroke(CareMotion):
 
     def path_back(self, s_m: float, back_m: float) -> list[np.ndarray]:
         """TCP poses every `BACK_STEP_M` back along the lane from `s_m` to `s_m - back_m`,
-        the fingertips rising from the present depth to the stand-off over the first
-        `RISE_M`."""
+        the fingertips rising evenly from the present depth to the stand-off."""
         n = max(1, int(np.ceil(back_m / BACK_STEP_M)))
         standoff = -self.params["standoff_m"]
         poses = []
         for k in range(1, n + 1):
             d = back_m * k / n
-            depth = self.depth + (standoff - self.depth) * min(d / RISE_M, 1.0)
+            depth = self.depth + (standoff - self.depth) * d / back_m
             poses.append(lane_pose(self.context, self.lane, s_m - d, depth))
         return poses
 
