@@ -36,6 +36,8 @@ LEAVE_READS = "why the fingers may be on the subject ('' if not)"
 LEAVE_WRITES = "cleared once backed off the subject"
 # A level back-off is offered where the tool axis has at least this horizontal part (of 1).
 LEVEL_BACK_OFF_MIN = 0.3
+OFF_NORMAL_DEG = (30.0, 60.0)
+"""Tilts from the surface's normal of the last ways off the subject, degrees."""
 
 
 @dataclass(frozen=True)
@@ -295,12 +297,27 @@ def backed_off(
 
 
 def ways_off(context: Any, here: np.ndarray, distance_m: float) -> list[np.ndarray]:
-    """Poses off the subject from `here` (`backed_off`), the surface estimate's outward
-    normal at the fingertips among the directions: the way straight off the surface where
-    the tool axis no longer points into it (along a stroke's lane)."""
+    """Poses off the subject from `here`: `backed_off`, the surface estimate's outward
+    normal at the fingertips among its directions (the way straight off the surface where
+    the tool axis no longer points into it, along a stroke's lane); then `distance_m` along
+    directions `OFF_NORMAL_DEG` off that normal all round it (beside the base, where every
+    way straight off is out of reach, the fingertips still leave the surface at least half
+    as fast as they move)."""
     tip = finger_axis_points(here, context.T_tcp_moe, context.finger_length_m)[-1:]
     normal = context.perception.project_to_surface(tip)[1][0]
-    return backed_off(here, distance_m, normal)
+    poses = backed_off(here, distance_m, normal)
+    if distance_m <= 0:
+        return poses
+    u = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    for tilt in np.radians(OFF_NORMAL_DEG):
+        for turn in np.radians(np.arange(0.0, 360.0, 45.0)):
+            direction = np.cos(tilt) * normal + np.sin(tilt) * (np.cos(turn) * u + np.sin(turn) * v)
+            T = here.copy()
+            T[:3, 3] += distance_m * direction
+            poses.append(T)
+    return poses
 
 
 def duration_s(T_start: np.ndarray, legs: list[Leg], speed_mps: float, accel_mps2: float) -> float:

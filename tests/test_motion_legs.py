@@ -475,7 +475,7 @@ def test_where_the_arm_refuses_every_way_off_the_subject_the_travel_does_not_sta
 
 
 def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_surface(tmp_path):
-    from skills.motion import ways_off
+    from skills.motion import backed_off, ways_off
 
     session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
     context = session.runner.context
@@ -487,6 +487,14 @@ def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_sur
     np.testing.assert_allclose(steps[0], -0.02 * here[:3, 2], atol=1e-12)  # the way they came
     np.testing.assert_allclose(steps[1], 0.02 * normal, atol=1e-12)  # straight off the surface
     assert all(np.allclose(T[:3, :3], here[:3, :3]) for T in ways)
+    # Last, 16 ways tilted off the normal all round it, each leaving at least half as fast.
+    fan = np.array(steps[len(backed_off(here, 0.02, normal)) :])
+    assert len(fan) == 16
+    np.testing.assert_allclose(np.linalg.norm(fan, axis=1), 0.02)
+    assert (fan @ normal >= 0.01 - 1e-12).all()
+    across = fan - np.outer(fan @ normal, normal)
+    assert np.allclose(across.sum(axis=0), 0.0, atol=1e-9)  # all round the normal
+    assert np.linalg.matrix_rank(across) == 2
     session.close()
 
 
