@@ -36,7 +36,7 @@ LEAVE_READS = "why the fingers may be on the subject ('' if not)"
 LEAVE_WRITES = "cleared once backed off the subject"
 # A level back-off is offered where the tool axis has at least this horizontal part (of 1).
 LEVEL_BACK_OFF_MIN = 0.3
-OFF_NORMAL_DEG = (30.0, 60.0)
+OFF_NORMAL_DEG = (30.0, 60.0, 75.0)
 """Tilts from the surface's normal of the last ways off the subject, degrees."""
 
 
@@ -301,8 +301,8 @@ def ways_off(context: Any, here: np.ndarray, distance_m: float) -> list[np.ndarr
     normal at the fingertips among its directions (the way straight off the surface where
     the tool axis no longer points into it, along a stroke's lane); then `distance_m` along
     directions `OFF_NORMAL_DEG` off that normal all round it (beside the base, where every
-    way straight off is out of reach, the fingertips still leave the surface at least half
-    as fast as they move)."""
+    way straight off is out of reach, the fingertips still leave the surface at least a
+    quarter as fast as they move)."""
     tip = finger_axis_points(here, context.T_tcp_moe, context.finger_length_m)[-1:]
     normal = context.perception.project_to_surface(tip)[1][0]
     poses = backed_off(here, distance_m, normal)

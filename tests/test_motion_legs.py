@@ -487,11 +487,11 @@ def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_sur
     np.testing.assert_allclose(steps[0], -0.02 * here[:3, 2], atol=1e-12)  # the way they came
     np.testing.assert_allclose(steps[1], 0.02 * normal, atol=1e-12)  # straight off the surface
     assert all(np.allclose(T[:3, :3], here[:3, :3]) for T in ways)
-    # Last, 16 ways tilted off the normal all round it, each leaving at least half as fast.
+    # Last, 24 ways tilted off the normal all round it, each leaving at least a quarter as fast.
     fan = np.array(steps[len(backed_off(here, 0.02, normal)) :])
-    assert len(fan) == 16
+    assert len(fan) == 24
     np.testing.assert_allclose(np.linalg.norm(fan, axis=1), 0.02)
-    assert (fan @ normal >= 0.01 - 1e-12).all()
+    assert (fan @ normal >= 0.02 * np.cos(np.radians(75.0)) - 1e-12).all()
     across = fan - np.outer(fan @ normal, normal)
     assert np.allclose(across.sum(axis=0), 0.0, atol=1e-9)  # all round the normal
     assert np.linalg.matrix_rank(across) == 2
