@@ -300,9 +300,10 @@ def ways_off(context: Any, here: np.ndarray, distance_m: float) -> list[np.ndarr
     """Poses off the subject from `here`: `backed_off`, the surface estimate's outward
     normal at the fingertips among its directions (the way straight off the surface where
     the tool axis no longer points into it, along a stroke's lane); then `distance_m` along
-    directions `OFF_NORMAL_DEG` off that normal all round it (beside the base, where every
-    way straight off is out of reach, the fingertips still leave the surface at least a
-    quarter as fast as they move)."""
+    directions `OFF_NORMAL_DEG` off that normal all round it, the most rising first (beside
+    the base, where every way straight off is out of reach, the fingertips still leave the
+    surface at least a quarter as fast as they move, and the travel after goes up to the
+    home height)."""
     tip = finger_axis_points(here, context.T_tcp_moe, context.finger_length_m)[-1:]
     normal = context.perception.project_to_surface(tip)[1][0]
     poses = backed_off(here, distance_m, normal)
@@ -312,8 +313,10 @@ def ways_off(context: Any, here: np.ndarray, distance_m: float) -> list[np.ndarr
     u /= np.linalg.norm(u)
     v = np.cross(normal, u)
     for tilt in np.radians(OFF_NORMAL_DEG):
-        for turn in np.radians(np.arange(0.0, 360.0, 45.0)):
-            direction = np.cos(tilt) * normal + np.sin(tilt) * (np.cos(turn) * u + np.sin(turn) * v)
+        turns = np.radians(np.arange(0.0, 360.0, 45.0))
+        ring = [np.cos(tilt) * normal + np.sin(tilt) * (np.cos(a) * u + np.sin(a) * v)
+                for a in turns]  # fmt: skip
+        for direction in sorted(ring, key=lambda d: -d[2]):
             T = here.copy()
             T[:3, 3] += distance_m * direction
             poses.append(T)
@@ -623,6 +626,7 @@ class Retract(MotionSkill):
     READS = {
         keys.PROBE_STANDOFF: "the stand-off TCP pose of the current probe",
         keys.RETRACT_PATH: "the poses to pass through on the way there (else a straight line)",
+        keys.ON_SUBJECT: "why the fingers may be on the subject ('' once off it)",
     }
     WRITES = {
         keys.ON_SUBJECT: "cleared on arrival: the fingers are off the subject",
@@ -641,14 +645,21 @@ class Retract(MotionSkill):
             return
         super().initialise()
 
-    def motion_legs(self) -> list[Leg]:
+    def motion_legs(self) -> list[Leg] | None:
         """Through the path to the stand-off where one is given and the arm takes it, else
-        the one straight line of `motion_goal`."""
-        standoff = self.read(keys.PROBE_STANDOFF)
+        the one straight line of `motion_goal`; none (success, as it is) where the arm
+        refuses the stand-off and the fingers are already off the subject (a travel that
+        failed before leaving its last one: backing off again would only wander away)."""
+        arm, standoff = self.context.rig.arm, self.read(keys.PROBE_STANDOFF)
         if self.path and standoff is not None:
             legs = [Leg(T) for T in (*self.path, np.asarray(standoff, float))]
-            if can_take(self.context.rig.arm, legs):
+            if can_take(arm, legs):
                 return legs
+        reachable = standoff is not None and arm.can_reach(np.asarray(standoff, float))
+        if not reachable and self.read(keys.ON_SUBJECT) == "":
+            self.nothing_to_do = True
+            self.feedback_message = "off the subject already; the stand-off is out of reach"
+            return None
         return [Leg(self.motion_goal())]
 
     def motion_goal(self) -> np.ndarray:

@@ -495,6 +495,8 @@ def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_sur
     across = fan - np.outer(fan @ normal, normal)
     assert np.allclose(across.sum(axis=0), 0.0, atol=1e-9)  # all round the normal
     assert np.linalg.matrix_rank(across) == 2
+    for ring in fan.reshape(3, 8, 3):  # each tilt's ring, the most rising first
+        assert (np.diff(ring[:, 2]) <= 1e-12).all()
     session.close()
 
 
@@ -511,4 +513,33 @@ def test_a_tree_that_ends_with_the_fingers_maybe_on_the_subject_leaves_them_back
     # each began with one.
     leaves = [e["skill"] for e in session.events if e["event"] == "leave_subject"]
     assert leaves == ["probe", "probe", "move_home"]
+    session.close()
+
+
+def test_a_retract_off_the_subject_already_does_not_back_off_again(tmp_path, monkeypatch):
+    import py_trees
+
+    from skills import keys
+    from skills.motion import Retract
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+    here = context.rig.arm.state().T_base_tcp
+    standoff = here.copy()
+    standoff[:3, 3] += [0.0, 0.0, 0.05]
+    py_trees.blackboard.Blackboard.set(keys.PROBE_STANDOFF, standoff)
+    monkeypatch.setattr(context.rig.arm, "can_reach", lambda T, joint=False, via=(): False)
+    Status = py_trees.common.Status
+    expected = {"": (Status.SUCCESS, 0), "on it": (Status.RUNNING, 1)}
+    for mark, (status, moves) in expected.items():
+        # Off it already: nothing to do. Maybe on it: it backs off (the mock arm moves anyway).
+        py_trees.blackboard.Blackboard.set(keys.ON_SUBJECT, mark)
+        before = len(context.rig.raw_arm.commands)
+        retract = Retract("lift", context, speed_mps=0.05, accel_mps2=0.5)
+        retract.initialise()
+        assert retract.update() == status
+        tried = [c for c, _ in context.rig.raw_arm.commands[before:] if c != "stop"]
+        assert len(tried) == moves
+        assert ("off the subject already" in retract.feedback_message) == (not mark)
+        retract.stop_motion()
     session.close()
