@@ -24,7 +24,10 @@ def test_text_outline(spec):
     assert lines[0] == f"probe_loop  ({OK / 'probe_loop.yaml'})"
     assert lines[1].startswith("parameters: n_probes=3 force_limit_n=3 press_speed_mps=0.005")
     assert lines[2] == "{-} probe_loop (sequence)"
-    assert lines[3] == "├── --> move_home  speed_mps=0.05 accel_mps2=0.25 lift_first=true"
+    assert lines[3] == (
+        "├── --> move_home  speed_mps=0.05 accel_mps2=0.25 lift_first=true leave_m=0.03"
+        " leave_speed_mps=0.01"
+    )
     assert (
         lines[4] == "├── --> set_fingers  displacement_m=[0, 0.001, 0, -0.001] tolerance_m=0.0002"
     )
