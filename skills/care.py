@@ -628,12 +628,12 @@ class Stroke(CareMotion):
         a straight line to it would cut through the curved head): the retract takes that
         way (`keys.RETRACT_PATH`)."""
         arm, standoff = self.context.rig.arm, getattr(self, "standoff_T", None)
-        if standoff is None or arm.can_reach(standoff):
-            return
         s = getattr(self, "s", 0.0)
+        if standoff is None or s <= 0.0 or arm.can_reach(standoff):
+            return  # (at the lane's start the stand-off is where the way in came)
         for back in BACK_ALONG_M:
             path = self.path_back(s, min(back, s))
-            if len(path) > 1 and can_take(arm, [Leg(T) for T in path]):
+            if can_take(arm, [Leg(T) for T in path]):
                 self.set_standoff(path[-1])
                 self.write(keys.RETRACT_PATH, path[:-1])
                 self.context.recorder.event("standoff_back_along", index=self.lane.index,
