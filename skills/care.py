@@ -26,7 +26,7 @@ from skills import keys
 from skills.base import Param, Skill, register
 from skills.care_plans import CarePlan, Lane, lane_pose
 from skills.force import contact_force
-from skills.motion import ACCEL, Leg, can_take
+from skills.motion import ACCEL, MARK_WRITES, Leg, can_take, mark_on_subject
 from skills.poses import finger_axis_points
 
 IN_BAND = 0.5
@@ -129,7 +129,7 @@ CARE_READS = {
 CARE_WRITES = {
     keys.PROBE_FAILURE: "why the motion failed",
     keys.PROBE_STANDOFF: "the stand-off above where the fingers are (retract lifts there)",
-    keys.ON_SUBJECT: "set as it starts: the fingers may be on the subject until a retract",
+    keys.ON_SUBJECT: MARK_WRITES,
     keys.RETRACT_PATH: "the way back along the lane to a stand-off the arm can reach",
 }
 
@@ -161,9 +161,7 @@ class CareMotion(Skill):
             self.feedback_message = f"not started: {self.read(keys.PROBE_FAILURE)}"
         else:
             self.context.rig.arm.zero_wrench()  # out of contact still: tare the wrist sensor
-            self.write(
-                keys.ON_SUBJECT, f"the last {self.NAME} may have left the fingers on the subject"
-            )
+            mark_on_subject(self)
 
     def phase(self) -> str:
         return {"descend": "approach", "lift": "retract"}.get(self.stage, self.PHASE)
@@ -591,7 +589,8 @@ class Stroke(CareMotion):
     def lift(self) -> Status:
         """At the lane's end: lift to the stand-off above it. Where the arm refuses that line
         (out of reach at the nape), the lane is still combed: the stroke succeeds and the
-        tree's retract backs off (up the tool axis, or level where that is refused)."""
+        tree's retract lifts (back along the lane, `standoff_back_along`, or off the subject
+        by `ways_off`)."""
         self.stage = "lift"
         self.condition_surface(self.lane.at(self.s)[1])
         self.keep_standoff(self.lane.length_m)

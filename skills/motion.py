@@ -34,6 +34,7 @@ LEAVE = Param(
 LEAVE_SPEED = Param(float, 0.01, "m/s", 0.001, 0.05, doc="speed of that back-off")
 LEAVE_READS = "why the fingers may be on the subject ('' if not)"
 LEAVE_WRITES = "cleared once backed off the subject"
+MARK_WRITES = "set as it starts: the fingers may be on the subject until a retract"
 # A level back-off is offered where the tool axis has at least this horizontal part (of 1).
 LEVEL_BACK_OFF_MIN = 0.3
 OFF_NORMAL_DEG = (30.0, 60.0, 75.0)
@@ -294,6 +295,12 @@ def backed_off(
             T[:3, 3] += d * direction
             poses.append(T)
     return poses
+
+
+def mark_on_subject(skill: Skill) -> None:
+    """Set `keys.ON_SUBJECT` as a motion into the subject starts (the skill declares it in
+    WRITES, `MARK_WRITES`): until a retract arrives, travels start by backing off."""
+    skill.write(keys.ON_SUBJECT, f"the last {skill.NAME} may have left the fingers on the subject")
 
 
 def ways_off(context: Any, here: np.ndarray, distance_m: float) -> list[np.ndarray]:
@@ -633,6 +640,10 @@ class Retract(MotionSkill):
         keys.RETRACT_PATH: "cleared: each path is taken once",
     }
 
+    def __init__(self, name: str, context: Any, **params: Any):
+        super().__init__(name, context, **params)
+        self.path: list[np.ndarray] = []
+
     def initialise(self) -> None:
         self.path = [np.asarray(T, float) for T in self.read(keys.RETRACT_PATH) or []]
         self.write(keys.RETRACT_PATH, None)
@@ -647,30 +658,31 @@ class Retract(MotionSkill):
 
     def motion_legs(self) -> list[Leg] | None:
         """Through the path to the stand-off where one is given and the arm takes it, else
-        the one straight line of `motion_goal`; none (success, as it is) where the arm
-        refuses the stand-off and the fingers are already off the subject (a travel that
-        failed before leaving its last one: backing off again would only wander away)."""
+        straight to the stand-off where the arm accepts that, else the back-off of
+        `back_off_goal`; none (success, as it is) where the arm refuses the stand-off and the
+        fingers are already off the subject (a travel that failed before leaving its last
+        one: backing off again would only wander away)."""
         arm, standoff = self.context.rig.arm, self.read(keys.PROBE_STANDOFF)
+        standoff = None if standoff is None else np.asarray(standoff, float)
         if self.path and standoff is not None:
-            legs = [Leg(T) for T in (*self.path, np.asarray(standoff, float))]
+            legs = [Leg(T) for T in (*self.path, standoff)]
             if can_take(arm, legs):
                 return legs
-        reachable = standoff is not None and arm.can_reach(np.asarray(standoff, float))
-        if not reachable and self.read(keys.ON_SUBJECT) == "":
+        if standoff is not None and arm.can_reach(standoff):
+            return [Leg(standoff)]
+        if self.read(keys.ON_SUBJECT) == "":
             self.nothing_to_do = True
             self.feedback_message = "off the subject already; the stand-off is out of reach"
             return None
-        return [Leg(self.motion_goal())]
+        return [Leg(self.back_off_goal(standoff))]
 
-    def motion_goal(self) -> np.ndarray:
+    def back_off_goal(self, standoff: np.ndarray | None) -> np.ndarray:
+        """Where the arm refuses the stand-off (or there is none): the first way off the
+        subject it accepts (`ways_off`), as far as the stand-off is, at least `backoff_m`."""
         arm = self.context.rig.arm
         here = arm.state().T_base_tcp
         backoff = self.params["backoff_m"]
-        standoff = self.read(keys.PROBE_STANDOFF)
         if standoff is not None:
-            standoff = np.asarray(standoff, float)
-            if arm.can_reach(standoff):
-                return standoff
             backoff = max(backoff, float(np.linalg.norm(standoff[:3, 3] - here[:3, 3])))
             self.context.recorder.event(
                 "retract_backs_off", skill=self.name, backoff_m=backoff,
@@ -723,14 +735,12 @@ class Press(MotionSkill):
     WRITES = {
         keys.PROBE_FAILURE: "why the press failed",
         keys.FREE_PATH: "the fingertips' path, when the press touched nothing",
-        keys.ON_SUBJECT: "set as it starts: the fingers may be on the subject until a retract",
+        keys.ON_SUBJECT: MARK_WRITES,
     }
 
     def motion_goal(self) -> np.ndarray:
         arm = self.context.rig.arm
-        self.write(
-            keys.ON_SUBJECT, f"the last {self.NAME} may have left the fingers on the subject"
-        )
+        mark_on_subject(self)
         arm.zero_wrench()
         self.start_T_base_tcp = arm.state().T_base_tcp.copy()
         return translated_along_tool_z(self.start_T_base_tcp, self.params["max_depth_m"])

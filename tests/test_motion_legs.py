@@ -199,27 +199,35 @@ def test_beside_the_subject_below_its_widest_the_probe_backs_off_before_it_rises
     session.close()
 
 
-def test_a_retract_the_arm_refuses_backs_off_up_the_tool_axis_as_far(tmp_path, monkeypatch):
+def retract_beside(tmp_path, offset_m: list[float]):
+    """A mock session and its context, the TCP pose and a stand-off `offset_m` from it on the
+    blackboard, for a retract."""
     import py_trees
 
     from skills import keys
-    from skills.motion import Retract
 
     session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
     context = session.runner.context
     here = context.rig.arm.state().T_base_tcp
     standoff = here.copy()
-    standoff[:3, 3] += [0.02, 0.01, 0.03]
+    standoff[:3, 3] += offset_m
     py_trees.blackboard.Blackboard.set(keys.PROBE_STANDOFF, standoff)
+    return session, context, here, standoff
+
+
+def test_a_retract_the_arm_refuses_backs_off_up_the_tool_axis_as_far(tmp_path, monkeypatch):
+    from skills.motion import Retract
+
+    session, context, here, standoff = retract_beside(tmp_path, [0.02, 0.01, 0.03])
     retract = Retract("lift", context, speed_mps=0.05, accel_mps2=0.5, backoff_m=0.01)
-    np.testing.assert_array_equal(retract.motion_goal(), standoff)
+    np.testing.assert_array_equal(retract.motion_legs()[-1].pose, standoff)
     refused = [standoff[:3, 3]]
     monkeypatch.setattr(
         context.rig.arm,
         "can_reach",
         lambda T, joint=False, via=(): not any(np.allclose(T[:3, 3], p) for p in refused),
     )
-    goal = retract.motion_goal()
+    goal = retract.motion_legs()[-1].pose
     back = goal[:3, 3] - here[:3, 3]
     assert back @ here[:3, 2] == pytest.approx(-np.linalg.norm(standoff[:3, 3] - here[:3, 3]))
     np.testing.assert_allclose(goal[:3, :3], here[:3, :3])
@@ -251,7 +259,8 @@ def test_where_up_the_tool_axis_is_refused_too_the_retract_backs_off_level(tmp_p
         "can_reach",
         lambda T, joint=False, via=(): not np.allclose(T, standoff) and T[2, 3] >= here[2, 3],
     )
-    goal = Retract("lift", context, speed_mps=0.05, accel_mps2=0.5, backoff_m=0.01).motion_goal()
+    retract = Retract("lift", context, speed_mps=0.05, accel_mps2=0.5, backoff_m=0.01)
+    goal = retract.motion_legs()[-1].pose
     back = goal[:3, 3] - here[:3, 3]
     assert back[2] == pytest.approx(0.0)  # level
     assert np.linalg.norm(back) == pytest.approx(0.04)  # as far as the stand-off
@@ -522,12 +531,7 @@ def test_a_retract_off_the_subject_already_does_not_back_off_again(tmp_path, mon
     from skills import keys
     from skills.motion import Retract
 
-    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
-    context = session.runner.context
-    here = context.rig.arm.state().T_base_tcp
-    standoff = here.copy()
-    standoff[:3, 3] += [0.0, 0.0, 0.05]
-    py_trees.blackboard.Blackboard.set(keys.PROBE_STANDOFF, standoff)
+    session, context, _, _ = retract_beside(tmp_path, [0.0, 0.0, 0.05])
     monkeypatch.setattr(context.rig.arm, "can_reach", lambda T, joint=False, via=(): False)
     Status = py_trees.common.Status
     expected = {"": (Status.SUCCESS, 0), "on it": (Status.RUNNING, 1)}
