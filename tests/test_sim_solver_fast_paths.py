@@ -1,8 +1,11 @@
 """The finger solver's fast paths against their reference paths: the cables' split Hessian,
 the banded Cholesky and Woodbury solve against scipy's sparse LU, and whole dataset presses
-solved both ways; the free-shape grid's predictor against cold solves."""
+solved both ways; the free-shape grid's tangent predictor against cold solves and finite
+differences; presses of fingers that touched, solved together at once."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -195,3 +198,58 @@ def test_press_steps_with_the_last_factorisation_match_fresh_newton_solves():
 
 def _nodes(state) -> np.ndarray:
     return np.full((1, 3), np.inf) if state is None else state.nodes_m[0]
+
+
+def test_the_tendon_tangent_is_the_free_shapes_derivative():
+    """dx/d(tendon pair) at a free equilibrium matches central differences of tight solves,
+    and a grid step's prediction along it is far closer than the grid shape itself."""
+    model = MoeModel(MoeParams(finger=COARSE))
+    finger = model.fingers[0]
+    tight = NewtonParams(tolerance_n=1e-8, stall_tolerance_n=1e-8, max_iterations=100)
+    finger.newton = tight
+    pair = np.array([0.002, -0.001])
+    x = finger.solve(pair, GRAVITY, [], finger.rest.copy()).nodes
+    tangent = finger.tendon_tangent(pair, GRAVITY, x)
+    assert tangent.shape == (*x.shape, 2)
+    h = 1e-5
+    for i in range(2):
+        ends = []
+        for sign in (1.0, -1.0):
+            moved = pair + sign * h * np.eye(2)[i]
+            out = finger.solve(moved, GRAVITY, [], x.copy())
+            assert out.converged
+            ends.append(out.nodes)
+        central = (ends[0] - ends[1]) / (2 * h)
+        assert np.abs(central).max() > 1.0  # a metre of pull moves the tip by metres
+        np.testing.assert_allclose(tangent[..., i], central, atol=1e-3 * np.abs(central).max())
+    change = np.array([0.0005, 0.0])  # half the dataset's grid step
+    far = finger.solve(pair + change, GRAVITY, [], x.copy()).nodes
+    predicted = x + tangent @ change
+    assert np.abs(predicted - far).max() < 0.5 * np.abs(x - far).max()
+
+
+def test_fingers_that_touched_are_pressed_together_at_once_with_the_same_answer():
+    """A press step whose warm state had the fingers touching is solved together from the
+    start; it ends where the way through the separate solves ends."""
+    from moecare_tasks.moe.moe_model import ContactSpec
+    from moecare_tasks.sim import shapes
+
+    model = MoeModel(MoeParams(finger=COARSE))
+    half_width = COARSE.width_m / 2
+    warm = None
+    for depth in (0.004, 0.008, 0.012):
+        pose = np.eye(4)
+        pose[:3, 3] = (-0.015 - half_width - 0.02 + depth, 0.0, 0.06)
+        spec = ContactSpec(shapes.Sphere(pose=pose, radius_m=0.02))
+        result = model.solve(np.zeros(4), spec, warm=warm)
+        warm = result.state
+    assert result.converged and warm.fingers_touching
+    pose[:3, 3] += (0.0015, 0.0, 0.0)
+    spec = ContactSpec(shapes.Sphere(pose=pose, radius_m=0.02))
+    at_once = model.solve(np.zeros(4), spec, warm=warm)
+    separately = model.solve(
+        np.zeros(4), spec, warm=dataclasses.replace(warm, fingers_touching=False)
+    )
+    assert at_once.converged and separately.converged and at_once.state.fingers_touching
+    np.testing.assert_allclose(at_once.surface_m, separately.surface_m, atol=2e-5)
+    np.testing.assert_allclose(at_once.net_force_n, separately.net_force_n, atol=2e-3)

@@ -266,6 +266,13 @@ class Cable:
         stretch = self.length(x) - self.free_length_m
         return 0.5 * self.k * stretch**2 if stretch > 0 else 0.0
 
+    def free_length_gradient(self, x: np.ndarray) -> np.ndarray:
+        """How the energy gradient changes per metre of free length (N, 3), N/m: -k dL/dx
+        while the cable is taut, zero while slack."""
+        _, grad, _, _ = self._parts(x, False)
+        stretch = self.length(x) - self.free_length_m
+        return -grad / stretch if stretch > 0 else grad
+
     def _parts(self, x: np.ndarray, hessian: bool):
         """(energy, gradient, the Hessian less its rank-one part on the cable's dofs (dense),
         that part's column on them: sqrt(k) dL/dx); the last two None when slack or not

@@ -50,7 +50,7 @@ from moecare_tasks.moe.fem import (
     lumped_masses,
 )
 from moecare_tasks.moe.finger_mesh import FingerMesh, build_finger_mesh, locate_points
-from moecare_tasks.moe.newton import NewtonParams, solve_equilibrium
+from moecare_tasks.moe.newton import NewtonParams, factorize_hessian, solve_equilibrium
 from perception import poses
 
 XC330_TICKS_PER_REV = 4096
@@ -183,12 +183,15 @@ class SolveState:
         contact_points_m: (V, 3) fine-surface vertices where the object pressed them, m, and
         normal_force_n: (V, 3) the object's normal force on each, N; both None without
             contact. The next solve's friction is anchored there.
+        fingers_touching: whether the fingers were within the contact onset of each other
+            (the next press solves them together at once).
     """
 
     nodes_m: tuple[np.ndarray, ...]
     tendon_displacement_m: np.ndarray
     contact_points_m: np.ndarray | None = None
     normal_force_n: np.ndarray | None = None
+    fingers_touching: bool = False
 
     def extrapolated(self, previous: SolveState, ratio: float) -> SolveState:
         """A predictor for the next solve of a trajectory: this state's nodes plus ``ratio``
@@ -343,6 +346,24 @@ class _Finger:
             res.x, res.converged, res.iterations, res.residual_n, tensions, res.factor
         )
 
+    def tendon_tangent(self, pair_m: np.ndarray, gravity, nodes: np.ndarray) -> np.ndarray | None:
+        """How the free equilibrium ``nodes`` at tendon pair ``pair_m`` moves per metre of
+        each pair (N, 3, 2), by the implicit function theorem on a fresh factorisation of its
+        Hessian (None where that is singular). Contact-free: only the cables depend on the
+        tendons."""
+        terms = self.terms(pair_m, gravity, [])
+        factor = factorize_hessian(nodes, terms, self.free, self.newton)
+        if factor is None:
+            return None
+        free_dofs = np.ravel(3 * np.flatnonzero(self.free)[:, None] + np.arange(3))
+        tangent = np.zeros((2, nodes.size))
+        for i, cable in enumerate(terms[1:5]):
+            # The cable's free length is its rest length -/+ the pair's displacement.
+            sign = 1.0 if i % 2 == 0 else -1.0
+            dgrad = -sign * cable.free_length_gradient(nodes).ravel()[free_dofs]
+            tangent[i // 2, free_dofs] -= factor.solve(dgrad)
+        return tangent.reshape(2, -1, 3).transpose(1, 2, 0)
+
 
 class MoeModel:
     """The two-finger MOE. Attributes (MOE frame, m):
@@ -432,32 +453,34 @@ class MoeModel:
     def _shift(self, k: int) -> np.ndarray:
         return self.fingers[k].rest - self.fingers[0].rest
 
-    def _grid_shape(self, index: tuple[int, int], gravity, g_key) -> np.ndarray:
-        """Finger 0's free nodes at the grid tendon pair ``index * free_grid_step_m``, solved
-        from its parent's (one step towards zero), extrapolated along the chain where the
-        parent's own step went the same way."""
+    def _grid_entry(self, index: tuple[int, int], gravity, g_key) -> tuple:
+        """Finger 0's free nodes at the grid tendon pair ``index * free_grid_step_m`` and their
+        tangent (``_Finger.tendon_tangent``, None where the solve gave no factorisation),
+        solved from its parent's (one step towards zero) moved along the parent's tangent."""
         grid = self._free_grid.setdefault(g_key, {})
         chain = []
         while index not in grid and index != (0, 0):
             chain.append(index)
             index = _grid_parent(index)
-        x = grid[index] if index in grid else self.fingers[0].rest
+        entry = grid[index] if index in grid else (self.fingers[0].rest, None)
+        step = self.params.free_grid_step_m
         for index in reversed(chain):
-            parent = _grid_parent(index)
-            grand = _grid_parent(parent) if parent != (0, 0) else None
-            x0 = x
-            if (
-                grand in grid
-                and np.subtract(index, parent).tolist() == np.subtract(parent, grand).tolist()
-            ):
-                x0 = 2.0 * grid[parent] - grid[grand]
-                if self.fingers[0].elastic.min_det_f(x0) <= 0:
-                    x0 = x
-            pair = np.asarray(index, dtype=float) * self.params.free_grid_step_m
-            out = self.fingers[0].solve(pair, gravity, [], x0)
-            x = out.nodes if out.converged else x
-            grid[index] = x
-        return x
+            pair = np.asarray(index, dtype=float) * step
+            x0 = self._predicted(entry, pair - np.asarray(_grid_parent(index)) * step)
+            out = self.fingers[0].solve(pair, gravity, [], x0, min_iterations=1)  # as in _free
+            if out.converged:
+                entry = (out.nodes, self.fingers[0].tendon_tangent(pair, gravity, out.nodes))
+            grid[index] = entry
+        return entry
+
+    def _predicted(self, entry: tuple, change_m: np.ndarray) -> np.ndarray:
+        """A grid entry's nodes moved to first order by a tendon pair change (m), the entry's
+        own nodes where it has no tangent or the move would invert an element."""
+        nodes, tangent = entry
+        if tangent is None:
+            return nodes
+        moved = nodes + tangent @ change_m
+        return moved if self.fingers[0].elastic.min_det_f(moved) > 0 else nodes
 
     def prepare_free_grid(self, max_displacement_m: float, gravity_m_s2=None) -> int:
         """Solve the grid of free shapes for tendon pairs within +-max_displacement_m ahead of
@@ -467,7 +490,7 @@ class MoeModel:
         n = int(np.floor(max_displacement_m / self.params.free_grid_step_m + 0.5))
         for i in range(-n, n + 1):
             for j in range(-n, n + 1):
-                self._grid_shape((i, j), gravity, g_key)
+                self._grid_entry((i, j), gravity, g_key)
         return sum(len(grid) for grid in self._free_grid.values())
 
     def _free(self, k: int, pair: np.ndarray, gravity, x0: np.ndarray | None) -> _FingerSolve:
@@ -476,7 +499,8 @@ class MoeModel:
         wrist turned a little since), taking at least one step (that shape may meet the
         tolerance here, tens of microns off at the tip) and first a chord step with the last
         factorisation at these tendons (the Hessian hardly depends on gravity); else from x0,
-        else from the free shape at the nearest grid tendon pair."""
+        else from the nearest grid tendon pair's free shape moved along its tangent (at least
+        one step again)."""
         g_key = None if gravity is None else tuple(gravity)
         key = (float(pair[0]), float(pair[1]), g_key)
         hit = self._free_cache.get(key)
@@ -490,10 +514,14 @@ class MoeModel:
                 pair, gravity, [], near.nodes + self._shift(k), self._free_factors.get(key[:2]), 1
             )
         else:
+            steps = 0
             if x0 is None:
-                index = tuple(int(i) for i in np.round(pair / self.params.free_grid_step_m))
-                x0 = self._grid_shape(index, gravity, g_key) + self._shift(k)
-            out = self.fingers[k].solve(pair, gravity, [], x0)
+                step = self.params.free_grid_step_m
+                index = tuple(int(i) for i in np.round(pair / step))
+                entry = self._grid_entry(index, gravity, g_key)
+                x0 = self._predicted(entry, pair - np.asarray(index) * step) + self._shift(k)
+                steps = 1  # a predicted start may meet the tolerance tens of microns off
+            out = self.fingers[k].solve(pair, gravity, [], x0, min_iterations=steps)
         if out.converged:
             kept = dataclasses.replace(out, nodes=out.nodes - self._shift(k), factor=None)
             self._free_cache[key] = kept
@@ -627,7 +655,8 @@ class MoeModel:
         when None), which moves the anchors with it.
 
         In steps: the free shapes, the object's contact terms where the free fingers come
-        near it, then each finger pressed on its own or, where they touch, both together."""
+        near it, then each finger pressed on its own or, where they touch (or touched at the
+        warm state), both together."""
         u = np.asarray(tendon_displacement_m, dtype=float).reshape(-1)
         if u.shape != (4,) or not np.all(np.isfinite(u)):
             raise ValueError(
@@ -644,7 +673,10 @@ class MoeModel:
         forces = _ObjectForces(terms)
         if any(t is not None for t in terms):
             press = _Press(u, gravity, free, x0s, extras, forces)
-            together = gap < self.params.contact_onset_m
+            # Fingers that touched at the warm state are solved together from the start (on
+            # their own they would only find that they touch again).
+            touched = warm is not None and warm.fingers_touching
+            together = gap < self.params.contact_onset_m or touched
             if not together:
                 outs, iterations = self._press_apart(press, outs, iterations)
                 # The object may push one finger against the other.
@@ -792,6 +824,7 @@ class MoeModel:
                 tendon_displacement_m=u.copy(),
                 contact_points_m=surface if pressed else None,
                 normal_force_n=normal_force if pressed else None,
+                fingers_touching=gap < self.params.contact_onset_m,
             ),
         )
 

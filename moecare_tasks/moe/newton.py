@@ -119,6 +119,82 @@ def _low_rank_matrix(columns: np.ndarray) -> sp.csr_matrix:
     )
 
 
+def _free_dofs(x: np.ndarray, free_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The free degrees of freedom of x (N, 3) and each dof's free position (-1 where fixed)."""
+    free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
+    free_index = np.full(x.size, -1, dtype=np.int64)
+    free_index[free_dofs] = np.arange(len(free_dofs))
+    return free_dofs, free_index
+
+
+def _assemble(
+    x: np.ndarray,
+    terms: Sequence[EnergyTerm],
+    free_dofs: np.ndarray,
+    banded: bool,
+    project: bool,
+    hessian: bool = True,
+):
+    """(energy, free gradient, (the terms' sparse Hessians, low-rank columns or None)); the
+    low-rank columns are kept apart only for the banded path."""
+    energy, grad, parts, columns = 0.0, np.zeros_like(x), [], []
+    for t in terms:
+        split = getattr(t, "energy_grad_hess_split", None) if banded and hessian else None
+        if split is not None:
+            e, g, h, c = split(x, project)
+            if c is not None:
+                columns.append(c)
+        else:
+            e, g, h = t.energy_grad_hess(x, project, hessian)
+        energy += e
+        grad += g
+        if h is not None:
+            parts.append(h)
+    low_rank = np.concatenate(columns, axis=1) if columns else None
+    return energy, grad.ravel()[free_dofs], (parts, low_rank)
+
+
+def _factorize(hessian: tuple, free_dofs: np.ndarray, free_index: np.ndarray, params: NewtonParams):
+    """A factorisation (with a ``solve(b)``) of an assembled Hessian on the free dofs: banded
+    Cholesky and Woodbury where ``params`` asks for it and it applies, else sparse LU; None
+    where the matrix is singular."""
+    parts, low_rank = hessian
+    n = len(free_index)
+    if params.linear_solver == "banded" and parts:
+        ab = _banded_upper(parts, free_index, len(free_dofs), params.max_band)
+        if ab is not None:
+            try:
+                factor = sla.cholesky_banded(ab, check_finite=False)
+                cols = None if low_rank is None else low_rank[free_dofs]
+                return _BandedWoodbury(factor, cols)
+            except np.linalg.LinAlgError:
+                pass  # not positive definite: the reference LU below
+    H = sum(parts[1:], parts[0]) if parts else sp.csr_matrix((n, n))
+    if low_rank is not None:
+        H = H + _low_rank_matrix(low_rank)
+    try:
+        H_free = sp.csc_matrix(H)[free_dofs][:, free_dofs]
+        return spla.splu(H_free, permc_spec="MMD_AT_PLUS_A")
+    except RuntimeError:
+        return None
+
+
+def factorize_hessian(
+    x: np.ndarray,
+    terms: Sequence[EnergyTerm],
+    free_nodes: np.ndarray,
+    params: NewtonParams = NewtonParams(),
+) -> object | None:
+    """The factorisation of the exact Hessian of ``terms`` at x on the free nodes' dofs (as
+    `solve_equilibrium` makes them; None where singular): for sensitivities at an
+    equilibrium, whose solve's last factorisation may be from an earlier iterate."""
+    free_dofs, free_index = _free_dofs(x, free_nodes)
+    banded = params.linear_solver == "banded"
+    return _factorize(
+        _assemble(x, terms, free_dofs, banded, False)[2], free_dofs, free_index, params
+    )
+
+
 def solve_equilibrium(
     x0: np.ndarray,
     terms: Sequence[EnergyTerm],
@@ -145,51 +221,17 @@ def solve_equilibrium(
     tested (for a start that is a neighbouring problem's equilibrium: it may meet the
     tolerance here without being this problem's)."""
     x = np.array(x0, dtype=float)
-    free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
-    free_index = np.full(x.size, -1, dtype=np.int64)
-    free_index[free_dofs] = np.arange(len(free_dofs))
+    free_dofs, free_index = _free_dofs(x, free_nodes)
     banded = params.linear_solver == "banded"
 
     def total_energy(y):
         return sum(t.energy(y) for t in terms)
 
     def assemble(project, hessian=True):
-        """(energy, free gradient, (the terms' sparse Hessians, low-rank columns or None))."""
-        energy, grad, parts, columns = 0.0, np.zeros_like(x), [], []
-        for t in terms:
-            split = getattr(t, "energy_grad_hess_split", None) if banded and hessian else None
-            if split is not None:
-                e, g, h, c = split(x, project)
-                if c is not None:
-                    columns.append(c)
-            else:
-                e, g, h = t.energy_grad_hess(x, project, hessian)
-            energy += e
-            grad += g
-            if h is not None:
-                parts.append(h)
-        low_rank = np.concatenate(columns, axis=1) if columns else None
-        return energy, grad.ravel()[free_dofs], (parts, low_rank)
+        return _assemble(x, terms, free_dofs, banded, project, hessian)
 
     def factorize(hessian):
-        parts, low_rank = hessian
-        if banded and parts:
-            ab = _banded_upper(parts, free_index, len(free_dofs), params.max_band)
-            if ab is not None:
-                try:
-                    factor = sla.cholesky_banded(ab, check_finite=False)
-                    cols = None if low_rank is None else low_rank[free_dofs]
-                    return _BandedWoodbury(factor, cols)
-                except np.linalg.LinAlgError:
-                    pass  # not positive definite: the reference LU below
-        H = sum(parts[1:], parts[0]) if parts else sp.csr_matrix((x.size, x.size))
-        if low_rank is not None:
-            H = H + _low_rank_matrix(low_rank)
-        try:
-            H_free = sp.csc_matrix(H)[free_dofs][:, free_dofs]
-            return spla.splu(H_free, permc_spec="MMD_AT_PLUS_A")
-        except RuntimeError:
-            return None
+        return _factorize(hessian, free_dofs, free_index, params)
 
     def descent(lu, g_free):
         """(step, slope) from a factorisation, None if it is no descent direction."""

@@ -28,6 +28,8 @@ if TYPE_CHECKING:
 
 OBJECT_KINDS = ("sphere", "ellipsoid", "capsule", "box", "head", "arm")
 REJECTION_REASONS = ("no_convergence", "hits_wrist", "no_contact", "penetration", "object_error")
+TOUCH_TOLERANCE_M = 1e-7
+"""How far past the first touch the bisection of `_first_touch` may leave the object, m."""
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -140,7 +142,8 @@ def _first_touch(
 ) -> np.ndarray:
     """Object position on its trajectory (moving along `direction`) where it first touches the
     free surface: backs it off from `centre` until no vertex is closer than `layer_m` (the
-    aimed vertex touches unless another part of the fingers is in the way), by bisection."""
+    aimed vertex touches unless another part of the fingers is in the way), by bisection to
+    TOUCH_TOLERANCE_M."""
 
     def clear(back_m: float) -> bool:
         T_try = T.copy()
@@ -154,7 +157,7 @@ def _first_touch(
         lo, hi = hi, 2.0 * hi
         if hi > 1.0:
             return centre - direction * hi
-    for _ in range(30):
+    while hi - lo > TOUCH_TOLERANCE_M:
         mid = 0.5 * (lo + hi)
         lo, hi = (lo, mid) if clear(mid) else (mid, hi)
     return centre - direction * hi
