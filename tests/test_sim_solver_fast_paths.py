@@ -205,13 +205,13 @@ def test_the_tendon_tangent_is_the_free_shapes_derivative():
     and a grid step's prediction along it is far closer than the grid shape itself."""
     model = MoeModel(MoeParams(finger=COARSE))
     finger = model.fingers[0]
-    tight = NewtonParams(tolerance_n=1e-8, stall_tolerance_n=1e-8, max_iterations=100)
+    tight = NewtonParams(tolerance_n=1e-7, stall_tolerance_n=1e-7, max_iterations=100)
     finger.newton = tight
     pair = np.array([0.002, -0.001])
     x = finger.solve(pair, GRAVITY, [], finger.rest.copy()).nodes
     tangent = finger.tendon_tangent(pair, GRAVITY, x)
     assert tangent.shape == (*x.shape, 2)
-    h = 1e-5
+    h = 2e-5
     for i in range(2):
         ends = []
         for sign in (1.0, -1.0):

@@ -94,18 +94,30 @@ class NeoHookean:
         pattern.sum_duplicates()
         pattern.sort_indices()
         self._indptr, self._indices = pattern.indptr, pattern.indices
-        # Position of each element entry in the CSR data array, for bincount assembly.
+        # Position of each element entry in the CSR data array, for the assembly.
         order = np.lexsort((cols, rows))
         key = rows[order] * n_dof + cols[order]
         starts = np.r_[0, np.flatnonzero(np.diff(key)) + 1]
         slot = np.zeros(len(rows), dtype=np.int64)
         slot[order] = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(key)]))
-        self._slot, self._nnz, self._n_dof = slot, len(starts), n_dof
-        self._dofs = dofs
+        self._n_dof = n_dof
+        self._assembly = sp.csr_matrix(
+            (np.ones(len(slot)), (slot, np.arange(len(slot)))), shape=(len(starts), len(slot))
+        )  # element Hessian entries -> CSR data (sums the shared entries)
+        # vec(F) of every element as one sparse map of the nodes (its transpose maps vec(P)
+        # back to nodal forces): F[e, i, j] = sum_k x[tets[e, k], i] g[e, k, j].
+        e_i_j = 9 * np.arange(E)[:, None, None] + 3 * np.arange(3)[:, None] + np.arange(3)
+        rows = np.broadcast_to(e_i_j[:, None], (E, 4, 3, 3))
+        cols = np.broadcast_to((3 * tets)[:, :, None, None] + np.arange(3)[:, None], (E, 4, 3, 3))
+        vals = np.broadcast_to(self.g[:, :, None, :], (E, 4, 3, 3))
+        self._F_map = sp.csr_matrix(
+            (vals.ravel(), (rows.ravel(), cols.ravel())), shape=(9 * E, n_dof)
+        )
+        self._F_map_T = self._F_map.T.tocsr()
 
     def deformation_gradient(self, x: np.ndarray) -> np.ndarray:
         """F (E, 3, 3) of node positions x (N, 3)."""
-        return x[self.tets].transpose(0, 2, 1) @ self.g
+        return (self._F_map @ x.ravel()).reshape(-1, 3, 3)
 
     def energy(self, x: np.ndarray) -> float:
         F = self.deformation_gradient(x)
@@ -128,8 +140,7 @@ class NeoHookean:
         G = _cofactor(F) / J[:, None, None]  # F^-T
         P = mu * (F - G) + (lam * lnJ)[:, None, None] * G
         V = self.volume_m3
-        f = V[:, None, None] * (self.g @ P.transpose(0, 2, 1))
-        grad = np.bincount(self._dofs.ravel(), weights=f.ravel(), minlength=self._n_dof)
+        grad = self._F_map_T @ (V[:, None, None] * P).ravel()
         if not hessian:
             return float(np.dot(V, psi)), grad.reshape(-1, 3), None
         if project:
@@ -151,7 +162,7 @@ class NeoHookean:
             for a in range(3):
                 blocks[:, :, a, :, a] += mu_gg
             He = blocks.reshape(E, 12, 12)
-        data = np.bincount(self._slot, weights=He.ravel(), minlength=self._nnz)
+        data = self._assembly @ He.ravel()
         H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
         return float(np.dot(V, psi)), grad.reshape(-1, 3), H
 
