@@ -355,9 +355,9 @@ class NodeBlock:
         """The term's gradient and Hessian placed in the whole system."""
         grad = np.zeros_like(x)
         grad[self.start : self.stop] = g
-        if H is not None:
+        if H is not None:  # COO: placed without sorting, and the banded assembly reads COO
             H, offset = H.tocoo(), 3 * self.start
-            H = sp.csr_matrix(
+            H = sp.coo_matrix(
                 (H.data, (H.row + offset, H.col + offset)), shape=(self._n_dof, self._n_dof)
             )
         return grad, H
