@@ -93,7 +93,8 @@ class NeoHookean:
         pattern = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_dof, n_dof))
         pattern.sum_duplicates()
         pattern.sort_indices()
-        self._indptr, self._indices = pattern.indptr, pattern.indices
+        coo = pattern.tocoo()
+        self._rows, self._cols = coo.row, coo.col
         # Position of each element entry in the CSR data array, for the assembly.
         order = np.lexsort((cols, rows))
         key = rows[order] * n_dof + cols[order]
@@ -163,7 +164,8 @@ class NeoHookean:
                 blocks[:, :, a, :, a] += mu_gg
             He = blocks.reshape(E, 12, 12)
         data = self._assembly @ He.ravel()
-        H = sp.csr_matrix((data, self._indices, self._indptr), shape=(self._n_dof, self._n_dof))
+        # COO in the pattern's sorted order: what the solver's banded assembly reads.
+        H = sp.coo_matrix((data, (self._rows, self._cols)), shape=(self._n_dof, self._n_dof))
         return float(np.dot(V, psi)), grad.reshape(-1, 3), H
 
     def _stress_derivative(self, F, G, lnJ, project: bool) -> np.ndarray:
