@@ -107,7 +107,7 @@ def test_energy_gradients_and_hessian_match_finite_differences(model: MoeModel):
         np.testing.assert_allclose(g.ravel()[idx], _fd_gradient(term, x, idx), rtol=1e-4, atol=1e-9)
     # The exact elastic and cable Hessians are the derivatives of their gradients.
     for term in (finger.elastic, cable):
-        _, _, H = term.energy_grad_hess(x, False)
+        H = term.energy_grad_hess(x, False)[2].tocsc()  # any scipy sparse format
         for k in [*idx[:4], 3 * cable.nodes[len(cable.nodes) // 2] + 2]:
             d = np.zeros(x.size)
             d[k] = 1e-8
