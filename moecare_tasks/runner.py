@@ -46,7 +46,7 @@ from moecare_tasks.wiring import make_perception, make_rig
 from skills import keys
 from skills.base import SkillContext
 from skills.io import unclosed_probe_outcome
-from skills.motion import backed_off
+from skills.ways import backed_off
 
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 PROBE_OUTCOME_KEYS = (keys.PROBE_OK, keys.PROBE_FAILURE, keys.CONTACT_POINTS)
@@ -232,7 +232,7 @@ def safe_retract(
 ) -> str:
     """Stop the arm and back off: to the probe's stand-off if known and reachable, else the
     first the arm accepts of 3 cm (or half as far) up the tool axis or level against it
-    (`skills.motion.backed_off`).
+    (`skills.ways.backed_off`).
 
     Args:
         step: advances the rig one control period (default `rig.step(dt_s)`).

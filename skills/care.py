@@ -26,8 +26,9 @@ from skills import keys
 from skills.base import Param, Skill, register
 from skills.care_plans import CarePlan, Lane, lane_pose
 from skills.force import contact_force
-from skills.motion import ACCEL, MARK_WRITES, Leg, can_take, mark_on_subject
+from skills.motion import ACCEL, MARK_WRITES, mark_on_subject
 from skills.poses import finger_axis_points
+from skills.ways import Leg, can_take
 
 IN_BAND = 0.5
 """A contact force within this fraction of the target counts as held."""

@@ -20,9 +20,9 @@ from perception.care_paths import (
 from perception.service import ProbeTarget
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.motion import transit_legs
 from skills.perception import NEW_PROBE_CLEARS, NEW_PROBE_WRITES, BackgroundSkill, start_probe
 from skills.poses import approach_pose
+from skills.ways import transit_legs
 
 NORMAL_WINDOW_M = 0.03
 """A lane's normals are averaged over this much of it, so the fingers turn smoothly, m."""

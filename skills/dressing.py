@@ -24,9 +24,10 @@ from moecare_tasks.rigs.interfaces import MotionRefused
 from perception.sleeve_path import SleevePath, plan_sleeve_path
 from skills import keys
 from skills.base import Param, Skill, register
-from skills.motion import ACCEL, ARRIVAL_TOLERANCE_M
+from skills.motion import ACCEL
 from skills.perception import BackgroundSkill
 from skills.poses import approach_pose, position_error_m, transit_pose
+from skills.ways import ARRIVAL_TOLERANCE_M
 
 
 @register

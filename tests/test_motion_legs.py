@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from moecare_tasks.testing import TreeSession
-from skills.motion import (
+from skills.poses import finger_axis_points, interpolated_poses
+from skills.ways import (
     Leg,
     across_clearance_m,
     can_take,
@@ -16,7 +17,6 @@ from skills.motion import (
     least_clearance_m,
     slowed_near_surface,
 )
-from skills.poses import finger_axis_points, interpolated_poses
 
 
 def at(z_m: float, x_m: float = 0.0) -> np.ndarray:
@@ -159,8 +159,9 @@ def test_beside_the_subject_below_its_widest_the_probe_backs_off_before_it_rises
 
     from perception.service import ProbeTarget
     from skills import keys
-    from skills.motion import Probe, transit_legs
+    from skills.motion import Probe
     from skills.poses import approach_pose, finger_axis_points
+    from skills.ways import transit_legs
 
     session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
     context = session.runner.context
@@ -270,7 +271,7 @@ def test_where_up_the_tool_axis_is_refused_too_the_retract_backs_off_level(tmp_p
 
 
 def test_back_offs_run_up_the_tool_axis_and_level_against_it():
-    from skills.motion import backed_off
+    from skills.ways import backed_off
 
     here = np.eye(4)
     here[:3, :3] = np.array([[0.0, 0.6, 0.8], [1.0, 0.0, 0.0], [0.0, -0.8, 0.6]])  # z up, at +x
@@ -367,8 +368,9 @@ def test_where_no_way_leaves_all_the_moves_after_it_possible_the_probe_takes_the
 
     from perception.service import ProbeTarget
     from skills import keys
-    from skills.motion import Probe, followable
+    from skills.motion import Probe
     from skills.poses import translated_along_tool_z
+    from skills.ways import followable
 
     session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
     context = session.runner.context
@@ -484,7 +486,7 @@ def test_where_the_arm_refuses_every_way_off_the_subject_the_travel_does_not_sta
 
 
 def test_the_ways_off_the_subject_run_up_the_tool_axis_then_straight_off_the_surface(tmp_path):
-    from skills.motion import backed_off, ways_off
+    from skills.ways import backed_off, ways_off
 
     session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
     context = session.runner.context
