@@ -65,6 +65,7 @@ class SdfContact:
         self._reach = max(self.h, onset_m)
         self._ref_points: np.ndarray | None = None
         self._ref_d = np.zeros(0)
+        self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def points(self, x: np.ndarray) -> np.ndarray:
         return (self.embed @ x.ravel()).reshape(-1, 3)
@@ -74,7 +75,18 @@ class SdfContact:
         can act: a point that was d_ref away at the reference positions and has moved by u is
         at least d_ref - u away (the SDF is 1-Lipschitz; a 1.5 factor covers approximate
         fields), so points further than that get d = inf and no force. Exact, and cheap for
-        mesh objects far from most of the finger."""
+        mesh objects far from most of the finger. The last points' answer is kept: the solver
+        asks again at the step its line search accepted."""
+        last = self._last
+        if last is not None and np.array_equal(last[0], y):
+            return last[1], last[2]
+        d, n = self._evaluated(y)
+        for kept in (d, n):
+            kept.setflags(write=False)  # shared with the next call's answer
+        self._last = (y.copy(), d, n)
+        return d, n
+
+    def _evaluated(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         moved = (
             np.linalg.norm(y - self._ref_points, axis=1) if self._ref_points is not None else None
         )
@@ -245,14 +257,25 @@ class SurfaceContact:
         self.reach = onset_m + reach_m
         self._stacked = sp.vstack(embeds, format="csr")
         self._nv = len(self.half_area)
+        self._last: dict[float, tuple[np.ndarray, list]] = {}
 
     def _surfaces(self, x: np.ndarray) -> list[np.ndarray]:
         return [(E @ x.ravel()).reshape(-1, 3) for E in self.embeds]
 
-    def _pairs(self, x: np.ndarray, within_m: float):
+    def _pairs(self, x: np.ndarray, within_m: float) -> list:
         """Per direction (a, b): vertex ids of surface a, their signed distances d (m) to
         surface b, unit normals, the closest triangles' corner ids and barycentric weights,
-        for the vertices with d < within_m that lie near b's bounding box."""
+        for the vertices with d < within_m that lie near b's bounding box. The last nodes'
+        answer is kept (per within_m): the solver asks again at the step its line search
+        accepted."""
+        last = self._last.get(within_m)
+        if last is not None and np.array_equal(last[0], x):
+            return last[1]
+        out = self._found_pairs(x, within_m)
+        self._last[within_m] = (x.copy(), out)
+        return out
+
+    def _found_pairs(self, x: np.ndarray, within_m: float) -> list:
         y = self._surfaces(x)
         out = []
         for a, b in ((0, 1), (1, 0)):
