@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import lru_cache
 from typing import ClassVar
 
 import numpy as np
@@ -186,6 +187,22 @@ FEATURE_TOLERANCE = 1e-5
 opposite that corner (two such weights: on the vertex), for MeshSdf's sign."""
 
 
+@lru_cache(maxsize=8)
+def _edges(faces_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Of triangles (F, 3) given as int64 bytes: the edge opposite each corner (3F,), as an
+    index into the unique edges, and each unique edge's number of faces. Cached: the
+    dataset's random heads share one topology."""
+    faces = np.frombuffer(faces_bytes, dtype=np.int64).reshape(-1, 3)
+    # Edge opposite corner i joins corners i+1 and i+2; its faces are found by sorted ends.
+    ends = np.stack([faces[:, [(i + 1) % 3, (i + 2) % 3]] for i in range(3)], axis=1)
+    key = np.sort(ends, axis=2).reshape(-1, 2)
+    _, edge, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    edge = edge.ravel()
+    for shared in (edge, count):
+        shared.setflags(write=False)
+    return edge, count
+
+
 def _pseudonormals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Angle-weighted vertex pseudonormals (V, 3) and each face's edge pseudonormals (F, 3, 3):
     the sum of the two adjacent face normals across the edge opposite each corner (a boundary
@@ -199,11 +216,7 @@ def _pseudonormals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
         b = _unit(corners[:, (i + 2) % 3] - corners[:, i])
         angle = np.arccos(np.clip(np.einsum("fk,fk->f", a, b), -1.0, 1.0))
         np.add.at(vertex_n, faces[:, i], angle[:, None] * face_n)
-    # Edge opposite corner i joins corners i+1 and i+2; its faces are found by sorted ends.
-    ends = np.stack([faces[:, [(i + 1) % 3, (i + 2) % 3]] for i in range(3)], axis=1)
-    key = np.sort(ends, axis=2).reshape(-1, 2)
-    _, edge, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    edge = edge.ravel()
+    edge, count = _edges(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
     owner = np.repeat(np.arange(len(faces)), 3)
     summed = np.zeros((len(count), 3))
     np.add.at(summed, edge, face_n[owner])
