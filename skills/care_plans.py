@@ -109,6 +109,8 @@ class CarePlan:
             lane (or at a pat point), m.
         records: one record per stroke (or pat) run.
         current: the lane the last `next_lane` handed out, until its motion records it.
+        timed: (length m, robot s from one hand-out to the next) of each lane handed out.
+        handed: (robot time s, length m) of the last lane handed out, until it is timed.
     """
 
     kind: str
@@ -120,6 +122,8 @@ class CarePlan:
     records: list[dict[str, Any]] = field(default_factory=list)
     current: Lane | None = None
     n_planned: int = 0
+    timed: list[tuple[float, float]] = field(default_factory=list)
+    handed: tuple[float, float] | None = None
 
 
 def surface_lane(index: int, points_m: np.ndarray, normals: np.ndarray, min_step_m: float) -> Lane:
@@ -317,9 +321,27 @@ class NextLane(Skill):
     """Take the next lane (or pat point) of the care plan, moved onto the latest surface
     estimate (the strokes so far have conditioned it), and make its start the probe target,
     for `probe` to bring the fingers to its stand-off; FAILURE when the plan is done. A lane
-    handed out before that no motion recorded (its way there failed) is listed as dropped."""
+    handed out before that no motion recorded (its way there failed) is listed as dropped.
+
+    With a `budget_s`, a lane that would end later than `reserve_s` before it (robot time
+    since the session began, the rig clock's) is dropped and the next one tried: a lane is
+    expected to take its length at `speed_mps` plus the largest time beyond that of any lane
+    before it (the way there, the approach, the lift, the slowing at force errors), or
+    `lane_overhead_s` before any lane was timed."""
 
     NAME = "next_lane"
+    PARAMS = {
+        "budget_s": Param(
+            float, 0.0, "s", 0.0, 36000.0, doc="robot time the session must end in (0: none)"
+        ),
+        "reserve_s": Param(
+            float, 10.0, "s", 0.0, 600.0, doc="of the budget kept for what follows the lanes"
+        ),
+        "speed_mps": Param(float, 0.02, "m/s", 0.001, 0.25, doc="the motion's speed along a lane"),
+        "lane_overhead_s": Param(
+            float, 20.0, "s", 0.0, 600.0, doc="a lane's time beyond its length, until one is timed"
+        ),
+    }
     READS = {
         keys.CARE_PLAN: "the care plan",
         keys.PROBE_FAILURE: "why the previous lane's motion failed",
@@ -343,23 +365,49 @@ class NextLane(Skill):
             plan.dropped.append({"index": plan.current.index, "reason": reason})
             self.context.recorder.set_result(f"{plan.kind}s_dropped", plan.dropped)
             plan.current = None
-        if not plan.lanes:
-            self.feedback_message = f"all {plan.kind}s done"
+        now = self.context.rig.clock.now()
+        if plan.handed is not None:
+            plan.timed.append((plan.handed[1], now - plan.handed[0]))
+            plan.handed = None
+        lane = None
+        while plan.lanes and lane is None:
+            lane, start, normal = self._on_estimate(plan.lanes.pop(0))
+            if not self._fits(plan, lane, now):
+                plan.dropped.append({"index": lane.index, "reason": "no time left in the budget"})
+                self.context.recorder.set_result(f"{plan.kind}s_dropped", plan.dropped)
+                lane = None
+        if lane is None:
+            self.feedback_message = f"all {plan.kind}s done or out of time"
             return Status.FAILURE
-        lane = plan.lanes.pop(0)
-        points, normals = self.context.perception.project_to_surface(lane.points_m)
-        if len(points) > 1:
-            lane = surface_lane(lane.index, points, normals, 0.5 * np.diff(lane.arc_m).mean())
-        else:
-            lane = Lane(lane.index, points, normals)
-        plan.current = lane
+        plan.current, plan.handed = lane, (now, lane.length_m)
         self.write(keys.CARE_LANE, lane)
-        start_probe(self, ProbeTarget(points[0].copy(), normals[0].copy(), 0.0, lane.across))
+        start_probe(self, ProbeTarget(start, normal, 0.0, lane.across))
         # The way to the lane must leave the arm in a configuration that can follow it.
         then = [lane_pose(self.context, lane, s, plan.depth_m) for s in lane.arc_m]
         self.write(keys.PROBE_THEN, then)
         self.feedback_message = f"{plan.kind} {lane.index}: {1e3 * lane.length_m:.0f} mm"
         return Status.SUCCESS
+
+    def _on_estimate(self, lane: Lane) -> tuple[Lane, np.ndarray, np.ndarray]:
+        """The lane moved onto the latest surface estimate, and its start point and normal
+        there (m, unit)."""
+        points, normals = self.context.perception.project_to_surface(lane.points_m)
+        start = (points[0].copy(), normals[0].copy())
+        if len(points) > 1:
+            step = 0.5 * np.diff(lane.arc_m).mean()
+            return surface_lane(lane.index, points, normals, step), *start
+        return Lane(lane.index, points, normals), *start
+
+    def _fits(self, plan: CarePlan, lane: Lane, now_s: float) -> bool:
+        """Whether the lane is expected to end within the budget (always without one)."""
+        budget, speed = self.params["budget_s"], self.params["speed_mps"]
+        if budget <= 0:
+            return True
+        overhead = max(
+            (seconds - length / speed for length, seconds in plan.timed),
+            default=self.params["lane_overhead_s"],
+        )
+        return now_s + lane.length_m / speed + overhead <= budget - self.params["reserve_s"]
 
 
 @register

@@ -550,3 +550,46 @@ def test_the_strokes_pressing_force_comes_from_the_source_it_is_told():
     assert pressing_and_drag(skill("fresh"), up, 0.5, "larger") == pytest.approx((0.7, 0.1))
     # A stale estimate is not used: the wrist sensor's force stands in.
     assert pressing_and_drag(skill("stale"), up, 0.5, "deformation") == pytest.approx((0.4, 0.1))
+
+
+def test_lanes_that_would_end_the_session_past_its_budget_are_dropped(tmp_path):
+    """With a budget, a lane expected to end later than the reserve before it (its length at
+    the stroke speed plus the largest overhead of the lanes timed so far) is dropped and the
+    next one tried; without one, every lane is handed out."""
+    import py_trees
+
+    from skills import keys
+    from skills.care_plans import CarePlan, NextLane
+
+    session = TreeSession("map_scalp", tmp_path / "run", overrides={"n_probes": 1})
+    context = session.runner.context
+
+    def lane(index: int, half_angle: float) -> Lane:
+        angles = np.linspace(-half_angle, half_angle, 12)
+        normals = np.column_stack([np.sin(angles), np.zeros(12), np.cos(angles)])
+        return Lane(index, CENTRE + RADIUS * normals, normals)
+
+    def plan_of(*lanes: Lane) -> CarePlan:
+        plan = CarePlan("stroke", list(lanes), [], lanes[0].points_m, 0.02)
+        py_trees.blackboard.Blackboard.set(keys.CARE_PLAN, plan)
+        return plan
+
+    success, failure = py_trees.common.Status.SUCCESS, py_trees.common.Status.FAILURE
+    plan = plan_of(lane(1, 0.8), lane(2, 0.8), lane(3, 0.15))  # about 144, 144 and 27 mm
+    budget = {"budget_s": 300.0, "reserve_s": 10.0, "speed_mps": 0.02, "lane_overhead_s": 20.0}
+    next_lane = NextLane("next_lane", context, **budget)
+    context.rig.clock.t_s = 250.0  # 250 + 7.2 + 20 s (no lane timed yet) <= 290 s: it fits
+    assert next_lane.update() == success and plan.current.index == 1
+    assert plan.handed == (250.0, plan.current.length_m)
+    plan.current = None  # its stroke recorded it
+    context.rig.clock.t_s = 272.0  # lane 1 took 22 s: 14.8 s beyond its length at speed
+    assert next_lane.update() == success and plan.current.index == 3
+    assert plan.dropped == [{"index": 2, "reason": "no time left in the budget"}]  # 294 s
+    assert [round(s, 6) for _, s in plan.timed] == [22.0]
+    plan.current = None
+    assert next_lane.update() == failure and plan.lanes == []
+
+    plan = plan_of(lane(1, 0.8))
+    context.rig.clock.t_s = 1000.0
+    assert NextLane("next_lane", context).update() == success and plan.dropped == []
+    session.close()

@@ -22,6 +22,8 @@ parameters:
   max_strokes: 30           # stroke budget (the plan usually has fewer lanes)
   comb_updates_map: false   # the strokes' contacts condition the map (off: not yet shown to
                             # improve it on the simulated head)
+  session_budget_s: 300.0   # s of robot time for the whole session: a lane that would end it
+                            # later is left undone (0: no limit)
 subtrees:
   mapping: subtrees/mapping.yaml
   stroke_cycle: subtrees/stroke_cycle.yaml
@@ -73,6 +75,7 @@ root:
                             travel_accel_mps2: $travel_accel_mps2
                             max_sensor_age_s: $max_sensor_age_s
                             condition_surface: $comb_updates_map
+                            budget_s: $session_budget_s
       - skill: reconstruct_surface
         with: {min_contacts: $min_contacts}
       - skill: save_results

@@ -16,11 +16,14 @@ parameters:
                             # the hair drags the fingers it reads several times the true
                             # force; the wrist sensor's limit stays force_limit_n
   condition_surface: true   # the stroke's contacts condition the surface model
+  budget_s: 0.0             # s of robot time since the session began that the lanes must end
+                            # in (a lane expected to end later is dropped; 0: no limit)
 root:
   sequence:
     name: stroke_cycle
     children:
       - skill: next_lane
+        with: {budget_s: $budget_s, speed_mps: $speed_mps}
       - ensure:
           name: stroke_and_lift
           child:
