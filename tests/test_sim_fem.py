@@ -417,3 +417,31 @@ def test_friction_sticks_then_slides_at_mu_times_the_normal_force(model: MoeMode
     # Then sliding, dragged at the bound; the contact lags behind the slab.
     assert drag[-1] == pytest.approx(bound[-1], rel=0.02) and shift[-1] < 0.5 * 0.00242
     assert np.all(np.diff(drag) > -1e-4) and np.all(np.asarray(drag) <= np.asarray(bound) * 1.001)
+
+
+def test_a_contact_term_started_from_known_distances_gives_the_same_answers_cheaper(
+    model: MoeModel,
+):
+    """Seeded with the free surface's distances, a contact term's first evaluation near it
+    asks the object only where its penalty can act, with the same energy, gradient and
+    Hessian as a term that asks everywhere."""
+    finger = model.fingers[0]
+    sphere = _sphere_against_finger0_side(0.002)
+    asked = []
+
+    def counted(points):
+        asked.append(len(points))
+        return sphere(points)
+
+    free = finger.surface(finger.rest)
+    seeded = SdfContact(
+        finger.surface_embed, finger.area, counted, 1e9, 0.0, 0.0, 2e-4,
+        reference=(free, sphere(free)[0]),
+    )  # fmt: skip
+    plain = SdfContact(finger.surface_embed, finger.area, sphere, 1e9, 0.0, 0.0, 2e-4)
+    x = finger.rest + np.array([0.0005, 0.0, 0.0])  # 0.5 mm from the rest, still pressed
+    e1, g1, H1 = seeded.energy_grad_hess(x, False)
+    e2, g2, H2 = plain.energy_grad_hess(x, False)
+    assert e1 > 0 and e1 == e2 and np.array_equal(g1, g2)
+    np.testing.assert_array_equal(H1.toarray(), H2.toarray())
+    assert 0 < asked[0] < 0.5 * len(free)

@@ -54,6 +54,7 @@ class SdfContact:
         layer_thickness_m: float = 0.0,
         layer_stiffness_pa_m: float = 0.0,
         onset_m: float = 0.0,
+        reference: tuple[np.ndarray, np.ndarray] | None = None,
     ):
         self.embed = embed
         self.area = area_m2
@@ -63,8 +64,9 @@ class SdfContact:
         self.k_layer = layer_stiffness_pa_m if layer_thickness_m > 0 else 0.0
         self.onset = onset_m
         self._reach = max(self.h, onset_m)
-        self._ref_points: np.ndarray | None = None
-        self._ref_d = np.zeros(0)
+        # Where the distances are known already (points (P, 3), their distances (P,)): the
+        # first evaluation near them looks only where the penalty can act (_distances).
+        self._ref_points, self._ref_d = reference if reference is not None else (None, None)
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def points(self, x: np.ndarray) -> np.ndarray:

@@ -707,7 +707,8 @@ class MoeModel:
         if contact is None:
             return terms, dists
         for k, finger in enumerate(self.fingers):
-            dists[k], _ = contact.sdf(finger.surface(free[k].nodes))
+            surface = finger.surface(free[k].nodes)
+            dists[k], _ = contact.sdf(surface)
             if np.min(dists[k]) < max(h, self.params.contact_onset_m):
                 terms[k] = SdfContact(
                     finger.surface_embed,
@@ -717,6 +718,7 @@ class MoeModel:
                     h,
                     contact.layer_stiffness_pa_m,
                     self.params.contact_onset_m,
+                    reference=(surface, dists[k]),
                 )
         return terms, dists
 
