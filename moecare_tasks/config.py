@@ -3,6 +3,8 @@
 `configs/sim.yaml` is the default. A file may extend a base (`extends: sim.yaml`, see
 moecare_tasks.config_source). Every key carries its unit when it is not obvious; unknown
 keys are errors with file:line; `--set a.b=value` overrides any key from the command line.
+It is made of the rigs', the simulator's and perception's own config classes, so it imports
+them: the application's floor, above theirs (DESIGN.md).
 """
 
 from __future__ import annotations

@@ -95,7 +95,7 @@ class NeoHookean:
         pattern.sort_indices()
         coo = pattern.tocoo()
         self._rows, self._cols = coo.row, coo.col
-        # Position of each element entry in the CSR data array, for the assembly.
+        # Position of each element entry among the pattern's sorted entries, for the assembly.
         order = np.lexsort((cols, rows))
         key = rows[order] * n_dof + cols[order]
         starts = np.r_[0, np.flatnonzero(np.diff(key)) + 1]

@@ -50,7 +50,12 @@ from moecare_tasks.moe.fem import (
     lumped_masses,
 )
 from moecare_tasks.moe.finger_mesh import FingerMesh, build_finger_mesh, locate_points
-from moecare_tasks.moe.newton import NewtonParams, factorize_hessian, solve_equilibrium
+from moecare_tasks.moe.newton import (
+    NewtonParams,
+    factorize_hessian,
+    free_dofs_of,
+    solve_equilibrium,
+)
 from perception import poses
 
 XC330_TICKS_PER_REV = 4096
@@ -355,7 +360,7 @@ class _Finger:
         factor = factorize_hessian(nodes, terms, self.free, self.newton)
         if factor is None:
             return None
-        free_dofs = np.ravel(3 * np.flatnonzero(self.free)[:, None] + np.arange(3))
+        free_dofs, _ = free_dofs_of(nodes, self.free)
         tangent = np.zeros((2, nodes.size))
         for i, cable in enumerate(terms[1:5]):
             # The cable's free length is its rest length -/+ the pair's displacement.

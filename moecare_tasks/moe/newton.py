@@ -119,7 +119,7 @@ def _low_rank_matrix(columns: np.ndarray) -> sp.csr_matrix:
     )
 
 
-def _free_dofs(x: np.ndarray, free_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def free_dofs_of(x: np.ndarray, free_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The free degrees of freedom of x (N, 3) and each dof's free position (-1 where fixed)."""
     free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
     free_index = np.full(x.size, -1, dtype=np.int64)
@@ -188,7 +188,7 @@ def factorize_hessian(
     """The factorisation of the exact Hessian of ``terms`` at x on the free nodes' dofs (as
     `solve_equilibrium` makes them; None where singular): for sensitivities at an
     equilibrium, whose solve's last factorisation may be from an earlier iterate."""
-    free_dofs, free_index = _free_dofs(x, free_nodes)
+    free_dofs, free_index = free_dofs_of(x, free_nodes)
     banded = params.linear_solver == "banded"
     return _factorize(
         _assemble(x, terms, free_dofs, banded, False)[2], free_dofs, free_index, params
@@ -221,7 +221,7 @@ def solve_equilibrium(
     tested (for a start that is a neighbouring problem's equilibrium: it may meet the
     tolerance here without being this problem's)."""
     x = np.array(x0, dtype=float)
-    free_dofs, free_index = _free_dofs(x, free_nodes)
+    free_dofs, free_index = free_dofs_of(x, free_nodes)
     banded = params.linear_solver == "banded"
 
     def total_energy(y):
