@@ -11,7 +11,7 @@ import pytest
 
 from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
 from moecare_tasks.moe.newton import NewtonParams
-from moecare_tasks.sim import dataset
+from moecare_tasks.sim import dataset, press_sampler, shapes
 from moecare_tasks.sim.bench import bench
 from moecare_tasks.sim.dataset import DatasetParams, generate_dataset, shard_path
 from moecare_tasks.sim.press_sampler import PressSampler
@@ -203,3 +203,46 @@ def test_friction_leaves_the_presses_and_their_first_touch_alone(tmp_path):
     np.testing.assert_allclose(rough["surface_m"][first], plain["surface_m"][first], atol=1e-9)
     moved = np.abs(rough["surface_m"][~first] - plain["surface_m"][~first]).max(axis=(1, 2))
     assert moved.max() > 1e-5
+
+
+def _first_touch_on_every_vertex(local, T, centre, direction, surface, layer):
+    """The search without the pruning: bisection on all vertices (the reference)."""
+
+    def clear(back):
+        T_try = T.copy()
+        T_try[:3, 3] = centre - direction * back
+        return np.min(local.moved(T_try)(surface)[0]) >= layer - 1e-7
+
+    lo, hi = 0.0, 0.002
+    while not clear(hi):
+        lo, hi = hi, 2.0 * hi
+    while hi - lo > press_sampler.TOUCH_TOLERANCE_M:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if clear(mid) else (mid, hi)
+    return centre - direction * hi
+
+
+@pytest.mark.parametrize(
+    "local",
+    [
+        shapes.Sphere(radius_m=0.03),
+        shapes.Box(half_extents_m=(0.05, 0.01, 0.03)),
+        shapes.Ellipsoid(radii_m=(0.08, 0.01, 0.02)),  # approximate: checked on every vertex
+    ],
+)
+def test_the_first_touch_looks_only_where_it_can_touch_and_finds_the_same_place(local):
+    model = MoeModel(MoeParams())
+    surface = model.solve(np.array([0.004, -0.002, 0.0, 0.003])).surface_m
+    rng = np.random.default_rng(3)
+    for layer in (0.0, 0.004):
+        T = np.eye(4)
+        T[:3, :3] = press_sampler._random_rotation(rng)
+        direction = np.array([1.0, 0.2, -0.1]) / np.linalg.norm([1.0, 0.2, -0.1])
+        centre = surface[200] + 0.01 * direction  # the object deep in the finger
+        found = press_sampler._first_touch(local, T, centre, direction, surface, layer)
+        reference = _first_touch_on_every_vertex(local, T, centre, direction, surface, layer)
+        np.testing.assert_allclose(found, reference, atol=2 * press_sampler.TOUCH_TOLERANCE_M)
+        T[:3, 3] = found
+        assert np.min(local.moved(T)(surface)[0]) >= layer - 1e-7  # clear where it stops
+        T[:3, 3] = found + 2 * press_sampler.TOUCH_TOLERANCE_M * direction
+        assert np.min(local.moved(T)(surface)[0]) < layer  # and touching just past it

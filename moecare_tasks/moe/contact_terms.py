@@ -11,6 +11,10 @@ import trimesh
 
 from moecare_tasks.moe.fem import SdfFunction
 
+SDF_LIPSCHITZ = 1.5
+"""How much a signed distance field may change per metre of motion where an exact one changes
+by at most 1: a margin for the approximate fields (ellipsoids) when bounding distances."""
+
 MAX_SPLIT_PAIRS = 48
 """The fingers' contact gives the solver its Hessian as low-rank columns up to this many
 touching vertex-triangle pairs (each a column the banded solve adds by the Woodbury identity)."""
@@ -75,10 +79,9 @@ class SdfContact:
     def _distances(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances and normals at points y, evaluating the SDF only where the penalty
         can act: a point that was d_ref away at the reference positions and has moved by u is
-        at least d_ref - u away (the SDF is 1-Lipschitz; a 1.5 factor covers approximate
-        fields), so points further than that get d = inf and no force. Exact, and cheap for
-        mesh objects far from most of the finger. The last points' answer is kept: the solver
-        asks again at the step its line search accepted."""
+        at least d_ref - SDF_LIPSCHITZ u away, so points further than that get d = inf and no
+        force. Exact, and cheap for mesh objects far from most of the finger. The last points'
+        answer is kept: the solver asks again at the step its line search accepted."""
         last = self._last
         if last is not None and np.array_equal(last[0], y):
             return last[1], last[2]
@@ -96,7 +99,7 @@ class SdfContact:
             d, n = self.sdf(y)
             self._ref_points, self._ref_d = y.copy(), d
             return d, n
-        near = np.flatnonzero(self._ref_d - 1.5 * moved < self._reach + 0.001)
+        near = np.flatnonzero(self._ref_d - SDF_LIPSCHITZ * moved < self._reach + 0.001)
         d = np.full(len(y), np.inf)
         n = np.zeros_like(y)
         if len(near):

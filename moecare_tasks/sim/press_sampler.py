@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from moecare_tasks.moe.contact_terms import SDF_LIPSCHITZ
 from moecare_tasks.moe.finger_mesh import vertex_normals
 from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim import shapes
@@ -143,24 +144,49 @@ def _first_touch(
     """Object position on its trajectory (moving along `direction`) where it first touches the
     free surface: backs it off from `centre` until no vertex is closer than `layer_m` (the
     aimed vertex touches unless another part of the fingers is in the way), by bisection to
-    TOUCH_TOLERANCE_M."""
+    TOUCH_TOLERANCE_M.
 
-    def clear(back_m: float) -> bool:
+    The bisection looks only at the vertices that can touch within its bracket: backed off by
+    b, a vertex d > 0 away at `centre` is at least d - b away where the field is exact outside
+    the object, and d - SDF_LIPSCHITZ b away by assumption elsewhere. There the answer is
+    checked on every vertex, and searched on every vertex where that check fails (a field
+    steeper than the bound)."""
+
+    def distances_at(back_m: float, vertices: np.ndarray | slice) -> np.ndarray:
         T_try = T.copy()
         T_try[:3, 3] = centre - direction * back_m
-        return bool(np.min(local.moved(T_try)(surface_m)[0]) >= layer_m - 1e-7)
+        return local.moved(T_try)(surface_m[vertices])[0]
 
-    if clear(0.0):
+    def clear(back_m: float, vertices: np.ndarray | slice) -> bool:
+        d = distances_at(back_m, vertices)
+        return len(d) == 0 or bool(np.min(d) >= layer_m - 1e-7)
+
+    distances = distances_at(0.0, slice(None))
+    if np.min(distances) >= layer_m - 1e-7:
         return centre
-    lo, hi = 0.0, 0.002
-    while not clear(hi):
-        lo, hi = hi, 2.0 * hi
-        if hi > 1.0:
-            return centre - direction * hi
-    while hi - lo > TOUCH_TOLERANCE_M:
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if clear(mid) else (mid, hi)
-    return centre - direction * hi
+
+    def near(back_m: float) -> np.ndarray:
+        """The vertices that may be closer than the layer when backed off by up to back_m."""
+        return np.flatnonzero(distances - SDF_LIPSCHITZ * back_m < layer_m)
+
+    def search(pruned: bool) -> float:
+        lo, hi = 0.0, 0.002
+        vertices = near(hi) if pruned else slice(None)
+        while not clear(hi, vertices):
+            lo, hi = hi, 2.0 * hi
+            if hi > 1.0:
+                return hi
+            vertices = near(hi) if pruned else vertices
+        while hi - lo > TOUCH_TOLERANCE_M:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if clear(mid, vertices) else (mid, hi)
+        return hi
+
+    back = search(pruned=True)
+    exact = getattr(local, "exact_outside", False)
+    if not exact and back <= 1.0 and not clear(back, slice(None)):
+        back = search(pruned=False)
+    return centre - direction * back
 
 
 @dataclass
