@@ -260,6 +260,15 @@ class Cable:
         self._dofs = (3 * self.nodes[:, None] + np.arange(3)).ravel()  # sorted
         self._indices = np.tile(self._dofs, len(self._dofs))
         self._W3 = np.kron(self.W, np.eye(3))
+        # The entries of the Hessian's sparse part that can be non-zero (nodes of neighbouring
+        # points), row by row: consecutive points couple only the nodes they are embedded in.
+        on = self.W != 0
+        neighbours = np.eye(len(on), dtype=int) + np.eye(len(on), k=1) + np.eye(len(on), k=-1)
+        coupled = np.kron((on.T.astype(int) @ neighbours @ on.astype(int)) > 0, np.ones((3, 3)))
+        self._coupled = np.flatnonzero(coupled)
+        n_cable = len(self._dofs)
+        self._coupled_rows = self._dofs[self._coupled // n_cable]
+        self._coupled_cols = self._dofs[self._coupled % n_cable]
 
     def with_free_length(self, free_length_m: float) -> Cable:
         """The same cable with another free length (m)."""
@@ -333,13 +342,18 @@ class Cable:
 
     def energy_grad_hess_split(self, x: np.ndarray, project: bool = True):
         """As energy_grad_hess, with the Hessian as (sparse part, column (3N, 1)): the
-        rank-one part k dL dL^T, which couples the whole cable, kept apart for the solver."""
+        rank-one part k dL dL^T, which couples the whole cable, kept apart for the solver; the
+        rest as COO on the entries it can have (the nodes of neighbouring points)."""
         energy, grad, Hc, column = self._parts(x, True)
         if Hc is None:
             return energy, grad, None, None
         full = np.zeros((x.size, 1))
         full[self._dofs, 0] = column
-        return energy, grad, self._csr(Hc, x.size), full
+        coupled = sp.coo_matrix(
+            (Hc.ravel()[self._coupled], (self._coupled_rows, self._coupled_cols)),
+            shape=(x.size, x.size),
+        )
+        return energy, grad, coupled, full
 
 
 class NodeBlock:
