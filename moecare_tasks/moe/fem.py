@@ -251,24 +251,30 @@ class Cable:
         stiffness_n_m: float,
         free_length_m: float,
     ):
-        node_ids = tets[tet_ids]
+        # A point on an element's face or edge has weights within rounding of zero on the
+        # other corners: zero, so it couples only the nodes it lies between.
+        bary = np.where(np.abs(bary) < 1e-9, 0.0, bary)
+        bary = bary / bary.sum(axis=1, keepdims=True)
+        points = np.repeat(np.arange(len(tet_ids)), 4)
+        on = bary.ravel() != 0
+        node_ids = tets[tet_ids].ravel()[on]
         self.nodes, local = np.unique(node_ids, return_inverse=True)
         self.W = np.zeros((len(tet_ids), len(self.nodes)))
-        np.add.at(self.W, (np.repeat(np.arange(len(tet_ids)), 4), local.ravel()), bary.ravel())
+        np.add.at(self.W, (points[on], local), bary.ravel()[on])
         self.k = stiffness_n_m
         self.free_length_m = free_length_m
         self._dofs = (3 * self.nodes[:, None] + np.arange(3)).ravel()  # sorted
         self._indices = np.tile(self._dofs, len(self._dofs))
-        self._W3 = np.kron(self.W, np.eye(3))
-        # The entries of the Hessian's sparse part that can be non-zero (nodes of neighbouring
-        # points), row by row: consecutive points couple only the nodes they are embedded in.
-        on = self.W != 0
-        neighbours = np.eye(len(on), dtype=int) + np.eye(len(on), k=1) + np.eye(len(on), k=-1)
-        coupled = np.kron((on.T.astype(int) @ neighbours @ on.astype(int)) > 0, np.ones((3, 3)))
-        self._coupled = np.flatnonzero(coupled)
-        n_cable = len(self._dofs)
-        self._coupled_rows = self._dofs[self._coupled // n_cable]
-        self._coupled_cols = self._dofs[self._coupled % n_cable]
+        # The Hessian less its rank-one part is sum_s D_s^T A_s D_s over the segments, with D_s
+        # the weights of segment s's end less those of its start: it couples the node pairs
+        # (a, b) that share a segment, with coefficients D[s, a] D[s, b].
+        D = np.diff(self.W, axis=0)
+        a, b = np.nonzero(np.abs(D).T @ np.abs(D))
+        self._pair_coef = D[:, a] * D[:, b]  # (segments, pairs)
+        xyz = np.arange(3)
+        self._pair_rows = (3 * self.nodes[a][:, None, None] + xyz[:, None]).repeat(3, axis=2)
+        self._pair_cols = (3 * self.nodes[b][:, None, None] + xyz[None, :]).repeat(3, axis=1)
+        self._pair_local = (a, b)
 
     def with_free_length(self, free_length_m: float) -> Cable:
         """The same cable with another free length (m)."""
@@ -296,9 +302,9 @@ class Cable:
         return -grad / stretch if stretch > 0 else grad
 
     def _parts(self, x: np.ndarray, hessian: bool):
-        """(energy, gradient, the Hessian less its rank-one part on the cable's dofs (dense),
-        that part's column on them: sqrt(k) dL/dx); the last two None when slack or not
-        asked for."""
+        """(energy, gradient, the segments' 3x3 Hessian blocks A_s (S, 3, 3) (the Hessian less
+        its rank-one part on the points), that part's column on the cable's dofs: sqrt(k)
+        dL/dx); the last two None when slack or not asked for."""
         p = self.W @ x[self.nodes]
         seg = np.diff(p, axis=0)
         seg_len = np.linalg.norm(seg, axis=1)
@@ -311,20 +317,17 @@ class Cable:
         dL = np.zeros_like(p)
         dL[:-1] -= u
         dL[1:] += u
-        grad[self.nodes] = tension * (self.W.T @ dL)
+        dL_nodes = self.W.T @ dL
+        grad[self.nodes] = tension * dL_nodes
         if not hessian:
             return 0.5 * self.k * stretch**2, grad, None, None
-        m = len(p)
         A = tension * (np.eye(3) - np.einsum("si,sj->sij", u, u)) / seg_len[:, None, None]
-        Hp = np.zeros((m, 3, m, 3))
-        idx = np.arange(m - 1)
-        Hp[idx, :, idx, :] += A
-        Hp[idx + 1, :, idx + 1, :] += A
-        Hp[idx, :, idx + 1, :] -= A
-        Hp[idx + 1, :, idx, :] -= A
-        Hc = self._W3.T @ Hp.reshape(3 * m, 3 * m) @ self._W3
-        column = np.sqrt(self.k) * (self._W3.T @ dL.ravel())
-        return 0.5 * self.k * stretch**2, grad, Hc, column
+        column = np.sqrt(self.k) * dL_nodes.ravel()
+        return 0.5 * self.k * stretch**2, grad, A, column
+
+    def _pair_blocks(self, A: np.ndarray) -> np.ndarray:
+        """The 3x3 blocks (pairs, 3, 3) of the coupled node pairs from the segments' A_s."""
+        return (self._pair_coef.T @ A.reshape(len(A), 9)).reshape(-1, 3, 3)
 
     def _csr(self, block: np.ndarray, n_dof: int) -> sp.csr_matrix:
         """A dense block on the cable's degrees of freedom, laid out directly as CSR rows."""
@@ -335,22 +338,30 @@ class Cable:
         )
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
-        energy, grad, Hc, column = self._parts(x, hessian)
-        if Hc is None:
+        energy, grad, A, column = self._parts(x, hessian)
+        if A is None:
             return energy, grad, None
-        return energy, grad, self._csr(Hc + np.outer(column, column), x.size)
+        n = len(self.nodes)
+        block = np.zeros((n, 3, n, 3))
+        a, b = self._pair_local
+        block[a, :, b, :] = self._pair_blocks(A)
+        return (
+            energy,
+            grad,
+            self._csr(block.reshape(3 * n, 3 * n) + np.outer(column, column), x.size),
+        )
 
     def energy_grad_hess_split(self, x: np.ndarray, project: bool = True):
         """As energy_grad_hess, with the Hessian as (sparse part, column (3N, 1)): the
         rank-one part k dL dL^T, which couples the whole cable, kept apart for the solver; the
-        rest as COO on the entries it can have (the nodes of neighbouring points)."""
-        energy, grad, Hc, column = self._parts(x, True)
-        if Hc is None:
+        rest as COO on the node pairs that share a segment."""
+        energy, grad, A, column = self._parts(x, True)
+        if A is None:
             return energy, grad, None, None
         full = np.zeros((x.size, 1))
         full[self._dofs, 0] = column
         coupled = sp.coo_matrix(
-            (Hc.ravel()[self._coupled], (self._coupled_rows, self._coupled_cols)),
+            (self._pair_blocks(A).ravel(), (self._pair_rows.ravel(), self._pair_cols.ravel())),
             shape=(x.size, x.size),
         )
         return energy, grad, coupled, full

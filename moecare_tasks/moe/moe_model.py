@@ -306,7 +306,11 @@ class _Finger:
             mesh.surface_tet, mesh.surface_bary, mesh.tets, len(self.rest)
         )
         self.area = mesh.vertex_area_m2
-        z = np.linspace(0.0, fp.tendon_anchor_m, fp.coarse_cells_along + 1)
+        # The channels bend where the elements do: their points are at the node layers below
+        # the anchor and at the anchor, so each segment lies in one layer of cells and a cable
+        # couples the nodes of two neighbouring layers only (the elastic Hessian's band).
+        layers = np.linspace(0.0, fp.length_m, fp.coarse_cells_along + 1)
+        z = np.r_[layers[layers < fp.tendon_anchor_m - 1e-9], fp.tendon_anchor_m]
         self.cables = []  # order: +x, -x, +y, -y
         for axis, sign in ((0, 1.0), (0, -1.0), (1, 1.0), (1, -1.0)):
             pts = np.zeros((len(z), 3))
