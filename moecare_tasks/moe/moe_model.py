@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -491,15 +492,28 @@ class MoeModel:
         moved = nodes + tangent @ change_m
         return moved if self.fingers[0].elastic.min_det_f(moved) > 0 else nodes
 
+    def free_grid_indices(self, max_displacement_m: float) -> list[tuple[int, int]]:
+        """The free-shape grid's indices of the tendon pairs within +-max_displacement_m."""
+        n = int(np.floor(max_displacement_m / self.params.free_grid_step_m + 0.5))
+        return [(i, j) for i in range(-n, n + 1) for j in range(-n, n + 1)]
+
+    def solve_free_grid(self, indices: Sequence[tuple[int, int]], gravity_m_s2=None) -> dict:
+        """Solve the grid's free shapes at these indices (and those they start from) ahead of
+        time instead of lazily; returns them, {index: entry}, for `add_free_grid`."""
+        gravity = self._gravity(gravity_m_s2)
+        g_key = None if gravity is None else tuple(gravity)
+        return {tuple(index): self._grid_entry(tuple(index), gravity, g_key) for index in indices}
+
+    def add_free_grid(self, entries: dict, gravity_m_s2=None) -> None:
+        """Take grid entries that a model of the same parameters solved (`solve_free_grid`):
+        the entries this model would solve itself, as each depends only on the grid."""
+        gravity = self._gravity(gravity_m_s2)
+        self._free_grid.setdefault(None if gravity is None else tuple(gravity), {}).update(entries)
+
     def prepare_free_grid(self, max_displacement_m: float, gravity_m_s2=None) -> int:
         """Solve the grid of free shapes for tendon pairs within +-max_displacement_m ahead of
         time instead of lazily; returns the number of grid shapes."""
-        gravity = self._gravity(gravity_m_s2)
-        g_key = None if gravity is None else tuple(gravity)
-        n = int(np.floor(max_displacement_m / self.params.free_grid_step_m + 0.5))
-        for i in range(-n, n + 1):
-            for j in range(-n, n + 1):
-                self._grid_entry((i, j), gravity, g_key)
+        self.solve_free_grid(self.free_grid_indices(max_displacement_m), gravity_m_s2)
         return sum(len(grid) for grid in self._free_grid.values())
 
     def _free(self, k: int, pair: np.ndarray, gravity, x0: np.ndarray | None) -> _FingerSolve:

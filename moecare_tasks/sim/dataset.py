@@ -278,6 +278,34 @@ def make_shard(task: ShardTask, tick: Callable[[int], None]) -> tuple[int, int, 
     return task.index, task.count, dict(rejected)
 
 
+@dataclass(frozen=True)
+class GridPart:
+    """Some of the free-shape grid's indices to solve, for `_share_free_grid`."""
+
+    params: MoeParams
+    indices: tuple[tuple[int, int], ...]
+
+
+def solve_grid_part(part: GridPart, tick: Callable[[int], None]) -> dict:
+    """The free-shape grid's entries at the part's indices (`MoeModel.solve_free_grid`)."""
+    return _model(part.params).solve_free_grid(part.indices)
+
+
+def _share_free_grid(executor, params: DatasetParams, workers: int) -> None:
+    """Solve the free-shape grid in parts on the workers and keep it in this process's model,
+    which the workers of the shards, forked from this process, inherit: each would otherwise
+    solve most of the grid itself. The parts are sectors around the grid's centre, since an
+    entry starts from its neighbour towards the centre (and solves it where missing)."""
+    model = _model(params.model)
+    indices = sorted(model.free_grid_indices(params.max_tendon_m), key=lambda ij: np.arctan2(*ij))
+    parts = [
+        GridPart(params.model, tuple(map(tuple, part)))
+        for part in np.array_split(np.array(indices), workers)
+    ]
+    for entries in executor.map_unordered(solve_grid_part, parts, lambda n: None):
+        model.add_free_grid(entries)
+
+
 def generate_dataset(
     n: int,
     out_dir: Path,
@@ -337,6 +365,9 @@ def generate_dataset(
             f"{n} samples in {n_shards} shards: {kept} kept, {len(todo)} to make, "
             f"{executor.description}"
         )
+        if executor.forks and workers > 1 and len(todo) > 1:
+            say(f"dataset: the free-shape grid, in {workers} parts")
+            _share_free_grid(executor, params, workers)
         meter = ProgressMeter(sum(t.count for t in todo), "samples", "dataset", say, bar)
         try:
             for index, _, rejected in executor.map_unordered(make_shard, todo, meter.update):

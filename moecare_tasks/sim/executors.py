@@ -39,6 +39,8 @@ class ShardExecutor(Protocol):
     """Runs shard jobs; a context manager that starts and stops its workers."""
 
     description: str
+    forks: bool
+    """Whether its workers start as copies of this process (and have what it computed)."""
 
     def __enter__(self) -> ShardExecutor: ...
 
@@ -63,6 +65,7 @@ class InlineExecutor:
     """Runs the jobs one after the other in this process."""
 
     description = "1 worker (inline)"
+    forks = False
 
     def __enter__(self) -> InlineExecutor:
         return self
@@ -111,6 +114,7 @@ class PoolExecutor:
             start_method = "spawn"
         self.workers = workers
         self._context = mp.get_context(start_method)
+        self.forks = start_method == "fork"
         self.description = f"{workers} local processes"
 
     def __enter__(self) -> PoolExecutor:
@@ -172,6 +176,7 @@ class RayExecutor:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers, self.address = workers, address
+        self.forks = False
         self.description = (
             f"Ray at {address}" if address else f"local Ray with {workers} CPUs (loopback only)"
         )
