@@ -13,6 +13,7 @@ from moecare_tasks.moe.contact_terms import (
     SdfContact,
     SurfaceContact,
     onset_penalty,
+    point_weights,
 )
 from moecare_tasks.moe.fem import Cable, NeoHookean, embedding_matrix, lame_parameters
 from moecare_tasks.moe.finger_mesh import build_finger_mesh
@@ -370,6 +371,7 @@ def test_friction_gradient_and_hessian_are_exact_and_the_hessian_psd(model: MoeM
     force = np.where(rng.uniform(size=len(points)) < 0.5, 0.0, rng.uniform(0.01, 0.1, len(points)))
     term = LaggedFriction(finger.surface_embed, anchors, normal, force, 0.6, 1e-4)
     _, g, H = term.energy_grad_hess(x)
+    H = H.tocsr()
     idx = rng.choice(np.flatnonzero(np.abs(g.ravel()) > 1e-6), 10, replace=False)
     np.testing.assert_allclose(g.ravel()[idx], _fd_gradient(term, x, idx), rtol=1e-4, atol=1e-9)
     for k in idx[:4]:
@@ -445,3 +447,20 @@ def test_a_contact_term_started_from_known_distances_gives_the_same_answers_chea
     assert e1 > 0 and e1 == e2 and np.array_equal(g1, g2)
     np.testing.assert_array_equal(H1.toarray(), H2.toarray())
     assert 0 < asked[0] < 0.5 * len(free)
+
+
+def test_contact_terms_read_each_points_nodes_and_weights_off_the_embed():
+    mesh = build_finger_mesh()
+    embed = embedding_matrix(mesh.surface_tet, mesh.surface_bary, mesh.tets, len(mesh.nodes_m))
+    nodes, weights = point_weights(embed)
+    order = np.argsort(mesh.tets[mesh.surface_tet], axis=1)  # CSR keeps each row's nodes sorted
+    np.testing.assert_array_equal(nodes, np.take_along_axis(mesh.tets[mesh.surface_tet], order, 1))
+    np.testing.assert_array_equal(weights, np.take_along_axis(mesh.surface_bary, order, 1))
+    W = sp.csr_matrix(([0.5, 0.2, 0.3, 1.0], ([0, 0, 0, 1], [0, 1, 2, 1])), shape=(2, 3))
+    nodes, weights = point_weights(sp.kron(W, sp.identity(3), format="csr"))
+    np.testing.assert_array_equal(nodes, [[0, 1, 2], [1, 0, 0]])  # the second point padded
+    np.testing.assert_array_equal(weights, [[0.5, 0.2, 0.3], [1.0, 0.0, 0.0]])
+    skewed = embed.tolil()
+    skewed[1, 1] = 0.5  # the point's y moves unlike its x
+    with pytest.raises(ValueError, match="kron"):
+        point_weights(skewed.tocsr())

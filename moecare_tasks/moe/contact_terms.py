@@ -35,6 +35,50 @@ def onset_penalty(s: np.ndarray, k: float, onset: float):
     return e, de, dde
 
 
+def point_weights(embed: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's nodes and weights (P, K) of an embed (3P, 3N) that moves each coordinate of
+    a point alike, kron(W, I3) as fem.embedding_matrix makes it (points with fewer than K
+    nodes padded with weight 0); ValueError otherwise."""
+    csr = sp.csr_matrix(embed)
+    csr.sort_indices()
+    counts = np.diff(csr.indptr)
+    per_point = counts.reshape(-1, 3)
+    if not np.all(per_point == per_point[:, :1]):
+        raise ValueError("the embed must move each coordinate of a point alike: kron(W, I3)")
+    row = np.repeat(np.arange(len(counts)), counts)
+    point, coordinate = row // 3, row % 3
+    slot = np.arange(csr.nnz) - np.repeat(csr.indptr[:-1], counts)
+    nodes = np.zeros((len(per_point), int(per_point.max(initial=0))), dtype=np.int64)
+    weights = np.zeros(nodes.shape)
+    nodes[point, slot] = csr.indices // 3
+    weights[point, slot] = csr.data
+    alike = (csr.indices % 3 == coordinate) & (nodes[point, slot] == csr.indices // 3)
+    if not (np.all(alike) and np.all(weights[point, slot] == csr.data)):
+        raise ValueError("the embed must move each coordinate of a point alike: kron(W, I3)")
+    return nodes, weights
+
+
+def _embedded_blocks(
+    nodes: np.ndarray, weights: np.ndarray, blocks: np.ndarray, n_dof: int
+) -> sp.coo_matrix:
+    """The (n_dof, n_dof) Hessian on the nodes of points with (P, 3, 3) Hessian blocks, each
+    point embedded with weights (P, K) at nodes (P, K): sum_p (w_p w_p^T) kron B_p, as COO."""
+    xyz = np.arange(3)
+    values = (weights[:, :, None] * weights[:, None, :])[:, :, :, None, None] * blocks[
+        :, None, None
+    ]
+    rows = 3 * nodes[:, :, None, None, None] + xyz[:, None]
+    cols = 3 * nodes[:, None, :, None, None] + xyz
+    shape = values.shape
+    return sp.coo_matrix(
+        (
+            values.ravel(),
+            (np.broadcast_to(rows, shape).ravel(), np.broadcast_to(cols, shape).ravel()),
+        ),
+        shape=(n_dof, n_dof),
+    )
+
+
 class SdfContact:
     """Normal contact of embedded surface points with a rigid object given by its signed
     distance d (m, negative inside) and an optional compliant layer of thickness h (m) on it
@@ -61,6 +105,8 @@ class SdfContact:
         reference: tuple[np.ndarray, np.ndarray] | None = None,
     ):
         self.embed = embed
+        self._embed_T = embed.T.tocsr()
+        self._point_nodes, self._point_weights = point_weights(embed)
         self.area = area_m2
         self.sdf = sdf
         self.k_rigid = rigid_stiffness_pa_m
@@ -129,19 +175,16 @@ class SdfContact:
         d, n = self._distances(self.points(x))
         e, de, dde = self._pressure_terms(d)
         g_pts = (self.area * de)[:, None] * n
-        grad = self.embed.T @ g_pts.ravel()
+        grad = self._embed_T @ g_pts.ravel()
         active = np.flatnonzero(dde > 0)
         if len(active) == 0 or not hessian:
             return float(np.dot(self.area, e)), grad.reshape(-1, 3), None
         blocks = (self.area[active] * dde[active])[:, None, None] * np.einsum(
             "pi,pj->pij", n[active], n[active]
         )
-        na = len(active)
-        rows = (3 * np.arange(na)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
-        cols = rows.transpose(0, 2, 1)
-        Hblk = sp.csr_matrix((blocks.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * na, 3 * na))
-        sub = self.embed[np.ravel(3 * active[:, None] + np.arange(3))]
-        H = sub.T @ Hblk @ sub
+        H = _embedded_blocks(
+            self._point_nodes[active], self._point_weights[active], blocks, self.embed.shape[1]
+        )
         return float(np.dot(self.area, e)), grad.reshape(-1, 3), H
 
 
@@ -174,6 +217,8 @@ class LaggedFriction:
             raise ValueError("need a friction coefficient >= 0 and slip_m > 0")
         ids = np.flatnonzero(np.asarray(normal_force_n) > 0)
         self.embed = embed[np.ravel(3 * ids[:, None] + np.arange(3))]
+        self._embed_T = self.embed.T.tocsr()
+        self._point_nodes, self._point_weights = point_weights(self.embed)
         self.point_ids = ids
         self.anchor, self.normal = anchor_m[ids], normal[ids]
         self.weight = coefficient * np.asarray(normal_force_n)[ids]
@@ -206,7 +251,7 @@ class LaggedFriction:
     def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
         u, s = self._slip(x)
         energy = float(np.dot(self.weight, self._f0(s)))
-        grad = (self.embed.T @ self._point_gradient(u, s).ravel()).reshape(-1, 3)
+        grad = (self._embed_T @ self._point_gradient(u, s).ravel()).reshape(-1, 3)
         if not hessian or len(s) == 0:
             return energy, grad, None
         eps = self.eps
@@ -219,12 +264,8 @@ class LaggedFriction:
             across[:, None, None] * tangent
             + along[:, None, None] * np.einsum("pi,pj->pij", unit, unit)
         )
-        k = len(s)
-        rows = (3 * np.arange(k)[:, None, None] + np.arange(3)[None, :, None]).repeat(3, axis=2)
-        H_points = sp.csr_matrix(
-            (blocks.ravel(), (rows.ravel(), rows.transpose(0, 2, 1).ravel())), shape=(3 * k, 3 * k)
-        )
-        return energy, grad, self.embed.T @ H_points @ self.embed
+        H = _embedded_blocks(self._point_nodes, self._point_weights, blocks, self.embed.shape[1])
+        return energy, grad, H
 
 
 class SurfaceContact:
