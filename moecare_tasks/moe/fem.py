@@ -272,8 +272,13 @@ class Cable:
         a, b = np.nonzero(np.abs(D).T @ np.abs(D))
         self._pair_coef = D[:, a] * D[:, b]  # (segments, pairs)
         xyz = np.arange(3)
-        self._pair_rows = (3 * self.nodes[a][:, None, None] + xyz[:, None]).repeat(3, axis=2)
-        self._pair_cols = (3 * self.nodes[b][:, None, None] + xyz[None, :]).repeat(3, axis=1)
+        # Flat and int32, as COO keeps them: the same arrays at every evaluation.
+        rows = (3 * self.nodes[a][:, None, None] + xyz[:, None]).repeat(3, axis=2)
+        cols = (3 * self.nodes[b][:, None, None] + xyz[None, :]).repeat(3, axis=1)
+        self._pair_rows, self._pair_cols = (
+            rows.ravel().astype(np.int32),
+            cols.ravel().astype(np.int32),
+        )
         self._pair_local = (a, b)
 
     def with_free_length(self, free_length_m: float) -> Cable:
@@ -361,7 +366,7 @@ class Cable:
         full = np.zeros((x.size, 1))
         full[self._dofs, 0] = column
         coupled = sp.coo_matrix(
-            (self._pair_blocks(A).ravel(), (self._pair_rows.ravel(), self._pair_cols.ravel())),
+            (self._pair_blocks(A).ravel(), (self._pair_rows, self._pair_cols)),
             shape=(x.size, x.size),
         )
         return energy, grad, coupled, full
@@ -374,6 +379,7 @@ class NodeBlock:
     def __init__(self, term: EnergyTerm, start: int, n_nodes: int, n_total: int):
         self.term, self.start, self.stop = term, start, start + n_nodes
         self._n_dof = 3 * n_total
+        self._placed: tuple = (None, None, None, None)  # the term's last COO indices, placed
 
     def energy(self, x: np.ndarray) -> float:
         return self.term.energy(x[self.start : self.stop])
@@ -383,10 +389,13 @@ class NodeBlock:
         grad = np.zeros_like(x)
         grad[self.start : self.stop] = g
         if H is not None:  # COO: placed without sorting, and the banded assembly reads COO
-            H, offset = H.tocoo(), 3 * self.start
-            H = sp.coo_matrix(
-                (H.data, (H.row + offset, H.col + offset)), shape=(self._n_dof, self._n_dof)
-            )
+            H = H.tocoo()
+            row, col, placed_row, placed_col = self._placed
+            if row is not H.row or col is not H.col:  # a term of fixed pattern: placed once
+                offset = 3 * self.start
+                placed_row, placed_col = H.row + offset, H.col + offset
+                self._placed = (H.row, H.col, placed_row, placed_col)
+            H = sp.coo_matrix((H.data, (placed_row, placed_col)), shape=(self._n_dof, self._n_dof))
         return grad, H
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):

@@ -7,8 +7,10 @@ where the band is wide or the banded part is not positive definite."""
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.linalg as sla
@@ -89,6 +91,33 @@ class _BandedWoodbury:
         return y - self.z @ sla.cho_solve(self.capacitance, self.columns.T @ y)
 
 
+class _FreeUpper:
+    """Where the entries of a sparse pattern (COO rows, cols) fall among the free dofs' upper
+    triangle, kept for the last few patterns: the terms with a fixed pattern (the elastic
+    one) hand the solver the same index arrays at every iteration."""
+
+    def __init__(self, kept: int = 16):
+        self.kept = kept
+        self._found: OrderedDict[int, tuple] = OrderedDict()
+
+    def __call__(self, row: np.ndarray, col: np.ndarray, free_index: np.ndarray) -> tuple:
+        """(which entries are on the free upper triangle, their free rows, their free cols)."""
+        hit = self._found.get(id(row))
+        if hit is not None and hit[0] is row and hit[1] is col and hit[2] is free_index:
+            return hit[3]
+        r, c = free_index[row], free_index[col]
+        keep = (r >= 0) & (c >= r)
+        found = (keep, r[keep], c[keep])
+        # The arrays are held, so their ids stay theirs while they are here.
+        self._found[id(row)] = (row, col, free_index, found)
+        while len(self._found) > self.kept:
+            self._found.popitem(last=False)
+        return found
+
+
+_free_upper = _FreeUpper()
+
+
 def _banded_upper(parts: list, free_index: np.ndarray, n_free: int, max_band: int):
     """Upper banded storage (b + 1, n_free) of the sum of the sparse matrices ``parts`` on the
     free degrees of freedom (free_index: each dof's free position, -1 where fixed), None where
@@ -96,10 +125,9 @@ def _banded_upper(parts: list, free_index: np.ndarray, n_free: int, max_band: in
     rows, cols, vals = [], [], []
     for H in parts:
         coo = H.tocoo()
-        r, c = free_index[coo.row], free_index[coo.col]
-        keep = (r >= 0) & (c >= r) & (coo.data != 0)  # dense blocks hold structural zeros
-        rows.append(r[keep])
-        cols.append(c[keep])
+        keep, r, c = _free_upper(coo.row, coo.col, free_index)
+        rows.append(r)
+        cols.append(c)
         vals.append(coo.data[keep])
     r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
     band = int((c - r).max()) if len(r) else 0
@@ -120,10 +148,21 @@ def _low_rank_matrix(columns: np.ndarray) -> sp.csr_matrix:
 
 
 def free_dofs_of(x: np.ndarray, free_nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The free degrees of freedom of x (N, 3) and each dof's free position (-1 where fixed)."""
-    free_dofs = np.ravel(3 * np.flatnonzero(free_nodes)[:, None] + np.arange(3))
-    free_index = np.full(x.size, -1, dtype=np.int64)
+    """The free degrees of freedom of x (N, 3) and each dof's free position (-1 where fixed),
+    read-only: the same arrays for the same free nodes (the banded assembly keeps its index
+    work per pattern and free dofs)."""
+    return _free_dofs(np.asarray(free_nodes, dtype=bool).tobytes(), x.size)
+
+
+@lru_cache(maxsize=8)
+def _free_dofs(free_nodes: bytes, n_dof: int) -> tuple[np.ndarray, np.ndarray]:
+    free_dofs = np.ravel(
+        3 * np.flatnonzero(np.frombuffer(free_nodes, bool))[:, None] + np.arange(3)
+    )
+    free_index = np.full(n_dof, -1, dtype=np.int64)
     free_index[free_dofs] = np.arange(len(free_dofs))
+    for array in (free_dofs, free_index):
+        array.setflags(write=False)
     return free_dofs, free_index
 
 
