@@ -246,3 +246,19 @@ def test_the_first_touch_looks_only_where_it_can_touch_and_finds_the_same_place(
         assert np.min(local.moved(T)(surface)[0]) >= layer - 1e-7  # clear where it stops
         T[:3, 3] = found + 2 * press_sampler.TOUCH_TOLERANCE_M * direction
         assert np.min(local.moved(T)(surface)[0]) < layer  # and touching just past it
+
+
+def test_the_wrist_check_after_the_first_depth_looks_only_at_the_points_the_object_nears():
+    wrist = press_sampler._wrist_points(DatasetParams())
+    direction = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    for local in (shapes.Sphere(radius_m=0.02), shapes.Ellipsoid(radii_m=(0.03, 0.01, 0.02))):
+        check = press_sampler._WristCheck(wrist, local.exact_outside)
+        answers = []
+        for depth in np.arange(0.0, 0.06, 0.0015):
+            T = np.eye(4)
+            T[:3, 3] = np.array([0.0, 0.0, 0.045]) + direction * depth  # towards the wrist
+            sdf = local.moved(T)
+            direct = bool(np.min(sdf(wrist)[0]) < 0.0)
+            assert check.reached(sdf, depth) == direct
+            answers.append(direct)
+        assert not answers[0] and answers[-1]  # it starts clear and ends inside

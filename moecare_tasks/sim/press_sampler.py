@@ -189,6 +189,25 @@ def _first_touch(
     return centre - direction * back
 
 
+class _WristCheck:
+    """Whether an object moving along a press reaches into the wrist box (a wrist point inside
+    it). Where the field is exact outside the object, a point d away stays outside until the
+    object has moved d, so after the first depth only the points that near are looked at."""
+
+    def __init__(self, points: np.ndarray, exact_outside: bool):
+        self.points, self.exact = points, exact_outside
+        self._first: tuple[float, np.ndarray] | None = None  # depth m, distances m there
+
+    def reached(self, sdf, depth_m: float) -> bool:
+        if self._first is None or not self.exact:
+            d = sdf(self.points)[0]
+            self._first = (depth_m, d)
+            return bool(np.min(d) < 0.0)
+        first_depth, first_d = self._first
+        near = first_d <= depth_m - first_depth
+        return bool(near.any()) and bool(np.min(sdf(self.points[near])[0]) < 0.0)
+
+
 @dataclass
 class Press:
     free: SolveResult
@@ -244,10 +263,11 @@ class PressSampler:
         mu = float(np.random.default_rng([object_seed, 1]).uniform(*p.friction_coefficient))
         samples = []
         state, previous, last_depth, last_step = free.state, None, 0.0, 0.0
+        wrist = _WristCheck(self.wrist, getattr(local, "exact_outside", False))
         for j, depth in enumerate(depths):
             T[:3, 3] = touch + direction * depth
             sdf = local.moved(T)
-            if np.min(sdf(self.wrist)[0]) < 0.0:
+            if wrist.reached(sdf, depth):
                 rejected["hits_wrist"] += n_steps - j
                 break
             warm = state
