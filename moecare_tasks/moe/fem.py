@@ -105,6 +105,15 @@ class NeoHookean:
         self._assembly = sp.csr_matrix(
             (np.ones(len(slot)), (slot, np.arange(len(slot)))), shape=(len(starts), len(slot))
         )  # element Hessian entries -> CSR data (sums the shared entries)
+        # The same for entries laid out with the two nodes swapped, [e, l, p, k, q] for the
+        # element entry [e, k, p, l, q]: the Hessian's c-term comes in that layout.
+        swap = np.arange(E * 144).reshape(E, 4, 3, 4, 3).transpose(0, 3, 2, 1, 4).ravel()
+        self._assembly_swapped = self._assembly[:, swap].tocsr()
+        # The mu-term, V mu (g_k . g_l) I per node pair, does not depend on the nodes.
+        mu_blocks = np.zeros((E, 4, 3, 4, 3))
+        for a in range(3):
+            mu_blocks[:, :, a, :, a] = (self.volume_m3 * mu_pa)[:, None, None] * self._gg
+        self._mu_data = self._assembly @ mu_blocks.ravel()
         # vec(F) of every element as one sparse map of the nodes (its transpose maps vec(P)
         # back to nodal forces): F[e, i, j] = sum_k x[tets[e, k], i] g[e, k, j].
         e_i_j = 9 * np.arange(E)[:, None, None] + 3 * np.arange(3)[:, None] + np.arange(3)
@@ -147,23 +156,17 @@ class NeoHookean:
         if project:
             HF = self._stress_derivative(F, G, lnJ, project)
             He = V[:, None, None] * (self.B.transpose(0, 2, 1) @ HF @ self.B)
+            data = self._assembly @ He.ravel()
         else:
-            # Node-pair blocks K_kl = V [mu (g_k.g_l) I + c h_l h_k^T + lam h_k h_l^T], h = G g.
-            # The volume is folded into the per-element coefficients.
+            # Node-pair blocks K_kl = V [mu (g_k.g_l) I + c h_l h_k^T + lam h_k h_l^T], h = G g:
+            # the mu-term is constant; the c-term's entry [k, p, l, q] is c' h_lp h_kq, the
+            # outer product h_c h^T laid out with k and l swapped (its own assembly map).
             h = self.g @ G.transpose(0, 2, 1)  # (E, 4, 3): h[e, k, a] = (G g_k)_a
-            E = len(F)
             h_lam = (V * lam)[:, None, None] * h
             h_c = (V * (mu - lam * lnJ))[:, None, None] * h
-            # blocks[e, k, p, l, q] = lam' h_kp h_lq + c' h_lp h_kq: the second is the first's
-            # outer product with k and l swapped.
-            blocks = np.empty((E, 4, 3, 4, 3))
-            swapped = np.einsum("ekp,elq->ekplq", h_c, h).transpose(0, 3, 2, 1, 4)
-            np.add(np.einsum("ekp,elq->ekplq", h_lam, h), swapped, out=blocks)
-            mu_gg = (V * mu)[:, None, None] * self._gg
-            for a in range(3):
-                blocks[:, :, a, :, a] += mu_gg
-            He = blocks.reshape(E, 12, 12)
-        data = self._assembly @ He.ravel()
+            lam_term = np.einsum("ekp,elq->ekplq", h_lam, h).ravel()
+            c_term = np.einsum("ekp,elq->ekplq", h_c, h).ravel()
+            data = self._assembly @ lam_term + self._assembly_swapped @ c_term + self._mu_data
         # COO in the pattern's sorted order: what the solver's banded assembly reads.
         H = sp.coo_matrix((data, (self._rows, self._cols)), shape=(self._n_dof, self._n_dof))
         return float(np.dot(V, psi)), grad.reshape(-1, 3), H
