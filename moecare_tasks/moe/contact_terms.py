@@ -303,7 +303,8 @@ class SurfaceContact:
         self.reach = onset_m + reach_m
         self._stacked = sp.vstack(embeds, format="csr")
         self._nv = len(self.half_area)
-        self._last: dict[float, tuple[np.ndarray, list]] = {}
+        self._last: tuple[np.ndarray, list] | None = None
+        self._faces_o3d = o3d.core.Tensor(self.faces.astype(np.uint32))
 
     def _surfaces(self, x: np.ndarray) -> list[np.ndarray]:
         return [(E @ x.ravel()).reshape(-1, 3) for E in self.embeds]
@@ -312,16 +313,20 @@ class SurfaceContact:
         """Per direction (a, b): vertex ids of surface a, their signed distances d (m) to
         surface b, unit normals, the closest triangles' corner ids and barycentric weights,
         for the vertices with d < within_m that lie near b's bounding box. The last nodes'
-        answer is kept (per within_m): the solver asks again at the step its line search
-        accepted."""
-        last = self._last.get(within_m)
-        if last is not None and np.array_equal(last[0], x):
+        pairs are kept, all of them (the solver asks again at the step its line search
+        accepted, and the fingers' gap asks at the same nodes)."""
+        last = self._last
+        if last is None or not np.array_equal(last[0], x):
+            last = self._last = (x.copy(), self._found_pairs(x))
+        if within_m == np.inf:
             return last[1]
-        out = self._found_pairs(x, within_m)
-        self._last[within_m] = (x.copy(), out)
+        out = []
+        for a, b, ids, d, *rest in last[1]:
+            keep = d < within_m
+            out.append((a, b, ids[keep], d[keep], *(r[keep] for r in rest)))
         return out
 
-    def _found_pairs(self, x: np.ndarray, within_m: float) -> list:
+    def _found_pairs(self, x: np.ndarray) -> list:
         y = self._surfaces(x)
         out = []
         for a, b in ((0, 1), (1, 0)):
@@ -330,12 +335,11 @@ class SurfaceContact:
             if len(near) == 0:
                 continue
             scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(
-                o3d.core.Tensor(y[b].astype(np.float32)),
-                o3d.core.Tensor(self.faces.astype(np.uint32)),
-            )
+            scene.add_triangles(o3d.core.Tensor(y[b].astype(np.float32)), self._faces_o3d)
             query = o3d.core.Tensor(y[a][near].astype(np.float32))
-            face = scene.compute_closest_points(query)["primitive_ids"].numpy().astype(np.int64)
+            # One thread: a few dozen points, where TBB's threads cost more than they gain.
+            found = scene.compute_closest_points(query, nthreads=1)
+            face = found["primitive_ids"].numpy().astype(np.int64)
             corners = self.faces[face]
             tri = y[b][corners]
             closest = trimesh.triangles.closest_point(tri, y[a][near])
@@ -348,9 +352,7 @@ class SurfaceContact:
             tiny = dist < 1e-12
             unit = diff / np.where(tiny, 1.0, dist)[:, None]
             normal = np.where(tiny[:, None], face_normal, sign[:, None] * unit)
-            d = sign * dist
-            keep = d < within_m
-            out.append((a, b, near[keep], d[keep], normal[keep], corners[keep], weights[keep]))
+            out.append((a, b, near, sign * dist, normal, corners, weights))
         return out
 
     def gap_m(self, x: np.ndarray) -> float:
