@@ -10,10 +10,19 @@ import scipy.sparse as sp
 import trimesh
 
 from moecare_tasks.moe.fem import SdfFunction
+from moecare_tasks.moe.memo import IdentityMemo
 
 SDF_LIPSCHITZ = 1.5
 """How much a signed distance field may change per metre of motion where an exact one changes
 by at most 1: a margin for the approximate fields (ellipsoids) when bounding distances."""
+
+
+def may_come_within(distances_m: np.ndarray, moved_m, within_m: float) -> np.ndarray:
+    """Indices of the points that may be closer than within_m to a field after moving by
+    moved_m (one for all or per point) relative to it, given their distances before: d -
+    SDF_LIPSCHITZ moved < within_m (the others are surely not)."""
+    return np.flatnonzero(distances_m - SDF_LIPSCHITZ * np.asarray(moved_m) < within_m)
+
 
 MAX_SPLIT_PAIRS = 48
 """The fingers' contact gives the solver its Hessian as low-rank columns up to this many
@@ -56,6 +65,15 @@ def point_weights(embed: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
     if not (np.all(alike) and np.all(weights[point, slot] == csr.data)):
         raise ValueError("the embed must move each coordinate of a point alike: kron(W, I3)")
     return nodes, weights
+
+
+def _embedding_parts(embed: sp.spmatrix) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray]:
+    """An embed's transpose and its points' nodes and weights (`point_weights`)."""
+    return (embed.T.tocsr(), *point_weights(embed))
+
+
+# The fingers' surface embeds are made once, and their contact terms anew for every solve.
+_embedding = IdentityMemo(_embedding_parts)
 
 
 def _embedded_blocks(
@@ -105,8 +123,7 @@ class SdfContact:
         reference: tuple[np.ndarray, np.ndarray] | None = None,
     ):
         self.embed = embed
-        self._embed_T = embed.T.tocsr()
-        self._point_nodes, self._point_weights = point_weights(embed)
+        self._embed_T, self._point_nodes, self._point_weights = _embedding(embed)
         self.area = area_m2
         self.sdf = sdf
         self.k_rigid = rigid_stiffness_pa_m
@@ -145,7 +162,7 @@ class SdfContact:
             d, n = self.sdf(y)
             self._ref_points, self._ref_d = y.copy(), d
             return d, n
-        near = np.flatnonzero(self._ref_d - SDF_LIPSCHITZ * moved < self._reach + 0.001)
+        near = may_come_within(self._ref_d, moved, self._reach + 0.001)
         d = np.full(len(y), np.inf)
         n = np.zeros_like(y)
         if len(near):
@@ -218,7 +235,8 @@ class LaggedFriction:
         ids = np.flatnonzero(np.asarray(normal_force_n) > 0)
         self.embed = embed[np.ravel(3 * ids[:, None] + np.arange(3))]
         self._embed_T = self.embed.T.tocsr()
-        self._point_nodes, self._point_weights = point_weights(self.embed)
+        _, nodes, weights = _embedding(embed)
+        self._point_nodes, self._point_weights = nodes[ids], weights[ids]
         self.point_ids = ids
         self.anchor, self.normal = anchor_m[ids], normal[ids]
         self.weight = coefficient * np.asarray(normal_force_n)[ids]

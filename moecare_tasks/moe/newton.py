@@ -7,7 +7,6 @@ where the band is wide or the banded part is not positive definite."""
 
 from __future__ import annotations
 
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -18,6 +17,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from moecare_tasks.moe.fem import EnergyTerm
+from moecare_tasks.moe.memo import IdentityMemo
 
 
 @dataclass(frozen=True)
@@ -91,31 +91,17 @@ class _BandedWoodbury:
         return y - self.z @ sla.cho_solve(self.capacitance, self.columns.T @ y)
 
 
-class _FreeUpper:
+def _free_upper_entries(row: np.ndarray, col: np.ndarray, free_index: np.ndarray) -> tuple:
     """Where the entries of a sparse pattern (COO rows, cols) fall among the free dofs' upper
-    triangle, kept for the last few patterns: the terms with a fixed pattern (the elastic
-    one) hand the solver the same index arrays at every iteration."""
-
-    def __init__(self, kept: int = 16):
-        self.kept = kept
-        self._found: OrderedDict[int, tuple] = OrderedDict()
-
-    def __call__(self, row: np.ndarray, col: np.ndarray, free_index: np.ndarray) -> tuple:
-        """(which entries are on the free upper triangle, their free rows, their free cols)."""
-        hit = self._found.get(id(row))
-        if hit is not None and hit[0] is row and hit[1] is col and hit[2] is free_index:
-            return hit[3]
-        r, c = free_index[row], free_index[col]
-        keep = (r >= 0) & (c >= r)
-        found = (keep, r[keep], c[keep])
-        # The arrays are held, so their ids stay theirs while they are here.
-        self._found[id(row)] = (row, col, free_index, found)
-        while len(self._found) > self.kept:
-            self._found.popitem(last=False)
-        return found
+    triangle: (which entries are there, their free rows, their free cols)."""
+    r, c = free_index[row], free_index[col]
+    keep = (r >= 0) & (c >= r)
+    return keep, r[keep], c[keep]
 
 
-_free_upper = _FreeUpper()
+# The terms with a fixed pattern (the elastic one) hand the solver the same index arrays at
+# every iteration, and free_dofs_of the same free index for the same free nodes.
+_free_upper = IdentityMemo(_free_upper_entries)
 
 
 def _banded_upper(parts: list, free_index: np.ndarray, n_free: int, max_band: int):

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from moecare_tasks.moe.contact_terms import SDF_LIPSCHITZ
+from moecare_tasks.moe.contact_terms import may_come_within
 from moecare_tasks.moe.finger_mesh import vertex_normals
 from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
 from moecare_tasks.sim import shapes
@@ -167,7 +167,7 @@ def _first_touch(
 
     def near(back_m: float) -> np.ndarray:
         """The vertices that may be closer than the layer when backed off by up to back_m."""
-        return np.flatnonzero(distances - SDF_LIPSCHITZ * back_m < layer_m)
+        return may_come_within(distances, back_m, layer_m)
 
     def search(pruned: bool) -> float:
         lo, hi = 0.0, 0.002
@@ -192,7 +192,8 @@ def _first_touch(
 class _WristCheck:
     """Whether an object moving along a press reaches into the wrist box (a wrist point inside
     it). Where the field is exact outside the object, a point d away stays outside until the
-    object has moved d, so after the first depth only the points that near are looked at."""
+    object has moved d, so after the first depth only the points that may have come inside
+    (`may_come_within`) are looked at; elsewhere every point at every depth."""
 
     def __init__(self, points: np.ndarray, exact_outside: bool):
         self.points, self.exact = points, exact_outside
@@ -204,8 +205,8 @@ class _WristCheck:
             self._first = (depth_m, d)
             return bool(np.min(d) < 0.0)
         first_depth, first_d = self._first
-        near = first_d <= depth_m - first_depth
-        return bool(near.any()) and bool(np.min(sdf(self.points[near])[0]) < 0.0)
+        near = may_come_within(first_d, depth_m - first_depth, 0.0)
+        return len(near) > 0 and bool(np.min(sdf(self.points[near])[0]) < 0.0)
 
 
 @dataclass
