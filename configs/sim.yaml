@@ -44,4 +44,7 @@ perception:
 run:
   out_root: runs
   max_duration_s: 3600      # s of rig time
-  background: inline
+  # Perception during the next control step, beside the fingers' solve in a process of its
+  # own: two cores busy, each result one control period late (as on the real rig, where it
+  # takes time too), the same on any machine. inline: at once, one core, no latency.
+  background: pipelined

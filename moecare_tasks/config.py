@@ -114,13 +114,16 @@ class RunConfig:
         max_duration_s: the run is stopped (and retracted) after this much rig time, s.
         progress: print progress while running.
         background: 'inline' runs perception work at once (deterministic, simulated rigs);
-            'thread' runs it in a worker thread (real rigs).
+            'pipelined' runs it during the next control step, beside a simulated rig's
+            finger solve in a process of its own (deterministic, on two cores; its results
+            one control period later, `moecare_tasks.background.NextStepWork`); 'thread'
+            runs it in a worker thread (real rigs).
     """
 
     out_root: Path = Path("runs")
     max_duration_s: float = 3600.0
     progress: bool = True
-    background: Literal["inline", "thread"] = "inline"
+    background: Literal["inline", "pipelined", "thread"] = "inline"
 
     def __post_init__(self) -> None:
         if self.max_duration_s <= 0:

@@ -6,8 +6,9 @@ the end of every probe, so a run that fails or is interrupted keeps all it measu
 Layout:
     metrics.json    summary figures (tree, status, n_probes, n_probes_failed, max_force_n,
                     wall_time_s, sim_time_s, real_time_factor (rig time over wall time),
-                    cpu_time_s and cpu_real_time_factor (the same over this process's CPU
-                    time: the factor a dedicated core gives, steady on a loaded machine),
+                    cpu_time_s and cpu_real_time_factor (the same over the run's CPU time,
+                    its processes together: the factor one dedicated core would give,
+                    steady on a loaded machine),
                     per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
@@ -131,6 +132,8 @@ class RunFolder:
         clock: the rig clock (stamps log lines with rig time, s).
         n_probes_planned: the probe budget, for progress (None if unknown).
         progress: called with one line of progress text, or None for silence.
+        cpu_clock: the run's CPU time so far, s (this process's, and any helper's the run
+            adds in).
     """
 
     def __init__(
@@ -140,6 +143,7 @@ class RunFolder:
         clock: Callable[[], float],
         n_probes_planned: int | None = None,
         progress: Callable[[str], None] | None = None,
+        cpu_clock: Callable[[], float] = time.process_time,
     ):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
@@ -147,7 +151,8 @@ class RunFolder:
         self.progress = progress
         self.n_probes_planned = n_probes_planned
         self.started_wall_s = time.monotonic()
-        self.started_cpu_s = time.process_time()
+        self.cpu_clock = cpu_clock
+        self.started_cpu_s = cpu_clock()
         self.metrics: dict[str, Any] = {
             "tree": tree_name,
             "status": "running",
@@ -243,7 +248,7 @@ class RunFolder:
         self.metrics["real_time_factor"] = (
             round(self.metrics["sim_time_s"] / wall, 3) if wall else 0.0
         )
-        cpu = self.metrics["cpu_time_s"] = round(time.process_time() - self.started_cpu_s, 3)
+        cpu = self.metrics["cpu_time_s"] = round(self.cpu_clock() - self.started_cpu_s, 3)
         self.metrics["cpu_real_time_factor"] = (
             round(self.metrics["sim_time_s"] / cpu, 3) if cpu else 0.0
         )

@@ -11,8 +11,9 @@ import contextlib
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -22,6 +23,7 @@ import numpy as np
 import py_trees
 from py_trees.common import Status
 
+from moecare_tasks.background import NextStepWork, inline_submit
 from moecare_tasks.config import AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors
 from moecare_tasks.evaluation import (
@@ -178,16 +180,6 @@ def deferred_interrupts(on_interrupt: Callable[[], None]) -> Iterator[None]:
         signal.signal(signal.SIGINT, previous)
 
 
-def inline_submit(fn: Callable[..., Any], *args: Any) -> Future:
-    """Run `fn` now and return its settled Future (deterministic, for simulated rigs)."""
-    future: Future = Future()
-    try:
-        future.set_result(fn(*args))
-    except Exception as exc:
-        future.set_exception(exc)
-    return future
-
-
 @dataclass
 class RunOutcome:
     """What a run ended with."""
@@ -292,7 +284,15 @@ class Session:
         self.rig = rig = make_rig(config)
         show = progress if config.run.progress else None
         n_planned = spec.parameters.get("n_probes")
-        self.folder = folder = RunFolder(Path(out_dir), spec.name, rig.clock.now, n_planned, show)
+        self.folder = folder = RunFolder(
+            Path(out_dir),
+            spec.name,
+            rig.clock.now,
+            n_planned,
+            show,
+            # With a simulated rig's solver process, its CPU time too.
+            cpu_clock=lambda: time.process_time() + getattr(rig, "helper_cpu_s", 0.0),
+        )
         folder.write_text("tree.yaml", dump_resolved(spec))
         folder.write_text("config.yaml", dump_config(config, str(config_path or spec.config or "")))
         folder.write_text("tree.dot", render_dot(spec))
@@ -301,13 +301,18 @@ class Session:
         except RuntimeError as exc:
             folder.event("picture_skipped", reason=str(exc))
 
-        threaded = config.run.background == "thread"
-        self.executor = ThreadPoolExecutor(max_workers=1) if threaded else None
+        background = config.run.background
+        self.executor = ThreadPoolExecutor(max_workers=1) if background == "thread" else None
+        self.next_step_work = NextStepWork() if background == "pipelined" else None
+        if self.executor:
+            submit = self.executor.submit
+        else:
+            submit = self.next_step_work.submit if self.next_step_work else inline_submit
         self.context = SkillContext(
             rig=rig,
             perception=make_perception(config, rig),
             recorder=folder,
-            submit=self.executor.submit if self.executor else inline_submit,
+            submit=submit,
             T_tcp_moe=config.rig.mount.T_tcp_moe,
             finger_length_m=config.rig.mount.finger_length_m,
             home_T_base_tcp=config.rig.home_T_base_tcp,
@@ -350,7 +355,7 @@ class Session:
 
     def step(self) -> None:
         """Advance the rig one control period; log its safety stops and, now and then, a reading."""
-        self.rig.step(self.dt_s)
+        self.rig.step(self.dt_s, self.next_step_work.run if self.next_step_work else None)
         events = self.rig.safety_events
         for message in events[self.safety_logged :]:
             self.folder.event("rig_safety_stop", message=message)
@@ -472,6 +477,8 @@ class Session:
         self.evaluate()
         if self.executor:
             self.executor.shutdown(wait=False, cancel_futures=True)
+        if self.next_step_work:
+            self.next_step_work.cancel()
         if self.interrupts_in_cleanup:
             self.folder.event("interrupted_in_cleanup", times=self.interrupts_in_cleanup)
         metrics = self.folder.finish(status, message)

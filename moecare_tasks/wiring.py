@@ -30,6 +30,7 @@ def make_rig(config: AppConfig) -> Rig:
             rig.mount.T_tcp_moe,
             config.subject,
             config.moe,
+            solver_process=config.run.background == "pipelined",
         )
     from moecare_tasks.rigs.real import RealRig
 

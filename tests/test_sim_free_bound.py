@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from moecare_tasks.moe.moe_model import MoeModel, MoeParams
-from moecare_tasks.rigs.sim.rig import FREE_CELL_M, _VertexGroups
+from moecare_tasks.rigs.sim.finger_solver import FREE_CELL_M, _VertexGroups
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.subjects import build_subject

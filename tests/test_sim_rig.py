@@ -291,7 +291,7 @@ def test_an_unconverged_solve_is_retried_in_smaller_pose_steps(monkeypatch):
     rig.arm.move_linear(pose(top + up(tip - 0.002)), 0.05, 0.5)
     run_until_still(rig, 0.1)
     assert rig.last_solve["converged"]
-    real_solve = rig._model.solve
+    real_solve = rig.solver._model.solve
     calls = []
 
     def fails_once(*args, **kwargs):
@@ -302,7 +302,7 @@ def test_an_unconverged_solve_is_retried_in_smaller_pose_steps(monkeypatch):
             return dataclasses.replace(result, converged=False, net_force_n=np.array([0, 0, 60.0]))
         return result
 
-    monkeypatch.setattr(rig._model, "solve", fails_once)
+    monkeypatch.setattr(rig.solver._model, "solve", fails_once)
     rig.arm.move_linear(pose(top + up(tip - 0.003)), 0.05, 0.5)
     run_until_still(rig, 0.1)
     assert len(calls) >= 3  # the failed step, then its two half steps (and any later steps)

@@ -12,12 +12,13 @@ from tests.test_sim_rig import make_rig
 
 def test_a_failed_continuation_starts_the_next_solve_from_the_furthest_pose_reached():
     rig = make_rig()
+    solver = rig.solver
     start = rig._raw_arm.T @ rig.T_tcp_moe
     target = start.copy()
     target[:3, 3] += (0.008, 0.0, 0.0)
     posed: list[np.ndarray] = []
     solved: list[float] = []
-    seen_from = rig._contact_at
+    seen_from = solver._contact_at
 
     def contact_at(T: np.ndarray):
         posed.append(T)
@@ -29,12 +30,12 @@ def test_a_failed_continuation_starts_the_next_solve_from_the_furthest_pose_reac
         solved.append(fraction)
         return SimpleNamespace(converged=fraction <= 0.6, state=("state", fraction))
 
-    rig._contact_at = contact_at
-    rig._model = SimpleNamespace(solve=solve)
-    rig._warm, rig._warm_T_base_moe = ("state", 0.0), start.copy()
-    assert rig._solve_by_continuation(target, np.zeros(3)) is None
+    solver._contact_at = contact_at
+    solver._model = SimpleNamespace(solve=solve)
+    solver._warm, solver._warm_T_base_moe = ("state", 0.0), start.copy()
+    assert solver._solve_by_continuation(target, np.zeros(4), np.zeros(3)) is None
     # Halves of what is left, each attempt from the furthest pose reached: 1/2, then 1, 3/4
     # and 5/8 fail; no pose is solved twice.
     assert solved == [0.5, 1.0, 0.75, 0.625]
-    assert rig._warm == ("state", 0.5)
-    assert np.allclose(rig._warm_T_base_moe[:3, 3], start[:3, 3] + (0.004, 0.0, 0.0))
+    assert solver._warm == ("state", 0.5)
+    assert np.allclose(solver._warm_T_base_moe[:3, 3], start[:3, 3] + (0.004, 0.0, 0.0))

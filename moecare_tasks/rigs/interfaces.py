@@ -7,7 +7,7 @@ force guard can reject stale data.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
@@ -202,10 +202,11 @@ class Rig(Protocol):
     limits: SafetyLimits
     safety_events: list[str]
 
-    def step(self, dt_s: float) -> None:
+    def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
         """Advance one control period: a simulated rig integrates `dt_s` of simulated time;
         a real rig waits for the next period. Checks the rig's own safety limits and stops the
-        arm if they are exceeded."""
+        arm if they are exceeded. `beside` (work of the runner's) is run during the step: at
+        the same time as the simulator's solve where it has a process for that, else before."""
         ...
 
     def close(self) -> None:

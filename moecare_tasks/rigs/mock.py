@@ -7,7 +7,7 @@ blank frames. Faults are scripted in MockRigConfig (a force spike, a sensor goin
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -234,7 +234,9 @@ class MockRig:
         self.limits = limits
         self.safety_events: list[str] = []
 
-    def step(self, dt_s: float) -> None:
+    def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
+        if beside is not None:
+            beside()
         self.clock.advance(dt_s)
         self.raw_arm.advance(dt_s)
         self.tendons.advance(dt_s)

@@ -9,6 +9,7 @@ can still retract the arm after, say, a servo fault), and an arm fault refuses e
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -103,14 +104,17 @@ class RealRig:
             raise
         return cls(arm, tendons, camera, limits, clock)
 
-    def step(self, dt_s: float) -> None:
-        """Wait for the next control period of `dt_s`, then run the devices' step and checks.
+    def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
+        """Run `beside`, wait for the next control period of `dt_s`, then run the devices'
+        step and checks.
 
         Raises:
             RigFault: a device fault, the first time it is seen (the arm has been stopped).
         """
         if dt_s <= 0:
             raise ValueError("dt_s must be positive")
+        if beside is not None:
+            beside()
         self._wait(dt_s)
         self.raw_arm.kick()
         self.tendons.step()

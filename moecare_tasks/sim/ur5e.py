@@ -23,17 +23,15 @@ UNWIND_MARGIN_RAD = np.pi / 2
 line along the head turns it into its limit, rad."""
 
 
-def _dh(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
-    """One standard DH link transform, 4x4."""
+def _dh(theta: np.ndarray | float, d: float, a: float, alpha: float) -> np.ndarray:
+    """Standard DH link transforms for joint angles `theta` (any shape S), (*S, 4, 4)."""
+    theta = np.asarray(theta, dtype=float)
     ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
-    return np.array(
-        [
-            [ct, -st * ca, st * sa, a * ct],
-            [st, ct * ca, -ct * sa, a * st],
-            [0.0, sa, ca, d],
-            [0.0, 0.0, 0.0, 1.0],
-        ]
-    )
+    T = np.zeros((*theta.shape, 4, 4))
+    T[..., 0, 0], T[..., 0, 1], T[..., 0, 2], T[..., 0, 3] = ct, -st * ca, st * sa, a * ct
+    T[..., 1, 0], T[..., 1, 1], T[..., 1, 2], T[..., 1, 3] = st, ct * ca, -ct * sa, a * st
+    T[..., 2, 1], T[..., 2, 2], T[..., 2, 3], T[..., 3, 3] = sa, ca, d, 1.0
+    return T
 
 
 def _wrap(angle: np.ndarray | float) -> np.ndarray:
@@ -57,65 +55,80 @@ class UR5e:
         self.joint_limits_rad = np.asarray(limits, dtype=float)
 
     def fk_flange(self, q_rad: np.ndarray) -> np.ndarray:
-        """Flange pose T_base_flange (4x4) for joint angles `q_rad` (6,)."""
-        T = np.eye(4)
+        """Flange poses T_base_flange (..., 4, 4) for joint angles `q_rad` (..., 6)."""
+        q = np.asarray(q_rad, dtype=float)
+        T = np.broadcast_to(np.eye(4), (*q.shape[:-1], 4, 4))
         for i in range(6):
-            T = T @ _dh(q_rad[i], UR5E_D_M[i], UR5E_A_M[i], UR5E_ALPHA_RAD[i])
+            T = T @ _dh(q[..., i], UR5E_D_M[i], UR5E_A_M[i], UR5E_ALPHA_RAD[i])
         return T
 
     def fk(self, q_rad: np.ndarray) -> np.ndarray:
-        """TCP pose T_base_tcp (4x4) for joint angles `q_rad` (6,)."""
+        """TCP poses T_base_tcp (..., 4, 4) for joint angles `q_rad` (..., 6)."""
         return self.fk_flange(q_rad) @ self.T_flange_tcp
 
     def ik_all(self, T_base_tcp: np.ndarray) -> np.ndarray:
-        """All analytic IK solutions (k, 6) in [-pi, pi), k <= 8 (empty when out of reach).
+        """All analytic IK solutions (k, 6) of one pose in [-pi, pi), k <= 8 (empty when out of
+        reach), in branch order (`ik_branches`)."""
+        solutions = self.ik_branches(T_base_tcp)
+        return solutions[~np.isnan(solutions).any(axis=1)]
+
+    def ik_branches(self, T_base_tcp: np.ndarray) -> np.ndarray:
+        """The eight analytic IK branches of each TCP pose (..., 4, 4): (..., 8, 6) joint angles
+        in [-pi, pi), NaN rows where a branch has no solution.
 
         Follows the closed form for the UR geometry (shoulder angle from the wrist centre,
-        wrist angles from the tool orientation, then the planar elbow). At a wrist singularity
+        wrist angles from the tool orientation, then the planar elbow); the branches are the
+        two shoulders, each with two wrists, each with two elbows. At a wrist singularity
         (sin q5 = 0) q6 is set to 0.
         """
         d, a, alpha = UR5E_D_M, UR5E_A_M, UR5E_ALPHA_RAD
-        T06 = T_base_tcp @ np.linalg.inv(self.T_flange_tcp)
-        R, p = T06[:3, :3], T06[:3, 3]
-        p05 = p - d[5] * R[:, 2]
-        r_xy = np.hypot(p05[0], p05[1])
-        if r_xy < abs(d[3]) + 1e-9:
-            return np.zeros((0, 6))
-        phi = np.arctan2(p05[1], p05[0])
-        psi = np.arccos(np.clip(d[3] / r_xy, -1.0, 1.0))
-        solutions = []
-        for q1 in (phi + psi + np.pi / 2, phi - psi + np.pi / 2):
+        T06 = np.asarray(T_base_tcp, dtype=float) @ np.linalg.inv(self.T_flange_tcp)
+        R, p = T06[..., :3, :3], T06[..., :3, 3]
+        p05 = p - d[5] * R[..., :, 2]
+        r_xy = np.hypot(p05[..., 0], p05[..., 1])
+        reach = r_xy >= abs(d[3]) + 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            phi = np.arctan2(p05[..., 1], p05[..., 0])
+            psi = np.arccos(np.clip(d[3] / np.where(reach, r_xy, 1.0), -1.0, 1.0))
+            q1 = np.stack([phi + psi + np.pi / 2, phi - psi + np.pi / 2], axis=-1)  # (..., 2)
             s1, c1 = np.sin(q1), np.cos(q1)
-            c5 = (p[0] * s1 - p[1] * c1 - d[3]) / d[5]
-            if abs(c5) > 1.0 + 1e-9:
-                continue
-            for q5 in (np.arccos(np.clip(c5, -1, 1)), -np.arccos(np.clip(c5, -1, 1))):
-                s5 = np.sin(q5)
-                if abs(s5) < 1e-9:
-                    q6 = 0.0
-                else:
-                    q6 = np.arctan2(
-                        (-R[0, 1] * s1 + R[1, 1] * c1) / s5, (R[0, 0] * s1 - R[1, 0] * c1) / s5
-                    )
-                T01 = _dh(q1, d[0], a[0], alpha[0])
-                T45 = _dh(q5, d[4], a[4], alpha[4])
-                T56 = _dh(q6, d[5], a[5], alpha[5])
-                T14 = np.linalg.inv(T01) @ T06 @ np.linalg.inv(T45 @ T56)
-                x, y = T14[0, 3], T14[1, 3]  # the planar elbow lies in frame 1's x-y plane
-                rho2 = x * x + y * y
-                c3 = (rho2 - a[1] ** 2 - a[2] ** 2) / (2 * a[1] * a[2])
-                if abs(c3) > 1.0 + 1e-9:
-                    continue
-                for q3 in (np.arccos(np.clip(c3, -1, 1)), -np.arccos(np.clip(c3, -1, 1))):
-                    q2 = np.arctan2(y, x) - np.arctan2(a[2] * np.sin(q3), a[1] + a[2] * np.cos(q3))
-                    T12 = _dh(q2, d[1], a[1], alpha[1])
-                    T23 = _dh(q3, d[2], a[2], alpha[2])
-                    T34 = np.linalg.inv(T12 @ T23) @ T14
-                    q4 = np.arctan2(T34[1, 0], T34[0, 0])
-                    solutions.append([q1, q2, q3, q4, q5, q6])
-        if not solutions:
-            return np.zeros((0, 6))
-        return _wrap(np.array(solutions))
+            c5 = (p[..., 0, None] * s1 - p[..., 1, None] * c1 - d[3]) / d[5]
+            wrist = reach[..., None] & (np.abs(c5) <= 1.0 + 1e-9)
+            a5 = np.arccos(np.clip(c5, -1, 1))
+            q5 = np.stack([a5, -a5], axis=-1)  # (..., 2, 2)
+            s5 = np.sin(q5)
+            s1, c1 = s1[..., None], c1[..., None]
+            r = [[R[..., i, j, None, None] for j in range(3)] for i in range(3)]
+            singular = np.abs(s5) < 1e-9
+            safe_s5 = np.where(singular, 1.0, s5)
+            q6 = np.where(
+                singular,
+                0.0,
+                np.arctan2(
+                    (-r[0][1] * s1 + r[1][1] * c1) / safe_s5,
+                    (r[0][0] * s1 - r[1][0] * c1) / safe_s5,
+                ),
+            )
+            q1b = np.broadcast_to(q1[..., None], q5.shape)
+            T01 = _dh(q1b, d[0], a[0], alpha[0])
+            T45, T56 = _dh(q5, d[4], a[4], alpha[4]), _dh(q6, d[5], a[5], alpha[5])
+            T14 = np.linalg.inv(T01) @ T06[..., None, None, :, :] @ np.linalg.inv(T45 @ T56)
+            x, y = T14[..., 0, 3], T14[..., 1, 3]  # the planar elbow lies in frame 1's x-y plane
+            c3 = (x * x + y * y - a[1] ** 2 - a[2] ** 2) / (2 * a[1] * a[2])
+            elbow = wrist[..., None] & (np.abs(c3) <= 1.0 + 1e-9)
+            a3 = np.arccos(np.clip(c3, -1, 1))
+            q3 = np.stack([a3, -a3], axis=-1)  # (..., 2, 2, 2)
+            q2 = np.arctan2(y, x)[..., None] - np.arctan2(
+                a[2] * np.sin(q3), a[1] + a[2] * np.cos(q3)
+            )
+            T12, T23 = _dh(q2, d[1], a[1], alpha[1]), _dh(q3, d[2], a[2], alpha[2])
+            T34 = np.linalg.inv(T12 @ T23) @ T14[..., None, :, :]
+            q4 = np.arctan2(T34[..., 1, 0], T34[..., 0, 0])
+        shape = q3.shape
+        joints = [np.broadcast_to(q[..., None], shape) for q in (q1b, q5, q6)]
+        q = np.stack([joints[0], q2, q3, q4, joints[1], joints[2]], axis=-1)
+        q = np.where(np.broadcast_to(elbow[..., None], shape)[..., None], _wrap(q), np.nan)
+        return q.reshape(*shape[:-3], 8, 6)
 
     def ik(
         self,
@@ -131,25 +144,62 @@ class UR5e:
         Closest is by the squared joint distance, or with `weights` (6,) by the weighted sum
         of the joints' changes (`tcp_levers_m`: the TCP's travel).
         """
+        T = np.asarray(T_base_tcp, dtype=float)
+        branches = self.ik_branches(T)
+        return self._nearest(branches, self._matching(branches, T, tol_m), q_near_rad, weights)
+
+    def ik_along(
+        self, T_base_tcp: np.ndarray, q_start_rad: np.ndarray, tol_m: float = 1e-6
+    ) -> np.ndarray:
+        """The joints `ik` gives at each of the poses (n, 4, 4) in turn, each nearest the
+        solution before it (the first nearest `q_start_rad`): (n, 6), NaN from the first pose
+        without a solution on. One batch of branches for the whole path."""
+        T = np.asarray(T_base_tcp, dtype=float)
+        branches = self.ik_branches(T)
+        matching = self._matching(branches, T[:, None], tol_m)
+        out = np.full((len(T), 6), np.nan)
+        q = np.asarray(q_start_rad, dtype=float)
+        for k in range(len(T)):
+            q = self._nearest(branches[k], matching[k], q, None)
+            if q is None:
+                break
+            out[k] = q
+        return out
+
+    def _matching(self, branches: np.ndarray, T_base_tcp: np.ndarray, tol_m: float) -> np.ndarray:
+        """Which branches (..., 8, 6) reach the poses T_base_tcp (broadcast to (..., 8, 4, 4))
+        by their FK to `tol_m` (`_pose_close`): a check against the closed form's round-off
+        near singularities."""
+        fk = self.fk(np.nan_to_num(branches))
+        position = np.linalg.norm(fk[..., :3, 3] - T_base_tcp[..., :3, 3], axis=-1) < tol_m
+        rotation = np.linalg.norm(fk[..., :3, :3] - T_base_tcp[..., :3, :3], axis=(-2, -1))
+        return position & (rotation < max(tol_m * 100, 1e-6)) & ~np.isnan(branches).any(axis=-1)
+
+    def _nearest(
+        self,
+        branches: np.ndarray,
+        matching: np.ndarray,
+        q_near_rad: np.ndarray,
+        weights: np.ndarray | None,
+    ) -> np.ndarray | None:
+        """Of one pose's branches (8, 6) that match it, the copy (whole turns added, pulled
+        back inside the limits) nearest `q_near_rad`; the earlier branch on ties; None if
+        none lies within the limits."""
         q_near = np.asarray(q_near_rad, dtype=float)
-        candidates = []
-        for q in self.ik_all(T_base_tcp):
-            shifted = q + 2 * np.pi * np.round((q_near - q) / (2 * np.pi))
-            for i in range(6):  # pull back inside the limits if the nearest copy is outside
-                while shifted[i] > self.joint_limits_rad[i]:
-                    shifted[i] -= 2 * np.pi
-                while shifted[i] < -self.joint_limits_rad[i]:
-                    shifted[i] += 2 * np.pi
-            if np.any(np.abs(shifted) > self.joint_limits_rad + 1e-12):
-                continue
-            change = shifted - q_near
-            cost = np.sum(change**2) if weights is None else np.abs(change) @ weights
-            candidates.append((float(cost), len(candidates), shifted))
-        # Cheapest first (the earlier branch on ties): the first whose FK matches is the one.
-        for _, _, shifted in sorted(candidates, key=lambda c: c[:2]):
-            if _pose_close(self.fk(shifted), T_base_tcp, tol_m):
-                return shifted
-        return None
+        q = branches[matching]
+        shifted = q + 2 * np.pi * np.round((q_near - q) / (2 * np.pi))
+        limits = self.joint_limits_rad
+        while np.any(over := shifted > limits):  # the nearest copy outside: pull back in
+            shifted = np.where(over, shifted - 2 * np.pi, shifted)
+        while np.any(under := shifted < -limits):
+            shifted = np.where(under, shifted + 2 * np.pi, shifted)
+        inside = np.all(np.abs(shifted) <= limits + 1e-12, axis=1)
+        if not inside.any():
+            return None
+        shifted = shifted[inside]
+        change = shifted - q_near
+        cost = np.sum(change**2, axis=1) if weights is None else np.abs(change) @ weights
+        return shifted[int(np.argmin(cost))]
 
     def tcp_levers_m(self, q_rad: np.ndarray, rotation_radius_m: float) -> np.ndarray:
         """How far the TCP moves per radian of each joint at `q_rad` (6,): its distance from
@@ -179,11 +229,3 @@ class UR5e:
         """Whether some joint configuration within the limits reaches the TCP pose."""
         q_near = np.zeros(6) if q_near_rad is None else q_near_rad
         return self.ik(T_base_tcp, q_near) is not None
-
-
-def _pose_close(T_a: np.ndarray, T_b: np.ndarray, tol_m: float) -> bool:
-    """Whether two poses agree to `tol_m` in position and `tol_m` (rad-scaled) in rotation."""
-    return bool(
-        np.linalg.norm(T_a[:3, 3] - T_b[:3, 3]) < tol_m
-        and np.linalg.norm(T_a[:3, :3] - T_b[:3, :3]) < max(tol_m * 100, 1e-6)
-    )

@@ -125,17 +125,17 @@ class SimArm:
         """The joints at the end of a line followed from `q_start` (MotionRefused if it
         crosses a singularity or a joint limit)."""
         n = max(2, int(np.ceil(motion.length_m / self.motion_config.path_check_step_m)) + 1)
-        q = q_start
-        for s in np.linspace(0.0, motion.length_m, n)[1:]:
-            q_next = self.kin.ik(motion.pose_at(s), q)
-            jump = np.inf if q_next is None else np.max(np.abs(q_next - q))
-            if jump > self.motion_config.max_joint_step_rad:
-                raise MotionRefused(
-                    "the straight line to the target passes through a singularity or a joint "
-                    f"limit near {np.round(motion.pose_at(s)[:3, 3], 3).tolist()} m"
-                )
-            q = q_next
-        return q
+        poses = motion.poses_at(np.linspace(0.0, motion.length_m, n)[1:])
+        q = self.kin.ik_along(poses, q_start)
+        jumps = np.abs(np.diff(np.vstack([q_start, q]), axis=0)).max(axis=1)
+        refused = ~(jumps <= self.motion_config.max_joint_step_rad)  # NaN: no solution
+        if refused.any():
+            where_m = poses[int(np.argmax(refused)), :3, 3]
+            raise MotionRefused(
+                "the straight line to the target passes through a singularity or a joint "
+                f"limit near {np.round(where_m, 3).tolist()} m"
+            )
+        return q[-1]
 
     def stop(self) -> None:
         if self._motion is not None:
@@ -214,10 +214,17 @@ class _LineMotion:
         self.a_max = max(self.a_max, accel_mps2)
 
     def pose_at(self, s_m: float) -> np.ndarray:
-        f = 1.0 if self.length_m < 1e-12 else min(max(s_m / self.length_m, 0.0), 1.0)
-        T = np.eye(4)
-        T[:3, :3] = self.slerp([f]).as_matrix()[0]
-        T[:3, 3] = self.p0 + f * (self.p1 - self.p0)
+        return self.poses_at(np.array([s_m]))[0]
+
+    def poses_at(self, s_m: np.ndarray) -> np.ndarray:
+        """The TCP poses (n, 4, 4) at path lengths `s_m` (n,), m."""
+        if self.length_m < 1e-12:
+            f = np.ones(len(s_m))
+        else:
+            f = np.clip(np.asarray(s_m, dtype=float) / self.length_m, 0.0, 1.0)
+        T = np.broadcast_to(np.eye(4), (len(f), 4, 4)).copy()
+        T[:, :3, :3] = self.slerp(f).as_matrix()
+        T[:, :3, 3] = self.p0 + f[:, None] * (self.p1 - self.p0)
         return T
 
     def advance(self, dt_s: float) -> bool:
@@ -258,9 +265,9 @@ class _JointMotion(_LineMotion):
     ):
         self.kin, self.q0, self.q1 = kinematics, q0_rad.copy(), q1_rad.copy()
         self.fractions = np.linspace(0.0, 1.0, samples)
-        poses = [kinematics.fk(self.q0 + f * (self.q1 - self.q0)) for f in self.fractions]
-        self.positions_m = np.array([T[:3, 3] for T in poses])
-        rotations = Rotation.from_matrix([T[:3, :3] for T in poses])
+        poses = kinematics.fk(self.q0 + self.fractions[:, None] * (self.q1 - self.q0))
+        self.positions_m = poses[:, :3, 3]
+        rotations = Rotation.from_matrix(poses[:, :3, :3])
         steps = np.maximum(
             np.linalg.norm(np.diff(self.positions_m, axis=0), axis=1),
             (rotations[:-1].inv() * rotations[1:]).magnitude() * rotation_radius_m,

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import dataclasses
+from collections.abc import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
-from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, MoeParams, SolveResult
+from moecare_tasks.moe.moe_model import MoeModel, MoeParams, SolveResult
 from moecare_tasks.rigs.clock import SimClock
 from moecare_tasks.rigs.interfaces import (
     RigFault,
@@ -17,6 +16,8 @@ from moecare_tasks.rigs.safety import SafeArm
 from moecare_tasks.rigs.sim.arm import SimArm
 from moecare_tasks.rigs.sim.camera import FrameState, SimCamera
 from moecare_tasks.rigs.sim.config import SimRigConfig
+from moecare_tasks.rigs.sim.finger_solver import FingerSolver
+from moecare_tasks.rigs.sim.solver_process import SolverProcess
 from moecare_tasks.rigs.sim.tendons import SimTendons
 from moecare_tasks.sim.camera import HairStrands, SceneMesh
 from moecare_tasks.sim.hair_strands import HairTangles, draw_tangles
@@ -29,20 +30,7 @@ from moecare_tasks.sim.variation import Variation, draw_variation
 from moecare_tasks.sim.wrist_sensor import WristSensor
 from perception import poses
 
-GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
-FREE_CLEARANCE_M = 0.003
-"""The free finger shape is reused while every vertex is this far outside the subject's layer."""
-FREE_CELL_M = 0.01
-"""Cell size of the vertex groups the free shape's clearance is bounded over, m."""
-GRAVITY_STEP_M_S2 = 0.05
-"""Gravity in the MOE frame is rounded to this step per axis before the fingers are solved, so
-the free shape is solved again only when the wrist has turned by about 0.3 degrees, not at
-every step of a turn (the whole of gravity sags the fingers by millimetres: the rounding
-moves them by microns), m/s^2."""
 TABLE_RGB = (0.55, 0.42, 0.30)
-CONTINUATION_STEPS = (2, 4, 8)
-"""A solve that fails to converge is tried again in this many pose steps from the last
-converged pose, in turn (each from the furthest pose the one before reached)."""
 
 
 class SimRig:
@@ -56,6 +44,8 @@ class SimRig:
         subject: who sits in front of the robot; the default head when None.
         moe: the MOE as drawn (`AppConfig.moe`), which `config.variation` varies; the default
             MOE when None.
+        solver_process: solve the fingers in a process of their own, so that the work `step`
+            is given to do beside runs at the same time (a pipelined run); `close()` ends it.
 
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
@@ -67,8 +57,7 @@ class SimRig:
         variation: how the simulated MOE differs from its template (`config.variation`; all
             identity when off).
         safety_events: messages of force-ceiling trips.
-        last_solve: convergence figures of the latest finger solve (iterations, residual_n,
-            converged, max_penetration_m).
+        solver: the finger solver (`FingerSolver`, or a `SolverProcess` serving one).
     """
 
     def __init__(
@@ -79,6 +68,7 @@ class SimRig:
         T_tcp_moe: np.ndarray | None = None,
         subject: SubjectConfig | None = None,
         moe: MoeParams | None = None,
+        solver_process: bool = False,
     ):
         self.config, self.limits = config, limits
         moe = MoeParams() if moe is None else moe
@@ -101,10 +91,17 @@ class SimRig:
         variation = draw_variation(config.variation, len(nominal.marker_vertex_ids)) or Variation()
         self.variation = variation
         self._model = MoeModel(variation.moe_params(moe)) if config.variation.enabled else nominal
-        self._tendon_zero_m = variation.tendon_zero_m
         self._tip_ids = _fingertip_ids(self._model.rest_surface_m)
-        self._reach_m = _reach_radius(self._model)
-        self._subject_centre, self._subject_radius = _bounding_sphere(subject)
+        solver = FingerSolver(
+            self._model,
+            subject,
+            self.subject_config.friction_coefficient,
+            variation.tendon_zero_m,
+            config.contact_margin_m,
+        )
+        self.solver: FingerSolver | SolverProcess = (
+            SolverProcess(solver) if solver_process else solver
+        )
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
         sensor.zero()  # the controller tares the sensor at start-up; drift builds up after
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
@@ -126,10 +123,6 @@ class SimRig:
             seed=config.seed,
         )
         self.safety_events: list[str] = []
-        self.last_solve: dict[str, float | bool] = {}
-        self._warm = None
-        self._warm_T_base_moe: np.ndarray | None = None
-        self._free_result: tuple[tuple, SolveResult, _VertexGroups] | None = None
         self._last_result: SolveResult | None = None
         self._last_solve_s = 0.0
         self._hair_episode = 0
@@ -151,30 +144,49 @@ class SimRig:
         self._p_tcp_tip = (self.T_tcp_moe @ tip)[:3]
         self._update(0.0)
 
-    def step(self, dt_s: float) -> None:
+    @property
+    def last_solve(self) -> dict[str, float | bool]:
+        """Convergence figures of the latest finger solve (iterations, residual_n, converged,
+        max_penetration_m, in_contact_range)."""
+        return self.solver.last_solve
+
+    @property
+    def helper_cpu_s(self) -> float:
+        """CPU time of the rig's own processes (the solver's, when it has one), s."""
+        return self.solver.cpu_time_s
+
+    def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
+        """Advance `dt_s` of simulated time; `beside` runs while the fingers are solved."""
         if dt_s <= 0:
             raise ValueError("dt_s must be positive")
         self.clock.advance(dt_s)
         self._raw_arm.advance(dt_s)
         self.tendons.advance(dt_s)
-        self._update(dt_s)
+        self._update(dt_s, beside)
         message = self.arm.watch()
         if message:
             self.safety_events.append(message)
 
     def close(self) -> None:
         self._raw_arm.halt()
+        self.solver.close()
 
-    def _update(self, dt_s: float) -> None:
-        """Solve the fingers at the present pose and tendon state; feed the sensors."""
+    def _update(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
+        """Solve the fingers at the present pose and tendon state (running `beside` in the
+        meantime); feed the sensors."""
         T_base_tcp = self._raw_arm.T
         T_base_moe = T_base_tcp @ self.T_tcp_moe
         now = self.clock.now()
         held = self._last_result
         if held is None or now - self._last_solve_s >= self.config.solve_period_s - 1e-12:
-            result = self._solve(T_base_moe)
+            self.solver.start(T_base_moe, self.tendons.position)
+            if beside is not None:
+                beside()
+            result = self.solver.result()
             self._last_result, self._last_solve_s = result, now
         else:
+            if beside is not None:
+                beside()
             result = held
         # Force and torque the subject applies to the tool: MOE frame -> TCP frame.
         R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
@@ -255,144 +267,6 @@ class SimRig:
             rng = np.random.default_rng([hair.seed, 2, self._hair_episode])
             self._caught_strands = caught_hair_locks(rng, hair, self._model.params)
 
-    def _solve(self, T_base_moe: np.ndarray) -> SolveResult:
-        T_moe_base = poses.invert(T_base_moe)
-        gravity_moe = T_moe_base[:3, :3] @ GRAVITY_BASE_M_S2
-        gravity_moe = GRAVITY_STEP_M_S2 * np.round(gravity_moe / GRAVITY_STEP_M_S2)
-        centre_moe = T_moe_base[:3, :3] @ self._subject_centre + T_moe_base[:3, 3]
-        contact = None
-        if np.linalg.norm(centre_moe) < self._subject_radius + self._reach_m + (
-            self.config.contact_margin_m
-        ):
-            contact = self._contact_at(T_base_moe)
-        key = (tuple(self.tendons.position), tuple(gravity_moe))
-        reuse = self._free_result if self._free_result and self._free_result[0] == key else None
-        if reuse is not None:  # the free shape for these tendons: reuse it while untouched
-            free, groups = reuse[1], reuse[2]
-            distance = None
-            if contact is not None:
-                clear_m = contact.layer_thickness_m + FREE_CLEARANCE_M
-                distance = groups.distances(contact.sdf, free.surface_m, clear_m)
-            if distance is None or distance.min() > clear_m:
-                # The next contact starts from the free shape, not from the last press's.
-                # Its distances are exact where a vertex may be near (`_VertexGroups`).
-                self._warm, self._warm_T_base_moe = free.state, None
-                return (
-                    free
-                    if distance is None
-                    else dataclasses.replace(free, surface_distance_m=distance)
-                )
-        result = self._model.solve(
-            self.tendons.position + self._tendon_zero_m,
-            contact=contact,
-            warm=self._warm,
-            gravity_m_s2=gravity_moe,
-            object_motion=self._subject_motion(self._warm_T_base_moe, T_base_moe),
-        )
-        if not result.converged and contact is not None and self._warm_T_base_moe is not None:
-            result = self._solve_by_continuation(T_base_moe, gravity_moe) or result
-        untouched = contact is None or (
-            result.surface_distance_m.min() > contact.layer_thickness_m + FREE_CLEARANCE_M
-        )
-        if untouched:
-            self._free_result = (key, result, _VertexGroups(result.surface_m, FREE_CELL_M))
-        if result.converged:
-            self._warm, self._warm_T_base_moe = result.state, T_base_moe.copy()
-        self.last_solve = {
-            "converged": result.converged,
-            "iterations": result.iterations,
-            "residual_n": result.residual_n,
-            "max_penetration_m": result.max_penetration_m,
-            "in_contact_range": contact is not None,
-        }
-        return result
-
-    def _contact_at(self, T_base_moe: np.ndarray) -> ContactSpec:
-        """The subject (its field and compliant layer) as the fingers see it from this pose."""
-        subject = self._subject
-        sdf = subject.sdf.moved(poses.compose(poses.invert(T_base_moe), subject.T_base_subject))
-        return ContactSpec(
-            sdf,
-            layer_thickness_m=subject.layer_thickness_m,
-            friction_coefficient=self.subject_config.friction_coefficient,
-        )
-
-    @staticmethod
-    def _subject_motion(T_from: np.ndarray | None, T_to: np.ndarray) -> np.ndarray | None:
-        """The subject's motion in the MOE frame when the MOE moves from pose T_from to T_to
-        (base frame): the friction anchors of a solve at T_from, seen from T_to."""
-        return None if T_from is None else poses.compose(poses.invert(T_to), T_from)
-
-    def _solve_by_continuation(
-        self, T_base_moe: np.ndarray, gravity_moe: np.ndarray
-    ) -> SolveResult | None:
-        """Solve again in smaller pose steps from the last converged pose (a step that is too
-        large for Newton's method from the last shape, e.g. a finger caught on an edge);
-        None if that fails too. Without it the unconverged shape's penalty forces (tens of
-        newtons in the arm bench) reached the sensors. Each finer attempt goes on from the
-        furthest pose a coarser one reached, and a failed continuation leaves that pose and
-        its shape as the next solve's start (a converged shape on the way, nearer than the
-        last step's), so a stuck finger does not solve the same steps again at every step."""
-        start = self._warm_T_base_moe
-        rotations = Slerp([0.0, 1.0], Rotation.from_matrix([start[:3, :3], T_base_moe[:3, :3]]))
-        warm, T_warm, reached = self._warm, start, 0.0
-        for n_steps in CONTINUATION_STEPS:
-            for fraction in np.arange(1, n_steps + 1) / n_steps:
-                if fraction <= reached + 1e-12:
-                    continue
-                T = np.eye(4)
-                T[:3, :3] = rotations([fraction]).as_matrix()[0]
-                T[:3, 3] = start[:3, 3] + fraction * (T_base_moe[:3, 3] - start[:3, 3])
-                result = self._model.solve(
-                    self.tendons.position + self._tendon_zero_m,
-                    contact=self._contact_at(T),
-                    warm=warm,
-                    gravity_m_s2=gravity_moe,
-                    object_motion=self._subject_motion(T_warm, T),
-                )
-                if not result.converged:
-                    break
-                warm, T_warm, reached = result.state, T, fraction
-            if reached >= 1.0:
-                return result
-        self._warm, self._warm_T_base_moe = warm, T_warm.copy()
-        return None
-
-
-class _VertexGroups:
-    """The vertices of a shape grouped in cubic cells, each group's centre and radius, for
-    bounding their distances to a subject from the distances of the centres alone.
-
-    Args:
-        points_m: (N, 3) vertices, m.
-        cell_m: cell size, m.
-    """
-
-    def __init__(self, points_m: np.ndarray, cell_m: float) -> None:
-        _, self.group = np.unique(np.floor(points_m / cell_m), axis=0, return_inverse=True)
-        self.group = self.group.ravel()
-        count = np.bincount(self.group)
-        self.centres_m = np.stack(
-            [np.bincount(self.group, points_m[:, k]) / count for k in range(3)], axis=1
-        )
-        spread = np.linalg.norm(points_m - self.centres_m[self.group], axis=1)
-        self.radii_m = np.zeros(len(count))
-        np.maximum.at(self.radii_m, self.group, spread)
-
-    def distances(self, sdf, points_m: np.ndarray, clear_m: float) -> np.ndarray:
-        """Signed distances of `points_m` (these vertices) to `sdf` where one may be within
-        `clear_m`; elsewhere a lower bound above `clear_m` (its centre's distance less its
-        radius: a distance exact outside the surface changes no faster than the point). So
-        the minimum and whether it exceeds any level up to `clear_m` are those of the
-        distances themselves. Exact everywhere for a distance not known to be exact."""
-        if not getattr(sdf, "exact_outside", False):
-            return sdf(points_m)[0]
-        bound = (sdf(self.centres_m)[0] - self.radii_m)[self.group]
-        near = bound <= clear_m
-        if near.any():
-            bound[near] = sdf(points_m[near])[0]
-        return bound
-
 
 def _normal_force(result: SolveResult) -> np.ndarray:
     """The normal part of the subject's force on the fingers (its friction left out), MOE
@@ -416,20 +290,6 @@ def _fingertip_ids(rest_surface_m: np.ndarray) -> np.ndarray:
     half = len(rest_surface_m) // 2
     tips = np.argmax(rest_surface_m[:half, 2]), half + np.argmax(rest_surface_m[half:, 2])
     return np.array(tips)
-
-
-def _reach_radius(model: MoeModel) -> float:
-    """Largest distance from the MOE origin the fingers can reach, m."""
-    return float(np.linalg.norm(model.rest_surface_m, axis=1).max())
-
-
-def _bounding_sphere(subject) -> tuple[np.ndarray, float]:
-    """Centre (base frame) and radius (m) of a sphere around the subject's bald surface."""
-    v = subject.ground_truth.surface.vertices
-    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    radius = float(np.linalg.norm(v - centre, axis=1).max()) + subject.layer_thickness_m
-    T = subject.T_base_subject
-    return T[:3, :3] @ centre + T[:3, 3], radius
 
 
 def _scene_meshes(subject, table: bool) -> list[SceneMesh]:
