@@ -964,9 +964,9 @@ class _Press:
     x0s: list[np.ndarray | None]
     extras: list[list]
     forces: _ObjectForces
-    contact: ContactSpec | None = None
-    references: list[tuple | None] = field(default_factory=lambda: [None, None])
-    anchors: list[tuple | None] = field(default_factory=lambda: [None, None])
+    contact: ContactSpec
+    references: list[tuple | None]
+    anchors: list[tuple | None]
 
 
 @dataclass(frozen=True)

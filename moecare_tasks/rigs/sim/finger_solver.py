@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult, SolveState
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
 from perception import poses
 
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
@@ -22,10 +22,6 @@ GRAVITY_STEP_M_S2 = 0.05
 the free shape is solved again only when the wrist has turned by about 0.3 degrees, not at
 every step of a turn (the whole of gravity sags the fingers by millimetres: the rounding
 moves them by microns), m/s^2."""
-PREDICTION_MAX_RATIO = 1.5
-"""In contact the next solve starts from the last shape moved on by its last change, in
-proportion to the MOE's travel since against its travel over that change, at most this
-many times that change (0: from the last shape itself)."""
 CONTINUATION_STEPS = (2, 4, 8)
 """A solve that fails to converge is tried again in this many pose steps from the last
 converged pose, in turn (each from the furthest pose the one before reached)."""
@@ -75,7 +71,6 @@ class FingerSolver:
         self._warm = None
         self._warm_T_base_moe: np.ndarray | None = None
         self._free_result: tuple[tuple, SolveResult, _VertexGroups] | None = None
-        self._before: tuple[SolveState, np.ndarray] | None = None
         self._asked: tuple[np.ndarray, np.ndarray] | None = None
         self.last_solve: dict[str, float | bool] = {}
 
@@ -123,7 +118,7 @@ class FingerSolver:
         result = self._model.solve(
             tendon_m + self._tendon_zero_m,
             contact=contact,
-            warm=self._predicted(T_base_moe),
+            warm=self._warm,
             gravity_m_s2=gravity_moe,
             object_motion=_subject_motion(self._warm_T_base_moe, T_base_moe),
         )
@@ -135,9 +130,6 @@ class FingerSolver:
         if untouched:
             self._free_result = (key, result, _VertexGroups(result.surface_m, FREE_CELL_M))
         if result.converged:
-            pressed = self._warm is not None and self._warm.normal_force_n is not None
-            last = (self._warm, self._warm_T_base_moe)
-            self._before = last if pressed and last[1] is not None else None
             self._warm, self._warm_T_base_moe = result.state, T_base_moe.copy()
         self.last_solve = {
             "converged": result.converged,
@@ -147,23 +139,6 @@ class FingerSolver:
             "in_contact_range": contact is not None,
         }
         return result
-
-    def _predicted(self, T_base_moe: np.ndarray) -> SolveState | None:
-        """The warm start at MOE pose `T_base_moe`: along a press or a stroke (the last two
-        solves pressed, with the same tendons) the last shape moved on by its last change
-        (`PREDICTION_MAX_RATIO`), which saves Newton steps; else the last shape."""
-        warm, before = self._warm, self._before
-        if before is None or warm is None or warm.normal_force_n is None:
-            return warm
-        state, T_before = before
-        if not np.array_equal(state.tendon_displacement_m, warm.tendon_displacement_m):
-            return warm
-        T_warm = self._warm_T_base_moe
-        last_m = np.linalg.norm(T_warm[:3, 3] - T_before[:3, 3])
-        if last_m < 1e-7:
-            return warm
-        now_m = np.linalg.norm(T_base_moe[:3, 3] - T_warm[:3, 3])
-        return warm.extrapolated(state, min(now_m / last_m, PREDICTION_MAX_RATIO))
 
     def _contact_at(self, T_base_moe: np.ndarray) -> ContactSpec:
         """The subject (its field and compliant layer) as the fingers see it from this pose."""
