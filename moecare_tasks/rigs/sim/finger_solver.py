@@ -48,12 +48,6 @@ class FingerSolver:
 
     cpu_time_s = 0.0
 
-    @property
-    def helper_cpu_s(self) -> float:
-        """CPU time of the model's press executor (another process), s; 0 without one."""
-        executor = self._model.press_executor
-        return getattr(executor, "cpu_time_s", 0.0) if executor is not None else 0.0
-
     def __init__(
         self,
         model: MoeModel,

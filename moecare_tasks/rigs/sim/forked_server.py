@@ -1,5 +1,5 @@
 """A forked process that answers requests one at a time, for the simulated rig's solves that
-run beside other work (`SolverProcess`, the second finger's presses)."""
+run beside other work (`SolverProcess`)."""
 
 from __future__ import annotations
 

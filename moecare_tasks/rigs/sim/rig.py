@@ -17,7 +17,6 @@ from moecare_tasks.rigs.sim.arm import SimArm
 from moecare_tasks.rigs.sim.camera import FrameState, SimCamera
 from moecare_tasks.rigs.sim.config import SimRigConfig
 from moecare_tasks.rigs.sim.finger_solver import FingerSolver
-from moecare_tasks.rigs.sim.forked_server import ForkedServer
 from moecare_tasks.rigs.sim.solver_process import SolverProcess
 from moecare_tasks.rigs.sim.tendons import SimTendons
 from moecare_tasks.sim.camera import HairStrands, SceneMesh
@@ -46,8 +45,7 @@ class SimRig:
         moe: the MOE as drawn (`AppConfig.moe`), which `config.variation` varies; the default
             MOE when None.
         solver_process: solve the fingers in a process of their own, so that the work `step`
-            is given to do beside runs at the same time (a pipelined run), and the second
-            finger's presses in another beside it; `close()` ends them.
+            is given to do beside runs at the same time (a pipelined run); `close()` ends it.
 
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
@@ -101,14 +99,9 @@ class SimRig:
             variation.tendon_zero_m,
             config.contact_margin_m,
         )
-        self.solver: FingerSolver | SolverProcess = solver
-        self._press_server: ForkedServer | None = None
-        if solver_process:
-            # Forked first, so that the solver's process, forked next, talks to it.
-            self._press_server = ForkedServer(self._model.press_finger, "second finger's press")
-            self._model.press_executor = self._press_server
-            self.solver = SolverProcess(solver)
-            self._model.press_executor = None  # the solver's process presses; this one not
+        self.solver: FingerSolver | SolverProcess = (
+            SolverProcess(solver) if solver_process else solver
+        )
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
         sensor.zero()  # the controller tares the sensor at start-up; drift builds up after
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
@@ -159,7 +152,7 @@ class SimRig:
 
     @property
     def helper_cpu_s(self) -> float:
-        """CPU time of the rig's own processes (the solvers', when it has them), s."""
+        """CPU time of the rig's own processes (the solver's, when it has one), s."""
         return self.solver.cpu_time_s
 
     def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
@@ -177,8 +170,6 @@ class SimRig:
     def close(self) -> None:
         self._raw_arm.halt()
         self.solver.close()
-        if self._press_server is not None:
-            self._press_server.close()
 
     def _update(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
         """Solve the fingers at the present pose and tendon state (running `beside` in the
