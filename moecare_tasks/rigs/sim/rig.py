@@ -177,17 +177,16 @@ class SimRig:
         T_base_tcp = self._raw_arm.T
         T_base_moe = T_base_tcp @ self.T_tcp_moe
         now = self.clock.now()
-        held = self._last_result
-        if held is None or now - self._last_solve_s >= self.config.solve_period_s - 1e-12:
+        due = self._last_result is None or (
+            now - self._last_solve_s >= self.config.solve_period_s - 1e-12
+        )
+        if due:
             self.solver.start(T_base_moe, self.tendons.position)
-            if beside is not None:
-                beside()
-            result = self.solver.result()
-            self._last_result, self._last_solve_s = result, now
-        else:
-            if beside is not None:
-                beside()
-            result = held
+        if beside is not None:
+            beside()
+        if due:
+            self._last_result, self._last_solve_s = self.solver.result(), now
+        result = self._last_result
         # Force and torque the subject applies to the tool: MOE frame -> TCP frame.
         R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
         force_tcp = R_tcp_moe @ result.net_force_n
