@@ -24,6 +24,9 @@ def may_come_within(distances_m: np.ndarray, moved_m, within_m: float) -> np.nda
     return np.flatnonzero(distances_m - SDF_LIPSCHITZ * np.asarray(moved_m) < within_m)
 
 
+REFERENCE_MOVE_M = 0.005
+"""SdfContact's reference moves to the points once they are this far from it, m."""
+
 MAX_SPLIT_PAIRS = 48
 """The fingers' contact gives the solver its Hessian as low-rank columns up to this many
 touching vertex-triangle pairs (each a column the banded solve adds by the Woodbury identity)."""
@@ -109,6 +112,10 @@ class SdfContact:
     layer stiffens progressively from zero at its outer surface to k_layer when fully
     compressed. The Hessian is the Gauss-Newton one (a P'' n n^T, ignoring the object's
     curvature), which is positive semi-definite.
+
+    ``reference``: points (P, 3) and lower bounds of their distances (P,), where the field
+    was looked at already: only the points that may have come within reach of the penalty
+    since are queried. ``exact_within_m``: `distances` are exact up to this, m.
     """
 
     def __init__(
@@ -121,6 +128,7 @@ class SdfContact:
         layer_stiffness_pa_m: float = 0.0,
         onset_m: float = 0.0,
         reference: tuple[np.ndarray, np.ndarray] | None = None,
+        exact_within_m: float = np.inf,
     ):
         self.embed = embed
         self._embed_T, self._point_nodes, self._point_weights = _embedding(embed)
@@ -131,8 +139,7 @@ class SdfContact:
         self.k_layer = layer_stiffness_pa_m if layer_thickness_m > 0 else 0.0
         self.onset = onset_m
         self._reach = max(self.h, onset_m)
-        # Where the distances are known already (points (P, 3), their distances (P,)): the
-        # first evaluation near them looks only where the penalty can act (_distances).
+        self.exact_within_m = exact_within_m
         self._ref_points, self._ref_d = reference if reference is not None else (None, None)
         self._last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
@@ -141,10 +148,12 @@ class SdfContact:
 
     def _distances(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances and normals at points y, evaluating the SDF only where the penalty
-        can act: a point that was d_ref away at the reference positions and has moved by u is
-        at least d_ref - SDF_LIPSCHITZ u away, so points further than that get d = inf and no
-        force. Exact, and cheap for mesh objects far from most of the finger. The last points'
-        answer is kept: the solver asks again at the step its line search accepted."""
+        can act: a point that was at least d_ref away at the reference positions and has moved
+        by u is at least d_ref - SDF_LIPSCHITZ u away, so points further than that get d = inf
+        and no force. Exact, and cheap for mesh objects far from most of the finger. Once the
+        points have moved more than REFERENCE_MOVE_M, they are the reference: the distances
+        looked up there and the others' bounds. The last points' answer is kept: the solver
+        asks again at the step its line search accepted."""
         last = self._last
         if last is not None and np.array_equal(last[0], y):
             return last[1], last[2]
@@ -155,18 +164,36 @@ class SdfContact:
         return d, n
 
     def _evaluated(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        moved = (
-            np.linalg.norm(y - self._ref_points, axis=1) if self._ref_points is not None else None
-        )
-        if moved is None or moved.max() > 0.005:
+        if self._ref_points is None:
             d, n = self.sdf(y)
             self._ref_points, self._ref_d = y.copy(), d
             return d, n
+        moved = np.linalg.norm(y - self._ref_points, axis=1)
         near = may_come_within(self._ref_d, moved, self._reach + 0.001)
         d = np.full(len(y), np.inf)
         n = np.zeros_like(y)
         if len(near):
             d[near], n[near] = self.sdf(y[near])
+        if moved.max() > REFERENCE_MOVE_M:
+            bound = self._ref_d - SDF_LIPSCHITZ * moved
+            bound[near] = d[near]
+            self._ref_points, self._ref_d = y.copy(), bound
+        return d, n
+
+    def distances(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances (P,) of the points at nodes x, exact up to ``exact_within_m`` and
+        lower bounds above it beyond, and their normals (P, 3; zero where bounded)."""
+        y = self.points(x)
+        d, n = self._distances(y)
+        far = np.flatnonzero(np.isinf(d))
+        if len(far) == 0:
+            return d, n
+        d, n = d.copy(), n.copy()
+        moved = np.linalg.norm(y[far] - self._ref_points[far], axis=1)
+        d[far] = self._ref_d[far] - SDF_LIPSCHITZ * moved
+        look = far[d[far] <= self.exact_within_m]
+        if len(look):
+            d[look], n[look] = self.sdf(y[look])
         return d, n
 
     def _pressure_terms(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -183,8 +210,9 @@ class SdfContact:
         return float(np.dot(self.area, e))
 
     def point_forces(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Signed distances (P,) and forces on the points from the object (P, 3), N."""
-        d, n = self.sdf(self.points(x))
+        """Signed distances (P,) as `distances` gives them and forces on the points from the
+        object (P, 3), N."""
+        d, n = self.distances(x)
         _, de, _ = self._pressure_terms(d)
         return d, -(self.area * de)[:, None] * n
 

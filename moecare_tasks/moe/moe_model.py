@@ -40,6 +40,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from moecare_tasks.moe.contact_terms import LaggedFriction, SdfContact, SurfaceContact
+from moecare_tasks.moe.distance_bounds import VertexGroups
 from moecare_tasks.moe.fem import (
     Cable,
     Gravity,
@@ -171,12 +172,17 @@ class ContactSpec:
         friction_coefficient: Coulomb friction of the fingers on the object (0: frictionless).
             Friction is lagged: it acts from the second solve of a contact on, against the
             slip since the warm state's solve (see MoeModel.solve's ``object_motion``).
+        exact_distance_m: the solve's surface distances are exact up to this (or up to the
+            contact labels' reach, if that is farther) and lower bounds beyond it, which
+            spares the field's queries far from the object; inf: exact everywhere (the
+            dataset's labels), m.
     """
 
     sdf: SdfFunction
     layer_thickness_m: float = 0.0
     layer_stiffness_pa_m: float = 2e6
     friction_coefficient: float = 0.0
+    exact_distance_m: float = np.inf
 
 
 @dataclass(frozen=True)
@@ -215,7 +221,8 @@ class SolveResult:
     Attributes:
         surface_m: (V, 3) fine-surface vertices (finger 0 first).
         contact_label: (V,) bool, see the module docstring.
-        surface_distance_m: (V,) signed distance of each vertex to the object (inf without one).
+        surface_distance_m: (V,) signed distance of each vertex to the object (inf without one;
+            a lower bound beyond the contact's ``exact_distance_m``).
         contact_force_n: (V, 3) force the object applies at each vertex, N.
         net_force_n, net_torque_nm: (3,) total contact force on the MOE and its torque about the
             MOE origin.
@@ -729,9 +736,10 @@ class MoeModel:
         dists = [np.full(nv, np.inf), np.full(nv, np.inf)]
         if contact is None:
             return terms, dists
+        exact_m = max(contact.exact_distance_m, h + self.params.label_tolerance_m)
         for k, finger in enumerate(self.fingers):
             surface = finger.surface(free[k].nodes)
-            dists[k], _ = contact.sdf(surface)
+            dists[k] = VertexGroups(surface).distances(contact.sdf, surface, exact_m)
             if np.min(dists[k]) < max(h, self.params.contact_onset_m):
                 terms[k] = SdfContact(
                     finger.surface_embed,
@@ -742,6 +750,7 @@ class MoeModel:
                     contact.layer_stiffness_pa_m,
                     self.params.contact_onset_m,
                     reference=(surface, dists[k]),
+                    exact_within_m=exact_m,
                 )
         return terms, dists
 

@@ -9,14 +9,18 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from moecare_tasks.moe.distance_bounds import VertexGroups
 from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, SolveResult
 from perception import poses
 
 GRAVITY_BASE_M_S2 = np.array([0.0, 0.0, -9.81])
 FREE_CLEARANCE_M = 0.003
 """The free finger shape is reused while every vertex is this far outside the subject's layer."""
-FREE_CELL_M = 0.01
-"""Cell size of the vertex groups the free shape's clearance is bounded over, m."""
+EXACT_BEYOND_LAYER_M = 0.01
+"""The fingers' distances to the subject are exact up to this far outside its layer, lower
+bounds beyond (`ContactSpec.exact_distance_m`): the rig's uses of them (contact labels, the
+free shape's clearance, the hair's catch, the sleeve's clearance while it is pulled) look
+nearer, m."""
 GRAVITY_STEP_M_S2 = 0.05
 """Gravity in the MOE frame is rounded to this step per axis before the fingers are solved, so
 the free shape is solved again only when the wrist has turned by about 0.3 degrees, not at
@@ -60,11 +64,12 @@ class FingerSolver:
         self._friction = friction_coefficient
         self._tendon_zero_m = np.asarray(tendon_zero_m, dtype=float)
         self._margin_m = contact_margin_m
+        self._exact_m = subject.layer_thickness_m + EXACT_BEYOND_LAYER_M
         self._reach_m = float(np.linalg.norm(model.rest_surface_m, axis=1).max())
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         self._warm = None
         self._warm_T_base_moe: np.ndarray | None = None
-        self._free_result: tuple[tuple, SolveResult, _VertexGroups] | None = None
+        self._free_result: tuple[tuple, SolveResult, VertexGroups] | None = None
         self._asked: tuple[np.ndarray, np.ndarray] | None = None
         self.last_solve: dict[str, float | bool] = {}
 
@@ -97,12 +102,12 @@ class FingerSolver:
         if reuse is not None:  # the free shape for these tendons: reuse it while untouched
             free, groups = reuse[1], reuse[2]
             distance = None
+            clear_m = self._subject.layer_thickness_m + FREE_CLEARANCE_M
             if contact is not None:
-                clear_m = contact.layer_thickness_m + FREE_CLEARANCE_M
-                distance = groups.distances(contact.sdf, free.surface_m, clear_m)
+                distance = groups.distances(contact.sdf, free.surface_m, self._exact_m)
             if distance is None or distance.min() > clear_m:
                 # The next contact starts from the free shape, not from the last press's.
-                # Its distances are exact where a vertex may be near (`_VertexGroups`).
+                # Its distances are exact where a vertex may be near (`VertexGroups`).
                 self._warm, self._warm_T_base_moe = free.state, None
                 return (
                     free
@@ -122,7 +127,7 @@ class FingerSolver:
             result.surface_distance_m.min() > contact.layer_thickness_m + FREE_CLEARANCE_M
         )
         if untouched:
-            self._free_result = (key, result, _VertexGroups(result.surface_m, FREE_CELL_M))
+            self._free_result = (key, result, VertexGroups(result.surface_m))
         if result.converged:
             self._warm, self._warm_T_base_moe = result.state, T_base_moe.copy()
         self.last_solve = {
@@ -142,6 +147,7 @@ class FingerSolver:
             sdf,
             layer_thickness_m=subject.layer_thickness_m,
             friction_coefficient=self._friction,
+            exact_distance_m=self._exact_m,
         )
 
     def _solve_by_continuation(
@@ -193,38 +199,3 @@ def _bounding_sphere(subject) -> tuple[np.ndarray, float]:
     radius = float(np.linalg.norm(v - centre, axis=1).max()) + subject.layer_thickness_m
     T = subject.T_base_subject
     return T[:3, :3] @ centre + T[:3, 3], radius
-
-
-class _VertexGroups:
-    """The vertices of a shape grouped in cubic cells, each group's centre and radius, for
-    bounding their distances to a subject from the distances of the centres alone.
-
-    Args:
-        points_m: (N, 3) vertices, m.
-        cell_m: cell size, m.
-    """
-
-    def __init__(self, points_m: np.ndarray, cell_m: float) -> None:
-        _, self.group = np.unique(np.floor(points_m / cell_m), axis=0, return_inverse=True)
-        self.group = self.group.ravel()
-        count = np.bincount(self.group)
-        self.centres_m = np.stack(
-            [np.bincount(self.group, points_m[:, k]) / count for k in range(3)], axis=1
-        )
-        spread = np.linalg.norm(points_m - self.centres_m[self.group], axis=1)
-        self.radii_m = np.zeros(len(count))
-        np.maximum.at(self.radii_m, self.group, spread)
-
-    def distances(self, sdf, points_m: np.ndarray, clear_m: float) -> np.ndarray:
-        """Signed distances of `points_m` (these vertices) to `sdf` where one may be within
-        `clear_m`; elsewhere a lower bound above `clear_m` (its centre's distance less its
-        radius: a distance exact outside the surface changes no faster than the point). So
-        the minimum and whether it exceeds any level up to `clear_m` are those of the
-        distances themselves. Exact everywhere for a distance not known to be exact."""
-        if not getattr(sdf, "exact_outside", False):
-            return sdf(points_m)[0]
-        bound = (sdf(self.centres_m)[0] - self.radii_m)[self.group]
-        near = bound <= clear_m
-        if near.any():
-            bound[near] = sdf(points_m[near])[0]
-        return bound
