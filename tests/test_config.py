@@ -98,6 +98,16 @@ MALFORMED = [
         None,
     ),
     (
+        "a solve tolerance that is no force",
+        """
+        sim:
+          solve_tolerance_n: 0
+        """,
+        2,
+        "solve_tolerance_n must be > 0 N",
+        None,
+    ),
+    (
         "a section that is not a mapping",
         """
         rig: mock

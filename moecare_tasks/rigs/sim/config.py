@@ -67,6 +67,10 @@ class SimRigConfig:
             the fingers can reach, m.
         solve_period_s: re-solve the fingers at most this often, s (0 = every control step);
             between solves the shape and true wrench hold. Trades fidelity for speed.
+        solve_tolerance_n: the fingers' equilibrium at each step is converged when no node's
+            force imbalance exceeds this, N: three times the dataset's (`NewtonParams`),
+            which spares a Newton iteration in most contact steps and moves the fingers by
+            microns (docs/simulator.md).
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
         variation: how the simulated MOE differs from the template perception fits (fingers,
@@ -89,6 +93,11 @@ class SimRigConfig:
     servos: ServoConfig = field(default_factory=ServoConfig)
     contact_margin_m: float = 0.02
     solve_period_s: float = 0.0
+    solve_tolerance_n: float = 3e-4
     table: bool = True
     sleeve: SleeveConfig = field(default_factory=SleeveConfig)
     variation: VariationConfig = field(default_factory=VariationConfig)
+
+    def __post_init__(self) -> None:
+        if not self.solve_tolerance_n > 0:
+            raise ValueError("solve_tolerance_n must be > 0 N")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -87,6 +88,7 @@ class SimRig:
         subject = build_subject(self.subject_config)
         self._subject = subject
         self.ground_truth = subject.ground_truth
+        moe = _with_tolerance(moe, config)
         nominal = MoeModel(moe)
         variation = draw_variation(config.variation, len(nominal.marker_vertex_ids)) or Variation()
         self.variation = variation
@@ -265,6 +267,13 @@ class SimRig:
             hair = self.subject_config
             rng = np.random.default_rng([hair.seed, 2, self._hair_episode])
             self._caught_strands = caught_hair_locks(rng, hair, self._model.params)
+
+
+def _with_tolerance(moe: MoeParams, config: SimRigConfig) -> MoeParams:
+    """The MOE solved to the rig's tolerance (`SimRigConfig.solve_tolerance_n`)."""
+    tolerance = config.solve_tolerance_n
+    newton = dataclasses.replace(moe.newton, tolerance_n=tolerance, stall_tolerance_n=tolerance)
+    return dataclasses.replace(moe, newton=newton)
 
 
 def _normal_force(result: SolveResult) -> np.ndarray:
