@@ -20,8 +20,12 @@ class VertexGroups:
     """
 
     def __init__(self, points_m: np.ndarray, cell_m: float = CELL_M) -> None:
-        _, self.group = np.unique(np.floor(points_m / cell_m), axis=0, return_inverse=True)
-        self.group = self.group.ravel()
+        cells = np.floor(points_m / cell_m).astype(np.int64)
+        cells -= cells.min(axis=0)
+        size = cells.max(axis=0) + 1
+        # One key per cell, in the order of its (x, y, z) index: a 1-D unique is much faster.
+        key = (cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2]
+        _, self.group = np.unique(key, return_inverse=True)
         count = np.bincount(self.group)
         self.centres_m = np.stack(
             [np.bincount(self.group, points_m[:, k]) / count for k in range(3)], axis=1
