@@ -68,9 +68,10 @@ class SimRigConfig:
         solve_period_s: re-solve the fingers at most this often, s (0 = every control step);
             between solves the shape and true wrench hold. Trades fidelity for speed.
         solve_tolerance_n: the fingers' equilibrium at each step is converged when no node's
-            force imbalance exceeds this, N: three times the dataset's (`NewtonParams`),
-            which spares a Newton iteration in most contact steps and moves the fingers by
-            microns (docs/simulator.md).
+            force imbalance exceeds this, N (the dataset's, `NewtonParams`). 3e-4 spares a
+            Newton iteration in most contact steps and moves the fingers by microns, but the
+            runs then take other paths and the surface bench's maps came out worse in both
+            looser settings tried (docs/simulator.md), so it is not the default.
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
         variation: how the simulated MOE differs from the template perception fits (fingers,
@@ -93,7 +94,7 @@ class SimRigConfig:
     servos: ServoConfig = field(default_factory=ServoConfig)
     contact_margin_m: float = 0.02
     solve_period_s: float = 0.0
-    solve_tolerance_n: float = 3e-4
+    solve_tolerance_n: float = 1e-4
     table: bool = True
     sleeve: SleeveConfig = field(default_factory=SleeveConfig)
     variation: VariationConfig = field(default_factory=VariationConfig)
