@@ -45,6 +45,7 @@ def test_distances_without_an_exact_field_are_exact():
     points = np.random.default_rng(0).uniform(-0.2, 0.2, (500, 3))
     groups = VertexGroups(points)
     assert np.array_equal(groups.distances(field, points, 0.005), field(points)[0])
+    assert np.array_equal(VertexGroups.distances_of(field, points, 0.005), field(points)[0])
 
 
 def test_a_press_with_far_distances_bounded_is_the_exact_press():

@@ -34,6 +34,14 @@ class VertexGroups:
         self.radii_m = np.zeros(len(count))
         np.maximum.at(self.radii_m, self.group, spread)
 
+    @classmethod
+    def distances_of(cls, sdf, points_m: np.ndarray, exact_within_m: float) -> np.ndarray:
+        """`distances` of vertices grouped for this one query (none grouped where every
+        distance is to be exact)."""
+        if not _bounds_apply(sdf, exact_within_m):
+            return sdf(points_m)[0]
+        return cls(points_m).distances(sdf, points_m, exact_within_m)
+
     def distances(self, sdf, points_m: np.ndarray, exact_within_m: float) -> np.ndarray:
         """Signed distances of `points_m` (these vertices) to `sdf` where one may be within
         `exact_within_m`; elsewhere a lower bound above it (its centre's distance less its
@@ -41,10 +49,16 @@ class VertexGroups:
         the minimum and whether it exceeds any level up to `exact_within_m` are those of the
         distances themselves. Exact everywhere for a field not known to be exact or an
         infinite `exact_within_m`."""
-        if not getattr(sdf, "exact_outside", False) or not np.isfinite(exact_within_m):
+        if not _bounds_apply(sdf, exact_within_m):
             return sdf(points_m)[0]
         bound = (sdf(self.centres_m)[0] - self.radii_m)[self.group]
         near = bound <= exact_within_m
         if near.any():
             bound[near] = sdf(points_m[near])[0]
         return bound
+
+
+def _bounds_apply(sdf, exact_within_m: float) -> bool:
+    """Whether far distances may be bounded: a field exact outside its surface, and a finite
+    distance up to which they must be exact."""
+    return bool(getattr(sdf, "exact_outside", False)) and bool(np.isfinite(exact_within_m))

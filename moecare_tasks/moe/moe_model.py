@@ -739,7 +739,7 @@ class MoeModel:
         exact_m = max(contact.exact_distance_m, h + self.params.label_tolerance_m)
         for k, finger in enumerate(self.fingers):
             surface = finger.surface(free[k].nodes)
-            dists[k] = VertexGroups(surface).distances(contact.sdf, surface, exact_m)
+            dists[k] = VertexGroups.distances_of(contact.sdf, surface, exact_m)
             if np.min(dists[k]) < max(h, self.params.contact_onset_m):
                 terms[k] = SdfContact(
                     finger.surface_embed,

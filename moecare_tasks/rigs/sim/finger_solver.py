@@ -65,6 +65,7 @@ class FingerSolver:
         self._tendon_zero_m = np.asarray(tendon_zero_m, dtype=float)
         self._margin_m = contact_margin_m
         self._exact_m = subject.layer_thickness_m + EXACT_BEYOND_LAYER_M
+        self._clear_m = subject.layer_thickness_m + FREE_CLEARANCE_M
         self._reach_m = float(np.linalg.norm(model.rest_surface_m, axis=1).max())
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         self._warm = None
@@ -102,10 +103,9 @@ class FingerSolver:
         if reuse is not None:  # the free shape for these tendons: reuse it while untouched
             free, groups = reuse[1], reuse[2]
             distance = None
-            clear_m = self._subject.layer_thickness_m + FREE_CLEARANCE_M
             if contact is not None:
                 distance = groups.distances(contact.sdf, free.surface_m, self._exact_m)
-            if distance is None or distance.min() > clear_m:
+            if distance is None or distance.min() > self._clear_m:
                 # The next contact starts from the free shape, not from the last press's.
                 # Its distances are exact where a vertex may be near (`VertexGroups`).
                 self._warm, self._warm_T_base_moe = free.state, None
@@ -123,9 +123,7 @@ class FingerSolver:
         )
         if not result.converged and contact is not None and self._warm_T_base_moe is not None:
             result = self._solve_by_continuation(T_base_moe, tendon_m, gravity_moe) or result
-        untouched = contact is None or (
-            result.surface_distance_m.min() > contact.layer_thickness_m + FREE_CLEARANCE_M
-        )
+        untouched = contact is None or (result.surface_distance_m.min() > self._clear_m)
         if untouched:
             self._free_result = (key, result, VertexGroups(result.surface_m))
         if result.converged:
