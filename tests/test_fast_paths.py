@@ -94,6 +94,8 @@ def test_mesh_sdf_is_open3d_signed_distance():
     )
     query = o3d.core.Tensor(points.astype(np.float32))
     expected = scene.compute_signed_distance(query, nthreads=1, nsamples=3).numpy()
-    assert np.array_equal(d, expected.astype(float))
+    # open3d's distances are float32; MeshSdf's are float64 on the feature open3d finds.
+    np.testing.assert_allclose(d, expected.astype(float), rtol=0, atol=1e-7)
+    np.testing.assert_array_equal(np.sign(d), np.sign(expected))
     assert (d < 0).any() and (d > 0).any()
     assert np.allclose(np.linalg.norm(normals, axis=1), 1.0)

@@ -65,3 +65,26 @@ def test_pseudonormals_of_a_cube_are_its_corner_and_edge_diagonals():
             np.testing.assert_allclose(
                 normal / np.linalg.norm(normal), midpoint / np.linalg.norm(midpoint), atol=1e-12
             )
+
+
+def test_distances_are_float64_exact_and_smooth():
+    """Distances match float64 closest points (brute force over the triangles), and a move of
+    a nanometre changes them by the normal's share of it (float32 closest points change in
+    steps of about 1e-8 m)."""
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    rng = np.random.default_rng(7)
+    points = sphere.sample(200, seed=7) + rng.normal(0.0, 0.003, (200, 3))
+    pose = np.eye(4)
+    pose[:3, 3] = (0.3, -0.2, 0.4)  # float32 steps grow with the coordinates
+    sdf = shapes.MeshSdf(sphere.vertices, sphere.faces, pose=pose)
+    d, n = sdf(points + pose[:3, 3])
+    triangles = np.tile(sphere.triangles, (len(points), 1, 1))
+    closest = trimesh.triangles.closest_point(triangles, np.repeat(points, len(sphere.faces), 0))
+    gaps = np.linalg.norm(np.repeat(points, len(sphere.faces), 0) - closest, axis=1)
+    np.testing.assert_allclose(np.abs(d), gaps.reshape(len(points), -1).min(axis=1), atol=1e-13)
+    direction = rng.normal(size=(200, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    step = 1e-9
+    moved, _ = sdf(points + pose[:3, 3] + step * direction)
+    slope = np.einsum("pi,pi->p", n, direction)
+    np.testing.assert_allclose((moved - d) / step, slope, atol=1e-3)

@@ -203,13 +203,18 @@ def _edges(faces_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
     return edge, count
 
 
+def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit outward normals (F, 3) of counter-clockwise triangles."""
+    corners = vertices[faces]
+    return _unit(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
+
+
 def _pseudonormals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Angle-weighted vertex pseudonormals (V, 3) and each face's edge pseudonormals (F, 3, 3):
     the sum of the two adjacent face normals across the edge opposite each corner (a boundary
     edge has its face's own). Not unit: only their direction is used."""
     corners = vertices[faces]
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    face_n = _unit(cross)
+    face_n = _face_normals(vertices, faces)
     vertex_n = np.zeros_like(vertices)
     for i in range(3):
         a = _unit(corners[:, (i + 1) % 3] - corners[:, i])
@@ -228,7 +233,10 @@ class MeshSdf:
     """Closed triangle mesh (metres) through open3d's RaycastingScene: distance to the closest
     point, signed by the angle-weighted pseudonormal of the feature (face, edge or vertex) it
     lies on (Baerentzen and Aanaes 2005: exact on a closed, consistently oriented mesh);
-    normal from the closest point (the face normal on the surface itself).
+    normal from the closest point (the face normal on the surface itself). open3d finds the
+    closest feature in float32; the offset to it is computed again in float64, so distances
+    change smoothly with the points instead of in float32's steps (about 1e-8 m here, which
+    the finger solver's line search would see as noise in the contact energy).
 
     Args:
         vertices_m: (V, 3) vertices in the mesh's own frame.
@@ -261,6 +269,7 @@ class MeshSdf:
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(mesh)
         self._o3d = o3d
+        self._face_n = _face_normals(self.vertices_m, self.faces)
         self._vertex_n, self._edge_n = _pseudonormals(self.vertices_m, self.faces)
 
     def moved(self, T_new_frame: np.ndarray) -> MeshSdf:
@@ -273,38 +282,47 @@ class MeshSdf:
     def inside_by_rays(self, points_m: np.ndarray) -> np.ndarray:
         """Whether each point (N, 3) is inside by a majority of 3 rays' parity (open3d's
         occupancy): the reference for the pseudonormal sign."""
-        q = self._o3d.core.Tensor(self._local32(points_m))
+        q = self._o3d.core.Tensor(self._in_mesh_frame(points_m).astype(np.float32))
         return self._scene.compute_occupancy(q, nthreads=self.nthreads, nsamples=3).numpy() > 0.5
 
-    def _local32(self, points_m: np.ndarray) -> np.ndarray:
-        """The points (N, 3) in the mesh's own frame, float32 as the raycasting scene takes."""
+    def _in_mesh_frame(self, points_m: np.ndarray) -> np.ndarray:
+        """The points (N, 3) in the mesh's own frame (float64; the raycasting scene takes
+        float32)."""
         R, t = self.pose[:3, :3], self.pose[:3, 3]
-        return ((np.asarray(points_m, dtype=float) - t) @ R).astype(np.float32)
+        return (np.asarray(points_m, dtype=float) - t) @ R
 
     def __call__(self, points_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        local = self._local32(points_m)
+        local = self._in_mesh_frame(points_m)
         closest = self._scene.compute_closest_points(
-            self._o3d.core.Tensor(local), nthreads=self.nthreads
+            self._o3d.core.Tensor(local.astype(np.float32)), nthreads=self.nthreads
         )
-        offset32 = local - closest["points"].numpy()
-        offset = offset32.astype(float)
         face = closest["primitive_ids"].numpy().astype(np.int64)
         uv = closest["primitive_uvs"].numpy().astype(float)
         weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv])
         on_corner = weights < FEATURE_TOLERANCE
         n_small = on_corner.sum(axis=1)
-        face_n = closest["primitive_normals"].numpy().astype(float)
+        face_n = self._face_n[face]
         pseudo = face_n.copy()
-        edge = n_small == 1
-        if edge.any():
-            pseudo[edge] = self._edge_n[face[edge], np.argmax(on_corner[edge], axis=1)]
-        vertex = n_small >= 2
-        if vertex.any():
-            ids = self.faces[face[vertex], np.argmax(weights[vertex], axis=1)]
+        corners = self.faces[face]
+        # The offset from the closest point on the face's plane, edge or vertex (float64).
+        offset = np.einsum("nk,nk->n", local - self.vertices_m[corners[:, 0]], face_n)
+        offset = offset[:, None] * face_n
+        edge = np.flatnonzero(n_small == 1)
+        if len(edge):
+            opposite = np.argmax(on_corner[edge], axis=1)
+            pseudo[edge] = self._edge_n[face[edge], opposite]
+            start = self.vertices_m[corners[edge, (opposite + 1) % 3]]
+            along = self.vertices_m[corners[edge, (opposite + 2) % 3]] - start
+            w = local[edge] - start
+            share = np.einsum("nk,nk->n", w, along) / np.einsum("nk,nk->n", along, along)
+            offset[edge] = w - np.clip(share, 0.0, 1.0)[:, None] * along
+        vertex = np.flatnonzero(n_small >= 2)
+        if len(vertex):
+            ids = corners[vertex, np.argmax(weights[vertex], axis=1)]
             pseudo[vertex] = self._vertex_n[ids]
+            offset[vertex] = local[vertex] - self.vertices_m[ids]
         inside = np.einsum("nk,nk->n", offset, pseudo) < 0
-        d = np.linalg.norm(offset32, axis=1) * np.where(inside, -1.0, 1.0)
-        d = d.astype(np.float32).astype(float)
+        d = np.linalg.norm(offset, axis=1) * np.where(inside, -1.0, 1.0)
         v = offset * np.sign(d)[:, None]
         vn = np.linalg.norm(v, axis=1)
         n = np.where((vn > 1e-7)[:, None], v / np.maximum(vn, _EPS)[:, None], face_n)
