@@ -108,6 +108,16 @@ MALFORMED = [
         None,
     ),
     (
+        "a stall tolerance that is no force",
+        """
+        sim:
+          stall_tolerance_n: -1e-3
+        """,
+        2,
+        "stall_tolerance_n must be > 0 N",
+        None,
+    ),
+    (
         "a section that is not a mapping",
         """
         rig: mock

@@ -24,6 +24,7 @@ from moecare_tasks.moe.moe_model import (
     MoeParams,
     servo_ticks_to_displacement,
 )
+from moecare_tasks.moe.newton import NewtonParams, solve_equilibrium
 from moecare_tasks.sim import shapes
 
 SMALL = FingerParams(
@@ -126,6 +127,37 @@ def test_onset_penalty_is_c2():
     assert e[0] == de[0] == dde[0] == 0
     assert de[3] == pytest.approx(de[4], rel=1e-6) and dde[3] == pytest.approx(dde[4], rel=1e-6)
     assert np.all(np.diff(e) >= 0)
+
+
+class _Kinked:
+    """k/2 |x - c|^2 + w |x_0| on one node (metres): a kink at x_0 = 0, where the smooth
+    part's pull falls short of the kink's by w - k c (N): the residual that remains there."""
+
+    def __init__(self, k_n_m: float, c_m: float, w_n: float):
+        self.k, self.c, self.w = k_n_m, c_m, w_n
+
+    def energy(self, x: np.ndarray) -> float:
+        return 0.5 * self.k * float(np.sum((x - self.c) ** 2)) + self.w * abs(float(x[0, 0]))
+
+    def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
+        g = self.k * (x - self.c)
+        g[0, 0] += self.w * np.sign(x[0, 0])
+        H = sp.identity(x.size, format="coo") * self.k if hessian else None
+        return self.energy(x), g, H
+
+
+def test_a_solve_stalled_at_a_kink_is_converged_only_within_the_stall_tolerance():
+    """Newton's line search cuts its steps ever shorter at a kink: the solve counts as
+    converged once it has stalled there with the imbalance below stall_tolerance_n (5e-4 N
+    left here), and fails where that is as tight as the tolerance (the dataset's setting)."""
+    kinked, x0, free = _Kinked(100.0, 1e-3, 0.1 + 5e-4), np.full((1, 3), 5e-4), np.array([True])
+    tight = solve_equilibrium(x0, [kinked], free, NewtonParams(stall_tolerance_n=1e-4))
+    assert not tight.converged
+    trace: list = []
+    loose = solve_equilibrium(x0, [kinked], free, NewtonParams(stall_tolerance_n=1e-3), trace=trace)
+    assert loose.converged and 5e-4 <= loose.residual_n < 1e-3
+    assert loose.iterations < tight.iterations and abs(loose.x[0, 0]) < 1e-6
+    assert min(alpha for _, alpha, _ in trace) > NewtonParams().stall_step_fraction
 
 
 def test_rest_state_is_an_equilibrium_below_tolerance(model: MoeModel):

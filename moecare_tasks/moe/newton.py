@@ -29,8 +29,10 @@ class NewtonParams:
             (well below the contact forces the dataset labels, so the surfaces stay at the
             micrometre level of a tighter tolerance while each solve ends sooner).
         stall_tolerance_n: also converged when the line search can make no more progress (the
-            energy is flat to rounding, which the non-smooth contact penalty can cause) with
-            the imbalance below this, N.
+            energy is flat to rounding, or has a kink near the iterate: a mesh's distance is
+            not smooth everywhere) with the imbalance below this, N.
+        stall_step_fraction: a line search that cuts a Newton step to this fraction or less
+            makes next to no progress: it counts as stalled (for stall_tolerance_n).
         max_iterations: Newton iterations before giving up.
         max_step_m: largest node displacement per iteration (steps are scaled down to it), m.
         max_backtracks: line-search halvings per iteration.
@@ -44,6 +46,7 @@ class NewtonParams:
 
     tolerance_n: float = 1e-4
     stall_tolerance_n: float = 1e-4
+    stall_step_fraction: float = 1.0 / 64.0
     max_iterations: int = 60
     max_step_m: float = 0.004
     max_backtracks: int = 20
@@ -315,10 +318,12 @@ def solve_equilibrium(
                 lu = factorize(assemble(project=True)[2])
                 found = descent(lu, g_free) or gradient_step(g_free)
                 alpha = line_search(energy, found)
-        if alpha is None:
-            if residual < params.stall_tolerance_n:
+        if alpha is None or alpha <= params.stall_step_fraction:
+            # Stalled; a tiny step is taken on where the first steps are owed (min_iterations).
+            if residual < params.stall_tolerance_n and (alpha is None or it >= min_iterations):
                 return NewtonResult(x, True, it, residual, energy, lu)
-            break
+            if alpha is None:
+                break
         if trace is not None:
             trace.append((residual, alpha, kind))
         chord_from = residual if alpha == 1.0 and kind != "projected" else None

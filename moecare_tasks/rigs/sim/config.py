@@ -72,6 +72,11 @@ class SimRigConfig:
             Newton iteration in most contact steps and moves the fingers by microns, but the
             runs then take other paths and the surface bench's maps came out worse in both
             looser settings tried (docs/simulator.md), so it is not the default.
+        stall_tolerance_n: a step's equilibrium is also accepted where its solve stalls (the
+            line search makes next to no progress: the head mesh's distance has kinks) with
+            no node's imbalance above this, N; a stalled solve was else solved again from the
+            free shape and then in smaller pose steps, up to a second of work for an
+            imbalance of a few 1e-4 N. At most solve_tolerance_n makes it that.
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
         variation: how the simulated MOE differs from the template perception fits (fingers,
@@ -95,6 +100,7 @@ class SimRigConfig:
     contact_margin_m: float = 0.02
     solve_period_s: float = 0.0
     solve_tolerance_n: float = 1e-4
+    stall_tolerance_n: float = 1e-3
     table: bool = True
     sleeve: SleeveConfig = field(default_factory=SleeveConfig)
     variation: VariationConfig = field(default_factory=VariationConfig)
@@ -102,3 +108,5 @@ class SimRigConfig:
     def __post_init__(self) -> None:
         if not self.solve_tolerance_n > 0:
             raise ValueError("solve_tolerance_n must be > 0 N")
+        if not self.stall_tolerance_n > 0:
+            raise ValueError("stall_tolerance_n must be > 0 N")

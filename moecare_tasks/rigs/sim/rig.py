@@ -270,9 +270,13 @@ class SimRig:
 
 
 def _with_tolerance(moe: MoeParams, config: SimRigConfig) -> MoeParams:
-    """The MOE solved to the rig's tolerance (`SimRigConfig.solve_tolerance_n`)."""
-    tolerance = config.solve_tolerance_n
-    newton = dataclasses.replace(moe.newton, tolerance_n=tolerance, stall_tolerance_n=tolerance)
+    """The MOE solved to the rig's tolerances (`SimRigConfig.solve_tolerance_n`,
+    `SimRigConfig.stall_tolerance_n`)."""
+    newton = dataclasses.replace(
+        moe.newton,
+        tolerance_n=config.solve_tolerance_n,
+        stall_tolerance_n=max(config.stall_tolerance_n, config.solve_tolerance_n),
+    )
     return dataclasses.replace(moe, newton=newton)
 
 
