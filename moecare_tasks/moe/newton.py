@@ -319,7 +319,7 @@ def solve_equilibrium(
                 found = descent(lu, g_free) or gradient_step(g_free)
                 alpha = line_search(energy, found)
         if alpha is None or alpha <= params.stall_step_fraction:
-            # Stalled; a tiny step is taken on where the first steps are owed (min_iterations).
+            # Stalled. While min_iterations steps are owed, a tiny step is still taken.
             if residual < params.stall_tolerance_n and (alpha is None or it >= min_iterations):
                 return NewtonResult(x, True, it, residual, energy, lu)
             if alpha is None:

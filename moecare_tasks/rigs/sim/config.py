@@ -74,9 +74,9 @@ class SimRigConfig:
             looser settings tried (docs/simulator.md), so it is not the default.
         stall_tolerance_n: a step's equilibrium is also accepted where its solve stalls (the
             line search makes next to no progress: the head mesh's distance has kinks) with
-            no node's imbalance above this, N; a stalled solve was else solved again from the
-            free shape and then in smaller pose steps, up to a second of work for an
-            imbalance of a few 1e-4 N. At most solve_tolerance_n makes it that.
+            no node's imbalance above this, N; without it a stalled solve is solved again from
+            the free shape and then in smaller pose steps, up to a second of work for an
+            imbalance of a few 1e-4 N. A value below solve_tolerance_n counts as that.
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
         variation: how the simulated MOE differs from the template perception fits (fingers,
