@@ -209,12 +209,15 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return _unit(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]))
 
 
-def _pseudonormals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _pseudonormals(
+    vertices: np.ndarray, faces: np.ndarray, face_n: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Angle-weighted vertex pseudonormals (V, 3) and each face's edge pseudonormals (F, 3, 3):
     the sum of the two adjacent face normals across the edge opposite each corner (a boundary
-    edge has its face's own). Not unit: only their direction is used."""
+    edge has its face's own). Not unit: only their direction is used. ``face_n``: the faces'
+    unit normals where the caller has them (`_face_normals`)."""
     corners = vertices[faces]
-    face_n = _face_normals(vertices, faces)
+    face_n = _face_normals(vertices, faces) if face_n is None else face_n
     vertex_n = np.zeros_like(vertices)
     for i in range(3):
         a = _unit(corners[:, (i + 1) % 3] - corners[:, i])
@@ -235,8 +238,8 @@ class MeshSdf:
     lies on (Baerentzen and Aanaes 2005: exact on a closed, consistently oriented mesh);
     normal from the closest point (the face normal on the surface itself). open3d finds the
     closest feature in float32; the offset to it is computed again in float64, so distances
-    change smoothly with the points instead of in float32's steps (about 1e-8 m here, which
-    the finger solver's line search would see as noise in the contact energy).
+    change smoothly with the points instead of in float32's steps (which the finger solver's
+    line search would see as noise in the contact energy).
 
     Args:
         vertices_m: (V, 3) vertices in the mesh's own frame.
@@ -270,7 +273,7 @@ class MeshSdf:
         self._scene.add_triangles(mesh)
         self._o3d = o3d
         self._face_n = _face_normals(self.vertices_m, self.faces)
-        self._vertex_n, self._edge_n = _pseudonormals(self.vertices_m, self.faces)
+        self._vertex_n, self._edge_n = _pseudonormals(self.vertices_m, self.faces, self._face_n)
 
     def moved(self, T_new_frame: np.ndarray) -> MeshSdf:
         """The same mesh with pose ``T_new_frame @ pose`` (shares the raycasting scene)."""

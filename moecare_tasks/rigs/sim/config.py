@@ -68,15 +68,14 @@ class SimRigConfig:
         solve_period_s: re-solve the fingers at most this often, s (0 = every control step);
             between solves the shape and true wrench hold. Trades fidelity for speed.
         solve_tolerance_n: the fingers' equilibrium at each step is converged when no node's
-            force imbalance exceeds this, N (the dataset's, `NewtonParams`). 3e-4 spares a
-            Newton iteration in most contact steps and moves the fingers by microns, but the
-            runs then take other paths and the surface bench's maps came out worse in both
-            looser settings tried (docs/simulator.md), so it is not the default.
+            force imbalance exceeds this, N (the dataset's, `NewtonParams`). A looser one
+            spares Newton iterations but sends the runs down other paths; why the default
+            stays is in docs/simulator.md.
         stall_tolerance_n: a step's equilibrium is also accepted where its solve stalls (the
             line search makes next to no progress: the head mesh's distance has kinks) with
             no node's imbalance above this, N; without it a stalled solve is solved again from
-            the free shape and then in smaller pose steps, up to a second of work for an
-            imbalance of a few 1e-4 N. A value below solve_tolerance_n counts as that.
+            the free shape and then in smaller pose steps (docs/simulator.md). A value below
+            solve_tolerance_n counts as that.
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
         variation: how the simulated MOE differs from the template perception fits (fingers,
