@@ -8,7 +8,10 @@ Layout:
                     wall_time_s, sim_time_s, real_time_factor (rig time over wall time),
                     cpu_time_s and cpu_real_time_factor (the same over the run's CPU time,
                     its processes together: the factor one dedicated core would give,
-                    steady on a loaded machine),
+                    steady on a loaded machine), wall_split_s (where the wall time went:
+                    tree_ticks, rig_steps (the rig's own work in its control steps: on a
+                    simulated rig the finger solves, or the wait for them beyond the
+                    background work), background_work (skills' work run beside a step), other),
                     per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
@@ -134,6 +137,8 @@ class RunFolder:
         progress: called with one line of progress text, or None for silence.
         cpu_clock: the run's CPU time so far, s (this process's, and any helper's the run
             adds in).
+        wall_split: where the wall time went, given the run's wall time so far: seconds per
+            part of the loop (`WallSplit.with_rest`), or None.
     """
 
     def __init__(
@@ -144,6 +149,7 @@ class RunFolder:
         n_probes_planned: int | None = None,
         progress: Callable[[str], None] | None = None,
         cpu_clock: Callable[[], float] = time.process_time,
+        wall_split: Callable[[float], dict[str, float]] | None = None,
     ):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
@@ -153,6 +159,7 @@ class RunFolder:
         self.started_wall_s = time.monotonic()
         self.cpu_clock = cpu_clock
         self.started_cpu_s = cpu_clock()
+        self.wall_split = wall_split
         self.metrics: dict[str, Any] = {
             "tree": tree_name,
             "status": "running",
@@ -252,6 +259,8 @@ class RunFolder:
         self.metrics["cpu_real_time_factor"] = (
             round(self.metrics["sim_time_s"] / cpu, 3) if cpu else 0.0
         )
+        if self.wall_split is not None:
+            self.metrics["wall_split_s"] = self.wall_split(wall)
         self.metrics["probes"] = self.probes
         write_atomic(self.path / "metrics.json", json.dumps(_jsonable(self.metrics), indent=2))
         if self.contacts:

@@ -44,6 +44,7 @@ from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, ite
 from moecare_tasks.tree_nodes import Ensure
 from moecare_tasks.tree_render import render_dot, render_png
 from moecare_tasks.typed_yaml import parse_assignments
+from moecare_tasks.wall_split import WallSplit
 from moecare_tasks.wiring import make_perception, make_rig
 from skills import keys
 from skills.base import SkillContext
@@ -282,6 +283,7 @@ class Session:
 
         py_trees.blackboard.Blackboard.clear()
         self.rig = rig = make_rig(config)
+        self.wall_split = WallSplit()
         show = progress if config.run.progress else None
         n_planned = spec.parameters.get("n_probes")
         self.folder = folder = RunFolder(
@@ -292,6 +294,7 @@ class Session:
             show,
             # With a simulated rig's solver process, its CPU time too.
             cpu_clock=lambda: time.process_time() + getattr(rig, "helper_cpu_s", 0.0),
+            wall_split=self.wall_split.with_rest,
         )
         folder.write_text("tree.yaml", dump_resolved(spec))
         folder.write_text("config.yaml", dump_config(config, str(config_path or spec.config or "")))
@@ -346,7 +349,8 @@ class Session:
 
     def tick(self) -> Status:
         """Tick the tree once; returns the root's status."""
-        self.tree.tick()
+        with self.wall_split.timing("tree_ticks"):
+            self.tree.tick()
         return self.tree.root.status
 
     def preempt(self) -> None:
@@ -355,7 +359,10 @@ class Session:
 
     def step(self) -> None:
         """Advance the rig one control period; log its safety stops and, now and then, a reading."""
-        self.rig.step(self.dt_s, self.next_step_work.run if self.next_step_work else None)
+        work = self.next_step_work
+        beside = self.wall_split.timed("background_work", work.run) if work else None
+        with self.wall_split.timing("rig_steps"):
+            self.rig.step(self.dt_s, beside)
         events = self.rig.safety_events
         for message in events[self.safety_logged :]:
             self.folder.event("rig_safety_stop", message=message)

@@ -121,6 +121,9 @@ def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
     assert metrics["contact_to_surface_mean_mm"] < 8.0  # hair layer 5 mm + fit error
     assert metrics["max_force_n"] < 3.0
     assert (outcome.folder / "surface_error.png").stat().st_size > 0
+    # Pipelined (the default config): perception runs beside the rig's steps.
+    split = metrics["wall_split_s"]
+    assert split["background_work"] > 0 and split["rig_steps"] > 0
     with np.load(outcome.folder / "trajectory.npz", allow_pickle=False) as data:
         trajectory = {name: data[name] for name in data.files}
     n_rows = len(trajectory["t_s"])

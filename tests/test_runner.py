@@ -52,6 +52,10 @@ def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
     assert metrics["cpu_real_time_factor"] == pytest.approx(
         metrics["sim_time_s"] / metrics["cpu_time_s"], rel=0.01
     )
+    split = metrics["wall_split_s"]  # where the wall time went, adding up to it
+    assert {"tree_ticks", "rig_steps", "other"} <= split.keys() and min(split.values()) >= 0
+    assert split["tree_ticks"] > 0 and split["rig_steps"] > 0
+    assert sum(split.values()) == pytest.approx(metrics["wall_time_s"], abs=0.01)
     assert all(p["ok"] and p["n_contacts"] >= 1 for p in metrics["probes"])
     for name in ("log.jsonl", "tree.yaml", "tree.dot", "contacts.ply", "surface.ply"):
         assert (outcome.folder / name).stat().st_size > 0, name

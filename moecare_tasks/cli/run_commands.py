@@ -85,6 +85,14 @@ def _run(args: argparse.Namespace) -> int:
         f"(real-time factor {metrics['real_time_factor']:.2f}; "
         f"{metrics['cpu_real_time_factor']:.2f} over {metrics['cpu_time_s']:.1f} CPU s)"
     )
+    split = metrics.get("wall_split_s")
+    if split and metrics["wall_time_s"] > 0:
+        shares = sorted(split.items(), key=lambda item: -item[1])
+        parts = ", ".join(
+            f"{part.replace('_', ' ')} {100 * s / metrics['wall_time_s']:.0f}%"
+            for part, s in shares
+        )
+        print(f"  wall time: {parts}")
     if metrics.get("message"):
         label = "cause" if outcome.status != "success" else "note"
         print(f"  {label}: {metrics['message']}")
