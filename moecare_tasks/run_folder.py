@@ -11,7 +11,8 @@ Layout:
                     steady on a loaded machine), wall_split_s (where the wall time went:
                     tree_ticks, rig_steps (the rig's own work in its control steps: on a
                     simulated rig the finger solves, or the wait for them beyond the
-                    background work), background_work (skills' work run beside a step), other),
+                    background work), background_work (skills' work run beside a step), other)
+                    and wall_split_by_phase_s (the same per phase of the trajectory, less other),
                     per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)
@@ -137,8 +138,8 @@ class RunFolder:
         progress: called with one line of progress text, or None for silence.
         cpu_clock: the run's CPU time so far, s (this process's, and any helper's the run
             adds in).
-        wall_split: where the wall time went, given the run's wall time so far: seconds per
-            part of the loop (`WallSplit.with_rest`), or None.
+        wall_split: where the wall time went, given the run's wall time so far: metrics
+            (`wall_split_s`, `wall_split_by_phase_s`), or None.
     """
 
     def __init__(
@@ -149,7 +150,7 @@ class RunFolder:
         n_probes_planned: int | None = None,
         progress: Callable[[str], None] | None = None,
         cpu_clock: Callable[[], float] = time.process_time,
-        wall_split: Callable[[float], dict[str, float]] | None = None,
+        wall_split: Callable[[float], dict[str, Any]] | None = None,
     ):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
@@ -260,7 +261,7 @@ class RunFolder:
             round(self.metrics["sim_time_s"] / cpu, 3) if cpu else 0.0
         )
         if self.wall_split is not None:
-            self.metrics["wall_split_s"] = self.wall_split(wall)
+            self.metrics.update(self.wall_split(wall))
         self.metrics["probes"] = self.probes
         write_atomic(self.path / "metrics.json", json.dumps(_jsonable(self.metrics), indent=2))
         if self.contacts:

@@ -38,7 +38,7 @@ from moecare_tasks.report import ReportSheet
 from moecare_tasks.rigs.interfaces import MotionRefused, Rig, RigFault, SimulatedRig
 from moecare_tasks.run_folder import RunFolder, check_run_folder, clear_run_folder
 from moecare_tasks.trajectory import FILE_NAME as TRAJECTORY_FILE
-from moecare_tasks.trajectory import TrajectoryRecorder
+from moecare_tasks.trajectory import TrajectoryRecorder, current_phase
 from moecare_tasks.tree_files import resolve_tree
 from moecare_tasks.tree_language import TreeSpec, build_tree, dump_resolved, iter_skills, load_tree
 from moecare_tasks.tree_nodes import Ensure
@@ -294,7 +294,7 @@ class Session:
             show,
             # With a simulated rig's solver process, its CPU time too.
             cpu_clock=lambda: time.process_time() + getattr(rig, "helper_cpu_s", 0.0),
-            wall_split=self.wall_split.with_rest,
+            wall_split=self._wall_split_metrics,
         )
         folder.write_text("tree.yaml", dump_resolved(spec))
         folder.write_text("config.yaml", dump_config(config, str(config_path or spec.config or "")))
@@ -339,6 +339,12 @@ class Session:
         for observer in self.observers:
             observer.started(self)
 
+    def _wall_split_metrics(self, wall_s: float) -> dict[str, Any]:
+        return {
+            "wall_split_s": self.wall_split.with_rest(wall_s),
+            "wall_split_by_phase_s": self.wall_split.labelled(),
+        }
+
     def watched(self, key: str) -> Any:
         """The runner's view of a blackboard key it watches (None while unset)."""
         return self.watcher.get(key) if self.watcher.exists(key) else None
@@ -359,6 +365,8 @@ class Session:
 
     def step(self) -> None:
         """Advance the rig one control period; log its safety stops and, now and then, a reading."""
+        phase = "retract" if self.retracting_safely else current_phase(self.tree.root)
+        self.wall_split.label = phase
         work = self.next_step_work
         beside = self.wall_split.timed("background_work", work.run) if work else None
         with self.wall_split.timing("rig_steps"):

@@ -114,12 +114,16 @@ def test_evaluation_of_the_true_surface_is_near_zero():
 
 @pytest.mark.slow
 def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
-    session = Session("haircare", None, ["n_probes=2", "min_contacts=2"], tmp_path / "run", None)
+    assignments = ["n_probes=2", "min_contacts=2", "max_strokes=1"]
+    session = Session("haircare", None, assignments, tmp_path / "run", None)
     outcome = session.run()
     metrics = json.loads((outcome.folder / "metrics.json").read_text())
     assert outcome.status == "success" and metrics["n_probes_failed"] == 0
     assert metrics["contact_to_surface_mean_mm"] < 8.0  # hair layer 5 mm + fit error
-    assert metrics["max_force_n"] < 3.0
+    # The presses stay under 3 N. (The run's max_force_n also takes the stroke's deformation
+    # estimate, which reads high while the hair drags the fingers: skills/force.py.)
+    assert all(p["max_force_n"] < 3.0 for p in metrics["probes"])
+    assert metrics["n_strokes"] == 1
     assert (outcome.folder / "surface_error.png").stat().st_size > 0
     # Pipelined (the default config): perception runs beside the rig's steps.
     split = metrics["wall_split_s"]
@@ -135,6 +139,6 @@ def test_one_probe_through_the_whole_chain_on_the_simulated_head(tmp_path):
     # the fitted fingertips follow the true ones (shape fit, one frame of lag)
     gap = trajectory["fingertips_base_m"][pressing] - trajectory["fingertips_true_base_m"][pressing]
     assert np.nanmedian(np.linalg.norm(gap, axis=2)) < 0.003
-    assert np.linalg.norm(trajectory["force_true_n"][pressing], axis=1).max() < 3.0
+    assert np.linalg.norm(trajectory["force_true_n"], axis=1).max() < 3.0  # stroke included
     normal = np.linalg.norm(trajectory["force_true_normal_n"][pressing], axis=1)
     assert 0.0 < normal.max() < 3.0

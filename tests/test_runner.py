@@ -56,6 +56,10 @@ def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
     assert {"tree_ticks", "rig_steps", "other"} <= split.keys() and min(split.values()) >= 0
     assert split["tree_ticks"] > 0 and split["rig_steps"] > 0
     assert sum(split.values()) == pytest.approx(metrics["wall_time_s"], abs=0.01)
+    by_phase = metrics["wall_split_by_phase_s"]  # the same per phase, less the rest
+    assert {"approach", "press"} <= by_phase.keys()
+    total = sum(s for parts in by_phase.values() for s in parts.values())
+    assert total == pytest.approx(sum(split.values()) - split["other"], abs=0.01)
     assert all(p["ok"] and p["n_contacts"] >= 1 for p in metrics["probes"])
     for name in ("log.jsonl", "tree.yaml", "tree.dot", "contacts.ply", "surface.ply"):
         assert (outcome.folder / name).stat().st_size > 0, name
