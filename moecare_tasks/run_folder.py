@@ -12,7 +12,8 @@ Layout:
                     tree_ticks, rig_steps (the rig's own work in its control steps: on a
                     simulated rig the finger solves, or the wait for them beyond the
                     background work), background_work (skills' work run beside a step), other)
-                    and wall_split_by_phase_s (the same per phase of the trajectory, less other),
+                    and wall_split_by_phase_s (the same per phase of the trajectory, less other)
+                    with real_time_factor_by_phase (each phase's rig time over its wall time),
                     per-probe records, accuracy figures when known)
     log.jsonl       one JSON object a line: tick events (status changes) and readings
     contacts.ply    all contact points so far (base frame, m)

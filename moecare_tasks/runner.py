@@ -284,6 +284,8 @@ class Session:
         py_trees.blackboard.Blackboard.clear()
         self.rig = rig = make_rig(config)
         self.wall_split = WallSplit()
+        self.wall_split.label = "start"  # the first tick, before the rig has stepped
+        self.rig_time_by_phase: dict[str, float] = {}
         show = progress if config.run.progress else None
         n_planned = spec.parameters.get("n_probes")
         self.folder = folder = RunFolder(
@@ -340,9 +342,16 @@ class Session:
             observer.started(self)
 
     def _wall_split_metrics(self, wall_s: float) -> dict[str, Any]:
+        by_phase = self.wall_split.labelled()
+        factors = {
+            phase: round(self.rig_time_by_phase.get(phase, 0.0) / sum(parts.values()), 3)
+            for phase, parts in by_phase.items()
+            if phase in self.rig_time_by_phase and sum(parts.values()) > 0
+        }
         return {
             "wall_split_s": self.wall_split.with_rest(wall_s),
-            "wall_split_by_phase_s": self.wall_split.labelled(),
+            "wall_split_by_phase_s": by_phase,
+            "real_time_factor_by_phase": factors,
         }
 
     def watched(self, key: str) -> Any:
@@ -367,6 +376,7 @@ class Session:
         """Advance the rig one control period; log its safety stops and, now and then, a reading."""
         phase = "retract" if self.retracting_safely else current_phase(self.tree.root)
         self.wall_split.label = phase
+        self.rig_time_by_phase[phase] = self.rig_time_by_phase.get(phase, 0.0) + self.dt_s
         work = self.next_step_work
         beside = self.wall_split.timed("background_work", work.run) if work else None
         with self.wall_split.timing("rig_steps"):

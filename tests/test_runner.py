@@ -60,6 +60,8 @@ def test_tree_runs_to_success_on_the_mock_rig(mock_session, tree):
     assert {"approach", "press"} <= by_phase.keys()
     total = sum(s for parts in by_phase.values() for s in parts.values())
     assert total == pytest.approx(sum(split.values()) - split["other"], abs=0.01)
+    factors = metrics["real_time_factor_by_phase"]
+    assert factors.keys() <= by_phase.keys() and factors["press"] > 0
     assert all(p["ok"] and p["n_contacts"] >= 1 for p in metrics["probes"])
     for name in ("log.jsonl", "tree.yaml", "tree.dot", "contacts.ply", "surface.ply"):
         assert (outcome.folder / name).stat().st_size > 0, name

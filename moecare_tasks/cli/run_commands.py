@@ -93,6 +93,10 @@ def _run(args: argparse.Namespace) -> int:
             for part, s in shares
         )
         print(f"  wall time: {parts}")
+    factors = metrics.get("real_time_factor_by_phase")
+    if factors:
+        listed = ", ".join(f"{phase} {f:.2f}" for phase, f in factors.items())
+        print(f"  real-time factor by phase: {listed}")
     if metrics.get("message"):
         label = "cause" if outcome.status != "success" else "note"
         print(f"  {label}: {metrics['message']}")
