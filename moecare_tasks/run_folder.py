@@ -140,7 +140,7 @@ class RunFolder:
         cpu_clock: the run's CPU time so far, s (this process's, and any helper's the run
             adds in).
         wall_split: where the wall time went, given the run's wall time so far: metrics
-            (`wall_split_s`, `wall_split_by_phase_s`), or None.
+            (`wall_split_s`, `wall_split_by_phase_s`, `real_time_factor_by_phase`), or None.
     """
 
     def __init__(
