@@ -295,7 +295,7 @@ class Session:
             n_planned,
             show,
             # With a simulated rig's solver process, its CPU time too.
-            cpu_clock=lambda: time.process_time() + getattr(rig, "helper_cpu_s", 0.0),
+            cpu_clock=lambda: time.process_time() + rig.helper_cpu_s,
             wall_split=self._wall_split_metrics,
         )
         folder.write_text("tree.yaml", dump_resolved(spec))

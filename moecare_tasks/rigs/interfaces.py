@@ -193,6 +193,8 @@ class Rig(Protocol):
         limits: the safety limits this rig enforces itself.
         safety_events: messages of the stops the rig made itself (force ceiling, workspace),
             appended as they happen; the runner logs them.
+        helper_cpu_s: CPU time of the rig's own helper processes so far (a simulator's
+            solver), s; 0 where it has none. The run's CPU time counts it.
     """
 
     arm: Arm
@@ -201,6 +203,7 @@ class Rig(Protocol):
     clock: Clock
     limits: SafetyLimits
     safety_events: list[str]
+    helper_cpu_s: float
 
     def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
         """Advance one control period: a simulated rig integrates `dt_s` of simulated time;

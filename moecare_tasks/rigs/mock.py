@@ -233,6 +233,7 @@ class MockRig:
         self.camera = MockCamera(self.clock, config.camera_stale_after_s)
         self.limits = limits
         self.safety_events: list[str] = []
+        self.helper_cpu_s = 0.0  # no helper processes
 
     def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
         if beside is not None:

@@ -79,6 +79,7 @@ class RealRig:
         self.tendons, self.camera, self.limits = tendons, camera, limits
         self.clock = clock or RunClock()
         self.safety_events: list[str] = []
+        self.helper_cpu_s = 0.0  # the devices' drivers run in this process
         self.overruns = 0
         """Control periods that started late by more than a whole period."""
         self._next_s: float | None = None
