@@ -286,6 +286,7 @@ class Session:
         self.wall_split = WallSplit()
         self.wall_split.label = "start"  # the first tick, before the rig has stepped
         self.rig_time_by_phase: dict[str, float] = {}
+        self.step_phase = "start"  # the phase of the last control step (`phase` then)
         show = progress if config.run.progress else None
         n_planned = spec.parameters.get("n_probes")
         self.folder = folder = RunFolder(
@@ -343,16 +344,22 @@ class Session:
 
     def _wall_split_metrics(self, wall_s: float) -> dict[str, Any]:
         by_phase = self.wall_split.labelled()
+        wall = {phase: sum(parts.values()) for phase, parts in by_phase.items()}
         factors = {
-            phase: round(self.rig_time_by_phase.get(phase, 0.0) / sum(parts.values()), 3)
-            for phase, parts in by_phase.items()
-            if phase in self.rig_time_by_phase and sum(parts.values()) > 0
+            phase: round(self.rig_time_by_phase[phase] / spent, 3)
+            for phase, spent in wall.items()
+            if phase in self.rig_time_by_phase and spent > 0
         }
         return {
             "wall_split_s": self.wall_split.with_rest(wall_s),
             "wall_split_by_phase_s": by_phase,
             "real_time_factor_by_phase": factors,
         }
+
+    def phase(self) -> str:
+        """What the arm is doing (the trajectory's phase): retract while the run backs off
+        safely, else the running skill's (`current_phase`)."""
+        return "retract" if self.retracting_safely else current_phase(self.tree.root)
 
     def watched(self, key: str) -> Any:
         """The runner's view of a blackboard key it watches (None while unset)."""
@@ -374,7 +381,7 @@ class Session:
 
     def step(self) -> None:
         """Advance the rig one control period; log its safety stops and, now and then, a reading."""
-        phase = "retract" if self.retracting_safely else current_phase(self.tree.root)
+        self.step_phase = phase = self.phase()
         self.wall_split.label = phase
         self.rig_time_by_phase[phase] = self.rig_time_by_phase.get(phase, 0.0) + self.dt_s
         work = self.next_step_work

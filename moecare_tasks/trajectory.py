@@ -80,10 +80,10 @@ class TrajectoryRecorder:
         self._flushed_s = 0.0
 
     def started(self, session: Session) -> None:
-        self._record(session)
+        self._record(session, session.phase())
 
     def ticked(self, session: Session) -> None:
-        self._record(session)
+        self._record(session, session.step_phase)
         now = session.rig.clock.now()
         if now - self._flushed_s >= self.flush_every_s:
             self.write()
@@ -105,11 +105,10 @@ class TrajectoryRecorder:
     def _append(self, name: str, value: Any) -> None:
         self.rows.setdefault(name, []).append(value)
 
-    def _record(self, session: Session) -> None:
+    def _record(self, session: Session, phase: str) -> None:
         rig = session.rig
         now = rig.clock.now()
         state, wrench = rig.arm.state(), rig.arm.wrench()
-        phase = "retract" if session.retracting_safely else current_phase(session.tree.root)
         self._append("t_s", now)
         self._append("phase", phase)
         self._append("T_base_tcp", state.T_base_tcp.copy())
