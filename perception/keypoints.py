@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import open3d as o3d
+
+from perception.open3d_pool import o3d
 
 
 @dataclass(frozen=True)

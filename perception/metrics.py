@@ -10,8 +10,9 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
+
+from perception.open3d_pool import o3d
 
 Shape = np.ndarray | tuple[np.ndarray, np.ndarray]
 Region = Callable[[np.ndarray], np.ndarray]

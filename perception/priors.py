@@ -11,8 +11,9 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import open3d as o3d
 from skimage.measure import marching_cubes
+
+from perception.open3d_pool import o3d
 
 
 class SdfPrior(Protocol):

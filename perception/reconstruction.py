@@ -13,10 +13,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 import trimesh
 from scipy.ndimage import map_coordinates
 from skimage.measure import marching_cubes
+
+from perception.open3d_pool import o3d
 
 
 @dataclass(frozen=True)

@@ -22,13 +22,18 @@ LOW = (
     "moecare_tasks.canonical_head",
 )
 """What rigs/ and sim/ may import of ours: each other, the finger model, the shared error type
-and the canonical head (and the pose helpers, see `is_pose_helpers`)."""
+and the canonical head (and the shared helpers, see `is_shared_helper`)."""
+
+SHARED_HELPERS = ("poses", "open3d_pool")
+"""The parts of perception that every floor uses: pure numpy pose arithmetic, and open3d with
+its thread pool bounded. Neither reads data, so the simulator's ground truth stays apart."""
 
 
-def is_pose_helpers(module: str, names: list[str]) -> bool:
-    """perception.poses: pure numpy pose arithmetic, the one part of perception that every
-    floor uses (it reads no data, so the simulator's ground truth stays apart)."""
-    return module == "perception.poses" or (module == "perception" and names == ["poses"])
+def is_shared_helper(module: str, names: list[str]) -> bool:
+    """Whether the import takes only perception's shared helpers (`SHARED_HELPERS`)."""
+    if module == "perception":
+        return bool(names) and set(names) <= set(SHARED_HELPERS)
+    return module in {f"perception.{name}" for name in SHARED_HELPERS}
 
 
 def module_name(path: Path) -> str:
@@ -92,14 +97,14 @@ def test_skills_see_rigs_only_through_their_interfaces():
 )
 def test_rigs_and_the_simulator_never_import_the_application(package):
     def allowed(module: str, names: list[str]) -> bool:
-        return under(module, LOW) or is_pose_helpers(module, names)
+        return under(module, LOW) or is_shared_helper(module, names)
 
     assert violations(package, allowed) == []
 
 
 def test_the_simulator_never_imports_perception():
     def allowed(module: str, names: list[str]) -> bool:
-        return is_pose_helpers(module, names) or not under(module, ("perception", "skills"))
+        return is_shared_helper(module, names) or not under(module, ("perception", "skills"))
 
     assert violations("moecare_tasks/sim", allowed) == []
     assert violations("moecare_tasks/rigs", allowed) == []
@@ -111,7 +116,7 @@ def test_the_finger_model_stands_on_its_own():
     ours but itself and the pose helpers: not the simulator, not the rigs."""
 
     def allowed(module: str, names: list[str]) -> bool:
-        return under(module, ("moecare_tasks.moe",)) or is_pose_helpers(module, names)
+        return under(module, ("moecare_tasks.moe",)) or is_shared_helper(module, names)
 
     assert violations("moecare_tasks/moe", allowed) == []
 

@@ -145,7 +145,7 @@ class HairSurfaceView:
 
     def project_to_surface(self, points_base_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # open3d's closest points: trimesh's need rtree, which is not a dependency.
-        import open3d as o3d
+        from perception.open3d_pool import o3d
 
         if self._scene is None:
             self._scene = o3d.t.geometry.RaycastingScene()

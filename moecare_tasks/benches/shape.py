@@ -19,7 +19,6 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
-import open3d as o3d
 
 from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_I_MM
 from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
@@ -31,6 +30,7 @@ from moecare_tasks.sim.settings import CameraConfig, VariationConfig
 from moecare_tasks.sim.shapes import Plane
 from perception.arap import ArapShapeEstimator
 from perception.metrics import distances_to, sample_mesh
+from perception.open3d_pool import o3d
 
 DEFAULT_ROWS = (("side", 7, False), ("side", 4, False), ("back", 7, False), ("back", 4, False))
 HAIR_ROW = ("back", 4, True)

@@ -58,10 +58,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _one_thread_per_pool() -> None:
-    """Keep BLAS and OpenMP pools (numpy, scipy, open3d, torch) to one thread unless the
-    environment says otherwise: the simulator's and perception's matrices are small, and
-    threads that wait for each other on a busy 2-core machine cost more than they give.
-    Set before those libraries load (the commands import them lazily)."""
+    """Keep BLAS and OpenMP pools (numpy, scipy, torch) to one thread unless the environment
+    says otherwise: the simulator's and perception's matrices are small, and threads that
+    wait for each other on a busy 2-core machine cost more than they give. open3d's TBB pool
+    follows OMP_NUM_THREADS (`perception.open3d_pool`). Set before those libraries load (the
+    commands import them lazily)."""
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, "1")
 

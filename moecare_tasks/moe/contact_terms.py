@@ -5,12 +5,12 @@ embedded surfaces (the fingers' contact with each other)."""
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 import scipy.sparse as sp
 import trimesh
 
 from moecare_tasks.moe.fem import SdfFunction
 from moecare_tasks.moe.memo import IdentityMemo
+from perception.open3d_pool import o3d
 
 SDF_LIPSCHITZ = 1.5
 """How much a signed distance field may change per metre of motion where an exact one changes

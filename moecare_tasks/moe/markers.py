@@ -7,7 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+
+from perception.open3d_pool import o3d
 
 
 @dataclass(frozen=True)

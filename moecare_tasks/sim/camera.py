@@ -14,10 +14,10 @@ import functools
 from dataclasses import dataclass, replace
 
 import numpy as np
-import open3d as o3d
 
 from moecare_tasks.sim.settings import CameraConfig
 from perception import poses
+from perception.open3d_pool import o3d
 
 
 @dataclass(frozen=True)

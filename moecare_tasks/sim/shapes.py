@@ -258,7 +258,7 @@ class MeshSdf:
         pose: np.ndarray | None = None,
         nthreads: int = 1,
     ):
-        import open3d as o3d
+        from perception.open3d_pool import o3d
 
         self.vertices_m = np.asarray(vertices_m, dtype=float)
         self.faces = np.asarray(faces, dtype=np.int64)

@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 import trimesh
 from scipy.spatial.transform import Rotation
 
@@ -34,6 +33,7 @@ from moecare_tasks.errors import InputError
 from moecare_tasks.moe.fem import SdfFunction
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fingers
+from perception.open3d_pool import o3d
 
 if TYPE_CHECKING:
     from moecare_tasks.moe.moe_model import MoeParams
