@@ -33,7 +33,9 @@ class ReconstructionConfig:
         poisson: run Poisson reconstruction on the marching-cubes points; False returns the
             marching-cubes mesh.
         poisson_scale: open3d Poisson `scale` (box enlargement).
-        poisson_threads: threads for Poisson (open3d's default oversubscribes small machines).
+        poisson_threads: threads for Poisson: on one, the same points give the same mesh from
+            call to call (on more, open3d's Poisson sums in another order each time), at
+            about 1.2 times the time of two.
         max_nodes: most fine-grid nodes a box may have (the grid is held in memory).
     """
 
@@ -43,7 +45,7 @@ class ReconstructionConfig:
     margin_m: float = 0.015
     poisson: bool = True
     poisson_scale: float = 1.1
-    poisson_threads: int = 2
+    poisson_threads: int = 1
     max_nodes: int = 50_000_000
 
 
@@ -134,7 +136,8 @@ def _largest_component(mesh: o3d.geometry.TriangleMesh) -> tuple[o3d.geometry.Tr
 def poisson_mesh(
     points_m: np.ndarray, normals: np.ndarray, depth: int, config: ReconstructionConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Poisson surface (open3d) of oriented points: vertices (V, 3) and faces (F, 3)."""
+    """Poisson surface (open3d) of oriented points: vertices (V, 3) and faces (F, 3); the
+    same for the same points where `config.poisson_threads` is 1."""
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_m))
     cloud.normals = o3d.utility.Vector3dVector(normals)
     mesh, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(

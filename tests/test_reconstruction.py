@@ -6,7 +6,12 @@ import trimesh
 
 from perception.metrics import chamfer_mm, sample_mesh, unidirectional_chamfer_mm
 from perception.priors import PlacedPrior, SpherePrior
-from perception.reconstruction import ReconstructionConfig, mesh_from_sdf, narrow_band_grid
+from perception.reconstruction import (
+    ReconstructionConfig,
+    mesh_from_sdf,
+    narrow_band_grid,
+    poisson_mesh,
+)
 from perception.surface_service import SurfaceService, SurfaceServiceConfig
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -153,3 +158,15 @@ def test_the_sphere_waits_for_four_contacts(method):
     assert len(service.reconstruct().vertices_base_m)  # no error for want of a sphere
     service.update_surface(np.array([[0.1, 0.01, 0.035]]), [0, 0, -1.0])
     assert service._prior() != start
+
+
+def test_poisson_gives_the_same_mesh_for_the_same_points_by_default():
+    """A run's map, and so its figures, do not change from one run of the same trajectory to
+    the next: on two threads open3d's Poisson gives another mesh at every call."""
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.08)
+    points, faces = trimesh.sample.sample_surface(sphere, 1500, seed=0)
+    normals = sphere.face_normals[faces]
+    meshes = [poisson_mesh(points, normals, 5, ReconstructionConfig()) for _ in range(3)]
+    for vertices, triangles in meshes[1:]:
+        np.testing.assert_array_equal(vertices, meshes[0][0])
+        np.testing.assert_array_equal(triangles, meshes[0][1])
