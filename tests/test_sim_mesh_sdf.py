@@ -88,3 +88,25 @@ def test_distances_are_float64_exact_and_smooth():
     moved, _ = sdf(points + pose[:3, 3] + step * direction)
     slope = np.einsum("pi,pi->p", n, direction)
     np.testing.assert_allclose((moved - d) / step, slope, atol=1e-3)
+
+
+def test_a_pickled_mesh_sdf_is_its_pose_and_a_key_to_the_mesh_held_here():
+    """A MeshSdf travels to the simulated rig's forked solver processes as its pose and a key:
+    unpickled where its mesh is held, it gives the same distances at its own pose; where the
+    mesh is not held (another process, or once every MeshSdf of it is gone) it says so."""
+    import pickle
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    sdf = shapes.MeshSdf(sphere.vertices, sphere.faces)
+    shift = np.eye(4)
+    shift[:3, 3] = (0.01, 0.0, 0.0)
+    moved = sdf.moved(shift)
+    blob = pickle.dumps(moved)
+    assert len(blob) < 1000  # not the mesh
+    points = np.random.default_rng(3).normal(0.0, 0.05, (50, 3))
+    copy = pickle.loads(blob)
+    np.testing.assert_array_equal(copy(points)[0], moved(points)[0])
+    np.testing.assert_array_equal(copy.pose, moved.pose)
+    del sdf, moved, copy
+    with pytest.raises(RuntimeError, match="not held by this process"):
+        pickle.loads(blob)

@@ -1,6 +1,6 @@
-"""The simulated rig's finger solver in a process of its own: the same solves as in this
-process, step for step; the work handed to a step runs while it solves; errors and a dead
-process surface as errors here; close ends the process."""
+"""The simulated rig's finger solver in a process of its own, the second finger's presses in
+another: the same solves as in this process, step for step; the work handed to a step runs
+while it solves; errors and a dead process surface as errors here; close ends the processes."""
 
 from __future__ import annotations
 
@@ -53,10 +53,12 @@ def test_the_solver_process_gives_the_solves_of_this_process_step_for_step():
         assert np.linalg.norm(wrenches_here[-1][:3]) > 0.2  # it did press the head
         np.testing.assert_array_equal(here._last_result.surface_m, there._last_result.surface_m)
         assert here.last_solve == there.last_solve and there.last_solve["in_contact_range"]
+        assert there.solver._helper_cpu_s > 0  # the second finger pressed in its own process
+        assert there.helper_cpu_s > there.solver._server.cpu_time_s
     finally:
         here.close()
         there.close()
-    assert not there.solver.alive
+    assert not there.solver.alive and not there._press_server.alive
 
 
 def test_a_solver_error_is_raised_in_the_rig_and_a_dead_process_is_a_rig_fault():

@@ -35,6 +35,7 @@ import dataclasses
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -387,6 +388,10 @@ class MoeModel:
 
     rest_surface_m (V, 3), surface_faces (F, 3), marker_vertex_ids (2 * n_markers,),
     finger_of_vertex (V,), mesh (one finger's FingerMesh, finger frame).
+
+    press_executor: where finger 1 presses on its own (`PressExecutor`: another process with
+    a copy of this model) while this process presses finger 0; None presses both here. The
+    answers are the same either way (the second finger's factorisations are kept there).
     """
 
     def __init__(self, params: MoeParams = MoeParams()):
@@ -427,6 +432,7 @@ class MoeModel:
         self._free_grid: dict = {}
         self._free_factors: OrderedDict = OrderedDict()
         self._press_factors: list = [None, None]
+        self.press_executor: PressExecutor | None = None
         self._n_nodes = len(self.fingers[0].rest)
         zero = sp.csr_matrix((3 * nv, 3 * self._n_nodes))
         self._mutual = SurfaceContact(
@@ -640,10 +646,11 @@ class MoeModel:
         warm: SolveState | None,
         object_motion: np.ndarray | None,
         terms: list[SdfContact | None],
-    ) -> list[LaggedFriction | None]:
-        """Each finger's friction on the object, anchored where the warm state's contact
-        points were, moved with the object; None without friction, contact or anchors."""
-        out: list[LaggedFriction | None] = [None, None]
+    ) -> list[tuple | None]:
+        """Each finger's friction anchors on the object (`_friction_term`'s): where the warm
+        state's contact points were, moved with the object; None without friction, contact
+        or anchors."""
+        out: list[tuple | None] = [None, None]
         if contact is None or contact.friction_coefficient <= 0:
             return out
         if warm is None or warm.normal_force_n is None:
@@ -654,20 +661,24 @@ class MoeModel:
         anchors = poses.apply(M, warm.contact_points_m)
         forces = poses.rotate(M, warm.normal_force_n)
         nv = self.vertices_per_finger
-        for k, finger in enumerate(self.fingers):
+        for k in range(2):
             f = forces[k * nv : (k + 1) * nv]
             magnitude = np.linalg.norm(f, axis=1)
             if terms[k] is None or not np.any(magnitude > 0):
                 continue
-            out[k] = LaggedFriction(
-                finger.surface_embed,
-                anchors[k * nv : (k + 1) * nv],
-                f / np.maximum(magnitude, 1e-300)[:, None],
-                magnitude,
-                contact.friction_coefficient,
-                self.params.friction_slip_m,
-            )
+            normal = f / np.maximum(magnitude, 1e-300)[:, None]
+            out[k] = (anchors[k * nv : (k + 1) * nv], normal, magnitude)
         return out
+
+    def _friction_term(self, k: int, contact: ContactSpec, anchors: tuple) -> LaggedFriction:
+        """Finger k's friction on the object from its anchors (points (P, 3) m, unit normals
+        (P, 3), normal forces (P,) N)."""
+        return LaggedFriction(
+            self.fingers[k].surface_embed,
+            *anchors,
+            contact.friction_coefficient,
+            self.params.friction_slip_m,
+        )
 
     def solve(
         self,
@@ -697,12 +708,15 @@ class MoeModel:
         free, gap = self._free_pair(u, gravity, x0s)
         outs = list(free)
         iterations = sum(o.iterations for o in outs)
-        terms, dists = self._object_terms(contact, free)
-        friction = self._friction(contact, warm, object_motion, terms)
+        terms, dists, references = self._object_terms(contact, free)
+        anchors = self._friction(contact, warm, object_motion, terms)
+        friction = [
+            None if a is None else self._friction_term(k, contact, a) for k, a in enumerate(anchors)
+        ]
         extras = [[t for t in (terms[k], friction[k]) if t is not None] for k in (0, 1)]
         forces = _ObjectForces(terms)
         if any(t is not None for t in terms):
-            press = _Press(u, gravity, free, x0s, extras, forces)
+            press = _Press(u, gravity, free, x0s, extras, forces, contact, references, anchors)
             # Fingers that touched at the warm state are solved together from the start (on
             # their own they would only find that they touch again).
             touched = warm is not None and warm.fingers_touching
@@ -727,55 +741,126 @@ class MoeModel:
 
     def _object_terms(
         self, contact: ContactSpec | None, free: list[_FingerSolve]
-    ) -> tuple[list[SdfContact | None], list[np.ndarray]]:
+    ) -> tuple[list[SdfContact | None], list[np.ndarray], list[tuple | None]]:
         """Each finger's contact term with the object (None unless its free surface comes
-        within the layer or the contact onset of it) and its free surface's distances."""
+        within the layer or the contact onset of it), its free surface's distances, and the
+        term's reference (that surface and its distances; None without a term)."""
         nv = self.vertices_per_finger
         h = contact.layer_thickness_m if contact is not None else 0.0
         terms: list[SdfContact | None] = [None, None]
+        references: list[tuple | None] = [None, None]
         dists = [np.full(nv, np.inf), np.full(nv, np.inf)]
         if contact is None:
-            return terms, dists
-        exact_m = max(contact.exact_distance_m, h + self.params.label_tolerance_m)
+            return terms, dists, references
+        exact_m = self._exact_m(contact)
         for k, finger in enumerate(self.fingers):
             surface = finger.surface(free[k].nodes)
             dists[k] = VertexGroups.distances_of(contact.sdf, surface, exact_m)
             if np.min(dists[k]) < max(h, self.params.contact_onset_m):
-                terms[k] = SdfContact(
-                    finger.surface_embed,
-                    finger.area,
-                    contact.sdf,
-                    self.params.contact_stiffness_pa_m,
-                    h,
-                    contact.layer_stiffness_pa_m,
-                    self.params.contact_onset_m,
-                    reference=(surface, dists[k]),
-                    exact_within_m=exact_m,
-                )
-        return terms, dists
+                references[k] = (surface, dists[k])
+                terms[k] = self._contact_term(k, contact, references[k])
+        return terms, dists, references
+
+    def _exact_m(self, contact: ContactSpec) -> float:
+        """How far the object's distances are exact (the labels' reach at least), m."""
+        return max(
+            contact.exact_distance_m, contact.layer_thickness_m + self.params.label_tolerance_m
+        )
+
+    def _contact_term(
+        self, k: int, contact: ContactSpec, reference: tuple[np.ndarray, np.ndarray]
+    ) -> SdfContact:
+        """Finger k's contact with the object, its distances known at `reference` (surface
+        points (P, 3) m, lower bounds of their distances (P,) m)."""
+        finger = self.fingers[k]
+        return SdfContact(
+            finger.surface_embed,
+            finger.area,
+            contact.sdf,
+            self.params.contact_stiffness_pa_m,
+            contact.layer_thickness_m,
+            contact.layer_stiffness_pa_m,
+            self.params.contact_onset_m,
+            reference=reference,
+            exact_within_m=self._exact_m(contact),
+        )
 
     def _press_apart(
         self, press: _Press, outs: list[_FingerSolve], iterations: int
     ) -> tuple[list[_FingerSolve], int]:
-        """Each finger with an object term pressed on its own: from its warm start, else (or
-        when that fails or is trapped) from its free shape."""
-        for k, finger in enumerate(self.fingers):
-            if press.forces.terms[k] is None:
-                continue
-            pair, x0 = press.u[2 * k : 2 * k + 2], press.x0s[k]
-            if x0 is None:
-                out = finger.solve(pair, press.gravity, press.extras[k], press.free[k].nodes)
-            else:
-                out = finger.solve(
-                    pair, press.gravity, press.extras[k], x0, self._press_factor(k, x0)
+        """Each finger with an object term pressed on its own (`_press_one`); finger 1 by
+        the press executor, where there is one, while finger 0 presses here (always there, so
+        that its last factorisation is where its next press looks for it)."""
+        pressed = [k for k in (0, 1) if press.forces.terms[k] is not None]
+        away = 1 if self.press_executor is not None and 1 in pressed else None
+        if away is not None:
+            self.press_executor.start(
+                PressJob(
+                    away,
+                    press.u[2 * away : 2 * away + 2],
+                    press.gravity,
+                    press.contact,
+                    press.references[away],
+                    press.anchors[away],
+                    press.x0s[away],
+                    press.free[away].nodes,
                 )
-            self._press_factors[k] = (out.nodes, out.factor)
-            iterations += out.iterations
-            if (not out.converged or press.forces.trapped(k, out.nodes)) and x0 is not None:
-                out = finger.solve(pair, press.gravity, press.extras[k], press.free[k].nodes)
-                iterations += out.iterations
-            outs[k] = out
+            )
+        for k in pressed:
+            if k != away:
+                outs[k], its = self._press_one(
+                    k,
+                    press.u[2 * k : 2 * k + 2],
+                    press.gravity,
+                    press.extras[k],
+                    press.x0s[k],
+                    press.free[k].nodes,
+                    press.forces,
+                )
+                iterations += its
+        if away is not None:
+            outs[away], its = self.press_executor.result()
+            iterations += its
         return outs, iterations
+
+    def press_finger(self, job: PressJob) -> tuple[_FingerSolve, int]:
+        """A press executor's work: `job`'s finger pressed on its own (`_press_one`), its
+        factorisation kept here (not in the answer)."""
+        contact_term = self._contact_term(job.k, job.contact, job.reference)
+        extras: list = [contact_term]
+        if job.anchors is not None:
+            extras.append(self._friction_term(job.k, job.contact, job.anchors))
+        terms: list[SdfContact | None] = [None, None]
+        terms[job.k] = contact_term
+        out, iterations = self._press_one(
+            job.k, job.pair_m, job.gravity, extras, job.x0, job.free_nodes, _ObjectForces(terms)
+        )
+        return dataclasses.replace(out, factor=None), iterations
+
+    def _press_one(
+        self,
+        k: int,
+        pair: np.ndarray,
+        gravity: np.ndarray | None,
+        extras: list,
+        x0: np.ndarray | None,
+        free_nodes: np.ndarray,
+        forces: _ObjectForces,
+    ) -> tuple[_FingerSolve, int]:
+        """Finger k pressed on its own with its object terms `extras`: from its warm start
+        x0, else (or when that fails or is trapped) from its free shape; its Newton
+        iterations."""
+        finger = self.fingers[k]
+        if x0 is None:
+            out = finger.solve(pair, gravity, extras, free_nodes)
+        else:
+            out = finger.solve(pair, gravity, extras, x0, self._press_factor(k, x0))
+        self._press_factors[k] = (out.nodes, out.factor)
+        iterations = out.iterations
+        if (not out.converged or forces.trapped(k, out.nodes)) and x0 is not None:
+            out = finger.solve(pair, gravity, extras, free_nodes)
+            iterations += out.iterations
+        return out, iterations
 
     def _press_factor(self, k: int, x0: np.ndarray) -> object | None:
         """The last press factorisation of finger k where its start x0 is within
@@ -885,7 +970,9 @@ class _ObjectForces:
 @dataclass(frozen=True)
 class _Press:
     """What the press steps of one solve share: the tendon state (4,), gravity, the free
-    shapes, the warm starts, each finger's object terms (contact, friction) and forces."""
+    shapes, the warm starts, each finger's object terms (contact, friction) and forces, and
+    what the terms were made from (the object, each finger's reference distances and
+    friction anchors) for a press executor to make them again."""
 
     u: np.ndarray
     gravity: np.ndarray | None
@@ -893,3 +980,44 @@ class _Press:
     x0s: list[np.ndarray | None]
     extras: list[list]
     forces: _ObjectForces
+    contact: ContactSpec | None = None
+    references: list[tuple | None] = field(default_factory=lambda: [None, None])
+    anchors: list[tuple | None] = field(default_factory=lambda: [None, None])
+
+
+@dataclass(frozen=True)
+class PressJob:
+    """One finger's press on its own, for a press executor (picklable: arrays and the
+    object's field, which a MeshSdf sends by reference to a forked process).
+
+    Attributes:
+        k: the finger (0 or 1).
+        pair_m: its tendon pair (2,), m.
+        gravity: gravity in the MOE frame (3,), m/s^2, or None.
+        contact: the object.
+        reference: the finger's free surface (P, 3) and its distances' lower bounds (P,), m.
+        anchors: its friction anchors (points, unit normals, normal forces), or None.
+        x0: its warm start nodes (N, 3), m, or None.
+        free_nodes: its free shape's nodes (N, 3), m.
+    """
+
+    k: int
+    pair_m: np.ndarray
+    gravity: np.ndarray | None
+    contact: ContactSpec
+    reference: tuple[np.ndarray, np.ndarray]
+    anchors: tuple | None
+    x0: np.ndarray | None
+    free_nodes: np.ndarray
+
+
+class PressExecutor(Protocol):
+    """Presses one finger elsewhere: `start(job)` returns at once, `result()` gives
+    `MoeModel.press_finger(job)`'s answer (and raises its error); `cpu_time_s` is its
+    process's CPU time as of its last answer, s."""
+
+    cpu_time_s: float
+
+    def start(self, job: PressJob) -> None: ...
+
+    def result(self) -> tuple[_FingerSolve, int]: ...

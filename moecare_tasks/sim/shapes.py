@@ -8,6 +8,8 @@ frame its pose maps into: distance is negative inside, normal is the unit gradie
 
 from __future__ import annotations
 
+import itertools
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -247,6 +249,10 @@ class MeshSdf:
             watertight for the sign to be right.
         pose: T_frame_mesh.
         nthreads: open3d threads per query (1 avoids TBB overhead on small machines).
+
+    Pickled, it is its pose and a key to the mesh, which only a process that holds the mesh
+    can unpickle: this one, or one forked from it after the mesh was built (the simulated
+    rig's solver processes); the mesh and its ray-casting scene do not travel.
     """
 
     exact_outside = True
@@ -274,6 +280,21 @@ class MeshSdf:
         self._o3d = o3d
         self._face_n = _face_normals(self.vertices_m, self.faces)
         self._vertex_n, self._edge_n = _pseudonormals(self.vertices_m, self.faces, self._face_n)
+        self._held = _HeldMesh(next(_MESH_KEYS), dict(self.__dict__))
+        _HELD_MESHES[self._held.key] = self._held
+
+    def __getstate__(self) -> dict:
+        return {"key": self._held.key, "pose": self.pose, "nthreads": self.nthreads}
+
+    def __setstate__(self, state: dict) -> None:
+        held = _HELD_MESHES.get(state["key"])
+        if held is None:
+            raise RuntimeError(
+                "this MeshSdf's mesh is not held by this process: a MeshSdf unpickles only "
+                "where it was built or in a process forked after that"
+            )
+        self.__dict__.update(held.fields)
+        self.pose, self.nthreads, self._held = state["pose"], state["nthreads"], held
 
     def moved(self, T_new_frame: np.ndarray) -> MeshSdf:
         """The same mesh with pose ``T_new_frame @ pose`` (shares the raycasting scene)."""
@@ -330,6 +351,17 @@ class MeshSdf:
         vn = np.linalg.norm(v, axis=1)
         n = np.where((vn > 1e-7)[:, None], v / np.maximum(vn, _EPS)[:, None], face_n)
         return d, _unit(n) @ self.pose[:3, :3].T
+
+
+class _HeldMesh:
+    """A MeshSdf's mesh fields under its key, alive while a MeshSdf of that mesh is."""
+
+    def __init__(self, key: int, fields: dict) -> None:
+        self.key, self.fields = key, fields
+
+
+_MESH_KEYS = itertools.count()
+_HELD_MESHES: weakref.WeakValueDictionary[int, _HeldMesh] = weakref.WeakValueDictionary()
 
 
 @dataclass(frozen=True)

@@ -52,6 +52,13 @@ class FingerSolver:
 
     cpu_time_s = 0.0
 
+    @property
+    def helper_cpu_s(self) -> float:
+        """CPU time of the model's press executor (another process) as of its last answer,
+        s; 0 without one."""
+        executor = self._model.press_executor
+        return 0.0 if executor is None else executor.cpu_time_s
+
     def __init__(
         self,
         model: MoeModel,

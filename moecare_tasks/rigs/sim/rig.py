@@ -18,6 +18,7 @@ from moecare_tasks.rigs.sim.arm import SimArm
 from moecare_tasks.rigs.sim.camera import FrameState, SimCamera
 from moecare_tasks.rigs.sim.config import SimRigConfig
 from moecare_tasks.rigs.sim.finger_solver import FingerSolver
+from moecare_tasks.rigs.sim.forked_server import ForkedServer
 from moecare_tasks.rigs.sim.solver_process import SolverProcess
 from moecare_tasks.rigs.sim.tendons import SimTendons
 from moecare_tasks.sim.camera import HairStrands, SceneMesh
@@ -101,9 +102,14 @@ class SimRig:
             variation.tendon_zero_m,
             config.contact_margin_m,
         )
-        self.solver: FingerSolver | SolverProcess = (
-            SolverProcess(solver) if solver_process else solver
-        )
+        self.solver: FingerSolver | SolverProcess = solver
+        self._press_server: ForkedServer | None = None
+        if solver_process:
+            # Forked first, so that the solver's process, forked next, talks to it.
+            self._press_server = ForkedServer(self._model.press_finger, "second finger's press")
+            self._model.press_executor = self._press_server
+            self.solver = SolverProcess(solver)
+            self._model.press_executor = None  # the solver's process presses, not this one
         sensor = WristSensor(config.wrist_sensor, seed=config.seed)
         sensor.zero()  # the controller tares the sensor at start-up; drift builds up after
         self._raw_arm = SimArm(self.clock, kinematics, q0, sensor, limits, config.motion)
@@ -154,7 +160,7 @@ class SimRig:
 
     @property
     def helper_cpu_s(self) -> float:
-        """CPU time of the rig's own processes (the solver's, when it has one), s."""
+        """CPU time of the rig's own processes (the solvers', when it has them), s."""
         return self.solver.cpu_time_s
 
     def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
@@ -172,6 +178,8 @@ class SimRig:
     def close(self) -> None:
         self._raw_arm.halt()
         self.solver.close()
+        if self._press_server is not None:
+            self._press_server.close()
 
     def _update(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
         """Solve the fingers at the present pose and tendon state (running `beside` in the

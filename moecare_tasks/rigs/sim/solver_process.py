@@ -25,11 +25,12 @@ class SolverProcess:
     """
 
     def __init__(self, solver: FingerSolver) -> None:
-        def solve(request: tuple[np.ndarray, np.ndarray]) -> tuple[SolveResult, dict]:
-            return solver.solve(*request), solver.last_solve
+        def solve(request: tuple[np.ndarray, np.ndarray]) -> tuple[SolveResult, dict, float]:
+            return solver.solve(*request), solver.last_solve, solver.helper_cpu_s
 
         self._server = ForkedServer(solve, "finger solver")
         self.last_solve: dict[str, float | bool] = {}
+        self._helper_cpu_s = 0.0
 
     @property
     def alive(self) -> bool:
@@ -37,8 +38,8 @@ class SolverProcess:
 
     @property
     def cpu_time_s(self) -> float:
-        """The process's CPU time as of its last answer, s."""
-        return self._server.cpu_time_s
+        """The process's CPU time as of its last answer, with its press executor's, s."""
+        return self._server.cpu_time_s + self._helper_cpu_s
 
     def start(self, T_base_moe: np.ndarray, tendon_m: np.ndarray) -> None:
         """Send a solve request (as `FingerSolver.start`)."""
@@ -46,7 +47,7 @@ class SolverProcess:
 
     def result(self) -> SolveResult:
         """The answer to the last request (waits for it); the solver's error is raised here."""
-        result, self.last_solve = self._server.result()
+        result, self.last_solve, self._helper_cpu_s = self._server.result()
         return result
 
     def close(self) -> None:
