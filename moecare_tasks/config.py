@@ -19,7 +19,7 @@ import numpy as np
 import yaml
 
 from moecare_tasks.config_source import load_config_node
-from moecare_tasks.moe.moe_model import MoeParams
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits, pose_from
 from moecare_tasks.rigs.mock import MockRigConfig
 from moecare_tasks.rigs.real import RealRigConfig

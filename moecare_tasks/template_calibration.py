@@ -41,7 +41,8 @@ from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
 from moecare_tasks.moe.markers import MarkerPoints
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams, SolveState
+from moecare_tasks.moe.moe_model import MoeModel, SolveState
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.run_folder import write_atomic
 from perception import poses
 

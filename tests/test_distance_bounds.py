@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from moecare_tasks.moe.distance_bounds import VertexGroups
-from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim import shapes
 from moecare_tasks.sim.settings import SubjectConfig
 from moecare_tasks.sim.subjects import build_subject

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim.camera import (
     SceneMesh,
     depth_noise_std_m,

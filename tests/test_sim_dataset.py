@@ -9,8 +9,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
 from moecare_tasks.moe.newton import NewtonParams
+from moecare_tasks.moe.params import FingerParams, MoeParams
 from moecare_tasks.sim import dataset, press_sampler, shapes
 from moecare_tasks.sim.bench import bench
 from moecare_tasks.sim.dataset import DatasetParams, generate_dataset, shard_path

@@ -17,14 +17,9 @@ from moecare_tasks.moe.contact_terms import (
 )
 from moecare_tasks.moe.fem import Cable, NeoHookean, embedding_matrix, lame_parameters
 from moecare_tasks.moe.finger_mesh import build_finger_mesh
-from moecare_tasks.moe.moe_model import (
-    ContactSpec,
-    FingerParams,
-    MoeModel,
-    MoeParams,
-    servo_ticks_to_displacement,
-)
+from moecare_tasks.moe.moe_model import ContactSpec, MoeModel, servo_ticks_to_displacement
 from moecare_tasks.moe.newton import NewtonParams, solve_equilibrium
+from moecare_tasks.moe.params import FingerParams, MoeParams
 from moecare_tasks.sim import shapes
 
 SMALL = FingerParams(

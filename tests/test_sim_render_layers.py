@@ -8,7 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim.camera import StaticScene, finger_mesh, render
 from moecare_tasks.sim.settings import CameraConfig, SubjectConfig
 from moecare_tasks.sim.subjects import build_subject

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from moecare_tasks.moe.moe_model import FingerParams, MoeParams
+from moecare_tasks.moe.params import FingerParams, MoeParams
 from moecare_tasks.rigs.interfaces import Arm, Camera, MotionRefused, SafetyLimits, Tendons
 from moecare_tasks.rigs.sim.config import SimRigConfig
 from moecare_tasks.rigs.sim.rig import SimRig

@@ -13,8 +13,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from moecare_tasks.moe.fem import NodeBlock
-from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams, _nearest_gravity
+from moecare_tasks.moe.moe_model import MoeModel, _nearest_gravity
 from moecare_tasks.moe.newton import NewtonParams, _banded_upper, _BandedWoodbury
+from moecare_tasks.moe.params import FingerParams, MoeParams
 from moecare_tasks.sim.dataset import GRID_STEP_M, DatasetParams
 from moecare_tasks.sim.press_sampler import PressSampler
 

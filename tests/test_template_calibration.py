@@ -12,7 +12,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from moecare_tasks.errors import InputError
-from moecare_tasks.moe.moe_model import FingerParams, MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import FingerParams, MoeParams
 from moecare_tasks.sim.camera import finger_mesh, render
 from moecare_tasks.sim.settings import CameraConfig, VariationConfig
 from moecare_tasks.sim.variation import draw_variation

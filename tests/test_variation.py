@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from moecare_tasks.config import load_config
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim.camera import finger_mesh, render
 from moecare_tasks.sim.settings import FACTORS, CameraConfig, VariationConfig
 from moecare_tasks.sim.variation import Variation, draw_variation

@@ -40,7 +40,7 @@ from moecare_tasks.benches.pressing import (
     solve_against,
 )
 from moecare_tasks.benches.varied import BenchMoe, bench_moe, goal_rows, varied_label
-from moecare_tasks.moe.moe_model import MoeParams
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import SceneMesh
 from moecare_tasks.sim.settings import CameraConfig, SubjectConfig, VariationConfig

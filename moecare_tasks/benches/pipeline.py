@@ -36,7 +36,8 @@ from moecare_tasks.benches.pressing import (
     press_pose,
     solve_against,
 )
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.perception_setup import finger_template
 from moecare_tasks.sim.camera import render
 from moecare_tasks.sim.settings import CameraConfig

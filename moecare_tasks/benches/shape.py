@@ -23,7 +23,8 @@ import numpy as np
 from moecare_tasks.benches.goals import GOALS, PAPER_TABLE_I_MM
 from moecare_tasks.benches.pressing import MarkerCamera, fingers_mesh
 from moecare_tasks.benches.varied import bench_moe, goal_rows, variation_plan, varied_label
-from moecare_tasks.moe.moe_model import ContactSpec, FingerParams, MoeParams
+from moecare_tasks.moe.moe_model import ContactSpec
+from moecare_tasks.moe.params import FingerParams, MoeParams
 from moecare_tasks.progress import progress_bar
 from moecare_tasks.sim.camera import HairStrands, SceneMesh
 from moecare_tasks.sim.settings import CameraConfig, VariationConfig

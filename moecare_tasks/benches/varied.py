@@ -18,7 +18,8 @@ from types import SimpleNamespace
 import numpy as np
 
 from moecare_tasks.moe.markers import MarkerPoints
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim.camera import finger_mesh, render
 from moecare_tasks.sim.settings import FACTORS, CameraConfig, VariationConfig
 from moecare_tasks.sim.variation import Variation, draw_variation

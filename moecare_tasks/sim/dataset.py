@@ -52,7 +52,8 @@ from pathlib import Path
 
 import numpy as np
 
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams
+from moecare_tasks.moe.moe_model import MoeModel
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim.executors import InlineExecutor, ProgressMeter, make_executor
 from moecare_tasks.sim.press_sampler import OBJECT_KINDS, REJECTION_REASONS, Press, PressSampler
 

@@ -36,7 +36,7 @@ from moecare_tasks.sim.camera import HairStrands, SceneMesh, strands_around_fing
 from perception.open3d_pool import o3d
 
 if TYPE_CHECKING:
-    from moecare_tasks.moe.moe_model import MoeParams
+    from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.sim.settings import ArmShapeConfig, HeadShapeConfig, SubjectConfig, SubjectPose
 from moecare_tasks.sim.subject_types import GroundTruth, Subject
 

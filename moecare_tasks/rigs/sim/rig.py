@@ -7,7 +7,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from moecare_tasks.moe.moe_model import MoeModel, MoeParams, SolveResult
+from moecare_tasks.moe.moe_model import MoeModel, SolveResult
+from moecare_tasks.moe.params import MoeParams
 from moecare_tasks.rigs.clock import SimClock
 from moecare_tasks.rigs.interfaces import (
     RigFault,
