@@ -8,6 +8,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
 
+from moecare_tasks.moe import fem
 from moecare_tasks.moe.contact_terms import (
     LaggedFriction,
     SdfContact,
@@ -321,6 +322,19 @@ def test_fem_building_blocks_validate_input():
     np.testing.assert_allclose(E @ rest.ravel(), rest.mean(axis=0))
     cable = Cable(np.array([0, 0]), np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]]), tets, 10.0, 0.5)
     assert cable.tension_n(rest) == pytest.approx(5.0)
+
+
+def test_cofactors_and_determinants_are_numpys():
+    rng = np.random.default_rng(3)
+    F = np.eye(3) + 0.4 * rng.standard_normal((200, 3, 3))  # some of them inverted
+    cofactor = fem._cofactor(F)
+    det = np.linalg.det(F)
+    np.testing.assert_allclose(
+        cofactor, det[:, None, None] * np.linalg.inv(F).transpose(0, 2, 1), atol=1e-12
+    )
+    np.testing.assert_allclose(fem._det(F), det, atol=1e-12)
+    assert np.array_equal(fem._det(F, cofactor), fem._det(F))  # the same sums either way
+    assert np.any(det < 0)
 
 
 def test_finger_to_finger_contact_gradient_is_exact_internal_and_its_hessian_psd(model: MoeModel):

@@ -46,22 +46,30 @@ def embedding_matrix(tet_ids: np.ndarray, bary: np.ndarray, tets: np.ndarray, n_
     return sp.kron(W, sp.identity(3), format="csr")
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross products of (E, 3) arrays (np.cross without its axis handling)."""
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
-
-
 def _cofactor(F: np.ndarray) -> np.ndarray:
-    """Cofactor matrices (E, 3, 3) of F (E, 3, 3): det(F) F^-T, rows r1 x r2, r2 x r0, r0 x r1."""
-    r0, r1, r2 = F[:, 0], F[:, 1], F[:, 2]
-    return np.stack([_cross(r1, r2), _cross(r2, r0), _cross(r0, r1)], axis=1)
+    """Cofactor matrices (E, 3, 3) of F (E, 3, 3): det(F) F^-T, its rows r1 x r2, r2 x r0 and
+    r0 x r1 of F's rows r0, r1, r2, written out on F's nine components (a few whole-array
+    products instead of np.cross's axis handling)."""
+    f0, f1, f2, f3, f4, f5, f6, f7, f8 = F.reshape(-1, 9).T
+    out = np.empty((9, len(F)))
+    out[0], out[1], out[2] = f4 * f8 - f5 * f7, f5 * f6 - f3 * f8, f3 * f7 - f4 * f6
+    out[3], out[4], out[5] = f7 * f2 - f8 * f1, f8 * f0 - f6 * f2, f6 * f1 - f7 * f0
+    out[6], out[7], out[8] = f1 * f5 - f2 * f4, f2 * f3 - f0 * f5, f0 * f4 - f1 * f3
+    return out.T.reshape(-1, 3, 3)
 
 
-def _det(F: np.ndarray) -> np.ndarray:
-    """Determinants (E,) of F (E, 3, 3)."""
-    return np.einsum("ei,ei->e", F[:, 0], _cross(F[:, 1], F[:, 2]))
+def _det(F: np.ndarray, cofactor: np.ndarray | None = None) -> np.ndarray:
+    """Determinants (E,) of F (E, 3, 3): its first row dotted with its cofactor's
+    (``cofactor``: F's, where the caller has it)."""
+    if cofactor is None:
+        f = F.reshape(-1, 9).T
+        first = np.stack(
+            [f[4] * f[8] - f[5] * f[7], f[5] * f[6] - f[3] * f[8], f[3] * f[7] - f[4] * f[6]],
+            axis=1,
+        )
+    else:
+        first = np.ascontiguousarray(cofactor[:, 0])  # einsum sums as it does for the stack
+    return np.einsum("ei,ei->e", F[:, 0], first)
 
 
 class NeoHookean:
@@ -141,13 +149,14 @@ class NeoHookean:
 
     def energy_grad_hess(self, x: np.ndarray, project: bool = True, hessian: bool = True):
         F = self.deformation_gradient(x)
-        J = _det(F)
+        C = _cofactor(F)
+        J = _det(F, C)
         if np.any(J <= 0):
             raise FloatingPointError("inverted element in gradient evaluation")
         lnJ = np.log(J)
         mu, lam = self.mu, self.lam
         psi = 0.5 * mu * (np.einsum("eij,eij->e", F, F) - 3.0) - mu * lnJ + 0.5 * lam * lnJ**2
-        G = _cofactor(F) / J[:, None, None]  # F^-T
+        G = C / J[:, None, None]  # F^-T
         P = mu * (F - G) + (lam * lnJ)[:, None, None] * G
         V = self.volume_m3
         grad = self._F_map_T @ (V[:, None, None] * P).ravel()
