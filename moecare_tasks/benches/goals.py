@@ -178,6 +178,14 @@ GOALS: dict[str, Goal] = {
         "N",
         "project target: the fast path is an optimisation, not an approximation",
     ),
+    "solver.replay_deviation": Goal(
+        "solver",
+        "a run's finger solves replayed with its config, largest fingertip difference",
+        "<=",
+        0.0,
+        "mm",
+        "project target: the pipelined rig's processes solve what one process does, bit for bit",
+    ),
     "faults.promises_kept": Goal(
         "faults",
         "share of injections meeting every promise, every column",

@@ -1,4 +1,4 @@
-"""`bench shape|pipeline|contact|dressing|faults|haircare|surface` (the paper's evaluations,
+"""`bench shape|pipeline|solver|contact|dressing|faults|haircare|surface` (the paper's evaluations,
 in simulation) and `results` (the results page from their JSON)."""
 
 from __future__ import annotations
@@ -38,6 +38,24 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     pipeline_bench.add_argument("--json", help="write the rows to this JSON file")
     pipeline_bench.add_argument("--presses", type=int, help="recorded presses (default 4)")
     pipeline_bench.set_defaults(func=_bench_pipeline)
+    solver_bench = benches.add_parser(
+        "solver", help="the simulated rig's finger solves of a run, replayed, ours vs a peer"
+    )
+    solver_bench.add_argument("--json", help="write the rows to this JSON file")
+    solver_bench.add_argument("--tree", default="haircare", help="the task whose run is logged")
+    solver_bench.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override for the run (default: n_probes=3 and max_strokes=1 when none is given)",
+    )
+    solver_bench.add_argument(
+        "--against",
+        action="append",
+        metavar="KEY=VALUE",
+        help="the peer's override (default: moe.newton.linear_solver=splu)",
+    )
+    solver_bench.set_defaults(func=_bench_solver)
     contact_bench = benches.add_parser(
         "contact", help="Table II: contact localisation, ours vs KNN and the geometric extreme"
     )
@@ -191,6 +209,25 @@ def _bench_pipeline(args: argparse.Namespace) -> int:
     print(pipeline.format_table(rows))
     print(f"fast vs reference: {json.dumps(agreement)}")
     return report_goals(pipeline.goals(rows, agreement))
+
+
+def _bench_solver(args: argparse.Namespace) -> int:
+    from moecare_tasks.benches import solver
+
+    default = solver.SolverBenchConfig()
+    config = solver.SolverBenchConfig(
+        tree=args.tree,
+        assignments=tuple(args.set) if args.set else default.assignments,
+        against=tuple(args.against) if args.against else default.against,
+    )
+
+    def show(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    rows = solver.run_solver_bench(config, show)
+    write_rows(args, rows, "The simulated rig's finger solves, replayed")
+    print(solver.format_table(rows))
+    return report_goals(solver.goals(rows))
 
 
 def _bench_contact(args: argparse.Namespace) -> int:

@@ -36,6 +36,16 @@ from perception import poses
 TABLE_RGB = (0.55, 0.42, 0.30)
 
 
+@dataclasses.dataclass(frozen=True)
+class SolveRequest:
+    """A finger solve the rig asked for: the MOE's pose (base frame) and the servos' tendon
+    displacements (4,), m, and the fingertips it gave ((2, 3), MOE frame, m)."""
+
+    T_base_moe: np.ndarray
+    tendon_m: np.ndarray
+    fingertips_moe_m: np.ndarray
+
+
 class SimRig:
     """The simulated rig (see the module docstring).
 
@@ -61,6 +71,8 @@ class SimRig:
             identity when off).
         safety_events: messages of force-ceiling trips.
         solver: the finger solver (`FingerSolver`, or a `SolverProcess` serving one).
+        solve_log: where each finger solve the rig asks for is appended (`SolveRequest`),
+            when a list; None (the default) keeps none.
     """
 
     def __init__(
@@ -133,6 +145,7 @@ class SimRig:
         )
         self.safety_events: list[str] = []
         self._last_result: SolveResult | None = None
+        self.solve_log: list[SolveRequest] | None = None
         self._last_solve_s = 0.0
         self._hair_episode = 0
         self._in_hair = False
@@ -158,6 +171,11 @@ class SimRig:
         """Convergence figures of the latest finger solve (iterations, residual_n, converged,
         max_penetration_m, in_contact_range)."""
         return self.solver.last_solve
+
+    @property
+    def fingertip_ids(self) -> np.ndarray:
+        """The fingertips' vertex ids on the fingers' surface (2,)."""
+        return self._tip_ids
 
     @property
     def helper_cpu_s(self) -> float:
@@ -191,12 +209,16 @@ class SimRig:
         due = self._last_result is None or (
             now - self._last_solve_s >= self.config.solve_period_s - 1e-12
         )
+        tendon_m = np.array(self.tendons.position, dtype=float)
         if due:
-            self.solver.start(T_base_moe, self.tendons.position)
+            self.solver.start(T_base_moe, tendon_m)
         if beside is not None:
             beside()
         if due:
             self._last_result, self._last_solve_s = self.solver.result(), now
+            if self.solve_log is not None:
+                tips_moe = self._last_result.surface_m[self._tip_ids].copy()
+                self.solve_log.append(SolveRequest(T_base_moe.copy(), tendon_m, tips_moe))
         result = self._last_result
         # Force and torque the subject applies to the tool: MOE frame -> TCP frame.
         R_tcp_moe, p_tcp_moe = self.T_tcp_moe[:3, :3], self.T_tcp_moe[:3, 3]
