@@ -12,6 +12,7 @@ from moecare_tasks.benches.solver import (
     replay,
     run_solver_bench,
 )
+from moecare_tasks.errors import InputError
 
 RUN = ("n_probes=1", "max_strokes=1", "perception.backend=mock")
 
@@ -31,6 +32,11 @@ def test_the_log_holds_the_runs_solves_in_contact_and_out(requests):
 def test_a_replay_with_other_requests_is_told_apart(requests):
     moved = [dataclasses.replace(r, tendon_m=r.tendon_m + 0.001) for r in requests[:60]]
     assert replay("haircare", RUN, moved)["max_tip_deviation_mm"] > 0.05
+
+
+def test_a_rig_without_finger_solves_is_refused():
+    with pytest.raises(InputError, match="simulated rig"):
+        record_solves("haircare", ("n_probes=1", "rig.backend=mock", "perception.backend=mock"))
 
 
 def test_the_bench_replays_the_run_bit_for_bit_and_times_the_peer_on_the_same_solves(requests):

@@ -1,13 +1,14 @@
 """`moecare bench solver`: the simulated rig's finger solves on a fixed workload.
 
-A task runs once on the simulated rig (pipelined, as `moecare run` runs it) with every finger
-solve the rig asks for logged (`SimRig.solve_log`: the MOE's pose and tendons, and the
-fingertips it gave). The log is then replayed, in this process on one thread, through a fresh
-inline rig's solver with the run's config ("ours": it must give the run's fingertips bit for
-bit, which the bench checks) and with a peer config (the run's config and `against`
-overrides, by default scipy's sparse LU for every linear solve: the solver's reference path).
-The two replays solve the same requests one after the other, so their ratio is the speed-up;
-the peer's fingertips are compared with the run's (how far the other settings move them).
+A task runs once on the simulated rig (as `moecare run` runs it with the same overrides:
+pipelined by default) with every finger solve the rig asks for logged (`SimRig.solve_log`:
+the MOE's pose and tendons, and the fingertips it gave). The log is then replayed in this
+process on one thread through a fresh inline rig's solver, with the run's config ("ours": it
+must give the run's fingertips bit for bit, which the bench checks) and with a peer config
+(the run's config and `against` overrides, by default scipy's sparse LU for every linear
+solve: the solver's reference path). The two replays solve the same requests one after the
+other, so their ratio is the speed-up; the peer's fingertips are compared with the run's (how
+far the other settings move them).
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from moecare_tasks.errors import InputError
 
 DEFAULT_AGAINST = ("moe.newton.linear_solver=splu",)
 """The peer's overrides: the reference linear solver."""
@@ -46,7 +49,10 @@ class _SolveLogger:
 
     def started(self, session) -> None:
         if not hasattr(session.rig, "solve_log"):
-            raise ValueError("bench solver needs the simulated rig (rig.backend: sim)")
+            raise InputError(
+                "bench solver replays the simulated rig's finger solves; this run has none",
+                hint="run it on the simulated rig (rig.backend: sim, the default)",
+            )
         self.log = session.rig.solve_log = []
 
     def ticked(self, session) -> None:
