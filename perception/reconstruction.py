@@ -34,8 +34,8 @@ class ReconstructionConfig:
             marching-cubes mesh.
         poisson_scale: open3d Poisson `scale` (box enlargement).
         poisson_threads: threads for Poisson: on one, the same points give the same mesh from
-            call to call (on more, open3d's Poisson sums in another order each time), at
-            about 1.2 times the time of two.
+            call to call (on more, open3d's Poisson sums in another order each time), a
+            little slower than on two.
         max_nodes: most fine-grid nodes a box may have (the grid is held in memory).
     """
 

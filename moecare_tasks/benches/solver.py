@@ -17,10 +17,14 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from moecare_tasks.errors import InputError
+
+if TYPE_CHECKING:
+    from moecare_tasks.runner import Session
 
 DEFAULT_AGAINST = ("moe.newton.linear_solver=splu",)
 """The peer's overrides: the reference linear solver."""
@@ -47,7 +51,7 @@ class _SolveLogger:
     def __init__(self) -> None:
         self.log: list | None = None
 
-    def started(self, session) -> None:
+    def started(self, session: Session) -> None:
         if not hasattr(session.rig, "solve_log"):
             raise InputError(
                 "bench solver replays the simulated rig's finger solves; this run has none",
@@ -55,10 +59,10 @@ class _SolveLogger:
             )
         self.log = session.rig.solve_log = []
 
-    def ticked(self, session) -> None:
+    def ticked(self, session: Session) -> None:
         pass
 
-    def finished(self, session) -> None:
+    def finished(self, session: Session) -> None:
         pass
 
 

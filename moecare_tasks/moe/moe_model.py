@@ -34,7 +34,7 @@ from __future__ import annotations
 import dataclasses
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -905,9 +905,9 @@ class _Press:
     x0s: list[np.ndarray | None]
     extras: list[list]
     forces: _ObjectForces
-    contact: ContactSpec | None = None
-    references: list[tuple | None] = field(default_factory=lambda: [None, None])
-    anchors: list[tuple | None] = field(default_factory=lambda: [None, None])
+    contact: ContactSpec | None
+    references: list[tuple | None]
+    anchors: list[tuple | None]
 
 
 @dataclass(frozen=True)
