@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -460,6 +462,45 @@ def test_friction_sticks_then_slides_at_mu_times_the_normal_force(model: MoeMode
     # Then sliding, dragged at the bound; the contact lags behind the slab.
     assert drag[-1] == pytest.approx(bound[-1], rel=0.02) and shift[-1] < 0.5 * 0.00242
     assert np.all(np.diff(drag) > -1e-4) and np.all(np.asarray(drag) <= np.asarray(bound) * 1.001)
+
+
+def _press_in_steps(model: MoeModel, predict: bool) -> tuple[list, int]:
+    """Finger 0 pressed by the sphere (friction 0.3) 0.2 mm deeper at each step, each solve
+    warm-started from the last (and predicted from the last two, with `predict`); the results
+    and the Newton iterations in all."""
+    warm = before = None
+    results, iterations = [], 0
+    motion = np.eye(4)
+    motion[0, 3] = 2e-4  # the sphere's motion between steps
+    for k in range(10):
+        spec = ContactSpec(_sphere_against_finger0_side(5e-4 + 2e-4 * k), friction_coefficient=0.3)
+        moved = None if warm is None else motion
+        result = model.solve(np.zeros(4), spec, warm=warm, object_motion=moved, warm_before=before)
+        assert result.converged
+        results.append(result)
+        iterations += result.iterations
+        before, warm = (warm if predict else None), result.state
+    return results, iterations
+
+
+def test_a_predicted_warm_start_finds_the_same_equilibria_in_fewer_iterations(model: MoeModel):
+    predicted, fewer = _press_in_steps(model, predict=True)
+    last, more = _press_in_steps(model, predict=False)
+    assert fewer < 0.7 * more
+    for a, b in zip(predicted, last, strict=True):
+        np.testing.assert_allclose(a.surface_m, b.surface_m, atol=5e-6)
+        np.testing.assert_allclose(a.net_force_n, b.net_force_n, atol=1e-3)
+
+
+def test_a_prediction_that_would_invert_the_finger_starts_from_the_warm_state(model: MoeModel):
+    spec = ContactSpec(_sphere_against_finger0_side(0.002))
+    warm = model.solve(np.zeros(4), spec).state
+    # A change that takes the finger through its centre: moved on by it, it is inverted.
+    wild = tuple(3 * n - 2 * n.mean(axis=0) for n in warm.nodes_m)
+    plain = model.solve(np.zeros(4), spec, warm=warm)
+    guarded = model.solve(np.zeros(4), spec, warm=warm, warm_before=replace(warm, nodes_m=wild))
+    np.testing.assert_array_equal(guarded.surface_m, plain.surface_m)
+    assert guarded.iterations == plain.iterations
 
 
 def test_a_contact_term_started_from_known_distances_gives_the_same_answers_cheaper(

@@ -612,13 +612,17 @@ class MoeModel:
         warm: SolveState | None = None,
         gravity_m_s2: np.ndarray | None = None,
         object_motion: np.ndarray | None = None,
+        warm_before: SolveState | None = None,
     ) -> SolveResult:
         """Quasi-static equilibrium of both fingers for a tendon state, optionally pressed
         against an object; fingers that touch each other are solved together. ``warm`` (a
         previous result's state) speeds up nearby solves and carries the friction anchors;
         ``gravity_m_s2`` overrides the configured gravity (MOE frame); ``object_motion``
         (4x4, MOE frame) is the object's rigid motion since ``warm`` was solved (identity
-        when None), which moves the anchors with it.
+        when None), which moves the anchors with it. ``warm_before``, the state solved one
+        step before ``warm`` on a steady trajectory (the last step's motion again now),
+        makes the start a linear predictor (``_warm_starts``); the equilibrium is the same
+        to the solver's tolerance, found in fewer iterations.
 
         In steps: the free shapes, the object's contact terms where the free fingers come
         near it, then each finger pressed on its own or, where they touch (or touched at the
@@ -629,7 +633,7 @@ class MoeModel:
                 "tendon_displacement_m must be 4 finite values [f0 x, f0 y, f1 x, f1 y]"
             )
         gravity = self._gravity(gravity_m_s2)
-        x0s = self._warm_starts(warm)
+        x0s = self._warm_starts(warm, warm_before)
         free, gap = self._free_pair(u, gravity, x0s)
         outs = list(free)
         iterations = sum(o.iterations for o in outs)
@@ -656,12 +660,18 @@ class MoeModel:
                 gap = self.finger_gap_m([o.nodes for o in outs])
         return self._result(u, contact, outs, dists, forces, friction, iterations, gap)
 
-    def _warm_starts(self, warm: SolveState | None) -> list[np.ndarray | None]:
-        """Each finger's warm start, None where there is none or it is inverted."""
-        x0s = []
+    def _warm_starts(
+        self, warm: SolveState | None, before: SolveState | None = None
+    ) -> list[np.ndarray | None]:
+        """Each finger's warm start: with `before`, its nodes at `warm` moved on by their
+        change since `before`; else, or where that inverts an element, its nodes at `warm`;
+        None where there are none or they are inverted too."""
+        x0s: list[np.ndarray | None] = []
         for k, finger in enumerate(self.fingers):
-            x0 = warm.nodes_m[k] if warm is not None else None
-            x0s.append(None if x0 is not None and finger.elastic.min_det_f(x0) <= 0 else x0)
+            x0 = None if warm is None else warm.nodes_m[k]
+            last = None if before is None else before.nodes_m[k]
+            tries = [] if x0 is None else [x0] if last is None else [2 * x0 - last, x0]
+            x0s.append(next((x for x in tries if finger.elastic.min_det_f(x) > 0), None))
         return x0s
 
     def _object_terms(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 from moecare_tasks.sim.settings import (
     CameraConfig,
@@ -76,6 +77,10 @@ class SimRigConfig:
             no node's imbalance above this, N; without it a stalled solve is solved again from
             the free shape and then in smaller pose steps (docs/simulator.md). A value below
             solve_tolerance_n counts as that.
+        warm_start: where each contact step's solve starts: 'predicted' (the last step's
+            shape moved on by its change since the step before, where both were in contact:
+            the same equilibrium in fewer Newton iterations) or 'last' (the last step's
+            shape, the reference).
         table: render the table plane z = 0 of the base frame.
         sleeve: the gown sleeve handed to the fingers on an arm subject (`sim/sleeve.py`).
         variation: how the simulated MOE differs from the template perception fits (fingers,
@@ -100,6 +105,7 @@ class SimRigConfig:
     solve_period_s: float = 0.0
     solve_tolerance_n: float = 1e-4
     stall_tolerance_n: float = 1e-3
+    warm_start: Literal["predicted", "last"] = "predicted"
     table: bool = True
     sleeve: SleeveConfig = field(default_factory=SleeveConfig)
     variation: VariationConfig = field(default_factory=VariationConfig)
@@ -109,3 +115,5 @@ class SimRigConfig:
             raise ValueError("solve_tolerance_n must be > 0 N")
         if not self.stall_tolerance_n > 0:
             raise ValueError("stall_tolerance_n must be > 0 N")
+        if self.warm_start not in ("predicted", "last"):
+            raise ValueError(f"warm_start must be 'predicted' or 'last', not {self.warm_start!r}")

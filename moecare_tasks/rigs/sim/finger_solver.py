@@ -1,6 +1,6 @@
 """The simulated rig's fingers solved against the subject at each control step: the free
-shape reused while nothing is near, warm starts from the last step, friction anchors moved
-with the subject, and a failed step solved again in smaller steps."""
+shape reused while nothing is near, warm starts predicted from the last two steps in contact,
+friction anchors moved with the subject, and a failed step solved again in smaller steps."""
 
 from __future__ import annotations
 
@@ -42,6 +42,8 @@ class FingerSolver:
         tendon_zero_m: the servos' zero offset from the model's tendon zero (4,), m.
         contact_margin_m: no contact solve while the subject is this much farther than the
             fingers can reach, m.
+        predict: start a contact step that follows another from the last two steps' shapes
+            (`MoeModel.solve`'s warm_before); else from the last step's.
 
     Attributes:
         last_solve: convergence figures of the latest solve (iterations, residual_n,
@@ -66,8 +68,10 @@ class FingerSolver:
         friction_coefficient: float,
         tendon_zero_m: np.ndarray,
         contact_margin_m: float,
+        predict: bool = True,
     ) -> None:
         self._model, self._subject = model, subject
+        self._predict = predict
         self._friction = friction_coefficient
         self._tendon_zero_m = np.asarray(tendon_zero_m, dtype=float)
         self._margin_m = contact_margin_m
@@ -77,6 +81,7 @@ class FingerSolver:
         self._subject_centre, self._subject_radius = _bounding_sphere(subject)
         self._warm = None
         self._warm_T_base_moe: np.ndarray | None = None
+        self._warm_before = None  # the converged contact state one solve before `_warm`
         self._free_result: tuple[tuple, SolveResult, VertexGroups] | None = None
         self._asked: tuple[np.ndarray, np.ndarray] | None = None
         self.last_solve: dict[str, float | bool] = {}
@@ -115,7 +120,7 @@ class FingerSolver:
             if distance is None or distance.min() > self._clear_m:
                 # The next contact starts from the free shape, not from the last press's.
                 # Its distances are exact where a vertex may be near (`VertexGroups`).
-                self._warm, self._warm_T_base_moe = free.state, None
+                self._warm, self._warm_T_base_moe, self._warm_before = free.state, None, None
                 return (
                     free
                     if distance is None
@@ -127,6 +132,7 @@ class FingerSolver:
             warm=self._warm,
             gravity_m_s2=gravity_moe,
             object_motion=_subject_motion(self._warm_T_base_moe, T_base_moe),
+            warm_before=self._warm_before if contact is not None and self._predict else None,
         )
         if not result.converged and contact is not None and self._warm_T_base_moe is not None:
             result = self._solve_by_continuation(T_base_moe, tendon_m, gravity_moe) or result
@@ -134,7 +140,14 @@ class FingerSolver:
         if untouched:
             self._free_result = (key, result, VertexGroups(result.surface_m))
         if result.converged:
+            # Two steps in contact in a row predict the next one's start (`MoeModel.solve`).
+            in_contact = result.state.contact_points_m is not None
+            steady = in_contact and self._warm_T_base_moe is not None
+            steady = steady and self._warm.contact_points_m is not None
+            self._warm_before = self._warm if steady else None
             self._warm, self._warm_T_base_moe = result.state, T_base_moe.copy()
+        else:
+            self._warm_before = None
         self.last_solve = {
             "converged": result.converged,
             "iterations": result.iterations,
@@ -187,7 +200,7 @@ class FingerSolver:
                 warm, T_warm, reached = result.state, T, fraction
             if reached >= 1.0:
                 return result
-        self._warm, self._warm_T_base_moe = warm, T_warm.copy()
+        self._warm, self._warm_T_base_moe, self._warm_before = warm, T_warm.copy(), None
         return None
 
 

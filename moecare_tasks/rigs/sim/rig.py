@@ -114,6 +114,7 @@ class SimRig:
             self.subject_config.friction_coefficient,
             variation.tendon_zero_m,
             config.contact_margin_m,
+            predict=config.warm_start == "predicted",
         )
         self.solver: FingerSolver | SolverProcess = solver
         self._press_server: ForkedServer | None = None
