@@ -669,8 +669,9 @@ class MoeModel:
         x0s: list[np.ndarray | None] = []
         for k, finger in enumerate(self.fingers):
             x0 = None if warm is None else warm.nodes_m[k]
-            last = None if before is None else before.nodes_m[k]
-            tries = [] if x0 is None else [x0] if last is None else [2 * x0 - last, x0]
+            tries = [] if x0 is None else [x0]
+            if tries and before is not None and before.nodes_m[k] is not None:
+                tries.insert(0, 2 * x0 - before.nodes_m[k])  # the prediction first
             x0s.append(next((x for x in tries if finger.elastic.min_det_f(x) > 0), None))
         return x0s
 
