@@ -121,3 +121,25 @@ def test_tcp_levers_are_the_distances_from_each_joint_axis_plus_the_turn():
     assert levers[0] == pytest.approx(np.hypot(p[0], p[1]) + 0.1)
     assert levers[5] == pytest.approx(0.1)  # the flange turns about the TCP's own axis
     assert np.all(levers >= 0.1)
+
+
+def test_ik_along_gives_what_ik_gives_pose_after_pose():
+    """The whole path's choices made at once are those made one pose after another, bit for
+    bit, up to the first pose without a solution (NaN from there on)."""
+    kin, rng = UR5e(), np.random.default_rng(5)
+    for trial in range(30):
+        q0 = rng.uniform(-np.pi, np.pi, 6)
+        q1 = q0 + rng.normal(0.0, 0.6 if trial % 3 else 2.0, 6)
+        path = kin.fk(q0 + np.linspace(0.0, 1.0, 25)[:, None] * (q1 - q0))
+        if trial % 5 == 0:
+            path[15:, :3, 3] += np.array([5.0, 0.0, 0.0])  # beyond reach from pose 15 on
+        q_start = q0 + rng.normal(0.0, 0.05, 6)
+        expected, q = np.full((len(path), 6), np.nan), q_start
+        for k, T in enumerate(path):
+            q = kin.ik(T, q)
+            if q is None:
+                break
+            expected[k] = q
+        np.testing.assert_array_equal(kin.ik_along(path, q_start), expected)
+        if trial % 5 == 0:
+            assert np.isnan(expected[15:]).all() and not np.isnan(expected[:15]).any()

@@ -153,17 +153,23 @@ class UR5e:
     ) -> np.ndarray:
         """The joints `ik` gives at each of the poses (n, 4, 4) in turn, each nearest the
         solution before it (the first nearest `q_start_rad`): (n, 6), NaN from the first pose
-        without a solution on. One batch of branches for the whole path."""
+        without a solution on. One batch of branches for the whole path, and the choices made
+        for all poses at once: each pose's nearest to the solutions found for the poses before
+        it, again until none changes (then each is nearest the one before it, as in turn)."""
         T = np.asarray(T_base_tcp, dtype=float)
         branches = self.ik_branches(T)
         matching = self._matching(branches, T[:, None], tol_m)
-        out = np.full((len(T), 6), np.nan)
-        q = np.asarray(q_start_rad, dtype=float)
-        for k in range(len(T)):
-            q = self._nearest(branches[k], matching[k], q, None)
-            if q is None:
+        q_start = np.asarray(q_start_rad, dtype=float)
+        out = self._nearest_each(branches, matching, np.broadcast_to(q_start, (len(T), 6)))
+        for _ in range(len(T)):
+            before = np.vstack([q_start, out[:-1]])
+            again = self._nearest_each(branches, matching, before)
+            if np.array_equal(again, out, equal_nan=True):
                 break
-            out[k] = q
+            out = again
+        missing = np.isnan(out).any(axis=1)
+        if missing.any():
+            out[int(np.argmax(missing)) :] = np.nan
         return out
 
     def _matching(self, branches: np.ndarray, T_base_tcp: np.ndarray, tol_m: float) -> np.ndarray:
@@ -188,18 +194,40 @@ class UR5e:
         q_near = np.asarray(q_near_rad, dtype=float)
         q = branches[matching]
         shifted = q + 2 * np.pi * np.round((q_near - q) / (2 * np.pi))
-        limits = self.joint_limits_rad
-        while np.any(over := shifted > limits):  # the nearest copy outside: pull back in
-            shifted = np.where(over, shifted - 2 * np.pi, shifted)
-        while np.any(under := shifted < -limits):
-            shifted = np.where(under, shifted + 2 * np.pi, shifted)
-        inside = np.all(np.abs(shifted) <= limits + 1e-12, axis=1)
+        shifted = self._within_limits(shifted)
+        inside = np.all(np.abs(shifted) <= self.joint_limits_rad + 1e-12, axis=1)
         if not inside.any():
             return None
         shifted = shifted[inside]
         change = shifted - q_near
         cost = np.sum(change**2, axis=1) if weights is None else np.abs(change) @ weights
         return shifted[int(np.argmin(cost))]
+
+    def _nearest_each(
+        self, branches: np.ndarray, matching: np.ndarray, q_near_rad: np.ndarray
+    ) -> np.ndarray:
+        """`_nearest` (by joint distance) for n poses at once: of each pose's branches
+        (n, 8, 6) that match it (n, 8), the copy nearest its `q_near_rad` (n, 6), the same
+        values; NaN rows where none lies within the limits."""
+        q_near = np.asarray(q_near_rad, dtype=float)[:, None, :]
+        shifted = branches + 2 * np.pi * np.round((q_near - branches) / (2 * np.pi))
+        shifted = self._within_limits(np.where(matching[..., None], shifted, 0.0))
+        inside = matching & np.all(np.abs(shifted) <= self.joint_limits_rad + 1e-12, axis=-1)
+        cost = np.where(inside, np.sum((shifted - q_near) ** 2, axis=-1), np.inf)
+        best = np.argmin(cost, axis=1)
+        out = shifted[np.arange(len(best)), best]
+        out[~inside.any(axis=1)] = np.nan
+        return out
+
+    def _within_limits(self, q_rad: np.ndarray) -> np.ndarray:
+        """Each joint angle outside the limits taken whole turns back inside, where a turn
+        can (the nearest copy of an angle may lie just outside)."""
+        limits = self.joint_limits_rad
+        while np.any(over := q_rad > limits):
+            q_rad = np.where(over, q_rad - 2 * np.pi, q_rad)
+        while np.any(under := q_rad < -limits):
+            q_rad = np.where(under, q_rad + 2 * np.pi, q_rad)
+        return q_rad
 
     def tcp_levers_m(self, q_rad: np.ndarray, rotation_radius_m: float) -> np.ndarray:
         """How far the TCP moves per radian of each joint at `q_rad` (6,): its distance from

@@ -76,21 +76,16 @@ class SimArm:
         """The checked motion from `q_start` to `T_goal` and the joints it ends at
         (MotionRefused if the robot would refuse it)."""
         radius = self.motion_config.rotation_radius_m
-        # A joint move ends in the configuration the TCP travels least to (the nearest in
-        # joint space can flip the shoulder where a turn of the wrist would do); a line
-        # follows the joints on from where they are.
-        levers = self.kin.tcp_levers_m(q_start, radius) if joint else None
-        q_goal = self.kin.ik(T_goal, q_start, weights=levers)
-        if q_goal is not None and joint:
-            q_goal = self.kin.unwound(q_goal)
-        if q_goal is None:
-            raise MotionRefused(
-                f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
-                "(no joint solution within the joint limits)"
-            )
-        if not joint:
+        if not joint:  # a line follows the joints on from where they are
             motion = _LineMotion(self.kin.fk(q_start), T_goal, speed_mps, accel_mps2, radius)
-            return motion, self._check_path(motion, q_start)
+            return motion, self._check_path(motion, q_start, T_goal)
+        # A joint move ends in the configuration the TCP travels least to (the nearest in
+        # joint space can flip the shoulder where a turn of the wrist would do).
+        levers = self.kin.tcp_levers_m(q_start, radius)
+        q_goal = self.kin.ik(T_goal, q_start, weights=levers)
+        if q_goal is None:
+            raise _out_of_reach(T_goal)
+        q_goal = self.kin.unwound(q_goal)
         motion = _JointMotion(self.kin, q_start, q_goal, speed_mps, accel_mps2, radius)
         outside = [p for p in motion.positions_m if not self.limits.in_workspace(p)]
         if outside:
@@ -121,15 +116,19 @@ class SimArm:
         self._motion = self._plan(T_goal, speed_mps, accel_mps2, joint, self.q)[0]
         self.fault = None
 
-    def _check_path(self, motion: _LineMotion, q_start: np.ndarray) -> np.ndarray:
-        """The joints at the end of a line followed from `q_start` (MotionRefused if it
-        crosses a singularity or a joint limit)."""
+    def _check_path(
+        self, motion: _LineMotion, q_start: np.ndarray, T_goal: np.ndarray
+    ) -> np.ndarray:
+        """The joints at the end of a line to `T_goal` followed from `q_start` (MotionRefused
+        if the goal is out of reach, or the line crosses a singularity or a joint limit)."""
         n = max(2, int(np.ceil(motion.length_m / self.motion_config.path_check_step_m)) + 1)
         poses = motion.poses_at(np.linspace(0.0, motion.length_m, n)[1:])
         q = self.kin.ik_along(poses, q_start)
         jumps = np.abs(np.diff(np.vstack([q_start, q]), axis=0)).max(axis=1)
         refused = ~(jumps <= self.motion_config.max_joint_step_rad)  # NaN: no solution
         if refused.any():
+            if self.kin.ik(T_goal, q_start) is None:
+                raise _out_of_reach(T_goal)
             where_m = poses[int(np.argmax(refused)), :3, 3]
             raise MotionRefused(
                 "the straight line to the target passes through a singularity or a joint "
@@ -179,6 +178,13 @@ class SimArm:
         force, torque = self.sensor.read(force_tcp_n, torque_tcp_nm)
         R = self.T[:3, :3]
         self._force_n, self._torque_nm, self._stamp = R @ force, R @ torque, self.clock.now()
+
+
+def _out_of_reach(T_goal: np.ndarray) -> MotionRefused:
+    return MotionRefused(
+        f"target {np.round(T_goal[:3, 3], 3).tolist()} m is out of the UR5e's reach "
+        "(no joint solution within the joint limits)"
+    )
 
 
 class _LineMotion:
