@@ -21,11 +21,11 @@ EXACT_BEYOND_LAYER_M = 0.01
 bounds beyond (`ContactSpec.exact_distance_m`): the rig's uses of them (contact labels, the
 free shape's clearance, the hair's catch, the sleeve's clearance while it is pulled) look
 nearer, m."""
-GRAVITY_STEP_M_S2 = 0.05
+GRAVITY_STEP_M_S2 = 0.2
 """Gravity in the MOE frame is rounded to this step per axis before the fingers are solved, so
-the free shape is solved again only when the wrist has turned by about 0.3 degrees, not at
-every step of a turn (the whole of gravity sags the fingers by millimetres: the rounding
-moves them by microns), m/s^2."""
+the free shape is solved again only when the wrist has turned by about a degree, not at every
+step of a turn (gravity sags the free fingers by tenths of a millimetre: the rounding, at most
+1% of it per axis, moves them by microns), m/s^2."""
 CONTINUATION_STEPS = (2, 4, 8)
 """A solve that fails to converge is tried again in this many pose steps from the last
 converged pose, in turn (each from the furthest pose the one before reached)."""
