@@ -44,7 +44,11 @@ perception:
 run:
   out_root: runs
   max_duration_s: 3600      # s of rig time
-  # Perception during the next control step, beside the fingers' solve in a process of its
-  # own: two cores busy, each result one control period late (as on the real rig, where it
-  # takes time too), the same on any machine. inline: at once, one core, no latency.
+  # Perception during a later control step, beside the fingers' solve in a process of its
+  # own: two cores busy, each result pipeline_latency_steps control periods late (as on the
+  # real rig, where it takes time too), the same on any machine. inline: at once, one core,
+  # no latency.
   background: pipelined
+  # 2: 40 ms at 50 Hz ticks; the camera renders a frame perception will read in the period
+  # between, in a process of its own (1: no time between, so it renders in this process).
+  pipeline_latency_steps: 2

@@ -114,20 +114,30 @@ class RunConfig:
         max_duration_s: the run is stopped (and retracted) after this much rig time, s.
         progress: print progress while running.
         background: 'inline' runs perception work at once (deterministic, simulated rigs);
-            'pipelined' runs it during the next control step, beside a simulated rig's
+            'pipelined' runs it during a later control step, beside a simulated rig's
             finger solve in a process of its own (deterministic, on two cores; its results
-            one control period later, `moecare_tasks.background.NextStepWork`); 'thread'
-            runs it in a worker thread (real rigs).
+            `pipeline_latency_steps` control periods later,
+            `moecare_tasks.background.PipelinedWork`); 'thread' runs it in a worker thread
+            (real rigs).
+        pipeline_latency_steps: with 'pipelined', the control step that runs the work,
+            counted from the tick that asked for it (1: the next); from 2 on, the simulated
+            camera renders a frame the work will read in the periods between, in a process of
+            its own.
     """
 
     out_root: Path = Path("runs")
     max_duration_s: float = 3600.0
     progress: bool = True
     background: Literal["inline", "pipelined", "thread"] = "inline"
+    pipeline_latency_steps: int = 1
 
     def __post_init__(self) -> None:
         if self.max_duration_s <= 0:
             raise ValueError("max_duration_s must be positive")
+        if not 1 <= self.pipeline_latency_steps <= 50:
+            raise ValueError(
+                f"pipeline_latency_steps must be within [1, 50], not {self.pipeline_latency_steps}"
+            )
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import numpy as np
 import py_trees
 from py_trees.common import Status
 
-from moecare_tasks.background import NextStepWork, inline_submit
+from moecare_tasks.background import PipelinedWork, inline_submit
 from moecare_tasks.config import AppConfig, dump_config, load_config
 from moecare_tasks.errors import InputError, InputErrors
 from moecare_tasks.evaluation import (
@@ -309,11 +309,13 @@ class Session:
 
         background = config.run.background
         self.executor = ThreadPoolExecutor(max_workers=1) if background == "thread" else None
-        self.next_step_work = NextStepWork() if background == "pipelined" else None
+        self.pipelined_work = (
+            PipelinedWork(config.run.pipeline_latency_steps) if background == "pipelined" else None
+        )
         if self.executor:
             submit = self.executor.submit
         else:
-            submit = self.next_step_work.submit if self.next_step_work else inline_submit
+            submit = self.pipelined_work.submit if self.pipelined_work else inline_submit
         self.context = SkillContext(
             rig=rig,
             perception=make_perception(config, rig),
@@ -384,7 +386,7 @@ class Session:
         self.step_phase = phase = self.phase()
         self.wall_split.label = phase
         self.rig_time_by_phase[phase] = self.rig_time_by_phase.get(phase, 0.0) + self.dt_s
-        work = self.next_step_work
+        work = self.pipelined_work
         beside = self.wall_split.timed("background_work", work.run) if work else None
         with self.wall_split.timing("rig_steps"):
             self.rig.step(self.dt_s, beside)
@@ -509,8 +511,8 @@ class Session:
         self.evaluate()
         if self.executor:
             self.executor.shutdown(wait=False, cancel_futures=True)
-        if self.next_step_work:
-            self.next_step_work.cancel()
+        if self.pipelined_work:
+            self.pipelined_work.cancel()
         if self.interrupts_in_cleanup:
             self.folder.event("interrupted_in_cleanup", times=self.interrupts_in_cleanup)
         metrics = self.folder.finish(status, message)

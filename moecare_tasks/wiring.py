@@ -23,6 +23,7 @@ def make_rig(config: AppConfig) -> Rig:
     if rig.backend == "sim":
         from moecare_tasks.rigs.sim.rig import SimRig
 
+        pipelined = config.run.background == "pipelined"
         return SimRig(
             config.sim,
             rig.limits,
@@ -30,7 +31,8 @@ def make_rig(config: AppConfig) -> Rig:
             rig.mount.T_tcp_moe,
             config.subject,
             config.moe,
-            solver_process=config.run.background == "pipelined",
+            solver_process=pipelined,
+            render_process=pipelined and config.run.pipeline_latency_steps > 1,
         )
     from moecare_tasks.rigs.real import RealRig
 

@@ -117,6 +117,7 @@ class EstimateShape(BackgroundSkill):
         if frame is None:
             self.feedback_message = "no captured frame"
             return Status.FAILURE
+        frame.prefetch()  # the work reads its pixels
         perception = self.context.perception
         T_moe_cam = np.linalg.inv(self.context.T_tcp_moe) @ frame.T_tcp_cam
         tendon_m = self.context.rig.tendons.state().displacement_m

@@ -1,12 +1,12 @@
-"""Where skills' background work runs: inline at once; pipelined during the next control
-step, in order, each result one period late, cancelled work skipped, errors kept."""
+"""Where skills' background work runs: inline at once; pipelined during a later control step
+(the next, or `latency_steps` on), in order, cancelled work skipped, errors kept."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from moecare_tasks.background import NextStepWork, inline_submit
+from moecare_tasks.background import PipelinedWork, inline_submit
 from moecare_tasks.rigs.interfaces import MountConfig, SafetyLimits
 from moecare_tasks.rigs.mock import MockRig, MockRigConfig
 
@@ -18,7 +18,7 @@ def test_inline_work_is_settled_on_return():
 
 
 def test_pipelined_work_runs_in_order_at_the_next_step_and_work_it_submits_waits_again():
-    work = NextStepWork()
+    work = PipelinedWork()
     ran: list[str] = []
     first = work.submit(lambda: ran.append("first") or 1)
     skipped = work.submit(lambda: ran.append("cancelled"))
@@ -34,17 +34,38 @@ def test_pipelined_work_runs_in_order_at_the_next_step_and_work_it_submits_waits
     assert ran == ["first", "later"] and later[0].done()
 
 
-def test_work_left_when_the_run_ends_is_cancelled():
-    work = NextStepWork()
-    left = work.submit(lambda: pytest.fail("ran after the run ended"))
-    work.cancel()
+def test_pipelined_work_with_a_latency_runs_that_many_steps_after_it_was_asked_for():
+    work = PipelinedWork(latency_steps=3)
+    ran: list[str] = []
+    first = work.submit(lambda: ran.append("first"))
     work.run()
-    assert left.cancelled()
+    second = work.submit(lambda: ran.append("second"))
+    work.run()
+    assert ran == [] and not first.done()
+    work.run()
+    assert ran == ["first"] and first.done() and not second.done()
+    work.run()
+    assert ran == ["first", "second"]
+    with pytest.raises(ValueError, match="latency_steps must be >= 1"):
+        PipelinedWork(latency_steps=0)
+
+
+@pytest.mark.parametrize("latency_steps", [1, 2])
+def test_work_left_when_the_run_ends_is_cancelled(latency_steps):
+    work = PipelinedWork(latency_steps)
+    left = [work.submit(lambda: pytest.fail("ran after the run ended"))]
+    for _ in range(latency_steps - 1):  # work due at different steps
+        work.run()
+        left.append(work.submit(lambda: pytest.fail("ran after the run ended")))
+    work.cancel()
+    for _ in range(latency_steps + 1):
+        work.run()
+    assert all(future.cancelled() for future in left)
 
 
 def test_a_rig_without_a_solver_process_runs_the_work_in_its_step():
     rig = MockRig(MockRigConfig(), MountConfig(), SafetyLimits(), np.eye(4))
-    work = NextStepWork()
+    work = PipelinedWork()
     seen = []
     done = work.submit(lambda: seen.append(rig.clock.now()))
     rig.step(0.02, work.run)

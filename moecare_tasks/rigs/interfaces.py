@@ -83,6 +83,10 @@ class RgbdFrame:
         """Whether every depth reading is finite (no NaN or inf): what the force guard checks."""
         return bool(np.isfinite(self.depth_m).all())
 
+    def prefetch(self) -> None:
+        """Say that the pixels will be read soon: a simulated camera that renders in a
+        process of its own starts on them; a real frame has them already."""
+
 
 @runtime_checkable
 class Clock(Protocol):

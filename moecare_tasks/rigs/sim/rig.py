@@ -59,6 +59,8 @@ class SimRig:
             MOE when None.
         solver_process: solve the fingers in a process of their own, so that the work `step`
             is given to do beside runs at the same time (a pipelined run); `close()` ends it.
+        render_process: render the camera's frames in a process of their own, from when a
+            reader asks for them ahead (`RgbdFrame.prefetch`); `close()` ends it.
 
     Attributes:
         arm, tendons, camera, clock, limits: the rig interfaces.
@@ -84,6 +86,7 @@ class SimRig:
         subject: SubjectConfig | None = None,
         moe: MoeParams | None = None,
         solver_process: bool = False,
+        render_process: bool = False,
     ):
         self.config, self.limits = config, limits
         moe = MoeParams() if moe is None else moe
@@ -143,6 +146,7 @@ class SimRig:
             self._model.rest_surface_m,
             variation.marker_points(self._model).at(self._model.rest_surface_m),
             seed=config.seed,
+            render_process=render_process,
         )
         self.safety_events: list[str] = []
         self._last_result: SolveResult | None = None
@@ -180,8 +184,9 @@ class SimRig:
 
     @property
     def helper_cpu_s(self) -> float:
-        """CPU time of the rig's own processes (the solvers', when it has them), s."""
-        return self.solver.cpu_time_s
+        """CPU time of the rig's own processes (the solvers' and the camera's, when it has
+        them), s."""
+        return self.solver.cpu_time_s + self.camera.cpu_time_s
 
     def step(self, dt_s: float, beside: Callable[[], None] | None = None) -> None:
         """Advance `dt_s` of simulated time; `beside` runs while the fingers are solved."""
@@ -198,6 +203,7 @@ class SimRig:
     def close(self) -> None:
         self._raw_arm.halt()
         self.solver.close()
+        self.camera.close()
         if self._press_server is not None:
             self._press_server.close()
 
