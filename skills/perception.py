@@ -156,7 +156,11 @@ class EstimateContact(BackgroundSkill):
             return Status.FAILURE
         frame = self.read(keys.FRAME)
         self.stamp_s = frame.stamp_s if frame is not None else self.context.rig.clock.now()
-        self.T_base_moe = self.context.rig.arm.state().T_base_tcp @ self.context.T_tcp_moe
+        # The contacts are where the fingers were when the frame was taken.
+        T_base_tcp = None if frame is None else frame.T_base_tcp
+        if T_base_tcp is None:
+            T_base_tcp = self.context.rig.arm.state().T_base_tcp
+        self.T_base_moe = T_base_tcp @ self.context.T_tcp_moe
         perception = self.context.perception
         return lambda: perception.estimate_contact(shape)
 

@@ -118,6 +118,17 @@ MALFORMED = [
         None,
     ),
     (
+        "a pipeline latency of no control step",
+        """
+        run:
+          background: pipelined
+          pipeline_latency_steps: 0
+        """,
+        3,
+        "pipeline_latency_steps must be within [1, 50], not 0",
+        None,
+    ),
+    (
         "a section that is not a mapping",
         """
         rig: mock

@@ -222,6 +222,8 @@ def test_camera_frames_are_stamped_with_the_sim_clock_at_the_frame_rate():
     assert 0.0 < frame.stamp_s <= now < frame.stamp_s + 1.0 / rig.config.camera.fps + 0.02
     np.testing.assert_allclose(frame.K, rig.config.camera.K())
     assert frame.color.shape == (60, 106, 3)
+    np.testing.assert_allclose(first.T_base_tcp, pose(HOME), atol=1e-12)  # the arm when taken
+    np.testing.assert_array_equal(frame.T_base_tcp, rig.arm.state().T_base_tcp)
 
 
 def test_stop_decelerates_at_the_rig_limit_and_holds():

@@ -71,6 +71,9 @@ class RgbdFrame:
         depth_m: HxW float32 depth in metres, 0 where there is no reading.
         K: 3x3 pinhole intrinsics (pixels).
         T_tcp_cam: camera pose in the TCP frame (hand-eye calibration).
+        stamp_s: when it was taken, rig clock, s.
+        T_base_tcp: the arm's TCP pose when it was taken, where the rig knows it (None: not
+            known; a reader then takes the arm's pose when it reads the frame).
     """
 
     color: np.ndarray
@@ -78,6 +81,7 @@ class RgbdFrame:
     K: np.ndarray
     T_tcp_cam: np.ndarray
     stamp_s: float
+    T_base_tcp: np.ndarray | None = None
 
     def depth_is_finite(self) -> bool:
         """Whether every depth reading is finite (no NaN or inf): what the force guard checks."""

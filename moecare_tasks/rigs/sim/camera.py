@@ -20,10 +20,11 @@ from perception import poses
 @dataclass
 class FrameState:
     """What the camera sees at one frame time: finger surface and hair locks caught around the
-    fingers (MOE frame), and poses."""
+    fingers (MOE frame), and poses (the TCP's as the arm reports it)."""
 
     index: int
     stamp_s: float
+    T_base_tcp: np.ndarray
     T_base_moe: np.ndarray
     T_base_cam: np.ndarray
     finger_surface_m: np.ndarray
@@ -156,7 +157,8 @@ class _RenderedOnRead(RgbdFrame):
     def __init__(
         self, camera: SimCamera, state: FrameState, K: np.ndarray, T_tcp_cam: np.ndarray
     ) -> None:
-        for name, value in (("K", K), ("T_tcp_cam", T_tcp_cam), ("stamp_s", state.stamp_s)):
+        fields = (("K", K), ("T_tcp_cam", T_tcp_cam), ("stamp_s", state.stamp_s))
+        for name, value in (*fields, ("T_base_tcp", state.T_base_tcp)):
             object.__setattr__(self, name, value)
         object.__setattr__(self, "state", state)
         object.__setattr__(self, "_camera", camera)

@@ -254,6 +254,7 @@ class SimRig:
                 FrameState(
                     self._frame_index,
                     now,
+                    T_base_tcp.copy(),
                     T_base_moe,
                     T_base_tcp @ self._T_tcp_cam_true,
                     result.surface_m,
