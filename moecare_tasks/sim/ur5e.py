@@ -146,7 +146,10 @@ class UR5e:
         """
         T = np.asarray(T_base_tcp, dtype=float)
         branches = self.ik_branches(T)
-        return self._nearest(branches, self._matching(branches, T, tol_m), q_near_rad, weights)
+        matching = self._matching(branches, T, tol_m)
+        q_near = np.asarray(q_near_rad, dtype=float)[None]
+        q = self._nearest_each(branches[None], matching[None], q_near, weights)[0]
+        return None if np.isnan(q).any() else q
 
     def ik_along(
         self, T_base_tcp: np.ndarray, q_start_rad: np.ndarray, tol_m: float = 1e-6
@@ -181,40 +184,27 @@ class UR5e:
         rotation = np.linalg.norm(fk[..., :3, :3] - T_base_tcp[..., :3, :3], axis=(-2, -1))
         return position & (rotation < max(tol_m * 100, 1e-6)) & ~np.isnan(branches).any(axis=-1)
 
-    def _nearest(
+    def _nearest_each(
         self,
         branches: np.ndarray,
         matching: np.ndarray,
         q_near_rad: np.ndarray,
-        weights: np.ndarray | None,
-    ) -> np.ndarray | None:
-        """Of one pose's branches (8, 6) that match it, the copy (whole turns added, pulled
-        back inside the limits) nearest `q_near_rad`; the earlier branch on ties; None if
-        none lies within the limits."""
-        q_near = np.asarray(q_near_rad, dtype=float)
-        q = branches[matching]
-        shifted = q + 2 * np.pi * np.round((q_near - q) / (2 * np.pi))
-        shifted = self._within_limits(shifted)
-        inside = np.all(np.abs(shifted) <= self.joint_limits_rad + 1e-12, axis=1)
-        if not inside.any():
-            return None
-        shifted = shifted[inside]
-        change = shifted - q_near
-        cost = np.sum(change**2, axis=1) if weights is None else np.abs(change) @ weights
-        return shifted[int(np.argmin(cost))]
-
-    def _nearest_each(
-        self, branches: np.ndarray, matching: np.ndarray, q_near_rad: np.ndarray
+        weights: np.ndarray | None = None,
     ) -> np.ndarray:
-        """`_nearest` (by joint distance) for n poses at once: of each pose's branches
-        (n, 8, 6) that match it (n, 8), the copy nearest its `q_near_rad` (n, 6), the same
-        values; NaN rows where none lies within the limits."""
+        """For each of n poses, of its branches (n, 8, 6) that match it (n, 8), the copy
+        (whole turns added, pulled back inside the limits) nearest its `q_near_rad` (n, 6):
+        by the squared joint distance, or with `weights` (6,) the weighted sum of the joints'
+        changes; the earlier branch on ties; NaN rows where none lies within the limits."""
         q_near = np.asarray(q_near_rad, dtype=float)[:, None, :]
         shifted = branches + 2 * np.pi * np.round((q_near - branches) / (2 * np.pi))
         shifted = self._within_limits(np.where(matching[..., None], shifted, 0.0))
         inside = matching & np.all(np.abs(shifted) <= self.joint_limits_rad + 1e-12, axis=-1)
-        cost = np.where(inside, np.sum((shifted - q_near) ** 2, axis=-1), np.inf)
-        best = np.argmin(cost, axis=1)
+        change = shifted - q_near
+        if weights is None:
+            cost = np.sum(change**2, axis=-1)
+        else:
+            cost = (np.abs(change).reshape(-1, 6) @ weights).reshape(change.shape[:-1])
+        best = np.argmin(np.where(inside, cost, np.inf), axis=1)
         out = shifted[np.arange(len(best)), best]
         out[~inside.any(axis=1)] = np.nan
         return out
